@@ -1,0 +1,188 @@
+"""The ``main-env`` command: argument parsing only; the work is done by the layers.
+
+Errors the user can fix are printed as one line (``--debug`` shows the traceback).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+import traceback
+from pathlib import Path
+
+from main_env import __version__
+from main_env.errors import MainEnvError
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    from main_env.data.generate import ensure_preset
+    from main_env.data.store import Dataset
+    from main_env.data.view import timestep_picture
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    root = Path(args.data) if args.data else ensure_preset("tiny", seed=args.seed)
+    ds = Dataset(root)
+    ep = ds.split("test")[0] if any(e.split == "test" for e in ds) else ds.episodes[0]
+    pic = timestep_picture(ep, ep.num_steps // 2)
+    path = out / "dataset.png"
+    _write_png(path, pic)
+    print(f"dataset: {root} ({len(ds)} episodes, {sum(e.num_steps for e in ds)} timesteps, "
+          f"{ds.num_drones} drones)")
+    print(f"demo finished in {time.perf_counter() - t0:.1f} s; wrote {path}")
+    return 0
+
+
+def _write_png(path: Path, rgb) -> None:
+    import cv2
+
+    from main_env.data.store import atomic_write_bytes
+
+    ok, buf = cv2.imencode(".png", rgb[..., ::-1])
+    if not ok:
+        raise MainEnvError(f"could not encode a PNG for {path}")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_bytes(path, buf.tobytes())
+
+
+def _cmd_generate(args: argparse.Namespace) -> int:
+    from main_env.data.generate import generate, preset_config
+
+    cfg = preset_config(args.preset, episodes=args.episodes)
+    t0 = time.perf_counter()
+    root = generate(args.out, cfg, seed=args.seed, workers=args.workers,
+                    progress=not args.quiet)
+    frames = cfg.total_episodes * cfg.steps * cfg.swarm.num_drones
+    print(f"{root}: {cfg.total_episodes} episodes, {frames} drone-frames "
+          f"({time.perf_counter() - t0:.1f} s)")
+    return 0
+
+
+def _cmd_verify(args: argparse.Namespace) -> int:
+    from main_env.data.store import verify
+
+    summary = verify(args.dir)
+    print(f"{args.dir}: OK ({summary['episodes']} episodes, {summary['frames']} drone-frames, "
+          f"every checksum and schema checked)")
+    return 0
+
+
+def _cmd_info(args: argparse.Namespace) -> int:
+    from main_env.data.store import Dataset
+    from main_env.data.view import summarize
+
+    info = summarize(Dataset(args.dir), overlap_samples=args.samples)
+    if args.json:
+        print(json.dumps(info, indent=2))
+        return 0
+    print(f"dataset   {info['root']}  (preset {info['preset']}, seed {info['seed']})")
+    print(f"episodes  {info['episodes']}  {info['splits']}")
+    print(f"frames    {info['frames']} drone-frames, {info['drones']} drones, "
+          f"{info['image'][0]}x{info['image'][1]} px, {info['bytes'] / 1e6:.1f} MB")
+    print("classes   " + ", ".join(f"{k} {100 * v:.1f}%"
+                                   for k, v in info["class_frequency"].items()))
+    ov = info["cross_overlap"]
+    print(f"overlap   cross-drone pairs at the same t ({ov['pairs_sampled']} sampled): mean "
+          f"{100 * ov['mean']:.0f}% of cells matched; none {100 * ov['none (<5%)']:.0f}%, "
+          f"partial {100 * ov['partial (5-50%)']:.0f}%, heavy {100 * ov['heavy (>=50%)']:.0f}%")
+    return 0
+
+
+def _cmd_view(args: argparse.Namespace) -> int:
+    from main_env.data.store import Dataset
+    from main_env.data.view import timestep_picture
+    from main_env.errors import ConfigError
+
+    ds = Dataset(args.dir)
+    if not 0 <= args.episode < len(ds):
+        raise ConfigError(f"--episode {args.episode} is outside 0..{len(ds) - 1}")
+    ep = ds.episodes[args.episode]
+    t = ep.num_steps // 2 if args.t is None else args.t
+    if not 0 <= t < ep.num_steps:
+        raise ConfigError(f"--t {t} is outside 0..{ep.num_steps - 1} for {ep.name}")
+    out = Path(args.out)
+    if out.suffix.lower() != ".png":
+        raise ConfigError(f"--out {out} must end in .png")
+    _write_png(out, timestep_picture(ep, t))
+    print(f"wrote {out} ({ep.name}, t={t})")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from main_env.data.generate import PRESETS
+
+    p = argparse.ArgumentParser(
+        prog="main-env",
+        description="main-env: a recorded six-drone swarm-city dataset and (in later "
+                    "versions) a PettingZoo environment for learning whom to ask, with MAIN "
+                    "as the perception core.")
+    p.add_argument("--version", action="version", version=f"main-env {__version__}")
+    p.add_argument("--debug", action="store_true", help="show tracebacks on errors")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+
+    d = sub.add_parser("demo", help="generate a tiny dataset (cached) and draw one timestep")
+    d.add_argument("--out", default="demo", help="output folder (default: demo)")
+    d.add_argument("--data", default=None, help="use this dataset instead of the tiny one")
+    d.add_argument("--seed", type=int, default=0, help="seed of the tiny dataset")
+    d.set_defaults(func=_cmd_demo)
+
+    ds = sub.add_parser("dataset", help="generate, verify, summarise or view a dataset")
+    dsub = ds.add_subparsers(dest="dataset_command", metavar="ACTION")
+    dsub.required = True
+    g = dsub.add_parser("generate", help="record a dataset (resumable)")
+    g.add_argument("--out", required=True, help="dataset folder to write (created)")
+    g.add_argument("--preset", default="swarm-city-v1", choices=sorted(PRESETS),
+                   help="dataset preset (default: swarm-city-v1)")
+    g.add_argument("--episodes", type=int, default=None,
+                   help="total episodes, spread over the splits (default: the preset's)")
+    g.add_argument("--seed", type=int, default=0, help="seed (default: 0)")
+    g.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1),
+                   help="worker processes (default: min(2, CPUs))")
+    g.add_argument("--quiet", action="store_true", help="no progress bar")
+    g.set_defaults(func=_cmd_generate)
+    v = dsub.add_parser("verify", help="check every checksum and the schema")
+    v.add_argument("dir")
+    v.set_defaults(func=_cmd_verify)
+    i = dsub.add_parser("info", help="print a summary of a dataset")
+    i.add_argument("dir")
+    i.add_argument("--samples", type=int, default=24,
+                   help="timesteps sampled for the overlap statistics (default: 24)")
+    i.add_argument("--json", action="store_true", help="print JSON")
+    i.set_defaults(func=_cmd_info)
+    w = dsub.add_parser("view", help="draw one timestep: rgb, semantic, depth, matches")
+    w.add_argument("dir")
+    w.add_argument("--out", required=True, help="PNG file to write")
+    w.add_argument("--episode", type=int, default=0, help="episode index (default: 0)")
+    w.add_argument("--t", type=int, default=None, help="timestep (default: the middle)")
+    w.set_defaults(func=_cmd_view)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except (MainEnvError, OSError) as e:
+        if args.debug:
+            traceback.print_exc()
+        print(f"main-env: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("main-env: interrupted (finished work is kept; rerun to resume)", file=sys.stderr)
+        return 130
+    except Exception as e:  # an unexpected failure: still one line unless --debug
+        if args.debug:
+            raise
+        print(f"main-env: internal error: {type(e).__name__}: {e} (rerun with --debug for "
+              f"the traceback)", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

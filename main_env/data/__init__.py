@@ -1,0 +1,1 @@
+"""The data layer: frame schema, on-disk store, correspondences, degradations, pairs."""

@@ -1,0 +1,168 @@
+"""Training samples as torch datasets: the paper's Sequence and Cross splits, and
+multi-view samples (a primary plus all its peers) for the multi-robot case.
+
+Every sample has a degraded primary image, its auxiliary image(s), the primary's labels,
+the degradation mask and the ground-truth correspondence from primary cells into each
+auxiliary view's cells. The degradation of sample ``i`` depends only on (seed, i), so a
+sample is the same whatever order, worker or epoch it is read in.
+
+Sample keys (tensors): ``primary`` uint8 (3, H, W) degraded; ``primary_clean`` uint8
+(3, H, W); ``aux`` uint8 (3, H, W) for pairs, (V, 3, H, W) for multi-view; ``label`` int64
+(H, W); ``aux_label`` int64 like ``aux`` without channels; ``mask`` bool (H, W);
+``corr`` int64 (Hs, Ws) (pairs) or (V, Hs, Ws) into the auxiliary cell grid with NO_MATCH =
+Hs*Ws; ``index`` int64 (4,) = (episode, t_primary, drone_primary, aux) where aux is the
+auxiliary timestep (Sequence), the auxiliary drone (Cross) or -1 (multi-view, whose peers
+are in ``peers`` int64 (V,)).
+"""
+
+from __future__ import annotations
+
+import os
+from collections import OrderedDict
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset as TorchDataset
+
+from main_env.config import derive_rng
+from main_env.data.airsim_map import AirSimMap
+from main_env.data.correspond import cell_correspondence, episode_motion, pixel_correspondence
+from main_env.data.degrade import DegradationConfig, degrade
+from main_env.data.schema import Frame
+from main_env.data.store import Dataset, Episode
+from main_env.errors import ConfigError
+
+
+class _Samples(TorchDataset):
+    """Shared machinery: episode selection, timestep cache, frame and target building."""
+
+    def __init__(self, data: Dataset | AirSimMap | str | os.PathLike, split: str = "train",
+                 degradation: DegradationConfig | None = None, seed: int = 0,
+                 stride: int = 4) -> None:
+        # A recorded Dataset, an AirSimMap, or a path to a recorded dataset.
+        self.data = data if hasattr(data, "split") else Dataset(data)
+        self.split = split
+        self.episodes: list[Episode] = self.data.split(split)
+        self.degradation = degradation or DegradationConfig()
+        self.seed = int(seed)
+        if stride < 1 or self.data.height % stride or self.data.width % stride:
+            raise ConfigError(f"stride {stride} must divide the image size "
+                              f"{self.data.height}x{self.data.width}")
+        self.stride = stride
+        self._cache: OrderedDict[tuple[int, int], dict] = OrderedDict()
+        self.items: list[tuple[int, ...]] = []
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+    def _timestep(self, e: int, t: int) -> dict:
+        key = (e, t)
+        if key not in self._cache:
+            self._cache[key] = self.episodes[e].timestep(t)
+            while len(self._cache) > 8:
+                self._cache.popitem(last=False)
+        return self._cache[key]
+
+    def _frame(self, e: int, t: int, d: int) -> Frame:
+        ep = self.episodes[e]
+        arr = self._timestep(e, t)
+        return Frame(arr["rgb"][d], arr["depth"][d], arr["semantic"][d], arr["instance"][d],
+                     ep.poses[t, d], ep.intrinsics[d], float(ep.times[t]))
+
+    def _corr(self, e: int, a: tuple[int, int], b: tuple[int, int]) -> np.ndarray:
+        fa, fb = self._frame(e, *a), self._frame(e, *b)
+        pix = pixel_correspondence(fa, fb, episode_motion(self.episodes[e], a[0], b[0]))
+        return cell_correspondence(pix, fb.depth.shape, self.stride)
+
+    def _primary(self, i: int, e: int, t: int, d: int) -> dict:
+        frame = self._frame(e, t, d)
+        rng = derive_rng(self.seed, i)
+        degraded, mask = degrade(frame.rgb, rng, self.degradation)
+        return {
+            "primary": _chw(degraded),
+            "primary_clean": _chw(frame.rgb),
+            "label": torch.from_numpy(frame.semantic.astype(np.int64)),
+            "mask": torch.from_numpy(mask),
+        }
+
+    def _check_index(self, i: int) -> int:
+        if not -len(self) <= i < len(self):
+            raise IndexError(f"sample {i} is outside 0..{len(self) - 1}")
+        return i % len(self)
+
+
+def _chw(image: np.ndarray) -> torch.Tensor:
+    return torch.from_numpy(np.ascontiguousarray(image.transpose(2, 0, 1)))
+
+
+class SequencePairs(_Samples):
+    """The Sequence split: the same drone at t (primary, degraded) and t - k (auxiliary)."""
+
+    def __init__(self, data, split: str = "train", k: int = 1, **kwargs) -> None:
+        super().__init__(data, split, **kwargs)
+        if k < 1:
+            raise ConfigError(f"sequence offset k must be at least 1, got {k}")
+        self.k = k
+        for e, ep in enumerate(self.episodes):
+            for d in range(ep.num_drones):
+                for t in range(k, ep.num_steps):
+                    self.items.append((e, t, d))
+
+    def __getitem__(self, i: int) -> dict:
+        i = self._check_index(i)
+        e, t, d = self.items[i]
+        out = self._primary(i, e, t, d)
+        aux = self._frame(e, t - self.k, d)
+        out["aux"] = _chw(aux.rgb)
+        out["aux_label"] = torch.from_numpy(aux.semantic.astype(np.int64))
+        out["corr"] = torch.from_numpy(self._corr(e, (t, d), (t - self.k, d)))
+        out["index"] = torch.tensor([e, t, d, t - self.k])
+        return out
+
+
+class CrossPairs(_Samples):
+    """The Cross split: two different drones at the same t, every ordered pair."""
+
+    def __init__(self, data, split: str = "train", **kwargs) -> None:
+        super().__init__(data, split, **kwargs)
+        for e, ep in enumerate(self.episodes):
+            for t in range(ep.num_steps):
+                for a in range(ep.num_drones):
+                    for b in range(ep.num_drones):
+                        if a != b:
+                            self.items.append((e, t, a, b))
+
+    def __getitem__(self, i: int) -> dict:
+        i = self._check_index(i)
+        e, t, a, b = self.items[i]
+        out = self._primary(i, e, t, a)
+        aux = self._frame(e, t, b)
+        out["aux"] = _chw(aux.rgb)
+        out["aux_label"] = torch.from_numpy(aux.semantic.astype(np.int64))
+        out["corr"] = torch.from_numpy(self._corr(e, (t, a), (t, b)))
+        out["index"] = torch.tensor([e, t, a, b])
+        return out
+
+
+class MultiViewSamples(_Samples):
+    """A degraded primary drone plus all N-1 peers at the same t (peers in drone order)."""
+
+    def __init__(self, data, split: str = "train", **kwargs) -> None:
+        super().__init__(data, split, **kwargs)
+        for e, ep in enumerate(self.episodes):
+            for t in range(ep.num_steps):
+                for a in range(ep.num_drones):
+                    self.items.append((e, t, a))
+
+    def __getitem__(self, i: int) -> dict:
+        i = self._check_index(i)
+        e, t, a = self.items[i]
+        out = self._primary(i, e, t, a)
+        peers = [b for b in range(self.episodes[e].num_drones) if b != a]
+        frames = [self._frame(e, t, b) for b in peers]
+        out["aux"] = torch.stack([_chw(f.rgb) for f in frames])
+        out["aux_label"] = torch.from_numpy(np.stack([f.semantic for f in frames]).astype(np.int64))
+        out["corr"] = torch.from_numpy(np.stack([self._corr(e, (t, a), (t, b)) for b in peers]))
+        out["index"] = torch.tensor([e, t, a, -1])
+        out["peers"] = torch.tensor(peers)
+        return out

@@ -1,0 +1,120 @@
+"""Swarm flight plans, as in the paper: a non-rigid swarm flies to a sequence of road
+intersections, each drone yawing at its own rate en route so views overlap dynamically,
+and at each intersection every drone explores randomly for a while.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from main_env.errors import ConfigError
+
+
+@dataclass(frozen=True)
+class SwarmConfig:
+    """Flight-plan parameters. Angles in degrees, distances in metres, times in seconds."""
+
+    num_drones: int = 6
+    dt: float = 0.5
+    speed: float = 6.0
+    altitude: tuple[float, float] = (28.0, 45.0)
+    pitch_deg: tuple[float, float] = (40.0, 70.0)
+    formation_radius: float = 10.0
+    yaw_rate_deg: tuple[float, float] = (6.0, 30.0)
+    explore_steps: tuple[int, int] = (6, 14)
+    explore_radius: float = 12.0
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.num_drones, (int, np.integer)) or self.num_drones < 1:
+            raise ConfigError(f"num_drones must be a positive integer, got {self.num_drones!r}")
+        if self.dt <= 0 or self.speed <= 0:
+            raise ConfigError(f"dt and speed must be positive, got dt={self.dt}, "
+                              f"speed={self.speed}")
+
+
+def camera_pose(position: np.ndarray, yaw: float, pitch: float) -> np.ndarray:
+    """World-from-camera (4, 4), OpenCV axes, from a heading ``yaw`` (radians from +x,
+    counter-clockwise) and a downward ``pitch`` (radians below the horizon)."""
+    cp, sp = np.cos(pitch), np.sin(pitch)
+    forward = np.array([cp * np.cos(yaw), cp * np.sin(yaw), -sp])
+    right = np.array([np.sin(yaw), -np.cos(yaw), 0.0])
+    down = np.cross(forward, right)
+    m = np.eye(4)
+    m[:3, 0], m[:3, 1], m[:3, 2], m[:3, 3] = right, down, forward, position
+    return m
+
+
+def fly(pitch: float, grid: tuple[tuple[int, int], tuple[int, int]], steps: int,
+        cfg: SwarmConfig, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Plan one episode.
+
+    pitch: distance between street centre lines; intersection (i, j) is at (i, j) * pitch.
+    grid: inclusive ((i_lo, j_lo), (i_hi, j_hi)) intersections the swarm may fly to.
+    Returns (times float64 (T,), poses float64 (T, N, 4, 4)).
+    """
+    (i_lo, j_lo), (i_hi, j_hi) = grid
+    n = cfg.num_drones
+    node = (int(rng.integers(i_lo, i_hi + 1)), int(rng.integers(j_lo, j_hi + 1)))
+    prev = None
+
+    def xy(ij):
+        return np.array(ij, dtype=np.float64) * pitch
+
+    def next_node(cur, before):
+        options = [(cur[0] + di, cur[1] + dj) for di, dj in ((1, 0), (-1, 0), (0, 1), (0, -1))]
+        options = [o for o in options if i_lo <= o[0] <= i_hi and j_lo <= o[1] <= j_hi]
+        if before is not None and len(options) > 1:
+            options = [o for o in options if o != before]
+        return options[int(rng.integers(len(options)))]
+
+    centre = xy(node).astype(float).copy()
+    # Each drone: its formation slot, altitude, pitch and yaw rate are its own.
+    ang = rng.uniform(0, 2 * np.pi, n)
+    rad = cfg.formation_radius * np.sqrt(rng.uniform(0, 1, n))
+    slot = np.stack([np.cos(ang), np.sin(ang)], 1) * rad[:, None]
+    drift_phase = rng.uniform(0, 2 * np.pi, (n, 2))
+    drift_freq = rng.uniform(0.05, 0.2, (n, 2))
+    alt = rng.uniform(*cfg.altitude, n)
+    tilt = np.radians(rng.uniform(*cfg.pitch_deg, n))
+    yaw = rng.uniform(0, 2 * np.pi, n)
+    rate = np.radians(rng.uniform(*cfg.yaw_rate_deg, n)) * rng.choice([-1.0, 1.0], n)
+    pos = centre + slot
+    explore_left = int(rng.integers(*cfg.explore_steps))  # start by exploring
+    explore_goal = centre + rng.uniform(-1, 1, (n, 2)) * cfg.explore_radius
+    target = None
+    times = np.arange(steps) * cfg.dt
+    poses = np.empty((steps, n, 4, 4))
+    max_step = cfg.speed * 1.4 * cfg.dt
+    for k, t in enumerate(times):
+        if explore_left > 0:
+            explore_left -= 1
+            resample = rng.random(n) < 0.25
+            explore_goal[resample] = xy(node) + rng.uniform(-1, 1, (int(resample.sum()), 2)) * (
+                cfg.explore_radius)
+            goal = explore_goal
+            yaw = yaw + rng.normal(0.0, np.radians(12.0), n)
+            if explore_left == 0:
+                prev, target = node, next_node(node, prev)
+        else:
+            delta = xy(target) - centre
+            dist = float(np.linalg.norm(delta))
+            if dist <= cfg.speed * cfg.dt:
+                centre = xy(target).astype(float).copy()
+                node = target
+                explore_left = int(rng.integers(*cfg.explore_steps))
+                explore_goal = pos.copy()
+            else:
+                centre = centre + delta / dist * cfg.speed * cfg.dt
+            drift = 3.0 * np.sin(2 * np.pi * drift_freq * t + drift_phase)
+            goal = centre + slot + drift
+            yaw = yaw + rate * cfg.dt
+        step = goal - pos
+        norm = np.linalg.norm(step, axis=1, keepdims=True)
+        pos = pos + step * np.minimum(1.0, max_step / np.maximum(norm, 1e-9))
+        z = alt + 1.5 * np.sin(0.3 * t + drift_phase[:, 0])
+        p = tilt + np.radians(4.0) * np.sin(0.4 * t + drift_phase[:, 1])
+        for d in range(n):
+            poses[k, d] = camera_pose(np.array([pos[d, 0], pos[d, 1], z[d]]), yaw[d], p[d])
+    return times, poses
