@@ -212,6 +212,7 @@ class City:
         self.obj_params = np.stack(self._obj_params).astype(np.float32)
         self.dynamic_ids = np.array([d.instance for d in self.dynamic], np.int32)
         self.dynamic_classes = self.obj_class[self.dynamic_ids]
+        self._static_intersector = None  # built by the renderer on first use, then reused
 
     # ------------------------------------------------------------------ construction
     def _new_object(self, cls: int, params=None) -> int:

@@ -67,15 +67,27 @@ class LightConfig:
 
 
 class PosedScene:
-    """The city frozen at one instant: an Embree intersector plus per-face geometry."""
+    """The city frozen at one instant: Embree intersectors plus per-face geometry.
+
+    The static city's BVH is built once per city and reused; only the moving objects
+    (a few thousand triangles) get a fresh BVH per instant. A ray's hit is the nearer of
+    the two scenes' first hits; triangle indices follow ``city.faces`` (static first).
+    """
 
     def __init__(self, city: City, t: float) -> None:
         self.city = city
         self.t = float(t)
         self.object_poses = city.dynamic_poses(t)
         vertices = city.scene_vertices(self.object_poses)
-        mesh = trimesh.Trimesh(vertices=vertices, faces=city.faces, process=False)
-        self.intersector = RayMeshIntersector(mesh)
+        n_static = len(city.static_faces)
+        self._n_static = n_static
+        self.static = _static_intersector(city)
+        n_static_v = len(city.static_vertices)
+        dyn_faces = city.faces[n_static:] - n_static_v
+        self.dynamic = None
+        if len(dyn_faces):
+            self.dynamic = RayMeshIntersector(trimesh.Trimesh(
+                vertices=vertices[n_static_v:], faces=dyn_faces, process=False))
         tri = vertices[city.faces]
         n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
         self.face_normals = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
@@ -85,16 +97,45 @@ class PosedScene:
         self._dyn_index = np.full(city.num_objects, -1, np.int64)
         self._dyn_index[city.dynamic_ids] = np.arange(len(city.dynamic_ids))
 
-    def first_hits(self, origins: np.ndarray, dirs: np.ndarray):
-        """Unit ``dirs`` (P, 3) -> (triangle index (P,), -1 on a miss; distance (P,))."""
-        tri = self.intersector.intersects_first(origins, dirs)
+    def _distance(self, tri: np.ndarray, origins: np.ndarray, dirs: np.ndarray) -> np.ndarray:
         hit = tri >= 0
         dist = np.full(len(dirs), np.inf)
         n = self.face_normals[tri[hit]]
         num = np.einsum("ij,ij->i", self.face_origin[tri[hit]] - origins[hit], n)
         den = np.einsum("ij,ij->i", dirs[hit], n)
         dist[hit] = num / np.where(np.abs(den) < 1e-12, 1e-12, den)
+        return dist
+
+    def first_hits(self, origins: np.ndarray, dirs: np.ndarray):
+        """Unit ``dirs`` (P, 3) -> (triangle index (P,), -1 on a miss; distance (P,))."""
+        tri = self.static.intersects_first(origins, dirs)
+        dist = self._distance(tri, origins, dirs)
+        if self.dynamic is not None:
+            dtri = self.dynamic.intersects_first(origins, dirs)
+            dtri = np.where(dtri >= 0, dtri + self._n_static, -1)
+            ddist = self._distance(dtri, origins, dirs)
+            nearer = ddist < dist
+            tri = np.where(nearer, dtri, tri)
+            dist = np.where(nearer, ddist, dist)
         return tri, dist
+
+    def occluded(self, origins: np.ndarray, dirs: np.ndarray) -> np.ndarray:
+        """bool (P,): does the ray hit anything at all (shadow rays)."""
+        blocked = self.static.intersects_first(origins, dirs) >= 0
+        if self.dynamic is not None:
+            rest = ~blocked
+            blocked[rest] = self.dynamic.intersects_first(origins[rest], dirs[rest]) >= 0
+        return blocked
+
+
+def _static_intersector(city: City) -> RayMeshIntersector:
+    cached = city._static_intersector
+    if cached is None:
+        mesh = trimesh.Trimesh(vertices=city.static_vertices, faces=city.static_faces,
+                               process=False)
+        cached = RayMeshIntersector(mesh)
+        city._static_intersector = cached
+    return cached
 
 
 class Renderer:
@@ -167,9 +208,8 @@ class Renderer:
             idx = np.flatnonzero(lit)
             if len(idx):
                 shadow_o = pts[idx] + normals[idx] * 0.05
-                stri = scene.intersector.intersects_first(
-                    shadow_o, np.broadcast_to(self._sun, shadow_o.shape).copy())
-                lambert[idx[stri >= 0]] = 0.0
+                blocked = scene.occluded(shadow_o, np.broadcast_to(self._sun, shadow_o.shape))
+                lambert[idx[blocked]] = 0.0
         a = self.light.ambient
         shade = a + (1.0 - a) * lambert
         # Ambient occlusion-ish darkening near the ground makes edges readable.

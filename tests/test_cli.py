@@ -1,0 +1,60 @@
+"""The `main-env` command: demo, dataset subcommands, help and one-line errors."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import cv2
+import pytest
+
+from main_env.cli import build_parser, main
+
+
+def test_demo_writes_the_dataset_picture(tmp_path, capsys):
+    out = tmp_path / "demo"
+    assert main(["demo", "--out", str(out)]) == 0
+    pic = cv2.imread(str(out / "dataset.png"))
+    assert pic is not None and pic.shape[0] > 256 and pic.std() > 10
+    last = capsys.readouterr().out.strip().splitlines()[-1]
+    assert str(out / "dataset.png") in last
+    # A second run reuses the cached dataset.
+    assert main(["demo", "--out", str(out)]) == 0
+    assert "generate" not in capsys.readouterr().err
+
+
+def test_dataset_subcommands(tiny_root, tmp_path, capsys):
+    assert main(["dataset", "info", str(tiny_root), "--samples", "2"]) == 0
+    text = capsys.readouterr().out
+    assert "episodes  4" in text and "building" in text and "overlap" in text
+    png = tmp_path / "view.png"
+    assert main(["dataset", "view", str(tiny_root), "--out", str(png), "--episode", "1"]) == 0
+    assert cv2.imread(str(png)) is not None
+    assert main(["dataset", "view", str(tiny_root), "--out", str(png), "--t", "50"]) == 2
+    assert "--t 50 is outside" in capsys.readouterr().err
+    data = tmp_path / "gen"
+    assert main(["dataset", "generate", "--out", str(data), "--preset", "tiny",
+                 "--episodes", "1", "--quiet"]) == 0
+    assert main(["dataset", "verify", str(data)]) == 0
+
+
+def test_errors_are_one_line(tmp_path, capsys):
+    assert main(["dataset", "info", str(tmp_path / "none")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "does not exist" in err[0]
+
+
+@pytest.mark.parametrize("argv", [[], ["demo"], ["dataset"], ["dataset", "generate"],
+                                  ["dataset", "verify"], ["dataset", "info"],
+                                  ["dataset", "view"]])
+def test_help_of_every_command(argv):
+    text = subprocess.run([sys.executable, "-m", "main_env.cli", *argv, "--help"],
+                          capture_output=True, text=True, check=True).stdout
+    assert "usage: main-env" in text
+    if argv and argv[-1] in ("generate", "view"):
+        assert "--out" in text
+
+
+def test_parser_rejects_unknown_preset():
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["dataset", "generate", "--out", "x", "--preset", "nope"])
