@@ -27,7 +27,7 @@ def _label(img: np.ndarray, text: str) -> np.ndarray:
 
 
 def correspondence_picture(episode: Episode, t: int, a: int, b: int, stride: int = 4,
-                           every: int = 3) -> np.ndarray:
+                           every: int = 4) -> np.ndarray:
     """Views a and b side by side with lines between matched cells (every ``every``-th)."""
     fa, fb = episode.frame(t, a), episode.frame(t, b)
     corr = correspond(episode, (t, a), (t, b), stride)
@@ -49,12 +49,14 @@ def correspondence_picture(episode: Episode, t: int, a: int, b: int, stride: int
     return _label(canvas, f"t={t} drone {a} -> drone {b}: {100 * frac:.0f}% cells matched")
 
 
-def timestep_picture(episode: Episode, t: int, scale: int = 2) -> np.ndarray:
-    """uint8 RGB picture of one timestep: per drone a row of rgb | semantic | depth, then
-    the correspondence picture of the pair of distinct drones that overlaps most."""
+def timestep_picture(episode: Episode, t: int, scale: int = 2,
+                     drones: int | None = None) -> np.ndarray:
+    """uint8 RGB picture of one timestep: per drone (the first ``drones``, default all) a
+    row of rgb | semantic | depth, then the correspondence picture of the pair of distinct
+    drones that overlaps most."""
     arr = episode.timestep(t)
     rows = []
-    for d in range(episode.num_drones):
+    for d in range(episode.num_drones if drones is None else min(drones, episode.num_drones)):
         rows.append(np.concatenate([
             _label(arr["rgb"][d], f"drone {d} rgb"),
             _label(colorize(arr["semantic"][d]), "semantic"),
