@@ -112,6 +112,47 @@ def _cmd_view(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_model_train(args: argparse.Namespace) -> int:
+    from main_env.data.degrade import DegradationConfig
+    from main_env.learn.train import TrainConfig, train
+
+    cfg = TrainConfig(variant=args.variant, split=args.split, size=args.size,
+                      iterations=args.iterations, batch_size=args.batch_size, lr=args.lr,
+                      seed=args.seed, corr_weight=args.corr_weight,
+                      degradation=DegradationConfig(kind=args.degradation))
+    weights = train(cfg, args.data, args.out, progress=not args.quiet,
+                    vgg_weights=args.vgg_weights, max_iterations_this_run=args.max_iterations)
+    print(f"checkpoint: {weights} (+ {weights.with_suffix('.json').name})")
+    return 0
+
+
+def _cmd_model_eval(args: argparse.Namespace) -> int:
+    from main_env.data.store import atomic_write_bytes, atomic_write_json
+    from main_env.learn.evaluate import evaluate_checkpoint, markdown
+
+    result = evaluate_checkpoint(args.ckpt, args.data, split=args.split, part=args.part,
+                                 max_samples=args.samples, progress=not args.quiet)
+    text = markdown(result)
+    print(text)
+    if args.out:
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        stem = f"{result['variant']}-{args.split}"
+        atomic_write_json(out / f"{stem}.json", result)
+        atomic_write_bytes(out / f"{stem}.md", text.encode())
+        print(f"wrote {out / stem}.json and .md")
+    return 0
+
+
+def _cmd_model_table(args: argparse.Namespace) -> int:
+    from main_env.learn.table import QUICK, TableConfig, run_table
+
+    cfg = QUICK if args.quick else TableConfig()
+    run_table(args.data, cfg, args.work, args.out, progress=not args.quiet)
+    print(f"wrote {Path(args.out) / 'table1.md'} and table1.json")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     from main_env.data.generate import PRESETS
 
@@ -160,6 +201,48 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--episode", type=int, default=0, help="episode index (default: 0)")
     w.add_argument("--t", type=int, default=None, help="timestep (default: the middle)")
     w.set_defaults(func=_cmd_view)
+
+    from main_env.models.variants import VARIANTS
+
+    mo = sub.add_parser("model", help="train, evaluate and tabulate the perception models")
+    msub = mo.add_subparsers(dest="model_command", metavar="ACTION")
+    msub.required = True
+    t = msub.add_parser("train", help="train a variant (resumable from its checkpoint)")
+    t.add_argument("--variant", default="main", choices=sorted(VARIANTS))
+    t.add_argument("--split", default="cross", choices=["sequence", "cross"])
+    t.add_argument("--size", default="lite", choices=["lite", "full"])
+    t.add_argument("--data", required=True, help="recorded dataset folder")
+    t.add_argument("--out", required=True, help="checkpoint stem (writes .safetensors/.json)")
+    t.add_argument("--iterations", type=int, default=1500)
+    t.add_argument("--batch-size", type=int, default=8)
+    t.add_argument("--lr", type=float, default=1e-3)
+    t.add_argument("--corr-weight", type=float, default=1.0,
+                   help="weight of the correspondence loss (MAIN variants)")
+    t.add_argument("--degradation", default="noise", choices=["noise", "blur", "blackout",
+                                                               "fog"])
+    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--vgg-weights", default=None,
+                   help="local torchvision vgg16_bn state dict to initialise the encoder")
+    t.add_argument("--max-iterations", type=int, default=None,
+                   help="stop after this many iterations in this run (resume later)")
+    t.add_argument("--quiet", action="store_true")
+    t.set_defaults(func=_cmd_model_train)
+    e = msub.add_parser("eval", help="evaluate a checkpoint within the degraded region")
+    e.add_argument("ckpt", help="checkpoint stem or .safetensors path")
+    e.add_argument("--data", required=True)
+    e.add_argument("--split", default="cross", choices=["sequence", "cross"])
+    e.add_argument("--part", default="test", choices=["train", "val", "test"])
+    e.add_argument("--samples", type=int, default=1000, help="evaluation pairs (default 1000)")
+    e.add_argument("--out", default=None, help="folder for JSON and Markdown results")
+    e.add_argument("--quiet", action="store_true")
+    e.set_defaults(func=_cmd_model_eval)
+    tb = msub.add_parser("table", help="train and evaluate every row of the paper's Table I")
+    tb.add_argument("--data", required=True)
+    tb.add_argument("--quick", action="store_true", help="a smaller budget (a smoke run)")
+    tb.add_argument("--work", default="runs/table1", help="checkpoints of the rows")
+    tb.add_argument("--out", default="docs/results", help="where table1.md/.json go")
+    tb.add_argument("--quiet", action="store_true")
+    tb.set_defaults(func=_cmd_model_table)
     return p
 
 

@@ -1,0 +1,120 @@
+"""Evaluating a perception variant as the paper does: within the degraded region.
+
+Every variant is evaluated on the same deterministic subset of test pairs with the same
+degradations (the pair dataset's seed is fixed), so rows of the results table compare
+like with like. Reports mean accuracy, mean IoU and per-class IoU inside the degraded
+region and over the full frame, and, for MAIN variants, how good the correspondences are.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.data import default_collate
+from tqdm.auto import tqdm
+
+from main_env import metrics
+from main_env.data.degrade import DegradationConfig
+from main_env.data.store import Dataset
+from main_env.learn.train import make_pairs, model_inputs
+from main_env.models.checkpoint import load_checkpoint
+
+EVAL_SEED = 20_240_917  # degradations of test pairs: fixed, the same for every variant
+PAPER_CLASSES = ("building", "bus", "car", "road")
+
+
+def sample_indices(n: int, max_samples: int) -> np.ndarray:
+    """A deterministic, evenly spread subset of ``max_samples`` of ``n`` items."""
+    if max_samples >= n:
+        return np.arange(n)
+    return np.unique(np.linspace(0, n - 1, max_samples).round().astype(np.int64))
+
+
+@torch.no_grad()
+def evaluate(model: torch.nn.Module, pairs, max_samples: int = 1000, batch_size: int = 16,
+             progress: bool = True) -> dict:
+    """Metrics of ``model`` (built by the registry) on a pair dataset."""
+    model.eval()
+    idx = sample_indices(len(pairs), max_samples)
+    c = model.net.cfg.num_classes if hasattr(model, "net") else 11
+    conf_region = np.zeros((c, c), np.int64)
+    conf_full = np.zeros((c, c), np.int64)
+    corr_stats = np.zeros(4, np.int64)  # correct cells, cells, correct true matches, matches
+    took_peer = np.zeros(2, np.int64)  # degraded cells fed from a peer, degraded cells
+    bar = tqdm(total=len(idx), desc=f"eval {model.variant}", unit="pair", disable=not progress)
+    for start in range(0, len(idx), batch_size):
+        batch = default_collate([pairs[int(i)] for i in idx[start:start + batch_size]])
+        primary, aux = model_inputs(model.variant, batch)
+        out = model(primary, aux)
+        pred = out["logits"].argmax(1).numpy()
+        label = batch["label"].numpy()
+        mask = batch["mask"].numpy()
+        conf_region += metrics.confusion(pred, label, mask, c)
+        conf_full += metrics.confusion(pred, label, None, c)
+        if out.get("corr_logits") is not None:
+            logits = out["corr_logits"][:, 0]
+            guess = logits.argmax(1).numpy()
+            gt = batch["corr"].numpy()
+            nm = logits.shape[1] - 1
+            corr_stats += [(guess == gt).sum(), gt.size, ((guess == gt) & (gt != nm)).sum(),
+                           (gt != nm).sum()]
+            s = mask.shape[-1] // gt.shape[-1]
+            cell_mask = mask[:, s // 2::s, s // 2::s]
+            took_peer += [(out["source"].numpy() > 0)[cell_mask].sum(), cell_mask.sum()]
+        bar.update(len(pred))
+    bar.close()
+    result = {"samples": int(len(idx)), "degraded_region": metrics.summary(conf_region),
+              "full_frame": metrics.summary(conf_full)}
+    if corr_stats[1]:
+        result["correspondence"] = {
+            "cell_accuracy": 100 * corr_stats[0] / corr_stats[1],
+            "match_recall": 100 * corr_stats[2] / max(1, corr_stats[3]),
+            "degraded_cells_from_peer": 100 * took_peer[0] / max(1, took_peer[1]),
+        }
+    return result
+
+
+def evaluate_checkpoint(ckpt: str | os.PathLike, data: str | os.PathLike | Dataset,
+                        split: str = "cross", part: str = "test", max_samples: int = 1000,
+                        progress: bool = True) -> dict:
+    """Load a checkpoint and evaluate it on ``part`` of ``data`` with ``split`` pairs."""
+    model, meta = load_checkpoint(ckpt)
+    ds = data if isinstance(data, Dataset) else Dataset(data)
+    train_cfg = meta.get("train_config", {})
+    deg = DegradationConfig(**{k: tuple(v) if isinstance(v, list) else v
+                               for k, v in train_cfg.get("degradation", {}).items()})
+    pairs = make_pairs(ds, split, part, EVAL_SEED, deg, int(train_cfg.get("k", 1)))
+    result = evaluate(model, pairs, max_samples=max_samples, progress=progress)
+    result.update({"checkpoint": str(Path(ckpt)), "variant": meta["variant"],
+                   "size": meta["size"], "split": split, "part": part,
+                   "trained_iterations": meta.get("iteration"),
+                   "trained_on": meta.get("split")})
+    return result
+
+
+def markdown(result: dict) -> str:
+    """One evaluation as a Markdown table (the paper's columns, then all classes)."""
+    lines = [f"# {result['variant']} ({result['size']}) on the {result['split']} split, "
+             f"{result['part']} episodes, {result['samples']} pairs", "",
+             "| region | mean acc | mean IoU | " + " | ".join(PAPER_CLASSES) + " |",
+             "|---|---|---|" + "---|" * len(PAPER_CLASSES)]
+    for key, name in (("degraded_region", "degraded"), ("full_frame", "full frame")):
+        s = result[key]
+        cls = " | ".join(_fmt(s["class_iou"][k]) for k in PAPER_CLASSES)
+        lines.append(f"| {name} | {s['mean_accuracy']:.2f} | {s['mean_iou']:.2f} | {cls} |")
+    lines += ["", "All classes, IoU in the degraded region: " + ", ".join(
+        f"{k} {_fmt(v)}" for k, v in result["degraded_region"]["class_iou"].items())]
+    if "correspondence" in result:
+        c = result["correspondence"]
+        lines += ["", f"Correspondences: {c['cell_accuracy']:.1f}% of cells right, "
+                      f"{c['match_recall']:.1f}% of true matches found; "
+                      f"{c['degraded_cells_from_peer']:.1f}% of degraded cells took a peer's "
+                      f"feature."]
+    return "\n".join(lines) + "\n"
+
+
+def _fmt(v) -> str:
+    return "-" if v is None else f"{v:.2f}"

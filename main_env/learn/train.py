@@ -1,0 +1,166 @@
+"""Training a perception variant on the Sequence or Cross split, resumably.
+
+Reads top to bottom: the config, the sampler (batch i is a pure function of the seed and
+i, so a resumed run draws exactly the batches an uninterrupted one would), the loop, and
+checkpointing (weights + metadata atomically, optimizer state beside them, every
+``checkpoint_every`` iterations and at the end).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.data import default_collate
+from tqdm.auto import tqdm
+
+from main_env.config import config_to_dict, derive_rng
+from main_env.data.degrade import DegradationConfig
+from main_env.data.pairs import CrossPairs, SequencePairs
+from main_env.data.store import Dataset
+from main_env.errors import CheckpointError, ConfigError
+from main_env.models.checkpoint import load_checkpoint, paths, read_meta, save_checkpoint
+from main_env.models.variants import build_model, compute_loss, get_variant
+
+SPLITS = ("sequence", "cross")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    variant: str = "main"
+    split: str = "cross"
+    size: str = "lite"
+    iterations: int = 1500
+    batch_size: int = 8
+    lr: float = 1e-3
+    weight_decay: float = 1e-4
+    seg_weight: float = 1.0
+    corr_weight: float = 1.0
+    seed: int = 0
+    k: int = 1  # Sequence offset
+    checkpoint_every: int = 100
+    degradation: DegradationConfig = field(default_factory=DegradationConfig)
+
+    def __post_init__(self) -> None:
+        get_variant(self.variant)
+        if self.split not in SPLITS:
+            raise ConfigError(f"unknown split {self.split!r}; expected one of {SPLITS}")
+        if self.iterations < 1 or self.batch_size < 1:
+            raise ConfigError("iterations and batch_size must be positive")
+
+
+def make_pairs(data, split: str, part: str, seed: int, degradation: DegradationConfig,
+               k: int = 1):
+    """The pair dataset of ``split`` ("sequence" or "cross") on episodes of ``part``."""
+    if split == "sequence":
+        return SequencePairs(data, part, k=k, degradation=degradation, seed=seed)
+    if split == "cross":
+        return CrossPairs(data, part, degradation=degradation, seed=seed)
+    raise ConfigError(f"unknown split {split!r}; expected one of {SPLITS}")
+
+
+def model_inputs(variant: str, batch: dict) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """The (primary, aux) a variant is fed from a batch of pair samples."""
+    v = get_variant(variant)
+    primary = batch["primary_clean"] if v.input == "clean" else batch["primary"]
+    return primary, (batch["aux"] if v.uses_aux else None)
+
+
+def _lr(cfg: TrainConfig, it: int) -> float:
+    warm = min(1.0, (it + 1) / 50)
+    return cfg.lr * warm * 0.5 * (1 + math.cos(math.pi * it / cfg.iterations))
+
+
+def train(cfg: TrainConfig, data: str | os.PathLike | Dataset, out: str | os.PathLike,
+          progress: bool = True, vgg_weights: str | None = None,
+          max_iterations_this_run: int | None = None) -> Path:
+    """Train ``cfg`` on ``data`` into checkpoint ``out``; resumes if ``out`` exists.
+
+    ``max_iterations_this_run`` stops early (resumable later), for time-boxed sessions.
+    """
+    ds = data if isinstance(data, Dataset) else Dataset(data)
+    torch.manual_seed(cfg.seed)
+    model = build_model(cfg.variant, cfg.size, (ds.height, ds.width))
+    if vgg_weights:
+        model.net.load_vgg16_bn(vgg_weights)
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    weights, _ = paths(out)
+    state_path = weights.with_suffix(".train.pt")
+    start = 0
+    cfg_doc = config_to_dict(cfg)
+    if weights.exists():
+        meta = read_meta(out)
+        if meta.get("train_config") != cfg_doc:
+            raise CheckpointError(f"{weights} holds a run with another training config; "
+                                  f"choose another --out or delete it")
+        loaded, meta = load_checkpoint(out, cfg.variant, cfg.size)
+        model.load_state_dict(loaded.state_dict())
+        start = int(meta.get("iteration", 0))
+        if state_path.exists() and start < cfg.iterations:
+            st = torch.load(state_path, map_location="cpu", weights_only=True)
+            if int(st["iteration"]) == start:
+                opt.load_state_dict(st["optimizer"])
+    if start >= cfg.iterations:
+        return weights
+    pairs = make_pairs(ds, cfg.split, "train", cfg.seed, cfg.degradation, cfg.k)
+    meta = {"train_config": cfg_doc, "dataset": _dataset_id(ds), "split": cfg.split}
+    stop = cfg.iterations if max_iterations_this_run is None else min(
+        cfg.iterations, start + max_iterations_this_run)
+    bar = tqdm(total=cfg.iterations, initial=start, desc=f"train {cfg.variant}/{cfg.split}",
+               unit="it", disable=not progress)
+    model.train()
+    t_last, losses = time.perf_counter(), deque(maxlen=50)
+    try:
+        for it in range(start, stop):
+            rng = derive_rng(cfg.seed, 3, it)
+            idx = rng.integers(0, len(pairs), cfg.batch_size)
+            batch = default_collate([pairs[int(i)] for i in idx])
+            primary, aux = model_inputs(cfg.variant, batch)
+            for g in opt.param_groups:
+                g["lr"] = _lr(cfg, it)
+            out_ = model(primary, aux)
+            loss, parts = compute_loss(model, out_, batch["label"], batch["corr"],
+                                       cfg.seg_weight, cfg.corr_weight)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            losses.append(parts)
+            bar.update(1)
+            bar.set_postfix({k: f"{np.mean([p[k] for p in losses]):.3f}" for k in parts})
+            done = it + 1
+            if done % cfg.checkpoint_every == 0 or done == stop:
+                now = time.perf_counter()
+                _save(out, model, opt, state_path, done, meta, losses, now - t_last)
+                t_last = now
+    finally:
+        bar.close()
+    return weights
+
+
+def _save(out, model, opt, state_path: Path, iteration: int, meta: dict, losses: deque,
+          seconds: float) -> None:
+    summary = {k: float(np.mean([p[k] for p in losses])) for k in losses[-1]} if losses else {}
+    prev = {}
+    try:
+        prev = read_meta(out).get("train_log", {})
+    except CheckpointError:
+        pass
+    log = {"seconds": prev.get("seconds", 0.0) + seconds, "recent_loss": summary}
+    save_checkpoint(out, model, {**meta, "iteration": iteration, "train_log": log})
+    tmp = state_path.with_suffix(".tmp")
+    torch.save({"iteration": iteration, "optimizer": opt.state_dict()}, tmp)
+    os.replace(tmp, state_path)
+
+
+def _dataset_id(ds: Dataset) -> dict:
+    m = ds.manifest
+    return {"preset": m.get("preset"), "seed": m.get("seed"),
+            "schema_version": m.get("schema_version"),
+            "generator_version": m.get("generator", {}).get("version"),
+            "episodes": len(ds.episodes)}

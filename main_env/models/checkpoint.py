@@ -1,0 +1,128 @@
+"""Checkpoints: weights in safetensors, metadata in a JSON file beside them.
+
+``NAME.safetensors`` holds the state dict; ``NAME.json`` the variant, size, image size,
+class table, dataset identity, git revision, training progress and the sha256 of the
+weights file, so a torn pair (weights from one save, metadata from another) is detected.
+Both are written atomically, weights first. Loading never unpickles anything.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import subprocess
+from pathlib import Path
+
+import torch
+from safetensors.torch import load_file, save
+
+from main_env.data.schema import class_table_json
+from main_env.data.store import atomic_write_bytes, atomic_write_json
+from main_env.errors import CheckpointError
+from main_env.models.variants import build_model
+
+FORMAT = "main-env-checkpoint"
+VERSION = 1
+
+
+def paths(stem: str | os.PathLike) -> tuple[Path, Path]:
+    """(weights, metadata) paths of a checkpoint named by its stem (suffix optional)."""
+    p = Path(stem)
+    if p.suffix in (".safetensors", ".json"):
+        p = p.with_suffix("")
+    return p.with_suffix(".safetensors"), p.with_suffix(".json")
+
+
+def git_revision() -> str:
+    try:
+        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
+                             text=True, cwd=Path(__file__).parent, timeout=5)
+        return out.stdout.strip() or "unknown"
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def save_checkpoint(stem: str | os.PathLike, model: torch.nn.Module, meta: dict | None = None,
+                    half: bool = False) -> Path:
+    """Write ``model``'s weights and metadata (variant, size, image size, classes + meta).
+
+    ``half`` stores floating-point tensors as float16 (shipped weights stay small)."""
+    weights, info = paths(stem)
+    weights.parent.mkdir(parents=True, exist_ok=True)
+    state = {}
+    for k, v in model.state_dict().items():
+        v = v.detach().cpu().contiguous()
+        if half and v.is_floating_point():
+            v = v.half()
+        state[k] = v
+    blob = save(state)
+    atomic_write_bytes(weights, blob)
+    doc = {
+        "format": FORMAT,
+        "version": VERSION,
+        "variant": model.variant,
+        "size": model.size,
+        "image_size": list(model.image_size),
+        "classes": class_table_json(),
+        "git_revision": git_revision(),
+        "weights_sha256": hashlib.sha256(blob).hexdigest(),
+        "dtype": "float16" if half else "float32",
+    }
+    doc.update(meta or {})
+    atomic_write_json(info, doc)
+    return weights
+
+
+def read_meta(stem: str | os.PathLike) -> dict:
+    weights, info = paths(stem)
+    if not weights.exists():
+        raise CheckpointError(f"checkpoint weights {weights} do not exist")
+    if not info.exists():
+        raise CheckpointError(f"checkpoint metadata {info} does not exist (expected beside "
+                              f"{weights.name})")
+    try:
+        doc = json.loads(info.read_text())
+    except json.JSONDecodeError as e:
+        raise CheckpointError(f"{info} is not valid JSON ({e})") from None
+    if doc.get("format") != FORMAT:
+        raise CheckpointError(f"{info} is not a main-env checkpoint")
+    if doc.get("version", 0) > VERSION:
+        raise CheckpointError(f"{info} has checkpoint version {doc['version']}, newer than "
+                              f"this main-env reads ({VERSION})")
+    return doc
+
+
+def load_checkpoint(stem: str | os.PathLike, variant: str | None = None,
+                    size: str | None = None) -> tuple[torch.nn.Module, dict]:
+    """(model in eval mode, metadata). Rejects another variant, size or class table."""
+    weights, info = paths(stem)
+    doc = read_meta(stem)
+    for key, want in (("variant", variant), ("size", size)):
+        if want is not None and doc.get(key) != want:
+            raise CheckpointError(f"checkpoint {weights} is {key} {doc.get(key)!r}, expected "
+                                  f"{want!r}")
+    if doc.get("classes") != class_table_json():
+        raise CheckpointError(f"checkpoint {weights} was trained on another class table "
+                              f"({len(doc.get('classes', []))} classes)")
+    blob = weights.read_bytes()
+    if hashlib.sha256(blob).hexdigest() != doc.get("weights_sha256"):
+        raise CheckpointError(f"checkpoint {weights} does not match its metadata {info.name} "
+                              f"(sha256 differs): a torn or edited checkpoint")
+    model = build_model(doc["variant"], doc["size"], tuple(doc["image_size"]),
+                        num_classes=len(doc["classes"]))
+    try:
+        state = load_file(str(weights))
+    except Exception as e:
+        raise CheckpointError(f"cannot read {weights}: {e}") from None
+    own = model.state_dict()
+    missing = sorted(set(own) - set(state))
+    unexpected = sorted(set(state) - set(own))
+    shapes = [k for k in own if k in state and tuple(own[k].shape) != tuple(state[k].shape)]
+    if missing or unexpected or shapes:
+        raise CheckpointError(f"checkpoint {weights} does not fit a {doc['size']} "
+                              f"{doc['variant']}: missing {missing[:5]}, unexpected "
+                              f"{unexpected[:5]}, wrong shape {shapes[:5]}")
+    model.load_state_dict({k: v.to(own[k].dtype) for k, v in state.items()})
+    model.eval()
+    return model, doc

@@ -1,0 +1,159 @@
+"""Models: SegNet split, MAIN's stages and multi-robot selection, baselines, checkpoints."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+
+from main_env.errors import CheckpointError, ConfigError
+from main_env.models.checkpoint import load_checkpoint, paths, save_checkpoint
+from main_env.models.main import MAIN
+from main_env.models.segnet import BackboneConfig, SegNet, normalize
+from main_env.models.variants import VARIANTS, build_model, compute_loss
+
+S = (32, 32)  # small images keep these tests fast; the grid is then 8x8
+
+
+def images(b=2, seed=0, size=S):
+    g = torch.Generator().manual_seed(seed)
+    return torch.randint(0, 256, (b, 3, *size), dtype=torch.uint8, generator=g)
+
+
+def test_segnet_split_and_widths():
+    lite, full = BackboneConfig("lite"), BackboneConfig("full")
+    assert full.feature_channels == 128 and lite.feature_channels == 32
+    assert sum(len(b) for b in full.widths) == 13
+    net = SegNet(lite)
+    f, skips = net.encode(normalize(images()))
+    assert f.shape == (2, 32, 8, 8) and len(skips) == 2
+    assert net.decode(f, skips).shape == (2, 11, 32, 32)
+
+
+@pytest.mark.parametrize("name", sorted(VARIANTS))
+def test_every_variant_trains_one_step(name):
+    torch.manual_seed(0)
+    m = build_model(name, "lite", S)
+    out = m(images(), images(seed=1))
+    assert out["logits"].shape == (2, 11, 32, 32)
+    label = torch.randint(1, 11, (2, 32, 32))
+    corr = torch.randint(0, 65, (2, 8, 8))
+    loss, parts = compute_loss(m, out, label, corr)
+    loss.backward()
+    assert torch.isfinite(loss)
+    has_corr = name in ("main", "nosmoothing", "onehot")
+    assert ("corr" in parts) == has_corr
+    if name == "nosimloss":  # no correspondence loss reaches its smoothing network
+        assert all(p.grad is None or not p.grad.any() for p in m.smoother.parameters())
+
+
+def test_main_without_peers_equals_the_local_model():
+    torch.manual_seed(0)
+    m = build_model("main", "lite", S).eval()
+    x = images()
+    with torch.no_grad():
+        local = m.decode(*m.encode(x))
+        assert torch.equal(m(x)["logits"], local)
+        assert torch.equal(m(x, torch.zeros(2, 0, 3, *S, dtype=torch.uint8))["logits"], local)
+
+
+def test_an_identical_peer_is_aligned_onto_itself():
+    torch.manual_seed(0)
+    m = build_model("nosmoothing", "lite", S).eval()
+    x = images()
+    with torch.no_grad():
+        fa, skips = m.encode(x)
+        aligned, best, nomatch, _ = m.align(fa, fa.clone())
+        # Every cell samples a feature equal to its own (itself or an exact duplicate).
+        assert torch.allclose(aligned, fa)
+        assert torch.allclose(m(x, x)["logits"], m.decode(fa, skips), atol=1e-5)
+
+
+def test_multi_robot_selection_takes_the_most_confident_peer():
+    fa = torch.zeros(1, 2, 1, 3)
+    peers = [torch.full((1, 2, 1, 3), 1.0), torch.full((1, 2, 1, 3), 2.0)]
+    best = [torch.tensor([[[0.6, 0.2, 0.5]]]), torch.tensor([[[0.3, 0.1, 0.7]]])]
+    nomatch = [torch.tensor([[[0.1, 0.7, 0.1]]]), torch.tensor([[[0.1, 0.8, 0.1]]])]
+    fused, source = MAIN.select(fa, peers, best, nomatch)
+    assert source.tolist() == [[[1, 0, 2]]]
+    assert fused[0, 0, 0].tolist() == [1.0, 0.0, 2.0]
+    # A corrupt (NaN) peer is never chosen.
+    bad = [torch.full((1, 2, 1, 3), float("nan")), peers[1]]
+    fused, source = MAIN.select(fa, bad, best, nomatch)
+    assert source.tolist() == [[[2, 0, 2]]] and torch.isfinite(fused).all()
+
+
+def test_bad_inputs_give_clear_errors():
+    m = build_model("main", "lite", S)
+    with pytest.raises(ValueError, match="uint8"):
+        m(images().float())
+    with pytest.raises(ValueError, match=r"\(B, 3, H, W\)"):
+        m(images()[:, :2])
+    with pytest.raises(ValueError, match="built for 32x32"):
+        m(images(size=(64, 64)))
+    with pytest.raises(ValueError, match="aux has batch size"):
+        m(images(b=2), images(b=3))
+    with pytest.raises(ConfigError, match="unknown model variant"):
+        build_model("bogus")
+    with pytest.raises(ConfigError, match="unknown model size"):
+        build_model("main", "huge")
+
+
+def test_checkpoint_round_trip_and_rejections(tmp_path):
+    torch.manual_seed(0)
+    m = build_model("main", "lite", S).eval()
+    stem = tmp_path / "ckpt"
+    save_checkpoint(stem, m, {"iteration": 7})
+    loaded, meta = load_checkpoint(stem, "main", "lite")
+    assert meta["iteration"] == 7 and meta["variant"] == "main"
+    x = images()
+    with torch.no_grad():
+        assert torch.equal(loaded(x, x)["logits"], m(x, x)["logits"])
+    with pytest.raises(CheckpointError, match="variant 'main', expected 'inpainting'"):
+        load_checkpoint(stem, "inpainting")
+    with pytest.raises(CheckpointError, match="size 'lite', expected 'full'"):
+        load_checkpoint(stem, size="full")
+    w, j = paths(stem)
+    doc = json.loads(j.read_text())
+    doc["classes"] = doc["classes"][:5]
+    j.write_text(json.dumps(doc))
+    with pytest.raises(CheckpointError, match="another class table"):
+        load_checkpoint(stem)
+    save_checkpoint(stem, m)
+    w.write_bytes(w.read_bytes()[:-10] + b"0123456789")
+    with pytest.raises(CheckpointError, match="sha256 differs"):
+        load_checkpoint(stem)
+    # Half precision halves the file and still loads.
+    small = tmp_path / "half"
+    save_checkpoint(small, m, half=True)
+    assert paths(small)[0].stat().st_size < 0.6 * w.stat().st_size
+    load_checkpoint(small)
+
+
+def test_vgg_weights_from_a_local_file(tmp_path):
+    # A torchvision-layout vgg16_bn state dict: conv/bn modules at features.{i}.
+    net = SegNet(BackboneConfig("full"))
+    state, i = {}, 0
+    blocks = [b for b in net.enc]
+    g = torch.Generator().manual_seed(0)
+    for block in blocks:
+        for layer in block:
+            conv, bn = layer[0], layer[1]
+            for name, t in conv.state_dict().items():
+                state[f"features.{i}.{name}"] = torch.randn(t.shape, generator=g)
+            for name, t in bn.state_dict().items():
+                state[f"features.{i + 1}.{name}"] = (torch.rand(t.shape, generator=g) + 0.5
+                                                     if t.is_floating_point() else t)
+            i += 3
+        i += 1  # the pooling layer
+    path = tmp_path / "vgg16_bn.pth"
+    torch.save(state, path)
+    net.load_vgg16_bn(path)
+    assert torch.equal(net.enc[0][0][0].weight, state["features.0.weight"])
+    assert torch.equal(net.enc[4][2][1].running_var, state["features.41.running_var"])
+    lite = SegNet(BackboneConfig("lite"))
+    with pytest.raises(CheckpointError, match=r"features\.0\.weight: file \(64, 3, 3, 3\)"):
+        lite.load_vgg16_bn(path)
+    with pytest.raises(CheckpointError, match="does not exist"):
+        lite.load_vgg16_bn(tmp_path / "missing.pth")
