@@ -7,52 +7,69 @@ written to benchmarks/results.json; the Markdown summary goes to benchmarks/resu
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import os
 import time
 from pathlib import Path
 
-from benchmarks import bench_sim
+from benchmarks import bench_env, bench_models, bench_sim
 from benchmarks.machine import describe, pin_to_one_core
 
 HERE = Path(__file__).parent
+BENCHES = {"sim": (bench_sim, True), "models": (bench_models, False), "env": (bench_env, False)}
+
+
+@contextlib.contextmanager
+def _affinity(one_core: bool):
+    before = os.sched_getaffinity(0)
+    if one_core:
+        pin_to_one_core()
+    try:
+        yield
+    finally:
+        os.sched_setaffinity(0, before)
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(prog="python -m benchmarks", description=__doc__)
     ap.add_argument("--quick", action="store_true", help="small sizes (a smoke run)")
     ap.add_argument("--out", default=str(HERE), help="folder for results.json / results.md")
+    ap.add_argument("--only", default="sim,models,env",
+                    help="comma-separated benchmarks to run (default: sim,models,env)")
     args = ap.parse_args()
-    core = pin_to_one_core()
+    chosen = args.only.split(",")
+    unknown = sorted(set(chosen) - set(BENCHES))
+    if unknown:
+        ap.error(f"unknown benchmark(s) {unknown}; known: {sorted(BENCHES)}")
     t0 = time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime())
-    results = {"when": t0, "machine": describe(), "pinned_core": core,
-               "command": "python -m benchmarks" + (" --quick" if args.quick else ""),
-               "sim": bench_sim.run(quick=args.quick)}
+    results = {"when": t0, "machine": describe(),
+               "command": "python -m benchmarks" + (" --quick" if args.quick else "")
+               + (f" --only {args.only}" if args.only != "sim,models,env" else "")}
+    for name in chosen:
+        module, one_core = BENCHES[name]
+        # The simulator is measured on one core (its target is per core); MAIN and the
+        # environment on the whole machine (their targets are "on 2 cores").
+        with _affinity(one_core):
+            results[name] = module.run(quick=args.quick)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "results.json").write_text(json.dumps(results, indent=2) + "\n")
-    s = results["sim"]
     m = results["machine"]
     md = [
         f"# Benchmark results ({t0})",
         "",
-        f"Command: `{results['command']}`; machine: {m['cpu']}, {m['cores']} cores "
-        f"(pinned to core {core}), Python {m['python']}, numpy {m['numpy']}, "
-        f"trimesh {m['trimesh']}, embreex {m['embreex']}.",
+        f"Command: `{results['command']}`; machine: {m['cpu']}, {m['cores']} cores, "
+        f"Python {m['python']}, numpy {m['numpy']}, trimesh {m['trimesh']}, "
+        f"embreex {m['embreex']}. The simulator runs pinned to one core; MAIN and the "
+        f"environment use every core.",
         "",
         "| benchmark | figure |",
         "|---|---|",
-        f"| render + ground truth, 128x128, one core | "
-        f"{s['render']['drone_frames_per_s']:.1f} drone-frames/s "
-        f"({s['render']['triangles']} triangles) |",
-        f"| record (render + compress + atomic write), one core | "
-        f"{s['record']['drone_frames_per_s']:.1f} drone-frames/s, "
-        f"{s['record']['shard_bytes_per_frame'] / 1e3:.1f} kB/frame |",
-        f"| swarm-city-v1 generation estimate, 2 workers | "
-        f"{s['record']['preset_minutes_on_2_cores_estimate']:.1f} min for "
-        f"{s['record']['preset_drone_frames']} drone-frames |",
-        f"| correspondences (pixel + cell), one pair | {s['correspond']['ms_per_pair']:.2f} ms |",
-        "",
     ]
+    for name in chosen:
+        md += BENCHES[name][0].summary(results[name])
+    md.append("")
     (out / "results.md").write_text("\n".join(md))
     print("\n".join(md))
 

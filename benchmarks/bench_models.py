@@ -91,3 +91,14 @@ if __name__ == "__main__":
     import json
 
     print(json.dumps(run(), indent=2))
+
+
+def summary(res: dict) -> list[str]:
+    rows = []
+    for size, r in res.items():
+        stages = ", ".join(f"{k} {r[k]['ms']:.1f} ms ({r[k]['gflop']:.2f} GFLOP, "
+                           f"{r[k]['gflop_per_s']:.0f} GFLOP/s)"
+                           for k in ("encode", "align", "select", "decode"))
+        rows.append(f"| MAIN {size}, one 6-drone timestep (6 encodes, 30 alignments, 6 "
+                    f"decodes), {r['threads']} threads | {r['timestep_ms']:.0f} ms: {stages} |")
+    return rows

@@ -83,3 +83,19 @@ if __name__ == "__main__":
 
     pin_to_one_core()
     print(json.dumps(run(), indent=2))
+
+
+def summary(s: dict) -> list[str]:
+    """Markdown table rows of this benchmark's figures."""
+    return [
+        f"| render + ground truth, 128x128, one core | "
+        f"{s['render']['drone_frames_per_s']:.1f} drone-frames/s "
+        f"({s['render']['triangles']} triangles) |",
+        f"| record (render + compress + atomic write), one core | "
+        f"{s['record']['drone_frames_per_s']:.1f} drone-frames/s, "
+        f"{s['record']['shard_bytes_per_frame'] / 1e3:.1f} kB/frame |",
+        f"| swarm-city-v1 generation estimate, 2 workers | "
+        f"{s['record']['preset_minutes_on_2_cores_estimate']:.1f} min for "
+        f"{s['record']['preset_drone_frames']} drone-frames |",
+        f"| correspondences (pixel + cell), one pair | {s['correspond']['ms_per_pair']:.2f} ms |",
+    ]

@@ -153,6 +153,40 @@ def _cmd_model_table(args: argparse.Namespace) -> int:
     return 0
 
 
+def _env_from_args(args: argparse.Namespace, **extra):
+    from main_env import swarm_perception_v0
+
+    config = {"data": args.data, "model": args.model, **extra}
+    return swarm_perception_v0.parallel_env(**config)
+
+
+def _cmd_env_render(args: argparse.Namespace) -> int:
+    import numpy as np
+    from tqdm.auto import tqdm
+
+    from main_env.env.video import write_video
+    from main_env.errors import ConfigError
+
+    out = Path(args.out)
+    if out.suffix.lower() not in (".mp4", ".gif"):
+        raise ConfigError(f"--out {out} must end in .mp4 or .gif")
+    env = _env_from_args(args, split=args.split, render_mode="rgb_array",
+                         max_cycles=args.max_cycles)
+    env.reset(seed=args.seed)
+    frames = []
+    total = env._length
+    with tqdm(total=total, desc="render", unit="step", disable=args.quiet) as bar:
+        while env.agents:
+            acts = {a: np.ones(env.n - 1, int) if args.policy == "allcomm"
+                    else np.zeros(env.n - 1, int) for a in env.agents}
+            env.step(acts)
+            frames.append(env.render())
+            bar.update(1)
+    write_video(out, frames, fps=env.metadata["render_fps"])
+    print(f"wrote {out} ({len(frames)} frames)")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     from main_env.data.generate import PRESETS
 
@@ -243,6 +277,20 @@ def build_parser() -> argparse.ArgumentParser:
     tb.add_argument("--out", default="docs/results", help="where table1.md/.json go")
     tb.add_argument("--quiet", action="store_true")
     tb.set_defaults(func=_cmd_model_table)
+
+    en = sub.add_parser("env", help="run the swarm_perception_v0 environment")
+    esub = en.add_subparsers(dest="env_command", metavar="ACTION")
+    esub.required = True
+    r = esub.add_parser("render", help="write one episode's mosaic as .mp4 or .gif")
+    r.add_argument("--out", required=True, help="episode.mp4 or episode.gif")
+    r.add_argument("--data", default=None, help="dataset (default: the cached demo preset)")
+    r.add_argument("--model", default=None, help="MAIN checkpoint (default: the shipped one)")
+    r.add_argument("--split", default="test")
+    r.add_argument("--policy", default="allcomm", choices=["allcomm", "nocomm"])
+    r.add_argument("--max-cycles", type=int, default=None)
+    r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--quiet", action="store_true")
+    r.set_defaults(func=_cmd_env_render)
     return p
 
 

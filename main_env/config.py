@@ -7,6 +7,7 @@ unknown keys with the list of valid ones (as VMAS checks every kwarg was consume
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 from typing import Any, TypeVar
 
 import numpy as np
@@ -45,6 +46,13 @@ def json_friendly(obj: Any) -> Any:
     if isinstance(obj, np.generic):
         return obj.item()
     return obj
+
+
+def stable_hash(obj: Any) -> int:
+    """A 31-bit hash of ``repr(obj)`` that is the same in every process (``hash()`` of a
+    string is salted per process, so it must never seed anything)."""
+    digest = hashlib.sha256(repr(obj).encode()).digest()
+    return int.from_bytes(digest[:4], "little") & 0x7FFFFFFF
 
 
 def derive_rng(seed: int, *keys: int) -> np.random.Generator:

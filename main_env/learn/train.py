@@ -26,6 +26,7 @@ from main_env.data.pairs import CrossPairs, SequencePairs
 from main_env.data.store import Dataset
 from main_env.errors import CheckpointError, ConfigError
 from main_env.models.checkpoint import load_checkpoint, paths, read_meta, save_checkpoint
+from main_env.models.main import MainConfig
 from main_env.models.variants import build_model, compute_loss, get_variant
 
 SPLITS = ("sequence", "cross")
@@ -44,6 +45,12 @@ class TrainConfig:
     corr_weight: float = 1.0
     seed: int = 0
     k: int = 1  # Sequence offset
+    # Scheduled teacher forcing (MAIN variants with the correspondence loss only): the
+    # share of samples that sample and select with ground-truth correspondences starts at
+    # this value and falls linearly to 0 at ``teacher_forcing_until`` x iterations, so the
+    # decoder learns to use peer features before the predicted correspondences are good.
+    teacher_forcing: float = 0.5
+    teacher_forcing_until: float = 0.6
     checkpoint_every: int = 100
     degradation: DegradationConfig = field(default_factory=DegradationConfig)
 
@@ -96,7 +103,7 @@ def train(cfg: TrainConfig, data: str | os.PathLike | Dataset, out: str | os.Pat
     cfg_doc = config_to_dict(cfg)
     if weights.exists():
         meta = read_meta(out)
-        if meta.get("train_config") != cfg_doc:
+        if _identity(meta.get("train_config")) != _identity(cfg_doc):
             raise CheckpointError(f"{weights} holds a run with another training config; "
                                   f"choose another --out or delete it")
         loaded, meta = load_checkpoint(out, cfg.variant, cfg.size)
@@ -124,7 +131,7 @@ def train(cfg: TrainConfig, data: str | os.PathLike | Dataset, out: str | os.Pat
             primary, aux = model_inputs(cfg.variant, batch)
             for g in opt.param_groups:
                 g["lr"] = _lr(cfg, it)
-            out_ = model(primary, aux)
+            out_ = model(primary, aux, **_forcing(cfg, model, it, batch, rng))
             loss, parts = compute_loss(model, out_, batch["label"], batch["corr"],
                                        cfg.seg_weight, cfg.corr_weight)
             opt.zero_grad(set_to_none=True)
@@ -156,6 +163,27 @@ def _save(out, model, opt, state_path: Path, iteration: int, meta: dict, losses:
     tmp = state_path.with_suffix(".tmp")
     torch.save({"iteration": iteration, "optimizer": opt.state_dict()}, tmp)
     os.replace(tmp, state_path)
+
+
+def _forcing(cfg: TrainConfig, model, it: int, batch: dict, rng) -> dict:
+    """The ``forced_corr`` argument of this iteration (empty for non-MAIN variants)."""
+    main_cfg = getattr(model, "cfg", None)
+    if not isinstance(main_cfg, MainConfig):
+        return {}
+    if not main_cfg.sim_loss or cfg.teacher_forcing <= 0:
+        return {}  # NoSimLoss never sees ground-truth correspondences
+    p = cfg.teacher_forcing * max(0.0, 1.0 - it / (cfg.teacher_forcing_until * cfg.iterations))
+    corr = batch["corr"]
+    corr = corr[:, None] if corr.dim() == 3 else corr
+    on = torch.from_numpy(rng.random(corr.shape[0]) < p)
+    return {"forced_corr": torch.where(on[:, None, None, None], corr, torch.full_like(corr, -1))}
+
+
+def _identity(cfg_doc: dict | None) -> dict | None:
+    """What makes two runs the same run (how often it checkpoints does not)."""
+    if cfg_doc is None:
+        return None
+    return {k: v for k, v in cfg_doc.items() if k != "checkpoint_every"}
 
 
 def _dataset_id(ds: Dataset) -> dict:

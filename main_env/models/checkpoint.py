@@ -126,3 +126,15 @@ def load_checkpoint(stem: str | os.PathLike, variant: str | None = None,
     model.load_state_dict({k: v.to(own[k].dtype) for k, v in state.items()})
     model.eval()
     return model, doc
+
+
+WEIGHTS_DIR = Path(__file__).parent / "weights"
+
+
+def shipped_checkpoint(variant: str = "main", size: str = "lite") -> Path:
+    """The stem of a checkpoint shipped with the package (see docs/results/README.md)."""
+    stem = WEIGHTS_DIR / f"{variant}-{size}"
+    if not paths(stem)[0].exists():
+        raise CheckpointError(f"no shipped {size} {variant} checkpoint at {stem}.safetensors; "
+                              f"pass model=PATH or train one with `main-env model train`")
+    return stem

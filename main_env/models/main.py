@@ -48,36 +48,75 @@ class MainConfig:
 
 
 class SmoothingNet(nn.Module):
-    """Encoder-decoder over a (B, M+1, Hs, Ws) correspondence volume -> logits, same shape."""
+    """Encoder-decoder over a (B, M+1, Hs, Ws) correspondence volume -> logits, same shape.
 
-    def __init__(self, channels_in: int, width: int) -> None:
+    Input per A cell: the volume reduced to ``width`` channels (1x1 conv), plus four
+    summaries of its distribution (the expected B-cell coordinates, the no-match
+    probability and the entropy: the per-cell uncertainty). A three-level U-Net adds
+    spatial context. Output: the log of the input volume (a residual), plus a learned
+    correction of every channel (1x1 conv back to M+1), plus a coordinate term
+    ``-kappa * |c - mu|^2`` over B's cells c around a predicted B coordinate ``mu`` (in
+    cells) with a predicted sharpness ``kappa``. The coordinate term is what lets the
+    network infill a correspondence for a cell whose own feature is noise: it propagates
+    and extrapolates its neighbours' matches, which a per-channel 1x1 map cannot express.
+    """
+
+    def __init__(self, channels_in: int, width: int, grid: tuple[int, int]) -> None:
         super().__init__()
 
         def block(cin, cout):
             return nn.Sequential(nn.Conv2d(cin, cout, 3, padding=1), nn.BatchNorm2d(cout),
                                  nn.ReLU(inplace=True))
 
+        hb, wb = grid
+        ys, xs = torch.meshgrid(torch.arange(hb, dtype=torch.float32),
+                                torch.arange(wb, dtype=torch.float32), indexing="ij")
+        self.register_buffer("cell_xy", torch.stack([xs.flatten(), ys.flatten()], 1),
+                             persistent=False)
         self.reduce = nn.Sequential(nn.Conv2d(channels_in, width, 1), nn.BatchNorm2d(width),
                                     nn.ReLU(inplace=True))
-        self.enc1 = block(width, width)
+        self.enc1 = block(width + 4, width)
         self.enc2 = block(width, 2 * width)
+        self.enc3 = block(2 * width, 2 * width)
         self.bottom = block(2 * width, 2 * width)
+        self.dec3 = block(4 * width, 2 * width)
         self.dec2 = block(4 * width, width)
         self.dec1 = block(2 * width, width)
         self.expand = nn.Conv2d(width, channels_in, 1)
         nn.init.zeros_(self.expand.weight)  # start as the identity on the raw volume
         nn.init.zeros_(self.expand.bias)
+        self.coord = nn.Conv2d(width, 3, 1)  # (d mu_x, d mu_y, log kappa)
+        nn.init.zeros_(self.coord.weight)
+        with torch.no_grad():
+            self.coord.bias.copy_(torch.tensor([0.0, 0.0, -4.0]))
+
+    def summaries(self, volume: torch.Tensor) -> torch.Tensor:
+        """(B, 4, Hs, Ws): expected B coordinates (cells), no-match prob, entropy."""
+        match = volume[:, :-1]
+        nomatch = volume[:, -1:]
+        mass = match.sum(1, keepdim=True).clamp_min(1e-6)
+        xy = torch.einsum("bmhw,mc->bchw", match, self.cell_xy) / mass
+        entropy = -(volume * torch.log(volume.clamp_min(1e-8))).sum(1, keepdim=True)
+        return torch.cat([xy, nomatch, entropy], 1)
 
     def forward(self, volume: torch.Tensor) -> torch.Tensor:
-        x0 = self.reduce(volume)
-        x1 = self.enc1(x0)
+        stats = self.summaries(volume)
+        x1 = self.enc1(torch.cat([self.reduce(volume), stats], 1))
         x2 = self.enc2(F.max_pool2d(x1, 2))
-        x3 = self.bottom(F.max_pool2d(x2, 2))
-        u2 = F.interpolate(x3, size=x2.shape[-2:], mode="nearest")
-        y2 = self.dec2(torch.cat([u2, x2], 1))
-        u1 = F.interpolate(y2, size=x1.shape[-2:], mode="nearest")
-        y1 = self.dec1(torch.cat([u1, x1], 1))
-        return torch.log(volume.clamp_min(1e-6)) + self.expand(y1)
+        x3 = self.enc3(F.max_pool2d(x2, 2))
+        x4 = self.bottom(F.max_pool2d(x3, 2))
+        y3 = self.dec3(torch.cat([F.interpolate(x4, size=x3.shape[-2:]), x3], 1))
+        y2 = self.dec2(torch.cat([F.interpolate(y3, size=x2.shape[-2:]), x2], 1))
+        y1 = self.dec1(torch.cat([F.interpolate(y2, size=x1.shape[-2:]), x1], 1))
+        c = self.coord(y1)
+        mu = stats[:, :2] + c[:, :2]  # (B, 2, Hs, Ws) in cells
+        kappa = F.softplus(c[:, 2:3])
+        # |c - mu|^2 = |c|^2 - 2 c.mu + |mu|^2, as one contraction: (B, M, Hs, Ws)
+        c2 = (self.cell_xy ** 2).sum(1).view(1, -1, 1, 1)
+        d2 = c2 - 2 * torch.einsum("mc,bchw->bmhw", self.cell_xy, mu) + (mu ** 2).sum(1,
+                                                                                   True)
+        coord_term = torch.cat([-kappa * d2, torch.zeros_like(kappa)], 1)
+        return torch.log(volume.clamp_min(1e-6)) + self.expand(y1) + coord_term
 
 
 class MAIN(nn.Module):
@@ -90,7 +129,7 @@ class MAIN(nn.Module):
         self.grid = grid
         m = grid[0] * grid[1]
         width = cfg.smooth_channels or (64 if backbone.size == "lite" else 128)
-        self.smoother = SmoothingNet(m + 1, width) if cfg.smoothing else None
+        self.smoother = SmoothingNet(m + 1, width, grid) if cfg.smoothing else None
         # A learnable temperature of the distance softmax (features set their own scale).
         self.log_temperature = nn.Parameter(torch.zeros(()))
 
@@ -126,18 +165,29 @@ class MAIN(nn.Module):
             vol = F.one_hot(vol.argmax(1), vol.shape[1]).permute(0, 3, 1, 2).float()
         return self.smoother(vol)
 
-    def align(self, fa: torch.Tensor, fb: torch.Tensor):
-        """Sample f_B into A's grid. Returns (aligned (B, K, Hs, Ws), best-match probability
-        (B, Hs, Ws), no-match probability (B, Hs, Ws), corr logits (B, M+1, Hs, Ws))."""
+    def match(self, fa: torch.Tensor, fb: torch.Tensor):
+        """Per A cell, B's best cell. Returns (index (B, Hs, Ws) int64 into B's cells,
+        best-match probability (B, Hs, Ws), no-match probability (B, Hs, Ws), corr logits
+        (B, M+1, Hs, Ws))."""
         logits = self.correspondence_logits(fa, fb)
         prob = logits.softmax(1)
         m = self.no_match
         best, index = prob[:, :m].max(1)
-        nomatch = prob[:, m]
-        b, k, h, w = fb.shape
-        flat = fb.flatten(2)  # (B, K, M)
-        gathered = torch.gather(flat, 2, index.flatten(1).unsqueeze(1).expand(b, k, h * w))
-        return gathered.view(b, k, h, w), best, nomatch, logits
+        return index, best, prob[:, m], logits
+
+    @staticmethod
+    def gather(fb: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+        """Sample fb (B, K, Hs, Ws) at ``index`` (B, Hs_A, Ws_A) -> (B, K, Hs_A, Ws_A)."""
+        b, k = fb.shape[:2]
+        flat = index.flatten(1)
+        out = torch.gather(fb.flatten(2), 2, flat.unsqueeze(1).expand(b, k, flat.shape[1]))
+        return out.view(b, k, *index.shape[1:])
+
+    def align(self, fa: torch.Tensor, fb: torch.Tensor):
+        """Sample f_B into A's grid. Returns (aligned (B, K, Hs, Ws), best-match probability
+        (B, Hs, Ws), no-match probability (B, Hs, Ws), corr logits (B, M+1, Hs, Ws))."""
+        index, best, nomatch, logits = self.match(fa, fb)
+        return self.gather(fb, index), best, nomatch, logits
 
     @staticmethod
     def select(fa: torch.Tensor, aligned: list[torch.Tensor], best: list[torch.Tensor],
@@ -167,11 +217,16 @@ class MAIN(nn.Module):
         return self.net.decode(f, skips)
 
     # ---- the whole thing, for training and evaluation ----------------------------------
-    def forward(self, primary: torch.Tensor, aux: torch.Tensor | None = None) -> dict:
+    def forward(self, primary: torch.Tensor, aux: torch.Tensor | None = None,
+                forced_corr: torch.Tensor | None = None) -> dict:
         """primary uint8 (B, 3, H, W); aux uint8 (B, 3, H, W) or (B, V, 3, H, W) or None.
 
         Returns logits (B, classes, H, W), corr_logits (B, V, M+1, Hs, Ws) and source
         (B, Hs, Ws). With no auxiliary the output equals the local model's.
+        ``forced_corr`` (training only, scheduled teacher forcing): int64 (B, V, Hs, Ws)
+        ground-truth correspondences, or -1 for samples that use the predicted ones; a
+        forced sample samples and selects with the ground truth (the correspondence
+        logits and their loss are unchanged).
         """
         check_inputs(self, primary, aux)
         fa, skips = self.encode(primary)
@@ -184,7 +239,16 @@ class MAIN(nn.Module):
         fb, _ = self.encode(aux.flatten(0, 1))  # all auxiliaries in one batch
         fb = fb.view(b, v, *fb.shape[1:])
         fa_rep = fa[:, None].expand(-1, v, -1, -1, -1).flatten(0, 1)
-        aligned, best, nomatch, logits = self.align(fa_rep, fb.flatten(0, 1))
+        index, best, nomatch, logits = self.match(fa_rep, fb.flatten(0, 1))
+        if forced_corr is not None:
+            forced = forced_corr.flatten(0, 1)
+            on = (forced[:, :1, :1] >= 0).expand_as(forced)
+            m = self.no_match
+            index = torch.where(on, forced.clamp(0, m - 1), index)
+            hit = (forced != m).float()
+            best = torch.where(on, hit, best)
+            nomatch = torch.where(on, 1.0 - hit, nomatch)
+        aligned = self.gather(fb.flatten(0, 1), index)
         split = [t.view(b, v, *t.shape[1:]) for t in (aligned, best, nomatch, logits)]
         fused, source = self.select(fa, list(split[0].unbind(1)), list(split[1].unbind(1)),
                                     list(split[2].unbind(1)))

@@ -1,0 +1,93 @@
+"""Environment speed: agent-steps per second with random actions, N = 6.
+
+Cold: a fresh environment (empty caches) walks episodes once, so every encoder output,
+alignment and decode is computed. Warm: the same environment walks the same episodes
+again with the same seeded actions, so everything comes from its caches (what RL training
+over a recorded dataset sees after the first pass). Both are measured in the same process
+as PettingZoo's reference ``mpe2`` ``simple_spread_v3`` (N = 6) random-action loop, and the
+ratios are taken within this run. Also: the cold step cost for N = 2..6.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+
+def _loop(env, steps: int, seed: int) -> tuple[int, float]:
+    """Run ``steps`` parallel steps (resetting as needed); (agent-steps, seconds)."""
+    rng = np.random.default_rng(seed)
+    env.reset(seed=seed)
+    spaces = {a: env.action_space(a) for a in env.possible_agents}
+    agent_steps = 0
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        if not env.agents:
+            env.reset()
+        acts = {}
+        for a in env.agents:
+            sp = spaces[a]
+            acts[a] = (rng.integers(0, 2, sp.nvec.shape) if hasattr(sp, "nvec")
+                       else int(rng.integers(sp.n)))
+        env.step(acts)
+        agent_steps += len(acts)
+    return agent_steps, time.perf_counter() - t0
+
+
+def bench_simple_spread(steps: int = 2000) -> dict:
+    from mpe2 import simple_spread_v3
+
+    env = simple_spread_v3.parallel_env(N=6, max_cycles=25)
+    n, sec = _loop(env, steps, 0)
+    return {"agent_steps": n, "seconds": sec, "agent_steps_per_s": n / sec}
+
+
+def bench_swarm(data, steps: int = 60, num_drones: int = 6, model=None) -> dict:
+    from main_env import swarm_perception_v0
+
+    env = swarm_perception_v0.parallel_env(data=data, model=model, num_drones=num_drones,
+                                           cache_mb=1024)
+    n, cold = _loop(env, steps, 0)
+    n2, warm = _loop(env, steps, 0)  # same seed: same episodes, same actions
+    return {"num_drones": num_drones, "agent_steps": n, "cold_seconds": cold,
+            "cold_agent_steps_per_s": n / cold, "warm_seconds": warm,
+            "warm_agent_steps_per_s": n2 / warm, "perception": dict(env.perception.counts),
+            "cache": env.perception.cache.stats()}
+
+
+def run(quick: bool = False, data=None) -> dict:
+    from main_env.data.generate import ensure_preset
+
+    data = data or ensure_preset("demo", progress=False)
+    spread = bench_simple_spread(300 if quick else 3000)
+    ours = bench_swarm(data, steps=8 if quick else 64)
+    scaling = {n: bench_swarm(data, steps=6 if quick else 24, num_drones=n)
+               ["cold_agent_steps_per_s"] for n in (range(2, 7) if not quick else (2, 6))}
+    return {
+        "simple_spread_v3_agent_steps_per_s": spread["agent_steps_per_s"],
+        "swarm": ours,
+        "warm_over_simple_spread": ours["warm_agent_steps_per_s"] / spread["agent_steps_per_s"],
+        "cold_agent_steps_per_s_by_n": scaling,
+    }
+
+
+if __name__ == "__main__":
+    import json
+
+    print(json.dumps(run(), indent=2, default=str))
+
+
+def summary(r: dict) -> list[str]:
+    s = r["swarm"]
+    by_n = ", ".join(f"N={n}: {v:.1f}" for n, v in r["cold_agent_steps_per_s_by_n"].items())
+    return [
+        f"| mpe2 simple_spread_v3, N=6, random actions | "
+        f"{r['simple_spread_v3_agent_steps_per_s']:.0f} agent-steps/s |",
+        f"| swarm_perception_v0, N=6, random actions, cold | "
+        f"{s['cold_agent_steps_per_s']:.1f} agent-steps/s |",
+        f"| swarm_perception_v0, N=6, random actions, warm | "
+        f"{s['warm_agent_steps_per_s']:.0f} agent-steps/s "
+        f"({r['warm_over_simple_spread']:.2f}x simple_spread in the same run) |",
+        f"| swarm_perception_v0 cold, agent-steps/s by N | {by_n} |",
+    ]

@@ -1,0 +1,1 @@
+"""The environment layer: perception service, communication model, the ParallelEnv."""

@@ -1,0 +1,115 @@
+"""The communication model: codecs, byte accounting, budgets and link faults.
+
+Bytes are counted here and nowhere else. A feature message of C x H x W values costs
+``C*H*W*bits/8`` bytes plus a fixed header (and, for int8, a scale and offset per
+channel); a key costs ``key_dim*bits/8`` plus the header. Codecs are applied to what is
+sent, so a lossy codec changes what the receiver fuses.
+
+Budget rule (documented order): each agent's granted requests are its requested peers in
+ascending peer order, each granted while its bytes fit in what is left of the agent's
+``bandwidth_budget`` for the step and of the swarm-wide ``swarm_budget``; agents are
+served in ascending agent order. A refused request costs nothing.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from main_env.errors import ConfigError
+
+CODECS = ("fp32", "fp16", "int8")
+HEADER_BYTES = 32  # sender, receiver, timestep, shape, codec: a fixed message header
+
+
+@dataclass(frozen=True)
+class LinkConfig:
+    codec: str = "fp32"
+    key_codec: str = "fp16"
+    bandwidth_budget: float | None = None  # bytes received per agent per step; None = no cap
+    swarm_budget: float | None = None  # bytes received by all agents per step
+    drop_prob: float = 0.0
+    latency_steps: int = 0
+
+    def __post_init__(self) -> None:
+        for name in ("codec", "key_codec"):
+            if getattr(self, name) not in CODECS:
+                raise ConfigError(f"{name} must be one of {CODECS}, got {getattr(self, name)!r}")
+        if not 0.0 <= self.drop_prob <= 1.0:
+            raise ConfigError(f"drop_prob must be in [0, 1], got {self.drop_prob}")
+        if not isinstance(self.latency_steps, (int, np.integer)) or self.latency_steps < 0:
+            raise ConfigError(f"latency_steps must be a non-negative integer, got "
+                              f"{self.latency_steps!r}")
+        for name in ("bandwidth_budget", "swarm_budget"):
+            v = getattr(self, name)
+            if v is not None and v < 0:
+                raise ConfigError(f"{name} must be >= 0 bytes or None, got {v}")
+
+
+def _bits(codec: str) -> int:
+    return {"fp32": 32, "fp16": 16, "int8": 8}[codec]
+
+
+def feature_bytes(channels: int, height: int, width: int, codec: str) -> int:
+    """Bytes of one feature-map message."""
+    payload = channels * height * width * _bits(codec) // 8
+    side = channels * 2 * 4 if codec == "int8" else 0  # per-channel scale and offset (fp32)
+    return HEADER_BYTES + payload + side
+
+
+def key_bytes(key_dim: int, codec: str) -> int:
+    """Bytes of one key (handshake) message."""
+    return HEADER_BYTES + key_dim * _bits(codec) // 8
+
+
+def apply_codec(x: torch.Tensor, codec: str) -> torch.Tensor:
+    """What the receiver gets for ``x`` (..., C, H, W) sent with ``codec`` (float32 out).
+
+    int8 is per-channel affine quantization: each channel's range maps to 0..255.
+    """
+    if codec == "fp32":
+        return x
+    if codec == "fp16":
+        return x.half().float()
+    if codec == "int8":
+        flat = x.flatten(-2)
+        lo = flat.amin(-1, keepdim=True)
+        hi = flat.amax(-1, keepdim=True)
+        scale = (hi - lo).clamp_min(1e-8) / 255.0
+        q = torch.round((flat - lo) / scale).clamp(0, 255)
+        return (q * scale + lo).view_as(x)
+    raise ConfigError(f"unknown codec {codec!r}; expected one of {CODECS}")
+
+
+def grant(requests: np.ndarray, message_bytes: int, link: LinkConfig,
+          budgets: np.ndarray | None = None) -> np.ndarray:
+    """Apply the budget rule. requests: bool (N, N) with requests[a, b] = a asks b (the
+    diagonal is ignored). budgets: per-agent budgets (N,) overriding the config's.
+    Returns granted bool (N, N)."""
+    n = requests.shape[0]
+    granted = np.zeros_like(requests, dtype=bool)
+    per_agent = (np.full(n, np.inf) if link.bandwidth_budget is None and budgets is None
+                 else np.asarray(budgets if budgets is not None
+                                 else np.full(n, link.bandwidth_budget), dtype=float))
+    swarm_left = np.inf if link.swarm_budget is None else float(link.swarm_budget)
+    for a in range(n):
+        left = per_agent[a]
+        for b in range(n):
+            if b == a or not requests[a, b]:
+                continue
+            if message_bytes <= left and message_bytes <= swarm_left:
+                granted[a, b] = True
+                left -= message_bytes
+                swarm_left -= message_bytes
+    return granted
+
+
+def drop(granted: np.ndarray, link: LinkConfig, rng: np.random.Generator) -> np.ndarray:
+    """delivered bool (N, N): each granted message is lost with probability drop_prob.
+
+    One uniform draw per ordered pair every step, so the random stream does not depend on
+    which requests were made."""
+    u = rng.random(granted.shape)
+    return granted & (u >= link.drop_prob)

@@ -1,0 +1,185 @@
+"""The perception service: MAIN inference for the environment, batched and cached.
+
+Everything is keyed by what determines it, so results are reused across steps, episodes
+and agents: a frame key ``(episode, t, drone, degradation)`` names an encoder input; the
+encoder output (features plus the pooling indices the drone keeps for its own decoder) is
+cached per frame key, an alignment per (receiver frame, sender frame, codec), and a
+decoded segmentation per (receiver frame, delivered set). All misses of one step are
+computed together: one encoder batch, one alignment batch, one decoder batch.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Hashable, Sequence
+
+import numpy as np
+import torch
+
+from main_env.env.cache import ByteLRU
+from main_env.env.comm import apply_codec
+from main_env.models.main import MAIN
+
+FrameKey = Hashable
+#: A message a receiver fuses: (sender frame key, codec, fault) with fault None, "nan" or
+#: "zero" (fault injection of a broken sender).
+Message = tuple
+
+
+def pack_indices(idx: torch.Tensor) -> np.ndarray:
+    """2x2 max-pool indices (C, h, w) into a (C, 2h, 2w) plane -> uint8 offsets 0..3
+    (8x smaller than the int64 indices; the pooled drone keeps them for its decoder)."""
+    c, h, w = idx.shape
+    width = 2 * w
+    base = torch.from_numpy(_base(h, w)).long()
+    off = idx - base
+    return ((off >= width).to(torch.uint8) * 2 + (off % width).to(torch.uint8)).numpy()
+
+
+def unpack_indices(code: np.ndarray) -> torch.Tensor:
+    c, h, w = code.shape
+    lut = np.array([0, 1, 2 * w, 2 * w + 1], np.int64)
+    return torch.from_numpy(_base(h, w) + lut[code])
+
+
+_BASES: dict = {}
+
+
+def _base(h: int, w: int) -> np.ndarray:
+    """int64 (h, w): flat index of each 2x2 window's top-left input pixel."""
+    if (h, w) not in _BASES:
+        rows = np.arange(h)[:, None] * 2
+        cols = np.arange(w)[None, :] * 2
+        _BASES[(h, w)] = rows * (2 * w) + cols
+    return _BASES[(h, w)]
+
+
+class PerceptionService:
+    """Cached, batched MAIN for many agents. ``cache_mb`` bounds all cached results."""
+
+    def __init__(self, model: MAIN, cache_mb: float = 256.0) -> None:
+        if not isinstance(model, MAIN):
+            raise TypeError(f"the environment needs a MAIN model, got {type(model).__name__}")
+        self.model = model.eval()
+        self.cache = ByteLRU(int(cache_mb * 2**20))
+        self.counts = {"encoded": 0, "aligned": 0, "decoded": 0}
+
+    # ---------------------------------------------------------------- features
+    @torch.no_grad()
+    def features(self, keys: Sequence[FrameKey],
+                 image_of: Callable[[FrameKey], np.ndarray]) -> list[torch.Tensor]:
+        """Encoder outputs (K, Hs, Ws) of ``keys``; misses are encoded in one batch using
+        ``image_of(key)`` -> uint8 (H, W, 3)."""
+        out: dict = {}
+        missing = []
+        for k in dict.fromkeys(keys):
+            hit = self.cache.get(("f", k))
+            if hit is None:
+                missing.append(k)
+            else:
+                out[k] = hit[0]
+        if missing:
+            imgs = np.stack([image_of(k) for k in missing])
+            batch = torch.from_numpy(imgs).permute(0, 3, 1, 2).contiguous()
+            f, skips = self.model.encode(batch)
+            self.counts["encoded"] += len(missing)
+            for i, k in enumerate(missing):
+                packed = tuple((pack_indices(idx[i]), tuple(size)) for idx, size in skips)
+                entry = (f[i].clone(), packed)
+                self.cache.put(("f", k), entry)
+                out[k] = entry[0]
+        return [out[k] for k in keys]
+
+    def _skips(self, key: FrameKey, image_of) -> list:
+        hit = self.cache.get(("f", key))
+        if hit is None:
+            self.features([key], image_of)
+            hit = self.cache.get(("f", key))
+            if hit is None:  # the cache is too small to hold even one entry
+                return self._encode_skips(key, image_of)
+        return [(unpack_indices(code), size) for code, size in hit[1]]
+
+    @torch.no_grad()
+    def _encode_skips(self, key, image_of) -> list:
+        img = torch.from_numpy(image_of(key)[None]).permute(0, 3, 1, 2).contiguous()
+        _, skips = self.model.encode(img)
+        return [(idx[0], size) for idx, size in skips]
+
+    @staticmethod
+    def pooled_keys(features: Sequence[torch.Tensor], grid: int = 1) -> np.ndarray:
+        """Compact descriptors: each feature map average-pooled to ``grid`` x ``grid``,
+        flattened: float32 (len, K * grid * grid)."""
+        f = torch.stack(list(features))
+        pooled = torch.nn.functional.adaptive_avg_pool2d(f, grid)
+        return pooled.flatten(1).numpy().astype(np.float32)
+
+    # ---------------------------------------------------------------- fusion
+    @staticmethod
+    def _received(f: torch.Tensor, codec: str, fault) -> torch.Tensor:
+        g = apply_codec(f, codec)
+        if fault == "nan":
+            return torch.full_like(g, float("nan"))
+        if fault == "zero":
+            return torch.zeros_like(g)
+        return g
+
+    @torch.no_grad()
+    def segment(self, jobs: Sequence[tuple[FrameKey, tuple[Message, ...]]],
+                image_of: Callable[[FrameKey], np.ndarray]) -> list[np.ndarray]:
+        """For each job (receiver frame key, delivered messages) the fused segmentation,
+        uint8 (H, W) class ids. An empty message tuple gives the local-only output."""
+        results: dict = {}
+        todo = []
+        for job in dict.fromkeys((a, tuple(sorted(msgs, key=repr))) for a, msgs in jobs):
+            hit = self.cache.get(("seg",) + job)
+            if hit is None:
+                todo.append(job)
+            else:
+                results[job] = hit
+        if todo:
+            senders = [m[0] for _, msgs in todo for m in msgs]
+            receivers = [a for a, _ in todo]
+            feats = dict(zip(receivers + senders,
+                             self.features(receivers + senders, image_of), strict=True))
+            pairs = list(dict.fromkeys((a, m) for a, msgs in todo for m in msgs))
+            matches = self._matches(pairs, feats)
+            fused = []
+            for a, msgs in todo:
+                fa = feats[a][None]
+                aligned, best, nomatch = [], [], []
+                for m in msgs:
+                    index, b, nm = matches[(a, m)]
+                    fb = self._received(feats[m[0]], m[1], m[2])[None]
+                    aligned.append(MAIN.gather(fb, index[None]))
+                    best.append(b[None])
+                    nomatch.append(nm[None])
+                f, _ = MAIN.select(fa, aligned, best, nomatch)
+                fused.append(f)
+            skips = [self._skips(a, image_of) for a, _ in todo]
+            batched = [(torch.stack([s[i][0] for s in skips]), skips[0][i][1])
+                       for i in range(len(skips[0]))]
+            logits = self.model.decode(torch.cat(fused), batched)
+            self.counts["decoded"] += len(todo)
+            preds = logits.argmax(1).to(torch.uint8).numpy()
+            for job, pred in zip(todo, preds, strict=True):
+                self.cache.put(("seg",) + job, pred)
+                results[job] = pred
+        return [results[(a, tuple(sorted(msgs, key=repr)))] for a, msgs in jobs]
+
+    def _matches(self, pairs: list, feats: dict) -> dict:
+        out, todo = {}, []
+        for p in pairs:
+            hit = self.cache.get(("m",) + p)
+            if hit is None:
+                todo.append(p)
+            else:
+                out[p] = hit
+        if todo:
+            fa = torch.stack([feats[a] for a, _ in todo])
+            fb = torch.stack([self._received(feats[m[0]], m[1], m[2]) for _, m in todo])
+            index, best, nomatch, _ = self.model.match(fa, fb)
+            self.counts["aligned"] += len(todo)
+            for i, p in enumerate(todo):
+                entry = (index[i].to(torch.int16), best[i].clone(), nomatch[i].clone())
+                self.cache.put(("m",) + p, entry)
+                out[p] = entry
+        return {p: (v[0].long(), v[1], v[2]) for p, v in out.items()}

@@ -1,0 +1,539 @@
+"""``swarm_perception_v0``: a PettingZoo ParallelEnv for learning whom to ask.
+
+The environment composes the layers above it: a recorded dataset (``data``), MAIN
+(``models``, served cached and batched by ``env.perception``) and the communication model
+(``env.comm``). One step is one recorded timestep; every agent chooses which peers to ask
+for their feature maps, the granted and delivered maps are fused with MAIN's multi-robot
+procedure, and each agent is rewarded by the mIoU of its segmentation.
+
+- Agents: ``drone_0 .. drone_{N-1}`` (N = ``num_drones``: 2..the dataset's drones,
+  default all).
+- Observation: ``Dict(image uint8 (H, W, 3), peer_keys float32 (N-1, key_dim),
+  own_key float32 (key_dim,), budget float32 (1,))``; the image is the agent's own camera
+  after degradation; the agent is not told whether it is degraded.
+- Action: ``MultiDiscrete([2] * (N-1))``, bit k asks ``peer_order(agent)[k]``; with
+  ``single_request=True``, ``Discrete(N)``: 0 asks nobody, k asks peer k-1.
+- Peer order: ascending drone index without the agent, e.g. drone_2 -> (0, 1, 3, 4, 5).
+- Reward: ``iou_gain`` (mIoU minus the local-only mIoU, default) or ``iou``, over the
+  degraded region (the whole frame for agents that are not degraded) or the whole frame,
+  minus ``lambda_bytes`` x megabytes received; per agent, or the team mean.
+- State: uint8 (N, H, W, 4): every drone's degraded image and its degradation mask x 255.
+
+Config keys are the fields of ``EnvConfig`` (unknown keys raise ConfigError listing them).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, fields
+from typing import Any
+
+import cv2
+import gymnasium
+import numpy as np
+from gymnasium.utils import seeding
+from pettingzoo import ParallelEnv
+
+from main_env import metrics
+from main_env.config import build_config, derive_rng, stable_hash
+from main_env.data.correspond import cell_correspondence, episode_motion, pixel_correspondence
+from main_env.data.degrade import DegradationConfig, Rect, apply, sample_rect
+from main_env.data.schema import Frame, colorize
+from main_env.data.store import Dataset
+from main_env.env.cache import ByteLRU
+from main_env.env.comm import LinkConfig, drop, feature_bytes, grant, key_bytes
+from main_env.env.perception import PerceptionService
+from main_env.errors import ActionError, ConfigError
+from main_env.models.main import MAIN
+
+REWARDS = ("iou_gain", "iou")
+REGIONS = ("degraded", "frame")
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    """Every configuration key of the environment (see docs/environment.md)."""
+
+    data: Any = None  # dataset folder or Dataset; None: the cached `demo` preset
+    model: Any = None  # checkpoint stem or a MAIN module; None: the shipped lite MAIN
+    num_drones: int | None = None
+    split: str = "train"
+    max_cycles: int | None = None
+    random_start: bool = True
+    degraded_agents: Any = 1  # a count, a probability in (0, 1), or a list of drone indices
+    degradation: str = "noise"
+    degradation_size: tuple[float, float] = (0.3, 0.6)
+    degradation_drift: float = 0.0  # pixels per step (random walk of the rectangle)
+    degradation_pool: int = 8  # variants per (episode, drone), so caches warm up; 0: fresh
+    reward: str = "iou_gain"
+    reward_region: str = "degraded"
+    lambda_bytes: float = 0.0  # reward penalty per megabyte received
+    team_reward: bool = False
+    single_request: bool = False
+    codec: str = "fp32"
+    key_codec: str = "fp16"
+    key_grid: int = 1
+    bandwidth_budget: float | None = None
+    swarm_budget: float | None = None
+    drop_prob: float = 0.0
+    latency_steps: int = 0
+    faulty_drones: tuple[int, ...] = ()
+    fault_kind: str = "nan"
+    cache_mb: float = 256.0
+    render_mode: str | None = None
+    extra: dict = field(default_factory=dict)
+
+
+def config_keys() -> list[str]:
+    return [f.name for f in fields(EnvConfig) if f.name != "extra"]
+
+
+class SwarmPerceptionEnv(ParallelEnv):
+    metadata = {"name": "swarm_perception_v0", "render_modes": ["rgb_array"],
+                "render_fps": 2, "is_parallelizable": True}
+
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__()
+        if "extra" in kwargs:
+            raise ConfigError(f"unknown config key 'extra'; valid keys are {config_keys()}")
+        self.config = cfg = build_config(EnvConfig, kwargs)
+        self._check(cfg)
+        self.dataset = self._open_data(cfg.data)
+        self.model = self._open_model(cfg.model)
+        self.perception = PerceptionService(self.model, cache_mb=cfg.cache_mb * 0.75)
+        self._frames = ByteLRU(int(cfg.cache_mb * 0.25 * 2**20))
+        self.link = LinkConfig(codec=cfg.codec, key_codec=cfg.key_codec,
+                               bandwidth_budget=cfg.bandwidth_budget,
+                               swarm_budget=cfg.swarm_budget, drop_prob=cfg.drop_prob,
+                               latency_steps=cfg.latency_steps)
+        self.episodes = self.dataset.split(cfg.split)
+        have = min(e.num_drones for e in self.episodes)
+        n = have if cfg.num_drones is None else cfg.num_drones
+        if not isinstance(n, (int, np.integer)) or not 2 <= n <= have:
+            raise ConfigError(f"num_drones must be an integer in 2..{have} (the dataset's "
+                              f"drones), got {n!r}")
+        self.n = int(n)
+        self.possible_agents = [f"drone_{i}" for i in range(self.n)]
+        self.agents: list[str] = []
+        self.render_mode = cfg.render_mode
+        self.h, self.w = self.dataset.height, self.dataset.width
+        k = self.model.net.feature_channels
+        hs, ws = self.model.grid
+        self.key_dim = k * cfg.key_grid * cfg.key_grid
+        self.message_bytes = feature_bytes(k, hs, ws, cfg.codec)
+        self.key_message_bytes = key_bytes(self.key_dim, cfg.key_codec)
+        if cfg.bandwidth_budget is not None and 0 < cfg.bandwidth_budget < self.key_message_bytes:
+            raise ConfigError(f"bandwidth_budget {cfg.bandwidth_budget} bytes is below one key "
+                              f"message ({self.key_message_bytes} bytes); use 0 for no "
+                              f"features or at least one key")
+        self.max_step_bytes = (self.n - 1) * self.message_bytes
+        self._obs_space = gymnasium.spaces.Dict({
+            "image": gymnasium.spaces.Box(0, 255, (self.h, self.w, 3), np.uint8),
+            "peer_keys": gymnasium.spaces.Box(-np.inf, np.inf, (self.n - 1, self.key_dim),
+                                              np.float32),
+            "own_key": gymnasium.spaces.Box(-np.inf, np.inf, (self.key_dim,), np.float32),
+            "budget": gymnasium.spaces.Box(0.0, 1.0, (1,), np.float32),
+        })
+        self._act_space = (gymnasium.spaces.Discrete(self.n) if cfg.single_request
+                           else gymnasium.spaces.MultiDiscrete([2] * (self.n - 1)))
+        self.observation_spaces = {a: self._obs_space for a in self.possible_agents}
+        self.action_spaces = {a: self._act_space for a in self.possible_agents}
+        self.state_space = gymnasium.spaces.Box(0, 255, (self.n, self.h, self.w, 4), np.uint8)
+        self.np_random, self._seed = seeding.np_random(None)
+        self._last = None
+
+    # ------------------------------------------------------------------ setup helpers
+    @staticmethod
+    def _check(cfg: EnvConfig) -> None:
+        if cfg.reward not in REWARDS:
+            raise ConfigError(f"reward must be one of {REWARDS}, got {cfg.reward!r}")
+        if cfg.reward_region not in REGIONS:
+            raise ConfigError(f"reward_region must be one of {REGIONS}, got "
+                              f"{cfg.reward_region!r}")
+        if cfg.render_mode not in (None, "rgb_array"):
+            raise ConfigError(f"render_mode must be None or 'rgb_array', got {cfg.render_mode!r}")
+        if cfg.max_cycles is not None and (not isinstance(cfg.max_cycles, (int, np.integer))
+                                           or cfg.max_cycles < 1):
+            raise ConfigError(f"max_cycles must be a positive integer, got {cfg.max_cycles!r}")
+        if cfg.fault_kind not in ("nan", "zero"):
+            raise ConfigError(f"fault_kind must be 'nan' or 'zero', got {cfg.fault_kind!r}")
+        if cfg.key_grid < 1:
+            raise ConfigError(f"key_grid must be >= 1, got {cfg.key_grid}")
+        if cfg.cache_mb <= 0:
+            raise ConfigError(f"cache_mb must be positive, got {cfg.cache_mb}")
+        DegradationConfig(kind=cfg.degradation, size=tuple(cfg.degradation_size))
+
+    @staticmethod
+    def _open_data(data) -> Dataset:
+        if data is None:
+            from main_env.data.generate import ensure_preset
+
+            return Dataset(ensure_preset("demo"))
+        return data if isinstance(data, Dataset) else Dataset(data)
+
+    @staticmethod
+    def _open_model(model) -> MAIN:
+        if isinstance(model, MAIN):
+            return model.eval()
+        from main_env.models.checkpoint import load_checkpoint, shipped_checkpoint
+
+        stem = shipped_checkpoint("main") if model is None else model
+        loaded, _ = load_checkpoint(stem)
+        if not isinstance(loaded, MAIN):
+            raise ConfigError(f"model {stem} is a {loaded.variant} checkpoint; the environment "
+                              f"fuses with MAIN")
+        return loaded
+
+    # ------------------------------------------------------------------ spaces
+    def observation_space(self, agent: str) -> gymnasium.spaces.Space:
+        return self._obs_space
+
+    def action_space(self, agent: str) -> gymnasium.spaces.Space:
+        return self._act_space
+
+    def peer_order(self, agent: str) -> list[int]:
+        """Drone indices the agent's action bits refer to, in order."""
+        i = self.possible_agents.index(agent)
+        return [j for j in range(self.n) if j != i]
+
+    # ------------------------------------------------------------------ episode
+    def reset(self, seed: int | None = None, options: dict | None = None):
+        if seed is not None:
+            self.np_random, self._seed = seeding.np_random(seed)
+        cfg = self.config
+        rng = self.np_random
+        self._ep_index = int(rng.integers(len(self.episodes)))
+        ep = self.episodes[self._ep_index]
+        self._ep = ep
+        length = ep.num_steps if cfg.max_cycles is None else min(cfg.max_cycles, ep.num_steps)
+        start = 0
+        if cfg.random_start and length < ep.num_steps:
+            start = int(rng.integers(0, ep.num_steps - length + 1))
+        self._t0, self._t, self._length, self._cycle = start, start, length, 0
+        self._degraded = self._pick_degraded(rng)
+        self._deg_cfg = DegradationConfig(kind=cfg.degradation,
+                                          size=tuple(cfg.degradation_size))
+        pool = cfg.degradation_pool
+        self._variant = {d: (int(rng.integers(pool)) if pool > 0
+                             else int(rng.integers(2**62)))
+                         for d in self._degraded}
+        self._rects = {}
+        for d in self._degraded:
+            r = derive_rng(stable_hash(ep.name), d, self._variant[d])
+            self._rects[d] = sample_rect(r, self.h, self.w, self._deg_cfg)
+        self._drift_rng = derive_rng(int(rng.integers(2**31)), 7)
+        self._link_rng = derive_rng(int(rng.integers(2**31)), 8)
+        self.agents = list(self.possible_agents)
+        self._last = None
+        obs = self._observe()
+        infos = {a: {"degraded": i in self._degraded} for i, a in enumerate(self.agents)}
+        return obs, infos
+
+    def _pick_degraded(self, rng) -> set[int]:
+        spec = self.config.degraded_agents
+        if isinstance(spec, (list, tuple)):
+            bad = [d for d in spec if not isinstance(d, (int, np.integer)) or not 0 <= d < self.n]
+            if bad:
+                raise ConfigError(f"degraded_agents lists {bad}, expected drone indices in "
+                                  f"0..{self.n - 1}")
+            return set(int(d) for d in spec)
+        if isinstance(spec, float) and 0.0 < spec < 1.0:
+            return set(np.flatnonzero(rng.random(self.n) < spec).tolist())
+        if isinstance(spec, (int, np.integer)) and 0 <= spec <= self.n:
+            return set(rng.choice(self.n, int(spec), replace=False).tolist())
+        raise ConfigError(f"degraded_agents must be a count in 0..{self.n}, a probability in "
+                          f"(0, 1) or a list of drone indices, got {spec!r}")
+
+    # ------------------------------------------------------------------ frames
+    def _timestep(self, t: int) -> dict:
+        """All drones' recorded arrays at t (rgb, semantic, depth, instance), cached."""
+        key = ("ts", self._ep.name, t)
+        hit = self._frames.get(key)
+        if hit is None:
+            hit = self._ep.timestep(t)
+            self._frames.put(key, hit)
+        return hit
+
+    def _gt_frame(self, t: int, d: int) -> Frame:
+        arr = self._timestep(t)
+        ep = self._ep
+        return Frame(arr["rgb"][d], arr["depth"][d], arr["semantic"][d], arr["instance"][d],
+                     ep.poses[t, d], ep.intrinsics[d], float(ep.times[t]))
+
+    def _frame_key(self, d: int, t: int) -> tuple:
+        if d in self._degraded:
+            r = self._rect(d, t)
+            return (self._ep.name, t, d, self.config.degradation, self._variant[d],
+                    (r.y0, r.x0, r.y1, r.x1))
+        return (self._ep.name, t, d, None)
+
+    def _rect(self, d: int, t: int) -> Rect:
+        rect = self._rects[d]
+        if self.config.degradation_drift <= 0 or t == self._t0:
+            return rect
+        # A deterministic random walk from the episode start (pure function of t).
+        steps = t - self._t0
+        r = derive_rng(stable_hash((self._ep.name, d, self._variant[d])), 9)
+        walk = np.cumsum(r.normal(0, self.config.degradation_drift, (steps, 2)), 0)[-1]
+        return rect.shifted(int(round(walk[0])), int(round(walk[1])), self.h, self.w)
+
+    def _image(self, key: tuple) -> np.ndarray:
+        """The camera image a frame key names: uint8 (H, W, 3), degraded if the key says.
+
+        The noise of a degraded frame is a pure function of its key."""
+        t, d = key[1], key[2]
+        rgb = self._timestep(t)["rgb"][d]
+        if key[3] is None:
+            return rgb
+        hit = self._frames.get(("img", key))
+        if hit is None:
+            y0, x0, y1, x1 = key[5]
+            hit, _ = apply(rgb, Rect(y0, x0, y1, x1), self._deg_cfg,
+                           derive_rng(stable_hash(key), 10))
+            self._frames.put(("img", key), hit)
+        return hit
+
+    def _mask(self, d: int, t: int) -> np.ndarray:
+        if d not in self._degraded:
+            return np.zeros((self.h, self.w), bool)
+        return self._rect(d, t).mask(self.h, self.w)
+
+    # ------------------------------------------------------------------ observation
+    def _observe(self) -> dict:
+        t = self._t
+        keys = [self._frame_key(d, t) for d in range(self.n)]
+        feats = self.perception.features(keys, self._image)
+        pooled = PerceptionService.pooled_keys(feats, self.config.key_grid)
+        budget = np.array([1.0 if self.link.bandwidth_budget is None else
+                           min(1.0, self.link.bandwidth_budget / self.max_step_bytes)],
+                          np.float32)
+        obs = {}
+        for i, a in enumerate(self.agents):
+            peers = self.peer_order(a)
+            obs[a] = {"image": self._image(keys[i]).copy(),
+                      "peer_keys": pooled[peers].copy(),
+                      "own_key": pooled[i].copy(),
+                      "budget": budget.copy()}
+        return obs
+
+    # ------------------------------------------------------------------ step
+    def _parse_actions(self, actions: dict) -> np.ndarray:
+        if not isinstance(actions, dict):
+            raise ActionError(f"actions must be a dict agent -> action, got "
+                              f"{type(actions).__name__}")
+        unknown = [a for a in actions if a not in self.agents]
+        if unknown:
+            raise ActionError(f"actions for unknown or finished agent(s) {unknown}; live agents "
+                              f"are {self.agents}")
+        missing = [a for a in self.agents if a not in actions]
+        if missing:
+            raise ActionError(f"no action for agent(s) {missing}; every live agent must act")
+        req = np.zeros((self.n, self.n), bool)
+        for a, act in actions.items():
+            i = self.possible_agents.index(a)
+            peers = self.peer_order(a)
+            arr = np.asarray(act)
+            if arr.dtype.kind not in "biuf":
+                raise ActionError(f"{a}: action must be numeric, got dtype {arr.dtype}")
+            if arr.dtype.kind == "f" and (not np.all(np.isfinite(arr))
+                                          or not np.all(arr == np.round(arr))):
+                raise ActionError(f"{a}: action must hold integers, got {arr.tolist()}")
+            if self.config.single_request:
+                if arr.size != 1 or arr.ndim > 1:
+                    raise ActionError(f"{a}: expected one integer in 0..{self.n - 1} "
+                                      f"(Discrete({self.n})), got shape {arr.shape}")
+                k = int(arr.reshape(()))
+                if not 0 <= k < self.n:
+                    raise ActionError(f"{a}: action {k} outside 0..{self.n - 1}")
+                if k > 0:
+                    req[i, peers[k - 1]] = True
+            else:
+                if arr.shape != (self.n - 1,):
+                    raise ActionError(f"{a}: expected shape ({self.n - 1},) of 0/1 request bits "
+                                      f"(MultiDiscrete), got shape {arr.shape}")
+                if not np.all((arr == 0) | (arr == 1)):
+                    raise ActionError(f"{a}: request bits must be 0 or 1, got {arr.tolist()}")
+                req[i, peers] = arr.astype(bool)
+        return req
+
+    def step(self, actions: dict):
+        if not self.agents:
+            raise ActionError("the episode is over: call reset() before step()")
+        req = self._parse_actions(actions)  # validated before any state changes
+        cfg = self.config
+        t = self._t
+        n = self.n
+        granted = grant(req, self.message_bytes, self.link)
+        delivered = drop(granted, self.link, self._link_rng)
+        t_send = max(self._t0, t - cfg.latency_steps)
+        own = [self._frame_key(d, t) for d in range(n)]
+        jobs, local_jobs = [], []
+        for a in range(n):
+            msgs = tuple((self._frame_key(b, t_send), cfg.codec,
+                          cfg.fault_kind if b in cfg.faulty_drones else None)
+                         for b in range(n) if delivered[a, b])
+            jobs.append((own[a], msgs))
+            local_jobs.append((own[a], ()))
+        scores = self._scores(jobs + local_jobs, t)  # (2N, 4): frame and region mIoU
+        miou, miou_reg = scores[:n, 0], scores[:n, 1]
+        miou_local, miou_reg_local = scores[n:, 0], scores[n:, 1]
+        key_rx = (n - 1) * self.key_message_bytes
+        feat_rx = delivered.sum(1) * self.message_bytes
+        received = feat_rx + key_rx
+        sent = granted.sum(0) * self.message_bytes + key_rx
+        lost = (granted & ~delivered).sum(1) * self.message_bytes
+        if cfg.reward_region == "degraded":
+            value, base = miou_reg, miou_reg_local
+        else:
+            value, base = miou, miou_local
+        score = value - base if cfg.reward == "iou_gain" else value
+        reward = score - cfg.lambda_bytes * received / 1e6
+        if cfg.team_reward:
+            reward = np.full(n, reward.mean())
+        step_total = int(granted.sum() * self.message_bytes + n * key_rx)
+        coverage = self._coverage(t, t_send)
+        rewards, infos = {}, {}
+        for i, a in enumerate(self.agents):
+            peers = self.peer_order(a)
+            cov = coverage[i]
+            best = [k for k in range(n - 1) if cov[k] > 0 and cov[k] == cov.max()]
+            rewards[a] = float(reward[i])
+            infos[a] = {
+                "miou": float(miou[i]), "miou_local": float(miou_local[i]),
+                "miou_degraded_region": float(miou_reg[i]),
+                "miou_degraded_region_local": float(miou_reg_local[i]),
+                "bytes_sent": int(sent[i]), "bytes_received": int(received[i]),
+                "feature_bytes_received": int(feat_rx[i]), "bytes_lost": int(lost[i]),
+                "log2_bytes_received": float(math.log2(max(1, received[i]))),
+                "requested": [k for k, b in enumerate(peers) if req[i, b]],
+                "granted": [k for k, b in enumerate(peers) if granted[i, b]],
+                "delivered": [k for k, b in enumerate(peers) if delivered[i, b]],
+                "degraded": i in self._degraded, "peer_coverage": cov,
+                "oracle_peers": best, "step_bytes_total": step_total, "t": t,
+            }
+        self._last = {"t": t, "jobs": jobs, "granted": granted}
+        self._t += 1
+        self._cycle += 1
+        done = self._cycle >= self._length
+        terminations = {a: False for a in self.agents}
+        truncations = {a: done for a in self.agents}
+        if done:
+            self._t -= 1  # the final observation shows the last recorded frame
+            obs = self._observe()
+            self.agents = []
+        else:
+            obs = self._observe()
+        return obs, rewards, terminations, truncations, infos
+
+    def _scores(self, jobs: list, t: int) -> np.ndarray:
+        """float64 (len(jobs), 2): mIoU over the frame and over the reward region of each
+        job's segmentation; cached per job, so a warm step decodes nothing."""
+        out = np.empty((len(jobs), 2))
+        todo = []
+        for i, job in enumerate(jobs):
+            hit = self._frames.get(("score", job))
+            if hit is None:
+                todo.append(i)
+            else:
+                out[i] = hit
+        if todo:
+            preds = np.stack(self.perception.segment([jobs[i] for i in todo], self._image))
+            labels = self._timestep(t)["semantic"][[jobs[i][0][2] for i in todo]]
+            region = np.stack([self._mask(jobs[i][0][2], t) for i in todo])
+            region[~region.any(axis=(1, 2))] = True  # clean agents: the whole frame
+            frame = np.nan_to_num(metrics.mean_iou(metrics.batch_confusion(preds, labels)))
+            reg = np.nan_to_num(metrics.mean_iou(metrics.batch_confusion(preds, labels,
+                                                                         region)))
+            for k, i in enumerate(todo):
+                out[i] = (frame[k], reg[k])
+                self._frames.put(("score", jobs[i]), out[i].copy())
+        return out
+
+    def _coverage(self, t: int, t_send: int) -> np.ndarray:
+        """float32 (N, N-1): share of each degraded agent's degraded cells that each peer's
+        (sent) view covers, from ground-truth correspondences; zeros for clean agents."""
+        n = self.n
+        out = np.zeros((n, n - 1), np.float32)
+        ep = self._ep
+        stride = self.h // self.model.grid[0]
+        for a in self._degraded:
+            mask = self._mask(a, t)[stride // 2::stride, stride // 2::stride]
+            if not mask.any():
+                continue
+            for k, b in enumerate(j for j in range(n) if j != a):
+                key = ("cov", ep.name, t, a, t_send, b)
+                corr = self._frames.get(key)
+                if corr is None:
+                    fa, fb = self._gt_frame(t, a), self._gt_frame(t_send, b)
+                    pix = pixel_correspondence(fa, fb, episode_motion(ep, t, t_send))
+                    corr = cell_correspondence(pix, fb.depth.shape, stride).astype(np.int16)
+                    self._frames.put(key, corr)
+                out[a, k] = float(np.mean(corr[mask] != self.model.no_match))
+        return out
+
+    # ------------------------------------------------------------------ extras
+    def state(self) -> np.ndarray:
+        t = min(self._t, self._t0 + self._length - 1)
+        out = np.empty((self.n, self.h, self.w, 4), np.uint8)
+        for d in range(self.n):
+            out[d, ..., :3] = self._image(self._frame_key(d, t))
+            out[d, ..., 3] = self._mask(d, t) * 255
+        return out
+
+    def render(self):
+        if self.render_mode is None:
+            gymnasium.logger.warn("render() called without render_mode='rgb_array'")
+            return None
+        return self._mosaic()
+
+    def _mosaic(self) -> np.ndarray:
+        last = self._last
+        t = last["t"] if last else min(self._t, self._t0 + self._length - 1)
+        cols = 3 if self.n > 4 else 2
+        rows = math.ceil(self.n / cols)
+        th, tw = self.h, 2 * self.w
+        canvas = np.full((rows * th + 20, cols * tw, 3), 24, np.uint8)
+        centres = []
+        for d in range(self.n):
+            r, c = divmod(d, cols)
+            y, x = 20 + r * th, c * tw
+            img = self._image(self._frame_key(d, t))
+            seg = np.zeros_like(img)
+            if last:
+                seg = colorize(self.perception.segment([last["jobs"][d]], self._image)[0])
+            tile = np.concatenate([img, seg], axis=1).copy()
+            color = (255, 80, 80) if d in self._degraded else (255, 255, 255)
+            cv2.putText(tile, f"drone_{d}", (3, 12), cv2.FONT_HERSHEY_SIMPLEX, 0.4, color, 1,
+                        cv2.LINE_AA)
+            canvas[y:y + th, x:x + tw] = tile
+            centres.append((x + tw // 2, y + th // 2))
+        cv2.putText(canvas, f"{self._ep.name} t={t}", (4, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.45,
+                    (230, 230, 230), 1, cv2.LINE_AA)
+        if last:
+            for a in range(self.n):
+                for b in range(self.n):
+                    if last["granted"][a, b]:
+                        cv2.arrowedLine(canvas, centres[b], centres[a], (255, 220, 0), 2,
+                                        cv2.LINE_AA, tipLength=0.06)
+                        mid = ((centres[a][0] + centres[b][0]) // 2,
+                               (centres[a][1] + centres[b][1]) // 2)
+                        cv2.putText(canvas, f"{self.message_bytes / 1e3:.0f} kB", mid,
+                                    cv2.FONT_HERSHEY_SIMPLEX, 0.35, (255, 220, 0), 1,
+                                    cv2.LINE_AA)
+        return canvas
+
+    def close(self) -> None:
+        self.dataset.close()
+
+    def __getstate__(self) -> dict:
+        # Caches are pure functions of their keys: a restored env recomputes them.
+        state = self.__dict__.copy()
+        state["perception"] = None
+        state["_frames"] = None
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self.perception = PerceptionService(self.model, cache_mb=self.config.cache_mb * 0.75)
+        self._frames = ByteLRU(int(self.config.cache_mb * 0.25 * 2**20))
+

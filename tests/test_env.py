@@ -1,0 +1,198 @@
+"""swarm_perception_v0: PettingZoo conformance, determinism, accounting and bad input."""
+
+from __future__ import annotations
+
+import pickle
+import types
+from functools import partial
+
+import numpy as np
+import pytest
+import torch
+from pettingzoo.test import api_test, max_cycles_test, parallel_api_test, render_test
+
+from main_env import swarm_perception_v0 as sp
+from main_env.errors import ActionError, ConfigError
+from main_env.models.variants import build_model
+
+
+@pytest.fixture(scope="session")
+def model():
+    torch.manual_seed(0)
+    return build_model("main", "lite").eval()
+
+
+@pytest.fixture
+def make(tiny, model):
+    return partial(sp.parallel_env, data=tiny, model=model)
+
+
+def rollout(env, seed, episodes=2, action_seed=0):
+    """Every observation, reward and info of ``episodes`` episodes with seeded actions."""
+    rng = np.random.default_rng(action_seed)
+    log = []
+    for e in range(episodes):
+        obs, infos = env.reset(seed=seed if e == 0 else None)
+        log.append(("reset", obs, infos))
+        while env.agents:
+            if env.config.single_request:
+                acts = {a: int(rng.integers(0, env.n)) for a in env.agents}
+            else:
+                acts = {a: rng.integers(0, 2, env.n - 1) for a in env.agents}
+            out = env.step(acts)
+            log.append(out)
+    return log
+
+
+def same(a, b) -> bool:
+    if isinstance(a, dict):
+        return a.keys() == b.keys() and all(same(a[k], b[k]) for k in a)
+    if isinstance(a, (list, tuple)):
+        return len(a) == len(b) and all(same(x, y) for x, y in zip(a, b, strict=True))
+    if isinstance(a, np.ndarray):
+        return np.array_equal(a, b)
+    return a == b
+
+
+def test_parallel_and_aec_api(make):
+    parallel_api_test(make(), num_cycles=8)
+    api_test(sp.env(data=make.keywords["data"], model=make.keywords["model"]), num_cycles=8)
+
+
+@pytest.mark.parametrize("config", [
+    dict(single_request=True),
+    dict(num_drones=2, codec="int8", reward="iou", team_reward=True),
+    dict(num_drones=3, codec="fp16", reward_region="frame", degraded_agents=[0, 2]),
+    dict(bandwidth_budget=60_000, drop_prob=0.5, latency_steps=1, degraded_agents=0.5),
+    dict(degradation="blur", degradation_drift=2.0, key_grid=2, max_cycles=3),
+])
+def test_parameter_grid(make, config):
+    env = make(**config)
+    parallel_api_test(env, num_cycles=4)
+    a = rollout(make(**config), seed=3, episodes=1)
+    b = rollout(make(**config), seed=3, episodes=1)
+    assert same(a, b)
+
+
+def test_max_cycles_and_render(make):
+    mod = types.SimpleNamespace(
+        parallel_env=lambda **k: make(**k),
+        env=lambda **k: sp.env(data=make.keywords["data"], model=make.keywords["model"], **k))
+    max_cycles_test(mod)
+
+    def env_fn(render_mode=None):
+        # "human" is not offered (metadata lists rgb_array only); render_test asks for it
+        # just to read the metadata.
+        return sp.env(data=make.keywords["data"], model=make.keywords["model"],
+                      render_mode=None if render_mode == "human" else render_mode)
+
+    render_test(env_fn)
+    env = make(render_mode="rgb_array")
+    env.reset(seed=0)
+    env.step({a: np.ones(5, int) for a in env.agents})
+    pic = env.render()
+    assert pic.dtype == np.uint8 and pic.shape[2] == 3 and pic.shape[0] > 200
+
+
+def test_same_seed_same_episodes_bit_for_bit(make):
+    a = rollout(make(), seed=11, episodes=3)
+    b = rollout(make(), seed=11, episodes=3)
+    assert len(a) > 10 and same(a, b)
+    c = rollout(make(), seed=12, episodes=3)
+    assert not same(a, c)
+
+
+def test_pickled_env_continues_identically(make):
+    env = make()
+    env.reset(seed=5)
+    env.step({a: np.zeros(5, int) for a in env.agents})
+    clone = pickle.loads(pickle.dumps(env))
+    for _ in range(3):
+        acts = {a: np.array([1, 0, 1, 0, 1]) for a in env.agents}
+        assert same(env.step(acts), clone.step(acts))
+
+
+def test_spaces_and_infos(make):
+    env = make()
+    obs, infos = env.reset(seed=0)
+    o = obs["drone_3"]
+    assert env.observation_space("drone_3").contains(o)
+    assert o["image"].shape == (128, 128, 3) and o["peer_keys"].shape == (5, 32)
+    assert env.peer_order("drone_3") == [0, 1, 2, 4, 5]
+    assert sum(i["degraded"] for i in infos.values()) == 1
+    _, rew, term, trunc, info = env.step({a: np.zeros(5, int) for a in env.agents})
+    for a in env.possible_agents:
+        i = info[a]
+        assert i["miou"] == i["miou_local"] and rew[a] == 0.0  # asked nobody: no gain
+        assert i["feature_bytes_received"] == 0 and i["granted"] == []
+    deg = next(a for a in env.possible_agents if info[a]["degraded"])
+    assert info[deg]["peer_coverage"].shape == (5,)
+    assert env.state().shape == env.state_space.shape
+
+
+def test_budget_drops_and_accounting(make):
+    env = make(bandwidth_budget=140_000, degraded_agents=[0])  # one 131 kB map fits
+    env.reset(seed=0)
+    _, _, _, _, info = env.step({a: np.ones(5, int) for a in env.agents})
+    for a in env.possible_agents:
+        assert info[a]["requested"] == [0, 1, 2, 3, 4]
+        assert info[a]["granted"] == [0]  # ascending peer order, until the budget is spent
+    env = make(drop_prob=1.0)
+    env.reset(seed=0)
+    _, rew, _, _, info = env.step({a: np.ones(5, int) for a in env.agents})
+    for a in env.possible_agents:
+        i = info[a]
+        assert i["delivered"] == [] and len(i["granted"]) == 5
+        assert i["bytes_lost"] == 5 * env.message_bytes
+        assert i["miou"] == i["miou_local"]  # nothing arrived: the local output
+    sent = sum(info[a]["bytes_sent"] for a in info)
+    received = sum(info[a]["bytes_received"] for a in info)
+    lost = sum(info[a]["bytes_lost"] for a in info)
+    assert sent == received + lost
+
+
+@pytest.mark.parametrize("fault", ["nan", "zero"])
+def test_broken_peers_never_crash(make, fault):
+    env = make(faulty_drones=(1, 2), fault_kind=fault, degraded_agents=[0])
+    env.reset(seed=0)
+    while env.agents:
+        _, rew, _, _, info = env.step({a: np.ones(5, int) for a in env.agents})
+        assert all(np.isfinite(r) for r in rew.values())
+
+
+def test_bad_actions_are_rejected_without_changing_state(make):
+    env = make()
+    env.reset(seed=1)
+    ref = make()
+    ref.reset(seed=1)
+    good = {a: np.zeros(5, int) for a in env.agents}
+    bad_cases = [
+        ({**good, "drone_0": np.zeros(4, int)}, "expected shape"),
+        ({**good, "drone_0": np.array([0, 2, 0, 0, 0])}, "0 or 1"),
+        ({**good, "drone_0": np.array([0, np.nan, 0, 0, 0])}, "integers"),
+        ({**good, "drone_0": np.array(["a"] * 5)}, "numeric"),
+        ({**good, "drone_9": np.zeros(5, int)}, "unknown or finished"),
+        ({k: v for k, v in good.items() if k != "drone_2"}, "no action for"),
+        ([0, 1], "must be a dict"),
+    ]
+    for acts, msg in bad_cases:
+        with pytest.raises(ActionError, match=msg):
+            env.step(acts)
+    assert same(env.step(good), ref.step(good))
+    while env.agents:
+        env.step({a: np.zeros(5, int) for a in env.agents})
+    with pytest.raises(ActionError, match="reset"):
+        env.step(good)
+
+
+def test_config_errors(make, tiny, model):
+    with pytest.raises(ConfigError, match="unknown EnvConfig key.*'colour'"):
+        make(colour="red")
+    with pytest.raises(ConfigError, match="num_drones must be an integer in 2..6"):
+        make(num_drones=7)
+    with pytest.raises(ConfigError, match="below one key"):
+        make(bandwidth_budget=10)
+    with pytest.raises(ConfigError, match="reward must be one of"):
+        make(reward="accuracy")
+    with pytest.raises(ConfigError, match="MAIN"):
+        sp.parallel_env(data=tiny, model=build_model("inpainting"))

@@ -1,0 +1,94 @@
+"""Training (resumable, deterministic), evaluation and the table driver, on tiny data."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from main_env import metrics
+from main_env.errors import CheckpointError
+from main_env.learn import table
+from main_env.learn.evaluate import evaluate_checkpoint, markdown, sample_indices
+from main_env.learn.train import TrainConfig, train
+from main_env.models.checkpoint import load_checkpoint, read_meta
+
+
+def _cfg(**kw):
+    base = dict(variant="main", split="cross", iterations=4, batch_size=2, checkpoint_every=2)
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def test_interrupted_training_resumes_to_the_same_weights(tiny, tmp_path):
+    cfg = _cfg()
+    train(cfg, tiny, tmp_path / "straight", progress=False)
+    train(cfg, tiny, tmp_path / "parts", progress=False, max_iterations_this_run=2)
+    assert read_meta(tmp_path / "parts")["iteration"] == 2
+    train(cfg, tiny, tmp_path / "parts", progress=False)
+    a, _ = load_checkpoint(tmp_path / "straight")
+    b, meta = load_checkpoint(tmp_path / "parts")
+    assert meta["iteration"] == 4
+    for (k, x), (_, y) in zip(a.state_dict().items(), b.state_dict().items(), strict=True):
+        assert torch.allclose(x.float(), y.float(), atol=1e-5), k
+    with pytest.raises(CheckpointError, match="another training config"):
+        train(_cfg(lr=5e-4), tiny, tmp_path / "parts", progress=False)
+
+
+def test_evaluation_reports_the_papers_figures(tiny, tmp_path):
+    train(_cfg(variant="inpainting", iterations=2), tiny, tmp_path / "inp", progress=False)
+    res = evaluate_checkpoint(tmp_path / "inp", tiny, split="sequence", max_samples=6,
+                              progress=False)
+    assert res["samples"] == 6 and res["variant"] == "inpainting"
+    for region in ("degraded_region", "full_frame"):
+        s = res[region]
+        assert 0 <= s["mean_iou"] <= 100 and 0 <= s["mean_accuracy"] <= 100
+        assert {"building", "bus", "car", "road"} <= set(s["class_iou"])
+    assert res["degraded_region"]["pixels"] < res["full_frame"]["pixels"]
+    text = markdown(res)
+    assert "| degraded |" in text and "building" in text
+
+
+def test_sample_indices_are_spread_and_deterministic():
+    idx = sample_indices(1000, 10)
+    assert len(idx) == 10 and idx[0] == 0 and idx[-1] == 999
+    assert np.array_equal(idx, sample_indices(1000, 10))
+    assert len(sample_indices(5, 10)) == 5
+
+
+def test_metrics_on_known_confusions():
+    label = np.array([[1, 1, 2, 2]])
+    pred = np.array([[1, 2, 2, 2]])
+    conf = metrics.confusion(pred, label)
+    assert conf[1, 1] == 1 and conf[1, 2] == 1 and conf[2, 2] == 2
+    iou = metrics.iou_per_class(conf)
+    assert iou[1] == pytest.approx(0.5) and iou[2] == pytest.approx(2 / 3)
+    assert metrics.mean_iou(conf) == pytest.approx((0.5 + 2 / 3) / 2)
+    assert metrics.mean_accuracy(conf) == pytest.approx((0.5 + 1.0) / 2)
+    # Ignored class 0 and the mask both drop pixels.
+    assert metrics.confusion(pred, np.array([[0, 1, 2, 2]])).sum() == 3
+    assert metrics.confusion(pred, label, np.array([[True, False, False, False]])).sum() == 1
+    per_agent = metrics.batch_confusion(np.stack([pred, label]), np.stack([label, label]))
+    assert np.array_equal(per_agent[0], conf) and metrics.mean_iou(per_agent[1]) == 1.0
+    assert np.isnan(metrics.mean_iou(np.zeros((11, 11))))
+
+
+def test_table_runs_row_by_row_and_resumes(tiny, tmp_path, monkeypatch):
+    cfg = table.TableConfig(iterations=1, eval_samples=2, batch_size=2)
+    rows = [("inpainting", "sequence", "cross"), ("main", "cross", "cross")]
+    doc = table.run_table(tiny.root, cfg, tmp_path / "work", tmp_path / "out",
+                          progress=False, rows=rows)
+    assert set(doc["rows"]) == {"inpainting/sequence", "main/cross"}
+    md = (tmp_path / "out" / "table1.md").read_text()
+    assert "| MAIN |" in md and "(42.8)" in md  # ours beside the paper's cross mIoU
+    saved = json.loads((tmp_path / "out" / "table1.json").read_text())
+    assert saved["rows"]["main/cross"]["variant"] == "main"
+
+    def boom(*a, **k):
+        raise AssertionError("a finished row was recomputed")
+
+    monkeypatch.setattr(table, "train", boom)
+    table.run_table(tiny.root, cfg, tmp_path / "work", tmp_path / "out", progress=False,
+                    rows=rows)
