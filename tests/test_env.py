@@ -196,3 +196,13 @@ def test_config_errors(make, tiny, model):
         make(reward="accuracy")
     with pytest.raises(ConfigError, match="MAIN"):
         sp.parallel_env(data=tiny, model=build_model("inpainting"))
+
+
+def test_registered_with_pettingzoo(tiny, model):
+    import pettingzoo
+
+    if not hasattr(pettingzoo, "make"):
+        pytest.skip("this PettingZoo has no registry")
+    env = pettingzoo.make("parallel", "main_env/SwarmPerception-v0", data=tiny, model=model)
+    assert env.metadata["name"] == "swarm_perception_v0"
+    assert env.metadata["is_parallelizable"] and "rgb_array" in env.metadata["render_modes"]

@@ -85,6 +85,17 @@ class _Samples(TorchDataset):
             "mask": torch.from_numpy(mask),
         }
 
+    def _pair(self, i: int, e: int, primary: tuple[int, int], aux_view: tuple[int, int],
+              aux_id: int) -> dict:
+        """Sample i: primary view (t, drone) degraded, one auxiliary view, targets."""
+        out = self._primary(i, e, *primary)
+        aux = self._frame(e, *aux_view)
+        out["aux"] = _chw(aux.rgb)
+        out["aux_label"] = torch.from_numpy(aux.semantic.astype(np.int64))
+        out["corr"] = torch.from_numpy(self._corr(e, primary, aux_view))
+        out["index"] = torch.tensor([e, primary[0], primary[1], aux_id])
+        return out
+
     def _check_index(self, i: int) -> int:
         if not -len(self) <= i < len(self):
             raise IndexError(f"sample {i} is outside 0..{len(self) - 1}")
@@ -111,13 +122,7 @@ class SequencePairs(_Samples):
     def __getitem__(self, i: int) -> dict:
         i = self._check_index(i)
         e, t, d = self.items[i]
-        out = self._primary(i, e, t, d)
-        aux = self._frame(e, t - self.k, d)
-        out["aux"] = _chw(aux.rgb)
-        out["aux_label"] = torch.from_numpy(aux.semantic.astype(np.int64))
-        out["corr"] = torch.from_numpy(self._corr(e, (t, d), (t - self.k, d)))
-        out["index"] = torch.tensor([e, t, d, t - self.k])
-        return out
+        return self._pair(i, e, (t, d), (t - self.k, d), t - self.k)
 
 
 class CrossPairs(_Samples):
@@ -135,13 +140,7 @@ class CrossPairs(_Samples):
     def __getitem__(self, i: int) -> dict:
         i = self._check_index(i)
         e, t, a, b = self.items[i]
-        out = self._primary(i, e, t, a)
-        aux = self._frame(e, t, b)
-        out["aux"] = _chw(aux.rgb)
-        out["aux_label"] = torch.from_numpy(aux.semantic.astype(np.int64))
-        out["corr"] = torch.from_numpy(self._corr(e, (t, a), (t, b)))
-        out["index"] = torch.tensor([e, t, a, b])
-        return out
+        return self._pair(i, e, (t, a), (t, b), b)
 
 
 class MultiViewSamples(_Samples):

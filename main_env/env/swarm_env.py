@@ -25,12 +25,13 @@ Config keys are the fields of ``EnvConfig`` (unknown keys raise ConfigError list
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, fields
 from typing import Any
 
 import cv2
 import gymnasium
 import numpy as np
+import torch
 from gymnasium.utils import seeding
 from pettingzoo import ParallelEnv
 
@@ -81,11 +82,10 @@ class EnvConfig:
     fault_kind: str = "nan"
     cache_mb: float = 256.0
     render_mode: str | None = None
-    extra: dict = field(default_factory=dict)
 
 
 def config_keys() -> list[str]:
-    return [f.name for f in fields(EnvConfig) if f.name != "extra"]
+    return [f.name for f in fields(EnvConfig)]
 
 
 class SwarmPerceptionEnv(ParallelEnv):
@@ -94,8 +94,6 @@ class SwarmPerceptionEnv(ParallelEnv):
 
     def __init__(self, **kwargs: Any) -> None:
         super().__init__()
-        if "extra" in kwargs:
-            raise ConfigError(f"unknown config key 'extra'; valid keys are {config_keys()}")
         self.config = cfg = build_config(EnvConfig, kwargs)
         self._check(cfg)
         self.dataset = self._open_data(cfg.data)
@@ -175,6 +173,9 @@ class SwarmPerceptionEnv(ParallelEnv):
     def _open_model(model) -> MAIN:
         if isinstance(model, MAIN):
             return model.eval()
+        if isinstance(model, torch.nn.Module):
+            raise ConfigError(f"model is a {type(model).__name__}; the environment fuses with "
+                              f"MAIN (pass a MAIN module or a MAIN checkpoint)")
         from main_env.models.checkpoint import load_checkpoint, shipped_checkpoint
 
         stem = shipped_checkpoint("main") if model is None else model
