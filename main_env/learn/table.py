@@ -46,11 +46,13 @@ PAPER = {
 }
 ORDER = ["inpainting", "inputstack", "featurestack", "viewpooling", "nosimloss",
          "nosmoothing", "onehot", "main", "allnorm"]
-#: (variant, evaluation split) -> the split the model is trained on.
+#: (variant, evaluation split, training split), cheapest rows first.
 ROWS: list[tuple[str, str, str]] = (
-    [(v, "sequence", "sequence") for v in ORDER if v not in ("inpainting", "allnorm")]
-    + [(v, "cross", "cross") for v in ("inputstack", "featurestack", "viewpooling", "main")]
-    + [(v, s, "cross") for v in ("inpainting", "allnorm") for s in ("sequence", "cross")]
+    [(v, s, "cross") for v in ("inpainting", "allnorm") for s in ("sequence", "cross")]
+    + [(v, s, s) for s in ("sequence", "cross")
+       for v in ("inputstack", "featurestack", "viewpooling")]
+    + [(v, "sequence", "sequence") for v in ("nosmoothing", "nosimloss", "onehot", "main")]
+    + [("main", "cross", "cross")]
 )
 
 
