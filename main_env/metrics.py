@@ -55,9 +55,7 @@ def iou_per_class(conf: np.ndarray) -> np.ndarray:
     """float64 (..., C): IoU per class, nan where the class never occurs."""
     conf = np.asarray(conf, dtype=np.float64)
     tp = np.diagonal(conf, axis1=-2, axis2=-1)
-    union = conf.sum(-1) + conf.sum(-2) - tp
-    with np.errstate(invalid="ignore", divide="ignore"):
-        return np.where(union > 0, tp / union, np.nan)
+    return _ratio(tp, conf.sum(-1) + conf.sum(-2) - tp)
 
 
 def mean_iou(conf: np.ndarray) -> np.ndarray:
@@ -66,11 +64,9 @@ def mean_iou(conf: np.ndarray) -> np.ndarray:
 
 
 def accuracy_per_class(conf: np.ndarray) -> np.ndarray:
+    """float64 (..., C): per-class pixel accuracy (recall), nan where a class is absent."""
     conf = np.asarray(conf, dtype=np.float64)
-    tp = np.diagonal(conf, axis1=-2, axis2=-1)
-    total = conf.sum(-1)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        return np.where(total > 0, tp / total, np.nan)
+    return _ratio(np.diagonal(conf, axis1=-2, axis2=-1), conf.sum(-1))
 
 
 def mean_accuracy(conf: np.ndarray) -> np.ndarray:
@@ -79,10 +75,7 @@ def mean_accuracy(conf: np.ndarray) -> np.ndarray:
 
 def pixel_accuracy(conf: np.ndarray) -> np.ndarray:
     conf = np.asarray(conf, dtype=np.float64)
-    total = conf.sum((-1, -2))
-    with np.errstate(invalid="ignore", divide="ignore"):
-        return np.where(total > 0, np.diagonal(conf, axis1=-2, axis2=-1).sum(-1) / total,
-                        np.nan)
+    return _ratio(np.diagonal(conf, axis1=-2, axis2=-1).sum(-1), conf.sum((-1, -2)))
 
 
 def summary(conf: np.ndarray) -> dict:
@@ -103,3 +96,9 @@ def _nanmean(x: np.ndarray) -> np.ndarray:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
         return np.nanmean(x, axis=-1)
+
+
+def _ratio(num: np.ndarray, den: np.ndarray) -> np.ndarray:
+    """num / den, nan where den == 0 (no warning)."""
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(den > 0, num / np.where(den > 0, den, 1), np.nan)

@@ -375,7 +375,7 @@ class SwarmPerceptionEnv(ParallelEnv):
                          for b in range(n) if delivered[a, b])
             jobs.append((own[a], msgs))
             local_jobs.append((own[a], ()))
-        scores = self._scores(jobs + local_jobs, t)  # (2N, 4): frame and region mIoU
+        scores = self._scores(jobs + local_jobs, t)  # (2N, 2): frame and region mIoU
         miou, miou_reg = scores[:n, 0], scores[:n, 1]
         miou_local, miou_reg_local = scores[n:, 0], scores[n:, 1]
         key_rx = (n - 1) * self.key_message_bytes
