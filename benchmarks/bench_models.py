@@ -52,19 +52,20 @@ def bench_timestep(size: str, drones: int = 6, repeats: int = 5) -> dict:
     aligned, best, nomatch, _ = model.align(f[ia], f[ib])
 
     def select():
-        out = []
+        out, src = [], []
         for a in range(drones):
             rows = (ia == a).nonzero().flatten()
-            fused, _ = MAIN.select(f[a:a + 1], [aligned[r:r + 1] for r in rows],
-                                   [best[r:r + 1] for r in rows],
-                                   [nomatch[r:r + 1] for r in rows])
+            fused, source = MAIN.select(f[a:a + 1], [aligned[r:r + 1] for r in rows],
+                                        [best[r:r + 1] for r in rows],
+                                        [nomatch[r:r + 1] for r in rows])
             out.append(fused)
-        return torch.cat(out)
+            src.append(source)
+        return torch.cat(out), torch.cat(src)
 
-    fused = select()
+    fused, source = select()
 
     def decode():
-        return model.decode(fused, skips)
+        return model.decode(fused, skips, source)
 
     stages = {"encode": encode, "align": align, "select": select, "decode": decode}
     out = {"size": size, "threads": torch.get_num_threads(), "pairs": len(pairs)}

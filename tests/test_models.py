@@ -9,7 +9,7 @@ import torch
 
 from main_env.errors import CheckpointError, ConfigError
 from main_env.models.checkpoint import load_checkpoint, paths, save_checkpoint
-from main_env.models.main import MAIN
+from main_env.models.main import MAIN, MainConfig
 from main_env.models.segnet import BackboneConfig, SegNet, normalize
 from main_env.models.variants import VARIANTS, build_model, compute_loss
 
@@ -67,7 +67,41 @@ def test_an_identical_peer_is_aligned_onto_itself():
         aligned, best, nomatch, _ = m.align(fa, fa.clone())
         # Every cell samples a feature equal to its own (itself or an exact duplicate).
         assert torch.allclose(aligned, fa)
-        assert torch.allclose(m(x, x)["logits"], m.decode(fa, skips), atol=1e-5)
+        out = m(x, x)
+        assert torch.allclose(out["logits"], m.decode(fa, skips, out["source"]), atol=1e-5)
+
+
+def test_peer_fed_cells_do_not_unpool_with_the_degraded_images_switches():
+    # Two primaries that differ only in their noise, every cell fed from the same peer:
+    # with reset switches nothing of the primary reaches the output; without, it does.
+    torch.manual_seed(0)
+    s = (32, 32)
+    g = torch.Generator().manual_seed(1)
+    a1 = torch.randint(0, 256, (1, 3, *s), dtype=torch.uint8, generator=g)
+    a2 = torch.randint(0, 256, (1, 3, *s), dtype=torch.uint8, generator=g)
+    peer = torch.randint(0, 256, (1, 3, *s), dtype=torch.uint8, generator=g)
+    identity = torch.arange(64).view(1, 1, 8, 8)
+    for reset in (True, False):
+        m = build_model("main", "lite", s,
+                        main_config=MainConfig(reset_switches=reset)).eval()
+        with torch.no_grad():
+            o1, o2 = (m(a, peer, forced_corr=identity)["logits"] for a in (a1, a2))
+        assert torch.equal(o1, o2) == reset
+
+
+def test_mass_selection_takes_a_peer_whose_match_mass_beats_no_match():
+    torch.manual_seed(0)
+    fa = torch.randn(1, 8, 8, 8)
+    for rule in ("mass", "best"):
+        m = build_model("nosmoothing", "lite", (32, 32), main_config=MainConfig(
+            smoothing=False, selection=rule)).eval()
+        with torch.no_grad():
+            _, best, nomatch, logits = m.match(fa, fa.clone())
+            p = logits.softmax(1)
+        want = 1 - p[:, -1] if rule == "mass" else p[:, :-1].amax(1)
+        assert torch.allclose(best, want, atol=1e-6) and torch.allclose(nomatch, p[:, -1])
+    with pytest.raises(ConfigError, match="selection"):
+        MainConfig(selection="vote")
 
 
 def test_multi_robot_selection_takes_the_most_confident_peer():
@@ -129,6 +163,32 @@ def test_checkpoint_round_trip_and_rejections(tmp_path):
     save_checkpoint(small, m, half=True)
     assert paths(small)[0].stat().st_size < 0.6 * w.stat().st_size
     load_checkpoint(small)
+
+
+def test_checkpoints_carry_their_main_config(tmp_path):
+    torch.manual_seed(0)
+    m = build_model("main", "lite", S, main_config=MainConfig(selection="best")).eval()
+    stem = tmp_path / "ckpt"
+    save_checkpoint(stem, m)
+    loaded, meta = load_checkpoint(stem)
+    assert loaded.cfg == m.cfg and meta["main_config"]["selection"] == "best"
+    _, j = paths(stem)
+    doc = json.loads(j.read_text())
+    # Written before the config was stored: loads with the rules it was trained with.
+    del doc["main_config"]
+    j.write_text(json.dumps(doc))
+    loaded, _ = load_checkpoint(stem)
+    assert loaded.cfg.selection == "best" and not loaded.cfg.reset_switches
+    doc["main_config"] = {"selection": "vote"}
+    j.write_text(json.dumps(doc))
+    with pytest.raises(CheckpointError, match="bad MAIN config"):
+        load_checkpoint(stem)
+    doc["main_config"] = {"warp": True}
+    j.write_text(json.dumps(doc))
+    with pytest.raises(CheckpointError, match=r"MAIN options \['warp'\]"):
+        load_checkpoint(stem)
+    with pytest.raises(ConfigError, match="not a MAIN variant"):
+        build_model("inpainting", "lite", S, main_config=MainConfig())
 
 
 def test_vgg_weights_from_a_local_file(tmp_path):

@@ -142,7 +142,7 @@ class PerceptionService:
                              self.features(receivers + senders, image_of), strict=True))
             pairs = list(dict.fromkeys((a, m) for a, msgs in todo for m in msgs))
             matches = self._matches(pairs, feats)
-            fused = []
+            fused, sources = [], []
             for a, msgs in todo:
                 fa = feats[a][None]
                 aligned, best, nomatch = [], [], []
@@ -152,12 +152,13 @@ class PerceptionService:
                     aligned.append(MAIN.gather(fb, index[None]))
                     best.append(b[None])
                     nomatch.append(nm[None])
-                f, _ = MAIN.select(fa, aligned, best, nomatch)
+                f, src = MAIN.select(fa, aligned, best, nomatch)
                 fused.append(f)
+                sources.append(src)
             skips = [self._skips(a, image_of) for a, _ in todo]
             batched = [(torch.stack([s[i][0] for s in skips]), skips[0][i][1])
                        for i in range(len(skips[0]))]
-            logits = self.model.decode(torch.cat(fused), batched)
+            logits = self.model.decode(torch.cat(fused), batched, torch.cat(sources))
             self.counts["decoded"] += len(todo)
             preds = logits.argmax(1).to(torch.uint8).numpy()
             for job, pred in zip(todo, preds, strict=True):

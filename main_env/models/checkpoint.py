@@ -8,6 +8,7 @@ Both are written atomically, weights first. Loading never unpickles anything.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import os
@@ -19,8 +20,9 @@ from safetensors.torch import load_file, save
 
 from main_env.data.schema import class_table_json
 from main_env.data.store import atomic_write_bytes, atomic_write_json
-from main_env.errors import CheckpointError
-from main_env.models.variants import build_model
+from main_env.errors import CheckpointError, ConfigError
+from main_env.models.main import LEGACY_CONFIG, MainConfig
+from main_env.models.variants import build_model, get_variant
 
 FORMAT = "main-env-checkpoint"
 VERSION = 1
@@ -69,6 +71,8 @@ def save_checkpoint(stem: str | os.PathLike, model: torch.nn.Module, meta: dict 
         "weights_sha256": hashlib.sha256(blob).hexdigest(),
         "dtype": "float16" if half else "float32",
     }
+    if isinstance(getattr(model, "cfg", None), MainConfig):
+        doc["main_config"] = dataclasses.asdict(model.cfg)
     doc.update(meta or {})
     atomic_write_json(info, doc)
     return weights
@@ -110,7 +114,7 @@ def load_checkpoint(stem: str | os.PathLike, variant: str | None = None,
         raise CheckpointError(f"checkpoint {weights} does not match its metadata {info.name} "
                               f"(sha256 differs): a torn or edited checkpoint")
     model = build_model(doc["variant"], doc["size"], tuple(doc["image_size"]),
-                        num_classes=len(doc["classes"]))
+                        num_classes=len(doc["classes"]), main_config=_main_config(doc))
     try:
         state = load_file(str(weights))
     except Exception as e:
@@ -126,6 +130,25 @@ def load_checkpoint(stem: str | os.PathLike, variant: str | None = None,
     model.load_state_dict({k: v.to(own[k].dtype) for k, v in state.items()})
     model.eval()
     return model, doc
+
+
+def _main_config(doc: dict) -> MainConfig | None:
+    """The MAIN config a checkpoint was trained with (None for other variants)."""
+    registered = get_variant(doc["variant"]).main_config
+    if registered is None:
+        return None
+    stored = doc.get("main_config")
+    if stored is None:  # written before the config was stored: the flags' old behaviour
+        stored = {**dataclasses.asdict(registered), **LEGACY_CONFIG}
+    fields = {f.name for f in dataclasses.fields(MainConfig)}
+    unknown = sorted(set(stored) - fields)
+    if unknown:
+        raise CheckpointError(f"checkpoint {doc['variant']} has MAIN options {unknown} this "
+                              f"main-env does not know (expected a subset of {sorted(fields)})")
+    try:
+        return MainConfig(**stored)
+    except (ConfigError, TypeError) as e:
+        raise CheckpointError(f"checkpoint {doc['variant']} has a bad MAIN config: {e}") from None
 
 
 WEIGHTS_DIR = Path(__file__).parent / "weights"

@@ -10,7 +10,7 @@ Between ``encode`` and ``decode`` of a SegNet, for a primary A and each auxiliar
    whole distribution per cell as its uncertainty) gives the smoothed correspondence
    logits, trained with cross-entropy against the ground truth (NO_MATCH is a class);
 4. the argmax of the smoothed volume samples f_B into A's grid, and a hard per-cell
-   selection keeps A's own feature where "no match" wins;
+   selection keeps A's own feature where "no match" wins (see ``selection`` below);
 5. with several auxiliaries, each is aligned, and each cell takes the auxiliary whose
    best match is the most confident (A's own feature where no auxiliary beats its
    no-match score).
@@ -20,6 +20,21 @@ it first reduces them with a 1x1 convolution to ``smooth_channels`` (64 for lite
 full), runs a two-level U-Net at that width, expands back with a 1x1 convolution, and adds
 the result to the log of its input volume (a residual: the network learns corrections to
 the raw matches instead of re-deriving them; about 0.3 GFLOP per pair for lite).
+
+Two choices the paper leaves open, each a flag, both measured (docs/results/README.md):
+
+- ``selection``: the paper compares the best single match's score with the no-match
+  score. Where a cell's own feature is noise, the smoothed distribution spreads its match
+  mass over a few neighbouring cells while no-match is one class, so that rule almost
+  never takes a peer (0.6 % of degraded cells on the Cross split, where 38.6 % have a
+  true match). ``"mass"`` (the default) compares the total match mass 1 - p(no match)
+  with p(no match) and samples at the argmax; ``"best"`` is the literal rule.
+- ``reset_switches``: SegNet's decoder unpools with the encoder's max-pooling indices.
+  Those of the two local stages come from the degraded image, and inside the noise they
+  are noise: with ground-truth alignment and the degraded indices a trained model gets
+  33.3 degraded-region mIoU, with the clean image's indices 44.9. With the flag (default
+  on), a cell fed from a peer unpools to a fixed position of each window instead (the
+  decoder is trained that way), so nothing of the noise reaches the output there.
 
 Ablations are flags: ``sim_loss=False`` (NoSimLoss: no correspondence loss; the smoothing
 network then receives no gradient, since argmax sampling is not differentiable),
@@ -36,6 +51,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from main_env.errors import ConfigError
 from main_env.models.segnet import BackboneConfig, SegNet, check_images, check_inputs, normalize
 
 
@@ -45,6 +61,18 @@ class MainConfig:
     smoothing: bool = True
     one_hot: bool = False
     smooth_channels: int = 0  # 0: 64 for lite, 128 for full
+    selection: str = "mass"  # "mass" (1 - p(no match) vs p(no match)) or "best" (paper)
+    reset_switches: bool = True  # peer-fed cells unpool to a fixed position
+
+    def __post_init__(self) -> None:
+        if self.selection not in SELECTIONS:
+            raise ConfigError(f"unknown selection rule {self.selection!r}; expected one of "
+                              f"{SELECTIONS}")
+
+
+SELECTIONS = ("mass", "best")
+# What checkpoints written before these two flags existed were trained with.
+LEGACY_CONFIG = {"selection": "best", "reset_switches": False}
 
 
 class SmoothingNet(nn.Module):
@@ -167,13 +195,17 @@ class MAIN(nn.Module):
 
     def match(self, fa: torch.Tensor, fb: torch.Tensor):
         """Per A cell, B's best cell. Returns (index (B, Hs, Ws) int64 into B's cells,
-        best-match probability (B, Hs, Ws), no-match probability (B, Hs, Ws), corr logits
-        (B, M+1, Hs, Ws))."""
+        match score (B, Hs, Ws), no-match probability (B, Hs, Ws), corr logits
+        (B, M+1, Hs, Ws)). The match score is the best cell's probability (``selection=
+        "best"``) or the total match mass 1 - p(no match) (``"mass"``)."""
         logits = self.correspondence_logits(fa, fb)
         prob = logits.softmax(1)
         m = self.no_match
         best, index = prob[:, :m].max(1)
-        return index, best, prob[:, m], logits
+        nomatch = prob[:, m]
+        if self.cfg.selection == "mass":
+            best = 1.0 - nomatch
+        return index, best, nomatch, logits
 
     @staticmethod
     def gather(fb: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
@@ -213,7 +245,11 @@ class MAIN(nn.Module):
         fused = torch.where(use[:, None], pick, fa)
         return fused, torch.where(use, j + 1, torch.zeros_like(j))
 
-    def decode(self, f: torch.Tensor, skips) -> torch.Tensor:
+    def decode(self, f: torch.Tensor, skips, source: torch.Tensor | None = None) -> torch.Tensor:
+        """Decode fused features; ``source`` (B, Hs, Ws), as ``select`` returns it, marks
+        the peer-fed cells whose local pooling switches are reset (``reset_switches``)."""
+        if source is not None and self.cfg.reset_switches:
+            skips = reset_switches(skips, source > 0)
         return self.net.decode(f, skips)
 
     # ---- the whole thing, for training and evaluation ----------------------------------
@@ -252,5 +288,20 @@ class MAIN(nn.Module):
         split = [t.view(b, v, *t.shape[1:]) for t in (aligned, best, nomatch, logits)]
         fused, source = self.select(fa, list(split[0].unbind(1)), list(split[1].unbind(1)),
                                     list(split[2].unbind(1)))
-        return {"logits": self.decode(fused, skips), "corr_logits": split[3],
+        return {"logits": self.decode(fused, skips, source), "corr_logits": split[3],
                 "source": source}
+
+
+def reset_switches(skips: list, cells: torch.Tensor) -> list:
+    """``skips`` (the local encoder's (indices, input size) per pooling stage) with the
+    indices of ``cells`` (B, Hs, Ws) bool, on the feature grid, set to the top-left of
+    each pooling window, so unpooling there places values at a fixed position."""
+    out = []
+    for idx, size in skips:
+        h, w = idx.shape[-2:]
+        here = F.interpolate(cells[:, None].float(), size=(h, w), mode="nearest") > 0.5
+        ys = torch.arange(h, device=idx.device).view(h, 1) * 2
+        xs = torch.arange(w, device=idx.device).view(1, w) * 2
+        fixed = (ys * size[-1] + xs).expand_as(idx)
+        out.append((torch.where(here, fixed, idx), size))
+    return out

@@ -138,9 +138,18 @@ def get_variant(name: str) -> Variant:
 
 
 def build_model(variant: str, size: str = "lite", image_size: tuple[int, int] = (128, 128),
-                num_classes: int = NUM_CLASSES) -> nn.Module:
-    """The model of ``variant`` for images of ``image_size`` (a multiple of the stride)."""
+                num_classes: int = NUM_CLASSES,
+                main_config: MainConfig | None = None) -> nn.Module:
+    """The model of ``variant`` for images of ``image_size`` (a multiple of the stride).
+
+    ``main_config`` replaces a MAIN variant's registered config (a checkpoint's own)."""
     v = get_variant(variant)
+    if main_config is not None:
+        if v.main_config is None:
+            raise ConfigError(f"variant {variant!r} is not a MAIN variant; it takes no "
+                              f"MAIN config")
+        v = Variant(v.name, v.paper_name, _main(main_config), v.input, v.uses_aux,
+                    main_config)
     h, w = image_size
     if h % STRIDE or w % STRIDE or h < 32 or w < 32:
         raise ConfigError(f"image size {image_size} must be at least 32 and a multiple of "
