@@ -187,8 +187,25 @@ def _cmd_env_render(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_env_precompute(args: argparse.Namespace) -> int:
+    from main_env.env.precompute import precompute
+
+    extra = {"degradation_pool": args.pool, "codec": args.codec}
+    if args.num_drones is not None:
+        extra["num_drones"] = args.num_drones
+    env = _env_from_args(args, **extra)
+    splits = tuple(args.split.split(",")) if args.split else None
+    counts = precompute(args.out, env, splits=splits, progress=not args.quiet)
+    print(f"{args.out}: {counts['episodes_written']} episodes written, "
+          f"{counts['episodes_skipped']} already there, {counts['pairs']} alignments; use it "
+          f"with parallel_env(precomputed={str(args.out)!r}, degradation_pool={args.pool}, "
+          f"codec={args.codec!r}, ...)")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     from main_env.data.generate import PRESETS
+    from main_env.env.comm import CODECS
 
     p = argparse.ArgumentParser(
         prog="main-env",
@@ -291,6 +308,19 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--seed", type=int, default=0)
     r.add_argument("--quiet", action="store_true")
     r.set_defaults(func=_cmd_env_render)
+    pc = esub.add_parser("precompute", help="align every frame pair of a dataset once, on "
+                                            "disk, so environment steps run warm (resumable)")
+    pc.add_argument("--out", required=True, help="the alignment store folder")
+    pc.add_argument("--data", default=None, help="dataset (default: the cached demo preset)")
+    pc.add_argument("--model", default=None, help="MAIN checkpoint (default: the shipped one)")
+    pc.add_argument("--split", default=None,
+                    help="comma-separated parts to cover (default: train,val,test)")
+    pc.add_argument("--pool", type=int, default=8,
+                    help="degradation_pool of the environments that will use it")
+    pc.add_argument("--codec", default="fp32", choices=list(CODECS))
+    pc.add_argument("--num-drones", type=int, default=None)
+    pc.add_argument("--quiet", action="store_true")
+    pc.set_defaults(func=_cmd_env_precompute)
     return p
 
 

@@ -46,15 +46,28 @@ def test_errors_are_one_line(tmp_path, capsys):
 
 @pytest.mark.parametrize("argv", [[], ["demo"], ["dataset"], ["dataset", "generate"],
                                   ["dataset", "verify"], ["dataset", "info"],
-                                  ["dataset", "view"]])
+                                  ["dataset", "view"], ["model", "train"], ["model", "eval"],
+                                  ["model", "table"], ["env", "render"],
+                                  ["env", "precompute"]])
 def test_help_of_every_command(argv):
     text = subprocess.run([sys.executable, "-m", "main_env.cli", *argv, "--help"],
                           capture_output=True, text=True, check=True).stdout
     assert "usage: main-env" in text
-    if argv and argv[-1] in ("generate", "view"):
+    if argv and argv[-1] in ("generate", "view", "render", "precompute"):
         assert "--out" in text
 
 
 def test_parser_rejects_unknown_preset():
     with pytest.raises(SystemExit):
         build_parser().parse_args(["dataset", "generate", "--out", "x", "--preset", "nope"])
+
+
+def test_env_precompute(tiny_root, tmp_path, capsys):
+    out = tmp_path / "store"
+    argv = ["env", "precompute", "--data", str(tiny_root), "--out", str(out), "--split",
+            "test", "--pool", "1", "--num-drones", "2", "--quiet"]
+    assert main(argv) == 0
+    # 6 steps x 2 ordered pairs x (2 x 2 frame pairs - 1 with both degraded)
+    assert "1 episodes written, 0 already there, 36 alignments" in capsys.readouterr().out
+    assert main(argv) == 0
+    assert "0 episodes written, 1 already there" in capsys.readouterr().out

@@ -206,3 +206,33 @@ def test_registered_with_pettingzoo(tiny, model):
     env = pettingzoo.make("parallel", "main_env/SwarmPerception-v0", data=tiny, model=model)
     assert env.metadata["name"] == "swarm_perception_v0"
     assert env.metadata["is_parallelizable"] and "rgb_array" in env.metadata["render_modes"]
+
+
+def test_precomputed_alignments_make_steps_warm_and_change_nothing(make, tmp_path):
+    from main_env.env.precompute import precompute
+
+    cfg = {"num_drones": 3, "degradation_pool": 2, "split": "test"}
+    store = tmp_path / "store"
+    counts = precompute(store, make(**cfg), splits=("test",), progress=False)
+    # 1 episode x 6 steps x 6 ordered drone pairs x (3 x 3 frame pairs - 4 both degraded)
+    assert counts == {"episodes_written": 1, "episodes_skipped": 0, "pairs": 180}
+    assert precompute(store, make(**cfg), splits=("test",), progress=False)[
+        "episodes_skipped"] == 1  # resumable: finished episodes are kept
+    cold, warm = make(**cfg), make(**cfg, precomputed=str(store))
+    a, b = rollout(cold, seed=3, episodes=3), rollout(warm, seed=3, episodes=3)
+    assert same(a, b)
+    assert cold.perception.counts["aligned"] > 0
+    assert warm.perception.counts["aligned"] == 0 and warm.store.hits > 0
+    clone = pickle.loads(pickle.dumps(warm))  # reopens its memory maps
+    assert same(rollout(clone, seed=3, episodes=1), a[:len(rollout(cold, seed=3, episodes=1))])
+    with pytest.raises(ConfigError, match=r"other \['codec'\]"):
+        make(**cfg, codec="int8", precomputed=str(store))
+    with pytest.raises(ConfigError, match="not an alignment store"):
+        make(**cfg, precomputed=str(tmp_path))
+    with pytest.raises(ConfigError, match="drift"):
+        precompute(tmp_path / "other", make(**cfg, degradation_drift=1.0), progress=False)
+    (tmp_path / "foreign").mkdir()
+    (tmp_path / "foreign" / "notes.txt").write_text("mine")
+    with pytest.raises(ConfigError, match="refusing"):
+        precompute(tmp_path / "foreign", make(**cfg), progress=False)
+    assert (tmp_path / "foreign" / "notes.txt").read_text() == "mine"

@@ -62,6 +62,7 @@ class PerceptionService:
         self.model = model.eval()
         self.cache = ByteLRU(int(cache_mb * 2**20))
         self.counts = {"encoded": 0, "aligned": 0, "decoded": 0}
+        self.store = None  # an AlignmentStore (precomputed alignments), read on LRU misses
 
     # ---------------------------------------------------------------- features
     @torch.no_grad()
@@ -114,7 +115,9 @@ class PerceptionService:
 
     # ---------------------------------------------------------------- fusion
     @staticmethod
-    def _received(f: torch.Tensor, codec: str, fault) -> torch.Tensor:
+    def received(f: torch.Tensor, codec: str, fault) -> torch.Tensor:
+        """A sender's features as they arrive: through the codec, then any injected
+        fault."""
         g = apply_codec(f, codec)
         if fault == "nan":
             return torch.full_like(g, float("nan"))
@@ -148,7 +151,7 @@ class PerceptionService:
                 aligned, best, nomatch = [], [], []
                 for m in msgs:
                     index, b, nm = matches[(a, m)]
-                    fb = self._received(feats[m[0]], m[1], m[2])[None]
+                    fb = self.received(feats[m[0]], m[1], m[2])[None]
                     aligned.append(MAIN.gather(fb, index[None]))
                     best.append(b[None])
                     nomatch.append(nm[None])
@@ -170,13 +173,18 @@ class PerceptionService:
         out, todo = {}, []
         for p in pairs:
             hit = self.cache.get(("m",) + p)
+            if hit is None and self.store is not None and p[1][2] is None:
+                stored = self.store.get(p[0], p[1][0])
+                if stored is not None:
+                    hit = (stored[0].to(torch.int16), stored[1], stored[2])
+                    self.cache.put(("m",) + p, hit)
             if hit is None:
                 todo.append(p)
             else:
                 out[p] = hit
         if todo:
             fa = torch.stack([feats[a] for a, _ in todo])
-            fb = torch.stack([self._received(feats[m[0]], m[1], m[2]) for _, m in todo])
+            fb = torch.stack([self.received(feats[m[0]], m[1], m[2]) for _, m in todo])
             index, best, nomatch, _ = self.model.match(fa, fb)
             self.counts["aligned"] += len(todo)
             for i, p in enumerate(todo):

@@ -81,6 +81,7 @@ class EnvConfig:
     faulty_drones: tuple[int, ...] = ()
     fault_kind: str = "nan"
     cache_mb: float = 256.0
+    precomputed: str | None = None  # an alignment store (`main-env env precompute`)
     render_mode: str | None = None
 
 
@@ -139,6 +140,14 @@ class SwarmPerceptionEnv(ParallelEnv):
         self.state_space = gymnasium.spaces.Box(0, 255, (self.n, self.h, self.w, 4), np.uint8)
         self.np_random, self._seed = seeding.np_random(None)
         self._last = None
+        self._deg_cfg = DegradationConfig(kind=cfg.degradation,
+                                          size=tuple(cfg.degradation_size))
+        self.store = None
+        if cfg.precomputed is not None:
+            from main_env.env.precompute import AlignmentStore
+
+            self.store = AlignmentStore(cfg.precomputed, self)
+            self.perception.store = self.store
 
     # ------------------------------------------------------------------ setup helpers
     @staticmethod
@@ -205,23 +214,18 @@ class SwarmPerceptionEnv(ParallelEnv):
         rng = self.np_random
         self._ep_index = int(rng.integers(len(self.episodes)))
         ep = self.episodes[self._ep_index]
-        self._ep = ep
+        self._use_episode(ep)
         length = ep.num_steps if cfg.max_cycles is None else min(cfg.max_cycles, ep.num_steps)
         start = 0
         if cfg.random_start and length < ep.num_steps:
             start = int(rng.integers(0, ep.num_steps - length + 1))
         self._t0, self._t, self._length, self._cycle = start, start, length, 0
         self._degraded = self._pick_degraded(rng)
-        self._deg_cfg = DegradationConfig(kind=cfg.degradation,
-                                          size=tuple(cfg.degradation_size))
         pool = cfg.degradation_pool
         self._variant = {d: (int(rng.integers(pool)) if pool > 0
                              else int(rng.integers(2**62)))
                          for d in self._degraded}
-        self._rects = {}
-        for d in self._degraded:
-            r = derive_rng(stable_hash(ep.name), d, self._variant[d])
-            self._rects[d] = sample_rect(r, self.h, self.w, self._deg_cfg)
+        self._rects = {d: self._pool_rect(d, self._variant[d]) for d in self._degraded}
         self._drift_rng = derive_rng(int(rng.integers(2**31)), 7)
         self._link_rng = derive_rng(int(rng.integers(2**31)), 8)
         self.agents = list(self.possible_agents)
@@ -246,6 +250,43 @@ class SwarmPerceptionEnv(ParallelEnv):
                           f"(0, 1) or a list of drone indices, got {spec!r}")
 
     # ------------------------------------------------------------------ frames
+    def _use_episode(self, ep) -> None:
+        self._ep = ep
+
+    def _pool_rect(self, d: int, variant: int) -> Rect:
+        """The degradation rectangle of drone ``d``'s pool ``variant`` in this episode."""
+        r = derive_rng(stable_hash(self._ep.name), d, variant)
+        return sample_rect(r, self.h, self.w, self._deg_cfg)
+
+    def _degraded_key(self, d: int, t: int, variant: int, rect: Rect) -> tuple:
+        return (self._ep.name, t, d, self.config.degradation, variant,
+                (int(rect.y0), int(rect.x0), int(rect.y1), int(rect.x1)))
+
+    def frame_keys(self, t: int, d: int) -> list[tuple]:
+        """Every frame key drone ``d`` can show at ``t`` of the current episode (clean, and
+        each pool variant's degraded frame where the config can degrade it; drift 0)."""
+        spec, pool = self.config.degraded_agents, self.config.degradation_pool
+        if isinstance(spec, (list, tuple)):
+            clean, degraded = d not in spec, d in spec
+        elif isinstance(spec, (int, np.integer)) and not isinstance(spec, bool):
+            clean, degraded = spec < self.n, spec > 0
+        else:
+            clean = degraded = True
+        keys = [(self._ep.name, t, d, None)] if clean else []
+        if degraded:
+            keys += [self._degraded_key(d, t, v, self._pool_rect(d, v)) for v in range(pool)]
+        return keys
+
+    def can_coexist(self, key_a: tuple, key_b: tuple) -> bool:
+        """Whether two drones' frame keys can appear in one episode (two degraded frames
+        only where the config can degrade more than one drone)."""
+        if key_a[3] is None or key_b[3] is None:
+            return True
+        spec = self.config.degraded_agents
+        if isinstance(spec, (int, np.integer)) and not isinstance(spec, bool):
+            return spec >= 2
+        return True
+
     def _timestep(self, t: int) -> dict:
         """All drones' recorded arrays at t (rgb, semantic, depth, instance), cached."""
         key = ("ts", self._ep.name, t)
@@ -263,9 +304,7 @@ class SwarmPerceptionEnv(ParallelEnv):
 
     def _frame_key(self, d: int, t: int) -> tuple:
         if d in self._degraded:
-            r = self._rect(d, t)
-            return (self._ep.name, t, d, self.config.degradation, self._variant[d],
-                    (r.y0, r.x0, r.y1, r.x1))
+            return self._degraded_key(d, t, self._variant[d], self._rect(d, t))
         return (self._ep.name, t, d, None)
 
     def _rect(self, d: int, t: int) -> Rect:
@@ -536,5 +575,6 @@ class SwarmPerceptionEnv(ParallelEnv):
     def __setstate__(self, state: dict) -> None:
         self.__dict__.update(state)
         self.perception = PerceptionService(self.model, cache_mb=self.config.cache_mb * 0.75)
+        self.perception.store = self.store
         self._frames = ByteLRU(int(self.config.cache_mb * 0.25 * 2**20))
 

@@ -45,6 +45,7 @@ made one-hot before smoothing).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -118,33 +119,68 @@ class SmoothingNet(nn.Module):
         with torch.no_grad():
             self.coord.bias.copy_(torch.tensor([0.0, 0.0, -4.0]))
 
-    def summaries(self, volume: torch.Tensor) -> torch.Tensor:
-        """(B, 4, Hs, Ws): expected B coordinates (cells), no-match prob, entropy."""
-        match = volume[:, :-1]
-        nomatch = volume[:, -1:]
-        mass = match.sum(1, keepdim=True).clamp_min(1e-6)
-        xy = torch.einsum("bmhw,mc->bchw", match, self.cell_xy) / mass
-        entropy = -(volume * torch.log(volume.clamp_min(1e-8))).sum(1, keepdim=True)
-        return torch.cat([xy, nomatch, entropy], 1)
+    def forward(self, log_p: torch.Tensor, grid: tuple[int, int],
+                volume: torch.Tensor | None = None) -> torch.Tensor:
+        """Smoothed correspondence logits, cells-last: (B, Na, M+1) from the raw volume's
+        log-probabilities ``log_p`` (B, Na, M+1) over A's ``grid`` (Hs, Ws) of Na cells.
 
-    def forward(self, volume: torch.Tensor) -> torch.Tensor:
-        stats = self.summaries(volume)
-        x1 = self.enc1(torch.cat([self.reduce(volume), stats], 1))
+        ``volume`` overrides the probabilities the network reads (OneHot passes its
+        one-hot volume; the residual is then the log of that volume). Everything that
+        touches all M+1 channels is a matrix product in this layout, with no transposes:
+        the 1x1 convolutions are linear maps, and the channel correction, the coordinate
+        term and the residual are one ``baddbmm`` (the coordinate term expanded as
+        |c - mu|^2 = |c|^2 - 2 c.mu + |mu|^2 is linear in per-cell coefficients).
+        """
+        b, na, m1 = log_p.shape
+        h, w = grid
+        floor = math.log(1e-6)
+        onehot_input = volume is not None
+        if volume is None:
+            volume = log_p.exp()
+            residual = log_p.clamp_min(floor)
+        else:
+            residual = volume.clamp_min(1e-6).log()
+        match = volume[..., :-1]
+        nomatch = volume[..., -1:]
+        mass = match.sum(-1, keepdim=True).clamp_min(1e-6)
+        xy = (match @ self.cell_xy) / mass  # (B, Na, 2) expected B cell
+        logs = residual if onehot_input else log_p.clamp_min(math.log(1e-8))
+        entropy = -torch.linalg.vecdot(volume, logs, dim=-1)[..., None]
+        stats = torch.cat([xy, nomatch, entropy], -1)  # (B, Na, 4)
+        conv = self.reduce[0]
+        reduced = F.linear(volume, conv.weight.view(conv.out_channels, m1), conv.bias)
+
+        def grid_of(t):  # (B, Na, C) -> (B, C, Hs, Ws)
+            return t.transpose(1, 2).reshape(b, -1, h, w)
+
+        x0 = self.reduce[2](self.reduce[1](grid_of(reduced)))
+        x1 = self.enc1(torch.cat([x0, grid_of(stats)], 1))
         x2 = self.enc2(F.max_pool2d(x1, 2))
         x3 = self.enc3(F.max_pool2d(x2, 2))
         x4 = self.bottom(F.max_pool2d(x3, 2))
         y3 = self.dec3(torch.cat([F.interpolate(x4, size=x3.shape[-2:]), x3], 1))
         y2 = self.dec2(torch.cat([F.interpolate(y3, size=x2.shape[-2:]), x2], 1))
         y1 = self.dec1(torch.cat([F.interpolate(y2, size=x1.shape[-2:]), x1], 1))
-        c = self.coord(y1)
-        mu = stats[:, :2] + c[:, :2]  # (B, 2, Hs, Ws) in cells
-        kappa = F.softplus(c[:, 2:3])
-        # |c - mu|^2 = |c|^2 - 2 c.mu + |mu|^2, as one contraction: (B, M, Hs, Ws)
-        c2 = (self.cell_xy ** 2).sum(1).view(1, -1, 1, 1)
-        d2 = c2 - 2 * torch.einsum("mc,bchw->bmhw", self.cell_xy, mu) + (mu ** 2).sum(1,
-                                                                                   True)
-        coord_term = torch.cat([-kappa * d2, torch.zeros_like(kappa)], 1)
-        return torch.log(volume.clamp_min(1e-6)) + self.expand(y1) + coord_term
+        c = self.coord(y1).flatten(2).transpose(1, 2)  # (B, Na, 3)
+        mu = xy + c[..., :2]  # predicted B coordinate, cells
+        kappa = F.softplus(c[..., 2:3])
+        # One product gives expand(y1) + coordinate term, with per-cell coefficients
+        # [y1, 1, 2 kappa mu, -kappa, -kappa |mu|^2] against the rows
+        # [W_expand, b_expand, c (x, y), |c|^2, 1] (the last two zero at no-match).
+        coef = torch.cat([y1.flatten(2).transpose(1, 2), torch.ones_like(kappa),
+                          2 * kappa * mu, -kappa, -kappa * (mu ** 2).sum(-1, keepdim=True)],
+                         -1)
+        return torch.baddbmm(residual, coef, self._rows(m1).expand(b, -1, -1))
+
+    def _rows(self, m1: int) -> torch.Tensor:
+        """(width + 5, M+1): the rows the per-cell coefficients multiply (see forward)."""
+        w = self.expand.weight.view(m1, -1).t()
+        xy = self.cell_xy.t()  # (2, M)
+        pad = xy.new_zeros(1, 1)
+        c2 = (self.cell_xy ** 2).sum(1)[None]
+        geo = torch.cat([torch.cat([xy, c2, torch.ones_like(c2)], 0),
+                         torch.cat([pad, pad, pad, pad], 0)], 1)  # (4, M+1)
+        return torch.cat([w, self.expand.bias[None], geo], 0)
 
 
 class MAIN(nn.Module):
@@ -172,40 +208,45 @@ class MAIN(nn.Module):
         return self.net.encode(normalize(image))
 
     def raw_volume(self, fa: torch.Tensor, fb: torch.Tensor) -> torch.Tensor:
-        """(B, K, Hs, Ws) x (B, K, Hs, Ws) -> log-probabilities (B, M+1, Hs, Ws) of A's cells
-        over B's M cells and no-match (softmax of the negated distance volume)."""
-        b, k, h, w = fa.shape
+        """(B, K, Hs, Ws) x (B, K, Hs, Ws) -> log-probabilities, cells-last (B, Na, M+1):
+        each of A's Na cells over B's M cells and no-match (softmax of the negated
+        distance volume). The no-match score d(f_A, 0) is the distance to a zero cell, so
+        one ``cdist`` against B's cells plus a zero row gives the whole volume."""
         a = fa.flatten(2).transpose(1, 2)  # (B, Na, K)
         bb = fb.flatten(2).transpose(1, 2)  # (B, M, K)
-        dist = torch.cdist(a, bb)  # (B, Na, M) L2 distances
-        nomatch = a.norm(dim=2, keepdim=True)  # d(f_A, 0)
-        vol = torch.cat([dist, nomatch], dim=2)
-        logits = -vol / self.log_temperature.exp()
-        return F.log_softmax(logits, dim=2).transpose(1, 2).reshape(b, -1, h, w)
+        bb = torch.cat([bb, bb.new_zeros(bb.shape[0], 1, bb.shape[2])], 1)
+        dist = torch.cdist(a, bb)  # (B, Na, M+1) L2 distances, no-match last
+        return F.log_softmax(dist.mul_(-1.0 / self.log_temperature.exp()), dim=2)
 
     def correspondence_logits(self, fa: torch.Tensor, fb: torch.Tensor) -> torch.Tensor:
-        """The (smoothed, unless NoSmoothing) correspondence logits (B, M+1, Hs, Ws)."""
+        """The (smoothed, unless NoSmoothing) correspondence logits, cells-last
+        (B, Na, M+1)."""
         log_p = self.raw_volume(fa, fb)
         if self.smoother is None:
             return log_p
-        vol = log_p.exp()
+        onehot = None
         if self.cfg.one_hot:
-            vol = F.one_hot(vol.argmax(1), vol.shape[1]).permute(0, 3, 1, 2).float()
-        return self.smoother(vol)
+            onehot = F.one_hot(log_p.argmax(-1), log_p.shape[-1]).to(log_p.dtype)
+        return self.smoother(log_p, tuple(fa.shape[-2:]), onehot)
+
+    def grid_logits(self, logits: torch.Tensor, grid: tuple[int, int]) -> torch.Tensor:
+        """Cells-last (B, Na, M+1) -> (B, M+1, Hs, Ws), a view (the layout losses use)."""
+        return logits.transpose(1, 2).unflatten(2, grid)
 
     def match(self, fa: torch.Tensor, fb: torch.Tensor):
         """Per A cell, B's best cell. Returns (index (B, Hs, Ws) int64 into B's cells,
         match score (B, Hs, Ws), no-match probability (B, Hs, Ws), corr logits
         (B, M+1, Hs, Ws)). The match score is the best cell's probability (``selection=
         "best"``) or the total match mass 1 - p(no match) (``"mass"``)."""
+        grid = tuple(fa.shape[-2:])
         logits = self.correspondence_logits(fa, fb)
-        prob = logits.softmax(1)
         m = self.no_match
-        best, index = prob[:, :m].max(1)
-        nomatch = prob[:, m]
-        if self.cfg.selection == "mass":
-            best = 1.0 - nomatch
-        return index, best, nomatch, logits
+        lse = torch.logsumexp(logits, -1)
+        top, index = logits[..., :m].max(-1)
+        nomatch = (logits[..., m] - lse).exp()
+        best = 1.0 - nomatch if self.cfg.selection == "mass" else (top - lse).exp()
+        return (index.unflatten(1, grid), best.unflatten(1, grid),
+                nomatch.unflatten(1, grid), self.grid_logits(logits, grid))
 
     @staticmethod
     def gather(fb: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
@@ -285,7 +326,7 @@ class MAIN(nn.Module):
             best = torch.where(on, hit, best)
             nomatch = torch.where(on, 1.0 - hit, nomatch)
         aligned = self.gather(fb.flatten(0, 1), index)
-        split = [t.view(b, v, *t.shape[1:]) for t in (aligned, best, nomatch, logits)]
+        split = [t.unflatten(0, (b, v)) for t in (aligned, best, nomatch, logits)]
         fused, source = self.select(fa, list(split[0].unbind(1)), list(split[1].unbind(1)),
                                     list(split[2].unbind(1)))
         return {"logits": self.decode(fused, skips, source), "corr_logits": split[3],
