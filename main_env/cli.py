@@ -145,10 +145,11 @@ def _cmd_model_eval(args: argparse.Namespace) -> int:
 
 
 def _cmd_model_table(args: argparse.Namespace) -> int:
-    from main_env.learn.table import QUICK, TableConfig, run_table
+    from main_env.learn.table import QUICK, TableConfig, run_table, select_rows
 
     cfg = QUICK if args.quick else TableConfig()
-    run_table(args.data, cfg, args.work, args.out, progress=not args.quiet)
+    rows = select_rows(args.rows.split(",")) if args.rows else None
+    run_table(args.data, cfg, args.work, args.out, progress=not args.quiet, rows=rows)
     print(f"wrote {Path(args.out) / 'table1.md'} and table1.json")
     return 0
 
@@ -292,6 +293,9 @@ def build_parser() -> argparse.ArgumentParser:
     tb.add_argument("--quick", action="store_true", help="a smaller budget (a smoke run)")
     tb.add_argument("--work", default="runs/table1", help="checkpoints of the rows")
     tb.add_argument("--out", default="docs/results", help="where table1.md/.json go")
+    tb.add_argument("--rows", default=None,
+                    help="comma-separated rows to run, in this order (e.g. main/cross,"
+                         "main/sequence); default every missing row, cheapest first")
     tb.add_argument("--quiet", action="store_true")
     tb.set_defaults(func=_cmd_model_table)
 

@@ -105,6 +105,25 @@ class PerceptionService:
         _, skips = self.model.encode(img)
         return [(idx[0], size) for idx, size in skips]
 
+    def keys(self, frames: Sequence[FrameKey], image_of: Callable[[FrameKey], np.ndarray],
+             grid: int = 1) -> np.ndarray:
+        """The broadcast descriptors of ``frames`` (``pooled_keys`` of their features),
+        float32 (len, K * grid * grid), cached per frame."""
+        out: dict = {}
+        missing = []
+        for k in dict.fromkeys(frames):
+            hit = self.cache.get(("k", grid, k))
+            if hit is None:
+                missing.append(k)
+            else:
+                out[k] = hit
+        if missing:
+            pooled = self.pooled_keys(self.features(missing, image_of), grid)
+            for k, row in zip(missing, pooled, strict=True):
+                self.cache.put(("k", grid, k), row)
+                out[k] = row
+        return np.stack([out[k] for k in frames])
+
     @staticmethod
     def pooled_keys(features: Sequence[torch.Tensor], grid: int = 1) -> np.ndarray:
         """Compact descriptors: each feature map average-pooled to ``grid`` x ``grid``,

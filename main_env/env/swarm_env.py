@@ -113,6 +113,9 @@ class SwarmPerceptionEnv(ParallelEnv):
                               f"drones), got {n!r}")
         self.n = int(n)
         self.possible_agents = [f"drone_{i}" for i in range(self.n)]
+        self._peers = {a: tuple(j for j in range(self.n) if j != i)
+                       for i, a in enumerate(self.possible_agents)}
+        self._index = {a: i for i, a in enumerate(self.possible_agents)}
         self.agents: list[str] = []
         self.render_mode = cfg.render_mode
         self.h, self.w = self.dataset.height, self.dataset.width
@@ -203,8 +206,7 @@ class SwarmPerceptionEnv(ParallelEnv):
 
     def peer_order(self, agent: str) -> list[int]:
         """Drone indices the agent's action bits refer to, in order."""
-        i = self.possible_agents.index(agent)
-        return [j for j in range(self.n) if j != i]
+        return list(self._peers[agent])
 
     # ------------------------------------------------------------------ episode
     def reset(self, seed: int | None = None, options: dict | None = None):
@@ -342,16 +344,15 @@ class SwarmPerceptionEnv(ParallelEnv):
     def _observe(self) -> dict:
         t = self._t
         keys = [self._frame_key(d, t) for d in range(self.n)]
-        feats = self.perception.features(keys, self._image)
-        pooled = PerceptionService.pooled_keys(feats, self.config.key_grid)
+        pooled = self.perception.keys(keys, self._image, self.config.key_grid)
         budget = np.array([1.0 if self.link.bandwidth_budget is None else
                            min(1.0, self.link.bandwidth_budget / self.max_step_bytes)],
                           np.float32)
         obs = {}
         for i, a in enumerate(self.agents):
-            peers = self.peer_order(a)
+            peers = list(self._peers[a])
             obs[a] = {"image": self._image(keys[i]).copy(),
-                      "peer_keys": pooled[peers].copy(),
+                      "peer_keys": pooled[peers],
                       "own_key": pooled[i].copy(),
                       "budget": budget.copy()}
         return obs
@@ -368,6 +369,9 @@ class SwarmPerceptionEnv(ParallelEnv):
         missing = [a for a in self.agents if a not in actions]
         if missing:
             raise ActionError(f"no action for agent(s) {missing}; every live agent must act")
+        fast = self._parse_fast(actions)
+        if fast is not None:
+            return fast
         req = np.zeros((self.n, self.n), bool)
         for a, act in actions.items():
             i = self.possible_agents.index(a)
@@ -394,6 +398,30 @@ class SwarmPerceptionEnv(ParallelEnv):
                 if not np.all((arr == 0) | (arr == 1)):
                     raise ActionError(f"{a}: request bits must be 0 or 1, got {arr.tolist()}")
                 req[i, peers] = arr.astype(bool)
+        return req
+
+    def _parse_fast(self, actions: dict) -> np.ndarray | None:
+        """The request matrix in one vectorised check when every action is an integer
+        array of the right shape holding 0/1 bits (the common case); None otherwise, and
+        the per-agent checks then name what is wrong."""
+        if self.config.single_request:
+            return None
+        n = self.n
+        rows = []
+        for a in self.agents:
+            arr = actions[a]
+            if (type(arr) is not np.ndarray or arr.dtype.kind not in "iub"
+                    or arr.shape != (n - 1,)):
+                return None
+            rows.append(arr)
+        bits = np.stack(rows)
+        if bits.dtype.kind != "b" and not ((bits == 0) | (bits == 1)).all():
+            return None
+        live = [self._index[a] for a in self.agents]
+        rows_full = np.zeros((len(live), n), bool)  # bits in peer order skip the diagonal
+        rows_full[~np.eye(n, dtype=bool)[live]] = bits.astype(bool).reshape(-1)
+        req = np.zeros((n, n), bool)
+        req[live] = rows_full
         return req
 
     def step(self, actions: dict):
@@ -434,7 +462,7 @@ class SwarmPerceptionEnv(ParallelEnv):
         coverage = self._coverage(t, t_send)
         rewards, infos = {}, {}
         for i, a in enumerate(self.agents):
-            peers = self.peer_order(a)
+            peers = self._peers[a]
             cov = coverage[i]
             best = [k for k in range(n - 1) if cov[k] > 0 and cov[k] == cov.max()]
             rewards[a] = float(reward[i])

@@ -20,6 +20,7 @@ from pathlib import Path
 
 from main_env.config import config_to_dict
 from main_env.data.store import Dataset, atomic_write_bytes, atomic_write_json
+from main_env.errors import ConfigError
 from main_env.learn.evaluate import PAPER_CLASSES, evaluate_checkpoint
 from main_env.learn.train import TrainConfig, train
 from main_env.models.variants import get_variant
@@ -54,6 +55,15 @@ ROWS: list[tuple[str, str, str]] = (
     + [(v, "sequence", "sequence") for v in ("nosmoothing", "nosimloss", "onehot", "main")]
     + [("main", "cross", "cross")]
 )
+
+
+def select_rows(names: list[str]) -> list[tuple[str, str, str]]:
+    """The ROWS named ``variant/split``, in the given order; ConfigError lists the known."""
+    known = {f"{v}/{s}": (v, s, t) for v, s, t in ROWS}
+    unknown = [n for n in names if n not in known]
+    if unknown:
+        raise ConfigError(f"unknown table row(s) {unknown}; expected some of {list(known)}")
+    return [known[n] for n in names]
 
 
 @dataclass(frozen=True)
