@@ -204,6 +204,43 @@ def _cmd_env_precompute(args: argparse.Namespace) -> int:
     return 0
 
 
+def _env_config(args: argparse.Namespace) -> dict:
+    cfg = {"data": args.data, "model": args.model}
+    for key in ("num_drones", "lambda_bytes", "precomputed", "max_cycles", "codec"):
+        value = getattr(args, key, None)
+        if value is not None:
+            cfg[key] = value
+    return cfg
+
+
+def _cmd_policy_train(args: argparse.Namespace) -> int:
+    from main_env.policies.train import PPOConfig, train_ppo
+
+    if args.algo != "ppo":
+        from main_env.errors import ConfigError
+
+        raise ConfigError(f"--algo {args.algo!r}: only 'ppo' is available")
+    cfg = PPOConfig(timesteps=args.timesteps, copies=args.copies, seed=args.seed,
+                    save_every=args.save_every, env={**_env_config(args), "split": "train"})
+    out = train_ppo(cfg, args.out, progress=not args.quiet, tensorboard=args.tensorboard,
+                    max_seconds=args.max_minutes * 60 if args.max_minutes else None)
+    print(f"wrote {out / 'policy.safetensors'} (use it as ppo:{out})")
+    return 0
+
+
+def _cmd_policy_eval(args: argparse.Namespace) -> int:
+    from main_env.policies.evaluate import evaluate_policies, markdown
+
+    budgets = [None if b in ("none", "inf") else float(b) for b in args.budgets.split(",")]
+    seeds = tuple(range(args.seed, args.seed + args.seeds))
+    doc = evaluate_policies(args.policies.split(","), _env_config(args), budgets,
+                            episodes=args.episodes, seeds=seeds, out=args.out,
+                            progress=not args.quiet)
+    print(markdown(doc), end="")
+    print(f"wrote {Path(args.out) / 'results.json'}, results.csv and pareto.png")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     from main_env.data.generate import PRESETS
     from main_env.env.comm import CODECS
@@ -325,6 +362,48 @@ def build_parser() -> argparse.ArgumentParser:
     pc.add_argument("--num-drones", type=int, default=None)
     pc.add_argument("--quiet", action="store_true")
     pc.set_defaults(func=_cmd_env_precompute)
+
+    po = sub.add_parser("policy", help="train and evaluate communication policies")
+    psub = po.add_subparsers(dest="policy_command", metavar="ACTION")
+    psub.required = True
+
+    def env_args(q):
+        q.add_argument("--data", default=None, help="dataset (default: the cached demo preset)")
+        q.add_argument("--model", default=None, help="MAIN checkpoint (default: the shipped one)")
+        q.add_argument("--num-drones", type=int, default=None)
+        q.add_argument("--lambda-bytes", type=float, default=None,
+                       help="reward penalty per megabyte received")
+        q.add_argument("--precomputed", default=None,
+                       help="an alignment store from `main-env env precompute`")
+        q.add_argument("--max-cycles", type=int, default=None)
+        q.add_argument("--quiet", action="store_true")
+
+    pt = psub.add_parser("train", help="train a shared policy with stable-baselines3 "
+                                       "(resumable from --out)")
+    pt.add_argument("--algo", default="ppo", choices=["ppo"])
+    pt.add_argument("--timesteps", type=int, default=100_000, help="agent-steps in all")
+    pt.add_argument("--out", required=True, help="run folder (resumed if it exists)")
+    pt.add_argument("--copies", type=int, default=2, help="environment copies")
+    pt.add_argument("--seed", type=int, default=0)
+    pt.add_argument("--save-every", type=int, default=10_000)
+    pt.add_argument("--max-minutes", type=float, default=None,
+                    help="stop after the checkpoint that passes this (resume later)")
+    pt.add_argument("--tensorboard", action="store_true", help="write logs to OUT/tb")
+    env_args(pt)
+    pt.set_defaults(func=_cmd_policy_train)
+
+    pe = psub.add_parser("eval", help="IoU against bandwidth for several policies")
+    pe.add_argument("--policies", default="nocomm,allcomm,random1,oracle",
+                    help="comma-separated: nocomm, allcomm, randomK, oracle, bestsubset, "
+                         "handshake:PATH, ppo:PATH")
+    pe.add_argument("--budgets", default="none",
+                    help="comma-separated bytes per agent per step ('none': unlimited)")
+    pe.add_argument("--episodes", type=int, default=4, help="episodes per seed")
+    pe.add_argument("--seed", type=int, default=0, help="first seed")
+    pe.add_argument("--seeds", type=int, default=3, help="number of seeds")
+    pe.add_argument("--out", required=True, help="folder for results.json/.csv, pareto.png")
+    env_args(pe)
+    pe.set_defaults(func=_cmd_policy_eval)
     return p
 
 

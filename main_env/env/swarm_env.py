@@ -24,6 +24,7 @@ Config keys are the fields of ``EnvConfig`` (unknown keys raise ConfigError list
 
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import dataclass, fields
 from typing import Any
@@ -431,17 +432,7 @@ class SwarmPerceptionEnv(ParallelEnv):
         cfg = self.config
         t = self._t
         n = self.n
-        granted = grant(req, self.message_bytes, self.link)
-        delivered = drop(granted, self.link, self._link_rng)
-        t_send = max(self._t0, t - cfg.latency_steps)
-        own = [self._frame_key(d, t) for d in range(n)]
-        jobs, local_jobs = [], []
-        for a in range(n):
-            msgs = tuple((self._frame_key(b, t_send), cfg.codec,
-                          cfg.fault_kind if b in cfg.faulty_drones else None)
-                         for b in range(n) if delivered[a, b])
-            jobs.append((own[a], msgs))
-            local_jobs.append((own[a], ()))
+        granted, delivered, t_send, jobs, local_jobs = self._plan(req, self._link_rng)
         scores = self._scores(jobs + local_jobs, t)  # (2N, 2): frame and region mIoU
         miou, miou_reg = scores[:n, 0], scores[:n, 1]
         miou_local, miou_reg_local = scores[n:, 0], scores[n:, 1]
@@ -492,6 +483,64 @@ class SwarmPerceptionEnv(ParallelEnv):
         else:
             obs = self._observe()
         return obs, rewards, terminations, truncations, infos
+
+    def _plan(self, req: np.ndarray, link_rng) -> tuple:
+        """What a step with requests ``req`` does on the link and which segmentations it
+        needs: (granted, delivered, t_send, fused jobs, local-only jobs)."""
+        cfg, t, n = self.config, self._t, self.n
+        granted = grant(req, self.message_bytes, self.link)
+        delivered = drop(granted, self.link, link_rng)
+        t_send = max(self._t0, t - cfg.latency_steps)
+        own = [self._frame_key(d, t) for d in range(n)]
+        jobs, local_jobs = [], []
+        for a in range(n):
+            msgs = tuple((self._frame_key(b, t_send), cfg.codec,
+                          cfg.fault_kind if b in cfg.faulty_drones else None)
+                         for b in range(n) if delivered[a, b])
+            jobs.append((own[a], msgs))
+            local_jobs.append((own[a], ()))
+        return granted, delivered, t_send, jobs, local_jobs
+
+    def pending_jobs(self, actions: dict) -> list:
+        """The segmentation jobs ``step(actions)`` will need, without changing any state
+        (the link's random draws are made on a copy). A vectorised wrapper computes the
+        jobs of many copies in one batch through a shared PerceptionService, so their
+        steps then find everything cached."""
+        req = self._parse_actions(actions)
+        _, _, _, jobs, local_jobs = self._plan(req, copy.deepcopy(self._link_rng))
+        return [j for j in jobs + local_jobs if self._frames.get(("score", j)) is None]
+
+    def subset_rewards(self, agents: list[str], subsets: list[tuple[int, ...]]) -> dict:
+        """Per agent, float64 (len(subsets),): the reward this step would give the agent if
+        it requested exactly each subset of peer positions (in its peer order), with the
+        budget and this step's link draws; nothing changes. BestSubset's search: every
+        subset's segmentation is decoded, in one batch."""
+        cfg, t, n = self.config, self._t, self.n
+        jobs, rx, local = [], [], []
+        for a in agents:
+            i, peers = self._index[a], self._peers[a]
+            for sub in subsets:
+                req = np.zeros((n, n), bool)
+                req[i, [peers[k] for k in sub]] = True
+                _, delivered, _, fused, own = self._plan(req, copy.deepcopy(self._link_rng))
+                jobs.append(fused[i])
+                rx.append(delivered[i].sum() * self.message_bytes
+                          + (n - 1) * self.key_message_bytes)
+            local.append(own[i])
+        scores = self._scores(jobs + local, t)
+        col = 1 if cfg.reward_region == "degraded" else 0
+        value = scores[:len(jobs), col].reshape(len(agents), len(subsets))
+        base = scores[len(jobs):, col][:, None]
+        reward = (value - base if cfg.reward == "iou_gain" else value)
+        reward = reward - cfg.lambda_bytes * np.reshape(rx, value.shape) / 1e6
+        return {a: reward[k] for k, a in enumerate(agents)}
+
+    def peer_coverage(self) -> np.ndarray:
+        """float32 (N, N-1): for the current timestep, the share of each degraded agent's
+        degraded cells each peer's view covers (ground truth; zeros for clean agents). The
+        privileged signal the Oracle policy uses; the agents' observations never hold it."""
+        t = self._t
+        return self._coverage(t, max(self._t0, t - self.config.latency_steps))
 
     def _scores(self, jobs: list, t: int) -> np.ndarray:
         """float64 (len(jobs), 2): mIoU over the frame and over the reward region of each

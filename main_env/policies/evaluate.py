@@ -1,0 +1,172 @@
+"""The IoU-vs-bandwidth evaluation of communication policies.
+
+Every policy runs the same seeded test episodes (same episodes, degradations and link
+draws: the environment is reset with the same seeds), at each per-agent budget. Reported
+per (policy, budget), as mean and standard deviation over seeds: mIoU in the degraded
+region over degraded agent-steps, mIoU over the whole frame over all agent-steps, the
+gain over the local output, megabytes received per agent per step, links per agent-step,
+the "who" accuracy (share of degraded agent-steps whose requests include a peer
+covering the most degraded cells, When2com's selection accuracy) and the share of clean
+agent-steps that asked for help.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from main_env.data.store import atomic_write_bytes, atomic_write_json
+from main_env.policies.base import make_policy, to_env_action
+
+METRICS = ("miou_degraded", "gain_degraded", "miou_all", "mb_per_agent_step",
+           "links_per_agent_step", "who_accuracy", "clean_ask_rate")
+
+
+def run_episodes(policy, env, episodes: int, seed: int) -> dict:
+    """One seed: ``episodes`` episodes of ``policy`` on ``env``; the metrics above."""
+    sums = {"deg": [], "deg_local": [], "all": [], "rx": [], "links": [], "who": [],
+            "clean_ask": []}
+    for e in range(episodes):
+        obs, infos = env.reset(seed=seed * 1000 + e)
+        policy.reset(env, seed=seed * 1000 + e)
+        while env.agents:
+            bits = policy.act_all(obs, infos)
+            obs, _, _, _, infos = env.step({a: to_env_action(env, b) for a, b in bits.items()})
+            for info in infos.values():
+                sums["all"].append(info["miou"])
+                sums["rx"].append(info["bytes_received"])
+                sums["links"].append(len(info["delivered"]))
+                if info["degraded"]:
+                    sums["deg"].append(info["miou_degraded_region"])
+                    sums["deg_local"].append(info["miou_degraded_region_local"])
+                    if info["oracle_peers"]:
+                        sums["who"].append(bool(set(info["requested"])
+                                                & set(info["oracle_peers"])))
+                else:
+                    sums["clean_ask"].append(bool(info["requested"]))
+
+    def mean(v):
+        return float(np.mean(v)) if len(v) else float("nan")
+
+    return {"miou_degraded": 100 * mean(sums["deg"]),
+            "gain_degraded": 100 * (mean(sums["deg"]) - mean(sums["deg_local"])),
+            "miou_all": 100 * mean(sums["all"]), "mb_per_agent_step": mean(sums["rx"]) / 1e6,
+            "links_per_agent_step": mean(sums["links"]),
+            "who_accuracy": 100 * mean(sums["who"]),
+            "clean_ask_rate": 100 * mean(sums["clean_ask"]),
+            "agent_steps": len(sums["all"])}
+
+
+def evaluate_policies(names: list[str], env_config: dict, budgets: list[float | None],
+                      episodes: int = 4, seeds: tuple[int, ...] = (0, 1, 2),
+                      out: str | os.PathLike | None = None, progress: bool = True) -> dict:
+    """Every policy at every budget over ``seeds``; writes results.json/.csv and
+    pareto.png to ``out`` if given."""
+    from main_env import swarm_perception_v0
+
+    rows = []
+    model = None
+    total = len(names) * len(budgets) * len(seeds)
+    bar = tqdm(total=total, desc="eval policies", unit="run", disable=not progress)
+    for budget in budgets:
+        cfg = {"split": "test", **env_config, "bandwidth_budget": budget}
+        if model is not None:
+            cfg["model"] = model
+        env = swarm_perception_v0.parallel_env(**cfg)
+        model = env.model  # one model (and one load) for every budget
+        for name in names:
+            policy = make_policy(name, env)
+            per_seed = []
+            t0 = time.perf_counter()
+            for s in seeds:
+                per_seed.append(run_episodes(policy, env, episodes, s))
+                bar.update(1)
+            row = {"policy": name, "budget_bytes": budget, "seeds": list(seeds),
+                   "episodes_per_seed": episodes, "privileged": policy.privileged,
+                   "seconds": time.perf_counter() - t0}
+            for k in METRICS:
+                vals = np.array([r[k] for r in per_seed], float)
+                row[k] = float(np.nanmean(vals)) if np.isfinite(vals).any() else None
+                row[k + "_std"] = float(np.nanstd(vals)) if np.isfinite(vals).any() else None
+            row["agent_steps"] = int(sum(r["agent_steps"] for r in per_seed))
+            rows.append(row)
+        env.close()
+    bar.close()
+    doc = {"env_config": {k: str(v) for k, v in env_config.items()}, "budgets": budgets,
+           "episodes_per_seed": episodes, "seeds": list(seeds), "rows": rows}
+    if out is not None:
+        write_results(doc, Path(out))
+    return doc
+
+
+def write_results(doc: dict, out: Path) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(out / "results.json", doc)
+    keys = ["policy", "budget_bytes", *[k for m in METRICS for k in (m, m + "_std")],
+            "agent_steps", "privileged"]
+    tmp = out / ".results.tmp.csv"
+    with open(tmp, "w", newline="") as f:
+        w = csv.DictWriter(f, keys, extrasaction="ignore")
+        w.writeheader()
+        w.writerows(doc["rows"])
+    os.replace(tmp, out / "results.csv")
+    atomic_write_bytes(out / "pareto.png", pareto_png(doc))
+
+
+def pareto_png(doc: dict) -> bytes:
+    """IoU in the degraded region against MB received per agent per step (log x), one
+    curve per policy across budgets, error bars over seeds."""
+    import io
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.4, 4.2), dpi=120)
+    by_policy: dict[str, list] = {}
+    for r in doc["rows"]:
+        by_policy.setdefault(r["policy"], []).append(r)
+    for name, rows in by_policy.items():
+        rows = sorted(rows, key=lambda r: r["mb_per_agent_step"] or 0)
+        x = [max(r["mb_per_agent_step"] or 0, 1e-4) for r in rows]
+        y = [r["miou_degraded"] for r in rows]
+        e = [r["miou_degraded_std"] for r in rows]
+        label = name.split("/")[-1] + (" (privileged)" if rows[0]["privileged"] else "")
+        ax.errorbar(x, y, yerr=e, marker="o", capsize=3, label=label)
+    ax.set_xscale("log")
+    ax.set_xlabel("MB received per agent per step (log)")
+    ax.set_ylabel("mIoU in the degraded region (%)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
+    plt.close(fig)
+    return buf.getvalue()
+
+
+def markdown(doc: dict) -> str:
+    lines = ["| policy | budget (bytes) | mIoU degraded | gain | mIoU all | MB/agent/step | "
+             "links | who acc. | clean ask |", "|---|---|---|---|---|---|---|---|---|"]
+
+    def f(v, p=2):
+        return "-" if v is None or v != v else f"{v:.{p}f}"
+
+    for r in doc["rows"]:
+        lines.append(f"| {r['policy']} | {r['budget_bytes'] or 'none'} | "
+                     f"{f(r['miou_degraded'])} ± {f(r['miou_degraded_std'])} | "
+                     f"{f(r['gain_degraded'])} | {f(r['miou_all'])} | "
+                     f"{f(r['mb_per_agent_step'], 4)} | {f(r['links_per_agent_step'])} | "
+                     f"{f(r['who_accuracy'], 1)} | {f(r['clean_ask_rate'], 1)} |")
+    return "\n".join(lines) + "\n"
+
+
+def load_results(path: str | os.PathLike) -> dict:
+    return json.loads(Path(path).read_text())

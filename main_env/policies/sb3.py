@@ -1,0 +1,300 @@
+"""Stable-Baselines3 for swarm_perception_v0: a VecEnv adapter, a features extractor, and
+the PPO policy's safe checkpoint format.
+
+``SwarmVecEnv`` turns ``copies`` ParallelEnvs of N drones into one SB3 ``VecEnv`` of
+``copies * N`` slots (slot ``k * N + i`` is drone i of copy k; one shared policy, as in
+parameter sharing). It does what SuperSuit's ``concat_vec_envs_v1`` does not: each copy
+has its own seed (``seed + k``), so copies walk different episodes; truncation sets
+``TimeLimit.truncated`` and keeps ``terminal_observation`` so values bootstrap;
+``has_attr``/``env_method("action_masks")`` serve sb3-contrib's MaskablePPO; and the
+copies share one model and one PerceptionService, so every segmentation a step of all
+copies needs is computed in one batched pass before the copies step.
+
+Policy checkpoints are ``DIR/policy.safetensors`` (the SB3 policy's state dict) and
+``DIR/policy.json`` (what it was trained on: N, spaces, extractor settings); loading
+builds the policy from the JSON and never unpickles anything.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from functools import partial
+from pathlib import Path
+from typing import Any
+
+import gymnasium
+import numpy as np
+import torch
+from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
+from stable_baselines3.common.vec_env import VecEnv
+from torch import nn
+
+from main_env.errors import CheckpointError, ConfigError
+from main_env.policies.base import Policy
+
+FORMAT = "main-env-policy"
+VERSION = 1
+
+
+class SwarmVecEnv(VecEnv):
+    """``copies`` environments x N drones as one VecEnv (see the module docstring)."""
+
+    def __init__(self, config: dict | None = None, copies: int = 2, seed: int = 0) -> None:
+        from main_env import swarm_perception_v0
+
+        config = dict(config or {})
+        if copies < 1:
+            raise ConfigError(f"copies must be >= 1, got {copies}")
+        first = swarm_perception_v0.parallel_env(**config)
+        config["model"] = first.model  # one model for every copy
+        self.envs = [first] + [swarm_perception_v0.parallel_env(**config)
+                               for _ in range(copies - 1)]
+        for e in self.envs[1:]:
+            e.perception = first.perception
+        self.n = first.n
+        self.copies = copies
+        self.base_seed = seed
+        agent = first.possible_agents[0]
+        super().__init__(copies * self.n, first.observation_space(agent),
+                         first.action_space(agent))
+        self._keys = list(self.observation_space.spaces)
+        self._actions: np.ndarray | None = None
+        self._started = False
+
+    # -------------------------------------------------------------- stepping
+    def _stack(self, per_copy: list[dict]) -> dict[str, np.ndarray]:
+        return {k: np.stack([obs[a][k] for obs, e in zip(per_copy, self.envs, strict=True)
+                             for a in e.possible_agents]) for k in self._keys}
+
+    def reset(self):
+        obs = []
+        for k, e in enumerate(self.envs):
+            seed = self._seeds[k * self.n]
+            if seed is None and not self._started:
+                seed = self.base_seed + k
+            o, infos = e.reset(seed=seed, options=self._options[k * self.n] or None)
+            obs.append(o)
+            for i, a in enumerate(e.possible_agents):
+                self.reset_infos[k * self.n + i] = infos[a]
+        self._started = True
+        self._reset_seeds()
+        self._reset_options()
+        self._last_obs = obs
+        return self._stack(obs)
+
+    def step_async(self, actions: np.ndarray) -> None:
+        self._actions = np.asarray(actions)
+
+    def _env_actions(self, k: int) -> dict:
+        e = self.envs[k]
+        rows = self._actions[k * self.n:(k + 1) * self.n]
+        if e.config.single_request:
+            return {a: int(np.asarray(rows[i]).reshape(())) for i, a in
+                    enumerate(e.possible_agents)}
+        return {a: np.asarray(rows[i], np.int64) for i, a in enumerate(e.possible_agents)}
+
+    def step_wait(self):
+        acts = [self._env_actions(k) for k in range(self.copies)]
+        self._prefetch(acts)
+        n = self.n
+        obs_out, rewards = [], np.zeros(self.num_envs, np.float32)
+        dones = np.zeros(self.num_envs, bool)
+        infos: list[dict[str, Any]] = [{} for _ in range(self.num_envs)]
+        for k, e in enumerate(self.envs):
+            obs, rew, term, trunc, info = e.step(acts[k])
+            for i, a in enumerate(e.possible_agents):
+                s = k * n + i
+                rewards[s] = rew[a]
+                infos[s] = dict(info[a])
+                dones[s] = term[a] or trunc[a]
+            if not e.agents:  # the episode ended for every drone at once
+                for i, a in enumerate(e.possible_agents):
+                    s = k * n + i
+                    infos[s]["terminal_observation"] = obs[a]
+                    infos[s]["TimeLimit.truncated"] = bool(trunc[a] and not term[a])
+                obs, reset_infos = e.reset(seed=self._seeds[k * n],
+                                           options=self._options[k * n] or None)
+                for i, a in enumerate(e.possible_agents):
+                    self.reset_infos[k * n + i] = reset_infos[a]
+            obs_out.append(obs)
+        self._last_obs = obs_out
+        return self._stack(obs_out), rewards, dones, infos
+
+    def _prefetch(self, acts: list[dict]) -> None:
+        """Every segmentation the copies' steps need, in one batch (shared cache)."""
+        jobs, owner = [], {}
+        for e, a in zip(self.envs, acts, strict=True):
+            for job in e.pending_jobs(a):
+                jobs.append(job)
+                owner[job[0]] = e
+                for m in job[1]:
+                    owner[m[0]] = e
+        if jobs:
+            self.envs[0].perception.segment(jobs, lambda key: owner[key]._image(key))
+
+    # -------------------------------------------------------------- masks
+    def action_masks_of(self, slot: int) -> np.ndarray:
+        """Per-choice masks (MaskablePPO's format): a request choice is masked where the
+        agent's per-step budget cannot carry one feature message (a per-choice mask cannot
+        express 'at most k peers'; the budget rule then refuses the rest, in peer order)."""
+        e = self.envs[slot // self.n]
+        budget = e.link.bandwidth_budget
+        can = budget is None or budget >= e.message_bytes
+        if e.config.single_request:
+            return np.array([True] + [can] * (self.n - 1))
+        return np.array([True, can] * (self.n - 1))
+
+    # -------------------------------------------------------------- VecEnv plumbing
+    def _slot_env(self, slot: int):
+        return self.envs[slot // self.n]
+
+    def get_attr(self, attr_name: str, indices=None) -> list[Any]:
+        slots = list(self._get_indices(indices))
+        if attr_name == "action_masks":
+            return [partial(self.action_masks_of, s) for s in slots]
+        return [getattr(self._slot_env(s), attr_name) for s in slots]
+
+    def set_attr(self, attr_name: str, value: Any, indices=None) -> None:
+        for s in self._get_indices(indices):
+            setattr(self._slot_env(s), attr_name, value)
+
+    def env_method(self, method_name: str, *method_args, indices=None, **method_kwargs):
+        slots = list(self._get_indices(indices))
+        if method_name == "action_masks":
+            return [self.action_masks_of(s) for s in slots]
+        return [getattr(self._slot_env(s), method_name)(*method_args, **method_kwargs)
+                for s in slots]
+
+    def env_is_wrapped(self, wrapper_class, indices=None) -> list[bool]:
+        return [False for _ in self._get_indices(indices)]
+
+    def get_images(self):
+        return [e.render() for e in self.envs]
+
+    def close(self) -> None:
+        for e in self.envs:
+            e.close()
+
+
+class SwarmExtractor(BaseFeaturesExtractor):
+    """Features of the Dict observation: a small CNN on ``image`` (is my camera degraded,
+    and where), a shared MLP on each key (LayerNorm first: pooled features have no fixed
+    scale) with its product with the agent's own key (which peer looks like my view),
+    and the budget."""
+
+    def __init__(self, observation_space: gymnasium.spaces.Dict, cnn: int = 16,
+                 key_hidden: int = 32) -> None:
+        img = observation_space["image"].shape
+        self.channels_last = img[-1] == 3
+        peers, key_dim = observation_space["peer_keys"].shape
+        c = 3
+        features = 2 * cnn + peers * key_hidden + key_hidden + 1
+        super().__init__(observation_space, features)
+        self.cnn = nn.Sequential(
+            nn.Conv2d(c, cnn, 5, stride=4, padding=2), nn.ReLU(),
+            nn.Conv2d(cnn, 2 * cnn, 3, stride=2, padding=1), nn.ReLU(),
+            nn.Conv2d(2 * cnn, 2 * cnn, 3, stride=2, padding=1), nn.ReLU(),
+            nn.AdaptiveMaxPool2d(1), nn.Flatten())
+        self.norm = nn.LayerNorm(key_dim)
+        self.own = nn.Sequential(nn.Linear(key_dim, key_hidden), nn.ReLU())
+        self.peer = nn.Sequential(nn.Linear(2 * key_dim, key_hidden), nn.ReLU())
+
+    def forward(self, obs: dict) -> torch.Tensor:
+        img = obs["image"].float()
+        if self.channels_last:  # SB3 has already scaled image spaces to [0, 1]
+            img = img.permute(0, 3, 1, 2)
+        own = self.norm(obs["own_key"])
+        peers = self.norm(obs["peer_keys"])
+        pair = torch.cat([peers, peers * own[:, None]], -1)
+        return torch.cat([self.cnn(img), self.peer(pair).flatten(1), self.own(own),
+                          obs["budget"]], 1)
+
+
+def policy_kwargs(cnn: int = 16, key_hidden: int = 32) -> dict:
+    return {"features_extractor_class": SwarmExtractor,
+            "features_extractor_kwargs": {"cnn": cnn, "key_hidden": key_hidden},
+            "net_arch": {"pi": [64], "vf": [64]}}
+
+
+def layout(env) -> dict:
+    """The observation/action layout a policy checkpoint must match."""
+    a = env.possible_agents[0]
+    obs = env.observation_space(a)
+    act = env.action_space(a)
+    return {"num_drones": env.n,
+            "observation": {k: list(v.shape) for k, v in obs.spaces.items()},
+            "action": {"type": type(act).__name__,
+                       "n": int(act.n) if hasattr(act, "n") else [int(v) for v in act.nvec]}}
+
+
+def save_policy(directory: str | os.PathLike, model, env, meta: dict | None = None) -> Path:
+    """Write an SB3 model's policy as safetensors + JSON (no pickle)."""
+    from safetensors.torch import save_model
+
+    from main_env.data.store import atomic_write_json
+
+    d = Path(directory)
+    d.mkdir(parents=True, exist_ok=True)
+    tmp = d / ".policy.tmp.safetensors"
+    save_model(model.policy, str(tmp))  # the extractor is shared by pi and vf: deduplicated
+    os.replace(tmp, d / "policy.safetensors")
+    kw = model.policy_kwargs.get("features_extractor_kwargs", {})
+    doc = {"format": FORMAT, "version": VERSION, "algo": "ppo", "layout": layout(env),
+           "extractor": dict(kw), **(meta or {})}
+    atomic_write_json(d / "policy.json", doc)
+    return d
+
+
+def load_policy(directory: str | os.PathLike, env):
+    """The SB3 ActorCriticPolicy of a saved policy, checked against ``env``'s layout."""
+    from safetensors.torch import load_model
+    from stable_baselines3.common.policies import MultiInputActorCriticPolicy
+
+    d = Path(directory)
+    info = d / "policy.json"
+    if not info.exists():
+        raise CheckpointError(f"{d} holds no policy (expected {info.name} and "
+                              f"policy.safetensors)")
+    try:
+        doc = json.loads(info.read_text())
+    except json.JSONDecodeError as e:
+        raise CheckpointError(f"{info} is not valid JSON ({e})") from None
+    if doc.get("format") != FORMAT:
+        raise CheckpointError(f"{info} is not a main-env policy checkpoint")
+    want = layout(env)
+    if doc.get("layout") != want:
+        raise CheckpointError(f"policy {d} was trained for {doc.get('layout')}, but this "
+                              f"environment has {want}")
+    a = env.possible_agents[0]
+    kw = policy_kwargs(**doc.get("extractor", {}))
+    policy = MultiInputActorCriticPolicy(env.observation_space(a), env.action_space(a),
+                                         lambda _: 0.0, **kw)
+    try:
+        load_model(policy, str(d / "policy.safetensors"))
+    except Exception as e:  # a torn file or another architecture
+        raise CheckpointError(f"cannot load {d / 'policy.safetensors'}: {e}") from None
+    policy.set_training_mode(False)
+    return policy, doc
+
+
+class PPOPolicy(Policy):
+    """A trained PPO policy (``ppo:DIR``), acting deterministically, all agents in one
+    forward pass."""
+
+    def __init__(self, directory: str | os.PathLike) -> None:
+        self.directory = Path(directory)
+        self.name = f"ppo:{self.directory}"
+        self.policy = None
+
+    def reset(self, env, seed=None):
+        super().reset(env, seed)
+        if self.policy is None:
+            self.policy, self.meta = load_policy(self.directory, env)
+
+    def act_all(self, obs, infos=None):
+        agents = list(obs)
+        keys = list(obs[agents[0]])
+        batch = {k: np.stack([obs[a][k] for a in agents]) for k in keys}
+        acts, _ = self.policy.predict(batch, deterministic=True)
+        return {a: np.asarray(acts[i], np.int64) for i, a in enumerate(agents)}

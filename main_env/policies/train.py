@@ -1,0 +1,139 @@
+"""PPO (stable-baselines3) with parameter sharing across drones, resumable.
+
+Reads top to bottom: the config, the vectorised environment (``SwarmVecEnv``: ``copies``
+environments x N drones as one VecEnv), the loop in chunks of ``save_every`` timesteps
+with a checkpoint after each. ``OUT/ppo.zip`` is SB3's own resumable format (it holds
+pickled objects: only ever load your own runs); ``OUT/policy.safetensors`` + ``.json``
+is the safe export that evaluation, the demo and the shipped weights use.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from main_env.config import config_to_dict
+from main_env.data.store import atomic_write_json
+from main_env.errors import CheckpointError, ConfigError
+
+
+@dataclass(frozen=True)
+class PPOConfig:
+    timesteps: int = 100_000  # agent-steps (one per drone per environment step)
+    copies: int = 2
+    n_steps: int = 64  # per slot per rollout: 64 x copies x N agent-steps
+    batch_size: int = 256
+    n_epochs: int = 4
+    lr: float = 3e-4
+    gamma: float = 0.9  # who to ask now barely depends on later steps
+    gae_lambda: float = 0.9
+    ent_coef: float = 0.01
+    seed: int = 0
+    save_every: int = 10_000
+    env: dict = field(default_factory=dict)  # swarm_perception_v0 config
+
+    def __post_init__(self) -> None:
+        if self.timesteps < 1 or self.copies < 1 or self.n_steps < 2:
+            raise ConfigError("timesteps, copies must be >= 1 and n_steps >= 2")
+
+
+def _describe(value):
+    """A JSON-able stand-in for an environment config value (a Dataset by its folder, a
+    model module by its fingerprint)."""
+    if isinstance(value, (str, int, float, bool, type(None))):
+        return value
+    if isinstance(value, (list, tuple)):
+        return [_describe(v) for v in value]
+    if hasattr(value, "root") and hasattr(value, "manifest"):
+        return str(value.root)
+    if hasattr(value, "state_dict"):
+        from main_env.env.precompute import model_fingerprint
+
+        return f"module:{model_fingerprint(value)}"
+    return repr(value)
+
+
+def _doc(cfg: PPOConfig) -> dict:
+    doc = config_to_dict(PPOConfig(**{**cfg.__dict__, "env": {}}))
+    doc["env"] = {k: _describe(v) for k, v in cfg.env.items()}
+    return doc
+
+
+def _identity(cfg: PPOConfig) -> dict:
+    doc = _doc(cfg)
+    doc.pop("timesteps")  # a run may be extended
+    doc.pop("save_every")
+    return doc
+
+
+def train_ppo(cfg: PPOConfig, out: str | os.PathLike, progress: bool = True,
+              tensorboard: bool = False, max_seconds: float | None = None) -> Path:
+    """Train (or resume) into ``out``; returns the folder. ``max_seconds`` stops after the
+    checkpoint that passes it (resumable later)."""
+    from stable_baselines3 import PPO
+
+    from main_env.policies.sb3 import SwarmVecEnv, policy_kwargs, save_policy
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    run_doc = out / "run.json"
+    if run_doc.exists():
+        import json
+
+        old = json.loads(run_doc.read_text())
+        if old.get("identity") != _identity(cfg):
+            raise CheckpointError(f"{out} holds a run with another config; choose another "
+                                  f"--out or delete it")
+    venv = SwarmVecEnv(cfg.env, copies=cfg.copies, seed=cfg.seed)
+    zip_path = out / "ppo.zip"
+    logdir = str(out / "tb") if tensorboard else None
+    if zip_path.exists():
+        model = PPO.load(zip_path, env=venv, device="cpu", tensorboard_log=logdir)
+    else:
+        model = PPO("MultiInputPolicy", venv, learning_rate=cfg.lr, n_steps=cfg.n_steps,
+                    batch_size=cfg.batch_size, n_epochs=cfg.n_epochs, gamma=cfg.gamma,
+                    gae_lambda=cfg.gae_lambda, ent_coef=cfg.ent_coef, seed=cfg.seed,
+                    policy_kwargs=policy_kwargs(), device="cpu", verbose=0,
+                    tensorboard_log=logdir)
+    t0 = time.perf_counter()
+    bar = _progress(cfg.timesteps, model.num_timesteps, progress)
+    while model.num_timesteps < cfg.timesteps:
+        chunk = min(cfg.save_every, cfg.timesteps - model.num_timesteps)
+        model.learn(chunk, reset_num_timesteps=False, callback=bar)
+        tmp = out / ".ppo.tmp.zip"
+        model.save(tmp)
+        os.replace(tmp, zip_path)
+        save_policy(out, model, venv.envs[0], {"timesteps": int(model.num_timesteps),
+                                               "train_config": _doc(cfg)})
+        atomic_write_json(run_doc, {"identity": _identity(cfg),
+                                    "timesteps": int(model.num_timesteps),
+                                    "seconds_this_run": time.perf_counter() - t0})
+        if max_seconds is not None and time.perf_counter() - t0 > max_seconds:
+            break
+    bar.bar.close()
+    venv.close()
+    return out
+
+
+def _progress(total: int, start: int, enabled: bool):
+    """A tqdm bar over agent-steps with the recent mean reward (SB3's own bar needs rich)."""
+    from stable_baselines3.common.callbacks import BaseCallback
+    from tqdm.auto import tqdm
+
+    class Progress(BaseCallback):
+        def __init__(self) -> None:
+            super().__init__()
+            self.bar = tqdm(total=total, initial=start, desc="train ppo", unit="step",
+                            disable=not enabled)
+
+        def _on_step(self) -> bool:
+            self.bar.n = min(total, self.num_timesteps)
+            rewards = self.locals.get("rewards")
+            if rewards is not None:
+                self.bar.set_postfix(reward=f"{float(rewards.mean()):+.4f}", refresh=False)
+            self.bar.refresh()
+            return True
+
+    return Progress()

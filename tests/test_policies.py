@@ -1,0 +1,150 @@
+"""Communication policies, the SB3 adapter (and the SuperSuit route), policy checkpoints
+and the IoU-vs-bandwidth evaluation, on the tiny dataset with a small random MAIN."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from main_env import swarm_perception_v0 as sp
+from main_env.errors import CheckpointError, ConfigError
+from main_env.models.variants import build_model
+from main_env.policies.base import make_policy, to_env_action
+from main_env.policies.evaluate import evaluate_policies, run_episodes
+
+
+@pytest.fixture(scope="module")
+def model():
+    torch.manual_seed(0)
+    return build_model("main", "lite").eval()
+
+
+@pytest.fixture
+def cfg(tiny, model):
+    return {"data": tiny, "model": model, "num_drones": 3, "split": "test"}
+
+
+def test_baselines_do_what_they_say(cfg):
+    env = sp.parallel_env(**cfg)
+    res = {n: run_episodes(make_policy(n), env, episodes=1, seed=0)
+           for n in ("nocomm", "allcomm", "random1", "oracle")}
+    assert res["nocomm"]["links_per_agent_step"] == 0 and res["nocomm"]["gain_degraded"] == 0
+    assert res["allcomm"]["links_per_agent_step"] == 2
+    assert res["random1"]["links_per_agent_step"] == 1
+    assert res["oracle"]["clean_ask_rate"] == 0 and res["oracle"]["who_accuracy"] == 100
+    assert res["allcomm"]["clean_ask_rate"] == 100
+    assert res["nocomm"]["mb_per_agent_step"] < res["random1"]["mb_per_agent_step"] \
+        < res["allcomm"]["mb_per_agent_step"]
+    with pytest.raises(ConfigError, match="known: nocomm, allcomm"):
+        make_policy("everyone")
+
+
+def test_best_subset_is_the_per_step_upper_bound(cfg):
+    env = sp.parallel_env(**cfg, degraded_agents=1, lambda_bytes=0.5)
+    obs, _ = env.reset(seed=1)
+    best = make_policy("bestsubset")
+    best.reset(env)
+    chosen = best.act_all(obs)
+    subsets = [(), (0,), (1,), (0, 1)]
+    table = env.subset_rewards(list(obs), subsets)
+    _, rew, _, _, _ = env.step(chosen)
+    for a in obs:
+        assert rew[a] == pytest.approx(table[a].max())  # what it predicted is what it got
+        assert rew[a] >= table[a][0] - 1e-12  # never worse than asking nobody
+    single = sp.parallel_env(**cfg, single_request=True)
+    assert to_env_action(single, np.array([0, 1])) == 2
+    assert to_env_action(single, np.array([0, 0])) == 0
+
+
+def test_vec_env_seeds_copies_truncates_and_masks(cfg):
+    from sb3_contrib.common.maskable.utils import get_action_masks
+
+    from main_env.policies.sb3 import SwarmVecEnv
+
+    venv = SwarmVecEnv({**cfg, "max_cycles": 3, "bandwidth_budget": 100.0}, copies=2,
+                       seed=4)
+    obs = venv.reset()
+    assert obs["image"].shape == (6, *venv.observation_space["image"].shape)
+    a, b = venv.envs
+    assert (a._ep_index, a._t0, sorted(a._degraded)) != (b._ep_index, b._t0,
+                                                           sorted(b._degraded)) \
+        or not np.array_equal(obs["image"][:3], obs["image"][3:])
+    masks = get_action_masks(venv)  # what MaskablePPO calls
+    assert masks.shape == (6, 4) and not masks[:, 1::2].any()  # 100 B carries no features
+    for _ in range(3):
+        venv.step_async(np.ones((6, 2), np.int64))
+        obs, rew, done, infos = venv.step_wait()
+    assert done.all() and all(i["TimeLimit.truncated"] for i in infos)
+    assert all("terminal_observation" in i for i in infos)
+    assert obs["image"].shape[0] == 6 and rew.dtype == np.float32
+
+
+def test_prefetch_batches_every_copy_then_steps_decode_nothing(cfg):
+    from main_env.policies.sb3 import SwarmVecEnv
+
+    venv = SwarmVecEnv(cfg, copies=2, seed=0)
+    venv.reset()
+    venv.step_async(np.ones((6, 2), np.int64))
+    acts = [venv._env_actions(k) for k in range(2)]
+    shared = venv.envs[0].perception
+    assert venv.envs[1].perception is shared
+    venv._prefetch(acts)
+    after_prefetch = shared.counts["decoded"]
+    assert after_prefetch > 0
+    for k, e in enumerate(venv.envs):
+        e.step(acts[k])
+    assert shared.counts["decoded"] == after_prefetch
+
+
+def test_ppo_trains_saves_and_loads_safely(cfg, tmp_path):
+    from main_env.policies.sb3 import load_policy
+    from main_env.policies.train import PPOConfig, train_ppo
+
+    small = {k: v for k, v in cfg.items() if k != "split"}
+    pc = PPOConfig(timesteps=96, copies=2, n_steps=8, batch_size=48, n_epochs=1,
+                   save_every=48, env={**small, "split": "train", "max_cycles": 4})
+    out = train_ppo(pc, tmp_path / "run", progress=False)
+    doc = json.loads((out / "run.json").read_text())
+    assert doc["timesteps"] >= 96
+    env = sp.parallel_env(**cfg)
+    policy, meta = load_policy(out, env)
+    assert meta["layout"]["num_drones"] == 3
+    res = run_episodes(make_policy(f"ppo:{out}"), env, episodes=1, seed=0)
+    assert res["agent_steps"] > 0
+    # Resuming a finished run does nothing; another config is refused.
+    train_ppo(pc, out, progress=False)
+    with pytest.raises(CheckpointError, match="another config"):
+        train_ppo(PPOConfig(**{**pc.__dict__, "lr": 1e-2}), out, progress=False)
+    with pytest.raises(CheckpointError, match="trained for"):
+        load_policy(out, sp.parallel_env(**{**cfg, "num_drones": 2}))
+    with pytest.raises(CheckpointError, match="holds no policy"):
+        load_policy(tmp_path, env)
+
+
+def test_supersuit_route_works_with_sb3(cfg):
+    import supersuit as ss
+    from stable_baselines3 import PPO
+
+    env = sp.parallel_env(**{**cfg, "max_cycles": 4})
+    venv = ss.pettingzoo_env_to_vec_env_v1(env)
+    venv = ss.concat_vec_envs_v1(venv, 1, num_cpus=0, base_class="stable_baselines3")
+    # No seed=: SuperSuit's ConcatVecEnv has no seed(), which SB3 calls when given one
+    # (docs/policies.md); its copies also share one RNG, which SwarmVecEnv fixes.
+    model = PPO("MultiInputPolicy", venv, n_steps=8, batch_size=24, n_epochs=1,
+                device="cpu")
+    model.learn(24)
+    assert model.num_timesteps >= 24
+
+
+def test_evaluation_writes_results_and_pareto(cfg, tmp_path):
+    doc = evaluate_policies(["nocomm", "allcomm"], cfg, budgets=[None, 20_000.0],
+                            episodes=1, seeds=(0, 1), out=tmp_path, progress=False)
+    assert len(doc["rows"]) == 4
+    capped = [r for r in doc["rows"] if r["policy"] == "allcomm" and r["budget_bytes"]]
+    free = [r for r in doc["rows"] if r["policy"] == "allcomm" and not r["budget_bytes"]]
+    assert capped[0]["links_per_agent_step"] < free[0]["links_per_agent_step"]
+    assert (tmp_path / "pareto.png").read_bytes()[:4] == b"\x89PNG"
+    assert (tmp_path / "results.csv").read_text().startswith("policy,budget_bytes")
