@@ -236,3 +236,20 @@ def test_precomputed_alignments_make_steps_warm_and_change_nothing(make, tmp_pat
     with pytest.raises(ConfigError, match="refusing"):
         precompute(tmp_path / "foreign", make(**cfg), progress=False)
     assert (tmp_path / "foreign" / "notes.txt").read_text() == "mine"
+
+
+@pytest.mark.parametrize("switches", ["peer", "reset"])
+def test_env_fusion_equals_the_models_forward(tiny, switches):
+    from main_env.models.main import MainConfig
+
+    torch.manual_seed(0)
+    m = build_model("main", "lite", main_config=MainConfig(switches=switches)).eval()
+    env = sp.parallel_env(data=tiny, model=m, num_drones=3, degraded_agents=[0])
+    env.reset(seed=0)
+    a, b, c = (env._frame_key(d, env._t) for d in range(3))
+    got = env.perception.segment([(a, ((b, "fp32", None), (c, "fp32", None)))], env._image)[0]
+    img = [torch.from_numpy(env._image(k)).permute(2, 0, 1)[None] for k in (a, b, c)]
+    with torch.no_grad():
+        out = m(img[0], torch.stack([img[1][0], img[2][0]])[None])
+    assert (out["source"] > 0).any()  # the check means something only if peers were used
+    assert np.array_equal(got, out["logits"].argmax(1)[0].numpy())

@@ -71,9 +71,11 @@ def test_an_identical_peer_is_aligned_onto_itself():
         assert torch.allclose(out["logits"], m.decode(fa, skips, out["source"]), atol=1e-5)
 
 
-def test_peer_fed_cells_do_not_unpool_with_the_degraded_images_switches():
+@pytest.mark.parametrize("switches", ["peer", "reset", "own"])
+def test_peer_fed_cells_do_not_unpool_with_the_degraded_images_switches(switches):
     # Two primaries that differ only in their noise, every cell fed from the same peer:
-    # with reset switches nothing of the primary reaches the output; without, it does.
+    # with peer or reset switches nothing of the primary reaches the output; with the
+    # receiver's own switches (the paper's literal SegNet) it does.
     torch.manual_seed(0)
     s = (32, 32)
     g = torch.Generator().manual_seed(1)
@@ -81,12 +83,13 @@ def test_peer_fed_cells_do_not_unpool_with_the_degraded_images_switches():
     a2 = torch.randint(0, 256, (1, 3, *s), dtype=torch.uint8, generator=g)
     peer = torch.randint(0, 256, (1, 3, *s), dtype=torch.uint8, generator=g)
     identity = torch.arange(64).view(1, 1, 8, 8)
-    for reset in (True, False):
-        m = build_model("main", "lite", s,
-                        main_config=MainConfig(reset_switches=reset)).eval()
-        with torch.no_grad():
-            o1, o2 = (m(a, peer, forced_corr=identity)["logits"] for a in (a1, a2))
-        assert torch.equal(o1, o2) == reset
+    m = build_model("main", "lite", s, main_config=MainConfig(switches=switches)).eval()
+    with torch.no_grad():
+        o1, o2 = (m(a, peer, forced_corr=identity)["logits"] for a in (a1, a2))
+        assert torch.equal(o1, o2) == (switches != "own")
+        if switches == "peer":  # the peer itself, aligned onto itself: its own output
+            assert torch.allclose(m(peer, peer, forced_corr=identity)["logits"],
+                                  m.decode(*m.encode(peer)), atol=1e-5)
 
 
 def test_mass_selection_takes_a_peer_whose_match_mass_beats_no_match():
@@ -102,6 +105,8 @@ def test_mass_selection_takes_a_peer_whose_match_mass_beats_no_match():
         assert torch.allclose(best, want, atol=1e-6) and torch.allclose(nomatch, p[:, -1])
     with pytest.raises(ConfigError, match="selection"):
         MainConfig(selection="vote")
+    with pytest.raises(ConfigError, match="switches"):
+        MainConfig(switches="mine")
 
 
 def test_multi_robot_selection_takes_the_most_confident_peer():
@@ -178,7 +183,7 @@ def test_checkpoints_carry_their_main_config(tmp_path):
     del doc["main_config"]
     j.write_text(json.dumps(doc))
     loaded, _ = load_checkpoint(stem)
-    assert loaded.cfg.selection == "best" and not loaded.cfg.reset_switches
+    assert loaded.cfg.selection == "best" and loaded.cfg.switches == "own"
     doc["main_config"] = {"selection": "vote"}
     j.write_text(json.dumps(doc))
     with pytest.raises(CheckpointError, match="bad MAIN config"):

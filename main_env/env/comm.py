@@ -59,6 +59,13 @@ def feature_bytes(channels: int, height: int, width: int, codec: str) -> int:
     return HEADER_BYTES + payload + side
 
 
+def switch_bytes(stages: list[tuple[int, int, int]]) -> int:
+    """Bytes of the pooling switches a MAIN message carries beside the features
+    (``switches="peer"``): 2 bits per channel and 2x2 window of each local stage, given as
+    (channels, height, width) of the pooled output; sent losslessly whatever the codec."""
+    return sum(c * h * w * 2 for c, h, w in stages) // 8
+
+
 def key_bytes(key_dim: int, codec: str) -> int:
     """Bytes of one key (handshake) message."""
     return HEADER_BYTES + key_dim * _bits(codec) // 8

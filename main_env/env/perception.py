@@ -17,7 +17,7 @@ import torch
 
 from main_env.env.cache import ByteLRU
 from main_env.env.comm import apply_codec
-from main_env.models.main import MAIN
+from main_env.models.main import MAIN, peer_switches, reset_switches, switch_codes
 
 FrameKey = Hashable
 #: A message a receiver fuses: (sender frame key, codec, fault) with fault None, "nan" or
@@ -99,6 +99,24 @@ class PerceptionService:
                 return self._encode_skips(key, image_of)
         return [(unpack_indices(code), size) for code, size in hit[1]]
 
+    def _codes(self, key: FrameKey, image_of) -> list[torch.Tensor]:
+        """A sender's local-stage switch codes, per stage int64 (1, C, h, w) offsets 0..3."""
+        hit = self.cache.get(("f", key))
+        if hit is None:
+            self.features([key], image_of)
+            hit = self.cache.get(("f", key))
+            if hit is None:
+                return [switch_codes(i[None], size) for i, size in
+                        self._encode_skips(key, image_of)]
+        return [torch.from_numpy(code).long()[None] for code, _ in hit[1]]
+
+    def _replaced(self, skips: list, source: torch.Tensor) -> list:
+        """The receiver's skips as the model's ``switches`` option treats peer-fed cells
+        when no peer switches apply ("reset"; "own" keeps them)."""
+        if self.model.cfg.switches == "reset":
+            return reset_switches(skips, source > 0)
+        return skips
+
     @torch.no_grad()
     def _encode_skips(self, key, image_of) -> list:
         img = torch.from_numpy(image_of(key)[None]).permute(0, 3, 1, 2).contiguous()
@@ -164,23 +182,33 @@ class PerceptionService:
                              self.features(receivers + senders, image_of), strict=True))
             pairs = list(dict.fromkeys((a, m) for a, msgs in todo for m in msgs))
             matches = self._matches(pairs, feats)
-            fused, sources = [], []
+            fused, skips = [], []
+            peer = self.model.cfg.switches == "peer"
             for a, msgs in todo:
                 fa = feats[a][None]
-                aligned, best, nomatch = [], [], []
+                aligned, best, nomatch, codes = [], [], [], []
                 for m in msgs:
                     index, b, nm = matches[(a, m)]
                     fb = self.received(feats[m[0]], m[1], m[2])[None]
                     aligned.append(MAIN.gather(fb, index[None]))
                     best.append(b[None])
                     nomatch.append(nm[None])
+                    if peer:
+                        codes.append(MAIN.gather_codes(self._codes(m[0], image_of),
+                                                       index[None]))
                 f, src = MAIN.select(fa, aligned, best, nomatch)
                 fused.append(f)
-                sources.append(src)
-            skips = [self._skips(a, image_of) for a, _ in todo]
-            batched = [(torch.stack([s[i][0] for s in skips]), skips[0][i][1])
+                own = self._skips(a, image_of)
+                own = [(i[None], size) for i, size in own]
+                if peer and msgs and (src > 0).any():
+                    stacked = [torch.stack([c[k] for c in codes], 1) for k in range(len(own))]
+                    own = peer_switches(own, src, stacked)
+                elif (src > 0).any():
+                    own = self._replaced(own, src)
+                skips.append(own)
+            batched = [(torch.cat([s[i][0] for s in skips]), skips[0][i][1])
                        for i in range(len(skips[0]))]
-            logits = self.model.decode(torch.cat(fused), batched, torch.cat(sources))
+            logits = self.model.decode(torch.cat(fused), batched)
             self.counts["decoded"] += len(todo)
             preds = logits.argmax(1).to(torch.uint8).numpy()
             for job, pred in zip(todo, preds, strict=True):

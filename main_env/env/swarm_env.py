@@ -43,7 +43,14 @@ from main_env.data.degrade import DegradationConfig, Rect, apply, sample_rect
 from main_env.data.schema import Frame, colorize
 from main_env.data.store import Dataset
 from main_env.env.cache import ByteLRU
-from main_env.env.comm import LinkConfig, drop, feature_bytes, grant, key_bytes
+from main_env.env.comm import (
+    LinkConfig,
+    drop,
+    feature_bytes,
+    grant,
+    key_bytes,
+    switch_bytes,
+)
 from main_env.env.perception import PerceptionService
 from main_env.errors import ActionError, ConfigError
 from main_env.models.main import MAIN
@@ -124,6 +131,10 @@ class SwarmPerceptionEnv(ParallelEnv):
         hs, ws = self.model.grid
         self.key_dim = k * cfg.key_grid * cfg.key_grid
         self.message_bytes = feature_bytes(k, hs, ws, cfg.codec)
+        if self.model.cfg.switches == "peer":  # the sender's local pooling switches too
+            with torch.no_grad():
+                _, skips = self.model.encode(torch.zeros(1, 3, self.h, self.w, dtype=torch.uint8))
+            self.message_bytes += switch_bytes([tuple(i.shape[1:]) for i, _ in skips])
         self.key_message_bytes = key_bytes(self.key_dim, cfg.key_codec)
         if cfg.bandwidth_budget is not None and 0 < cfg.bandwidth_budget < self.key_message_bytes:
             raise ConfigError(f"bandwidth_budget {cfg.bandwidth_budget} bytes is below one key "

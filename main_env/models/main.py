@@ -29,12 +29,16 @@ Two choices the paper leaves open, each a flag, both measured (docs/results/READ
   never takes a peer (0.6 % of degraded cells on the Cross split, where 38.6 % have a
   true match). ``"mass"`` (the default) compares the total match mass 1 - p(no match)
   with p(no match) and samples at the argmax; ``"best"`` is the literal rule.
-- ``reset_switches``: SegNet's decoder unpools with the encoder's max-pooling indices.
-  Those of the two local stages come from the degraded image, and inside the noise they
-  are noise: with ground-truth alignment and the degraded indices a trained model gets
-  33.3 degraded-region mIoU, with the clean image's indices 44.9. With the flag (default
-  on), a cell fed from a peer unpools to a fixed position of each window instead (the
-  decoder is trained that way), so nothing of the noise reaches the output there.
+- ``switches``: SegNet's decoder unpools with the encoder's max-pooling indices (its
+  "switches"). Those of the two local stages come from the degraded image, and inside
+  the noise they are noise: with ground-truth alignment and the degraded image's switches
+  a trained model gets 33.3 degraded-region mIoU (Sequence test pairs), with the clean
+  image's 44.9. ``"peer"`` (the default): a cell fed from a peer unpools with the
+  peer's switches, sampled at the same matched cell as its feature (so a message carries
+  the features plus 2 bits per channel and pooling window of the two local stages;
+  env/comm.py counts them); the same model gets 38.8 with them before any retraining.
+  ``"reset"``: a fixed position of each window (36.9 after training with it);
+  ``"own"``: the paper's literal SegNet (the receiver's own, noisy switches).
 
 Ablations are flags: ``sim_loss=False`` (NoSimLoss: no correspondence loss; the smoothing
 network then receives no gradient, since argmax sampling is not differentiable),
@@ -63,17 +67,21 @@ class MainConfig:
     one_hot: bool = False
     smooth_channels: int = 0  # 0: 64 for lite, 128 for full
     selection: str = "mass"  # "mass" (1 - p(no match) vs p(no match)) or "best" (paper)
-    reset_switches: bool = True  # peer-fed cells unpool to a fixed position
+    switches: str = "peer"  # pooling switches of peer-fed cells: "peer", "reset", "own"
 
     def __post_init__(self) -> None:
         if self.selection not in SELECTIONS:
             raise ConfigError(f"unknown selection rule {self.selection!r}; expected one of "
                               f"{SELECTIONS}")
+        if self.switches not in SWITCHES:
+            raise ConfigError(f"unknown switches {self.switches!r}; expected one of "
+                              f"{SWITCHES}")
 
 
 SELECTIONS = ("mass", "best")
-# What checkpoints written before these two flags existed were trained with.
-LEGACY_CONFIG = {"selection": "best", "reset_switches": False}
+SWITCHES = ("peer", "reset", "own")
+# What checkpoints written before these two options existed were trained with.
+LEGACY_CONFIG = {"selection": "best", "switches": "own"}
 
 
 class SmoothingNet(nn.Module):
@@ -216,7 +224,10 @@ class MAIN(nn.Module):
         bb = fb.flatten(2).transpose(1, 2)  # (B, M, K)
         bb = torch.cat([bb, bb.new_zeros(bb.shape[0], 1, bb.shape[2])], 1)
         dist = torch.cdist(a, bb)  # (B, Na, M+1) L2 distances, no-match last
-        return F.log_softmax(dist.mul_(-1.0 / self.log_temperature.exp()), dim=2)
+        scale = -1.0 / self.log_temperature.exp()
+        # In place only without autograd: cdist's backward needs its output.
+        logits = dist.mul_(scale) if not torch.is_grad_enabled() else dist * scale
+        return F.log_softmax(logits, dim=2)
 
     def correspondence_logits(self, fa: torch.Tensor, fb: torch.Tensor) -> torch.Tensor:
         """The (smoothed, unless NoSmoothing) correspondence logits, cells-last
@@ -286,12 +297,45 @@ class MAIN(nn.Module):
         fused = torch.where(use[:, None], pick, fa)
         return fused, torch.where(use, j + 1, torch.zeros_like(j))
 
-    def decode(self, f: torch.Tensor, skips, source: torch.Tensor | None = None) -> torch.Tensor:
-        """Decode fused features; ``source`` (B, Hs, Ws), as ``select`` returns it, marks
-        the peer-fed cells whose local pooling switches are reset (``reset_switches``)."""
-        if source is not None and self.cfg.reset_switches:
-            skips = reset_switches(skips, source > 0)
+    def decode(self, f: torch.Tensor, skips, source: torch.Tensor | None = None,
+               peer_codes: list[torch.Tensor] | None = None) -> torch.Tensor:
+        """Decode fused features f (B, K, Hs, Ws) with the local encoder's ``skips``.
+
+        ``source`` (B, Hs, Ws), as ``select`` returns it, marks the peer-fed cells; there
+        the local pooling switches are replaced (``switches``): by the sampled peers'
+        ``peer_codes`` (per local stage, int64 (B, V, C, h, w) window offsets 0..3, from
+        ``align_codes``; "peer") or by a fixed position ("reset")."""
+        if source is not None and (source > 0).any():
+            if self.cfg.switches == "reset":
+                skips = reset_switches(skips, source > 0)
+            elif self.cfg.switches == "peer" and peer_codes is not None:
+                skips = peer_switches(skips, source, peer_codes)
         return self.net.decode(f, skips)
+
+    @staticmethod
+    def align_codes(skips, index: torch.Tensor) -> list[torch.Tensor]:
+        """A sender's local-stage switches (``skips`` of its encoder, batch B) sampled into
+        the receiver's grid at ``index`` (B, Hs, Ws): per stage int64 (B, C, h, w) window
+        offsets 0..3 (see ``gather_codes``)."""
+        return MAIN.gather_codes([switch_codes(i, size) for i, size in skips], index)
+
+    @staticmethod
+    def gather_codes(codes: list[torch.Tensor], index: torch.Tensor) -> list[torch.Tensor]:
+        """Per stage, switch codes (B, C, h, w) sampled at ``index`` (B, Hs, Ws): a feature
+        cell covers r x r stage cells (r = h / Hs), and each takes the matched cell's stage
+        cell at the same position within it."""
+        out = []
+        hs, ws = index.shape[-2:]
+        for c in codes:
+            b, ch, h, w = c.shape
+            r = h // hs
+            py = (index // ws).repeat_interleave(r, 1).repeat_interleave(r, 2)
+            px = (index % ws).repeat_interleave(r, 1).repeat_interleave(r, 2)
+            within = torch.arange(h, device=c.device) % r
+            src = (py * r + within.view(1, h, 1)) * w + px * r + within.view(1, 1, w)
+            flat = src.flatten(1)[:, None].expand(b, ch, -1)
+            out.append(torch.gather(c.flatten(2), 2, flat).view(b, ch, h, w))
+        return out
 
     # ---- the whole thing, for training and evaluation ----------------------------------
     def forward(self, primary: torch.Tensor, aux: torch.Tensor | None = None,
@@ -313,7 +357,7 @@ class MAIN(nn.Module):
         if aux.dim() == 4:
             aux = aux[:, None]
         b, v = aux.shape[:2]
-        fb, _ = self.encode(aux.flatten(0, 1))  # all auxiliaries in one batch
+        fb, skb = self.encode(aux.flatten(0, 1))  # all auxiliaries in one batch
         fb = fb.view(b, v, *fb.shape[1:])
         fa_rep = fa[:, None].expand(-1, v, -1, -1, -1).flatten(0, 1)
         index, best, nomatch, logits = self.match(fa_rep, fb.flatten(0, 1))
@@ -329,8 +373,42 @@ class MAIN(nn.Module):
         split = [t.unflatten(0, (b, v)) for t in (aligned, best, nomatch, logits)]
         fused, source = self.select(fa, list(split[0].unbind(1)), list(split[1].unbind(1)),
                                     list(split[2].unbind(1)))
-        return {"logits": self.decode(fused, skips, source), "corr_logits": split[3],
+        codes = None
+        if self.cfg.switches == "peer":
+            codes = [c.unflatten(0, (b, v)) for c in self.align_codes(skb, index)]
+        return {"logits": self.decode(fused, skips, source, codes), "corr_logits": split[3],
                 "source": source}
+
+
+def switch_codes(idx: torch.Tensor, size) -> torch.Tensor:
+    """2x2 max-pool indices (..., h, w) into an input of ``size`` -> the window offset of
+    each maximum, int64 0..3 (0 top-left, 1 top-right, 2 bottom-left, 3 bottom-right)."""
+    h, w = idx.shape[-2:]
+    width = size[-1]
+    base = _window_base(h, w, width, idx.device)
+    off = idx - base
+    return (off >= width).long() * 2 + off % width
+
+
+def _window_base(h: int, w: int, width: int, device) -> torch.Tensor:
+    ys = torch.arange(h, device=device).view(h, 1) * 2
+    xs = torch.arange(w, device=device).view(1, w) * 2
+    return ys * width + xs
+
+
+def peer_switches(skips: list, source: torch.Tensor, codes: list[torch.Tensor]) -> list:
+    """``skips`` with the switches of peer-fed cells (``source`` > 0: aux source - 1)
+    taken from that peer's sampled ``codes`` (per stage (B, V, C, h, w))."""
+    out = []
+    for (idx, size), peer in zip(skips, codes, strict=True):
+        h, w = idx.shape[-2:]
+        src = F.interpolate(source[:, None].float(), size=(h, w), mode="nearest").long()
+        j = (src - 1).clamp_min(0)[:, None].expand(-1, 1, peer.shape[2], -1, -1)
+        chosen = torch.gather(peer, 1, j).squeeze(1)
+        lut = torch.tensor([0, 1, size[-1], size[-1] + 1], device=idx.device)
+        peer_idx = _window_base(h, w, size[-1], idx.device) + lut[chosen]
+        out.append((torch.where(src > 0, peer_idx, idx), size))
+    return out
 
 
 def reset_switches(skips: list, cells: torch.Tensor) -> list:
