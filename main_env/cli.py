@@ -18,22 +18,44 @@ from main_env.errors import MainEnvError
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from main_env import swarm_perception_v0
     from main_env.data.generate import ensure_preset
-    from main_env.data.store import Dataset
+    from main_env.data.store import Dataset, atomic_write_bytes
     from main_env.data.view import timestep_picture
+    from main_env.policies.base import make_policy, to_env_action
+    from main_env.policies.evaluate import evaluate_policies, markdown, pareto_png
+    from main_env.policies.sb3 import shipped_policy
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    root = Path(args.data) if args.data else ensure_preset("tiny", seed=args.seed)
+    root = Path(args.data) if args.data else ensure_preset("demo", seed=args.seed)
     ds = Dataset(root)
-    ep = ds.split("test")[0] if any(e.split == "test" for e in ds) else ds.episodes[0]
-    pic = timestep_picture(ep, ep.num_steps // 2)
-    path = out / "dataset.png"
-    _write_png(path, pic)
     print(f"dataset: {root} ({len(ds)} episodes, {sum(e.num_steps for e in ds)} timesteps, "
           f"{ds.num_drones} drones)")
-    print(f"demo finished in {time.perf_counter() - t0:.1f} s; wrote {path}")
+    ep = ds.split("test")[0] if any(e.split == "test" for e in ds) else ds.episodes[0]
+    _write_png(out / "dataset.png", timestep_picture(ep, ep.num_steps // 2))
+    names = ["nocomm", "allcomm", "oracle"]
+    ppo = shipped_policy()
+    if ppo is not None:
+        names.append(f"ppo:{ppo}")
+    cfg = {"data": ds, "max_cycles": args.max_cycles, "split": "test"}
+    doc = evaluate_policies(names, cfg, budgets=[None], episodes=args.episodes,
+                            seeds=(args.seed,), progress=not args.quiet)
+    print(markdown(doc), end="")
+    atomic_write_bytes(out / "pareto.png", pareto_png(doc))
+    # One step of the best deployable policy, drawn as the environment renders it.
+    env = swarm_perception_v0.parallel_env(**cfg, render_mode="rgb_array")
+    policy = make_policy(names[-1] if ppo is not None else "allcomm")
+    obs, infos = env.reset(seed=args.seed)
+    policy.reset(env, seed=args.seed)
+    bits = policy.act_all(obs, infos)
+    env.step({a: to_env_action(env, np.asarray(b)) for a, b in bits.items()})
+    _write_png(out / "mosaic.png", env.render())
+    print(f"demo finished in {time.perf_counter() - t0:.1f} s; wrote {out / 'mosaic.png'}, "
+          f"{out / 'pareto.png'} and {out / 'dataset.png'}")
     return 0
 
 
@@ -206,7 +228,8 @@ def _cmd_env_precompute(args: argparse.Namespace) -> int:
 
 def _env_config(args: argparse.Namespace) -> dict:
     cfg = {"data": args.data, "model": args.model}
-    for key in ("num_drones", "lambda_bytes", "precomputed", "max_cycles", "codec"):
+    for key in ("num_drones", "lambda_bytes", "precomputed", "max_cycles", "codec",
+                "degradation_pool"):
         value = getattr(args, key, None)
         if value is not None:
             cfg[key] = value
@@ -255,10 +278,15 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
 
-    d = sub.add_parser("demo", help="generate a tiny dataset (cached) and draw one timestep")
+    d = sub.add_parser("demo", help="record the demo dataset (cached), run the environment "
+                                    "with NoComm, AllComm, Oracle and the shipped PPO policy, "
+                                    "print IoU and bytes, draw the mosaic and the Pareto plot")
     d.add_argument("--out", default="demo", help="output folder (default: demo)")
-    d.add_argument("--data", default=None, help="use this dataset instead of the tiny one")
-    d.add_argument("--seed", type=int, default=0, help="seed of the tiny dataset")
+    d.add_argument("--data", default=None, help="use this dataset instead of the demo preset")
+    d.add_argument("--seed", type=int, default=0, help="seed of the dataset and the episodes")
+    d.add_argument("--episodes", type=int, default=2, help="test episodes per policy")
+    d.add_argument("--max-cycles", type=int, default=8, help="steps per episode")
+    d.add_argument("--quiet", action="store_true")
     d.set_defaults(func=_cmd_demo)
 
     ds = sub.add_parser("dataset", help="generate, verify, summarise or view a dataset")
@@ -376,6 +404,8 @@ def build_parser() -> argparse.ArgumentParser:
         q.add_argument("--precomputed", default=None,
                        help="an alignment store from `main-env env precompute`")
         q.add_argument("--max-cycles", type=int, default=None)
+        q.add_argument("--pool", dest="degradation_pool", type=int, default=None,
+                       help="degradation_pool (must match a --precomputed store's)")
         q.add_argument("--quiet", action="store_true")
 
     pt = psub.add_parser("train", help="train a shared policy with stable-baselines3 "

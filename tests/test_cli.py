@@ -11,16 +11,19 @@ import pytest
 from main_env.cli import build_parser, main
 
 
-def test_demo_writes_the_dataset_picture(tmp_path, capsys):
+def test_demo_runs_the_policies_and_writes_its_pictures(tiny_root, tmp_path, capsys):
     out = tmp_path / "demo"
-    assert main(["demo", "--out", str(out)]) == 0
-    pic = cv2.imread(str(out / "dataset.png"))
-    assert pic is not None and pic.shape[0] > 256 and pic.std() > 10
-    last = capsys.readouterr().out.strip().splitlines()[-1]
-    assert str(out / "dataset.png") in last
-    # A second run reuses the cached dataset.
-    assert main(["demo", "--out", str(out)]) == 0
-    assert "generate" not in capsys.readouterr().err
+    argv = ["demo", "--out", str(out), "--data", str(tiny_root), "--episodes", "1",
+            "--max-cycles", "2", "--quiet"]
+    assert main(argv) == 0
+    text = capsys.readouterr().out
+    for name in ("nocomm", "allcomm", "oracle"):
+        assert f"| {name} |" in text
+    for png in ("mosaic.png", "pareto.png", "dataset.png"):
+        pic = cv2.imread(str(out / png))
+        assert pic is not None and pic.std() > 10
+    last = text.strip().splitlines()[-1]
+    assert str(out / "mosaic.png") in last and "demo finished" in last
 
 
 def test_dataset_subcommands(tiny_root, tmp_path, capsys):

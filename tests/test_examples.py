@@ -16,3 +16,13 @@ def test_quickstart(tiny_root, tmp_path):
     assert out.returncode == 0, out.stderr[-2000:]
     lines = [line for line in out.stdout.splitlines() if line.startswith("step")]
     assert len(lines) == 3 and "mIoU in the degraded region" in lines[0]
+
+
+def test_train_ppo(tiny_root, tmp_path):
+    out = subprocess.run([sys.executable, str(ROOT / "examples" / "train_ppo.py"),
+                          "--data", str(tiny_root), "--timesteps", "96", "--max-cycles", "3",
+                          "--out", str(tmp_path / "ppo")],
+                         capture_output=True, text=True, timeout=900, cwd=tmp_path)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "| ppo:" in out.stdout and "| oracle |" in out.stdout
+    assert (tmp_path / "ppo" / "policy.safetensors").exists()

@@ -278,6 +278,15 @@ def load_policy(directory: str | os.PathLike, env):
     return policy, doc
 
 
+WEIGHTS_DIR = Path(__file__).parent / "weights"
+
+
+def shipped_policy(name: str = "ppo-lite") -> Path | None:
+    """The folder of a policy shipped with the package, or None if there is none."""
+    d = WEIGHTS_DIR / name
+    return d if (d / "policy.safetensors").exists() else None
+
+
 class PPOPolicy(Policy):
     """A trained PPO policy (``ppo:DIR``), acting deterministically, all agents in one
     forward pass."""
