@@ -56,6 +56,31 @@ def bench_swarm(data, steps: int = 60, num_drones: int = 6, model=None) -> dict:
             "cache": env.perception.cache.stats()}
 
 
+def bench_precomputed(data, steps: int = 64, num_drones: int = 6) -> dict:
+    """Cold steps with and without a precomputed alignment store (test split, pool 1):
+    the store leaves encodes and decodes on line and removes every alignment."""
+    import tempfile
+
+    from main_env import swarm_perception_v0
+    from main_env.env.precompute import precompute
+
+    cfg = {"data": data, "num_drones": num_drones, "split": "test", "degradation_pool": 1,
+           "cache_mb": 1024}
+    with tempfile.TemporaryDirectory() as tmp:
+        t0 = time.perf_counter()
+        counts = precompute(tmp, swarm_perception_v0.parallel_env(**cfg), splits=("test",),
+                            progress=False)
+        made = time.perf_counter() - t0
+        plain = swarm_perception_v0.parallel_env(**cfg)
+        n, cold = _loop(plain, steps, 0)
+        stored = swarm_perception_v0.parallel_env(**cfg, precomputed=tmp)
+        n2, warm = _loop(stored, steps, 0)
+    return {"pairs": counts["pairs"], "precompute_seconds": made,
+            "cold_agent_steps_per_s": n / cold, "precomputed_agent_steps_per_s": n2 / warm,
+            "aligned_with_store": stored.perception.counts["aligned"],
+            "aligned_without": plain.perception.counts["aligned"]}
+
+
 def run(quick: bool = False, data=None) -> dict:
     from main_env.data.generate import ensure_preset
 
@@ -69,6 +94,7 @@ def run(quick: bool = False, data=None) -> dict:
         "swarm": ours,
         "warm_over_simple_spread": ours["warm_agent_steps_per_s"] / spread["agent_steps_per_s"],
         "cold_agent_steps_per_s_by_n": scaling,
+        **({} if quick else {"precomputed": bench_precomputed(data, steps=64)}),
     }
 
 
@@ -90,4 +116,9 @@ def summary(r: dict) -> list[str]:
         f"{s['warm_agent_steps_per_s']:.0f} agent-steps/s "
         f"({r['warm_over_simple_spread']:.2f}x simple_spread in the same run) |",
         f"| swarm_perception_v0 cold, agent-steps/s by N | {by_n} |",
-    ]
+    ] + ([] if "precomputed" not in r else [
+        f"| swarm_perception_v0, N=6, test split, pool 1: cold vs precomputed alignments | "
+        f"{r['precomputed']['cold_agent_steps_per_s']:.1f} vs "
+        f"{r['precomputed']['precomputed_agent_steps_per_s']:.1f} agent-steps/s "
+        f"({r['precomputed']['pairs']} alignments precomputed in "
+        f"{r['precomputed']['precompute_seconds']:.0f} s) |"])

@@ -239,10 +239,17 @@ def _env_config(args: argparse.Namespace) -> dict:
 def _cmd_policy_train(args: argparse.Namespace) -> int:
     from main_env.policies.train import PPOConfig, train_ppo
 
-    if args.algo != "ppo":
-        from main_env.errors import ConfigError
+    if args.algo == "handshake":
+        from main_env import swarm_perception_v0
+        from main_env.policies.handshake import HandshakeConfig, train_handshake
 
-        raise ConfigError(f"--algo {args.algo!r}: only 'ppo' is available")
+        env = swarm_perception_v0.parallel_env(**_env_config(args), split="train")
+        fit = train_handshake(env, HandshakeConfig(episodes=args.episodes, seed=args.seed),
+                              args.out, progress=not args.quiet)
+        print(f"wrote {Path(args.out) / 'handshake.safetensors'} (use it as "
+              f"handshake:{args.out}); fit on {fit['samples']} agent-steps, train accuracy "
+              f"{100 * fit['train_accuracy']:.1f}%")
+        return 0
     cfg = PPOConfig(timesteps=args.timesteps, copies=args.copies, seed=args.seed,
                     save_every=args.save_every, env={**_env_config(args), "split": "train"})
     out = train_ppo(cfg, args.out, progress=not args.quiet, tensorboard=args.tensorboard,
@@ -410,7 +417,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     pt = psub.add_parser("train", help="train a shared policy with stable-baselines3 "
                                        "(resumable from --out)")
-    pt.add_argument("--algo", default="ppo", choices=["ppo"])
+    pt.add_argument("--algo", default="ppo", choices=["ppo", "handshake"],
+                    help="ppo (stable-baselines3) or handshake (a key/query scorer fit to "
+                         "the oracle's labels)")
+    pt.add_argument("--episodes", type=int, default=60,
+                    help="handshake: training episodes to collect labels from")
     pt.add_argument("--timesteps", type=int, default=100_000, help="agent-steps in all")
     pt.add_argument("--out", required=True, help="run folder (resumed if it exists)")
     pt.add_argument("--copies", type=int, default=2, help="environment copies")

@@ -148,3 +148,20 @@ def test_evaluation_writes_results_and_pareto(cfg, tmp_path):
     assert capped[0]["links_per_agent_step"] < free[0]["links_per_agent_step"]
     assert (tmp_path / "pareto.png").read_bytes()[:4] == b"\x89PNG"
     assert (tmp_path / "results.csv").read_text().startswith("policy,budget_bytes")
+
+
+def test_handshake_learns_from_oracle_labels_and_checks_its_layout(cfg, tmp_path):
+    from main_env.policies.handshake import HandshakeConfig, train_handshake
+
+    train_env = sp.parallel_env(**{**cfg, "split": "train"})
+    fit = train_handshake(train_env, HandshakeConfig(episodes=3, epochs=50), tmp_path / "hs",
+                          progress=False)
+    assert fit["samples"] > 0 and 0 <= fit["train_accuracy"] <= 1
+    env = sp.parallel_env(**cfg)
+    res = run_episodes(make_policy(f"handshake:{tmp_path / 'hs'}"), env, episodes=1, seed=0)
+    assert 0 <= res["links_per_agent_step"] <= 1  # best-only: at most one peer
+    with pytest.raises(CheckpointError, match="trained for N=3"):
+        make_policy(f"handshake:{tmp_path / 'hs'}").reset(
+            sp.parallel_env(**{**cfg, "num_drones": 2}))
+    with pytest.raises(CheckpointError, match="no handshake scorer"):
+        make_policy(f"handshake:{tmp_path}")
