@@ -141,6 +141,7 @@ def _cmd_model_train(args: argparse.Namespace) -> int:
     cfg = TrainConfig(variant=args.variant, split=args.split, size=args.size,
                       iterations=args.iterations, batch_size=args.batch_size, lr=args.lr,
                       seed=args.seed, corr_weight=args.corr_weight,
+                      corr_degraded_weight=args.corr_degraded_weight,
                       degradation=DegradationConfig(kind=args.degradation))
     weights = train(cfg, args.data, args.out, progress=not args.quiet,
                     vgg_weights=args.vgg_weights, max_iterations_this_run=args.max_iterations)
@@ -340,6 +341,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--iterations", type=int, default=1500)
     t.add_argument("--batch-size", type=int, default=8)
     t.add_argument("--lr", type=float, default=1e-3)
+    t.add_argument("--corr-degraded-weight", type=float, default=1.0,
+                   help="MAIN variants: weight of the correspondence loss on degraded cells "
+                        "relative to clean ones")
     t.add_argument("--corr-weight", type=float, default=1.0,
                    help="weight of the correspondence loss (MAIN variants)")
     t.add_argument("--degradation", default="noise", choices=["noise", "blur", "blackout",

@@ -1,7 +1,8 @@
 """Copy trained lite checkpoints into main_env/models/weights/ as float16 safetensors.
 
 Usage: python scripts/ship_weights.py MAIN_CKPT INPAINTING_CKPT
-(the commands that trained them are in docs/results/README.md).
+(the commands that trained them are in docs/results/README.md); ``-`` keeps the shipped
+one of that variant.
 """
 
 from __future__ import annotations
@@ -15,6 +16,8 @@ def main(argv: list[str]) -> None:
     if len(argv) != 2:
         raise SystemExit(__doc__)
     for stem, variant in zip(argv, ("main", "inpainting"), strict=True):
+        if stem == "-":
+            continue
         model, meta = load_checkpoint(stem, variant, "lite")
         keep = {k: meta[k] for k in ("train_config", "dataset", "split", "iteration",
                                      "train_log") if k in meta}

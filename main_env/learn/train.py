@@ -43,6 +43,9 @@ class TrainConfig:
     weight_decay: float = 1e-4
     seg_weight: float = 1.0
     corr_weight: float = 1.0
+    # Weight of the correspondence loss on degraded cells relative to clean ones: the gain
+    # comes from infilling matches where the primary's own features are noise.
+    corr_degraded_weight: float = 1.0
     seed: int = 0
     k: int = 1  # Sequence offset
     # Scheduled teacher forcing (MAIN variants with the correspondence loss only): the
@@ -133,7 +136,8 @@ def train(cfg: TrainConfig, data: str | os.PathLike | Dataset, out: str | os.Pat
                 g["lr"] = _lr(cfg, it)
             out_ = model(primary, aux, **_forcing(cfg, model, it, batch, rng))
             loss, parts = compute_loss(model, out_, batch["label"], batch["corr"],
-                                       cfg.seg_weight, cfg.corr_weight)
+                                       cfg.seg_weight, cfg.corr_weight,
+                                       _cell_weight(cfg, model, batch["mask"]))
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
@@ -163,6 +167,16 @@ def _save(out, model, opt, state_path: Path, iteration: int, meta: dict, losses:
     tmp = state_path.with_suffix(".tmp")
     torch.save({"iteration": iteration, "optimizer": opt.state_dict()}, tmp)
     os.replace(tmp, state_path)
+
+
+def _cell_weight(cfg: TrainConfig, model, mask: torch.Tensor) -> torch.Tensor | None:
+    """(B, Hs, Ws) weights of the correspondence loss per primary cell, or None."""
+    if cfg.corr_degraded_weight == 1.0 or not isinstance(getattr(model, "cfg", None),
+                                                          MainConfig):
+        return None
+    stride = mask.shape[-1] // model.grid[1]
+    cells = torch.nn.functional.max_pool2d(mask[:, None].float(), stride)[:, 0]
+    return 1.0 + (cfg.corr_degraded_weight - 1.0) * cells
 
 
 def _forcing(cfg: TrainConfig, model, it: int, batch: dict, rng) -> dict:

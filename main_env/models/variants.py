@@ -164,10 +164,12 @@ def build_model(variant: str, size: str = "lite", image_size: tuple[int, int] = 
 
 def compute_loss(model: nn.Module, out: dict, label: torch.Tensor,
                  corr: torch.Tensor | None, seg_weight: float = 1.0,
-                 corr_weight: float = 1.0) -> tuple[torch.Tensor, dict]:
+                 corr_weight: float = 1.0,
+                 corr_cell_weight: torch.Tensor | None = None) -> tuple[torch.Tensor, dict]:
     """Cross-entropy for segmentation (class 0, unlabeled, ignored) plus, for MAIN variants
     that train it, cross-entropy of the correspondence logits against ``corr`` (B, Hs, Ws)
-    or (B, V, Hs, Ws), NO_MATCH included as a class."""
+    or (B, V, Hs, Ws), NO_MATCH included as a class; ``corr_cell_weight`` (B, Hs, Ws)
+    weights each primary cell's term (a weighted mean)."""
     seg = F.cross_entropy(out["logits"], label, ignore_index=0)
     parts = {"seg": float(seg.detach())}
     total = seg_weight * seg
@@ -175,7 +177,13 @@ def compute_loss(model: nn.Module, out: dict, label: torch.Tensor,
     if isinstance(cfg, MainConfig) and cfg.sim_loss and out.get("corr_logits") is not None:
         logits = out["corr_logits"]  # (B, V, M+1, Hs, Ws)
         target = corr if corr.dim() == 4 else corr[:, None]
-        c = F.cross_entropy(logits.flatten(0, 1), target.flatten(0, 1))
+        if corr_cell_weight is None:
+            c = F.cross_entropy(logits.flatten(0, 1), target.flatten(0, 1))
+        else:
+            each = F.cross_entropy(logits.flatten(0, 1), target.flatten(0, 1),
+                                   reduction="none").unflatten(0, target.shape[:2])
+            w = corr_cell_weight[:, None].expand_as(each)
+            c = (each * w).sum() / w.sum()
         parts["corr"] = float(c.detach())
         total = total + corr_weight * c
     return total, parts

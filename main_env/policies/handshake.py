@@ -104,7 +104,7 @@ def train_handshake(env, cfg: HandshakeConfig, out: str | os.PathLike,
     tmp = d / ".handshake.tmp.safetensors"
     save_model(model, str(tmp))
     os.replace(tmp, d / "handshake.safetensors")
-    fit = {"samples": int(len(y)), "positives": int(y.sum()), "train_loss": float(loss),
+    fit = {"samples": int(len(y)), "positives": int(y.sum()), "train_loss": float(loss.detach()),
            "train_accuracy": float((pred == y.bool()).float().mean())}
     atomic_write_json(d / "handshake.json", {
         "format": FORMAT, "version": 1, "key_dim": int(own.shape[1]),
