@@ -92,3 +92,14 @@ def test_table_runs_row_by_row_and_resumes(tiny, tmp_path, monkeypatch):
     monkeypatch.setattr(table, "train", boom)
     table.run_table(tiny.root, cfg, tmp_path / "work", tmp_path / "out", progress=False,
                     rows=rows)
+
+
+def test_runs_from_before_a_new_config_field_still_count_as_the_same_run():
+    from main_env.config import config_to_dict
+    from main_env.learn.train import TrainConfig, _identity
+
+    doc = config_to_dict(TrainConfig(iterations=3))
+    old = {k: v for k, v in doc.items() if k != "corr_degraded_weight"}
+    assert _identity(old) == _identity(doc)
+    assert _identity(old) != _identity(config_to_dict(TrainConfig(iterations=3,
+                                                                  corr_degraded_weight=4)))

@@ -197,7 +197,10 @@ def _identity(cfg_doc: dict | None) -> dict | None:
     """What makes two runs the same run (how often it checkpoints does not)."""
     if cfg_doc is None:
         return None
-    return {k: v for k, v in cfg_doc.items() if k != "checkpoint_every"}
+    # A field added later reads as its default (which keeps the earlier behaviour), so
+    # runs written before it existed still resume and count as the same run.
+    full = {**config_to_dict(TrainConfig()), **cfg_doc}
+    return {k: v for k, v in full.items() if k != "checkpoint_every"}
 
 
 def _dataset_id(ds: Dataset) -> dict:
