@@ -1,7 +1,8 @@
 """Run every benchmark: ``python -m benchmarks [--quick]``.
 
 Each figure is measured in this run, on this machine (described in the output), and
-written to benchmarks/results.json; the Markdown summary goes to benchmarks/results.md.
+written to benchmarks/results.json; the Markdown summary goes to benchmarks/results.md
+(``--only models,env`` writes results-models-env.json/.md instead).
 """
 
 from __future__ import annotations
@@ -54,7 +55,9 @@ def main() -> None:
             results[name] = module.run(quick=args.quick)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "results.json").write_text(json.dumps(results, indent=2) + "\n")
+    # A partial run (--only) writes beside the full results instead of over them.
+    stem = "results" if args.only == "sim,models,env" else "results-" + "-".join(chosen)
+    (out / f"{stem}.json").write_text(json.dumps(results, indent=2) + "\n")
     m = results["machine"]
     md = [
         f"# Benchmark results ({t0})",
@@ -70,7 +73,7 @@ def main() -> None:
     for name in chosen:
         md += BENCHES[name][0].summary(results[name])
     md.append("")
-    (out / "results.md").write_text("\n".join(md))
+    (out / f"{stem}.md").write_text("\n".join(md))
     print("\n".join(md))
 
 

@@ -131,7 +131,8 @@ def test_spaces_and_infos(make):
 
 
 def test_budget_drops_and_accounting(make):
-    env = make(bandwidth_budget=140_000, degraded_agents=[0])  # one 131 kB map fits
+    one = make().message_bytes  # features (+ the peer's switches for the default MAIN)
+    env = make(bandwidth_budget=1.5 * one, degraded_agents=[0])  # one message fits
     env.reset(seed=0)
     _, _, _, _, info = env.step({a: np.ones(5, int) for a in env.agents})
     for a in env.possible_agents:
