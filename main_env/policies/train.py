@@ -9,6 +9,7 @@ is the safe export that evaluation, the demo and the shipped weights use.
 
 from __future__ import annotations
 
+import json
 import os
 import time
 from dataclasses import dataclass, field
@@ -80,8 +81,6 @@ def train_ppo(cfg: PPOConfig, out: str | os.PathLike, progress: bool = True,
     out.mkdir(parents=True, exist_ok=True)
     run_doc = out / "run.json"
     if run_doc.exists():
-        import json
-
         old = json.loads(run_doc.read_text())
         if old.get("identity") != _identity(cfg):
             raise CheckpointError(f"{out} holds a run with another config; choose another "
