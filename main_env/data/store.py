@@ -84,6 +84,14 @@ def sha256_file(path: Path) -> str:
 
 
 # ---------------------------------------------------------------------------- reading
+def read_json(path: Path, error: type[Exception] = DatasetError):
+    """The JSON document at ``path``; ``error`` names the file if it does not parse."""
+    try:
+        return json.loads(Path(path).read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise error(f"{path} is not valid JSON ({e})") from None
+
+
 def read_manifest(root: Path) -> dict:
     """Read and check ``root/manifest.json``; raises DatasetError naming what is wrong."""
     root = Path(root)
@@ -97,10 +105,7 @@ def read_manifest(root: Path) -> dict:
     path = root / MANIFEST
     if not path.exists():
         raise DatasetError(f"{root} has no {MANIFEST}: it is not a main-env dataset folder")
-    try:
-        manifest = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise DatasetError(f"{path} is not valid JSON ({e})") from None
+    manifest = read_json(path)
     if not isinstance(manifest, dict) or manifest.get("format") != FORMAT_NAME:
         raise DatasetError(f"{path} is not a {FORMAT_NAME} manifest")
     version = manifest.get("schema_version")

@@ -19,7 +19,6 @@ memory-mapped, so an environment holds only the rows it reads.
 from __future__ import annotations
 
 import hashlib
-import json
 import os
 from pathlib import Path
 
@@ -27,7 +26,7 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from main_env.data.store import atomic_write_json
+from main_env.data.store import atomic_write_json, read_json
 from main_env.errors import ConfigError
 
 STORE = "store.json"
@@ -94,7 +93,7 @@ def precompute(root: str | os.PathLike, env, splits: tuple[str, ...] | None = No
     root = Path(root)
     ident = store_identity(env)
     if (root / STORE).exists():
-        old = json.loads((root / STORE).read_text())
+        old = read_json(root / STORE, ConfigError)
         diff = sorted(k for k in ident if old.get(k) != ident[k])
         if diff:
             raise ConfigError(f"{root} holds alignments made with other {diff}; choose "
@@ -159,10 +158,7 @@ class AlignmentStore:
         if not path.exists():
             raise ConfigError(f"precomputed={self.root} is not an alignment store (no {STORE}); "
                               f"make one with `main-env env precompute --out {self.root}`")
-        try:
-            have = json.loads(path.read_text())
-        except json.JSONDecodeError as e:
-            raise ConfigError(f"{path} is not valid JSON ({e})") from None
+        have = read_json(path, ConfigError)
         want = store_identity(env)
         diff = sorted(k for k in want if have.get(k) != want[k])
         if diff:
@@ -177,7 +173,7 @@ class AlignmentStore:
             if not keys.exists():
                 self._episodes[name] = None
             else:
-                rows = {_tuple_key(p): i for i, p in enumerate(json.loads(keys.read_text()))}
+                rows = {_tuple_key(p): i for i, p in enumerate(read_json(keys, ConfigError))}
                 self._episodes[name] = (
                     rows, np.load(self.root / f"{name}.index.npy", mmap_mode="r"),
                     np.load(self.root / f"{name}.scores.npy", mmap_mode="r"))

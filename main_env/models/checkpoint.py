@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
-import json
 import os
 import subprocess
 from pathlib import Path
@@ -19,7 +18,7 @@ import torch
 from safetensors.torch import load_file, save
 
 from main_env.data.schema import class_table_json
-from main_env.data.store import atomic_write_bytes, atomic_write_json
+from main_env.data.store import atomic_write_bytes, atomic_write_json, read_json
 from main_env.errors import CheckpointError, ConfigError
 from main_env.models.main import LEGACY_CONFIG, MainConfig
 from main_env.models.variants import build_model, get_variant
@@ -85,10 +84,7 @@ def read_meta(stem: str | os.PathLike) -> dict:
     if not info.exists():
         raise CheckpointError(f"checkpoint metadata {info} does not exist (expected beside "
                               f"{weights.name})")
-    try:
-        doc = json.loads(info.read_text())
-    except json.JSONDecodeError as e:
-        raise CheckpointError(f"{info} is not valid JSON ({e})") from None
+    doc = read_json(info, CheckpointError)
     if doc.get("format") != FORMAT:
         raise CheckpointError(f"{info} is not a main-env checkpoint")
     if doc.get("version", 0) > VERSION:

@@ -17,7 +17,6 @@ builds the policy from the JSON and never unpickles anything.
 
 from __future__ import annotations
 
-import json
 import os
 from functools import partial
 from pathlib import Path
@@ -30,6 +29,7 @@ from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from stable_baselines3.common.vec_env import VecEnv
 from torch import nn
 
+from main_env.data.store import read_json
 from main_env.errors import CheckpointError, ConfigError
 from main_env.policies.base import Policy
 
@@ -256,10 +256,7 @@ def load_policy(directory: str | os.PathLike, env):
     if not info.exists():
         raise CheckpointError(f"{d} holds no policy (expected {info.name} and "
                               f"policy.safetensors)")
-    try:
-        doc = json.loads(info.read_text())
-    except json.JSONDecodeError as e:
-        raise CheckpointError(f"{info} is not valid JSON ({e})") from None
+    doc = read_json(info, CheckpointError)
     if doc.get("format") != FORMAT:
         raise CheckpointError(f"{info} is not a main-env policy checkpoint")
     want = layout(env)
