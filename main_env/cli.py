@@ -6,6 +6,7 @@ Errors the user can fix are printed as one line (``--debug`` shows the traceback
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
@@ -142,6 +143,8 @@ def _cmd_model_train(args: argparse.Namespace) -> int:
                       iterations=args.iterations, batch_size=args.batch_size, lr=args.lr,
                       seed=args.seed, corr_weight=args.corr_weight,
                       corr_degraded_weight=args.corr_degraded_weight,
+                      min_overlap=args.min_overlap,
+                      init=str(args.init) if args.init else None,
                       degradation=DegradationConfig(kind=args.degradation))
     weights = train(cfg, args.data, args.out, progress=not args.quiet,
                     vgg_weights=args.vgg_weights, max_iterations_this_run=args.max_iterations)
@@ -171,6 +174,10 @@ def _cmd_model_table(args: argparse.Namespace) -> int:
     from main_env.learn.table import QUICK, TableConfig, run_table, select_rows
 
     cfg = QUICK if args.quick else TableConfig()
+    if args.iterations is not None or args.samples is not None:
+        cfg = dataclasses.replace(
+            cfg, iterations=args.iterations if args.iterations is not None else cfg.iterations,
+            eval_samples=args.samples if args.samples is not None else cfg.eval_samples)
     rows = select_rows(args.rows.split(",")) if args.rows else None
     run_table(args.data, cfg, args.work, args.out, progress=not args.quiet, rows=rows)
     print(f"wrote {Path(args.out) / 'table1.md'} and table1.json")
@@ -278,9 +285,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = argparse.ArgumentParser(
         prog="main-env",
-        description="main-env: a recorded six-drone swarm-city dataset and (in later "
-                    "versions) a PettingZoo environment for learning whom to ask, with MAIN "
-                    "as the perception core.")
+        description="main-env: swarm_perception_v0, a PettingZoo environment for learning "
+                    "whom to ask in a six-drone swarm, over a recorded swarm-city dataset, "
+                    "with MAIN as the perception core; plus the dataset tools, MAIN's "
+                    "training and evaluation, and communication policies.",
+        epilog="Start with `main-env demo`; every command has --help.")
     p.add_argument("--version", action="version", version=f"main-env {__version__}")
     p.add_argument("--debug", action="store_true", help="show tracebacks on errors")
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
@@ -346,6 +355,12 @@ def build_parser() -> argparse.ArgumentParser:
                         "relative to clean ones")
     t.add_argument("--corr-weight", type=float, default=1.0,
                    help="weight of the correspondence loss (MAIN variants)")
+    t.add_argument("--min-overlap", type=float, default=0.0,
+                   help="Cross split: train only on pairs whose views overlap by at least "
+                        "this fraction (0..1)")
+    t.add_argument("--init", default=None,
+                   help="start from this checkpoint's weights (same variant and size), "
+                        "e.g. one trained on the Sequence split")
     t.add_argument("--degradation", default="noise", choices=["noise", "blur", "blackout",
                                                                "fog"])
     t.add_argument("--seed", type=int, default=0)
@@ -367,6 +382,10 @@ def build_parser() -> argparse.ArgumentParser:
     tb = msub.add_parser("table", help="train and evaluate every row of the paper's Table I")
     tb.add_argument("--data", required=True)
     tb.add_argument("--quick", action="store_true", help="a smaller budget (a smoke run)")
+    tb.add_argument("--iterations", type=int, default=None,
+                    help="training iterations per row (overrides the budget's)")
+    tb.add_argument("--samples", type=int, default=None,
+                    help="evaluation pairs per row (overrides the budget's)")
     tb.add_argument("--work", default="runs/table1", help="checkpoints of the rows")
     tb.add_argument("--out", default="docs/results", help="where table1.md/.json go")
     tb.add_argument("--rows", default=None,

@@ -26,3 +26,36 @@ def test_train_ppo(tiny_root, tmp_path):
     assert out.returncode == 0, out.stderr[-2000:]
     assert "| ppo:" in out.stdout and "| oracle |" in out.stdout
     assert (tmp_path / "ppo" / "policy.safetensors").exists()
+
+
+def _run(script, *args, cwd, timeout=600):
+    out = subprocess.run([sys.executable, str(ROOT / "examples" / script), *map(str, args)],
+                         capture_output=True, text=True, timeout=timeout, cwd=cwd)
+    assert out.returncode == 0, out.stderr[-2000:]
+    return out.stdout
+
+
+def test_custom_policy(tiny_root, tmp_path):
+    text = _run("custom_policy.py", "--data", tiny_root, "--episodes", "1", "--max-cycles",
+                "2", cwd=tmp_path)
+    rows = [line.split("|")[1].strip() for line in text.splitlines()
+            if line.startswith("| ") and not line.startswith("| policy")]
+    assert rows == ["nearestkey", "nocomm", "random1", "oracle"]
+
+
+def test_bandwidth_sweep(tiny_root, tmp_path):
+    text = _run("bandwidth_sweep.py", "--data", tiny_root, "--episodes", "1",
+                "--max-cycles", "2", "--codecs", "fp16,int8", "--budgets", "none,1000",
+                cwd=tmp_path)
+    rows = [line.split("|")[1:-1] for line in text.splitlines() if line.startswith("| fp")
+            or line.startswith("| int8")]
+    assert len(rows) == 2 * 2 * 2
+    # A 1 kB budget admits no feature map: nothing is received beyond the keys.
+    starved = [r for r in rows if r[1].strip() == "1000"]
+    assert all(float(r[6]) == 0.0 for r in starved)
+
+
+def test_render_episode(tiny_root, tmp_path):
+    text = _run("render_episode.py", "--data", tiny_root, "--max-cycles", "2", "--out",
+                tmp_path / "e.gif", cwd=tmp_path)
+    assert "2 frames" in text and (tmp_path / "e.gif").stat().st_size > 1000

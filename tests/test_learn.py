@@ -103,3 +103,18 @@ def test_runs_from_before_a_new_config_field_still_count_as_the_same_run():
     assert _identity(old) == _identity(doc)
     assert _identity(old) != _identity(config_to_dict(TrainConfig(iterations=3,
                                                                   corr_degraded_weight=4)))
+
+
+def test_init_starts_from_another_checkpoint(tiny, tmp_path):
+    train(_cfg(iterations=2), tiny, tmp_path / "first", progress=False)
+    first = load_checkpoint(tmp_path / "first", "main", "lite")[0]
+    # lr 0: the parameters stay where --init put them (only BN statistics move).
+    train(_cfg(iterations=1, lr=0.0, init=str(tmp_path / "first"), min_overlap=0.2,
+               teacher_forcing=0.0), tiny, tmp_path / "second", progress=False)
+    second = load_checkpoint(tmp_path / "second", "main", "lite")[0]
+    for (name, p), (_, q) in zip(first.named_parameters(), second.named_parameters(),
+                                 strict=True):
+        assert torch.equal(p, q), name
+    with pytest.raises(CheckpointError):
+        train(_cfg(variant="inpainting", init=str(tmp_path / "first")), tiny,
+              tmp_path / "third", progress=False)

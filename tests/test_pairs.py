@@ -74,3 +74,22 @@ def test_pair_errors(tiny):
         CrossPairs(tiny, "train", stride=5)
     with pytest.raises(IndexError):
         CrossPairs(tiny, "val")[10**6]
+
+
+def test_cross_pairs_filtered_by_overlap(tiny, tmp_path):
+    from main_env.data.correspond import episode_motion, pixel_correspondence, view_overlap
+
+    every = CrossPairs(tiny, "train")
+    some = CrossPairs(str(tiny.root), "train", min_overlap=0.4)  # a path works too
+    assert 0 < len(some) < len(every) and set(some.items) <= set(every.items)
+    # The estimate on every 4th pixel tracks the exact pixel-level overlap.
+    for e, t, a, b in every.items[::7]:
+        fa, fb = every._frame(e, t, a), every._frame(e, t, b)
+        motion = episode_motion(every.episodes[e], t, t)
+        exact = np.mean(pixel_correspondence(fa, fb, motion) != 128 * 128)
+        assert abs(view_overlap(fa, fb, motion) - exact) < 0.05
+        assert ((e, t, a, b) in some.items) == (view_overlap(fa, fb, motion) >= 0.4)
+    with pytest.raises(ConfigError, match="min_overlap"):
+        CrossPairs(tiny, "train", min_overlap=1.5)
+    with pytest.raises(ConfigError, match="lower min_overlap"):
+        CrossPairs(tiny, "train", min_overlap=1.0)

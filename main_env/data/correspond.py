@@ -136,3 +136,23 @@ def correspond(episode, view_a: tuple[int, int], view_b: tuple[int, int],
 def overlap_fraction(cell_corr: np.ndarray, num_targets: int) -> float:
     """Fraction of A's cells that match a cell of B."""
     return float(np.mean(cell_corr != num_targets))
+
+
+def view_overlap(a: Frame, b: Frame, motion: ObjectMotion | None = None,
+                 step: int = 4) -> float:
+    """Fraction of A's pixels that B also sees, estimated on every ``step``-th pixel (the
+    same test as :func:`pixel_correspondence`, ``step**2`` times cheaper)."""
+    if step < 1:
+        raise ValueError(f"step must be a positive integer, got {step}")
+    off = step // 2
+    K = a.K.copy()
+    K[0, 0] /= step
+    K[1, 1] /= step
+    # Sub-pixel (i + 0.5) must unproject like full pixel (step * i + off + 0.5).
+    K[0, 2] = (K[0, 2] - off - 0.5 + step / 2) / step
+    K[1, 2] = (K[1, 2] - off - 0.5 + step / 2) / step
+    sub = Frame(a.rgb[off::step, off::step], a.depth[off::step, off::step],
+                a.semantic[off::step, off::step], a.instance[off::step, off::step],
+                a.pose, K, a.t)
+    corr = pixel_correspondence(sub, b, motion)
+    return float(np.mean(corr != no_match(*b.depth.shape)))

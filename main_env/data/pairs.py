@@ -23,10 +23,16 @@ from collections import OrderedDict
 import numpy as np
 import torch
 from torch.utils.data import Dataset as TorchDataset
+from tqdm.auto import tqdm
 
 from main_env.config import derive_rng
 from main_env.data.airsim_map import AirSimMap
-from main_env.data.correspond import cell_correspondence, episode_motion, pixel_correspondence
+from main_env.data.correspond import (
+    cell_correspondence,
+    episode_motion,
+    pixel_correspondence,
+    view_overlap,
+)
 from main_env.data.degrade import DegradationConfig, degrade
 from main_env.data.schema import Frame
 from main_env.data.store import Dataset, Episode
@@ -40,7 +46,7 @@ class _Samples(TorchDataset):
                  degradation: DegradationConfig | None = None, seed: int = 0,
                  stride: int = 4) -> None:
         # A recorded Dataset, an AirSimMap, or a path to a recorded dataset.
-        self.data = data if hasattr(data, "split") else Dataset(data)
+        self.data = Dataset(data) if isinstance(data, (str, os.PathLike)) else data
         self.split = split
         self.episodes: list[Episode] = self.data.split(split)
         self.degradation = degradation or DegradationConfig()
@@ -126,16 +132,32 @@ class SequencePairs(_Samples):
 
 
 class CrossPairs(_Samples):
-    """The Cross split: two different drones at the same t, every ordered pair."""
+    """The Cross split: two different drones at the same t, every ordered pair, or with
+    ``min_overlap`` > 0 only the pairs in which the auxiliary drone sees at least that
+    fraction of the primary's view (estimated on every 4th pixel; for training: most
+    random pairs of a non-rigid swarm barely overlap, so the correspondence loss sees
+    few true matches)."""
 
-    def __init__(self, data, split: str = "train", **kwargs) -> None:
+    def __init__(self, data, split: str = "train", min_overlap: float = 0.0,
+                 progress: bool = False, **kwargs) -> None:
         super().__init__(data, split, **kwargs)
-        for e, ep in enumerate(self.episodes):
-            for t in range(ep.num_steps):
-                for a in range(ep.num_drones):
-                    for b in range(ep.num_drones):
-                        if a != b:
-                            self.items.append((e, t, a, b))
+        if not 0.0 <= min_overlap <= 1.0:
+            raise ConfigError(f"min_overlap must be a fraction in [0, 1], got {min_overlap}")
+        self.min_overlap = float(min_overlap)
+        steps = [(e, t) for e, ep in enumerate(self.episodes) for t in range(ep.num_steps)]
+        for e, t in tqdm(steps, desc="cross pairs: overlap", unit="step",
+                         disable=not (progress and min_overlap > 0)):
+            n = self.episodes[e].num_drones
+            frames = [self._frame(e, t, d) for d in range(n)] if min_overlap > 0 else None
+            for a in range(n):
+                for b in range(n):
+                    if a != b and (frames is None or view_overlap(
+                            frames[a], frames[b], episode_motion(self.episodes[e], t, t))
+                            >= min_overlap):
+                        self.items.append((e, t, a, b))
+        if not self.items:
+            raise ConfigError(f"no Cross pair of the {split!r} episodes overlaps by "
+                              f"{min_overlap}; lower min_overlap")
 
     def __getitem__(self, i: int) -> dict:
         i = self._check_index(i)

@@ -48,6 +48,11 @@ class TrainConfig:
     corr_degraded_weight: float = 1.0
     seed: int = 0
     k: int = 1  # Sequence offset
+    # Cross only: train on the pairs whose views overlap by at least this fraction.
+    min_overlap: float = 0.0
+    # Start from the weights of this checkpoint (same variant and size), e.g. a model
+    # trained on Sequence pairs first: a curriculum from small to wide baselines.
+    init: str | None = None
     # Scheduled teacher forcing (MAIN variants with the correspondence loss only): the
     # share of samples that sample and select with ground-truth correspondences starts at
     # this value and falls linearly to 0 at ``teacher_forcing_until`` x iterations, so the
@@ -66,12 +71,13 @@ class TrainConfig:
 
 
 def make_pairs(data, split: str, part: str, seed: int, degradation: DegradationConfig,
-               k: int = 1):
+               k: int = 1, min_overlap: float = 0.0, progress: bool = False):
     """The pair dataset of ``split`` ("sequence" or "cross") on episodes of ``part``."""
     if split == "sequence":
         return SequencePairs(data, part, k=k, degradation=degradation, seed=seed)
     if split == "cross":
-        return CrossPairs(data, part, degradation=degradation, seed=seed)
+        return CrossPairs(data, part, degradation=degradation, seed=seed,
+                          min_overlap=min_overlap, progress=progress)
     raise ConfigError(f"unknown split {split!r}; expected one of {SPLITS}")
 
 
@@ -99,6 +105,8 @@ def train(cfg: TrainConfig, data: str | os.PathLike | Dataset, out: str | os.Pat
     model = build_model(cfg.variant, cfg.size, (ds.height, ds.width))
     if vgg_weights:
         model.net.load_vgg16_bn(vgg_weights)
+    if cfg.init:
+        model.load_state_dict(load_checkpoint(cfg.init, cfg.variant, cfg.size)[0].state_dict())
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     weights, _ = paths(out)
     state_path = weights.with_suffix(".train.pt")
@@ -118,7 +126,8 @@ def train(cfg: TrainConfig, data: str | os.PathLike | Dataset, out: str | os.Pat
                 opt.load_state_dict(st["optimizer"])
     if start >= cfg.iterations:
         return weights
-    pairs = make_pairs(ds, cfg.split, "train", cfg.seed, cfg.degradation, cfg.k)
+    pairs = make_pairs(ds, cfg.split, "train", cfg.seed, cfg.degradation, cfg.k,
+                       cfg.min_overlap, progress)
     meta = {"train_config": cfg_doc, "dataset": _dataset_id(ds), "split": cfg.split}
     stop = cfg.iterations if max_iterations_this_run is None else min(
         cfg.iterations, start + max_iterations_this_run)
