@@ -143,7 +143,7 @@ def _cmd_model_train(args: argparse.Namespace) -> int:
                       iterations=args.iterations, batch_size=args.batch_size, lr=args.lr,
                       seed=args.seed, corr_weight=args.corr_weight,
                       corr_degraded_weight=args.corr_degraded_weight,
-                      min_overlap=args.min_overlap,
+                      min_overlap=args.min_overlap, checkpoint_every=args.checkpoint_every,
                       init=str(args.init) if args.init else None,
                       degradation=DegradationConfig(kind=args.degradation))
     weights = train(cfg, args.data, args.out, progress=not args.quiet,
@@ -157,13 +157,15 @@ def _cmd_model_eval(args: argparse.Namespace) -> int:
     from main_env.learn.evaluate import evaluate_checkpoint, markdown
 
     result = evaluate_checkpoint(args.ckpt, args.data, split=args.split, part=args.part,
-                                 max_samples=args.samples, progress=not args.quiet)
+                                 max_samples=args.samples, progress=not args.quiet,
+                                 min_overlap=args.min_overlap)
     text = markdown(result)
     print(text)
     if args.out:
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
-        stem = f"{result['variant']}-{args.split}"
+        stem = f"{result['variant']}-{args.split}" + (
+            f"-overlap{round(100 * args.min_overlap)}" if args.min_overlap else "")
         atomic_write_json(out / f"{stem}.json", result)
         atomic_write_bytes(out / f"{stem}.md", text.encode())
         print(f"wrote {out / stem}.json and .md")
@@ -368,6 +370,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="local torchvision vgg16_bn state dict to initialise the encoder")
     t.add_argument("--max-iterations", type=int, default=None,
                    help="stop after this many iterations in this run (resume later)")
+    t.add_argument("--checkpoint-every", type=int, default=100,
+                   help="iterations between checkpoints (a killed run resumes from the last)")
     t.add_argument("--quiet", action="store_true")
     t.set_defaults(func=_cmd_model_train)
     e = msub.add_parser("eval", help="evaluate a checkpoint within the degraded region")
@@ -376,6 +380,9 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--split", default="cross", choices=["sequence", "cross"])
     e.add_argument("--part", default="test", choices=["train", "val", "test"])
     e.add_argument("--samples", type=int, default=1000, help="evaluation pairs (default 1000)")
+    e.add_argument("--min-overlap", type=float, default=0.0,
+                   help="Cross split: evaluate only pairs whose views overlap by at least "
+                        "this fraction")
     e.add_argument("--out", default=None, help="folder for JSON and Markdown results")
     e.add_argument("--quiet", action="store_true")
     e.set_defaults(func=_cmd_model_eval)

@@ -107,3 +107,15 @@ def test_every_readme_python_block_runs(tiny_root, tmp_path, monkeypatch, capsys
                                               f"max_cycles=2)")
         code = code.replace('"data/tiny"', repr(str(tiny_root)))
         exec(compile(code, "README.md", "exec"), {"__name__": "readme"})
+
+
+def test_the_readme_lists_every_config_key():
+    import dataclasses
+
+    from main_env.env.swarm_env import EnvConfig
+
+    keys = set()
+    for row in re.findall(r"^\| (`[^|]+`) \|", README, flags=re.M):
+        keys |= set(re.findall(r"`(\w+)`", row))
+    missing = {f.name for f in dataclasses.fields(EnvConfig)} - keys
+    assert not missing, f"README's config table lacks {sorted(missing)}"

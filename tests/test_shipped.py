@@ -1,7 +1,7 @@
 """The shipped lite checkpoints: small, loadable, and they segment freshly generated test
 episodes (the session's `tiny` test split: a city none of them was trained on).
 
-MAIN's target margin over Inpainting is not met yet (see docs/results/README.md); this
+MAIN's Table I margin over Inpainting is not met (see docs/results/README.md); this
 file guards what the shipped weights do today, so a broken export fails here."""
 
 from __future__ import annotations
@@ -33,3 +33,19 @@ def test_shipped_models_segment_unseen_episodes(tiny):
         assert full["mean_iou"] > 25.0, (variant, full["mean_iou"])
         assert full["class_iou"]["building"] > 60.0 and full["class_iou"]["road"] > 60.0
         assert res["degraded_region"]["mean_iou"] < full["mean_iou"]
+
+
+def test_shipped_main_beats_inpainting_with_the_oracles_peer(tiny):
+    """In the environment, on freshly generated test episodes (a city the weights never
+    saw): fusing the covering peer's features beats the degraded drone's local-only output
+    (Inpainting's role) in its degraded region (measured +2.1 points over 48 degraded
+    agent-steps). Over random Cross pairs it does not (docs/results/README.md): the gain
+    needs the right peer, which is what the environment asks a policy to find."""
+    from main_env import swarm_perception_v0
+    from main_env.policies.base import make_policy
+    from main_env.policies.evaluate import run_episodes
+
+    env = swarm_perception_v0.parallel_env(data=tiny, split="test", degradation_pool=0)
+    r = run_episodes(make_policy("oracle"), env, episodes=8, seed=0)
+    assert r["agent_steps"] == 8 * 6 * 6
+    assert r["gain_degraded"] > 0.5, r

@@ -119,7 +119,35 @@ def read_manifest(root: Path) -> dict:
     for key in ("episodes", "camera", "classes"):
         if key not in manifest:
             raise DatasetError(f"{path} lacks the required key {key!r}")
+    _check_fields(path, "camera", manifest["camera"], _CAMERA_FIELDS)
+    if not isinstance(manifest["episodes"], list):
+        raise DatasetError(f"{path}: 'episodes' must be a list, got "
+                           f"{type(manifest['episodes']).__name__}")
+    for i, entry in enumerate(manifest["episodes"]):
+        _check_fields(path, f"episodes[{i}]", entry, _EPISODE_FIELDS)
     return manifest
+
+
+# What the reader relies on in a manifest (a hand-edited one is checked, not trusted).
+_CAMERA_FIELDS = {"height": int, "width": int}
+_EPISODE_FIELDS = {"name": str, "split": str, "city": int, "steps": int, "drones": int,
+                   "file": str, "sha256": str}
+
+
+def _check_fields(path: Path, where: str, obj: Any, fields: dict[str, type]) -> None:
+    if not isinstance(obj, dict):
+        raise DatasetError(f"{path}: {where} must be an object, got {type(obj).__name__}")
+    for key, kind in fields.items():
+        value = obj.get(key)
+        if not isinstance(value, kind) or isinstance(value, bool) or (
+                kind is int and value < 1 and key != "city"):
+            raise DatasetError(f"{path}: {where}.{key} must be a "
+                               f"{'positive integer' if kind is int else kind.__name__}, "
+                               f"got {value!r}")
+    if "file" in fields and (Path(obj["file"]).name != obj["file"]
+                             or not obj["file"].endswith(".npz")):
+        raise DatasetError(f"{path}: {where}.file must be a shard name in the dataset "
+                           f"folder (episode_NNNN.npz), got {obj['file']!r}")
 
 
 class Shard:

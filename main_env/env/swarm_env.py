@@ -42,6 +42,7 @@ from main_env.data.correspond import cell_correspondence, episode_motion, pixel_
 from main_env.data.degrade import DegradationConfig, Rect, apply, sample_rect
 from main_env.data.schema import Frame, colorize
 from main_env.data.store import Dataset
+from main_env.env import memory
 from main_env.env.cache import ByteLRU
 from main_env.env.comm import (
     LinkConfig,
@@ -222,6 +223,7 @@ class SwarmPerceptionEnv(ParallelEnv):
 
     # ------------------------------------------------------------------ episode
     def reset(self, seed: int | None = None, options: dict | None = None):
+        memory.trim()  # hand the last episode's freed tensors back (bounded RSS)
         if seed is not None:
             self.np_random, self._seed = seeding.np_random(seed)
         cfg = self.config

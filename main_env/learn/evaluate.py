@@ -79,17 +79,20 @@ def evaluate(model: torch.nn.Module, pairs, max_samples: int = 1000, batch_size:
 
 def evaluate_checkpoint(ckpt: str | os.PathLike, data: str | os.PathLike | Dataset,
                         split: str = "cross", part: str = "test", max_samples: int = 1000,
-                        progress: bool = True) -> dict:
-    """Load a checkpoint and evaluate it on ``part`` of ``data`` with ``split`` pairs."""
+                        progress: bool = True, min_overlap: float = 0.0) -> dict:
+    """Load a checkpoint and evaluate it on ``part`` of ``data`` with ``split`` pairs
+    (Cross: only those whose views overlap by ``min_overlap``, if given)."""
     model, meta = load_checkpoint(ckpt)
     ds = data if isinstance(data, Dataset) else Dataset(data)
     train_cfg = meta.get("train_config", {})
     deg = DegradationConfig(**{k: tuple(v) if isinstance(v, list) else v
                                for k, v in train_cfg.get("degradation", {}).items()})
-    pairs = make_pairs(ds, split, part, EVAL_SEED, deg, int(train_cfg.get("k", 1)))
+    pairs = make_pairs(ds, split, part, EVAL_SEED, deg, int(train_cfg.get("k", 1)),
+                       min_overlap=min_overlap)
     result = evaluate(model, pairs, max_samples=max_samples, progress=progress)
     result.update({"checkpoint": str(Path(ckpt)), "variant": meta["variant"],
                    "size": meta["size"], "split": split, "part": part,
+                   "min_overlap": min_overlap,
                    "trained_iterations": meta.get("iteration"),
                    "trained_on": meta.get("split")})
     return result
@@ -97,8 +100,10 @@ def evaluate_checkpoint(ckpt: str | os.PathLike, data: str | os.PathLike | Datas
 
 def markdown(result: dict) -> str:
     """One evaluation as a Markdown table (the paper's columns, then all classes)."""
+    ov = result.get("min_overlap") or 0.0
     lines = [f"# {result['variant']} ({result['size']}) on the {result['split']} split, "
-             f"{result['part']} episodes, {result['samples']} pairs", "",
+             f"{result['part']} episodes, {result['samples']} pairs"
+             + (f" whose views overlap by at least {ov:g}" if ov else ""), "",
              "| region | mean acc | mean IoU | " + " | ".join(PAPER_CLASSES) + " |",
              "|---|---|---|" + "---|" * len(PAPER_CLASSES)]
     for key, name in (("degraded_region", "degraded"), ("full_frame", "full frame")):

@@ -2,12 +2,14 @@
 
 Reads top to bottom: the config, the sampler (batch i is a pure function of the seed and
 i, so a resumed run draws exactly the batches an uninterrupted one would), the loop, and
-checkpointing (weights + metadata atomically, optimizer state beside them, every
-``checkpoint_every`` iterations and at the end).
+checkpointing every ``checkpoint_every`` iterations and at the end: first the resume state
+(iteration, weights, optimizer, run identity) in one atomically replaced file, then the
+public checkpoint (safetensors + JSON), so a run killed at any moment resumes exactly.
 """
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import time
@@ -110,20 +112,8 @@ def train(cfg: TrainConfig, data: str | os.PathLike | Dataset, out: str | os.Pat
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     weights, _ = paths(out)
     state_path = weights.with_suffix(".train.pt")
-    start = 0
     cfg_doc = config_to_dict(cfg)
-    if weights.exists():
-        meta = read_meta(out)
-        if _identity(meta.get("train_config")) != _identity(cfg_doc):
-            raise CheckpointError(f"{weights} holds a run with another training config; "
-                                  f"choose another --out or delete it")
-        loaded, meta = load_checkpoint(out, cfg.variant, cfg.size)
-        model.load_state_dict(loaded.state_dict())
-        start = int(meta.get("iteration", 0))
-        if state_path.exists() and start < cfg.iterations:
-            st = torch.load(state_path, map_location="cpu", weights_only=True)
-            if int(st["iteration"]) == start:
-                opt.load_state_dict(st["optimizer"])
+    start = _resume(cfg, cfg_doc, out, model, opt, state_path)
     if start >= cfg.iterations:
         return weights
     pairs = make_pairs(ds, cfg.split, "train", cfg.seed, cfg.degradation, cfg.k,
@@ -163,6 +153,47 @@ def train(cfg: TrainConfig, data: str | os.PathLike | Dataset, out: str | os.Pat
     return weights
 
 
+def _resume(cfg: TrainConfig, cfg_doc: dict, out, model, opt, state_path: Path) -> int:
+    """Load what a previous run of this config left and return its iteration (0: none).
+
+    The resume state (``.train.pt``: iteration, weights, optimizer, run identity) is one
+    file replaced atomically, so a run killed at any moment resumes from its last state
+    exactly; the public checkpoint beside it is rewritten from that state if the kill tore
+    it. Older runs without weights in their state resume from the checkpoint."""
+    weights, _ = paths(out)
+    want = json.dumps(_identity(cfg_doc), sort_keys=True)
+    st = torch.load(state_path, map_location="cpu", weights_only=True) \
+        if state_path.exists() else None
+    if st is not None and "model" in st:
+        if _identity(json.loads(st["identity"])) != _identity(cfg_doc):
+            raise CheckpointError(f"{state_path} holds a run with another training config; "
+                                  f"choose another --out or delete it")
+        model.load_state_dict(st["model"])
+        opt.load_state_dict(st["optimizer"])
+        start = int(st["iteration"])
+        try:
+            ok = int(load_checkpoint(out, cfg.variant, cfg.size)[1].get("iteration", -1)) \
+                == start
+        except CheckpointError:
+            ok = False
+        if not ok:  # killed between the state and the checkpoint: finish the latter
+            meta = json.loads(st["meta"])
+            save_checkpoint(out, model, {**meta, "iteration": start})
+        return start
+    if not weights.exists():
+        return 0
+    meta = read_meta(out)
+    if json.dumps(_identity(meta.get("train_config")), sort_keys=True) != want:
+        raise CheckpointError(f"{weights} holds a run with another training config; "
+                              f"choose another --out or delete it")
+    loaded, meta = load_checkpoint(out, cfg.variant, cfg.size)
+    model.load_state_dict(loaded.state_dict())
+    start = int(meta.get("iteration", 0))
+    if st is not None and start < cfg.iterations and int(st["iteration"]) == start:
+        opt.load_state_dict(st["optimizer"])
+    return start
+
+
 def _save(out, model, opt, state_path: Path, iteration: int, meta: dict, losses: deque,
           seconds: float) -> None:
     summary = {k: float(np.mean([p[k] for p in losses])) for k in losses[-1]} if losses else {}
@@ -172,10 +203,16 @@ def _save(out, model, opt, state_path: Path, iteration: int, meta: dict, losses:
     except CheckpointError:
         pass
     log = {"seconds": prev.get("seconds", 0.0) + seconds, "recent_loss": summary}
-    save_checkpoint(out, model, {**meta, "iteration": iteration, "train_log": log})
+    full = {**meta, "train_log": log}
+    # The resume state first, in one atomic file; then the public checkpoint.
+    state_path.parent.mkdir(parents=True, exist_ok=True)
     tmp = state_path.with_suffix(".tmp")
-    torch.save({"iteration": iteration, "optimizer": opt.state_dict()}, tmp)
+    torch.save({"iteration": iteration, "model": model.state_dict(),
+                "optimizer": opt.state_dict(),
+                "identity": json.dumps(_identity(meta["train_config"]), sort_keys=True),
+                "meta": json.dumps(full)}, tmp)
     os.replace(tmp, state_path)
+    save_checkpoint(out, model, {**full, "iteration": iteration})
 
 
 def _cell_weight(cfg: TrainConfig, model, mask: torch.Tensor) -> torch.Tensor | None:

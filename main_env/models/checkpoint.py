@@ -85,9 +85,9 @@ def read_meta(stem: str | os.PathLike) -> dict:
         raise CheckpointError(f"checkpoint metadata {info} does not exist (expected beside "
                               f"{weights.name})")
     doc = read_json(info, CheckpointError)
-    if doc.get("format") != FORMAT:
+    if not isinstance(doc, dict) or doc.get("format") != FORMAT:
         raise CheckpointError(f"{info} is not a main-env checkpoint")
-    if doc.get("version", 0) > VERSION:
+    if not isinstance(doc.get("version", 0), int) or doc.get("version", 0) > VERSION:
         raise CheckpointError(f"{info} has checkpoint version {doc['version']}, newer than "
                               f"this main-env reads ({VERSION})")
     return doc

@@ -152,8 +152,7 @@ class SegNet(nn.Module):
             x, idx = F.max_pool2d(x, 2, 2, return_indices=True)
             skips.append((idx, size))
         for stage, (idx, size) in zip(self.dec, reversed(skips), strict=True):
-            x = F.max_unpool2d(x, idx, 2, 2, output_size=size)
-            x = stage(x)
+            x = stage(_unpool(x, idx, size))
         return self.classifier(x)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -204,3 +203,15 @@ class SegNet(nn.Module):
                 for name, t in m.named_buffers(recurse=False):
                     if (id(m), name) in mapping:
                         t.copy_(mapping[(id(m), name)])
+
+
+def _unpool(x: torch.Tensor, idx: torch.Tensor, size) -> torch.Tensor:
+    """Max-unpooling by the pooling switches ``idx``. Under
+    ``torch.use_deterministic_algorithms(True)`` (where PyTorch refuses max_unpool2d) the
+    same scatter is done with ``scatter_``, equal bit for bit: every switch points into
+    its own pooling window, so no two values land on one output."""
+    if not torch.are_deterministic_algorithms_enabled():
+        return F.max_unpool2d(x, idx, 2, 2, output_size=size)
+    b, c = x.shape[:2]
+    out = x.new_zeros(b, c, size[0] * size[1])
+    return out.scatter_(2, idx.reshape(b, c, -1), x.reshape(b, c, -1)).view(b, c, *size)

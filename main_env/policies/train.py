@@ -97,6 +97,7 @@ def train_ppo(cfg: PPOConfig, out: str | os.PathLike, progress: bool = True,
                     policy_kwargs=policy_kwargs(), device="cpu", verbose=0,
                     tensorboard_log=logdir)
     t0 = time.perf_counter()
+    resumed_from = int(model.num_timesteps)
     bar = _progress(cfg.timesteps, model.num_timesteps, progress)
     while model.num_timesteps < cfg.timesteps:
         chunk = min(cfg.save_every, cfg.timesteps - model.num_timesteps)
@@ -108,6 +109,7 @@ def train_ppo(cfg: PPOConfig, out: str | os.PathLike, progress: bool = True,
                                                "train_config": _doc(cfg)})
         atomic_write_json(run_doc, {"identity": _identity(cfg),
                                     "timesteps": int(model.num_timesteps),
+                                    "resumed_from": resumed_from,
                                     "seconds_this_run": time.perf_counter() - t0})
         if max_seconds is not None and time.perf_counter() - t0 > max_seconds:
             break
