@@ -267,13 +267,12 @@ def test_broken_checkpoints_raise_checkpoint_error(model, tmp_path):
         "missing weights": lambda: weights.unlink(),
         "a pickle instead": lambda: weights.write_bytes(b"\x80\x04K\x01."),
     }
-    for name, breaks in cases.items():
+    for breaks in cases.values():
         weights.write_bytes(good_w)
         meta.write_text(good_m)
         breaks()
         with pytest.raises(CheckpointError):
             load_checkpoint(stem, "main", "lite")
-        assert name
 
 
 def test_shards_are_plain_zips_of_npy_members(tiny_root):
@@ -311,7 +310,7 @@ def test_faults_run_to_the_end_with_exact_accounting(make, faults):
                 assert np.isfinite(i["miou"])
                 if not i["delivered"]:  # nothing usable arrived: the local output
                     assert i["miou"] == i["miou_local"]
-        assert steps == env.config.max_cycles or steps > 0
+        assert steps == env._length  # ran to the end of its window
 
 
 # ----------------------------------------------------------------- determinism
