@@ -1,11 +1,17 @@
-"""Shared fixtures: the `tiny` dataset is recorded once per test session."""
+"""Shared fixtures: the `tiny` dataset (recorded once per session), a random-weight lite
+MAIN and an environment factory over both."""
 
 from __future__ import annotations
 
-import pytest
+from functools import partial
 
+import pytest
+import torch
+
+from main_env import swarm_perception_v0 as sp
 from main_env.data.generate import generate, preset_config
 from main_env.data.store import Dataset
+from main_env.models.variants import build_model
 
 
 @pytest.fixture(scope="session")
@@ -18,6 +24,19 @@ def tiny_root(tmp_path_factory):
 @pytest.fixture(scope="session")
 def tiny(tiny_root):
     return Dataset(tiny_root)
+
+
+@pytest.fixture(scope="session")
+def model():
+    """A lite MAIN with seeded random weights: the environment's cost without training."""
+    torch.manual_seed(0)
+    return build_model("main", "lite").eval()
+
+
+@pytest.fixture
+def make(tiny, model):
+    """parallel_env on the tiny dataset with that model; keyword arguments are config."""
+    return partial(sp.parallel_env, data=tiny, model=model)
 
 
 @pytest.fixture(autouse=True)

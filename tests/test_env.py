@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import pickle
 import types
-from functools import partial
 
 import numpy as np
 import pytest
@@ -14,17 +13,6 @@ from pettingzoo.test import api_test, max_cycles_test, parallel_api_test, render
 from main_env import swarm_perception_v0 as sp
 from main_env.errors import ActionError, ConfigError
 from main_env.models.variants import build_model
-
-
-@pytest.fixture(scope="session")
-def model():
-    torch.manual_seed(0)
-    return build_model("main", "lite").eval()
-
-
-@pytest.fixture
-def make(tiny, model):
-    return partial(sp.parallel_env, data=tiny, model=model)
 
 
 def rollout(env, seed, episodes=2, action_seed=0):

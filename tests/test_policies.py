@@ -7,19 +7,11 @@ import json
 
 import numpy as np
 import pytest
-import torch
 
 from main_env import swarm_perception_v0 as sp
 from main_env.errors import CheckpointError, ConfigError
-from main_env.models.variants import build_model
 from main_env.policies.base import make_policy, to_env_action
 from main_env.policies.evaluate import evaluate_policies, run_episodes
-
-
-@pytest.fixture(scope="module")
-def model():
-    torch.manual_seed(0)
-    return build_model("main", "lite").eval()
 
 
 @pytest.fixture

@@ -11,7 +11,6 @@ import subprocess
 import sys
 import time
 import zipfile
-from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -20,26 +19,13 @@ import torch
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from main_env import swarm_perception_v0 as sp
 from main_env.cli import main
 from main_env.data.store import Dataset
 from main_env.errors import ActionError, CheckpointError, DatasetError
 from main_env.models.checkpoint import load_checkpoint, save_checkpoint
-from main_env.models.variants import build_model
 
 HERE = Path(__file__).resolve().parent
 CLI = [sys.executable, "-c", "import sys; from main_env.cli import main; sys.exit(main())"]
-
-
-@pytest.fixture(scope="module")
-def model():
-    torch.manual_seed(0)
-    return build_model("main", "lite").eval()
-
-
-@pytest.fixture
-def make(tiny, model):
-    return partial(sp.parallel_env, data=tiny, model=model)
 
 
 # ----------------------------------------------------------------- bounded memory
