@@ -186,6 +186,25 @@ def _cmd_model_table(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_model_figure(args: argparse.Namespace) -> int:
+    from main_env.errors import ConfigError
+    from main_env.learn.figure import qualitative
+
+    ckpts = {}
+    for spec in args.model:
+        name, sep, path = spec.partition("=")
+        if not sep or not name or not path:
+            raise ConfigError(f"--model {spec!r}: expected TITLE=CHECKPOINT, e.g. "
+                              f"MAIN=runs/table1/main-sequence")
+        ckpts[name] = path
+    doc = qualitative(ckpts, args.data, args.out, split=args.split, samples=args.samples,
+                      min_overlap=args.min_overlap)
+    for name, vals in doc["degraded_region_miou"].items():
+        print(f"{name}: " + ", ".join(f"{v:.1f}" for v in vals))
+    print(f"wrote {args.out}")
+    return 0
+
+
 def _env_from_args(args: argparse.Namespace, **extra):
     from main_env import swarm_perception_v0
 
@@ -400,6 +419,18 @@ def build_parser() -> argparse.ArgumentParser:
                          "main/sequence); default every missing row, cheapest first")
     tb.add_argument("--quiet", action="store_true")
     tb.set_defaults(func=_cmd_model_table)
+
+    fg = msub.add_parser("figure", help="degraded primary, auxiliary, truth and each "
+                         "model's output for a few test pairs (the paper's Figure 1)")
+    fg.add_argument("--data", required=True)
+    fg.add_argument("--model", action="append", required=True, metavar="TITLE=CKPT",
+                    help="a column: its title and checkpoint (repeat, in column order)")
+    fg.add_argument("--split", default="cross", choices=["sequence", "cross"])
+    fg.add_argument("--samples", type=int, default=4, help="rows (default 4)")
+    fg.add_argument("--min-overlap", type=float, default=0.0,
+                    help="Cross split: only pairs whose views overlap by this fraction")
+    fg.add_argument("--out", default="docs/results/qualitative.png")
+    fg.set_defaults(func=_cmd_model_figure)
 
     en = sub.add_parser("env", help="run the swarm_perception_v0 environment")
     esub = en.add_subparsers(dest="env_command", metavar="ACTION")

@@ -118,3 +118,21 @@ def test_init_starts_from_another_checkpoint(tiny, tmp_path):
     with pytest.raises(CheckpointError):
         train(_cfg(variant="inpainting", init=str(tmp_path / "first")), tiny,
               tmp_path / "third", progress=False)
+
+
+def test_qualitative_figure_scores_what_evaluation_scores(tiny, tmp_path):
+    from main_env.errors import ConfigError
+    from main_env.learn.figure import qualitative
+    from main_env.models.checkpoint import shipped_checkpoint
+
+    ckpts = {"Inpainting": shipped_checkpoint("inpainting"), "MAIN": shipped_checkpoint("main")}
+    doc = qualitative(ckpts, tiny, tmp_path / "fig.png", split="cross", samples=1, pool=1)
+    assert (tmp_path / "fig.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert doc["pairs"] == [0]
+    for name, ckpt in ckpts.items():
+        res = evaluate_checkpoint(ckpt, tiny, split="cross", max_samples=1, progress=False)
+        assert doc["degraded_region_miou"][name][0] == pytest.approx(
+            res["degraded_region"]["mean_iou"])
+    with pytest.raises(ConfigError, match="no checkpoints"):
+        qualitative({}, tiny, tmp_path / "none.png")
+    assert not (tmp_path / "none.png").exists()
