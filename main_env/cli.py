@@ -147,7 +147,11 @@ def _cmd_model_train(args: argparse.Namespace) -> int:
                       init=str(args.init) if args.init else None,
                       degradation=DegradationConfig(kind=args.degradation))
     weights = train(cfg, args.data, args.out, progress=not args.quiet,
-                    vgg_weights=args.vgg_weights, max_iterations_this_run=args.max_iterations)
+                    vgg_weights=args.vgg_weights, max_iterations_this_run=args.max_iterations,
+                    device=args.device)
+    from main_env.learn.train import distributed
+    if distributed()[0] != 0:
+        return 0
     print(f"checkpoint: {weights} (+ {weights.with_suffix('.json').name})")
     return 0
 
@@ -391,6 +395,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="stop after this many iterations in this run (resume later)")
     t.add_argument("--checkpoint-every", type=int, default=100,
                    help="iterations between checkpoints (a killed run resumes from the last)")
+    t.add_argument("--device", default="auto",
+                   help="auto (CUDA if available), cpu or cuda[:i]; under torchrun each "
+                        "process takes cuda:LOCAL_RANK")
     t.add_argument("--quiet", action="store_true")
     t.set_defaults(func=_cmd_model_train)
     e = msub.add_parser("eval", help="evaluate a checkpoint within the degraded region")

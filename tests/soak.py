@@ -25,12 +25,26 @@ def rss_mb() -> float:
         return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
 
 
+def rss_parts_mb() -> dict:
+    """Resident memory split as the kernel counts it: anonymous (heap, tensors), file-
+    backed (mapped libraries and files), shared memory."""
+    out = {}
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith(("RssAnon", "RssFile", "RssShmem")):
+                name, kb = line.split(":")
+                out[name.strip()] = int(kb.split()[0]) / 1024
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("data")
     ap.add_argument("--agent-steps", type=int, default=20000)
     ap.add_argument("--cache-mb", type=float, default=16.0)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--series", type=int, default=0,
+                    help="also record RSS parts and cache bytes every this many agent-steps")
     args = ap.parse_args()
     torch.manual_seed(0)
     torch.set_num_threads(1)
@@ -44,6 +58,8 @@ def main() -> None:
     steps = episodes = 0
     peak_cache = 0
     warm_rss = None
+    series = []
+    next_sample = args.series
     t0 = time.perf_counter()
     while steps < args.agent_steps:
         env.reset(seed=int(rng.integers(2**31)))
@@ -54,6 +70,11 @@ def main() -> None:
             peak_cache = max(peak_cache, sum(c.bytes for c in caches))
             if warm_rss is None and steps >= args.agent_steps // 10:
                 warm_rss = rss_mb()
+            if args.series and steps >= next_sample:
+                next_sample += args.series
+                series.append({"agent_steps": steps, "rss_mb": rss_mb(),
+                               "cache_mb": sum(c.bytes for c in caches) / 2**20,
+                               "entries": sum(len(c) for c in caches), **rss_parts_mb()})
     print(json.dumps({
         "agent_steps": steps, "episodes": episodes, "seconds": time.perf_counter() - t0,
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
@@ -61,7 +82,8 @@ def main() -> None:
         "peak_cache_bytes": peak_cache, "cache_limit_bytes": limit,
         "evictions": sum(c.evictions for c in caches),
         "open_shards": len(env.dataset._open),
-        "max_open_shards": env.dataset.max_open_shards}))
+        "max_open_shards": env.dataset.max_open_shards, "rss_end_parts_mb": rss_parts_mb(),
+        **({"series": series} if series else {})}))
 
 
 if __name__ == "__main__":

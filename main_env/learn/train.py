@@ -5,10 +5,18 @@ i, so a resumed run draws exactly the batches an uninterrupted one would), the l
 checkpointing every ``checkpoint_every`` iterations and at the end: first the resume state
 (iteration, weights, optimizer, run identity) in one atomically replaced file, then the
 public checkpoint (safetensors + JSON), so a run killed at any moment resumes exactly.
+
+Under ``torchrun --nproc_per_node K`` the same loop runs data-parallel with torch's
+DistributedDataParallel (gloo on CPU, nccl on GPU): every rank draws the same global batch
+of iteration i and trains on its own slice of it (rank r takes samples r, r + K, ...), so
+the global batch, the resume points and the checkpoints are those of a one-process run;
+gradients are averaged across ranks, BatchNorm statistics are per rank (as DDP does
+without SyncBatchNorm). Rank 0 alone writes; all ranks resume from the same state.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import os
@@ -95,13 +103,59 @@ def _lr(cfg: TrainConfig, it: int) -> float:
     return cfg.lr * warm * 0.5 * (1 + math.cos(math.pi * it / cfg.iterations))
 
 
+def distributed() -> tuple[int, int]:
+    """(rank, world size) of this process: torchrun's, with the process group started
+    (nccl where CUDA is available, gloo otherwise); (0, 1) outside torchrun."""
+    if int(os.environ.get("WORLD_SIZE", "1")) <= 1:
+        return 0, 1
+    import torch.distributed as dist
+    if not dist.is_initialized():
+        dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
+    return dist.get_rank(), dist.get_world_size()
+
+
+def _device(device: str | None, world: int) -> torch.device:
+    if device in (None, "auto"):
+        if not torch.cuda.is_available():
+            return torch.device("cpu")
+        local = int(os.environ.get("LOCAL_RANK", "0")) if world > 1 else 0
+        return torch.device("cuda", local)
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise ConfigError(f"--device {device}: CUDA is not available on this machine; "
+                          f"expected cpu or auto")
+    return torch.device(device)
+
+
+def _barrier(world: int) -> None:
+    if world > 1:
+        torch.distributed.barrier()
+
+
+def state_digest(model: torch.nn.Module) -> str:
+    """sha256 over a model's parameters and buffers (names, dtypes, bytes)."""
+    h = hashlib.sha256()
+    for k, v in model.state_dict().items():
+        t = v.detach().cpu().contiguous()
+        h.update(k.encode())
+        h.update(str(t.dtype).encode())
+        h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes())
+    return h.hexdigest()
+
+
 def train(cfg: TrainConfig, data: str | os.PathLike | Dataset, out: str | os.PathLike,
           progress: bool = True, vgg_weights: str | None = None,
-          max_iterations_this_run: int | None = None) -> Path:
+          max_iterations_this_run: int | None = None, device: str | None = None) -> Path:
     """Train ``cfg`` on ``data`` into checkpoint ``out``; resumes if ``out`` exists.
 
     ``max_iterations_this_run`` stops early (resumable later), for time-boxed sessions.
+    Launched by torchrun, trains data-parallel (module docstring). ``device``: "auto"
+    (CUDA if available, the default), "cpu" or "cuda[:i]".
     """
+    rank, world = distributed()
+    if cfg.batch_size % world:
+        raise ConfigError(f"batch_size {cfg.batch_size} does not split over {world} "
+                          f"processes; expected a multiple of the process count")
+    dev = _device(device, world)
     ds = data if isinstance(data, Dataset) else Dataset(data)
     torch.manual_seed(cfg.seed)
     model = build_model(cfg.variant, cfg.size, (ds.height, ds.width))
@@ -109,31 +163,44 @@ def train(cfg: TrainConfig, data: str | os.PathLike | Dataset, out: str | os.Pat
         model.net.load_vgg16_bn(vgg_weights)
     if cfg.init:
         model.load_state_dict(load_checkpoint(cfg.init, cfg.variant, cfg.size)[0].state_dict())
+    model.to(dev)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     weights, _ = paths(out)
     state_path = weights.with_suffix(".train.pt")
     cfg_doc = config_to_dict(cfg)
-    start = _resume(cfg, cfg_doc, out, model, opt, state_path)
+    if rank == 0:  # may finish a torn checkpoint: one writer
+        start = _resume(cfg, cfg_doc, out, model, opt, state_path)
+    _barrier(world)
+    if rank != 0:
+        start = _resume(cfg, cfg_doc, out, model, opt, state_path, repair=False)
     if start >= cfg.iterations:
         return weights
+    net = model
+    if world > 1:
+        net = torch.nn.parallel.DistributedDataParallel(
+            model, device_ids=[dev.index] if dev.type == "cuda" else None,
+            find_unused_parameters=False)
     pairs = make_pairs(ds, cfg.split, "train", cfg.seed, cfg.degradation, cfg.k,
                        cfg.min_overlap, progress)
-    meta = {"train_config": cfg_doc, "dataset": _dataset_id(ds), "split": cfg.split}
+    meta = {"train_config": cfg_doc, "dataset": _dataset_id(ds), "split": cfg.split,
+            "processes": world, "device": dev.type}
     stop = cfg.iterations if max_iterations_this_run is None else min(
         cfg.iterations, start + max_iterations_this_run)
     bar = tqdm(total=cfg.iterations, initial=start, desc=f"train {cfg.variant}/{cfg.split}",
-               unit="it", disable=not progress)
+               unit="it", disable=not progress or rank != 0)
     model.train()
     t_last, losses = time.perf_counter(), deque(maxlen=50)
     try:
         for it in range(start, stop):
             rng = derive_rng(cfg.seed, 3, it)
             idx = rng.integers(0, len(pairs), cfg.batch_size)
-            batch = default_collate([pairs[int(i)] for i in idx])
+            forced = _forcing(cfg, model, it, idx, rng)
+            batch = default_collate([pairs[int(i)] for i in idx[rank::world]])
+            batch = {k: v.to(dev) for k, v in batch.items()}
             primary, aux = model_inputs(cfg.variant, batch)
             for g in opt.param_groups:
                 g["lr"] = _lr(cfg, it)
-            out_ = model(primary, aux, **_forcing(cfg, model, it, batch, rng))
+            out_ = net(primary, aux, **_forced(forced, batch, rank, world))
             loss, parts = compute_loss(model, out_, batch["label"], batch["corr"],
                                        cfg.seg_weight, cfg.corr_weight,
                                        _cell_weight(cfg, model, batch["mask"]))
@@ -146,14 +213,31 @@ def train(cfg: TrainConfig, data: str | os.PathLike | Dataset, out: str | os.Pat
             done = it + 1
             if done % cfg.checkpoint_every == 0 or done == stop:
                 now = time.perf_counter()
-                _save(out, model, opt, state_path, done, meta, losses, now - t_last)
+                if world > 1:
+                    meta["rank_digests"] = _gather_digests(model, world)
+                if rank == 0:
+                    _save(out, model, opt, state_path, done, meta, losses, now - t_last)
+                _barrier(world)
                 t_last = now
     finally:
         bar.close()
     return weights
 
 
-def _resume(cfg: TrainConfig, cfg_doc: dict, out, model, opt, state_path: Path) -> int:
+def _gather_digests(model: torch.nn.Module, world: int) -> list[str]:
+    """Every rank's ``state_digest``, in rank order (they must agree under DDP). Rank 0's
+    buffers (BatchNorm statistics, which each rank updates from its own slice) are first
+    broadcast, as DDP does at the start of every forward, so the ranks hold the state
+    rank 0 saves."""
+    for b in model.buffers():
+        torch.distributed.broadcast(b, 0)
+    out: list = [None] * world
+    torch.distributed.all_gather_object(out, state_digest(model))
+    return out
+
+
+def _resume(cfg: TrainConfig, cfg_doc: dict, out, model, opt, state_path: Path,
+            repair: bool = True) -> int:
     """Load what a previous run of this config left and return its iteration (0: none).
 
     The resume state (``.train.pt``: iteration, weights, optimizer, run identity) is one
@@ -176,7 +260,7 @@ def _resume(cfg: TrainConfig, cfg_doc: dict, out, model, opt, state_path: Path) 
                 == start
         except CheckpointError:
             ok = False
-        if not ok:  # killed between the state and the checkpoint: finish the latter
+        if not ok and repair:  # killed between the state and the checkpoint: finish it
             meta = json.loads(st["meta"])
             save_checkpoint(out, model, {**meta, "iteration": start})
         return start
@@ -225,18 +309,27 @@ def _cell_weight(cfg: TrainConfig, model, mask: torch.Tensor) -> torch.Tensor | 
     return 1.0 + (cfg.corr_degraded_weight - 1.0) * cells
 
 
-def _forcing(cfg: TrainConfig, model, it: int, batch: dict, rng) -> dict:
-    """The ``forced_corr`` argument of this iteration (empty for non-MAIN variants)."""
+def _forcing(cfg: TrainConfig, model, it: int, idx: np.ndarray, rng) -> np.ndarray | None:
+    """Which samples of the global batch ``idx`` are teacher-forced this iteration (None
+    for variants without it). Drawn for the whole batch, so every rank draws alike."""
     main_cfg = getattr(model, "cfg", None)
     if not isinstance(main_cfg, MainConfig):
-        return {}
+        return None
     if not main_cfg.sim_loss or cfg.teacher_forcing <= 0:
-        return {}  # NoSimLoss never sees ground-truth correspondences
+        return None  # NoSimLoss never sees ground-truth correspondences
     p = cfg.teacher_forcing * max(0.0, 1.0 - it / (cfg.teacher_forcing_until * cfg.iterations))
+    return rng.random(len(idx)) < p
+
+
+def _forced(on: np.ndarray | None, batch: dict, rank: int, world: int) -> dict:
+    """The ``forced_corr`` argument for this rank's slice of the batch."""
+    if on is None:
+        return {}
     corr = batch["corr"]
     corr = corr[:, None] if corr.dim() == 3 else corr
-    on = torch.from_numpy(rng.random(corr.shape[0]) < p)
-    return {"forced_corr": torch.where(on[:, None, None, None], corr, torch.full_like(corr, -1))}
+    mine = torch.from_numpy(on[rank::world]).to(corr.device)
+    return {"forced_corr": torch.where(mine[:, None, None, None], corr,
+                                       torch.full_like(corr, -1))}
 
 
 def _identity(cfg_doc: dict | None) -> dict | None:
