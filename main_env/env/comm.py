@@ -90,6 +90,14 @@ def apply_codec(x: torch.Tensor, codec: str) -> torch.Tensor:
     raise ConfigError(f"unknown codec {codec!r}; expected one of {CODECS}")
 
 
+def apply_key_codec(keys: np.ndarray, codec: str) -> np.ndarray:
+    """What a receiver gets for keys float32 (..., D) sent with ``codec`` (int8: one range
+    per key)."""
+    keys = np.asarray(keys, np.float32)
+    x = torch.from_numpy(np.ascontiguousarray(keys)).reshape(-1, 1, 1, keys.shape[-1])
+    return apply_codec(x, codec).reshape(keys.shape).numpy()
+
+
 def grant(requests: np.ndarray, message_bytes: int, link: LinkConfig,
           budgets: np.ndarray | None = None) -> np.ndarray:
     """Apply the budget rule. requests: bool (N, N) with requests[a, b] = a asks b (the

@@ -53,6 +53,28 @@ def _base(h: int, w: int) -> np.ndarray:
     return _BASES[(h, w)]
 
 
+def fuse(model: MAIN, fa: torch.Tensor, own: list, received: list) -> tuple:
+    """One receiver's MAIN fusion of what arrived (shared by the environment and the
+    distributed swarm runtime, so both compute the same thing).
+
+    fa: its features (1, K, Hs, Ws); own: its encoder's skips [(indices (1, C, h, w),
+    size)]; received: per message, in message order, (features as received (1, K, Hs, Ws),
+    match index (1, Hs, Ws) int64, match score (1, Hs, Ws), no-match probability
+    (1, Hs, Ws), the sender's switch codes per local stage int64 (1, C, h, w), or None
+    unless ``switches="peer"``). Returns (fused features, skips for the decoder)."""
+    aligned = [MAIN.gather(fb, index) for fb, index, *_ in received]
+    f, src = MAIN.select(fa, aligned, [r[2] for r in received], [r[3] for r in received])
+    if not (src > 0).any():
+        return f, own
+    if model.cfg.switches == "peer" and received:
+        codes = [MAIN.gather_codes(r[4], r[1]) for r in received]
+        stacked = [torch.stack([c[k] for c in codes], 1) for k in range(len(own))]
+        return f, peer_switches(own, src, stacked)
+    if model.cfg.switches == "reset":
+        return f, reset_switches(own, src > 0)
+    return f, own
+
+
 class PerceptionService:
     """Cached, batched MAIN for many agents. ``cache_mb`` bounds all cached results."""
 
@@ -110,13 +132,6 @@ class PerceptionService:
                         self._encode_skips(key, image_of)]
         return [torch.from_numpy(code).long()[None] for code, _ in hit[1]]
 
-    def _replaced(self, skips: list, source: torch.Tensor) -> list:
-        """The receiver's skips as the model's ``switches`` option treats peer-fed cells
-        when no peer switches apply ("reset"; "own" keeps them)."""
-        if self.model.cfg.switches == "reset":
-            return reset_switches(skips, source > 0)
-        return skips
-
     @torch.no_grad()
     def _encode_skips(self, key, image_of) -> list:
         img = torch.from_numpy(image_of(key)[None]).permute(0, 3, 1, 2).contiguous()
@@ -138,6 +153,7 @@ class PerceptionService:
         if missing:
             pooled = self.pooled_keys(self.features(missing, image_of), grid)
             for k, row in zip(missing, pooled, strict=True):
+                row = row.copy()  # not a view of the batch (see segment)
                 self.cache.put(("k", grid, k), row)
                 out[k] = row
         return np.stack([out[k] for k in frames])
@@ -185,26 +201,15 @@ class PerceptionService:
             fused, skips = [], []
             peer = self.model.cfg.switches == "peer"
             for a, msgs in todo:
-                fa = feats[a][None]
-                aligned, best, nomatch, codes = [], [], [], []
+                received = []
                 for m in msgs:
                     index, b, nm = matches[(a, m)]
-                    fb = self.received(feats[m[0]], m[1], m[2])[None]
-                    aligned.append(MAIN.gather(fb, index[None]))
-                    best.append(b[None])
-                    nomatch.append(nm[None])
-                    if peer:
-                        codes.append(MAIN.gather_codes(self._codes(m[0], image_of),
-                                                       index[None]))
-                f, src = MAIN.select(fa, aligned, best, nomatch)
+                    received.append((self.received(feats[m[0]], m[1], m[2])[None], index[None],
+                                     b[None], nm[None],
+                                     self._codes(m[0], image_of) if peer else None))
+                own = [(i[None], size) for i, size in self._skips(a, image_of)]
+                f, own = fuse(self.model, feats[a][None], own, received)
                 fused.append(f)
-                own = self._skips(a, image_of)
-                own = [(i[None], size) for i, size in own]
-                if peer and msgs and (src > 0).any():
-                    stacked = [torch.stack([c[k] for c in codes], 1) for k in range(len(own))]
-                    own = peer_switches(own, src, stacked)
-                elif (src > 0).any():
-                    own = self._replaced(own, src)
                 skips.append(own)
             batched = [(torch.cat([s[i][0] for s in skips]), skips[0][i][1])
                        for i in range(len(skips[0]))]
@@ -212,6 +217,9 @@ class PerceptionService:
             self.counts["decoded"] += len(todo)
             preds = logits.argmax(1).to(torch.uint8).numpy()
             for job, pred in zip(todo, preds, strict=True):
+                # A row of the batch would keep the whole batch alive while the cache
+                # counts one row: own the copy, so the cache's bound is the memory's.
+                pred = pred.copy()
                 self.cache.put(("seg",) + job, pred)
                 results[job] = pred
         return [results[(a, tuple(sorted(msgs, key=repr)))] for a, msgs in jobs]

@@ -46,6 +46,7 @@ from main_env.env import memory
 from main_env.env.cache import ByteLRU
 from main_env.env.comm import (
     LinkConfig,
+    apply_key_codec,
     drop,
     feature_bytes,
     grant,
@@ -359,6 +360,8 @@ class SwarmPerceptionEnv(ParallelEnv):
         t = self._t
         keys = [self._frame_key(d, t) for d in range(self.n)]
         pooled = self.perception.keys(keys, self._image, self.config.key_grid)
+        # A peer's key arrives through the key codec (the bytes counted are that codec's).
+        heard = apply_key_codec(pooled, self.config.key_codec)
         budget = np.array([1.0 if self.link.bandwidth_budget is None else
                            min(1.0, self.link.bandwidth_budget / self.max_step_bytes)],
                           np.float32)
@@ -366,7 +369,7 @@ class SwarmPerceptionEnv(ParallelEnv):
         for i, a in enumerate(self.agents):
             peers = list(self._peers[a])
             obs[a] = {"image": self._image(keys[i]).copy(),
-                      "peer_keys": pooled[peers],
+                      "peer_keys": heard[peers],
                       "own_key": pooled[i].copy(),
                       "budget": budget.copy()}
         return obs

@@ -1,0 +1,356 @@
+"""The distributed swarm runtime: one process per drone, real messages between them.
+
+Each drone process owns its camera (the recorded episode's frames, degraded as the
+environment degrades them for the same seed), its own MAIN, and two ZeroMQ sockets on
+TCP (loopback by default): a ROUTER that answers peers' requests, and a DEALER per peer
+for its own requests. Per timestep a drone
+
+1. encodes its image and publishes its features, pooling-switch codes and key;
+2. asks every peer for its key (the handshake), builds the observation the environment
+   would give it, and lets its policy choose whom to ask;
+3. requests those peers' features, serialized with the environment's codec (fp32, fp16
+   or int8, as bytes on the wire; switch codes packed 2 bits each), waiting at most
+   ``timeout_s`` for each;
+4. aligns what arrived with MAIN, fuses (``perception.fuse``, the environment's own code)
+   and decodes locally.
+
+A peer that does not answer in time (killed, hung) is skipped: the drone fuses what did
+arrive, or keeps its local output. Every drone logs the bytes it put on and took off the
+wire and each request's latency; its segmentations are written per timestep, and equal
+the environment's for the same episode, policy and codec (tests/test_swarm.py).
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import os
+import threading
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from main_env.errors import ConfigError
+
+#: Wire names of the codecs (the environment's ``codec`` values).
+DTYPES = {"fp32": np.float32, "fp16": np.float16}
+
+
+@dataclass(frozen=True)
+class SwarmConfig:
+    data: str | None = None  # a recorded dataset; None: the demo preset
+    split: str = "test"
+    seed: int = 0  # the environment's reset seed: episode, degraded drones, rectangles
+    steps: int = 4
+    policy: str = "allcomm"  # a deployable policy: nocomm, allcomm, handshake:DIR, ppo:DIR
+    codec: str = "fp16"
+    timeout_s: float = 5.0
+    host: str = "127.0.0.1"
+    # Fault injection: drone -> timestep at which its process dies (os._exit, no goodbye).
+    kill: dict = field(default_factory=dict)
+    env: dict = field(default_factory=dict)  # further EnvConfig keywords
+
+    def env_config(self) -> dict:
+        return {"data": self.data, "split": self.split, "max_cycles": self.steps,
+                "codec": self.codec, **self.env}
+
+
+# ---------------------------------------------------------------------- wire format
+def pack_codes(codes: np.ndarray) -> bytes:
+    """uint8 codes 0..3 -> 2 bits each (the environment counts 2 bits per switch)."""
+    flat = codes.reshape(-1).astype(np.uint8)
+    pad = (-flat.size) % 4
+    flat = np.concatenate([flat, np.zeros(pad, np.uint8)]) if pad else flat
+    q = flat.reshape(-1, 4)
+    return (q[:, 0] | (q[:, 1] << 2) | (q[:, 2] << 4) | (q[:, 3] << 6)).astype(np.uint8).tobytes()
+
+
+def unpack_codes(blob: bytes, shape: tuple) -> np.ndarray:
+    b = np.frombuffer(blob, np.uint8)
+    q = np.stack([(b >> s) & 3 for s in (0, 2, 4, 6)], 1).reshape(-1)
+    return q[:int(np.prod(shape))].reshape(shape)
+
+
+def encode_features(f: torch.Tensor, codec: str) -> list[bytes]:
+    """Features (K, Hs, Ws) float32 as the codec sends them: frames of bytes."""
+    if codec in DTYPES:
+        return [f.numpy().astype(DTYPES[codec]).tobytes()]
+    if codec == "int8":  # per-channel affine, as comm.apply_codec
+        flat = f.flatten(-2)
+        lo = flat.amin(-1, keepdim=True)
+        hi = flat.amax(-1, keepdim=True)
+        scale = (hi - lo).clamp_min(1e-8) / 255.0
+        q = torch.round((flat - lo) / scale).clamp(0, 255).to(torch.uint8)
+        return [q.numpy().tobytes(), lo.numpy().tobytes(), scale.numpy().tobytes()]
+    raise ConfigError(f"unknown codec {codec!r}; expected fp32, fp16 or int8")
+
+
+def decode_features(frames: list[bytes], codec: str, shape: tuple) -> torch.Tensor:
+    """The receiver's float32 features; equal to ``comm.apply_codec`` of the sent ones."""
+    if codec in DTYPES:
+        x = np.frombuffer(frames[0], DTYPES[codec]).reshape(shape)
+        return torch.from_numpy(x.astype(np.float32))
+    k = shape[0]
+    q = torch.from_numpy(np.frombuffer(frames[0], np.uint8).reshape(k, -1).copy()).float()
+    lo = torch.from_numpy(np.frombuffer(frames[1], np.float32).reshape(k, 1).copy())
+    scale = torch.from_numpy(np.frombuffer(frames[2], np.float32).reshape(k, 1).copy())
+    return (q * scale + lo).view(shape)
+
+
+# ---------------------------------------------------------------------- one drone
+class _Outbox:
+    """What a drone has published per timestep, for its server thread to answer from."""
+
+    def __init__(self) -> None:
+        self.items: dict[int, dict] = {}
+        self.lock = threading.Lock()
+
+    def put(self, t: int, item: dict) -> None:
+        with self.lock:
+            self.items[t] = item
+            for old in [s for s in self.items if s < t - 4]:  # late askers: a few steps
+                del self.items[old]
+
+    def get(self, t: int) -> dict | None:
+        with self.lock:
+            return self.items.get(t)
+
+
+def _serve(sock, outbox: _Outbox, stop: threading.Event, stats: dict) -> None:
+    """Answer [request id, kind, t] with what the outbox holds for t (waits for it)."""
+    import zmq
+    pending: list = []
+    while not stop.is_set():
+        if sock.poll(10, zmq.POLLIN):
+            while True:
+                try:
+                    pending.append(sock.recv_multipart(zmq.NOBLOCK))
+                except zmq.Again:
+                    break
+        keep = []
+        for msg in pending:
+            ident, rid, kind, t = msg
+            item = outbox.get(int(t))
+            if item is None:
+                keep.append(msg)
+                continue
+            frames = item["key"] if kind == b"key" else item["features"]
+            sock.send_multipart([ident, rid, *frames])
+            with stats["lock"]:
+                stats["bytes_sent"] += sum(len(f) for f in frames)
+                stats["answered"] += 1
+        pending = keep
+
+
+def _drone(index: int, cfg: SwarmConfig, ports_in, port_out, out_dir: str) -> None:
+    """One drone's process (see the module docstring)."""
+    import zmq
+
+    from main_env import swarm_perception_v0
+    from main_env.env.comm import apply_key_codec
+    from main_env.env.perception import fuse, pack_indices
+    from main_env.policies.base import make_policy, to_env_action
+
+    torch.set_num_threads(1)
+    ctx = zmq.Context()
+    server = ctx.socket(zmq.ROUTER)
+    server.setsockopt(zmq.LINGER, 0)
+    port = server.bind_to_random_port(f"tcp://{cfg.host}")
+    port_out.put((index, port))
+    ports = ports_in.get()  # every drone's port, once all have bound
+
+    # The drone's camera and configuration: the recorded episode, degraded as the
+    # environment degrades it for this seed. Perception below is the drone's own.
+    env = swarm_perception_v0.parallel_env(**cfg.env_config())
+    env.reset(seed=cfg.seed)
+    agent = env.possible_agents[index]
+    model = env.perception.model
+    grid = env.config.key_grid
+    policy = make_policy(cfg.policy, env)
+    if policy.privileged:
+        raise ConfigError(f"policy {cfg.policy!r} reads ground truth; a deployed drone "
+                          f"can only run a deployable policy")
+    policy.reset(env, seed=cfg.seed)
+    peers = env.peer_order(agent)
+    clients = {}
+    for b in peers:
+        s = ctx.socket(zmq.DEALER)
+        s.setsockopt(zmq.LINGER, 0)
+        s.connect(f"tcp://{cfg.host}:{ports[b]}")
+        clients[b] = s
+    outbox, stop = _Outbox(), threading.Event()
+    stats = {"lock": threading.Lock(), "bytes_sent": 0, "answered": 0}
+    thread = threading.Thread(target=_serve, args=(server, outbox, stop, stats), daemon=True)
+    thread.start()
+    rid = 0
+
+    def ask(targets: list[int], kind: bytes, t: int) -> dict:
+        """Send one request to each target; collect replies until the deadline.
+        Returns {peer: (frames, latency s)}; a late or missing peer is absent."""
+        nonlocal rid
+        rid += 1
+        tag = str(rid).encode()
+        sent = {}
+        for b in targets:
+            clients[b].send_multipart([tag, kind, str(t).encode()])
+            sent[b] = time.perf_counter()
+        got: dict = {}
+        deadline = time.perf_counter() + cfg.timeout_s
+        poller = zmq.Poller()
+        for b in targets:
+            poller.register(clients[b], zmq.POLLIN)
+        while len(got) < len(targets):
+            left = deadline - time.perf_counter()
+            if left <= 0:
+                break
+            for sock, _ in poller.poll(int(left * 1000) + 1):
+                b = next(p for p, s in clients.items() if s is sock)
+                frames = sock.recv_multipart()
+                if frames[0] == tag and b in sent:
+                    got[b] = (frames[1:], time.perf_counter() - sent[b])
+        return got
+
+    log, preds = [], []
+    t0 = env._t0
+    with torch.no_grad():
+        for step in range(cfg.steps):
+            t = t0 + step
+            if cfg.kill.get(index) == step:
+                os._exit(17)  # a crash: no goodbye, sockets vanish
+            key = env._frame_key(index, t)
+            image = env._image(key)
+            img = torch.from_numpy(image[None]).permute(0, 3, 1, 2).contiguous()
+            f, skips = model.encode(img)
+            own_key = env.perception.pooled_keys([f[0]], grid)[0]
+            codes = [pack_indices(idx[0]) for idx, _ in skips]
+            k_ch, hs, ws = f.shape[1:]
+            features = encode_features(f[0], cfg.codec)
+            if model.cfg.switches == "peer":
+                features += [pack_codes(c) for c in codes]
+            outbox.put(t, {"features": features,
+                           "key": [apply_key_codec(own_key, env.config.key_codec)
+                                   .astype(DTYPES.get(env.config.key_codec, np.float32))
+                                   .tobytes()]})
+            # Handshake: every peer's key, as the environment's observation holds them.
+            keys = ask(peers, b"key", t)
+            heard = np.zeros((len(peers), own_key.size), np.float32)
+            key_dtype = DTYPES.get(env.config.key_codec, np.float32)
+            for k, b in enumerate(peers):
+                if b in keys:
+                    heard[k] = np.frombuffer(keys[b][0][0], key_dtype).astype(np.float32)
+            obs = {"image": image.copy(), "peer_keys": heard, "own_key": own_key.copy(),
+                   "budget": np.ones(1, np.float32)}
+            bits = np.asarray(policy.act_all({agent: obs})[agent], np.int64)
+            action = to_env_action(env, bits)
+            want = [b for k, b in enumerate(peers) if bits[k]]
+            replies = ask(want, b"feat", t)
+            received = []
+            fa = f
+            for b in sorted(replies):  # the environment's message order
+                frames, _ = replies[b]
+                n_feat = 1 if cfg.codec in DTYPES else 3
+                fb = decode_features(frames[:n_feat], cfg.codec, (k_ch, hs, ws))[None]
+                peer_codes = None
+                if model.cfg.switches == "peer":
+                    peer_codes = [torch.from_numpy(unpack_codes(blob, c.shape)).long()[None]
+                                  for blob, c in zip(frames[n_feat:], codes, strict=True)]
+                received.append((b, fb, peer_codes))
+            if received:
+                index_, best, nomatch, _ = model.match(fa.expand(len(received), -1, -1, -1),
+                                                       torch.cat([r[1] for r in received]))
+                msgs = [(r[1], index_[j:j + 1].to(torch.int16).long(),
+                         best[j:j + 1], nomatch[j:j + 1], r[2])
+                        for j, r in enumerate(received)]
+            else:
+                msgs = []
+            fused, dec_skips = fuse(model, fa, skips, msgs)
+            pred = model.decode(fused, dec_skips).argmax(1)[0].to(torch.uint8).numpy()
+            preds.append(pred)
+            log.append({
+                "t": int(t), "action": np.asarray(action).tolist(), "asked": want,
+                "received": sorted(replies), "timed_out": sorted(set(want) - set(replies)),
+                "keys_missing": sorted(set(peers) - set(keys)),
+                "bytes_received": int(sum(len(x) for fr, _ in keys.values() for x in fr)
+                                      + sum(len(x) for fr, _ in replies.values() for x in fr)),
+                "feature_latency_ms": {str(b): 1000 * lat for b, (_, lat) in replies.items()},
+                "key_latency_ms": {str(b): 1000 * lat for b, (_, lat) in keys.items()},
+            })
+    # Keep answering late peers for a moment, then leave.
+    time.sleep(min(cfg.timeout_s, 1.0))
+    stop.set()
+    thread.join()
+    out = Path(out_dir)
+    np.save(out / f"drone{index}.npy", np.stack(preds))
+    with stats["lock"]:
+        sent = stats["bytes_sent"]
+    (out / f"drone{index}.json").write_text(json.dumps(
+        {"drone": index, "degraded": index in env._degraded, "steps": log,
+         "bytes_sent": sent, "episode": env._ep.name, "t0": int(t0)}))
+    for s in clients.values():
+        s.close()
+    server.close()
+    ctx.term()
+
+
+# ---------------------------------------------------------------------- the swarm
+def run_swarm(cfg: SwarmConfig, out: str | os.PathLike, drones: int | None = None) -> dict:
+    """Start one process per drone, wait for them, and summarise what they logged into
+    ``out``/swarm.json (per-drone segmentations in ``out``/droneI.npy)."""
+    from main_env import swarm_perception_v0
+
+    probe = swarm_perception_v0.parallel_env(**cfg.env_config())
+    n = probe.n
+    probe.close()
+    if drones is not None and drones != n:
+        raise ConfigError(f"--drones {drones}: the dataset records {n} drones; expected "
+                          f"{n} (one process per recorded drone)")
+    bad = [d for d in cfg.kill if not 0 <= int(d) < n]
+    if bad:
+        raise ConfigError(f"kill names drones {bad}; expected indices in 0..{n - 1}")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    ctx = mp.get_context("spawn")
+    port_q, ports_qs = ctx.Queue(), [ctx.Queue() for _ in range(n)]
+    procs = [ctx.Process(target=_drone, args=(i, cfg, ports_qs[i], port_q, str(out)),
+                         name=f"drone{i}") for i in range(n)]
+    t_start = time.perf_counter()
+    for p in procs:
+        p.start()
+    ports = {}
+    while len(ports) < n:
+        i, port = port_q.get(timeout=300)
+        ports[i] = port
+    for q in ports_qs:
+        q.put(ports)
+    for p in procs:
+        p.join()
+    wall = time.perf_counter() - t_start
+    drones_doc = []
+    for i, p in enumerate(procs):
+        path = out / f"drone{i}.json"
+        doc = json.loads(path.read_text()) if path.exists() else None
+        drones_doc.append({"drone": i, "exitcode": p.exitcode,
+                           "killed_at": cfg.kill.get(i), "log": doc})
+    summary = {"config": {**asdict(cfg), "kill": {str(k): v for k, v in cfg.kill.items()}},
+               "drones": n, "wall_seconds": wall, "per_drone": drones_doc}
+    summary["totals"] = _totals(drones_doc)
+    (out / "swarm.json").write_text(json.dumps(summary, indent=1))
+    return summary
+
+
+def _totals(drones_doc: list) -> dict:
+    lat, rx, requests, timeouts = [], 0, 0, 0
+    for d in drones_doc:
+        if not d["log"]:
+            continue
+        for s in d["log"]["steps"]:
+            lat += list(s["feature_latency_ms"].values())
+            rx += s["bytes_received"]
+            requests += len(s["asked"])
+            timeouts += len(s["timed_out"])
+    return {"feature_requests": requests, "timeouts": timeouts, "bytes_received": rx,
+            "feature_latency_ms_median": float(np.median(lat)) if lat else None,
+            "feature_latency_ms_p90": float(np.percentile(lat, 90)) if lat else None}

@@ -1,0 +1,96 @@
+"""The distributed swarm runtime: one process per drone over ZeroMQ/TCP computes what the
+environment computes, and survives a drone that dies mid-episode."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from main_env import swarm_perception_v0
+from main_env.deploy.swarm import (
+    SwarmConfig,
+    decode_features,
+    encode_features,
+    pack_codes,
+    run_swarm,
+    unpack_codes,
+)
+from main_env.env.comm import apply_codec
+from main_env.errors import ConfigError
+from main_env.policies.base import make_policy, to_env_action
+
+
+def _env_run(cfg: SwarmConfig, drop: set[int] = frozenset(), after: int = 0):
+    """The environment's per-drone segmentations (N, T, H, W) for the same episode and
+    policy; messages from ``drop`` are removed from step ``after`` on."""
+    env = swarm_perception_v0.parallel_env(**cfg.env_config())
+    obs, infos = env.reset(seed=cfg.seed)
+    policy = make_policy(cfg.policy, env)
+    policy.reset(env, seed=cfg.seed)
+    preds, step = [], 0
+    while env.agents:
+        acts = policy.act_all(obs, infos)
+        obs, _, _, _, infos = env.step({a: to_env_action(env, b) for a, b in acts.items()})
+        jobs = env._last["jobs"]
+        if step >= after:
+            jobs = [(a, tuple(m for m in msgs if m[0][2] not in drop)) for a, msgs in jobs]
+        preds.append(np.stack(env.perception.segment(jobs, env._image)))
+        step += 1
+    return np.stack(preds, 1), env
+
+
+@pytest.mark.parametrize("codec", ["fp16", "int8"])
+def test_drone_processes_segment_exactly_as_the_environment(tiny_root, tmp_path, codec):
+    cfg = SwarmConfig(data=str(tiny_root), steps=2, policy="allcomm", codec=codec,
+                      timeout_s=60)
+    doc = run_swarm(cfg, tmp_path / "swarm")
+    assert [d["exitcode"] for d in doc["per_drone"]] == [0] * 6
+    want, env = _env_run(cfg)
+    for i in range(env.n):
+        got = np.load(tmp_path / "swarm" / f"drone{i}.npy")
+        assert np.array_equal(got, want[i]), f"drone {i}"
+    tot = doc["totals"]
+    assert tot["feature_requests"] == 6 * 5 * 2 and tot["timeouts"] == 0
+    # Bytes on the wire: each feature reply is the codec's payload (and the 2-bit switch
+    # codes), at most the environment's count for one message (which adds a header).
+    step = doc["per_drone"][0]["log"]["steps"][0]
+    per_msg = (step["bytes_received"] - 5 * env.key_message_bytes) / 5
+    assert env.message_bytes - 64 <= per_msg <= env.message_bytes
+
+
+def test_a_killed_drone_makes_peers_time_out_and_fuse_without_it(tiny_root, tmp_path):
+    cfg = SwarmConfig(data=str(tiny_root), steps=3, policy="allcomm", timeout_s=1.0,
+                      kill={3: 1})
+    doc = run_swarm(cfg, tmp_path / "swarm")
+    codes = [d["exitcode"] for d in doc["per_drone"]]
+    assert codes[3] == 17 and codes[:3] + codes[4:] == [0] * 5
+    want, _ = _env_run(cfg, drop={3}, after=1)
+    for i in (0, 1, 2, 4, 5):
+        log = doc["per_drone"][i]["log"]["steps"]
+        assert [s["timed_out"] for s in log] == [[], [3], [3]]
+        got = np.load(tmp_path / "swarm" / f"drone{i}.npy")
+        assert np.array_equal(got, want[i]), f"drone {i}"
+    saved = json.loads((tmp_path / "swarm" / "swarm.json").read_text())
+    assert saved["totals"]["timeouts"] == 10
+
+
+def test_wire_formats_round_trip_as_the_codecs():
+    import torch
+    torch.manual_seed(0)
+    f = torch.randn(8, 4, 4)
+    for codec in ("fp32", "fp16", "int8"):
+        back = decode_features(encode_features(f, codec), codec, tuple(f.shape))
+        assert torch.equal(back, apply_codec(f, codec)), codec
+    codes = np.random.default_rng(0).integers(0, 4, (3, 5, 7)).astype(np.uint8)
+    blob = pack_codes(codes)
+    assert len(blob) == -(-codes.size // 4)
+    assert np.array_equal(unpack_codes(blob, codes.shape), codes)
+
+
+def test_bad_swarm_configs_are_clear_errors(tiny_root, tmp_path):
+    with pytest.raises(ConfigError, match="records 6 drones"):
+        run_swarm(SwarmConfig(data=str(tiny_root)), tmp_path / "a", drones=4)
+    with pytest.raises(ConfigError, match="kill names drones"):
+        run_swarm(SwarmConfig(data=str(tiny_root), kill={9: 1}), tmp_path / "b")
