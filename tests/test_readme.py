@@ -5,8 +5,12 @@ paths by the rules below; a command no rule knows fails the test."""
 
 from __future__ import annotations
 
+import importlib.util
+import os
 import re
 import shlex
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -34,8 +38,10 @@ SMALL = {
     ("env", "render"): {"--data": TINY, "--max-cycles": "2", "--quiet": None},
     ("dataset", "generate"): {"--preset": "tiny", "--quiet": None},
     ("dataset", "info"): {"--samples": "2"},
+    ("swarm", "run"): {"--data": TINY},
 }
-REPLACE = {"--timesteps": "32"}  # option values made small
+# Option values made small.
+REPLACE = {"--timesteps": "32", "--steps": "3", "--kill": "3@1", "--timeout": "1"}
 
 
 def _blocks(lang: str) -> list[str]:
@@ -91,6 +97,20 @@ def test_every_readme_command_runs(tiny_root, tmp_path, monkeypatch, capsys):
             assert main(args) == 0, f"README command failed: {cmd}\nran as: {args}"
         elif argv[:2] == ["ruff", "check"]:
             continue  # CI runs it
+        elif argv[0] == "torchrun":
+            args = _rewrite(argv[argv.index("-m") + 2:], tiny_root)
+            r = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone",
+                                *argv[1:argv.index("-m")], "-m", "main_env", *args],
+                               capture_output=True, text=True, timeout=600,
+                               env={**os.environ, "OMP_NUM_THREADS": "1"})
+            assert r.returncode == 0, f"README command failed: {cmd}\n{r.stderr[-2000:]}"
+        elif argv[:2] == ["python", "examples/train_rllib.py"]:
+            if importlib.util.find_spec("ray") is None:
+                continue  # the rllib extra is not installed (CI: see pyproject.toml)
+            r = subprocess.run([sys.executable, str(ROOT / argv[1]), "--data", str(tiny_root),
+                                "--iterations", "1", "--max-cycles", "2", "--fragment", "4"],
+                               capture_output=True, text=True, timeout=900)
+            assert r.returncode == 0, f"README command failed: {cmd}\n{r.stderr[-2000:]}"
         else:
             pytest.fail(f"README command with no rule in tests/test_readme.py: {cmd}")
         ran.append(cmd)

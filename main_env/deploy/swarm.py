@@ -275,6 +275,8 @@ def _drone(index: int, cfg: SwarmConfig, ports_in, port_out, out_dir: str) -> No
                 "keys_missing": sorted(set(peers) - set(keys)),
                 "bytes_received": int(sum(len(x) for fr, _ in keys.values() for x in fr)
                                       + sum(len(x) for fr, _ in replies.values() for x in fr)),
+                "feature_bytes_received": int(sum(len(x) for fr, _ in replies.values()
+                                                  for x in fr)),
                 "feature_latency_ms": {str(b): 1000 * lat for b, (_, lat) in replies.items()},
                 "key_latency_ms": {str(b): 1000 * lat for b, (_, lat) in keys.items()},
             })
