@@ -142,6 +142,12 @@ def main() -> None:
             doc["swarm"] = swarm(args.data, args.swarm_steps, work)
             print(json.dumps(doc["swarm"]))
     out = Path(args.out)
+    old = out / "results-scaling.json"
+    if old.exists():  # parts not rerun keep their last measurement (and its date)
+        prev = json.loads(old.read_text())
+        for part in ("ddp", "rllib", "swarm"):
+            if part not in doc and part in prev:
+                doc[part] = {**prev[part], "measured": prev.get("when")}
     (out / "results-scaling.json").write_text(json.dumps(doc, indent=1))
     (out / "results-scaling.md").write_text(markdown(doc))
     print(markdown(doc))

@@ -42,8 +42,8 @@ def test_soak_memory_and_caches_stay_bounded(tiny_root):
     assert r["peak_cache_bytes"] <= r["cache_limit_bytes"]
     assert r["evictions"] > 0  # the bound was reached and enforced
     assert r["open_shards"] <= r["max_open_shards"]
-    # Measured: peak 1,216 MB, 530 MB after warm-up, 831 MB at the end (2.8 GB at the end
-    # before env.reset trimmed glibc's heap).
+    # Measured (docs/reliability.md): 20,000 agent-steps peak at 1,555 MB with RSS
+    # between 563 and 1,183 MB and no trend (2.8 GB before env.reset trimmed glibc's heap).
     assert r["peak_rss_mb"] < 1800, r
     assert r["rss_end_mb"] < 1400, r
 

@@ -216,7 +216,7 @@ def _drone(index: int, cfg: SwarmConfig, ports_in, port_out, out_dir: str) -> No
     log, preds = [], []
     t0 = env._t0
     with torch.no_grad():
-        for step in range(cfg.steps):
+        for step in range(env._length):  # steps, or fewer where the episode is shorter
             t = t0 + step
             if cfg.kill.get(index) == step:
                 os._exit(17)  # a crash: no goodbye, sockets vanish
