@@ -39,6 +39,7 @@ SMALL = {
     ("dataset", "generate"): {"--preset": "tiny", "--quiet": None},
     ("dataset", "info"): {"--samples": "2"},
     ("swarm", "run"): {"--data": TINY},
+    ("model", "figure"): {"--samples": "1"},
 }
 # Option values made small.
 REPLACE = {"--timesteps": "32", "--steps": "3", "--kill": "3@1", "--timeout": "1"}
