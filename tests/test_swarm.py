@@ -94,3 +94,8 @@ def test_bad_swarm_configs_are_clear_errors(tiny_root, tmp_path):
         run_swarm(SwarmConfig(data=str(tiny_root)), tmp_path / "a", drones=4)
     with pytest.raises(ConfigError, match="kill names drones"):
         run_swarm(SwarmConfig(data=str(tiny_root), kill={9: 1}), tmp_path / "b")
+    with pytest.raises(ConfigError, match="not a deployable policy"):
+        run_swarm(SwarmConfig(data=str(tiny_root), policy="oracle"), tmp_path / "c")
+    with pytest.raises(ConfigError, match="nocomm"):
+        run_swarm(SwarmConfig(data=str(tiny_root), policy="telepathy"), tmp_path / "d")
+    assert not (tmp_path / "c").exists() and not (tmp_path / "d").exists()

@@ -302,9 +302,14 @@ def run_swarm(cfg: SwarmConfig, out: str | os.PathLike, drones: int | None = Non
     """Start one process per drone, wait for them, and summarise what they logged into
     ``out``/swarm.json (per-drone segmentations in ``out``/droneI.npy)."""
     from main_env import swarm_perception_v0
+    from main_env.policies.base import make_policy
 
     probe = swarm_perception_v0.parallel_env(**cfg.env_config())
     n = probe.n
+    if make_policy(cfg.policy, probe).privileged:  # unknown names: ConfigError there
+        raise ConfigError(f"policy {cfg.policy!r} reads ground truth (a bound, not a "
+                          f"deployable policy); expected nocomm, allcomm, randomK, "
+                          f"handshake:DIR or ppo:DIR")
     probe.close()
     if drones is not None and drones != n:
         raise ConfigError(f"--drones {drones}: the dataset records {n} drones; expected "
