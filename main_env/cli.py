@@ -262,7 +262,7 @@ def _cmd_env_precompute(args: argparse.Namespace) -> int:
 def _env_config(args: argparse.Namespace) -> dict:
     cfg = {"data": args.data, "model": args.model}
     for key in ("num_drones", "lambda_bytes", "precomputed", "max_cycles", "codec",
-                "degradation_pool"):
+                "degradation_pool", "key_grid"):
         value = getattr(args, key, None)
         if value is not None:
             cfg[key] = value
@@ -543,6 +543,8 @@ def build_parser() -> argparse.ArgumentParser:
         q.add_argument("--max-cycles", type=int, default=None)
         q.add_argument("--pool", dest="degradation_pool", type=int, default=None,
                        help="degradation_pool (must match a --precomputed store's)")
+        q.add_argument("--key-grid", dest="key_grid", type=int, default=None,
+                       help="keys pooled to a GRID x GRID grid (default 1: one vector)")
         q.add_argument("--quiet", action="store_true")
 
     pt = psub.add_parser("train", help="train a shared policy with stable-baselines3 "

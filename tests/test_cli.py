@@ -74,3 +74,15 @@ def test_env_precompute(tiny_root, tmp_path, capsys):
     assert "1 episodes written, 0 already there, 36 alignments" in capsys.readouterr().out
     assert main(argv) == 0
     assert "0 episodes written, 1 already there" in capsys.readouterr().out
+
+
+def test_policy_commands_pass_environment_options_through():
+    from main_env.cli import _env_config, build_parser
+
+    args = build_parser().parse_args(["policy", "train", "--out", "x", "--key-grid", "2",
+                                      "--pool", "4", "--lambda-bytes", "0.01"])
+    cfg = _env_config(args)
+    assert cfg["key_grid"] == 2 and cfg["degradation_pool"] == 4
+    assert cfg["lambda_bytes"] == 0.01
+    assert "key_grid" not in _env_config(build_parser().parse_args(
+        ["policy", "eval", "--policies", "nocomm", "--out", "x"]))
