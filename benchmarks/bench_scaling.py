@@ -86,23 +86,28 @@ def swarm(data: str, steps: int, work: Path) -> dict:
     return out
 
 
+def _ratio_table(title: str, unit: str, rows: list[tuple[str, float]], speedup: float,
+                 digits: int) -> list[str]:
+    return ([f"## {title}", "", f"| {unit} |", "|---|---|"]
+            + [f"| {name} | {value:.{digits}f} |" for name, value in rows]
+            + ["", f"Speed-up {speedup:.2f}x.", ""])
+
+
 def markdown(doc: dict) -> str:
     lines = ["# Scaling benchmarks", "", f"`{doc['command']}`, {doc['when']}", "",
              f"Machine: {doc['machine']}", ""]
     if "ddp" in doc:
         d = doc["ddp"]
-        lines += ["## DDP (MAIN lite, batch 8)", "", "| processes x threads | it/s |",
-                  "|---|---|",
-                  f"| 1 x 2 | {d['1_process']['iterations_per_s']:.2f} |",
-                  f"| 2 x 1 | {d['2_process']['iterations_per_s']:.2f} |",
-                  "", f"Speed-up {d['speedup']:.2f}x.", ""]
+        lines += _ratio_table("DDP (MAIN lite, batch 8)", "processes x threads | it/s",
+                              [("1 x 2", d["1_process"]["iterations_per_s"]),
+                               ("2 x 1", d["2_process"]["iterations_per_s"])],
+                              d["speedup"], 2)
     if "rllib" in doc:
         r = doc["rllib"]
-        lines += ["## RLlib PPO sampling + training", "", "| env runners | agent-steps/s |",
-                  "|---|---|",
-                  f"| 1 | {r['1_runner']['agent_steps_per_s']:.1f} |",
-                  f"| 2 | {r['2_runner']['agent_steps_per_s']:.1f} |",
-                  "", f"Speed-up {r['speedup']:.2f}x.", ""]
+        lines += _ratio_table("RLlib PPO sampling + training", "env runners | agent-steps/s",
+                              [("1", r["1_runner"]["agent_steps_per_s"]),
+                               ("2", r["2_runner"]["agent_steps_per_s"])],
+                              r["speedup"], 1)
     if "swarm" in doc:
         lines += ["## Swarm runtime (6 processes, AllComm)", "",
                   "| codec | feature requests | bytes per reply | MB on the wire | median ms | "

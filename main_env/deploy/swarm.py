@@ -215,6 +215,7 @@ def _drone(index: int, cfg: SwarmConfig, ports_in, port_out, out_dir: str) -> No
 
     log, preds = [], []
     t0 = env._t0
+    key_dtype = DTYPES.get(env.config.key_codec, np.float32)
     with torch.no_grad():
         for step in range(env._length):  # steps, or fewer where the episode is shorter
             t = t0 + step
@@ -232,12 +233,11 @@ def _drone(index: int, cfg: SwarmConfig, ports_in, port_out, out_dir: str) -> No
                 features += [pack_codes(c) for c in codes]
             outbox.put(t, {"features": features,
                            "key": [apply_key_codec(own_key, env.config.key_codec)
-                                   .astype(DTYPES.get(env.config.key_codec, np.float32))
+                                   .astype(key_dtype)
                                    .tobytes()]})
             # Handshake: every peer's key, as the environment's observation holds them.
             keys = ask(peers, b"key", t)
             heard = np.zeros((len(peers), own_key.size), np.float32)
-            key_dtype = DTYPES.get(env.config.key_codec, np.float32)
             for k, b in enumerate(peers):
                 if b in keys:
                     heard[k] = np.frombuffer(keys[b][0][0], key_dtype).astype(np.float32)
@@ -261,7 +261,7 @@ def _drone(index: int, cfg: SwarmConfig, ports_in, port_out, out_dir: str) -> No
             if received:
                 index_, best, nomatch, _ = model.match(fa.expand(len(received), -1, -1, -1),
                                                        torch.cat([r[1] for r in received]))
-                msgs = [(r[1], index_[j:j + 1].to(torch.int16).long(),
+                msgs = [(r[1], index_[j:j + 1],
                          best[j:j + 1], nomatch[j:j + 1], r[2])
                         for j, r in enumerate(received)]
             else:

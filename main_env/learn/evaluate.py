@@ -77,6 +77,13 @@ def evaluate(model: torch.nn.Module, pairs, max_samples: int = 1000, batch_size:
     return result
 
 
+def degradation_of(meta: dict) -> DegradationConfig:
+    """The degradation a checkpoint was trained with (its metadata's train config)."""
+    cfg = meta.get("train_config", {}).get("degradation", {})
+    return DegradationConfig(**{k: tuple(v) if isinstance(v, list) else v
+                                for k, v in cfg.items()})
+
+
 def evaluate_checkpoint(ckpt: str | os.PathLike, data: str | os.PathLike | Dataset,
                         split: str = "cross", part: str = "test", max_samples: int = 1000,
                         progress: bool = True, min_overlap: float = 0.0) -> dict:
@@ -85,9 +92,7 @@ def evaluate_checkpoint(ckpt: str | os.PathLike, data: str | os.PathLike | Datas
     model, meta = load_checkpoint(ckpt)
     ds = data if isinstance(data, Dataset) else Dataset(data)
     train_cfg = meta.get("train_config", {})
-    deg = DegradationConfig(**{k: tuple(v) if isinstance(v, list) else v
-                               for k, v in train_cfg.get("degradation", {}).items()})
-    pairs = make_pairs(ds, split, part, EVAL_SEED, deg, int(train_cfg.get("k", 1)),
+    pairs = make_pairs(ds, split, part, EVAL_SEED, degradation_of(meta), int(train_cfg.get("k", 1)),
                        min_overlap=min_overlap)
     result = evaluate(model, pairs, max_samples=max_samples, progress=progress)
     result.update({"checkpoint": str(Path(ckpt)), "variant": meta["variant"],

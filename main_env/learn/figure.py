@@ -16,19 +16,12 @@ import torch
 from torch.utils.data import default_collate
 
 from main_env import metrics
-from main_env.data.degrade import DegradationConfig
 from main_env.data.schema import colorize
 from main_env.data.store import Dataset, atomic_write_bytes
 from main_env.errors import ConfigError
-from main_env.learn.evaluate import EVAL_SEED, sample_indices
+from main_env.learn.evaluate import EVAL_SEED, degradation_of, sample_indices
 from main_env.learn.train import make_pairs, model_inputs
 from main_env.models.checkpoint import load_checkpoint
-
-
-def _degradation(meta: dict) -> DegradationConfig:
-    cfg = meta.get("train_config", {}).get("degradation", {})
-    return DegradationConfig(**{k: tuple(v) if isinstance(v, list) else v
-                                for k, v in cfg.items()})
 
 
 def _outline(img: np.ndarray, mask: np.ndarray, color=(255, 255, 0)) -> np.ndarray:
@@ -59,7 +52,7 @@ def qualitative(ckpts: dict[str, str | os.PathLike], data: str | os.PathLike | D
         raise ConfigError(f"qualitative figure: samples must be >= 1, got {samples}")
     ds = data if isinstance(data, Dataset) else Dataset(data)
     models = {name: load_checkpoint(path) for name, path in ckpts.items()}
-    degs = {name: _degradation(meta) for name, (_, meta) in models.items()}
+    degs = {name: degradation_of(meta) for name, (_, meta) in models.items()}
     first = next(iter(degs.values()))
     if any(d != first for d in degs.values()):
         raise ConfigError("qualitative figure: the checkpoints were trained with different "

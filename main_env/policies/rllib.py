@@ -145,8 +145,8 @@ def train(env_config: dict, out: str | os.PathLike, iterations: int = 1,
             seconds = time.perf_counter() - t0
             runners = result.get("env_runners", {})
             steps = runners.get("num_env_steps_sampled", 0)
-            agent_steps = sum(runners.get("num_agent_steps_sampled", {}).values()) \
-                if isinstance(runners.get("num_agent_steps_sampled"), dict) else steps
+            per_agent = runners.get("num_agent_steps_sampled")
+            agent_steps = sum(per_agent.values()) if isinstance(per_agent, dict) else steps
             row = {"iteration": len(history) + 1, "seconds": seconds,
                    "env_steps": int(steps), "agent_steps": int(agent_steps),
                    "agent_steps_per_s": agent_steps / seconds if seconds else 0.0,
