@@ -279,12 +279,16 @@ def _cmd_policy_train(args: argparse.Namespace) -> int:
         env = swarm_perception_v0.parallel_env(**_env_config(args), split="train")
         fit = train_handshake(env, HandshakeConfig(episodes=args.episodes, seed=args.seed),
                               args.out, progress=not args.quiet)
+        rule = fit["rule"]
         print(f"wrote {Path(args.out) / 'handshake.safetensors'} (use it as "
               f"handshake:{args.out}); fit on {fit['samples']} agent-steps, train accuracy "
-              f"{100 * fit['train_accuracy']:.1f}%")
+              f"{100 * fit['train_accuracy']:.1f}%; rule: ask peers with p > "
+              f"{rule['threshold']} and p >= {rule['relative']} x the best")
         return 0
+    tune = {k: getattr(args, k) for k in ("gamma", "ent_coef") if getattr(args, k) is not None}
     cfg = PPOConfig(timesteps=args.timesteps, copies=args.copies, seed=args.seed,
-                    save_every=args.save_every, env={**_env_config(args), "split": "train"})
+                    save_every=args.save_every, env={**_env_config(args), "split": "train"},
+                    **tune)
     out = train_ppo(cfg, args.out, progress=not args.quiet, tensorboard=args.tensorboard,
                     max_seconds=args.max_minutes * 60 if args.max_minutes else None)
     print(f"wrote {out / 'policy.safetensors'} (use it as ppo:{out})")
@@ -562,6 +566,11 @@ def build_parser() -> argparse.ArgumentParser:
     pt.add_argument("--max-minutes", type=float, default=None,
                     help="stop after the checkpoint that passes this (resume later)")
     pt.add_argument("--tensorboard", action="store_true", help="write logs to OUT/tb")
+    pt.add_argument("--gamma", type=float, default=None,
+                    help="ppo: discount (default 0.9; 0 treats each step as a bandit, since "
+                         "requests do not change later frames without a budget)")
+    pt.add_argument("--ent-coef", type=float, default=None,
+                    help="ppo: entropy bonus (default 0.01)")
     env_args(pt)
     pt.set_defaults(func=_cmd_policy_train)
 

@@ -145,15 +145,49 @@ def test_evaluation_writes_results_and_pareto(cfg, tmp_path):
 def test_handshake_learns_from_oracle_labels_and_checks_its_layout(cfg, tmp_path):
     from main_env.policies.handshake import HandshakeConfig, train_handshake
 
-    train_env = sp.parallel_env(**{**cfg, "split": "train"})
-    fit = train_handshake(train_env, HandshakeConfig(episodes=3, epochs=50), tmp_path / "hs",
-                          progress=False)
+    train_env = sp.parallel_env(**{**cfg, "split": "train", "lambda_bytes": 0.01})
+    fit = train_handshake(train_env, HandshakeConfig(episodes=3, epochs=50,
+                                                     calibrate_episodes=1),
+                          tmp_path / "hs", progress=False)
     assert fit["samples"] > 0 and 0 <= fit["train_accuracy"] <= 1
+    meta = json.loads((tmp_path / "hs" / "handshake.json").read_text())
+    table = meta["calibration"]["table"]
+    assert meta["rule"] == fit["rule"] and len(table) == 15
+    assert max(r["reward"] for r in table) == next(
+        r["reward"] for r in table if (r["threshold"], r["relative"]) ==
+        (meta["rule"]["threshold"], meta["rule"]["relative"]))
+    # The calibration's figures are what stepping the environment with that rule gives on
+    # the same held-out episode (subset_rewards agrees with step).
+    from main_env.policies.handshake import CALIBRATION_SEED
+
+    for row in (table[0], table[-1]):
+        policy = make_policy(f"handshake:{tmp_path / 'hs'}")
+        policy.threshold, policy.relative = row["threshold"], row["relative"]
+        obs, _ = train_env.reset(seed=CALIBRATION_SEED)
+        policy.reset(train_env)
+        total = links = steps = 0
+        while train_env.agents:
+            bits = policy.act_all(obs)
+            obs, rewards, _, _, infos = train_env.step(bits)
+            total += sum(rewards.values())
+            links += sum(len(i["requested"]) for i in infos.values())
+            steps += len(rewards)
+        assert total / steps == pytest.approx(row["reward"], abs=1e-9)
+        assert links / steps == pytest.approx(row["links_per_agent_step"])
     env = sp.parallel_env(**cfg)
     res = run_episodes(make_policy(f"handshake:{tmp_path / 'hs'}"), env, episodes=1, seed=0)
-    assert 0 <= res["links_per_agent_step"] <= 1  # best-only: at most one peer
+    assert 0 <= res["links_per_agent_step"] <= 2
     with pytest.raises(CheckpointError, match="trained for N=3"):
         make_policy(f"handshake:{tmp_path / 'hs'}").reset(
             sp.parallel_env(**{**cfg, "num_drones": 2}))
     with pytest.raises(CheckpointError, match="no handshake scorer"):
         make_policy(f"handshake:{tmp_path}")
+
+
+def test_handshake_rule_spans_argmax_and_threshold():
+    from main_env.policies.handshake import choose
+
+    p = np.array([[0.9, 0.6, 0.2, 0.4, 0.1], [0.45, 0.2, 0.1, 0.3, 0.4]])
+    assert choose(p, 0.5, 1.0).tolist() == [[1, 0, 0, 0, 0], [0, 0, 0, 0, 0]]  # argmax
+    assert choose(p, 0.3, 0.0).tolist() == [[1, 1, 0, 1, 0], [1, 0, 0, 0, 1]]  # all above
+    assert choose(p, 0.3, 0.5).tolist() == [[1, 1, 0, 0, 0], [1, 0, 0, 0, 1]]  # near the best

@@ -6,7 +6,14 @@ peer; score_j = <q, k_j> / sqrt(d) + b. It is trained by supervised learning aga
 oracle labels on the training episodes (label 1 for the peers covering most of the
 agent's degraded cells, 0 for every other peer and for every peer of a clean agent), so
 it has to learn both *when* (is my own view degraded, from my own key) and *whom* (which
-peer sees what I miss). Checkpoints are safetensors + JSON.
+peer sees what I miss).
+
+Which peers to ask given the scores is one rule with two numbers: ask peer j iff
+p_j > ``threshold`` and p_j >= ``relative`` x max_k p_k. ``relative`` 1 is When2com's
+argmax (the best peer, if it passes), 0 its "every peer above the threshold", and values
+between ask the best peer and those scored nearly as well. After fitting, the rule is
+chosen on held-out training episodes (other seeds than the fit's; never the test split)
+by mean reward, and stored with the scorer. Checkpoints are safetensors + JSON.
 """
 
 from __future__ import annotations
@@ -53,6 +60,19 @@ class HandshakeConfig:
     lr: float = 3e-3
     hidden: int = 64
     seed: int = 0
+    calibrate_episodes: int = 12  # held-out training episodes that choose the rule; 0: none
+
+
+THRESHOLDS = (0.3, 0.5, 0.7)
+RELATIVES = (0.0, 0.3, 0.5, 0.7, 1.0)
+DEFAULT_RULE = {"threshold": 0.5, "relative": 1.0}  # argmax, as before calibration existed
+CALIBRATION_SEED = 50_000  # offset of the calibration resets' seeds from the fit's
+
+
+def choose(p: np.ndarray, threshold: float, relative: float) -> np.ndarray:
+    """Request bits int64 (B, P) from scores p (B, P) under the rule above."""
+    top = p.max(1, keepdims=True)
+    return ((p > threshold) & (p >= relative * top)).astype(np.int64)
 
 
 def collect(env, episodes: int, seed: int, progress: bool = True):
@@ -78,9 +98,48 @@ def collect(env, episodes: int, seed: int, progress: bool = True):
     return np.stack(own), np.stack(peers), np.stack(labels)
 
 
+def calibrate(env, model: HandshakeScorer, episodes: int, seed: int,
+              progress: bool = True) -> dict:
+    """Mean reward per agent-step of every (threshold, relative) rule on ``episodes``
+    seeded resets of ``env`` that the fit did not see; each rule's requests are scored
+    with ``env.subset_rewards`` on the same steps, so rules are compared like for like.
+    Returns {"rule": the best, "table": [{threshold, relative, reward, links}, ...]}."""
+    rules = [(t, r) for t in THRESHOLDS for r in RELATIVES]
+    total = np.zeros(len(rules))
+    links = np.zeros(len(rules))
+    steps = 0
+    bar = tqdm(total=episodes, desc="handshake rule", unit="episode", disable=not progress)
+    for e in range(episodes):
+        obs, _ = env.reset(seed=seed * 100_000 + CALIBRATION_SEED + e)
+        while env.agents:
+            agents = list(env.agents)
+            own = torch.from_numpy(np.stack([obs[a]["own_key"] for a in agents]))
+            peers = torch.from_numpy(np.stack([obs[a]["peer_keys"] for a in agents]))
+            with torch.no_grad():
+                p = torch.sigmoid(model(own, peers)).numpy()
+            bits = np.stack([choose(p, t, r) for t, r in rules], 1)  # (A, rules, P)
+            for i, a in enumerate(agents):
+                subsets = list(dict.fromkeys(tuple(np.flatnonzero(b)) for b in bits[i]))
+                rewards = env.subset_rewards([a], subsets)[a]
+                for k, b in enumerate(bits[i]):
+                    total[k] += rewards[subsets.index(tuple(np.flatnonzero(b)))]
+                    links[k] += b.sum()
+            steps += len(agents)
+            obs, *_ = env.step({a: np.zeros(env.n - 1, np.int64) for a in agents})
+        bar.update(1)
+    bar.close()
+    table = [{"threshold": t, "relative": r, "reward": float(total[k] / steps),
+              "links_per_agent_step": float(links[k] / steps)}
+             for k, (t, r) in enumerate(rules)]
+    best = max(table, key=lambda row: row["reward"])
+    return {"rule": {"threshold": best["threshold"], "relative": best["relative"]},
+            "agent_steps": steps, "table": table}
+
+
 def train_handshake(env, cfg: HandshakeConfig, out: str | os.PathLike,
                     progress: bool = True) -> dict:
-    """Fit a scorer on ``env``'s episodes; write ``out``/handshake.{safetensors,json}."""
+    """Fit a scorer on ``env``'s episodes, choose its rule on held-out ones (unless
+    ``calibrate_episodes`` is 0); write ``out``/handshake.{safetensors,json}."""
     from safetensors.torch import save_model
 
     own, peers, labels = collect(env, cfg.episodes, cfg.seed, progress)
@@ -106,18 +165,23 @@ def train_handshake(env, cfg: HandshakeConfig, out: str | os.PathLike,
     os.replace(tmp, d / "handshake.safetensors")
     fit = {"samples": int(len(y)), "positives": int(y.sum()), "train_loss": float(loss.detach()),
            "train_accuracy": float((pred == y.bool()).float().mean())}
+    cal = (calibrate(env, model, cfg.calibrate_episodes, cfg.seed, progress)
+           if cfg.calibrate_episodes > 0 else {"rule": DEFAULT_RULE, "table": []})
+    fit["rule"] = cal["rule"]
     atomic_write_json(d / "handshake.json", {
-        "format": FORMAT, "version": 1, "key_dim": int(own.shape[1]),
-        "num_drones": env.n, "config": asdict(cfg), "fit": fit})
+        "format": FORMAT, "version": 2, "key_dim": int(own.shape[1]),
+        "num_drones": env.n, "config": asdict(cfg), "fit": fit, "rule": cal["rule"],
+        "calibration": cal})
     return fit
 
 
 class HandshakePolicy(Policy):
-    """``handshake:DIR``: ask every peer whose score passes ``threshold`` (probability),
-    or with ``best_only`` only the best peer if it passes."""
+    """``handshake:DIR``: ask the peers the checkpoint's rule picks from the scorer's
+    probabilities (``threshold``/``relative`` override it; checkpoints written before
+    rules were calibrated use the argmax rule)."""
 
-    def __init__(self, directory: str | os.PathLike, threshold: float = 0.5,
-                 best_only: bool = True) -> None:
+    def __init__(self, directory: str | os.PathLike, threshold: float | None = None,
+                 relative: float | None = None) -> None:
         from safetensors.torch import load_model
 
         self.directory = Path(directory)
@@ -135,8 +199,9 @@ class HandshakePolicy(Policy):
         except Exception as e:
             raise CheckpointError(f"cannot load {self.directory}: {e}") from None
         self.model.eval()
-        self.threshold = threshold
-        self.best_only = best_only
+        rule = self.meta.get("rule", DEFAULT_RULE)
+        self.threshold = rule["threshold"] if threshold is None else threshold
+        self.relative = rule["relative"] if relative is None else relative
 
     def reset(self, env, seed=None):
         super().reset(env, seed)
@@ -152,13 +217,5 @@ class HandshakePolicy(Policy):
         peers = torch.from_numpy(np.stack([obs[a]["peer_keys"] for a in agents]))
         with torch.no_grad():
             p = torch.sigmoid(self.model(own, peers)).numpy()
-        out = {}
-        for i, a in enumerate(agents):
-            bits = np.zeros(self.n - 1, np.int64)
-            if self.best_only:
-                j = int(np.argmax(p[i]))
-                bits[j] = int(p[i, j] > self.threshold)
-            else:
-                bits[p[i] > self.threshold] = 1
-            out[a] = bits
-        return out
+        bits = choose(p, self.threshold, self.relative)
+        return {a: bits[i] for i, a in enumerate(agents)}

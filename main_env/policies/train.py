@@ -38,6 +38,9 @@ class PPOConfig:
     def __post_init__(self) -> None:
         if self.timesteps < 1 or self.copies < 1 or self.n_steps < 2:
             raise ConfigError("timesteps, copies must be >= 1 and n_steps >= 2")
+        if not 0.0 <= self.gamma <= 1.0 or self.ent_coef < 0:
+            raise ConfigError(f"gamma must be in [0, 1] and ent_coef >= 0, got gamma="
+                              f"{self.gamma}, ent_coef={self.ent_coef}")
 
 
 def _describe(value):
