@@ -25,9 +25,8 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     from main_env.data.generate import ensure_preset
     from main_env.data.store import Dataset, atomic_write_bytes
     from main_env.data.view import timestep_picture
-    from main_env.policies.base import make_policy, to_env_action
+    from main_env.policies.base import make_policy, shipped, to_env_action
     from main_env.policies.evaluate import evaluate_policies, markdown, pareto_png
-    from main_env.policies.sb3 import shipped_policy
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -39,9 +38,11 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     ep = ds.split("test")[0] if any(e.split == "test" for e in ds) else ds.episodes[0]
     _write_png(out / "dataset.png", timestep_picture(ep, ep.num_steps // 2))
     names = ["nocomm", "allcomm", "oracle"]
-    ppo = shipped_policy()
+    if shipped("handshake") is not None:
+        names.append("handshake")
+    ppo = shipped("ppo")
     if ppo is not None:
-        names.append(f"ppo:{ppo}")
+        names.append("ppo")
     cfg = {"data": ds, "max_cycles": args.max_cycles, "split": "test"}
     doc = evaluate_policies(names, cfg, budgets=[None], episodes=args.episodes,
                             seeds=(args.seed,), progress=not args.quiet)
@@ -286,6 +287,14 @@ def _cmd_policy_train(args: argparse.Namespace) -> int:
               f"{rule['threshold']} and p >= {rule['relative']} x the best")
         return 0
     tune = {k: getattr(args, k) for k in ("gamma", "ent_coef") if getattr(args, k) is not None}
+    if args.prior is not None:
+        from main_env.policies.base import shipped
+
+        prior = shipped("handshake") if args.prior == "handshake" else args.prior
+        if prior is None:
+            raise ConfigError("--prior handshake: this installation ships no handshake "
+                              "scorer; give its folder")
+        tune["prior"] = str(prior)
     cfg = PPOConfig(timesteps=args.timesteps, copies=args.copies, seed=args.seed,
                     save_every=args.save_every, env={**_env_config(args), "split": "train"},
                     **tune)
@@ -571,13 +580,16 @@ def build_parser() -> argparse.ArgumentParser:
                          "requests do not change later frames without a budget)")
     pt.add_argument("--ent-coef", type=float, default=None,
                     help="ppo: entropy bonus (default 0.01)")
+    pt.add_argument("--prior", default=None, metavar="DIR",
+                    help="ppo: a handshake scorer (its folder, or 'handshake' for the shipped "
+                         "one) whose frozen per-peer scores join the policy's features")
     env_args(pt)
     pt.set_defaults(func=_cmd_policy_train)
 
     pe = psub.add_parser("eval", help="IoU against bandwidth for several policies")
     pe.add_argument("--policies", default="nocomm,allcomm,random1,oracle",
                     help="comma-separated: nocomm, allcomm, randomK, oracle, bestsubset, "
-                         "handshake:PATH, ppo:PATH")
+                         "handshake[:PATH], ppo[:PATH] (bare: the shipped weights)")
     pe.add_argument("--budgets", default="none",
                     help="comma-separated bytes per agent per step ('none': unlimited)")
     pe.add_argument("--episodes", type=int, default=4, help="episodes per seed")

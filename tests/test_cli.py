@@ -17,7 +17,7 @@ def test_demo_runs_the_policies_and_writes_its_pictures(tiny_root, tmp_path, cap
             "--max-cycles", "2", "--quiet"]
     assert main(argv) == 0
     text = capsys.readouterr().out
-    for name in ("nocomm", "allcomm", "oracle"):
+    for name in ("nocomm", "allcomm", "oracle", "handshake", "ppo"):  # the shipped two
         assert f"| {name} |" in text
     for png in ("mosaic.png", "pareto.png", "dataset.png"):
         pic = cv2.imread(str(out / png))

@@ -191,3 +191,48 @@ def test_handshake_rule_spans_argmax_and_threshold():
     assert choose(p, 0.5, 1.0).tolist() == [[1, 0, 0, 0, 0], [0, 0, 0, 0, 0]]  # argmax
     assert choose(p, 0.3, 0.0).tolist() == [[1, 1, 0, 1, 0], [1, 0, 0, 0, 1]]  # all above
     assert choose(p, 0.3, 0.5).tolist() == [[1, 1, 0, 0, 0], [1, 0, 0, 0, 1]]  # near the best
+
+
+def test_bare_names_are_the_shipped_policies_and_unknown_names_list_the_known(cfg):
+    from main_env.policies.base import POLICIES, shipped
+
+    for kind in ("handshake", "ppo"):
+        policy = make_policy(kind)
+        assert str(shipped(kind)) in policy.name
+        with pytest.raises(CheckpointError, match="N=6|.num_drones.: 6"):  # six drones
+            policy.reset(sp.parallel_env(**cfg))
+    with pytest.raises(ConfigError, match="known: " + ", ".join(POLICIES).replace("[", r"\[")
+                       .replace("]", r"\]")):
+        make_policy("handshak")
+
+
+def test_ppo_over_a_frozen_handshake_prior(cfg, tmp_path):
+    """``prior``: the scorer's weights ride in the policy, unchanged by PPO's updates, and
+    the saved policy scores peers exactly as the scorer does."""
+    import torch
+
+    from main_env.policies.handshake import HandshakeConfig, HandshakePolicy, train_handshake
+    from main_env.policies.sb3 import load_policy
+    from main_env.policies.train import PPOConfig, train_ppo
+
+    small = {k: v for k, v in cfg.items() if k != "split"}
+    train_env = sp.parallel_env(**{**small, "split": "train", "max_cycles": 4})
+    train_handshake(train_env, HandshakeConfig(episodes=2, epochs=20, calibrate_episodes=0),
+                    tmp_path / "hs", progress=False)
+    pc = PPOConfig(timesteps=48, copies=2, n_steps=8, batch_size=24, n_epochs=2,
+                   save_every=48, lr=1e-2, prior=str(tmp_path / "hs"),
+                   env={**small, "split": "train", "max_cycles": 4})
+    out = train_ppo(pc, tmp_path / "run", progress=False)
+    env = sp.parallel_env(**cfg)
+    policy, meta = load_policy(out, env)
+    assert meta["extractor"]["prior_hidden"] == 64
+    scorer = HandshakePolicy(tmp_path / "hs").model
+    obs, _ = env.reset(seed=0)
+    own = torch.from_numpy(np.stack([o["own_key"] for o in obs.values()]))
+    peers = torch.from_numpy(np.stack([o["peer_keys"] for o in obs.values()]))
+    with torch.no_grad():
+        # lr 1e-2 for two epochs would have moved any weight that PPO could update.
+        assert torch.equal(policy.features_extractor.prior(own, peers), scorer(own, peers))
+    with pytest.raises(CheckpointError, match="no handshake scorer"):
+        train_ppo(PPOConfig(**{**pc.__dict__, "prior": str(tmp_path)}), tmp_path / "run2",
+                  progress=False)

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import itertools
 import re
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -139,13 +140,32 @@ class BestSubset(Policy):
 _RANDOM = re.compile(r"^random(\d+)$")
 _ORACLE = re.compile(r"^oracle(\d*)$")
 _BEST = re.compile(r"^bestsubset(\d*)$")
-POLICIES = ("nocomm", "allcomm", "randomK", "oracle[K]", "bestsubset[K]", "handshake:PATH",
-            "ppo:PATH")
+POLICIES = ("nocomm", "allcomm", "randomK", "oracle[K]", "bestsubset[K]", "handshake[:PATH]",
+            "ppo[:PATH]")
+WEIGHTS_DIR = Path(__file__).parent / "weights"
+SHIPPED = {"ppo": ("ppo-lite", "policy.safetensors"),
+           "handshake": ("handshake-lite", "handshake.safetensors")}
+
+
+def shipped(kind: str) -> Path | None:
+    """The folder of the ``kind`` ("ppo" or "handshake") policy shipped with the package,
+    or None if the installed package has none."""
+    folder, weights = SHIPPED[kind]
+    d = WEIGHTS_DIR / folder
+    return d if (d / weights).exists() else None
 
 
 def make_policy(name: str, env: Any = None) -> Policy:
     """A policy by name: ``nocomm``, ``allcomm``, ``random1`` (any k), ``oracle``,
-    ``bestsubset``, ``handshake:PATH``, ``ppo:PATH``."""
+    ``bestsubset``, ``handshake:PATH``, ``ppo:PATH``; bare ``handshake`` and ``ppo`` are
+    the shipped ones."""
+    if name in SHIPPED:
+        d = shipped(name)
+        if d is None:
+            raise ConfigError(f"policy {name!r}: this installation ships no {name} weights "
+                              f"(expected {WEIGHTS_DIR / SHIPPED[name][0]}); give "
+                              f"{name}:PATH")
+        name = f"{name}:{d}"
     if name == "nocomm":
         return NoComm()
     if name == "allcomm":

@@ -181,10 +181,15 @@ class SwarmExtractor(BaseFeaturesExtractor):
     """Features of the Dict observation: a small CNN on ``image`` (is my camera degraded,
     and where), a shared MLP on each key (LayerNorm first: pooled features have no fixed
     scale) with its product with the agent's own key (which peer looks like my view),
-    and the budget."""
+    and the budget.
+
+    ``prior_hidden`` > 0 adds a frozen handshake scorer (``HandshakeScorer`` of that
+    width, its weights loaded by ``load_prior``): its logit for each peer joins that
+    peer's input to the shared MLP, so PPO learns when and how many to ask on top of a
+    who-score fit to the oracle's labels. The scorer is part of the policy's weights."""
 
     def __init__(self, observation_space: gymnasium.spaces.Dict, cnn: int = 16,
-                 key_hidden: int = 32) -> None:
+                 key_hidden: int = 32, prior_hidden: int = 0) -> None:
         img = observation_space["image"].shape
         self.channels_last = img[-1] == 3
         peers, key_dim = observation_space["peer_keys"].shape
@@ -198,7 +203,25 @@ class SwarmExtractor(BaseFeaturesExtractor):
             nn.AdaptiveMaxPool2d(1), nn.Flatten())
         self.norm = nn.LayerNorm(key_dim)
         self.own = nn.Sequential(nn.Linear(key_dim, key_hidden), nn.ReLU())
-        self.peer = nn.Sequential(nn.Linear(2 * key_dim, key_hidden), nn.ReLU())
+        self.prior = None
+        if prior_hidden:
+            from main_env.policies.handshake import HandshakeScorer
+
+            self.prior = HandshakeScorer(key_dim, prior_hidden).requires_grad_(False)
+        self.peer = nn.Sequential(nn.Linear(2 * key_dim + (self.prior is not None),
+                                            key_hidden), nn.ReLU())
+
+    def load_prior(self, directory: str | os.PathLike) -> None:
+        """Load (and freeze) the handshake scorer of ``directory`` into ``prior``."""
+        from main_env.policies.handshake import HandshakePolicy
+
+        scorer = HandshakePolicy(directory).model
+        mine = (self.prior.hidden, self.prior.norm.normalized_shape) if self.prior else None
+        if (scorer.hidden, scorer.norm.normalized_shape) != mine:
+            raise CheckpointError(f"{directory}: a scorer of width {scorer.hidden} on keys of "
+                                  f"{scorer.norm.normalized_shape[0]} numbers does not fit "
+                                  f"this extractor (prior width, key shape: {mine})")
+        self.prior.load_state_dict(scorer.state_dict())
 
     def forward(self, obs: dict) -> torch.Tensor:
         img = obs["image"].float()
@@ -206,14 +229,19 @@ class SwarmExtractor(BaseFeaturesExtractor):
             img = img.permute(0, 3, 1, 2)
         own = self.norm(obs["own_key"])
         peers = self.norm(obs["peer_keys"])
-        pair = torch.cat([peers, peers * own[:, None]], -1)
+        pair = [peers, peers * own[:, None]]
+        if self.prior is not None:
+            pair.append(self.prior(obs["own_key"], obs["peer_keys"])[..., None])
+        pair = torch.cat(pair, -1)
         return torch.cat([self.cnn(img), self.peer(pair).flatten(1), self.own(own),
                           obs["budget"]], 1)
 
 
-def policy_kwargs(cnn: int = 16, key_hidden: int = 32) -> dict:
-    return {"features_extractor_class": SwarmExtractor,
-            "features_extractor_kwargs": {"cnn": cnn, "key_hidden": key_hidden},
+def policy_kwargs(cnn: int = 16, key_hidden: int = 32, prior_hidden: int = 0) -> dict:
+    kw = {"cnn": cnn, "key_hidden": key_hidden}
+    if prior_hidden:  # absent otherwise, so older checkpoints' extractor entries match
+        kw["prior_hidden"] = prior_hidden
+    return {"features_extractor_class": SwarmExtractor, "features_extractor_kwargs": kw,
             "net_arch": {"pi": [64], "vf": [64]}}
 
 
@@ -273,15 +301,6 @@ def load_policy(directory: str | os.PathLike, env):
         raise CheckpointError(f"cannot load {d / 'policy.safetensors'}: {e}") from None
     policy.set_training_mode(False)
     return policy, doc
-
-
-WEIGHTS_DIR = Path(__file__).parent / "weights"
-
-
-def shipped_policy(name: str = "ppo-lite") -> Path | None:
-    """The folder of a policy shipped with the package, or None if there is none."""
-    d = WEIGHTS_DIR / name
-    return d if (d / "policy.safetensors").exists() else None
 
 
 class PPOPolicy(Policy):

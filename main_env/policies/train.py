@@ -33,6 +33,7 @@ class PPOConfig:
     ent_coef: float = 0.01
     seed: int = 0
     save_every: int = 10_000
+    prior: str | None = None  # a handshake scorer's folder: frozen who-scores as features
     env: dict = field(default_factory=dict)  # swarm_perception_v0 config
 
     def __post_init__(self) -> None:
@@ -94,11 +95,18 @@ def train_ppo(cfg: PPOConfig, out: str | os.PathLike, progress: bool = True,
     if zip_path.exists():
         model = PPO.load(zip_path, env=venv, device="cpu", tensorboard_log=logdir)
     else:
+        prior_hidden = 0
+        if cfg.prior is not None:
+            from main_env.policies.handshake import HandshakePolicy
+
+            prior_hidden = HandshakePolicy(cfg.prior).model.hidden
         model = PPO("MultiInputPolicy", venv, learning_rate=cfg.lr, n_steps=cfg.n_steps,
                     batch_size=cfg.batch_size, n_epochs=cfg.n_epochs, gamma=cfg.gamma,
                     gae_lambda=cfg.gae_lambda, ent_coef=cfg.ent_coef, seed=cfg.seed,
-                    policy_kwargs=policy_kwargs(), device="cpu", verbose=0,
-                    tensorboard_log=logdir)
+                    policy_kwargs=policy_kwargs(prior_hidden=prior_hidden), device="cpu",
+                    verbose=0, tensorboard_log=logdir)
+        if cfg.prior is not None:
+            model.policy.features_extractor.load_prior(cfg.prior)
     t0 = time.perf_counter()
     resumed_from = int(model.num_timesteps)
     bar = _progress(cfg.timesteps, model.num_timesteps, progress)
