@@ -271,9 +271,15 @@ def _env_config(args: argparse.Namespace) -> dict:
 
 
 def _cmd_policy_train(args: argparse.Namespace) -> int:
+    from main_env.errors import ConfigError
     from main_env.policies.train import PPOConfig, train_ppo
 
     if args.algo == "handshake":
+        ppo_only = [f"--{k.replace('_', '-')}" for k in ("gamma", "ent_coef", "prior")
+                    if getattr(args, k) is not None]
+        if ppo_only:
+            raise ConfigError(f"{', '.join(ppo_only)}: PPO options, not used by --algo "
+                              f"handshake")
         from main_env import swarm_perception_v0
         from main_env.policies.handshake import HandshakeConfig, train_handshake
 
@@ -294,7 +300,7 @@ def _cmd_policy_train(args: argparse.Namespace) -> int:
         if prior is None:
             raise ConfigError("--prior handshake: this installation ships no handshake "
                               "scorer; give its folder")
-        tune["prior"] = str(prior)
+        tune["prior"] = str(Path(prior).resolve())  # one spelling, so resumes match
     cfg = PPOConfig(timesteps=args.timesteps, copies=args.copies, seed=args.seed,
                     save_every=args.save_every, env={**_env_config(args), "split": "train"},
                     **tune)

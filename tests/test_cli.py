@@ -86,3 +86,12 @@ def test_policy_commands_pass_environment_options_through():
     assert cfg["lambda_bytes"] == 0.01
     assert "key_grid" not in _env_config(build_parser().parse_args(
         ["policy", "eval", "--policies", "nocomm", "--out", "x"]))
+
+
+def test_policy_train_refuses_ppo_options_for_handshake(tmp_path, capsys):
+    argv = ["policy", "train", "--algo", "handshake", "--out", str(tmp_path / "hs"),
+            "--gamma", "0", "--prior", "handshake"]
+    assert main(argv) != 0
+    err = capsys.readouterr().err
+    assert "--gamma, --prior: PPO options" in err
+    assert not (tmp_path / "hs").exists()

@@ -174,9 +174,21 @@ def test_handshake_learns_from_oracle_labels_and_checks_its_layout(cfg, tmp_path
             steps += len(rewards)
         assert total / steps == pytest.approx(row["reward"], abs=1e-9)
         assert links / steps == pytest.approx(row["links_per_agent_step"])
+    # The policy acts by the stored rule.
+    import torch
+
+    from main_env.policies.handshake import choose
+
     env = sp.parallel_env(**cfg)
-    res = run_episodes(make_policy(f"handshake:{tmp_path / 'hs'}"), env, episodes=1, seed=0)
-    assert 0 <= res["links_per_agent_step"] <= 2
+    policy = make_policy(f"handshake:{tmp_path / 'hs'}")
+    obs, _ = env.reset(seed=0)
+    policy.reset(env)
+    with torch.no_grad():
+        p = torch.sigmoid(policy.model(
+            torch.from_numpy(np.stack([o["own_key"] for o in obs.values()])),
+            torch.from_numpy(np.stack([o["peer_keys"] for o in obs.values()])))).numpy()
+    want = choose(p, meta["rule"]["threshold"], meta["rule"]["relative"])
+    assert np.array_equal(np.stack(list(policy.act_all(obs).values())), want)
     with pytest.raises(CheckpointError, match="trained for N=3"):
         make_policy(f"handshake:{tmp_path / 'hs'}").reset(
             sp.parallel_env(**{**cfg, "num_drones": 2}))
@@ -191,6 +203,8 @@ def test_handshake_rule_spans_argmax_and_threshold():
     assert choose(p, 0.5, 1.0).tolist() == [[1, 0, 0, 0, 0], [0, 0, 0, 0, 0]]  # argmax
     assert choose(p, 0.3, 0.0).tolist() == [[1, 1, 0, 1, 0], [1, 0, 0, 0, 1]]  # all above
     assert choose(p, 0.3, 0.5).tolist() == [[1, 1, 0, 0, 0], [1, 0, 0, 0, 1]]  # near the best
+    tied = np.array([[1.0, 1.0, 0.2]], np.float32)  # saturated sigmoids tie at exactly 1
+    assert choose(tied, 0.5, 1.0).tolist() == [[1, 0, 0]]
 
 
 def test_bare_names_are_the_shipped_policies_and_unknown_names_list_the_known(cfg):
@@ -233,6 +247,16 @@ def test_ppo_over_a_frozen_handshake_prior(cfg, tmp_path):
     with torch.no_grad():
         # lr 1e-2 for two epochs would have moved any weight that PPO could update.
         assert torch.equal(policy.features_extractor.prior(own, peers), scorer(own, peers))
+    # Resumed from ppo.zip (SB3 rebuilds the extractor from its saved kwargs): still frozen.
+    train_ppo(PPOConfig(**{**pc.__dict__, "timesteps": 96}), out, progress=False)
+    policy, _ = load_policy(out, env)
+    with torch.no_grad():
+        assert torch.equal(policy.features_extractor.prior(own, peers), scorer(own, peers))
+    with pytest.raises(CheckpointError, match="differs in prior"):
+        train_ppo(PPOConfig(**{**pc.__dict__, "prior": None}), out, progress=False)
+    with pytest.raises(CheckpointError, match="trained for N=3"):  # checked before any work
+        train_ppo(PPOConfig(**{**pc.__dict__, "env": {**pc.env, "num_drones": 2}}),
+                  tmp_path / "run3", progress=False)
     with pytest.raises(CheckpointError, match="no handshake scorer"):
         train_ppo(PPOConfig(**{**pc.__dict__, "prior": str(tmp_path)}), tmp_path / "run2",
                   progress=False)

@@ -10,10 +10,12 @@ peer sees what I miss).
 
 Which peers to ask given the scores is one rule with two numbers: ask peer j iff
 p_j > ``threshold`` and p_j >= ``relative`` x max_k p_k. ``relative`` 1 is When2com's
-argmax (the best peer, if it passes), 0 its "every peer above the threshold", and values
-between ask the best peer and those scored nearly as well. After fitting, the rule is
-chosen on held-out training episodes (other seeds than the fit's; never the test split)
-by mean reward, and stored with the scorer. Checkpoints are safetensors + JSON.
+argmax (the best peer, if it passes; ties go to the first), 0 its "every peer above the
+threshold", and values between ask the best peer and those scored nearly as well. After
+fitting, the rule is chosen by mean reward on resets of the training split with other
+seeds than the fit's (other starts, degraded drones and rectangles, but the same recorded
+episodes, so this is a choice on training data; never the test split), and stored with
+the scorer. Checkpoints are safetensors + JSON.
 """
 
 from __future__ import annotations
@@ -29,7 +31,7 @@ from torch import nn
 from tqdm.auto import tqdm
 
 from main_env.data.store import atomic_write_json
-from main_env.errors import CheckpointError
+from main_env.errors import CheckpointError, ConfigError
 from main_env.policies.base import NoComm, Policy
 
 FORMAT = "main-env-handshake"
@@ -72,6 +74,10 @@ CALIBRATION_SEED = 50_000  # offset of the calibration resets' seeds from the fi
 def choose(p: np.ndarray, threshold: float, relative: float) -> np.ndarray:
     """Request bits int64 (B, P) from scores p (B, P) under the rule above."""
     top = p.max(1, keepdims=True)
+    if relative >= 1:  # exactly one peer: saturated float32 scores can tie at 1.0
+        best = np.zeros(p.shape, bool)
+        best[np.arange(len(p)), p.argmax(1)] = True
+        return (best & (top > threshold)).astype(np.int64)
     return ((p > threshold) & (p >= relative * top)).astype(np.int64)
 
 
@@ -104,6 +110,10 @@ def calibrate(env, model: HandshakeScorer, episodes: int, seed: int,
     seeded resets of ``env`` that the fit did not see; each rule's requests are scored
     with ``env.subset_rewards`` on the same steps, so rules are compared like for like.
     Returns {"rule": the best, "table": [{threshold, relative, reward, links}, ...]}."""
+    if env.config.swarm_budget is not None:
+        raise ConfigError("handshake calibration scores each agent's request on its own, "
+                          "which a swarm_budget shared by all agents would not; calibrate "
+                          "without swarm_budget (or with calibrate_episodes=0)")
     rules = [(t, r) for t in THRESHOLDS for r in RELATIVES]
     total = np.zeros(len(rules))
     links = np.zeros(len(rules))
@@ -131,7 +141,7 @@ def calibrate(env, model: HandshakeScorer, episodes: int, seed: int,
     table = [{"threshold": t, "relative": r, "reward": float(total[k] / steps),
               "links_per_agent_step": float(links[k] / steps)}
              for k, (t, r) in enumerate(rules)]
-    best = max(table, key=lambda row: row["reward"])
+    best = max(table, key=lambda row: (row["reward"], -row["links_per_agent_step"]))
     return {"rule": {"threshold": best["threshold"], "relative": best["relative"]},
             "agent_steps": steps, "table": table}
 

@@ -39,7 +39,7 @@ class PPOConfig:
     def __post_init__(self) -> None:
         if self.timesteps < 1 or self.copies < 1 or self.n_steps < 2:
             raise ConfigError("timesteps, copies must be >= 1 and n_steps >= 2")
-        if not 0.0 <= self.gamma <= 1.0 or self.ent_coef < 0:
+        if not 0.0 <= self.gamma <= 1.0 or not self.ent_coef >= 0:
             raise ConfigError(f"gamma must be in [0, 1] and ent_coef >= 0, got gamma="
                               f"{self.gamma}, ent_coef={self.ent_coef}")
 
@@ -70,6 +70,8 @@ def _identity(cfg: PPOConfig) -> dict:
     doc = _doc(cfg)
     doc.pop("timesteps")  # a run may be extended
     doc.pop("save_every")
+    if doc.get("prior") is None:  # runs from before priors existed resume as they were
+        doc.pop("prior", None)
     return doc
 
 
@@ -86,20 +88,28 @@ def train_ppo(cfg: PPOConfig, out: str | os.PathLike, progress: bool = True,
     run_doc = out / "run.json"
     if run_doc.exists():
         old = json.loads(run_doc.read_text())
-        if old.get("identity") != _identity(cfg):
-            raise CheckpointError(f"{out} holds a run with another config; choose another "
-                                  f"--out or delete it")
+        have, want = old.get("identity") or {}, _identity(cfg)
+        if have != want:
+            diff = sorted(k for k in set(have) | set(want) if have.get(k) != want.get(k))
+            raise CheckpointError(f"{out} holds a run with another config (differs in "
+                                  f"{', '.join(diff)}); choose another --out or delete it")
     venv = SwarmVecEnv(cfg.env, copies=cfg.copies, seed=cfg.seed)
+    prior_hidden = 0
+    if cfg.prior is not None:
+        from main_env.policies.handshake import HandshakePolicy
+
+        try:  # the scorer's N and key size against the environment's, before any work
+            scorer = HandshakePolicy(cfg.prior)
+            scorer.reset(venv.envs[0])
+        except CheckpointError:
+            venv.close()
+            raise
+        prior_hidden = scorer.model.hidden
     zip_path = out / "ppo.zip"
     logdir = str(out / "tb") if tensorboard else None
     if zip_path.exists():
         model = PPO.load(zip_path, env=venv, device="cpu", tensorboard_log=logdir)
     else:
-        prior_hidden = 0
-        if cfg.prior is not None:
-            from main_env.policies.handshake import HandshakePolicy
-
-            prior_hidden = HandshakePolicy(cfg.prior).model.hidden
         model = PPO("MultiInputPolicy", venv, learning_rate=cfg.lr, n_steps=cfg.n_steps,
                     batch_size=cfg.batch_size, n_epochs=cfg.n_epochs, gamma=cfg.gamma,
                     gae_lambda=cfg.gae_lambda, ent_coef=cfg.ent_coef, seed=cfg.seed,
