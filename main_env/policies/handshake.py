@@ -104,6 +104,15 @@ def collect(env, episodes: int, seed: int, progress: bool = True):
     return np.stack(own), np.stack(peers), np.stack(labels)
 
 
+def probabilities(model: HandshakeScorer, obs: dict, agents: list[str]) -> np.ndarray:
+    """float32 (len(agents), P): the scorer's probability that each agent should ask each
+    peer, from their observations."""
+    own = torch.from_numpy(np.stack([obs[a]["own_key"] for a in agents]))
+    peers = torch.from_numpy(np.stack([obs[a]["peer_keys"] for a in agents]))
+    with torch.no_grad():
+        return torch.sigmoid(model(own, peers)).numpy()
+
+
 def calibrate(env, model: HandshakeScorer, episodes: int, seed: int,
               progress: bool = True) -> dict:
     """Mean reward per agent-step of every (threshold, relative) rule on ``episodes``
@@ -123,10 +132,7 @@ def calibrate(env, model: HandshakeScorer, episodes: int, seed: int,
         obs, _ = env.reset(seed=seed * 100_000 + CALIBRATION_SEED + e)
         while env.agents:
             agents = list(env.agents)
-            own = torch.from_numpy(np.stack([obs[a]["own_key"] for a in agents]))
-            peers = torch.from_numpy(np.stack([obs[a]["peer_keys"] for a in agents]))
-            with torch.no_grad():
-                p = torch.sigmoid(model(own, peers)).numpy()
+            p = probabilities(model, obs, agents)
             bits = np.stack([choose(p, t, r) for t, r in rules], 1)  # (A, rules, P)
             for i, a in enumerate(agents):
                 subsets = list(dict.fromkeys(tuple(np.flatnonzero(b)) for b in bits[i]))
@@ -223,9 +229,5 @@ class HandshakePolicy(Policy):
 
     def act_all(self, obs, infos=None):
         agents = list(obs)
-        own = torch.from_numpy(np.stack([obs[a]["own_key"] for a in agents]))
-        peers = torch.from_numpy(np.stack([obs[a]["peer_keys"] for a in agents]))
-        with torch.no_grad():
-            p = torch.sigmoid(self.model(own, peers)).numpy()
-        bits = choose(p, self.threshold, self.relative)
+        bits = choose(probabilities(self.model, obs, agents), self.threshold, self.relative)
         return {a: bits[i] for i, a in enumerate(agents)}
