@@ -47,9 +47,9 @@ def bench_timestep(size: str, drones: int = 6, repeats: int = 5) -> dict:
         return model.encode(images)
 
     def align():
-        return model.align(f[ia], f[ib])
+        return model.align(f[ia], f[ib], with_logits=False)
 
-    aligned, best, nomatch, _ = model.align(f[ia], f[ib])
+    aligned, best, nomatch, _ = model.align(f[ia], f[ib], with_logits=False)
 
     def select():
         out, src = [], []

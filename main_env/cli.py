@@ -113,6 +113,10 @@ def _cmd_info(args: argparse.Namespace) -> int:
     print(f"overlap   cross-drone pairs at the same t ({ov['pairs_sampled']} sampled): mean "
           f"{100 * ov['mean']:.0f}% of cells matched; none {100 * ov['none (<5%)']:.0f}%, "
           f"partial {100 * ov['partial (5-50%)']:.0f}%, heavy {100 * ov['heavy (>=50%)']:.0f}%")
+    print(f"          per drone: best peer sees {100 * ov['best_peer_mean']:.0f}% of its view "
+          f"on average; {100 * ov['drones with a heavy peer']:.0f}% have a peer seeing half "
+          f"of it, {100 * ov['drones with a heavy and a light peer']:.0f}% such a peer and "
+          f"one that does not")
     return 0
 
 
@@ -146,14 +150,51 @@ def _cmd_model_train(args: argparse.Namespace) -> int:
                       corr_degraded_weight=args.corr_degraded_weight,
                       min_overlap=args.min_overlap, checkpoint_every=args.checkpoint_every,
                       init=str(args.init) if args.init else None,
+                      backbone=str(args.backbone) if args.backbone else None,
+                      class_weighting=args.class_weighting if args.backbone else "none",
                       degradation=DegradationConfig(kind=args.degradation))
     weights = train(cfg, args.data, args.out, progress=not args.quiet,
                     vgg_weights=args.vgg_weights, max_iterations_this_run=args.max_iterations,
-                    device=args.device)
+                    device=args.device, workers=args.workers)
     from main_env.learn.train import distributed
     if distributed()[0] != 0:
         return 0
     print(f"checkpoint: {weights} (+ {weights.with_suffix('.json').name})")
+    return 0
+
+
+def _cmd_model_pretrain(args: argparse.Namespace) -> int:
+    from main_env.data.degrade import DegradationConfig
+    from main_env.data.store import Dataset, atomic_write_bytes, atomic_write_json
+    from main_env.learn.pretrain import (
+        PretrainConfig,
+        backbone_markdown,
+        evaluate_backbone,
+        pretrain,
+    )
+    from main_env.models.checkpoint import load_checkpoint
+
+    cfg = PretrainConfig(size=args.size, iterations=args.iterations,
+                         batch_size=args.batch_size, lr=args.lr,
+                         class_weighting=args.class_weighting,
+                         degraded_fraction=args.degraded_fraction, seed=args.seed,
+                         checkpoint_every=args.checkpoint_every,
+                         degradation=DegradationConfig(kind=args.degradation))
+    ds = Dataset(args.data)
+    weights = pretrain(cfg, ds, args.out, progress=not args.quiet,
+                       max_iterations_this_run=args.max_iterations, device=args.device)
+    print(f"checkpoint: {weights} (+ {weights.with_suffix('.json').name})")
+    model, meta = load_checkpoint(args.out, "backbone")
+    if args.eval_samples <= 0 or int(meta.get("iteration", 0)) < cfg.iterations:
+        return 0
+    result = evaluate_backbone(model, ds, "test", args.eval_samples, progress=not args.quiet)
+    result.update({"checkpoint": str(weights), "iterations": meta.get("iteration"),
+                   "train_config": meta.get("train_config")})
+    text = backbone_markdown(result, f"Backbone {weights.stem}")
+    print(text)
+    stem = weights.with_suffix("")
+    atomic_write_json(stem.with_name(stem.name + "-eval.json"), result)
+    atomic_write_bytes(stem.with_name(stem.name + "-eval.md"), text.encode())
     return 0
 
 
@@ -185,8 +226,11 @@ def _cmd_model_table(args: argparse.Namespace) -> int:
         cfg = dataclasses.replace(
             cfg, iterations=args.iterations if args.iterations is not None else cfg.iterations,
             eval_samples=args.samples if args.samples is not None else cfg.eval_samples)
+    cfg = dataclasses.replace(cfg, size=args.size, backbone=args.backbone,
+                              class_weighting=args.class_weighting if args.backbone else "none")
     rows = select_rows(args.rows.split(",")) if args.rows else None
-    run_table(args.data, cfg, args.work, args.out, progress=not args.quiet, rows=rows)
+    run_table(args.data, cfg, args.work, args.out, progress=not args.quiet, rows=rows,
+              device=args.device, workers=args.workers)
     print(f"wrote {Path(args.out) / 'table1.md'} and table1.json")
     return 0
 
@@ -445,6 +489,11 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--init", default=None,
                    help="start from this checkpoint's weights (same variant and size), "
                         "e.g. one trained on the Sequence split")
+    t.add_argument("--backbone", default=None,
+                   help="start the SegNet from this pretrained backbone (main-env model "
+                        "pretrain); the variant's own parts start fresh")
+    t.add_argument("--class-weighting", default="median", choices=["none", "median", "sqrt"],
+                   help="with --backbone: per-class loss weights from its class frequencies")
     t.add_argument("--degradation", default="noise", choices=["noise", "blur", "blackout",
                                                                "fog"])
     t.add_argument("--seed", type=int, default=0)
@@ -457,8 +506,37 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--device", default="auto",
                    help="auto (CUDA if available), cpu or cuda[:i]; under torchrun each "
                         "process takes cuda:LOCAL_RANK")
+    t.add_argument("--workers", type=int, default=0,
+                   help="DataLoader processes building training batches (for a GPU; the "
+                        "batches are the same as with 0)")
     t.add_argument("--quiet", action="store_true")
     t.set_defaults(func=_cmd_model_train)
+    pr = msub.add_parser("pretrain", help="pretrain the swarm-city backbone (SegNet on every "
+                         "training frame, clean and degraded; resumable); every row starts "
+                         "from it")
+    pr.add_argument("--data", required=True, help="recorded dataset folder")
+    pr.add_argument("--out", required=True, help="checkpoint stem (writes .safetensors/.json)")
+    pr.add_argument("--size", default="lite", choices=["lite", "full"])
+    pr.add_argument("--iterations", type=int, default=4000)
+    pr.add_argument("--batch-size", type=int, default=16)
+    pr.add_argument("--lr", type=float, default=2e-3)
+    pr.add_argument("--class-weighting", default="median", choices=["none", "median", "sqrt"],
+                    help="loss weight per class: median-frequency balancing (SegNet's), its "
+                         "square root, or none")
+    pr.add_argument("--degraded-fraction", type=float, default=0.5,
+                    help="share of each batch with a degradation rectangle")
+    pr.add_argument("--degradation", default="noise", choices=["noise", "blur", "blackout",
+                                                                "fog"])
+    pr.add_argument("--seed", type=int, default=0)
+    pr.add_argument("--max-iterations", type=int, default=None,
+                    help="stop after this many iterations in this run (resume later)")
+    pr.add_argument("--checkpoint-every", type=int, default=200)
+    pr.add_argument("--eval-samples", type=int, default=1000,
+                    help="test frames to evaluate once training is complete (0: none); "
+                         "writes OUT-eval.json/.md")
+    pr.add_argument("--device", default="auto", help="auto (CUDA if available), cpu or cuda[:i]")
+    pr.add_argument("--quiet", action="store_true")
+    pr.set_defaults(func=_cmd_model_pretrain)
     e = msub.add_parser("eval", help="evaluate a checkpoint within the degraded region")
     e.add_argument("ckpt", help="checkpoint stem or .safetensors path")
     e.add_argument("--data", required=True)
@@ -484,6 +562,16 @@ def build_parser() -> argparse.ArgumentParser:
                     help="comma-separated rows to run, in this order (e.g. main/cross,"
                          "main/sequence); default every missing row, cheapest first")
     tb.add_argument("--quiet", action="store_true")
+    tb.add_argument("--size", default="lite", choices=["lite", "full"])
+    tb.add_argument("--backbone", default=None,
+                    help="start every row from this pretrained backbone (main-env model "
+                         "pretrain); default: random weights")
+    tb.add_argument("--class-weighting", default="median", choices=["none", "median", "sqrt"],
+                    help="with --backbone: per-class loss weights from its class frequencies")
+    tb.add_argument("--device", default="auto", help="auto (CUDA if available), cpu or cuda[:i]")
+    tb.add_argument("--workers", type=int, default=0,
+                    help="DataLoader processes building training batches (for a GPU; the "
+                         "batches are the same as with 0)")
     tb.set_defaults(func=_cmd_model_table)
 
     fg = msub.add_parser("figure", help="degraded primary, auxiliary, truth and each "

@@ -37,6 +37,17 @@ def test_interrupted_training_resumes_to_the_same_weights(tiny, tmp_path):
         train(_cfg(lr=5e-4), tiny, tmp_path / "parts", progress=False)
 
 
+def test_batches_built_by_workers_train_the_same_weights(tiny, tmp_path):
+    # The GPU route builds batches in DataLoader processes; the weights must not change.
+    cfg = _cfg(iterations=3, checkpoint_every=3)
+    train(cfg, tiny, tmp_path / "loop", progress=False)
+    train(cfg, tiny, tmp_path / "workers", progress=False, workers=2)
+    a, _ = load_checkpoint(tmp_path / "loop")
+    b, _ = load_checkpoint(tmp_path / "workers")
+    for (k, x), (_, y) in zip(a.state_dict().items(), b.state_dict().items(), strict=True):
+        assert torch.equal(x, y), k
+
+
 def test_evaluation_reports_the_papers_figures(tiny, tmp_path):
     train(_cfg(variant="inpainting", iterations=2), tiny, tmp_path / "inp", progress=False)
     res = evaluate_checkpoint(tmp_path / "inp", tiny, split="sequence", max_samples=6,

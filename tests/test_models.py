@@ -109,6 +109,40 @@ def test_mass_selection_takes_a_peer_whose_match_mass_beats_no_match():
         MainConfig(switches="mine")
 
 
+def test_compact_raw_volume_is_the_softmax_of_negated_squared_distances():
+    # NoSmoothing in the compact layout: p(j) ~ exp(-|a - b_j|^2 / T), p(no match) ~
+    # exp(-|a|^2 / T) (the distance to a zero cell), computed here from scratch.
+    torch.manual_seed(0)
+    m = build_model("nosmoothing", "lite", (32, 32)).eval()
+    with torch.no_grad():
+        m.log_temperature.fill_(1.3)
+        fa, fb = torch.randn(2, 8, 8, 8), torch.randn(2, 8, 8, 8)
+        _, _, _, logits = m.match(fa, fb)
+        a = fa.flatten(2).transpose(1, 2)
+        bz = torch.cat([fb.flatten(2).transpose(1, 2), torch.zeros(2, 1, 8)], 1)
+        want = (-torch.cdist(a, bz) ** 2 / torch.tensor(1.3).exp()).softmax(-1)
+        got = logits.flatten(2).transpose(1, 2).softmax(-1)
+    assert torch.allclose(got, want, atol=1e-5)
+
+
+@pytest.mark.parametrize("rule", ["mass", "best"])
+def test_streaming_match_equals_the_whole_volume(rule):
+    # The environment's path (no logits kept, a few pairs at a time) must pick the same
+    # cells with the same scores as the training path that materialises every volume,
+    # also where logits are large enough that exp would overflow without a shift.
+    torch.manual_seed(0)
+    m = build_model("main", "lite", (64, 64), main_config=MainConfig(selection=rule)).eval()
+    with torch.no_grad():
+        m.smoother.head.weight.normal_(0, 0.2)  # a smoother that does something
+        for scale in (1.0, 30.0):
+            fa, fb = scale * torch.randn(5, 8, 16, 16), scale * torch.randn(5, 8, 16, 16)
+            i1, b1, n1, l1 = m.match(fa, fb)
+            i2, b2, n2, l2 = m.match(fa, fb, with_logits=False)
+            assert l2 is None and l1.shape == (5, 257, 16, 16)
+            assert torch.equal(i1, i2)
+            assert torch.allclose(b1, b2, atol=1e-5) and torch.allclose(n1, n2, atol=1e-5)
+
+
 def test_multi_robot_selection_takes_the_most_confident_peer():
     fa = torch.zeros(1, 2, 1, 3)
     peers = [torch.full((1, 2, 1, 3), 1.0), torch.full((1, 2, 1, 3), 2.0)]
@@ -179,11 +213,22 @@ def test_checkpoints_carry_their_main_config(tmp_path):
     assert loaded.cfg == m.cfg and meta["main_config"]["selection"] == "best"
     _, j = paths(stem)
     doc = json.loads(j.read_text())
-    # Written before the config was stored: loads with the rules it was trained with.
+    # The stored smoother layout decides the module built; another layout is refused
+    # with the layout named.
+    doc["main_config"]["smoother"] = "dense"
+    j.write_text(json.dumps(doc))
+    with pytest.raises(CheckpointError, match="smoother 'dense'"):
+        load_checkpoint(stem)
+    # Written before the config was stored: loads with the rules it was trained with
+    # (the paper's selection, own switches, the dense smoother).
+    dense = build_model("main", "lite", S, main_config=MainConfig(smoother="dense")).eval()
+    save_checkpoint(stem, dense)
+    doc = json.loads(j.read_text())
     del doc["main_config"]
     j.write_text(json.dumps(doc))
     loaded, _ = load_checkpoint(stem)
     assert loaded.cfg.selection == "best" and loaded.cfg.switches == "own"
+    assert loaded.cfg.smoother == "dense"
     doc["main_config"] = {"selection": "vote"}
     j.write_text(json.dumps(doc))
     with pytest.raises(CheckpointError, match="bad MAIN config"):

@@ -31,6 +31,8 @@ SMALL = {
     ("policy", "train"): {"--data": TINY, "--max-cycles": "2", "--quiet": None},
     ("policy", "eval"): {"--data": TINY, "--episodes": "1", "--max-cycles": "2",
                          "--quiet": None},
+    ("model", "pretrain"): {"--iterations": "2", "--batch-size": "2", "--eval-samples": "4",
+                            "--quiet": None},
     ("model", "train"): {"--iterations": "2", "--batch-size": "2", "--quiet": None},
     ("model", "eval"): {"--samples": "4", "--quiet": None},
     ("model", "table"): {"--rows": "inpainting/cross,main/cross", "--iterations": "1",

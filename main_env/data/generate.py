@@ -87,6 +87,10 @@ _SMALL_CITY = CityConfig(blocks=(4, 4), cars=45, buses=6, trucks=9, persons=24)
 
 PRESETS: dict[str, GeneratorConfig] = {
     "swarm-city-v1": GeneratorConfig(),
+    # The swarm keeps its cameras on shared ground (sim/swarm.py, heading "focus"): far
+    # more overlap between drones than v1, which stays as it was recorded.
+    "swarm-city-v2": GeneratorConfig(preset="swarm-city-v2",
+                                     swarm=SwarmConfig(heading="focus")),
     "demo": GeneratorConfig(preset="demo", steps=32, episodes=(3, 1, 2), cities=(2, 1, 1)),
     "tiny": GeneratorConfig(preset="tiny", steps=6, episodes=(2, 1, 1), cities=(1, 1, 1),
                             city=_SMALL_CITY),
@@ -208,6 +212,14 @@ def _manifest(cfg: GeneratorConfig, seed: int, episodes: list[dict], complete: b
     }
 
 
+def _with_defaults(doc, defaults):
+    """A stored config with the keys added since it was written filled in with their
+    defaults (which keep the earlier behaviour), so it still matches the same config."""
+    if not isinstance(doc, dict) or not isinstance(defaults, dict):
+        return doc
+    return {**defaults, **{k: _with_defaults(v, defaults.get(k)) for k, v in doc.items()}}
+
+
 def generate(out: str | os.PathLike, cfg: GeneratorConfig, seed: int = 0, workers: int = 1,
              progress: bool = True) -> Path:
     """Record ``cfg`` with ``seed`` into folder ``out``, resuming an interrupted run.
@@ -223,7 +235,9 @@ def generate(out: str | os.PathLike, cfg: GeneratorConfig, seed: int = 0, worker
     done: dict[str, dict] = {}
     if (root / MANIFEST).exists():
         old = read_manifest(root)
-        same = (old.get("config") == want["config"] and old.get("seed") == seed
+        defaults = config_to_dict(GeneratorConfig())
+        same = (_with_defaults(old.get("config"), defaults) == want["config"]
+                and old.get("seed") == seed
                 and old.get("generator", {}).get("version") == GENERATOR_VERSION)
         if not same:
             raise DatasetError(

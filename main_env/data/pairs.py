@@ -65,9 +65,29 @@ class _Samples(TorchDataset):
         key = (e, t)
         if key not in self._cache:
             self._cache[key] = self.episodes[e].timestep(t)
-            while len(self._cache) > 8:
+            while len(self._cache) > self._cache_size:
                 self._cache.popitem(last=False)
         return self._cache[key]
+
+    _cache_size = 8
+
+    def preload(self, max_bytes: float = 8e9, progress: bool = False) -> bool:
+        """Keep every timestep of these episodes in memory (decompressed once), if they
+        fit in ``max_bytes``; True if they were loaded. Samples are unchanged: a training
+        run that draws frames at random reads each shard member once instead of once per
+        draw (most of a sample's time without this)."""
+        n = sum(ep.num_steps for ep in self.episodes)
+        drones = max((ep.num_drones for ep in self.episodes), default=0)
+        # rgb 3 + depth 4 + semantic 1 + instance 4 bytes per pixel and drone
+        need = n * drones * self.data.height * self.data.width * 12
+        if need > max_bytes:
+            return False
+        self._cache_size = max(self._cache_size, n)
+        for e, ep in enumerate(tqdm(self.episodes, desc=f"load {self.split} episodes",
+                                    unit="episode", disable=not progress)):
+            for t in range(ep.num_steps):
+                self._timestep(e, t)
+        return True
 
     def _frame(self, e: int, t: int, d: int) -> Frame:
         ep = self.episodes[e]

@@ -88,15 +88,24 @@ def summarize(ds: Dataset, overlap_samples: int = 24) -> dict:
     frames = sum(e.num_steps * e.num_drones for e in ds.episodes)
     picks = [(e, t) for e in ds.episodes for t in range(e.num_steps)]
     sel = np.linspace(0, len(picks) - 1, min(overlap_samples, len(picks))).round().astype(int)
-    fracs = []
+    fracs, per_drone = [], []
     for i in sel:
         e, t = picks[i]
         for a in range(e.num_drones):
+            mine = []
             for b in range(e.num_drones):
                 if a != b:
                     c = correspond(e, (t, a), (t, b))
-                    fracs.append(overlap_fraction(c, c.size))
+                    mine.append(overlap_fraction(c, c.size))
+            fracs += mine
+            if mine:
+                per_drone.append(mine)
     fr = np.array(fracs) if fracs else np.zeros(1)
+    # Per drone and timestep: how much its best peer sees of its view, and whether the
+    # choice of peer matters (one peer covers half its view, another does not).
+    best = np.array([max(m) for m in per_drone]) if per_drone else np.zeros(1)
+    heavy = np.array([[f >= 0.5 for f in m] for m in per_drone]) if per_drone else \
+        np.zeros((1, 1), bool)
     return {
         "root": str(ds.root),
         "preset": ds.manifest.get("preset"),
@@ -114,5 +123,10 @@ def summarize(ds: Dataset, overlap_samples: int = 24) -> dict:
             "none (<5%)": float(np.mean(fr < 0.05)),
             "partial (5-50%)": float(np.mean((fr >= 0.05) & (fr < 0.5))),
             "heavy (>=50%)": float(np.mean(fr >= 0.5)),
+            "quartiles": [float(q) for q in np.quantile(fr, [0.25, 0.5, 0.75])],
+            "best_peer_mean": float(best.mean()),
+            "drones with a heavy peer": float(heavy.any(1).mean()),
+            "drones with a heavy and a light peer": float((heavy.any(1) & ~heavy.all(1))
+                                                          .mean()),
         },
     }

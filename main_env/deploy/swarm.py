@@ -260,7 +260,8 @@ def _drone(index: int, cfg: SwarmConfig, ports_in, port_out, out_dir: str) -> No
                 received.append((b, fb, peer_codes))
             if received:
                 index_, best, nomatch, _ = model.match(fa.expand(len(received), -1, -1, -1),
-                                                       torch.cat([r[1] for r in received]))
+                                                       torch.cat([r[1] for r in received]),
+                                                       with_logits=False)
                 msgs = [(r[1], index_[j:j + 1],
                          best[j:j + 1], nomatch[j:j + 1], r[2])
                         for j, r in enumerate(received)]

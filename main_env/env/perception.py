@@ -240,7 +240,7 @@ class PerceptionService:
         if todo:
             fa = torch.stack([feats[a] for a, _ in todo])
             fb = torch.stack([self.received(feats[m[0]], m[1], m[2]) for _, m in todo])
-            index, best, nomatch, _ = self.model.match(fa, fb)
+            index, best, nomatch, _ = self.model.match(fa, fb, with_logits=False)
             self.counts["aligned"] += len(todo)
             for i, p in enumerate(todo):
                 entry = (index[i].to(torch.int16), best[i].clone(), nomatch[i].clone())

@@ -43,6 +43,7 @@ def evaluate(model: torch.nn.Module, pairs, max_samples: int = 1000, batch_size:
     conf_region = np.zeros((c, c), np.int64)
     conf_full = np.zeros((c, c), np.int64)
     corr_stats = np.zeros(4, np.int64)  # correct cells, cells, correct true matches, matches
+    near = np.zeros(2, np.int64)  # degraded cells with a true match: within one cell, all
     took_peer = np.zeros(2, np.int64)  # degraded cells fed from a peer, degraded cells
     bar = tqdm(total=len(idx), desc=f"eval {model.variant}", unit="pair", disable=not progress)
     for start in range(0, len(idx), batch_size):
@@ -64,6 +65,10 @@ def evaluate(model: torch.nn.Module, pairs, max_samples: int = 1000, batch_size:
             s = mask.shape[-1] // gt.shape[-1]
             cell_mask = mask[:, s // 2::s, s // 2::s]
             took_peer += [(out["source"].numpy() > 0)[cell_mask].sum(), cell_mask.sum()]
+            wb = gt.shape[-1]
+            true = cell_mask & (gt != nm)
+            close = (np.abs(guess // wb - gt // wb) <= 1) & (np.abs(guess % wb - gt % wb) <= 1)
+            near += [(close & true & (guess != nm)).sum(), true.sum()]
         bar.update(len(pred))
     bar.close()
     result = {"samples": int(len(idx)), "degraded_region": metrics.summary(conf_region),
@@ -73,6 +78,8 @@ def evaluate(model: torch.nn.Module, pairs, max_samples: int = 1000, batch_size:
             "cell_accuracy": 100 * corr_stats[0] / corr_stats[1],
             "match_recall": 100 * corr_stats[2] / max(1, corr_stats[3]),
             "degraded_cells_from_peer": 100 * took_peer[0] / max(1, took_peer[1]),
+            # degraded cells that have a true match, matched within one cell of it
+            "degraded_within_one_cell": 100 * near[0] / max(1, near[1]),
         }
     return result
 
@@ -122,7 +129,8 @@ def markdown(result: dict) -> str:
         lines += ["", f"Correspondences: {c['cell_accuracy']:.1f}% of cells right, "
                       f"{c['match_recall']:.1f}% of true matches found; "
                       f"{c['degraded_cells_from_peer']:.1f}% of degraded cells took a peer's "
-                      f"feature."]
+                      f"feature; {c.get('degraded_within_one_cell', float('nan')):.1f}% of "
+                      f"degraded cells with a true match were matched within one cell."]
     return "\n".join(lines) + "\n"
 
 

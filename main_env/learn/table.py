@@ -73,6 +73,10 @@ class TableConfig:
     batch_size: int = 8
     size: str = "lite"
     seed: int = 0
+    # Every row starts from this pretrained backbone (``main-env model pretrain``) and
+    # trains with its class weighting, so the table stays a fair comparison.
+    backbone: str | None = None
+    class_weighting: str = "none"
 
 
 QUICK = TableConfig(iterations=250, eval_samples=300)
@@ -80,8 +84,11 @@ QUICK = TableConfig(iterations=250, eval_samples=300)
 
 def run_table(data: str | os.PathLike, cfg: TableConfig, work: str | os.PathLike,
               out: str | os.PathLike, progress: bool = True,
-              rows: list[tuple[str, str, str]] | None = None) -> dict:
-    """Train and evaluate every row; write ``out``/table1.json and table1.md after each."""
+              rows: list[tuple[str, str, str]] | None = None,
+              device: str | None = None, workers: int = 0) -> dict:
+    """Train and evaluate every row; write ``out``/table1.json and table1.md after each.
+    ``device`` is where rows train ("auto": CUDA if available); ``workers`` DataLoader
+    processes build their batches (same batches as 0)."""
     ds = Dataset(data)
     work, out = Path(work), Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -98,10 +105,11 @@ def run_table(data: str | os.PathLike, cfg: TableConfig, work: str | os.PathLike
         if key in doc["rows"]:
             continue
         tc = TrainConfig(variant=variant, split=train_split, size=cfg.size,
-                         iterations=cfg.iterations, batch_size=cfg.batch_size, seed=cfg.seed)
+                         iterations=cfg.iterations, batch_size=cfg.batch_size, seed=cfg.seed,
+                         backbone=cfg.backbone, class_weighting=cfg.class_weighting)
         ckpt = work / f"{variant}-{train_split}"
         t0 = time.perf_counter()
-        train(tc, ds, ckpt, progress=progress)
+        train(tc, ds, ckpt, progress=progress, device=device, workers=workers)
         t1 = time.perf_counter()
         result = evaluate_checkpoint(ckpt, ds, split=split, part="test",
                                      max_samples=cfg.eval_samples, progress=progress)
@@ -126,8 +134,12 @@ def markdown(doc: dict) -> str:
         f"Segmentation within the degraded region on the test episodes (unseen cities) of "
         f"`{doc['dataset'].get('preset')}` (seed {doc['dataset'].get('seed')}); "
         f"`{cfg['size']}` models, {cfg['iterations']} training iterations of batch "
-        f"{cfg['batch_size']}, {cfg['eval_samples']} evaluation pairs per row. Each cell is "
-        f"ours (the paper's, AirSim, full SegNet with ImageNet weights). Percent.",
+        f"{cfg['batch_size']}, {cfg['eval_samples']} evaluation pairs per row"
+        + (f", every row started from the backbone `{Path(cfg['backbone']).name}` "
+           f"(class weighting {cfg.get('class_weighting', 'none')})"
+           if cfg.get("backbone") else ", every row from random weights")
+        + ". Each cell is ours (the paper's, AirSim, full SegNet with ImageNet weights). "
+          "Percent.",
         "",
     ]
     for split in ("sequence", "cross"):

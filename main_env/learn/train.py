@@ -33,11 +33,18 @@ from tqdm.auto import tqdm
 from main_env.config import config_to_dict, derive_rng
 from main_env.data.degrade import DegradationConfig
 from main_env.data.pairs import CrossPairs, SequencePairs
+from main_env.data.schema import CLASS_NAMES
 from main_env.data.store import Dataset
 from main_env.errors import CheckpointError, ConfigError
-from main_env.models.checkpoint import load_checkpoint, paths, read_meta, save_checkpoint
+from main_env.models.checkpoint import (
+    init_from_backbone,
+    load_checkpoint,
+    paths,
+    read_meta,
+    save_checkpoint,
+)
 from main_env.models.main import MainConfig
-from main_env.models.variants import build_model, compute_loss, get_variant
+from main_env.models.variants import build_model, class_weights, compute_loss, get_variant
 
 SPLITS = ("sequence", "cross")
 
@@ -71,9 +78,20 @@ class TrainConfig:
     teacher_forcing_until: float = 0.6
     checkpoint_every: int = 100
     degradation: DegradationConfig = field(default_factory=DegradationConfig)
+    # Start the SegNet from this pretrained backbone (``main-env model pretrain``); the
+    # variant's own parts (MAIN's smoother) start fresh. Exclusive with ``init``.
+    backbone: str | None = None
+    # Per-class weights of the segmentation loss: "none", or "median" / "sqrt" from the
+    # class frequencies stored in the backbone (the same weights it was trained with).
+    class_weighting: str = "none"
 
     def __post_init__(self) -> None:
         get_variant(self.variant)
+        if self.backbone and self.init:
+            raise ConfigError("backbone and init both set; a run starts from one of them")
+        if self.class_weighting != "none" and not self.backbone:
+            raise ConfigError(f"class_weighting {self.class_weighting!r} takes its class "
+                              f"frequencies from a backbone; set backbone too")
         if self.split not in SPLITS:
             raise ConfigError(f"unknown split {self.split!r}; expected one of {SPLITS}")
         if self.iterations < 1 or self.batch_size < 1:
@@ -144,8 +162,13 @@ def state_digest(model: torch.nn.Module) -> str:
 
 def train(cfg: TrainConfig, data: str | os.PathLike | Dataset, out: str | os.PathLike,
           progress: bool = True, vgg_weights: str | None = None,
-          max_iterations_this_run: int | None = None, device: str | None = None) -> Path:
+          max_iterations_this_run: int | None = None, device: str | None = None,
+          workers: int = 0) -> Path:
     """Train ``cfg`` on ``data`` into checkpoint ``out``; resumes if ``out`` exists.
+
+    ``workers`` > 0 builds batches in that many DataLoader processes (for a GPU, whose
+    steps outrun one core's sample building); the batches, and so the weights, are the
+    same as with 0.
 
     ``max_iterations_this_run`` stops early (resumable later), for time-boxed sessions.
     Launched by torchrun, trains data-parallel (module docstring). ``device``: "auto"
@@ -161,8 +184,18 @@ def train(cfg: TrainConfig, data: str | os.PathLike | Dataset, out: str | os.Pat
     model = build_model(cfg.variant, cfg.size, (ds.height, ds.width))
     if vgg_weights:
         model.net.load_vgg16_bn(vgg_weights)
+    seg_class_weight = None
     if cfg.init:
-        model.load_state_dict(load_checkpoint(cfg.init, cfg.variant, cfg.size)[0].state_dict())
+        loaded = load_checkpoint(cfg.init, cfg.variant, cfg.size)[0]
+        if getattr(loaded, "cfg", None) != getattr(model, "cfg", None):
+            raise CheckpointError(f"--init {cfg.init} has MAIN config {loaded.cfg}, this "
+                                  f"variant {model.cfg}; expected the same layout")
+        model.load_state_dict(loaded.state_dict())
+    if cfg.backbone:
+        bb_meta = init_from_backbone(model, cfg.backbone)
+        if cfg.class_weighting != "none":
+            freq = [bb_meta.get("class_frequency", {}).get(n, 0.0) for n in CLASS_NAMES]
+            seg_class_weight = class_weights(freq, cfg.class_weighting).to(dev)
     model.to(dev)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     weights, _ = paths(out)
@@ -182,6 +215,7 @@ def train(cfg: TrainConfig, data: str | os.PathLike | Dataset, out: str | os.Pat
             find_unused_parameters=False)
     pairs = make_pairs(ds, cfg.split, "train", cfg.seed, cfg.degradation, cfg.k,
                        cfg.min_overlap, progress)
+    pairs.preload(progress=progress and rank == 0)
     meta = {"train_config": cfg_doc, "dataset": _dataset_id(ds), "split": cfg.split,
             "processes": world, "device": dev.type}
     stop = cfg.iterations if max_iterations_this_run is None else min(
@@ -191,11 +225,15 @@ def train(cfg: TrainConfig, data: str | os.PathLike | Dataset, out: str | os.Pat
     model.train()
     t_last, losses = time.perf_counter(), deque(maxlen=50)
     try:
+        batches = IterationBatches(pairs, cfg, getattr(model, "cfg", None), rank, world)
+        if workers > 0:  # whole batches built in parallel processes, in iteration order
+            stream = iter(torch.utils.data.DataLoader(
+                batches, batch_size=None, sampler=range(start, stop), num_workers=workers,
+                prefetch_factor=4, persistent_workers=False))
+        else:
+            stream = (batches[it] for it in range(start, stop))
         for it in range(start, stop):
-            rng = derive_rng(cfg.seed, 3, it)
-            idx = rng.integers(0, len(pairs), cfg.batch_size)
-            forced = _forcing(cfg, model, it, idx, rng)
-            batch = default_collate([pairs[int(i)] for i in idx[rank::world]])
+            batch, forced = next(stream)
             batch = {k: v.to(dev) for k, v in batch.items()}
             primary, aux = model_inputs(cfg.variant, batch)
             for g in opt.param_groups:
@@ -203,7 +241,8 @@ def train(cfg: TrainConfig, data: str | os.PathLike | Dataset, out: str | os.Pat
             out_ = net(primary, aux, **_forced(forced, batch, rank, world))
             loss, parts = compute_loss(model, out_, batch["label"], batch["corr"],
                                        cfg.seg_weight, cfg.corr_weight,
-                                       _cell_weight(cfg, model, batch["mask"]))
+                                       _cell_weight(cfg, model, batch["mask"]),
+                                       seg_class_weight)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
@@ -216,7 +255,7 @@ def train(cfg: TrainConfig, data: str | os.PathLike | Dataset, out: str | os.Pat
                 if world > 1:
                     meta["rank_digests"] = _gather_digests(model, world)
                 if rank == 0:
-                    _save(out, model, opt, state_path, done, meta, losses, now - t_last)
+                    save_run(out, model, opt, state_path, done, meta, losses, now - t_last)
                 _barrier(world)
                 t_last = now
     finally:
@@ -238,26 +277,33 @@ def _gather_digests(model: torch.nn.Module, world: int) -> list[str]:
 
 def _resume(cfg: TrainConfig, cfg_doc: dict, out, model, opt, state_path: Path,
             repair: bool = True) -> int:
+    return resume_run(cfg_doc, _identity, cfg.variant, cfg.size, cfg.iterations, out, model,
+                      opt, state_path, repair)
+
+
+def resume_run(cfg_doc: dict, identity, variant: str, size: str, iterations: int, out,
+               model, opt, state_path: Path, repair: bool = True) -> int:
     """Load what a previous run of this config left and return its iteration (0: none).
 
-    The resume state (``.train.pt``: iteration, weights, optimizer, run identity) is one
+    ``identity`` maps a stored config document to what makes two runs the same run. The
+    resume state (``.train.pt``: iteration, weights, optimizer, run identity) is one
     file replaced atomically, so a run killed at any moment resumes from its last state
     exactly; the public checkpoint beside it is rewritten from that state if the kill tore
     it. Older runs without weights in their state resume from the checkpoint."""
     weights, _ = paths(out)
-    want = json.dumps(_identity(cfg_doc), sort_keys=True)
+    want = identity(cfg_doc)
     st = torch.load(state_path, map_location="cpu", weights_only=True) \
         if state_path.exists() else None
     if st is not None and "model" in st:
-        if _identity(json.loads(st["identity"])) != _identity(cfg_doc):
-            raise CheckpointError(f"{state_path} holds a run with another training config; "
+        if identity(json.loads(st["identity"])) != want:
+            raise CheckpointError(f"{state_path} holds a run with another training config "
+                                  f"({_differs(identity(json.loads(st['identity'])), want)}); "
                                   f"choose another --out or delete it")
         model.load_state_dict(st["model"])
         opt.load_state_dict(st["optimizer"])
         start = int(st["iteration"])
         try:
-            ok = int(load_checkpoint(out, cfg.variant, cfg.size)[1].get("iteration", -1)) \
-                == start
+            ok = int(load_checkpoint(out, variant, size)[1].get("iteration", -1)) == start
         except CheckpointError:
             ok = False
         if not ok and repair:  # killed between the state and the checkpoint: finish it
@@ -267,19 +313,29 @@ def _resume(cfg: TrainConfig, cfg_doc: dict, out, model, opt, state_path: Path,
     if not weights.exists():
         return 0
     meta = read_meta(out)
-    if json.dumps(_identity(meta.get("train_config")), sort_keys=True) != want:
-        raise CheckpointError(f"{weights} holds a run with another training config; "
-                              f"choose another --out or delete it")
-    loaded, meta = load_checkpoint(out, cfg.variant, cfg.size)
+    stored = identity(meta.get("train_config"))
+    if stored != want:
+        raise CheckpointError(f"{weights} holds a run with another training config "
+                              f"({_differs(stored, want)}); choose another --out or delete it")
+    loaded, meta = load_checkpoint(out, variant, size)
     model.load_state_dict(loaded.state_dict())
     start = int(meta.get("iteration", 0))
-    if st is not None and start < cfg.iterations and int(st["iteration"]) == start:
+    if st is not None and start < iterations and int(st["iteration"]) == start:
         opt.load_state_dict(st["optimizer"])
     return start
 
 
-def _save(out, model, opt, state_path: Path, iteration: int, meta: dict, losses: deque,
-          seconds: float) -> None:
+def _differs(stored: dict | None, want: dict | None) -> str:
+    """Which fields of two run identities differ, for the refusal's message."""
+    if stored is None or want is None:
+        return "no stored training config"
+    keys = sorted(k for k in set(stored) | set(want) if stored.get(k) != want.get(k))
+    return ", ".join(f"{k}: stored {stored.get(k)!r}, asked {want.get(k)!r}" for k in keys[:6])
+
+
+def save_run(out, model, opt, state_path: Path, iteration: int, meta: dict, losses: deque,
+             seconds: float, identity=None) -> None:
+    """Write the resume state (one atomic file), then the public checkpoint."""
     summary = {k: float(np.mean([p[k] for p in losses])) for k in losses[-1]} if losses else {}
     prev = {}
     try:
@@ -293,7 +349,8 @@ def _save(out, model, opt, state_path: Path, iteration: int, meta: dict, losses:
     tmp = state_path.with_suffix(".tmp")
     torch.save({"iteration": iteration, "model": model.state_dict(),
                 "optimizer": opt.state_dict(),
-                "identity": json.dumps(_identity(meta["train_config"]), sort_keys=True),
+                "identity": json.dumps((identity or _identity)(meta["train_config"]),
+                                       sort_keys=True),
                 "meta": json.dumps(full)}, tmp)
     os.replace(tmp, state_path)
     save_checkpoint(out, model, {**full, "iteration": iteration})
@@ -309,10 +366,29 @@ def _cell_weight(cfg: TrainConfig, model, mask: torch.Tensor) -> torch.Tensor | 
     return 1.0 + (cfg.corr_degraded_weight - 1.0) * cells
 
 
-def _forcing(cfg: TrainConfig, model, it: int, idx: np.ndarray, rng) -> np.ndarray | None:
+class IterationBatches(torch.utils.data.Dataset):
+    """Item ``it``: (this rank's slice of the collated batch of iteration ``it``, its
+    teacher-forcing flags or None). A pure function of (seed, it), so batches are the same
+    built in the loop or in DataLoader workers, in any order."""
+
+    def __init__(self, pairs, cfg: TrainConfig, main_cfg, rank: int, world: int) -> None:
+        self.pairs, self.cfg, self.main_cfg = pairs, cfg, main_cfg
+        self.rank, self.world = rank, world
+
+    def __len__(self) -> int:
+        return self.cfg.iterations
+
+    def __getitem__(self, it: int):
+        rng = derive_rng(self.cfg.seed, 3, it)
+        idx = rng.integers(0, len(self.pairs), self.cfg.batch_size)
+        forced = _forcing(self.cfg, self.main_cfg, it, idx, rng)
+        batch = default_collate([self.pairs[int(i)] for i in idx[self.rank::self.world]])
+        return batch, forced
+
+
+def _forcing(cfg: TrainConfig, main_cfg, it: int, idx: np.ndarray, rng) -> np.ndarray | None:
     """Which samples of the global batch ``idx`` are teacher-forced this iteration (None
     for variants without it). Drawn for the whole batch, so every rank draws alike."""
-    main_cfg = getattr(model, "cfg", None)
     if not isinstance(main_cfg, MainConfig):
         return None
     if not main_cfg.sim_loss or cfg.teacher_forcing <= 0:
@@ -327,7 +403,7 @@ def _forced(on: np.ndarray | None, batch: dict, rank: int, world: int) -> dict:
         return {}
     corr = batch["corr"]
     corr = corr[:, None] if corr.dim() == 3 else corr
-    mine = torch.from_numpy(on[rank::world]).to(corr.device)
+    mine = torch.as_tensor(on)[rank::world].to(corr.device)  # a DataLoader gives a tensor
     return {"forced_corr": torch.where(mine[:, None, None, None], corr,
                                        torch.full_like(corr, -1))}
 

@@ -120,8 +120,12 @@ def load_checkpoint(stem: str | os.PathLike, variant: str | None = None,
     unexpected = sorted(set(state) - set(own))
     shapes = [k for k in own if k in state and tuple(own[k].shape) != tuple(state[k].shape)]
     if missing or unexpected or shapes:
+        layout = ""
+        if isinstance(getattr(model, "cfg", None), MainConfig):
+            layout = (f" built with smoother {model.cfg.smoother!r} (smooth_channels "
+                      f"{model.cfg.smooth_channels}) as its metadata says")
         raise CheckpointError(f"checkpoint {weights} does not fit a {doc['size']} "
-                              f"{doc['variant']}: missing {missing[:5]}, unexpected "
+                              f"{doc['variant']}{layout}: missing {missing[:5]}, unexpected "
                               f"{unexpected[:5]}, wrong shape {shapes[:5]}")
     model.load_state_dict({k: v.to(own[k].dtype) for k, v in state.items()})
     model.eval()
@@ -133,9 +137,10 @@ def _main_config(doc: dict) -> MainConfig | None:
     registered = get_variant(doc["variant"]).main_config
     if registered is None:
         return None
-    stored = doc.get("main_config")
-    if stored is None:  # written before the config was stored: the flags' old behaviour
-        stored = {**dataclasses.asdict(registered), **LEGACY_CONFIG}
+    # A key missing from the stored config (or the whole config, in checkpoints written
+    # before it was stored) had its LEGACY_CONFIG value when the checkpoint was trained.
+    stored = {**dataclasses.asdict(registered), **LEGACY_CONFIG,
+              **(doc.get("main_config") or {})}
     fields = {f.name for f in dataclasses.fields(MainConfig)}
     unknown = sorted(set(stored) - fields)
     if unknown:
@@ -157,3 +162,49 @@ def shipped_checkpoint(variant: str = "main", size: str = "lite") -> Path:
         raise CheckpointError(f"no shipped {size} {variant} checkpoint at {stem}.safetensors; "
                               f"pass model=PATH or train one with `main-env model train`")
     return stem
+
+
+def init_from_backbone(model: torch.nn.Module, stem: str | os.PathLike) -> dict:
+    """Copy a pretrained backbone's SegNet weights (``main-env model pretrain``) into
+    ``model.net`` (every variant is a SegNet plus its own parts) and return the backbone's
+    metadata.
+
+    Layers whose input widens keep the backbone's weights on the primary's channels and
+    start at zero on the others, so every variant starts as the backbone on its own
+    image: InputStack's first convolution (6 input channels: the auxiliary RGB's
+    weights zero) and FeatureStack's first convolution after the insertion point (2K
+    inputs: the auxiliary features' weights zero). Parts the backbone lacks (MAIN's
+    smoothing network and temperature) keep their fresh initialisation. Refuses a
+    backbone of another size, image size or class table, naming the field."""
+    weights, _ = paths(stem)
+    doc = read_meta(stem)
+    if doc.get("variant") != "backbone":
+        raise CheckpointError(f"{weights} is a {doc.get('variant')!r} checkpoint, not a "
+                              f"backbone (expected one written by `main-env model pretrain`)")
+    own = {"size": getattr(model, "size", None),
+           "image_size": list(getattr(model, "image_size", ())),
+           "num_classes": model.net.cfg.num_classes}
+    theirs = {"size": doc.get("size"), "image_size": doc.get("image_size"),
+              "num_classes": len(doc.get("classes", []))}
+    for key in own:
+        if own[key] != theirs[key]:
+            raise CheckpointError(f"backbone {weights} has {key} {theirs[key]!r}, this model "
+                                  f"{own[key]!r}")
+    backbone, _ = load_checkpoint(stem, "backbone")
+    src = backbone.net.state_dict()
+    dst = model.net.state_dict()
+    out = {}
+    for k, t in dst.items():
+        s = src[k]
+        if s.shape == t.shape:
+            out[k] = s.to(t.dtype)
+        elif s.dim() == 4 and s.shape[0] == t.shape[0] and t.shape[1] % s.shape[1] == 0 \
+                and s.shape[2:] == t.shape[2:]:
+            w = torch.zeros_like(t)
+            w[:, :s.shape[1]] = s
+            out[k] = w
+        else:
+            raise CheckpointError(f"backbone {weights}: tensor {k} is {tuple(s.shape)}, the "
+                                  f"{model.variant} needs {tuple(t.shape)}")
+    model.net.load_state_dict(out)
+    return doc

@@ -15,11 +15,23 @@ Between ``encode`` and ``decode`` of a SegNet, for a primary A and each auxiliar
    best match is the most confident (A's own feature where no auxiliary beats its
    no-match score).
 
-The smoothing network sees Hs_B*Ws_B + 1 = 1025 channels at 128 px. To keep its cost sane
-it first reduces them with a 1x1 convolution to ``smooth_channels`` (64 for lite, 128 for
-full), runs a two-level U-Net at that width, expands back with a 1x1 convolution, and adds
-the result to the log of its input volume (a residual: the network learns corrections to
-the raw matches instead of re-deriving them; about 0.3 GFLOP per pair for lite).
+Two smoother layouts (``MainConfig.smoother``; a checkpoint stores its own):
+
+- ``"compact"`` (the default since session 6): the volume holds *squared* L2 distances,
+  so that -|a - b|^2 / T = (2 a.b - |b|^2 - |a|^2) / T and the whole volume is one matrix
+  product with K + 1 inner channels (the common |a|^2 of a row, which is also the squared
+  no-match distance, cancels against no-match's logit, fixed at 0). The smoothing network
+  (``CompactSmoother``) reads a coarse volume (B's features average-pooled to 8 x 8 cells)
+  and predicts per A cell a coordinate prior, a weight of the cell's own appearance
+  evidence and a no-match offset, four more inner channels of the same product. A
+  six-drone lite timestep (30 alignments) went from 472 ms to about 120 ms on 2 cores,
+  align from 0.69 to 0.14 GFLOP per pair (benchmarks/README.md). The environment's path
+  (``match(..., with_logits=False)``) never keeps a whole volume: two pairs at a time,
+  one pass for the argmax and one for the match mass.
+- ``"dense"``: the layout of sessions 1-5, kept so their checkpoints load: L2 distances,
+  and ``SmoothingNet`` reduces the Hs_B*Ws_B + 1 = 1025 channels with a 1x1 convolution
+  to ``smooth_channels`` (64 lite, 128 full), runs a three-level U-Net, expands back and
+  adds the result to the log of its input volume (0.69 GFLOP per pair for lite).
 
 Two choices the paper leaves open, each a flag, both measured (docs/results/README.md):
 
@@ -65,11 +77,17 @@ class MainConfig:
     sim_loss: bool = True
     smoothing: bool = True
     one_hot: bool = False
-    smooth_channels: int = 0  # 0: 64 for lite, 128 for full
+    smooth_channels: int = 0  # 0: the layout's default width for the backbone size
     selection: str = "mass"  # "mass" (1 - p(no match) vs p(no match)) or "best" (paper)
     switches: str = "peer"  # pooling switches of peer-fed cells: "peer", "reset", "own"
+    # "compact" (CompactSmoother, squared distances, one matrix product per volume) or
+    # "dense" (SmoothingNet over the whole L2 volume; checkpoints before session 6).
+    smoother: str = "compact"
 
     def __post_init__(self) -> None:
+        if self.smoother not in SMOOTHERS:
+            raise ConfigError(f"unknown smoother layout {self.smoother!r}; expected one of "
+                              f"{SMOOTHERS}")
         if self.selection not in SELECTIONS:
             raise ConfigError(f"unknown selection rule {self.selection!r}; expected one of "
                               f"{SELECTIONS}")
@@ -80,8 +98,13 @@ class MainConfig:
 
 SELECTIONS = ("mass", "best")
 SWITCHES = ("peer", "reset", "own")
-# What checkpoints written before these two options existed were trained with.
-LEGACY_CONFIG = {"selection": "best", "switches": "own"}
+SMOOTHERS = ("compact", "dense")
+# What checkpoints written before these options existed were trained with (a stored
+# config lacking a key had that key's value here).
+LEGACY_CONFIG = {"selection": "best", "switches": "own", "smoother": "dense"}
+#: Default smoothing widths per (layout, backbone size).
+SMOOTH_WIDTH = {("dense", "lite"): 64, ("dense", "full"): 128, ("compact", "lite"): 24,
+                ("compact", "full"): 48}
 
 
 class SmoothingNet(nn.Module):
@@ -191,6 +214,83 @@ class SmoothingNet(nn.Module):
         return torch.cat([w, self.expand.bias[None], geo], 0)
 
 
+class CompactSmoother(nn.Module):
+    """The smoothing network of the ``compact`` layout: context and uncertainty read from a
+    coarse volume, the correction applied to the full one as a few matrix rows.
+
+    Input per A cell: the volume against B's features average-pooled to ``bins`` x
+    ``bins`` cells (log-probabilities over those cells and no-match: the cell's
+    uncertainty), the expected B coordinate under it, its no-match probability and
+    entropy. A two-level U-Net over A's grid adds spatial context and predicts, per A
+    cell, a B coordinate ``mu`` (cells), a sharpness ``kappa``, a weight ``beta`` of the
+    cell's own appearance evidence and a no-match offset ``delta``. The smoothed logits
+    of B cell j (no-match fixed at 0, the softmax's reference) are
+
+        z_j = beta * (|a|^2 - |a - b_j|^2) / T  -  kappa * |c_j - mu|^2  -  delta,
+
+    linear in B's rows [b_j, |b_j|^2, c_j, |c_j|^2, 1], so the whole smoothed volume is
+    one batched matrix product with K + 5 inner channels (``MAIN.correspondence``).
+    ``beta`` lets a cell whose feature is noise drop its own matches and follow the
+    coordinate its neighbours imply; at initialisation beta = 1, kappa ~ 0, delta = 0:
+    the raw volume.
+    """
+
+    def __init__(self, width: int, grid: tuple[int, int], bins: int = 8) -> None:
+        super().__init__()
+
+        def block(cin, cout):
+            return nn.Sequential(nn.Conv2d(cin, cout, 3, padding=1), nn.BatchNorm2d(cout),
+                                 nn.ReLU(inplace=True))
+
+        self.bins = bins
+        hb, wb = grid
+        ys, xs = torch.meshgrid(torch.arange(hb, dtype=torch.float32),
+                                torch.arange(wb, dtype=torch.float32), indexing="ij")
+        coords = torch.stack([xs, ys])[None]  # (1, 2, Hb, Wb)
+        self.register_buffer("cell_xy", coords.flatten(2)[0].t().contiguous(),
+                             persistent=False)  # (M, 2)
+        self.register_buffer("bin_xy", F.adaptive_avg_pool2d(coords, bins).flatten(2)[0].t()
+                             .contiguous(), persistent=False)  # (bins^2, 2)
+        cin = bins * bins + 1 + 4
+        self.inp = nn.Sequential(nn.Conv2d(cin, width, 1), nn.BatchNorm2d(width),
+                                 nn.ReLU(inplace=True))
+        self.enc1 = block(width, width)
+        self.enc2 = block(width, 2 * width)
+        self.bottom = block(2 * width, 2 * width)
+        self.dec2 = block(4 * width, width)
+        self.dec1 = block(2 * width, width)
+        self.head = nn.Conv2d(width, 5, 1)  # (d mu_x, d mu_y, kappa, beta, delta)
+        nn.init.zeros_(self.head.weight)
+        with torch.no_grad():
+            self.head.bias.copy_(torch.tensor([0.0, 0.0, -4.0, math.log(math.e - 1), 0.0]))
+
+    def coarse(self, a: torch.Tensor, fb: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
+        """Log-probabilities (B, Na, bins^2 + 1) of A's cells ``a`` (B, Na, K) over B's
+        pooled cells and no-match (last)."""
+        pb = F.adaptive_avg_pool2d(fb, self.bins).flatten(2)  # (B, K, bins^2)
+        s = (2 * a @ pb - (pb * pb).sum(1, keepdim=True)) * scale
+        return F.log_softmax(torch.cat([s, torch.zeros_like(s[..., :1])], -1), -1)
+
+    def forward(self, log_q: torch.Tensor, grid: tuple[int, int]) -> torch.Tensor:
+        """The coarse volume ``log_q`` (B, Na, bins^2 + 1) over A's ``grid`` -> per A cell
+        (B, Na, 5): mu_x, mu_y (B cells), kappa >= 0, beta >= 0, delta."""
+        b, na, _ = log_q.shape
+        q = log_q.exp()
+        nomatch = q[..., -1:]
+        mass = (1.0 - nomatch).clamp_min(1e-6)
+        xy = (q[..., :-1] @ self.bin_xy) / mass  # (B, Na, 2)
+        entropy = -(q * log_q).sum(-1, keepdim=True)
+        x = torch.cat([log_q, xy, nomatch, entropy], -1).transpose(1, 2).reshape(
+            b, -1, *grid)
+        x1 = self.enc1(self.inp(x))
+        x2 = self.enc2(F.max_pool2d(x1, 2))
+        x3 = self.bottom(F.max_pool2d(x2, 2))
+        y2 = self.dec2(torch.cat([F.interpolate(x3, size=x2.shape[-2:]), x2], 1))
+        y1 = self.dec1(torch.cat([F.interpolate(y2, size=x1.shape[-2:]), x1], 1))
+        o = self.head(y1).flatten(2).transpose(1, 2)  # (B, Na, 5)
+        return torch.cat([xy + o[..., :2], F.softplus(o[..., 2:4]), o[..., 4:]], -1)
+
+
 class MAIN(nn.Module):
     """SegNet with the MAIN module at the insertion point (any number of auxiliaries)."""
 
@@ -200,8 +300,11 @@ class MAIN(nn.Module):
         self.net = SegNet(backbone)
         self.grid = grid
         m = grid[0] * grid[1]
-        width = cfg.smooth_channels or (64 if backbone.size == "lite" else 128)
-        self.smoother = SmoothingNet(m + 1, width, grid) if cfg.smoothing else None
+        width = cfg.smooth_channels or SMOOTH_WIDTH[(cfg.smoother, backbone.size)]
+        self.smoother = None
+        if cfg.smoothing:
+            self.smoother = (CompactSmoother(width, grid) if cfg.smoother == "compact"
+                             else SmoothingNet(m + 1, width, grid))
         # A learnable temperature of the distance softmax (features set their own scale).
         self.log_temperature = nn.Parameter(torch.zeros(()))
 
@@ -231,7 +334,10 @@ class MAIN(nn.Module):
 
     def correspondence_logits(self, fa: torch.Tensor, fb: torch.Tensor) -> torch.Tensor:
         """The (smoothed, unless NoSmoothing) correspondence logits, cells-last
-        (B, Na, M+1)."""
+        (B, Na, M+1). In the compact layout they are relative to no-match (its logit is
+        0); a softmax over the last axis gives the same distribution either way."""
+        if self.cfg.smoother == "compact":
+            return self._compact_logits(fa, fb)
         log_p = self.raw_volume(fa, fb)
         if self.smoother is None:
             return log_p
@@ -244,20 +350,108 @@ class MAIN(nn.Module):
         """Cells-last (B, Na, M+1) -> (B, M+1, Hs, Ws), a view (the layout losses use)."""
         return logits.transpose(1, 2).unflatten(2, grid)
 
-    def match(self, fa: torch.Tensor, fb: torch.Tensor):
+    def _compact_terms(self, fa: torch.Tensor, fb: torch.Tensor
+                       ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The compact layout's volume as one product: (lhs (B, Na, K+5), rhs
+        (B, K+5, M)) with ``lhs @ rhs`` the smoothed logits of B's cells (no-match's is
+        0; ``CompactSmoother``). NoSmoothing: the raw squared-distance volume (beta = 1,
+        no coordinate term); OneHot adds its own residual in ``_compact_logits``."""
+        b, k = fa.shape[:2]
+        a = fa.flatten(2).transpose(1, 2)  # (B, Na, K)
+        fbf = fb.flatten(2)  # (B, K, M)
+        scale = 1.0 / self.log_temperature.exp()
+        ones = torch.ones_like(fbf[:, :1])
+        if self.smoother is None or self.cfg.one_hot:
+            beta = torch.ones_like(a[..., :1])
+            mu = torch.zeros_like(a[..., :2])
+            kappa = delta = torch.zeros_like(a[..., :1])
+            if self.cfg.one_hot and self.smoother is not None:
+                # OneHot: the smoother reads the one-hot coarse volume; its appearance
+                # term is the one-hot fine volume (added by _compact_logits).
+                log_q = self.smoother.coarse(a, fb, scale)
+                hard = F.one_hot(log_q.argmax(-1), log_q.shape[-1]).to(log_q.dtype)
+                out = self.smoother(hard.clamp_min(1e-6).log(), tuple(fa.shape[-2:]))
+                mu, kappa, delta = out[..., :2], out[..., 2:3], out[..., 4:5]
+                beta = torch.zeros_like(beta)
+        else:
+            out = self.smoother(self.smoother.coarse(a, fb, scale), tuple(fa.shape[-2:]))
+            mu, kappa, beta, delta = out[..., :2], out[..., 2:3], out[..., 3:4], out[..., 4:5]
+        xy = self.smoother.cell_xy.t()[None].expand(b, -1, -1) if self.smoother is not None \
+            else self._cell_xy(fa).t()[None].expand(b, -1, -1)
+        c2 = (xy * xy).sum(1, keepdim=True)
+        lhs = torch.cat([(2 * scale) * beta * a, -scale * beta, 2 * kappa * mu, -kappa,
+                         -kappa * (mu * mu).sum(-1, keepdim=True) - delta], -1)
+        # B's rows, stored (B, M, K+5) so that the product reads them as a transposed
+        # operand (the faster layout for a small inner dimension).
+        rows = torch.cat([fbf, (fbf * fbf).sum(1, keepdim=True), xy, c2, ones], 1)
+        return lhs, rows.transpose(1, 2).contiguous().transpose(1, 2)
+
+    def _cell_xy(self, fa: torch.Tensor) -> torch.Tensor:
+        h, w = fa.shape[-2:]
+        ys, xs = torch.meshgrid(torch.arange(h, dtype=fa.dtype, device=fa.device),
+                                torch.arange(w, dtype=fa.dtype, device=fa.device),
+                                indexing="ij")
+        return torch.stack([xs.flatten(), ys.flatten()], 1)
+
+    def _compact_logits(self, fa: torch.Tensor, fb: torch.Tensor) -> torch.Tensor:
+        lhs, rhs = self._compact_terms(fa, fb)
+        z = torch.bmm(lhs, rhs)
+        z = torch.cat([z, torch.zeros_like(z[..., :1])], -1)  # no-match: 0
+        if self.cfg.one_hot and self.smoother is not None:
+            with torch.no_grad():  # the raw fine volume's argmax, made one-hot
+                a = fa.flatten(2).transpose(1, 2)
+                fbf = fb.flatten(2)
+                raw = 2 * a @ fbf - (fbf * fbf).sum(1, keepdim=True)
+                raw = torch.cat([raw, torch.zeros_like(raw[..., :1])], -1)
+                hot = F.one_hot(raw.argmax(-1), raw.shape[-1]).to(z.dtype)
+            z = z + (hot.clamp_min(1e-6).log() - hot[..., -1:].clamp_min(1e-6).log())
+        return z
+
+    def match(self, fa: torch.Tensor, fb: torch.Tensor, with_logits: bool = True):
         """Per A cell, B's best cell. Returns (index (B, Hs, Ws) int64 into B's cells,
         match score (B, Hs, Ws), no-match probability (B, Hs, Ws), corr logits
-        (B, M+1, Hs, Ws)). The match score is the best cell's probability (``selection=
-        "best"``) or the total match mass 1 - p(no match) (``"mass"``)."""
+        (B, M+1, Hs, Ws), or None when ``with_logits`` is False). The match score is the
+        best cell's probability (``selection="best"``) or the total match mass
+        1 - p(no match) (``"mass"``). Without logits and without autograd, the compact
+        layout never keeps a whole volume: it runs a few pairs at a time and reads each
+        volume once for its argmax and once for its mass."""
         grid = tuple(fa.shape[-2:])
-        logits = self.correspondence_logits(fa, fb)
         m = self.no_match
+        if (not with_logits and not torch.is_grad_enabled() and self.cfg.smoother == "compact"
+                and not self.cfg.one_hot):
+            return self._match_streaming(fa, fb, grid)
+        logits = self.correspondence_logits(fa, fb)
         lse = torch.logsumexp(logits, -1)
         top, index = logits[..., :m].max(-1)
         nomatch = (logits[..., m] - lse).exp()
         best = 1.0 - nomatch if self.cfg.selection == "mass" else (top - lse).exp()
         return (index.unflatten(1, grid), best.unflatten(1, grid),
-                nomatch.unflatten(1, grid), self.grid_logits(logits, grid))
+                nomatch.unflatten(1, grid),
+                self.grid_logits(logits, grid) if with_logits else None)
+
+    #: Pairs per chunk of ``_match_streaming``: a few volumes (4 MB each at 128 px) stay
+    #: in cache between the product and the two reductions.
+    STREAM_CHUNK = 2
+
+    def _match_streaming(self, fa: torch.Tensor, fb: torch.Tensor, grid):
+        lhs, rhs = self._compact_terms(fa, fb)
+        out = []
+        for i in range(0, lhs.shape[0], self.STREAM_CHUNK):
+            z = torch.bmm(lhs[i:i + self.STREAM_CHUNK], rhs[i:i + self.STREAM_CHUNK])
+            top, index = _argmax_rows(z, tuple(fb.shape[-2:]))
+            shift = top.clamp_min(0.0)  # the row's max, no-match included
+            if float(shift.max()) > 60.0:  # exp would overflow: shift each row first
+                z.sub_(shift[..., None])
+            else:
+                shift = torch.zeros_like(shift)
+            nm = torch.exp(-shift)
+            total = z.exp_().sum(-1) + nm  # sum of exp(z - shift), no-match included
+            nomatch = nm / total
+            best = 1.0 - nomatch if self.cfg.selection == "mass" else \
+                torch.exp(top - shift) / total
+            out.append((index, best, nomatch))
+        index, best, nomatch = (torch.cat(t) for t in zip(*out, strict=True))
+        return index.unflatten(1, grid), best.unflatten(1, grid), nomatch.unflatten(1, grid), None
 
     @staticmethod
     def gather(fb: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
@@ -267,10 +461,11 @@ class MAIN(nn.Module):
         out = torch.gather(fb.flatten(2), 2, flat.unsqueeze(1).expand(b, k, flat.shape[1]))
         return out.view(b, k, *index.shape[1:])
 
-    def align(self, fa: torch.Tensor, fb: torch.Tensor):
+    def align(self, fa: torch.Tensor, fb: torch.Tensor, with_logits: bool = True):
         """Sample f_B into A's grid. Returns (aligned (B, K, Hs, Ws), best-match probability
-        (B, Hs, Ws), no-match probability (B, Hs, Ws), corr logits (B, M+1, Hs, Ws))."""
-        index, best, nomatch, logits = self.match(fa, fb)
+        (B, Hs, Ws), no-match probability (B, Hs, Ws), corr logits (B, M+1, Hs, Ws) or
+        None without ``with_logits``)."""
+        index, best, nomatch, logits = self.match(fa, fb, with_logits)
         return self.gather(fb, index), best, nomatch, logits
 
     @staticmethod
@@ -378,6 +573,18 @@ class MAIN(nn.Module):
             codes = [c.unflatten(0, (b, v)) for c in self.align_codes(skb, index)]
         return {"logits": self.decode(fused, skips, source, codes), "corr_logits": split[3],
                 "source": source}
+
+
+def _argmax_rows(z: torch.Tensor, grid: tuple[int, int]) -> tuple[torch.Tensor, torch.Tensor]:
+    """(max, argmax) over the last axis of ``z`` (..., Hb*Wb), in two levels: the max of
+    each of the Hb rows (one vectorised pass over z), then the argmax within the best
+    row (``torch.max`` with indices over the whole axis is about 4x slower on CPU). The
+    index is the first maximum in row-major order, as a flat argmax's would be."""
+    hb, wb = grid if z.shape[-1] == grid[0] * grid[1] else (1, z.shape[-1])
+    view = z.unflatten(-1, (hb, wb))
+    top, ry = view.amax(-1).max(-1)  # (...,)
+    row = torch.gather(view, -2, ry[..., None, None].expand(*ry.shape, 1, wb)).squeeze(-2)
+    return top, ry * wb + row.argmax(-1)
 
 
 def switch_codes(idx: torch.Tensor, size) -> torch.Tensor:

@@ -12,6 +12,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 from torch import nn
 from torch.nn import functional as F
@@ -115,6 +116,8 @@ def _main(cfg: MainConfig):
 
 
 VARIANTS: dict[str, Variant] = {v.name: v for v in [
+    Variant("backbone", "Swarm-city backbone (pretrained SegNet)", lambda b, g: SingleView(b),
+            uses_aux=False),
     Variant("inpainting", "Inpainting", lambda b, g: SingleView(b), uses_aux=False),
     Variant("allnorm", "AllNorm (clean input, upper bound)", lambda b, g: SingleView(b),
             input="clean", uses_aux=False),
@@ -162,15 +165,39 @@ def build_model(variant: str, size: str = "lite", image_size: tuple[int, int] = 
     return model
 
 
+WEIGHTINGS = ("none", "median", "sqrt")
+
+
+def class_weights(freq: np.ndarray | list, weighting: str) -> torch.Tensor:
+    """float32 (NUM_CLASSES,) loss weights from class frequencies (absent classes and
+    unlabeled get 0: they never occur in a target, or are ignored)."""
+    freq = np.asarray(freq, dtype=np.float64)
+    if weighting not in WEIGHTINGS:
+        raise ConfigError(f"unknown class weighting {weighting!r}; expected one of "
+                          f"{WEIGHTINGS}")
+    present = freq > 0
+    w = np.zeros_like(freq)
+    if weighting == "none":
+        w[present] = 1.0
+    else:
+        med = np.median(freq[present])
+        w[present] = med / freq[present]
+        if weighting == "sqrt":
+            w = np.sqrt(w)
+    return torch.tensor(w, dtype=torch.float32)
+
+
 def compute_loss(model: nn.Module, out: dict, label: torch.Tensor,
                  corr: torch.Tensor | None, seg_weight: float = 1.0,
                  corr_weight: float = 1.0,
-                 corr_cell_weight: torch.Tensor | None = None) -> tuple[torch.Tensor, dict]:
+                 corr_cell_weight: torch.Tensor | None = None,
+                 class_weight: torch.Tensor | None = None) -> tuple[torch.Tensor, dict]:
     """Cross-entropy for segmentation (class 0, unlabeled, ignored) plus, for MAIN variants
     that train it, cross-entropy of the correspondence logits against ``corr`` (B, Hs, Ws)
     or (B, V, Hs, Ws), NO_MATCH included as a class; ``corr_cell_weight`` (B, Hs, Ws)
-    weights each primary cell's term (a weighted mean)."""
-    seg = F.cross_entropy(out["logits"], label, ignore_index=0)
+    weights each primary cell's term (a weighted mean); ``class_weight`` (classes,) weights
+    the segmentation loss per class."""
+    seg = F.cross_entropy(out["logits"], label, weight=class_weight, ignore_index=0)
     parts = {"seg": float(seg.detach())}
     total = seg_weight * seg
     cfg = getattr(model, "cfg", None)

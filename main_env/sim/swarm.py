@@ -1,6 +1,8 @@
 """Swarm flight plans, as in the paper: a non-rigid swarm flies to a sequence of road
 intersections, each drone yawing at its own rate en route so views overlap dynamically,
-and at each intersection every drone explores randomly for a while.
+and at each intersection every drone explores randomly for a while. With ``heading=
+"focus"`` (swarm-city-v2) most drones keep their cameras on ground near the swarm's
+centre, so their views overlap far more often than free-yawing ones do.
 """
 
 from __future__ import annotations
@@ -10,6 +12,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from main_env.errors import ConfigError
+
+HEADINGS = ("free", "focus")
 
 
 @dataclass(frozen=True)
@@ -25,8 +29,20 @@ class SwarmConfig:
     yaw_rate_deg: tuple[float, float] = (6.0, 30.0)
     explore_steps: tuple[int, int] = (6, 14)
     explore_radius: float = 12.0
+    # "free": each drone yaws at its own rate (swarm-city-v1: random pairs overlap
+    # little). "focus": a share ``focus_fraction`` of the drones (drawn per episode) keep
+    # their camera on a point near the swarm's centre, each with its own offset of up to
+    # ``focus_spread`` metres and a slow wobble, so their views share ground; the others
+    # fly free (swarm-city-v2).
+    heading: str = "free"
+    focus_fraction: float = 0.67
+    focus_spread: float = 10.0
 
     def __post_init__(self) -> None:
+        if self.heading not in HEADINGS:
+            raise ConfigError(f"unknown heading {self.heading!r}; expected one of {HEADINGS}")
+        if not 0.0 <= self.focus_fraction <= 1.0:
+            raise ConfigError(f"focus_fraction must be in [0, 1], got {self.focus_fraction}")
         if not isinstance(self.num_drones, (int, np.integer)) or self.num_drones < 1:
             raise ConfigError(f"num_drones must be a positive integer, got {self.num_drones!r}")
         if self.dt <= 0 or self.speed <= 0:
@@ -84,6 +100,9 @@ def fly(pitch: float, grid: tuple[tuple[int, int], tuple[int, int]], steps: int,
     explore_left = int(rng.integers(*cfg.explore_steps))  # start by exploring
     explore_goal = centre + rng.uniform(-1, 1, (n, 2)) * cfg.explore_radius
     target = None
+    if cfg.heading == "focus":  # drawn after every v1 draw, so "free" plans are unchanged
+        focus_offset = rng.uniform(-1, 1, (n, 2)) * cfg.focus_spread
+        focused = rng.random(n) < cfg.focus_fraction
     times = np.arange(steps) * cfg.dt
     poses = np.empty((steps, n, 4, 4))
     max_step = cfg.speed * 1.4 * cfg.dt
@@ -115,6 +134,17 @@ def fly(pitch: float, grid: tuple[tuple[int, int], tuple[int, int]], steps: int,
         pos = pos + step * np.minimum(1.0, max_step / np.maximum(norm, 1e-9))
         z = alt + 1.5 * np.sin(0.3 * t + drift_phase[:, 0])
         p = tilt + np.radians(4.0) * np.sin(0.4 * t + drift_phase[:, 1])
+        if cfg.heading == "focus":
+            # Aim the optical axis at the drone's own point near the centre: yaw towards
+            # it, pitch down to it (kept between 35 and 85 degrees below the horizon).
+            look = centre + focus_offset - pos
+            dist = np.linalg.norm(look, axis=1)
+            wobble = np.radians(10.0) * np.sin(0.5 * t + drift_phase[:, 1])
+            aim = focused & (dist > 2.0)  # right above its point: keep the last heading
+            yaw = np.where(aim, np.arctan2(look[:, 1], look[:, 0]) + wobble, yaw)
+            down = np.clip(np.arctan2(z, np.maximum(dist, 1e-6)), np.radians(35.0),
+                           np.radians(85.0))
+            p = np.where(focused, down, p)
         for d in range(n):
             poses[k, d] = camera_pose(np.array([pos[d, 0], pos[d, 1], z[d]]), yaw[d], p[d])
     return times, poses
