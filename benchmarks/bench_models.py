@@ -13,7 +13,7 @@ import time
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
-from main_env.models.main import MAIN
+from main_env.models.main import MAIN, MainConfig
 from main_env.models.variants import build_model
 
 
@@ -34,9 +34,10 @@ def _flops(fn) -> int:
 
 
 @torch.no_grad()
-def bench_timestep(size: str, drones: int = 6, repeats: int = 5) -> dict:
+def bench_timestep(size: str, drones: int = 6, repeats: int = 5,
+                   smoother: str = "compact") -> dict:
     torch.manual_seed(0)
-    model: MAIN = build_model("main", size).eval()
+    model: MAIN = build_model("main", size, main_config=MainConfig(smoother=smoother)).eval()
     images = torch.randint(0, 256, (drones, 3, 128, 128), dtype=torch.uint8)
     pairs = [(a, b) for a in range(drones) for b in range(drones) if a != b]
     ia = torch.tensor([a for a, _ in pairs])
@@ -68,7 +69,8 @@ def bench_timestep(size: str, drones: int = 6, repeats: int = 5) -> dict:
         return model.decode(fused, skips, source)
 
     stages = {"encode": encode, "align": align, "select": select, "decode": decode}
-    out = {"size": size, "threads": torch.get_num_threads(), "pairs": len(pairs)}
+    out = {"size": size, "smoother": smoother, "threads": torch.get_num_threads(),
+           "pairs": len(pairs)}
     total = 0.0
     for name, fn in stages.items():
         sec = _time(fn, repeats)
@@ -82,9 +84,13 @@ def bench_timestep(size: str, drones: int = 6, repeats: int = 5) -> dict:
 
 
 def run(quick: bool = False) -> dict:
+    """The compact smoother (the default) at both sizes, and the dense layout of sessions
+    1-5 at lite size in the same run, for the ratio."""
     res = {"lite": bench_timestep("lite", repeats=2 if quick else 5)}
+    res["lite-dense"] = bench_timestep("lite", repeats=2 if quick else 5, smoother="dense")
     if not quick:
         res["full"] = bench_timestep("full", repeats=2)
+    res["compact_speedup_lite"] = res["lite-dense"]["timestep_ms"] / res["lite"]["timestep_ms"]
     return res
 
 
@@ -97,9 +103,14 @@ if __name__ == "__main__":
 def summary(res: dict) -> list[str]:
     rows = []
     for size, r in res.items():
+        if not isinstance(r, dict):
+            continue
         stages = ", ".join(f"{k} {r[k]['ms']:.1f} ms ({r[k]['gflop']:.2f} GFLOP, "
                            f"{r[k]['gflop_per_s']:.0f} GFLOP/s)"
                            for k in ("encode", "align", "select", "decode"))
         rows.append(f"| MAIN {size}, one 6-drone timestep (6 encodes, 30 alignments, 6 "
                     f"decodes), {r['threads']} threads | {r['timestep_ms']:.0f} ms: {stages} |")
+    if "compact_speedup_lite" in res:
+        rows.append(f"| lite timestep, dense / compact smoother, same run | "
+                    f"{res['compact_speedup_lite']:.2f}x |")
     return rows
