@@ -149,6 +149,7 @@ def _cmd_model_train(args: argparse.Namespace) -> int:
                       seed=args.seed, corr_weight=args.corr_weight,
                       corr_degraded_weight=args.corr_degraded_weight,
                       min_overlap=args.min_overlap, checkpoint_every=args.checkpoint_every,
+                      views=args.views,
                       init=str(args.init) if args.init else None,
                       backbone=str(args.backbone) if args.backbone else None,
                       class_weighting=args.class_weighting if args.backbone else "none",
@@ -471,7 +472,11 @@ def build_parser() -> argparse.ArgumentParser:
     msub.required = True
     t = msub.add_parser("train", help="train a variant (resumable from its checkpoint)")
     t.add_argument("--variant", default="main", choices=sorted(VARIANTS))
-    t.add_argument("--split", default="cross", choices=["sequence", "cross"])
+    t.add_argument("--split", default="cross", choices=["sequence", "cross", "multiview"],
+                   help="training samples: Sequence pairs, Cross pairs, or a primary with "
+                        "--views of its peers (multiview)")
+    t.add_argument("--views", type=int, default=2,
+                   help="multiview: peers per sample, drawn at random (default 2)")
     t.add_argument("--size", default="lite", choices=["lite", "full"])
     t.add_argument("--data", required=True, help="recorded dataset folder")
     t.add_argument("--out", required=True, help="checkpoint stem (writes .safetensors/.json)")

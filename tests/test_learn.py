@@ -48,6 +48,21 @@ def test_batches_built_by_workers_train_the_same_weights(tiny, tmp_path):
         assert torch.equal(x, y), k
 
 
+def test_multiview_training_draws_its_peers_per_sample(tiny, tmp_path):
+    from main_env.data.pairs import MultiViewSamples
+    from main_env.errors import ConfigError
+
+    mv = MultiViewSamples(tiny, "train", views=2, seed=3)
+    a, b = mv[5], mv[5]
+    assert a["aux"].shape[0] == 2 and torch.equal(a["peers"], b["peers"])
+    assert int(a["index"][2]) not in a["peers"].tolist()
+    assert {tuple(mv[i]["peers"].tolist()) for i in range(12)} != {(0, 1)}  # drawn, varied
+    with pytest.raises(ConfigError, match="views must be between 1 and"):
+        MultiViewSamples(tiny, "train", views=tiny.num_drones)
+    train(_cfg(split="multiview", iterations=2), tiny, tmp_path / "mv", progress=False)
+    assert read_meta(tmp_path / "mv")["train_config"]["views"] == 2
+
+
 def test_evaluation_reports_the_papers_figures(tiny, tmp_path):
     train(_cfg(variant="inpainting", iterations=2), tiny, tmp_path / "inp", progress=False)
     res = evaluate_checkpoint(tmp_path / "inp", tiny, split="sequence", max_samples=6,

@@ -186,10 +186,18 @@ class CrossPairs(_Samples):
 
 
 class MultiViewSamples(_Samples):
-    """A degraded primary drone plus all N-1 peers at the same t (peers in drone order)."""
+    """A degraded primary drone plus its peers at the same t (peers in drone order): all
+    N-1 of them, or ``views`` of them drawn per sample (the same for sample i whatever
+    order it is read in), as a drone that asks some of its peers receives them."""
 
-    def __init__(self, data, split: str = "train", **kwargs) -> None:
+    def __init__(self, data, split: str = "train", views: int | None = None,
+                 **kwargs) -> None:
         super().__init__(data, split, **kwargs)
+        n = min((ep.num_drones for ep in self.episodes), default=0)
+        if views is not None and not 1 <= views <= n - 1:
+            raise ConfigError(f"views must be between 1 and {n - 1} (the peers of a drone), "
+                              f"got {views}")
+        self.views = views
         for e, ep in enumerate(self.episodes):
             for t in range(ep.num_steps):
                 for a in range(ep.num_drones):
@@ -200,6 +208,9 @@ class MultiViewSamples(_Samples):
         e, t, a = self.items[i]
         out = self._primary(i, e, t, a)
         peers = [b for b in range(self.episodes[e].num_drones) if b != a]
+        if self.views is not None:
+            pick = derive_rng(self.seed, 5, i).choice(len(peers), self.views, replace=False)
+            peers = [peers[j] for j in sorted(pick)]
         frames = [self._frame(e, t, b) for b in peers]
         out["aux"] = torch.stack([_chw(f.rgb) for f in frames])
         out["aux_label"] = torch.from_numpy(np.stack([f.semantic for f in frames]).astype(np.int64))

@@ -32,7 +32,7 @@ from tqdm.auto import tqdm
 
 from main_env.config import config_to_dict, derive_rng
 from main_env.data.degrade import DegradationConfig
-from main_env.data.pairs import CrossPairs, SequencePairs
+from main_env.data.pairs import CrossPairs, MultiViewSamples, SequencePairs
 from main_env.data.schema import CLASS_NAMES
 from main_env.data.store import Dataset
 from main_env.errors import CheckpointError, ConfigError
@@ -46,7 +46,7 @@ from main_env.models.checkpoint import (
 from main_env.models.main import MainConfig
 from main_env.models.variants import build_model, class_weights, compute_loss, get_variant
 
-SPLITS = ("sequence", "cross")
+SPLITS = ("sequence", "cross", "multiview")
 
 
 @dataclass(frozen=True)
@@ -67,6 +67,9 @@ class TrainConfig:
     k: int = 1  # Sequence offset
     # Cross only: train on the pairs whose views overlap by at least this fraction.
     min_overlap: float = 0.0
+    # Multiview only: peers per sample, drawn at random among the N-1 (None: all), so
+    # MAIN learns to pick, per cell, among covering and non-covering peers.
+    views: int | None = 2
     # Start from the weights of this checkpoint (same variant and size), e.g. a model
     # trained on Sequence pairs first: a curriculum from small to wide baselines.
     init: str | None = None
@@ -99,8 +102,12 @@ class TrainConfig:
 
 
 def make_pairs(data, split: str, part: str, seed: int, degradation: DegradationConfig,
-               k: int = 1, min_overlap: float = 0.0, progress: bool = False):
-    """The pair dataset of ``split`` ("sequence" or "cross") on episodes of ``part``."""
+               k: int = 1, min_overlap: float = 0.0, progress: bool = False,
+               views: int | None = None):
+    """The sample dataset of ``split`` ("sequence", "cross" or "multiview") on episodes
+    of ``part``."""
+    if split == "multiview":
+        return MultiViewSamples(data, part, views=views, degradation=degradation, seed=seed)
     if split == "sequence":
         return SequencePairs(data, part, k=k, degradation=degradation, seed=seed)
     if split == "cross":
@@ -214,7 +221,7 @@ def train(cfg: TrainConfig, data: str | os.PathLike | Dataset, out: str | os.Pat
             model, device_ids=[dev.index] if dev.type == "cuda" else None,
             find_unused_parameters=False)
     pairs = make_pairs(ds, cfg.split, "train", cfg.seed, cfg.degradation, cfg.k,
-                       cfg.min_overlap, progress)
+                       cfg.min_overlap, progress, cfg.views)
     pairs.preload(progress=progress and rank == 0)
     meta = {"train_config": cfg_doc, "dataset": _dataset_id(ds), "split": cfg.split,
             "processes": world, "device": dev.type}
