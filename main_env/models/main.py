@@ -24,8 +24,9 @@ Two smoother layouts (``MainConfig.smoother``; a checkpoint stores its own):
   (``CompactSmoother``) reads a coarse volume (B's features average-pooled to 8 x 8 cells)
   and predicts per A cell a coordinate prior, a weight of the cell's own appearance
   evidence and a no-match offset, four more inner channels of the same product. A
-  six-drone lite timestep (30 alignments) went from 472 ms to about 120 ms on 2 cores,
-  align from 0.69 to 0.14 GFLOP per pair (benchmarks/README.md). The environment's path
+  six-drone lite timestep (30 alignments) takes 126 ms on 2 cores against 548 ms with the
+  dense layout in the same run, align 0.14 GFLOP per pair against 0.69
+  (benchmarks/README.md). The environment's path
   (``match(..., with_logits=False)``) never keeps a whole volume: two pairs at a time,
   one pass for the argmax and one for the match mass.
 - ``"dense"``: the layout of sessions 1-5, kept so their checkpoints load: L2 distances,
@@ -229,7 +230,7 @@ class CompactSmoother(nn.Module):
         z_j = beta * (|a|^2 - |a - b_j|^2) / T  -  kappa * |c_j - mu|^2  -  delta,
 
     linear in B's rows [b_j, |b_j|^2, c_j, |c_j|^2, 1], so the whole smoothed volume is
-    one batched matrix product with K + 5 inner channels (``MAIN.correspondence``).
+    one batched matrix product with K + 5 inner channels (``MAIN._compact_terms``).
     ``beta`` lets a cell whose feature is noise drop its own matches and follow the
     coordinate its neighbours imply; at initialisation beta = 1, kappa ~ 0, delta = 0:
     the raw volume.
@@ -356,7 +357,7 @@ class MAIN(nn.Module):
         (B, K+5, M)) with ``lhs @ rhs`` the smoothed logits of B's cells (no-match's is
         0; ``CompactSmoother``). NoSmoothing: the raw squared-distance volume (beta = 1,
         no coordinate term); OneHot adds its own residual in ``_compact_logits``."""
-        b, k = fa.shape[:2]
+        b = fa.shape[0]
         a = fa.flatten(2).transpose(1, 2)  # (B, Na, K)
         fbf = fb.flatten(2)  # (B, K, M)
         scale = 1.0 / self.log_temperature.exp()
