@@ -165,6 +165,8 @@ def _cmd_model_train(args: argparse.Namespace) -> int:
 
 
 def _cmd_model_pretrain(args: argparse.Namespace) -> int:
+    import torch
+
     from main_env.data.degrade import DegradationConfig
     from main_env.data.store import Dataset, atomic_write_bytes, atomic_write_json
     from main_env.learn.pretrain import (
@@ -188,6 +190,8 @@ def _cmd_model_pretrain(args: argparse.Namespace) -> int:
     model, meta = load_checkpoint(args.out, "backbone")
     if args.eval_samples <= 0 or int(meta.get("iteration", 0)) < cfg.iterations:
         return 0
+    if args.device != "cpu" and torch.cuda.is_available():
+        model.to(args.device if args.device != "auto" else "cuda")
     result = evaluate_backbone(model, ds, "test", args.eval_samples, progress=not args.quiet)
     result.update({"checkpoint": str(weights), "iterations": meta.get("iteration"),
                    "train_config": meta.get("train_config")})

@@ -35,9 +35,13 @@ def sample_indices(n: int, max_samples: int) -> np.ndarray:
 
 @torch.no_grad()
 def evaluate(model: torch.nn.Module, pairs, max_samples: int = 1000, batch_size: int = 16,
-             progress: bool = True) -> dict:
-    """Metrics of ``model`` (built by the registry) on a pair dataset."""
+             progress: bool = True, device: str | torch.device | None = None) -> dict:
+    """Metrics of ``model`` (built by the registry) on a pair dataset, run on ``device``
+    (default: where the model is)."""
     model.eval()
+    if device is not None:
+        model.to(device)
+    dev = next(model.parameters()).device
     idx = sample_indices(len(pairs), max_samples)
     c = model.net.cfg.num_classes if hasattr(model, "net") else 11
     conf_region = np.zeros((c, c), np.int64)
@@ -49,7 +53,8 @@ def evaluate(model: torch.nn.Module, pairs, max_samples: int = 1000, batch_size:
     for start in range(0, len(idx), batch_size):
         batch = default_collate([pairs[int(i)] for i in idx[start:start + batch_size]])
         primary, aux = model_inputs(model.variant, batch)
-        out = model(primary, aux)
+        out = model(primary.to(dev), None if aux is None else aux.to(dev))
+        out = {k: v.cpu() if isinstance(v, torch.Tensor) else v for k, v in out.items()}
         pred = out["logits"].argmax(1).numpy()
         label = batch["label"].numpy()
         mask = batch["mask"].numpy()
@@ -93,15 +98,19 @@ def degradation_of(meta: dict) -> DegradationConfig:
 
 def evaluate_checkpoint(ckpt: str | os.PathLike, data: str | os.PathLike | Dataset,
                         split: str = "cross", part: str = "test", max_samples: int = 1000,
-                        progress: bool = True, min_overlap: float = 0.0) -> dict:
+                        progress: bool = True, min_overlap: float = 0.0,
+                        device: str | None = None) -> dict:
     """Load a checkpoint and evaluate it on ``part`` of ``data`` with ``split`` pairs
-    (Cross: only those whose views overlap by ``min_overlap``, if given)."""
+    (Cross: only those whose views overlap by ``min_overlap``, if given), on ``device``
+    ("auto": CUDA if available; default CPU)."""
     model, meta = load_checkpoint(ckpt)
     ds = data if isinstance(data, Dataset) else Dataset(data)
     train_cfg = meta.get("train_config", {})
     pairs = make_pairs(ds, split, part, EVAL_SEED, degradation_of(meta), int(train_cfg.get("k", 1)),
                        min_overlap=min_overlap)
-    result = evaluate(model, pairs, max_samples=max_samples, progress=progress)
+    if device == "auto":
+        device = "cuda" if torch.cuda.is_available() else "cpu"
+    result = evaluate(model, pairs, max_samples=max_samples, progress=progress, device=device)
     result.update({"checkpoint": str(Path(ckpt)), "variant": meta["variant"],
                    "size": meta["size"], "split": split, "part": part,
                    "min_overlap": min_overlap,

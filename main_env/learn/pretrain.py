@@ -194,12 +194,14 @@ def evaluate_backbone(model: torch.nn.Module, data: Dataset, part: str = "test",
                       samples: int = 1000, degradation: DegradationConfig | None = None,
                       seed: int = 20_240_917, batch_size: int = 32,
                       progress: bool = True) -> dict:
-    """A single-view model's segmentation of ``samples`` evenly spread frames of ``part``:
-    full-frame figures on the clean frames, and on the same frames degraded (full frame
-    and inside the rectangle). Per-class IoU in each (``metrics.summary``)."""
+    """A single-view model's segmentation of ``samples`` evenly spread frames of ``part``
+    (run where the model is): full-frame figures on the clean frames, and on the same
+    frames degraded (full frame and inside the rectangle). Per-class IoU in each
+    (``metrics.summary``)."""
     from main_env.learn.evaluate import sample_indices
 
     model.eval()
+    dev = next(model.parameters()).device
     episodes = data.split(part)
     if not episodes:
         raise ConfigError(f"the dataset at {data.root} has no {part!r} episodes")
@@ -224,7 +226,7 @@ def evaluate_backbone(model: torch.nn.Module, data: Dataset, part: str = "test",
         msk = np.stack(masks)
         for key, imgs in (("clean", clean), ("degraded", dirty)):
             x = torch.from_numpy(np.ascontiguousarray(np.stack(imgs)))
-            pred = model(x)["logits"].argmax(1).numpy()
+            pred = model(x.to(dev))["logits"].argmax(1).cpu().numpy()
             if key == "clean":
                 conf["clean"] += metrics.confusion(pred, lab, None, c)
             else:

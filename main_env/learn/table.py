@@ -112,7 +112,8 @@ def run_table(data: str | os.PathLike, cfg: TableConfig, work: str | os.PathLike
         train(tc, ds, ckpt, progress=progress, device=device, workers=workers)
         t1 = time.perf_counter()
         result = evaluate_checkpoint(ckpt, ds, split=split, part="test",
-                                     max_samples=cfg.eval_samples, progress=progress)
+                                     max_samples=cfg.eval_samples, progress=progress,
+                                     device=device)
         result["train_seconds_this_run"] = t1 - t0
         result["eval_seconds"] = time.perf_counter() - t1
         doc["rows"][key] = result
