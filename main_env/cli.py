@@ -501,7 +501,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--backbone", default=None,
                    help="start the SegNet from this pretrained backbone (main-env model "
                         "pretrain); the variant's own parts start fresh")
-    t.add_argument("--class-weighting", default="median", choices=["none", "median", "sqrt"],
+    t.add_argument("--class-weighting", default="sqrt", choices=["none", "median", "sqrt"],
                    help="with --backbone: per-class loss weights from its class frequencies")
     t.add_argument("--degradation", default="noise", choices=["noise", "blur", "blackout",
                                                                "fog"])
@@ -529,9 +529,10 @@ def build_parser() -> argparse.ArgumentParser:
     pr.add_argument("--iterations", type=int, default=4000)
     pr.add_argument("--batch-size", type=int, default=16)
     pr.add_argument("--lr", type=float, default=2e-3)
-    pr.add_argument("--class-weighting", default="median", choices=["none", "median", "sqrt"],
-                    help="loss weight per class: median-frequency balancing (SegNet's), its "
-                         "square root, or none")
+    pr.add_argument("--class-weighting", default="sqrt", choices=["none", "median", "sqrt"],
+                    help="loss weight per class: the square root of median-frequency "
+                         "balancing (default, measured best), SegNet's median-frequency "
+                         "balancing itself, or none")
     pr.add_argument("--degraded-fraction", type=float, default=0.5,
                     help="share of each batch with a degradation rectangle")
     pr.add_argument("--degradation", default="noise", choices=["noise", "blur", "blackout",
@@ -575,7 +576,7 @@ def build_parser() -> argparse.ArgumentParser:
     tb.add_argument("--backbone", default=None,
                     help="start every row from this pretrained backbone (main-env model "
                          "pretrain); default: random weights")
-    tb.add_argument("--class-weighting", default="median", choices=["none", "median", "sqrt"],
+    tb.add_argument("--class-weighting", default="sqrt", choices=["none", "median", "sqrt"],
                     help="with --backbone: per-class loss weights from its class frequencies")
     tb.add_argument("--device", default="auto", help="auto (CUDA if available), cpu or cuda[:i]")
     tb.add_argument("--workers", type=int, default=0,

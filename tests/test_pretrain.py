@@ -51,7 +51,7 @@ def test_interrupted_pretraining_resumes_to_the_same_weights(tiny, tmp_path):
     # The frequencies the class weights came from travel with the backbone.
     freq = meta["class_frequency"]
     assert freq["unlabeled"] == 0.0 and abs(sum(freq.values()) - 1.0) < 1e-9
-    with pytest.raises(CheckpointError, match="class_weighting: stored 'median', asked 'none'"):
+    with pytest.raises(CheckpointError, match="class_weighting: stored 'sqrt', asked 'none'"):
         pretrain(_cfg(class_weighting="none"), tiny, tmp_path / "parts", progress=False,
                  bank=bank)
 
