@@ -140,7 +140,10 @@ def test_streaming_match_equals_the_whole_volume(rule):
             i2, b2, n2, l2 = m.match(fa, fb, with_logits=False)
             assert l2 is None and l1.shape == (5, 257, 16, 16)
             assert torch.equal(i1, i2)
-            assert torch.allclose(b1, b2, atol=1e-5) and torch.allclose(n1, n2, atol=1e-5)
+            # at logits of ~1e4 (scale 30) float32's logsumexp of the whole-volume path
+            # itself is good to ~1e-4
+            tol = 1e-5 if scale == 1.0 else 1e-3
+            assert torch.allclose(b1, b2, atol=tol) and torch.allclose(n1, n2, atol=tol)
 
 
 def test_multi_robot_selection_takes_the_most_confident_peer():

@@ -217,15 +217,18 @@ class SmoothingNet(nn.Module):
 
 class CompactSmoother(nn.Module):
     """The smoothing network of the ``compact`` layout: context and uncertainty read from a
-    coarse volume, the correction applied to the full one as a few matrix rows.
+    coarse view of the volume, the correction applied to the full one as a few matrix
+    rows.
 
-    Input per A cell: the volume against B's features average-pooled to ``bins`` x
-    ``bins`` cells (log-probabilities over those cells and no-match: the cell's
-    uncertainty), the expected B coordinate under it, its no-match probability and
-    entropy. A two-level U-Net over A's grid adds spatial context and predicts, per A
-    cell, a B coordinate ``mu`` (cells), a sharpness ``kappa``, a weight ``beta`` of the
-    cell's own appearance evidence and a no-match offset ``delta``. The smoothed logits
-    of B cell j (no-match fixed at 0, the softmax's reference) are
+    Input per A cell, from the raw volume s (relative to no-match): s max-pooled over
+    ``bins`` x ``bins`` blocks of B's cells (log-probabilities over those blocks and
+    no-match: the cell's uncertainty), the expected B coordinate under them, the no-match
+    probability and entropy, and the raw volume's own best cell (its coordinate and its
+    probability against no-match). A two-level U-Net over A's grid adds spatial context
+    and predicts, per A cell, a B coordinate ``mu`` (cells: a learned blend of the best
+    cell and the expected coordinate, plus an offset), a sharpness ``kappa``, a weight
+    ``beta`` of the cell's own appearance evidence and a no-match offset ``delta``. The
+    smoothed logits of B cell j (no-match fixed at 0, the softmax's reference) are
 
         z_j = beta * (|a|^2 - |a - b_j|^2) / T  -  kappa * |c_j - mu|^2  -  delta,
 
@@ -243,16 +246,25 @@ class CompactSmoother(nn.Module):
             return nn.Sequential(nn.Conv2d(cin, cout, 3, padding=1), nn.BatchNorm2d(cout),
                                  nn.ReLU(inplace=True))
 
-        self.bins = bins
         hb, wb = grid
+        # Blocks per axis: ``bins`` where it divides the grid, else every cell its own.
+        self.blocks = tuple(min(bins, n) if n % min(bins, n) == 0 else n for n in grid)
+        self.grid = grid
+        ry, rx = hb // self.blocks[0], wb // self.blocks[1]
         ys, xs = torch.meshgrid(torch.arange(hb, dtype=torch.float32),
                                 torch.arange(wb, dtype=torch.float32), indexing="ij")
-        coords = torch.stack([xs, ys])[None]  # (1, 2, Hb, Wb)
-        self.register_buffer("cell_xy", coords.flatten(2)[0].t().contiguous(),
+        self.register_buffer("cell_xy", torch.stack([xs.flatten(), ys.flatten()], 1),
                              persistent=False)  # (M, 2)
-        self.register_buffer("bin_xy", F.adaptive_avg_pool2d(coords, bins).flatten(2)[0].t()
-                             .contiguous(), persistent=False)  # (bins^2, 2)
-        cin = bins * bins + 1 + 4
+        by, bx = torch.meshgrid(torch.arange(self.blocks[0]), torch.arange(self.blocks[1]),
+                                indexing="ij")
+        base = (by * ry * wb + bx * rx).flatten()  # each block's first cell
+        dy, dx = torch.meshgrid(torch.arange(ry), torch.arange(rx), indexing="ij")
+        self.register_buffer("block_base", base, persistent=False)
+        self.register_buffer("block_cells", (dy * wb + dx).flatten(), persistent=False)
+        self.register_buffer("block_xy", torch.stack([bx * rx + (rx - 1) / 2,
+                                                      by * ry + (ry - 1) / 2], -1)
+                             .flatten(0, 1).float(), persistent=False)  # (blocks, 2)
+        cin = self.blocks[0] * self.blocks[1] + 1 + 4 + 3
         self.inp = nn.Sequential(nn.Conv2d(cin, width, 1), nn.BatchNorm2d(width),
                                  nn.ReLU(inplace=True))
         self.enc1 = block(width, width)
@@ -260,36 +272,51 @@ class CompactSmoother(nn.Module):
         self.bottom = block(2 * width, 2 * width)
         self.dec2 = block(4 * width, width)
         self.dec1 = block(2 * width, width)
-        self.head = nn.Conv2d(width, 5, 1)  # (d mu_x, d mu_y, kappa, beta, delta)
+        # (d mu_x, d mu_y, kappa, beta, delta, blend of best cell vs expected coordinate)
+        self.head = nn.Conv2d(width, 6, 1)
         nn.init.zeros_(self.head.weight)
         with torch.no_grad():
-            self.head.bias.copy_(torch.tensor([0.0, 0.0, -4.0, math.log(math.e - 1), 0.0]))
+            self.head.bias.copy_(torch.tensor([0.0, 0.0, -4.0, math.log(math.e - 1), 0.0,
+                                               0.0]))
 
-    def coarse(self, a: torch.Tensor, fb: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
-        """Log-probabilities (B, Na, bins^2 + 1) of A's cells ``a`` (B, Na, K) over B's
-        pooled cells and no-match (last)."""
-        pb = F.adaptive_avg_pool2d(fb, self.bins).flatten(2)  # (B, K, bins^2)
-        s = (2 * a @ pb - (pb * pb).sum(1, keepdim=True)) * scale
-        return F.log_softmax(torch.cat([s, torch.zeros_like(s[..., :1])], -1), -1)
+    def summarize(self, s: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The raw volume s (B, Na, M), logits relative to no-match -> (block maxima
+        (B, Na, blocks), best cell index (B, Na) int64, its logit (B, Na)): one pass over
+        s for the block maxima, then a gather of the best block's cells."""
+        b, na, _ = s.shape
+        (hb, wb), (bh, bw) = self.grid, self.blocks
+        # rows of a block first (a reduction across rows reads s in long contiguous runs,
+        # 3x faster than over each block's few columns first), then its columns
+        rows = s.view(b, na, bh, hb // bh, wb).amax(3)  # (B, Na, bh, Wb)
+        blocks = rows.view(b, na, bh, bw, wb // bw).amax(-1).flatten(2)  # (B, Na, bh*bw)
+        k = blocks.argmax(-1)
+        cells = self.block_base[k][..., None] + self.block_cells  # (B, Na, ry*rx)
+        val, j = torch.gather(s, 2, cells).max(-1)
+        return blocks, torch.gather(cells, 2, j[..., None])[..., 0], val
 
-    def forward(self, log_q: torch.Tensor, grid: tuple[int, int]) -> torch.Tensor:
-        """The coarse volume ``log_q`` (B, Na, bins^2 + 1) over A's ``grid`` -> per A cell
-        (B, Na, 5): mu_x, mu_y (B cells), kappa >= 0, beta >= 0, delta."""
-        b, na, _ = log_q.shape
+    def forward(self, blocks: torch.Tensor, best: torch.Tensor, best_logit: torch.Tensor
+                ) -> torch.Tensor:
+        """``summarize``'s outputs over A's grid -> per A cell (B, Na, 5): mu_x, mu_y
+        (B cells), kappa >= 0, beta >= 0, delta."""
+        b, na, _ = blocks.shape
+        log_q = F.log_softmax(torch.cat([blocks, torch.zeros_like(blocks[..., :1])], -1), -1)
         q = log_q.exp()
         nomatch = q[..., -1:]
         mass = (1.0 - nomatch).clamp_min(1e-6)
-        xy = (q[..., :-1] @ self.bin_xy) / mass  # (B, Na, 2)
+        xy = (q[..., :-1] @ self.block_xy) / mass  # (B, Na, 2) expected B coordinate
         entropy = -(q * log_q).sum(-1, keepdim=True)
-        x = torch.cat([log_q, xy, nomatch, entropy], -1).transpose(1, 2).reshape(
-            b, -1, *grid)
+        peak = self.cell_xy[best]  # (B, Na, 2)
+        x = torch.cat([log_q, xy, nomatch, entropy, peak, torch.sigmoid(best_logit)[..., None]],
+                      -1).transpose(1, 2).reshape(b, -1, *self.grid)
         x1 = self.enc1(self.inp(x))
         x2 = self.enc2(F.max_pool2d(x1, 2))
         x3 = self.bottom(F.max_pool2d(x2, 2))
         y2 = self.dec2(torch.cat([F.interpolate(x3, size=x2.shape[-2:]), x2], 1))
         y1 = self.dec1(torch.cat([F.interpolate(y2, size=x1.shape[-2:]), x1], 1))
-        o = self.head(y1).flatten(2).transpose(1, 2)  # (B, Na, 5)
-        return torch.cat([xy + o[..., :2], F.softplus(o[..., 2:4]), o[..., 4:]], -1)
+        o = self.head(y1).flatten(2).transpose(1, 2)  # (B, Na, 6)
+        g = torch.sigmoid(o[..., 5:6])
+        mu = g * peak + (1 - g) * xy + o[..., :2]
+        return torch.cat([mu, F.softplus(o[..., 2:4]), o[..., 4:5]], -1)
 
 
 class MAIN(nn.Module):
@@ -351,41 +378,51 @@ class MAIN(nn.Module):
         """Cells-last (B, Na, M+1) -> (B, M+1, Hs, Ws), a view (the layout losses use)."""
         return logits.transpose(1, 2).unflatten(2, grid)
 
-    def _compact_terms(self, fa: torch.Tensor, fb: torch.Tensor
-                       ) -> tuple[torch.Tensor, torch.Tensor]:
-        """The compact layout's volume as one product: (lhs (B, Na, K+5), rhs
-        (B, K+5, M)) with ``lhs @ rhs`` the smoothed logits of B's cells (no-match's is
-        0; ``CompactSmoother``). NoSmoothing: the raw squared-distance volume (beta = 1,
-        no coordinate term); OneHot adds its own residual in ``_compact_logits``."""
-        b = fa.shape[0]
+    def _raw_terms(self, fa: torch.Tensor, fb: torch.Tensor
+                   ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The raw squared-distance volume as one product: (lhs (B, Na, K+1), rhs
+        (B, K+1, M)) with ``lhs @ rhs`` = (|a|^2 - |a - b_j|^2) / T, each B cell's logit
+        relative to no-match's (whose distance is |a|)."""
         a = fa.flatten(2).transpose(1, 2)  # (B, Na, K)
         fbf = fb.flatten(2)  # (B, K, M)
         scale = 1.0 / self.log_temperature.exp()
-        ones = torch.ones_like(fbf[:, :1])
-        if self.smoother is None or self.cfg.one_hot:
-            beta = torch.ones_like(a[..., :1])
-            mu = torch.zeros_like(a[..., :2])
-            kappa = delta = torch.zeros_like(a[..., :1])
-            if self.cfg.one_hot and self.smoother is not None:
-                # OneHot: the smoother reads the one-hot coarse volume; its appearance
-                # term is the one-hot fine volume (added by _compact_logits).
-                log_q = self.smoother.coarse(a, fb, scale)
-                hard = F.one_hot(log_q.argmax(-1), log_q.shape[-1]).to(log_q.dtype)
-                out = self.smoother(hard.clamp_min(1e-6).log(), tuple(fa.shape[-2:]))
-                mu, kappa, delta = out[..., :2], out[..., 2:3], out[..., 4:5]
-                beta = torch.zeros_like(beta)
-        else:
-            out = self.smoother(self.smoother.coarse(a, fb, scale), tuple(fa.shape[-2:]))
-            mu, kappa, beta, delta = out[..., :2], out[..., 2:3], out[..., 3:4], out[..., 4:5]
-        xy = self.smoother.cell_xy.t()[None].expand(b, -1, -1) if self.smoother is not None \
-            else self._cell_xy(fa).t()[None].expand(b, -1, -1)
-        c2 = (xy * xy).sum(1, keepdim=True)
-        lhs = torch.cat([(2 * scale) * beta * a, -scale * beta, 2 * kappa * mu, -kappa,
-                         -kappa * (mu * mu).sum(-1, keepdim=True) - delta], -1)
-        # B's rows, stored (B, M, K+5) so that the product reads them as a transposed
-        # operand (the faster layout for a small inner dimension).
-        rows = torch.cat([fbf, (fbf * fbf).sum(1, keepdim=True), xy, c2, ones], 1)
+        lhs = torch.cat([(2 * scale) * a, -scale * torch.ones_like(a[..., :1])], -1)
+        rows = torch.cat([fbf, (fbf * fbf).sum(1, keepdim=True)], 1)
+        # stored (B, M, K+1): the product reads it as a transposed operand, the faster
+        # layout for a small inner dimension
         return lhs, rows.transpose(1, 2).contiguous().transpose(1, 2)
+
+    def _smoother_out(self, summary, b: int, na: int, device) -> torch.Tensor:
+        """(B, Na, 5) mu, kappa, beta, delta: the smoother's, or the raw volume's (beta 1,
+        no prior) without one. OneHot reads the one-hot summary (no uncertainty)."""
+        if self.smoother is None:
+            out = torch.zeros(b, na, 5, device=device)
+            out[..., 3] = 1.0
+            return out
+        blocks, best, best_logit = summary
+        if self.cfg.one_hot:  # relative to no-match: +L at the winner, else 0 / -L
+            big = -math.log(1e-6)
+            wins = (best_logit > 0)[..., None]
+            hard = F.one_hot(blocks.argmax(-1), blocks.shape[-1]).to(blocks.dtype)
+            out = self.smoother(torch.where(wins, big * hard, torch.full_like(hard, -big)),
+                                best, torch.where(wins[..., 0], big, -big))
+            return torch.cat([out[..., :3], torch.zeros_like(out[..., 3:4]), out[..., 4:]], -1)
+        return self.smoother(blocks, best, best_logit)
+
+    def _compact_terms(self, fa: torch.Tensor, fb: torch.Tensor, out: torch.Tensor
+                       ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The compact layout's smoothed volume as one product: (lhs (B, Na, K+5), rhs
+        (B, K+5, M)) with ``lhs @ rhs`` the smoothed logits of B's cells (no-match's is
+        0; ``CompactSmoother``), from the smoother's per-cell ``out`` (B, Na, 5)."""
+        lhs_raw, rhs_raw = self._raw_terms(fa, fb)
+        mu, kappa, beta, delta = out[..., :2], out[..., 2:3], out[..., 3:4], out[..., 4:5]
+        b = fa.shape[0]
+        xy = self._cell_xy(fa).t()[None].expand(b, -1, -1)  # (B, 2, M)
+        geo = torch.cat([xy, (xy * xy).sum(1, keepdim=True), torch.ones_like(xy[:, :1])], 1)
+        lhs = torch.cat([beta * lhs_raw, 2 * kappa * mu, -kappa,
+                         -kappa * (mu * mu).sum(-1, keepdim=True) - delta], -1)
+        rhs = torch.cat([rhs_raw, geo], 1)
+        return lhs, rhs.transpose(1, 2).contiguous().transpose(1, 2)
 
     def _cell_xy(self, fa: torch.Tensor) -> torch.Tensor:
         h, w = fa.shape[-2:]
@@ -394,19 +431,32 @@ class MAIN(nn.Module):
                                 indexing="ij")
         return torch.stack([xs.flatten(), ys.flatten()], 1)
 
+    def _summary(self, fa: torch.Tensor, fb: torch.Tensor, chunk: int | None = None):
+        """The smoother's summary of the raw volume (``CompactSmoother.summarize``), or
+        None without a smoother; ``chunk`` pairs at a time (never keeping every volume)."""
+        if self.smoother is None:
+            return None
+        lhs, rhs = self._raw_terms(fa, fb)
+        n = lhs.shape[0]
+        step = chunk or n
+        parts = [self.smoother.summarize(torch.bmm(lhs[i:i + step], rhs[i:i + step]))
+                 for i in range(0, n, step)]
+        return tuple(torch.cat(t) for t in zip(*parts, strict=True))
+
     def _compact_logits(self, fa: torch.Tensor, fb: torch.Tensor) -> torch.Tensor:
-        lhs, rhs = self._compact_terms(fa, fb)
+        b, na = fa.shape[0], fa.shape[2] * fa.shape[3]
+        summary = self._summary(fa, fb)
+        lhs, rhs = self._compact_terms(fa, fb, self._smoother_out(summary, b, na, fa.device))
         z = torch.bmm(lhs, rhs)
-        z = torch.cat([z, torch.zeros_like(z[..., :1])], -1)  # no-match: 0
         if self.cfg.one_hot and self.smoother is not None:
-            with torch.no_grad():  # the raw fine volume's argmax, made one-hot
-                a = fa.flatten(2).transpose(1, 2)
-                fbf = fb.flatten(2)
-                raw = 2 * a @ fbf - (fbf * fbf).sum(1, keepdim=True)
-                raw = torch.cat([raw, torch.zeros_like(raw[..., :1])], -1)
-                hot = F.one_hot(raw.argmax(-1), raw.shape[-1]).to(z.dtype)
-            z = z + (hot.clamp_min(1e-6).log() - hot[..., -1:].clamp_min(1e-6).log())
-        return z
+            # OneHot: the appearance term is the raw volume made one-hot (0 at its best
+            # cell, log 1e-6 elsewhere; relative to no-match, which is 0 where it wins).
+            best, best_logit = summary[1], summary[2]
+            big = -math.log(1e-6)
+            hot = torch.zeros_like(z).scatter_(2, best[..., None], big)
+            wins = (best_logit > 0)[..., None]  # the best cell beats no-match
+            z = z + torch.where(wins, hot, torch.full_like(hot, -big))
+        return torch.cat([z, torch.zeros_like(z[..., :1])], -1)  # no-match: 0
 
     def match(self, fa: torch.Tensor, fb: torch.Tensor, with_logits: bool = True):
         """Per A cell, B's best cell. Returns (index (B, Hs, Ws) int64 into B's cells,
@@ -435,7 +485,9 @@ class MAIN(nn.Module):
     STREAM_CHUNK = 2
 
     def _match_streaming(self, fa: torch.Tensor, fb: torch.Tensor, grid):
-        lhs, rhs = self._compact_terms(fa, fb)
+        b, na = fa.shape[0], fa.shape[2] * fa.shape[3]
+        summary = self._summary(fa, fb, self.STREAM_CHUNK)
+        lhs, rhs = self._compact_terms(fa, fb, self._smoother_out(summary, b, na, fa.device))
         out = []
         for i in range(0, lhs.shape[0], self.STREAM_CHUNK):
             z = torch.bmm(lhs[i:i + self.STREAM_CHUNK], rhs[i:i + self.STREAM_CHUNK])
