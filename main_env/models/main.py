@@ -21,14 +21,14 @@ Two smoother layouts (``MainConfig.smoother``; a checkpoint stores its own):
   so that -|a - b|^2 / T = (2 a.b - |b|^2 - |a|^2) / T and the whole volume is one matrix
   product with K + 1 inner channels (the common |a|^2 of a row, which is also the squared
   no-match distance, cancels against no-match's logit, fixed at 0). The smoothing network
-  (``CompactSmoother``) reads a coarse volume (B's features average-pooled to 8 x 8 cells)
-  and predicts per A cell a coordinate prior, a weight of the cell's own appearance
-  evidence and a no-match offset, four more inner channels of the same product. A
-  six-drone lite timestep (30 alignments) takes 126 ms on 2 cores against 548 ms with the
-  dense layout in the same run, align 0.14 GFLOP per pair against 0.69
-  (benchmarks/README.md). The environment's path
-  (``match(..., with_logits=False)``) never keeps a whole volume: two pairs at a time,
-  one pass for the argmax and one for the match mass.
+  (``CompactSmoother``) reads the raw volume's maxima over 8 x 8 blocks of B's cells and
+  its best cell, and predicts per A cell a coordinate prior, a weight of the cell's own
+  appearance evidence and a no-match offset, four more inner channels of the same
+  product. A six-drone lite timestep (30 alignments) takes 140 ms on 2 cores against
+  510 ms with the dense layout in the same run, align 0.20 GFLOP per pair against 0.69
+  (benchmarks/README.md). The environment's path (``match(..., with_logits=False)``)
+  never keeps a whole volume: two pairs at a time, one product and pass for the block
+  maxima, one product and two passes for the argmax and the match mass.
 - ``"dense"``: the layout of sessions 1-5, kept so their checkpoints load: L2 distances,
   and ``SmoothingNet`` reduces the Hs_B*Ws_B + 1 = 1025 channels with a 1x1 convolution
   to ``smooth_channels`` (64 lite, 128 full), runs a three-level U-Net, expands back and
