@@ -149,7 +149,7 @@ def _cmd_model_train(args: argparse.Namespace) -> int:
                       seed=args.seed, corr_weight=args.corr_weight,
                       corr_degraded_weight=args.corr_degraded_weight,
                       min_overlap=args.min_overlap, checkpoint_every=args.checkpoint_every,
-                      views=args.views,
+                      views=args.views, smoother=args.smoother or "",
                       init=str(args.init) if args.init else None,
                       backbone=str(args.backbone) if args.backbone else None,
                       class_weighting=args.class_weighting if args.backbone else "none",
@@ -479,6 +479,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--split", default="cross", choices=["sequence", "cross", "multiview"],
                    help="training samples: Sequence pairs, Cross pairs, or a primary with "
                         "--views of its peers (multiview)")
+    t.add_argument("--smoother", default=None, choices=["dense", "compact"],
+                   help="MAIN variants: the smoothing network's layout (default: dense; "
+                        "compact is 3.6x faster a timestep and has matched worse so far)")
     t.add_argument("--views", type=int, default=2,
                    help="multiview: peers per sample, drawn at random (default 2)")
     t.add_argument("--size", default="lite", choices=["lite", "full"])

@@ -227,12 +227,16 @@ def test_precomputed_alignments_make_steps_warm_and_change_nothing(make, tmp_pat
     assert (tmp_path / "foreign" / "notes.txt").read_text() == "mine"
 
 
-@pytest.mark.parametrize("switches", ["peer", "reset"])
-def test_env_fusion_equals_the_models_forward(tiny, switches):
+@pytest.mark.parametrize("switches,smoother", [("peer", "dense"), ("reset", "dense"),
+                                               ("peer", "compact")])
+def test_env_fusion_equals_the_models_forward(tiny, switches, smoother):
+    # The compact layout's environment path streams the volumes (never keeping one);
+    # it must fuse exactly as the training path does.
     from main_env.models.main import MainConfig
 
     torch.manual_seed(0)
-    m = build_model("main", "lite", main_config=MainConfig(switches=switches)).eval()
+    m = build_model("main", "lite", main_config=MainConfig(switches=switches,
+                                                           smoother=smoother)).eval()
     env = sp.parallel_env(data=tiny, model=m, num_drones=3, degraded_agents=[0])
     env.reset(seed=0)
     a, b, c = (env._frame_key(d, env._t) for d in range(3))

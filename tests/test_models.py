@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import pytest
@@ -31,10 +32,17 @@ def test_segnet_split_and_widths():
     assert net.decode(f, skips).shape == (2, 11, 32, 32)
 
 
-@pytest.mark.parametrize("name", sorted(VARIANTS))
+MAIN_FAMILY = ("main", "nosimloss", "nosmoothing", "onehot")
+
+
+@pytest.mark.parametrize("name", sorted(VARIANTS) + [f"{v}/compact" for v in MAIN_FAMILY])
 def test_every_variant_trains_one_step(name):
     torch.manual_seed(0)
-    m = build_model(name, "lite", S)
+    name, _, layout = name.partition("/")
+    cfg = None
+    if layout:
+        cfg = dataclasses.replace(VARIANTS[name].main_config, smoother=layout)
+    m = build_model(name, "lite", S, main_config=cfg)
     out = m(images(), images(seed=1))
     assert out["logits"].shape == (2, 11, 32, 32)
     label = torch.randint(1, 11, (2, 32, 32))
@@ -113,7 +121,8 @@ def test_compact_raw_volume_is_the_softmax_of_negated_squared_distances():
     # NoSmoothing in the compact layout: p(j) ~ exp(-|a - b_j|^2 / T), p(no match) ~
     # exp(-|a|^2 / T) (the distance to a zero cell), computed here from scratch.
     torch.manual_seed(0)
-    m = build_model("nosmoothing", "lite", (32, 32)).eval()
+    m = build_model("nosmoothing", "lite", (32, 32), main_config=MainConfig(
+        smoothing=False, smoother="compact")).eval()
     with torch.no_grad():
         m.log_temperature.fill_(1.3)
         fa, fb = torch.randn(2, 8, 8, 8), torch.randn(2, 8, 8, 8)
@@ -131,7 +140,8 @@ def test_streaming_match_equals_the_whole_volume(rule):
     # cells with the same scores as the training path that materialises every volume,
     # also where logits are large enough that exp would overflow without a shift.
     torch.manual_seed(0)
-    m = build_model("main", "lite", (64, 64), main_config=MainConfig(selection=rule)).eval()
+    m = build_model("main", "lite", (64, 64), main_config=MainConfig(
+        selection=rule, smoother="compact")).eval()
     with torch.no_grad():
         m.smoother.head.weight.normal_(0, 0.2)  # a smoother that does something
         for scale in (1.0, 30.0):
@@ -209,7 +219,8 @@ def test_checkpoint_round_trip_and_rejections(tmp_path):
 
 def test_checkpoints_carry_their_main_config(tmp_path):
     torch.manual_seed(0)
-    m = build_model("main", "lite", S, main_config=MainConfig(selection="best")).eval()
+    m = build_model("main", "lite", S, main_config=MainConfig(selection="best",
+                                                              smoother="compact")).eval()
     stem = tmp_path / "ckpt"
     save_checkpoint(stem, m)
     loaded, meta = load_checkpoint(stem)

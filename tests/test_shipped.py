@@ -15,12 +15,30 @@ from main_env.models.main import MAIN
 
 def test_shipped_weights_are_small_and_load():
     total = 0
-    for variant in ("main", "inpainting"):
+    for variant in ("main", "inpainting", "backbone"):
         stem = shipped_checkpoint(variant)
         model, meta = load_checkpoint(stem, variant, "lite")
         total += paths(stem)[0].stat().st_size
         assert meta["dataset"]["preset"] == "swarm-city-v1" and meta["dtype"] == "float16"
-    assert total < 20 * 2**20
+    for p in (paths(shipped_checkpoint("main"))[0].parents[2] / "policies" / "weights").glob(
+            "*/*.safetensors"):
+        total += p.stat().st_size
+    assert total < 20 * 2**20  # every shipped weight file together
+    assert isinstance(load_checkpoint(shipped_checkpoint("main"))[0], MAIN)
+
+
+def test_shipped_backbone_segments_vehicles_in_unseen_frames(tiny):
+    # The backbone every retrained row starts from: it must segment the small classes
+    # the plain loss never learned (measured on swarm-city-v1 test cities: car 27, bus 35).
+    from main_env.learn.pretrain import evaluate_backbone
+
+    model, meta = load_checkpoint(shipped_checkpoint("backbone"), "backbone", "lite")
+    assert meta["class_frequency"]["car"] > 0 and meta["train_config"]["class_weighting"]
+    res = evaluate_backbone(model, tiny, "test", samples=36, progress=False)
+    clean = res["clean"]
+    assert clean["mean_iou"] > 30.0, clean["mean_iou"]
+    # (the unweighted loss reached car 8.5 at the same budget; this one 33 on tiny)
+    assert clean["class_iou"]["car"] and clean["class_iou"]["car"] > 15.0, clean["class_iou"]
     assert isinstance(load_checkpoint(shipped_checkpoint("main"))[0], MAIN)
 
 

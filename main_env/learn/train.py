@@ -16,6 +16,7 @@ without SyncBatchNorm). Rank 0 alone writes; all ranks resume from the same stat
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import math
@@ -87,6 +88,8 @@ class TrainConfig:
     # Per-class weights of the segmentation loss: "none", or "median" / "sqrt" from the
     # class frequencies stored in the backbone (the same weights it was trained with).
     class_weighting: str = "none"
+    # MAIN variants: the smoother layout ("dense" or "compact"; "" keeps the variant's).
+    smoother: str = ""
 
     def __post_init__(self) -> None:
         get_variant(self.variant)
@@ -188,7 +191,8 @@ def train(cfg: TrainConfig, data: str | os.PathLike | Dataset, out: str | os.Pat
     dev = _device(device, world)
     ds = data if isinstance(data, Dataset) else Dataset(data)
     torch.manual_seed(cfg.seed)
-    model = build_model(cfg.variant, cfg.size, (ds.height, ds.width))
+    model = build_model(cfg.variant, cfg.size, (ds.height, ds.width),
+                        main_config=_main_config(cfg))
     if vgg_weights:
         model.net.load_vgg16_bn(vgg_weights)
     seg_class_weight = None
@@ -268,6 +272,17 @@ def train(cfg: TrainConfig, data: str | os.PathLike | Dataset, out: str | os.Pat
     finally:
         bar.close()
     return weights
+
+
+def _main_config(cfg: TrainConfig) -> MainConfig | None:
+    """The MAIN config a run builds (the variant's, with ``smoother`` if set)."""
+    registered = get_variant(cfg.variant).main_config
+    if not cfg.smoother:
+        return None
+    if registered is None:
+        raise ConfigError(f"smoother {cfg.smoother!r} set for variant {cfg.variant!r}, "
+                          f"which has no smoothing network; expected a MAIN variant")
+    return dataclasses.replace(registered, smoother=cfg.smoother)
 
 
 def _gather_digests(model: torch.nn.Module, world: int) -> list[str]:

@@ -17,19 +17,20 @@ Between ``encode`` and ``decode`` of a SegNet, for a primary A and each auxiliar
 
 Two smoother layouts (``MainConfig.smoother``; a checkpoint stores its own):
 
-- ``"compact"`` (the default since session 6): the volume holds *squared* L2 distances,
+- ``"compact"`` (session 6; not yet the default: it has matched worse, see MainConfig):
+  the volume holds *squared* L2 distances,
   so that -|a - b|^2 / T = (2 a.b - |b|^2 - |a|^2) / T and the whole volume is one matrix
   product with K + 1 inner channels (the common |a|^2 of a row, which is also the squared
   no-match distance, cancels against no-match's logit, fixed at 0). The smoothing network
   (``CompactSmoother``) reads the raw volume's maxima over 8 x 8 blocks of B's cells and
   its best cell, and predicts per A cell a coordinate prior, a weight of the cell's own
   appearance evidence and a no-match offset, four more inner channels of the same
-  product. A six-drone lite timestep (30 alignments) takes 140 ms on 2 cores against
-  510 ms with the dense layout in the same run, align 0.20 GFLOP per pair against 0.69
+  product. A six-drone lite timestep (30 alignments) takes 142 ms on 2 cores against
+  516 ms with the dense layout in the same run, align 0.21 GFLOP per pair against 0.69
   (benchmarks/README.md). The environment's path (``match(..., with_logits=False)``)
   never keeps a whole volume: two pairs at a time, one product and pass for the block
   maxima, one product and two passes for the argmax and the match mass.
-- ``"dense"``: the layout of sessions 1-5, kept so their checkpoints load: L2 distances,
+- ``"dense"`` (the default; every checkpoint of sessions 1-5): L2 distances,
   and ``SmoothingNet`` reduces the Hs_B*Ws_B + 1 = 1025 channels with a 1x1 convolution
   to ``smooth_channels`` (64 lite, 128 full), runs a three-level U-Net, expands back and
   adds the result to the log of its input volume (0.69 GFLOP per pair for lite).
@@ -81,9 +82,11 @@ class MainConfig:
     smooth_channels: int = 0  # 0: the layout's default width for the backbone size
     selection: str = "mass"  # "mass" (1 - p(no match) vs p(no match)) or "best" (paper)
     switches: str = "peer"  # pooling switches of peer-fed cells: "peer", "reset", "own"
-    # "compact" (CompactSmoother, squared distances, one matrix product per volume) or
-    # "dense" (SmoothingNet over the whole L2 volume; checkpoints before session 6).
-    smoother: str = "compact"
+    # "dense" (SmoothingNet over the whole L2 volume) or "compact" (CompactSmoother,
+    # squared distances, one matrix product per volume: 3.6x faster a timestep, but it
+    # has matched worse so far: 46 % of Sequence cells right against 62 % at the same
+    # budget, docs/results/README.md; dense stays the default until it matches as well).
+    smoother: str = "dense"
 
     def __post_init__(self) -> None:
         if self.smoother not in SMOOTHERS:
@@ -224,7 +227,7 @@ class CompactSmoother(nn.Module):
     ``bins`` x ``bins`` blocks of B's cells (log-probabilities over those blocks and
     no-match: the cell's uncertainty), the expected B coordinate under them, the no-match
     probability and entropy, and the raw volume's own best cell (its coordinate and its
-    probability against no-match). A two-level U-Net over A's grid adds spatial context
+    probability against no-match). A three-level U-Net over A's grid adds spatial context
     and predicts, per A cell, a B coordinate ``mu`` (cells: a learned blend of the best
     cell and the expected coordinate, plus an offset), a sharpness ``kappa``, a weight
     ``beta`` of the cell's own appearance evidence and a no-match offset ``delta``. The
@@ -267,9 +270,13 @@ class CompactSmoother(nn.Module):
         cin = self.blocks[0] * self.blocks[1] + 1 + 4 + 3
         self.inp = nn.Sequential(nn.Conv2d(cin, width, 1), nn.BatchNorm2d(width),
                                  nn.ReLU(inplace=True))
+        # Three levels, as the dense smoother's: a degraded rectangle is up to 19 cells
+        # wide, and its middle infills from context about 10 cells away.
         self.enc1 = block(width, width)
         self.enc2 = block(width, 2 * width)
+        self.enc3 = block(2 * width, 2 * width)
         self.bottom = block(2 * width, 2 * width)
+        self.dec3 = block(4 * width, 2 * width)
         self.dec2 = block(4 * width, width)
         self.dec1 = block(2 * width, width)
         # (d mu_x, d mu_y, kappa, beta, delta, blend of best cell vs expected coordinate)
@@ -310,8 +317,10 @@ class CompactSmoother(nn.Module):
                       -1).transpose(1, 2).reshape(b, -1, *self.grid)
         x1 = self.enc1(self.inp(x))
         x2 = self.enc2(F.max_pool2d(x1, 2))
-        x3 = self.bottom(F.max_pool2d(x2, 2))
-        y2 = self.dec2(torch.cat([F.interpolate(x3, size=x2.shape[-2:]), x2], 1))
+        x3 = self.enc3(F.max_pool2d(x2, 2))
+        x4 = self.bottom(F.max_pool2d(x3, 2))
+        y3 = self.dec3(torch.cat([F.interpolate(x4, size=x3.shape[-2:]), x3], 1))
+        y2 = self.dec2(torch.cat([F.interpolate(y3, size=x2.shape[-2:]), x2], 1))
         y1 = self.dec1(torch.cat([F.interpolate(y2, size=x1.shape[-2:]), x1], 1))
         o = self.head(y1).flatten(2).transpose(1, 2)  # (B, Na, 6)
         g = torch.sigmoid(o[..., 5:6])
