@@ -111,6 +111,41 @@ SMOOTH_WIDTH = {("dense", "lite"): 64, ("dense", "full"): 128, ("compact", "lite
                 ("compact", "full"): 48}
 
 
+def _block(cin: int, cout: int) -> nn.Sequential:
+    return nn.Sequential(nn.Conv2d(cin, cout, 3, padding=1), nn.BatchNorm2d(cout),
+                         nn.ReLU(inplace=True))
+
+
+def _grid_xy(h: int, w: int, dtype=torch.float32, device=None) -> torch.Tensor:
+    """(h*w, 2) (x, y) coordinates of a grid's cells in row-major order."""
+    ys, xs = torch.meshgrid(torch.arange(h, dtype=dtype, device=device),
+                            torch.arange(w, dtype=dtype, device=device), indexing="ij")
+    return torch.stack([xs.flatten(), ys.flatten()], 1)
+
+
+def _add_unet(net: nn.Module, cin: int, width: int) -> None:
+    """Give ``net`` the blocks ``_unet`` runs (enc1 reads ``cin`` channels)."""
+    net.enc1 = _block(cin, width)
+    net.enc2 = _block(width, 2 * width)
+    net.enc3 = _block(2 * width, 2 * width)
+    net.bottom = _block(2 * width, 2 * width)
+    net.dec3 = _block(4 * width, 2 * width)
+    net.dec2 = _block(4 * width, width)
+    net.dec1 = _block(2 * width, width)
+
+
+def _unet(net: nn.Module, x1: torch.Tensor) -> torch.Tensor:
+    """The three-level U-Net both smoothers share, from the first level's output ``x1``
+    (B, width, Hs, Ws) to the last decoder level's, same shape: ``net``'s enc2, enc3,
+    bottom, dec3, dec2 and dec1 blocks."""
+    x2 = net.enc2(F.max_pool2d(x1, 2))
+    x3 = net.enc3(F.max_pool2d(x2, 2))
+    x4 = net.bottom(F.max_pool2d(x3, 2))
+    y3 = net.dec3(torch.cat([F.interpolate(x4, size=x3.shape[-2:]), x3], 1))
+    y2 = net.dec2(torch.cat([F.interpolate(y3, size=x2.shape[-2:]), x2], 1))
+    return net.dec1(torch.cat([F.interpolate(y2, size=x1.shape[-2:]), x1], 1))
+
+
 class SmoothingNet(nn.Module):
     """Encoder-decoder over a (B, M+1, Hs, Ws) correspondence volume -> logits, same shape.
 
@@ -128,24 +163,10 @@ class SmoothingNet(nn.Module):
     def __init__(self, channels_in: int, width: int, grid: tuple[int, int]) -> None:
         super().__init__()
 
-        def block(cin, cout):
-            return nn.Sequential(nn.Conv2d(cin, cout, 3, padding=1), nn.BatchNorm2d(cout),
-                                 nn.ReLU(inplace=True))
-
-        hb, wb = grid
-        ys, xs = torch.meshgrid(torch.arange(hb, dtype=torch.float32),
-                                torch.arange(wb, dtype=torch.float32), indexing="ij")
-        self.register_buffer("cell_xy", torch.stack([xs.flatten(), ys.flatten()], 1),
-                             persistent=False)
+        self.register_buffer("cell_xy", _grid_xy(*grid), persistent=False)
         self.reduce = nn.Sequential(nn.Conv2d(channels_in, width, 1), nn.BatchNorm2d(width),
                                     nn.ReLU(inplace=True))
-        self.enc1 = block(width + 4, width)
-        self.enc2 = block(width, 2 * width)
-        self.enc3 = block(2 * width, 2 * width)
-        self.bottom = block(2 * width, 2 * width)
-        self.dec3 = block(4 * width, 2 * width)
-        self.dec2 = block(4 * width, width)
-        self.dec1 = block(2 * width, width)
+        _add_unet(self, width + 4, width)
         self.expand = nn.Conv2d(width, channels_in, 1)
         nn.init.zeros_(self.expand.weight)  # start as the identity on the raw volume
         nn.init.zeros_(self.expand.bias)
@@ -189,13 +210,7 @@ class SmoothingNet(nn.Module):
             return t.transpose(1, 2).reshape(b, -1, h, w)
 
         x0 = self.reduce[2](self.reduce[1](grid_of(reduced)))
-        x1 = self.enc1(torch.cat([x0, grid_of(stats)], 1))
-        x2 = self.enc2(F.max_pool2d(x1, 2))
-        x3 = self.enc3(F.max_pool2d(x2, 2))
-        x4 = self.bottom(F.max_pool2d(x3, 2))
-        y3 = self.dec3(torch.cat([F.interpolate(x4, size=x3.shape[-2:]), x3], 1))
-        y2 = self.dec2(torch.cat([F.interpolate(y3, size=x2.shape[-2:]), x2], 1))
-        y1 = self.dec1(torch.cat([F.interpolate(y2, size=x1.shape[-2:]), x1], 1))
+        y1 = _unet(self, self.enc1(torch.cat([x0, grid_of(stats)], 1)))
         c = self.coord(y1).flatten(2).transpose(1, 2)  # (B, Na, 3)
         mu = xy + c[..., :2]  # predicted B coordinate, cells
         kappa = F.softplus(c[..., 2:3])
@@ -245,19 +260,12 @@ class CompactSmoother(nn.Module):
     def __init__(self, width: int, grid: tuple[int, int], bins: int = 8) -> None:
         super().__init__()
 
-        def block(cin, cout):
-            return nn.Sequential(nn.Conv2d(cin, cout, 3, padding=1), nn.BatchNorm2d(cout),
-                                 nn.ReLU(inplace=True))
-
         hb, wb = grid
         # Blocks per axis: ``bins`` where it divides the grid, else every cell its own.
         self.blocks = tuple(min(bins, n) if n % min(bins, n) == 0 else n for n in grid)
         self.grid = grid
         ry, rx = hb // self.blocks[0], wb // self.blocks[1]
-        ys, xs = torch.meshgrid(torch.arange(hb, dtype=torch.float32),
-                                torch.arange(wb, dtype=torch.float32), indexing="ij")
-        self.register_buffer("cell_xy", torch.stack([xs.flatten(), ys.flatten()], 1),
-                             persistent=False)  # (M, 2)
+        self.register_buffer("cell_xy", _grid_xy(hb, wb), persistent=False)  # (M, 2)
         by, bx = torch.meshgrid(torch.arange(self.blocks[0]), torch.arange(self.blocks[1]),
                                 indexing="ij")
         base = (by * ry * wb + bx * rx).flatten()  # each block's first cell
@@ -272,13 +280,7 @@ class CompactSmoother(nn.Module):
                                  nn.ReLU(inplace=True))
         # Three levels, as the dense smoother's: a degraded rectangle is up to 19 cells
         # wide, and its middle infills from context about 10 cells away.
-        self.enc1 = block(width, width)
-        self.enc2 = block(width, 2 * width)
-        self.enc3 = block(2 * width, 2 * width)
-        self.bottom = block(2 * width, 2 * width)
-        self.dec3 = block(4 * width, 2 * width)
-        self.dec2 = block(4 * width, width)
-        self.dec1 = block(2 * width, width)
+        _add_unet(self, width, width)
         # (d mu_x, d mu_y, kappa, beta, delta, blend of best cell vs expected coordinate)
         self.head = nn.Conv2d(width, 6, 1)
         nn.init.zeros_(self.head.weight)
@@ -315,14 +317,7 @@ class CompactSmoother(nn.Module):
         peak = self.cell_xy[best]  # (B, Na, 2)
         x = torch.cat([log_q, xy, nomatch, entropy, peak, torch.sigmoid(best_logit)[..., None]],
                       -1).transpose(1, 2).reshape(b, -1, *self.grid)
-        x1 = self.enc1(self.inp(x))
-        x2 = self.enc2(F.max_pool2d(x1, 2))
-        x3 = self.enc3(F.max_pool2d(x2, 2))
-        x4 = self.bottom(F.max_pool2d(x3, 2))
-        y3 = self.dec3(torch.cat([F.interpolate(x4, size=x3.shape[-2:]), x3], 1))
-        y2 = self.dec2(torch.cat([F.interpolate(y3, size=x2.shape[-2:]), x2], 1))
-        y1 = self.dec1(torch.cat([F.interpolate(y2, size=x1.shape[-2:]), x1], 1))
-        o = self.head(y1).flatten(2).transpose(1, 2)  # (B, Na, 6)
+        o = self.head(_unet(self, self.enc1(self.inp(x)))).flatten(2).transpose(1, 2)  # (B, Na, 6)
         g = torch.sigmoid(o[..., 5:6])
         mu = g * peak + (1 - g) * xy + o[..., :2]
         return torch.cat([mu, F.softplus(o[..., 2:4]), o[..., 4:5]], -1)
@@ -418,34 +413,29 @@ class MAIN(nn.Module):
             return torch.cat([out[..., :3], torch.zeros_like(out[..., 3:4]), out[..., 4:]], -1)
         return self.smoother(blocks, best, best_logit)
 
-    def _compact_terms(self, fa: torch.Tensor, fb: torch.Tensor, out: torch.Tensor
-                       ) -> tuple[torch.Tensor, torch.Tensor]:
+    def _compact_terms(self, fa: torch.Tensor, raw: tuple[torch.Tensor, torch.Tensor],
+                       out: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The compact layout's smoothed volume as one product: (lhs (B, Na, K+5), rhs
         (B, K+5, M)) with ``lhs @ rhs`` the smoothed logits of B's cells (no-match's is
-        0; ``CompactSmoother``), from the smoother's per-cell ``out`` (B, Na, 5)."""
-        lhs_raw, rhs_raw = self._raw_terms(fa, fb)
+        0; ``CompactSmoother``), from the raw volume's terms (``_raw_terms``) and the
+        smoother's per-cell ``out`` (B, Na, 5)."""
+        lhs_raw, rhs_raw = raw
         mu, kappa, beta, delta = out[..., :2], out[..., 2:3], out[..., 3:4], out[..., 4:5]
         b = fa.shape[0]
-        xy = self._cell_xy(fa).t()[None].expand(b, -1, -1)  # (B, 2, M)
+        xy = _grid_xy(*fa.shape[-2:], fa.dtype, fa.device).t()[None].expand(b, -1, -1)
         geo = torch.cat([xy, (xy * xy).sum(1, keepdim=True), torch.ones_like(xy[:, :1])], 1)
         lhs = torch.cat([beta * lhs_raw, 2 * kappa * mu, -kappa,
                          -kappa * (mu * mu).sum(-1, keepdim=True) - delta], -1)
         rhs = torch.cat([rhs_raw, geo], 1)
         return lhs, rhs.transpose(1, 2).contiguous().transpose(1, 2)
 
-    def _cell_xy(self, fa: torch.Tensor) -> torch.Tensor:
-        h, w = fa.shape[-2:]
-        ys, xs = torch.meshgrid(torch.arange(h, dtype=fa.dtype, device=fa.device),
-                                torch.arange(w, dtype=fa.dtype, device=fa.device),
-                                indexing="ij")
-        return torch.stack([xs.flatten(), ys.flatten()], 1)
-
-    def _summary(self, fa: torch.Tensor, fb: torch.Tensor, chunk: int | None = None):
-        """The smoother's summary of the raw volume (``CompactSmoother.summarize``), or
-        None without a smoother; ``chunk`` pairs at a time (never keeping every volume)."""
+    def _summary(self, raw: tuple[torch.Tensor, torch.Tensor], chunk: int | None = None):
+        """The smoother's summary of the raw volume given by its terms (``_raw_terms``;
+        ``CompactSmoother.summarize``), or None without a smoother; ``chunk`` pairs at a
+        time (never keeping every volume)."""
         if self.smoother is None:
             return None
-        lhs, rhs = self._raw_terms(fa, fb)
+        lhs, rhs = raw
         n = lhs.shape[0]
         step = chunk or n
         parts = [self.smoother.summarize(torch.bmm(lhs[i:i + step], rhs[i:i + step]))
@@ -454,8 +444,9 @@ class MAIN(nn.Module):
 
     def _compact_logits(self, fa: torch.Tensor, fb: torch.Tensor) -> torch.Tensor:
         b, na = fa.shape[0], fa.shape[2] * fa.shape[3]
-        summary = self._summary(fa, fb)
-        lhs, rhs = self._compact_terms(fa, fb, self._smoother_out(summary, b, na, fa.device))
+        raw = self._raw_terms(fa, fb)
+        summary = self._summary(raw)
+        lhs, rhs = self._compact_terms(fa, raw, self._smoother_out(summary, b, na, fa.device))
         z = torch.bmm(lhs, rhs)
         if self.cfg.one_hot and self.smoother is not None:
             # OneHot: the appearance term is the raw volume made one-hot (0 at its best
@@ -495,8 +486,9 @@ class MAIN(nn.Module):
 
     def _match_streaming(self, fa: torch.Tensor, fb: torch.Tensor, grid):
         b, na = fa.shape[0], fa.shape[2] * fa.shape[3]
-        summary = self._summary(fa, fb, self.STREAM_CHUNK)
-        lhs, rhs = self._compact_terms(fa, fb, self._smoother_out(summary, b, na, fa.device))
+        raw = self._raw_terms(fa, fb)
+        summary = self._summary(raw, self.STREAM_CHUNK)
+        lhs, rhs = self._compact_terms(fa, raw, self._smoother_out(summary, b, na, fa.device))
         out = []
         for i in range(0, lhs.shape[0], self.STREAM_CHUNK):
             z = torch.bmm(lhs[i:i + self.STREAM_CHUNK], rhs[i:i + self.STREAM_CHUNK])
