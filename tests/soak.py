@@ -10,7 +10,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import resource
 import time
 
 import numpy as np
@@ -23,6 +22,17 @@ from main_env.models.variants import build_model
 def rss_mb() -> float:
     with open("/proc/self/statm") as f:
         return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+
+
+def peak_rss_mb() -> float:
+    """This process's own peak resident memory (VmHWM). Not getrusage's ru_maxrss: Linux
+    carries the parent's high-water mark across fork and exec into it, so a soak started
+    from a large pytest process reported pytest's peak (2,075 MB for a 13 MB child)."""
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith("VmHWM"):
+                return int(line.split()[1]) / 1024
+    raise RuntimeError("no VmHWM line in /proc/self/status")
 
 
 def rss_parts_mb() -> dict:
@@ -77,7 +87,7 @@ def main() -> None:
                                "entries": sum(len(c) for c in caches), **rss_parts_mb()})
     print(json.dumps({
         "agent_steps": steps, "episodes": episodes, "seconds": time.perf_counter() - t0,
-        "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        "peak_rss_mb": peak_rss_mb(),
         "rss_after_warmup_mb": warm_rss, "rss_end_mb": rss_mb(),
         "peak_cache_bytes": peak_cache, "cache_limit_bytes": limit,
         "evictions": sum(c.evictions for c in caches),
