@@ -276,16 +276,20 @@ def _cmd_env_render(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if out.suffix.lower() not in (".mp4", ".gif"):
         raise ConfigError(f"--out {out} must end in .mp4 or .gif")
+    from main_env.policies.base import make_policy, to_env_action
+
+    policy = make_policy(args.policy)
     env = _env_from_args(args, split=args.split, render_mode="rgb_array",
                          max_cycles=args.max_cycles)
-    env.reset(seed=args.seed)
+    obs, infos = env.reset(seed=args.seed)
+    policy.reset(env, seed=args.seed)
     frames = []
     total = env._length
     with tqdm(total=total, desc="render", unit="step", disable=args.quiet) as bar:
         while env.agents:
-            acts = {a: np.ones(env.n - 1, int) if args.policy == "allcomm"
-                    else np.zeros(env.n - 1, int) for a in env.agents}
-            env.step(acts)
+            bits = policy.act_all(obs, infos)
+            obs, _, _, _, infos = env.step(
+                {a: to_env_action(env, np.asarray(b)) for a, b in bits.items()})
             frames.append(env.render())
             bar.update(1)
     write_video(out, frames, fps=env.metadata["render_fps"])
@@ -400,8 +404,11 @@ def _cmd_swarm_run(args: argparse.Namespace) -> int:
 
 
 def _cmd_policy_eval(args: argparse.Namespace) -> int:
+    from main_env.policies.base import make_policy
     from main_env.policies.evaluate import evaluate_policies, markdown
 
+    for name in args.policies.split(","):  # an unknown name fails before any other work
+        make_policy(name)
     budgets = [None if b in ("none", "inf") else float(b) for b in args.budgets.split(",")]
     seeds = tuple(range(args.seed, args.seed + args.seeds))
     doc = evaluate_policies(args.policies.split(","), _env_config(args), budgets,
@@ -412,10 +419,37 @@ def _cmd_policy_eval(args: argparse.Namespace) -> int:
     return 0
 
 
-def build_parser() -> argparse.ArgumentParser:
-    from main_env.data.generate import PRESETS
-    from main_env.env.comm import CODECS
+class _Choices:
+    """A registry's names, read from its module only when argparse needs them (checking a
+    value, an invalid-choice message, that subcommand's ``--help``), so building the
+    parser imports neither torch nor trimesh and ``main-env --help`` stays fast. Give the
+    argument a ``metavar``: without one, ``add_argument`` formats the choices at once."""
 
+    def __init__(self, module: str, name: str, keep_order: bool = False):
+        self.module, self.name, self.keep_order = module, name, keep_order
+
+    def _names(self) -> list[str]:
+        import importlib
+
+        names = list(getattr(importlib.import_module(self.module), self.name))
+        return names if self.keep_order else sorted(names)
+
+    def __iter__(self):
+        return iter(self._names())
+
+    def __contains__(self, value: object) -> bool:
+        return value in self._names()
+
+    def __len__(self) -> int:
+        return len(self._names())
+
+
+PRESET_CHOICES = _Choices("main_env.data.generate", "PRESETS")
+CODEC_CHOICES = _Choices("main_env.env.comm", "CODECS", keep_order=True)
+VARIANT_CHOICES = _Choices("main_env.models.variants", "VARIANTS")
+
+
+def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="main-env",
         description="main-env: swarm_perception_v0, a PettingZoo environment for learning "
@@ -444,8 +478,9 @@ def build_parser() -> argparse.ArgumentParser:
     dsub.required = True
     g = dsub.add_parser("generate", help="record a dataset (resumable)")
     g.add_argument("--out", required=True, help="dataset folder to write (created)")
-    g.add_argument("--preset", default="swarm-city-v1", choices=sorted(PRESETS),
-                   help="dataset preset (default: swarm-city-v1)")
+    g.add_argument("--preset", default="swarm-city-v1", choices=PRESET_CHOICES,
+                   metavar="PRESET", help="dataset preset: %(choices)s (default: "
+                                          "swarm-city-v1)")
     g.add_argument("--episodes", type=int, default=None,
                    help="total episodes, spread over the splits (default: the preset's)")
     g.add_argument("--seed", type=int, default=0, help="seed (default: 0)")
@@ -469,13 +504,13 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--t", type=int, default=None, help="timestep (default: the middle)")
     w.set_defaults(func=_cmd_view)
 
-    from main_env.models.variants import VARIANTS
 
     mo = sub.add_parser("model", help="train, evaluate and tabulate the perception models")
     msub = mo.add_subparsers(dest="model_command", metavar="ACTION")
     msub.required = True
     t = msub.add_parser("train", help="train a variant (resumable from its checkpoint)")
-    t.add_argument("--variant", default="main", choices=sorted(VARIANTS))
+    t.add_argument("--variant", default="main", choices=VARIANT_CHOICES, metavar="VARIANT",
+                   help="%(choices)s (default: main)")
     t.add_argument("--split", default="cross", choices=["sequence", "cross", "multiview"],
                    help="training samples: Sequence pairs, Cross pairs, or a primary with "
                         "--views of its peers (multiview)")
@@ -607,7 +642,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--data", default=None, help="dataset (default: the cached demo preset)")
     r.add_argument("--model", default=None, help="MAIN checkpoint (default: the shipped one)")
     r.add_argument("--split", default="test")
-    r.add_argument("--policy", default="allcomm", choices=["allcomm", "nocomm"])
+    r.add_argument("--policy", default="oracle",
+                   help="any policy name `policy eval` takes: nocomm, allcomm, randomK, "
+                        "oracle[K], handshake[:PATH], ppo[:PATH] (default: %(default)s)")
     r.add_argument("--max-cycles", type=int, default=None)
     r.add_argument("--seed", type=int, default=0)
     r.add_argument("--quiet", action="store_true")
@@ -621,7 +658,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="comma-separated parts to cover (default: train,val,test)")
     pc.add_argument("--pool", type=int, default=8,
                     help="degradation_pool of the environments that will use it")
-    pc.add_argument("--codec", default="fp32", choices=list(CODECS))
+    pc.add_argument("--codec", default="fp32", choices=CODEC_CHOICES, metavar="CODEC",
+                    help="%(choices)s (default: fp32)")
     pc.add_argument("--num-drones", type=int, default=None)
     pc.add_argument("--quiet", action="store_true")
     pc.set_defaults(func=_cmd_env_precompute)
@@ -639,7 +677,8 @@ def build_parser() -> argparse.ArgumentParser:
     sr.add_argument("--steps", type=int, default=8)
     sr.add_argument("--policy", default="allcomm",
                     help="nocomm, allcomm, randomK, handshake:DIR or ppo:DIR")
-    sr.add_argument("--codec", default="fp16", choices=["fp32", "fp16", "int8"])
+    sr.add_argument("--codec", default="fp16", choices=CODEC_CHOICES, metavar="CODEC",
+                    help="%(choices)s (default: fp16)")
     sr.add_argument("--timeout", type=float, default=5.0,
                     help="seconds a drone waits for a peer's reply")
     sr.add_argument("--host", default="127.0.0.1", help="interface the drones bind")
@@ -702,10 +741,20 @@ def build_parser() -> argparse.ArgumentParser:
     pe.add_argument("--episodes", type=int, default=4, help="episodes per seed")
     pe.add_argument("--seed", type=int, default=0, help="first seed")
     pe.add_argument("--seeds", type=int, default=3, help="number of seeds")
-    pe.add_argument("--out", required=True, help="folder for results.json/.csv, pareto.png")
+    pe.add_argument("--out", default="runs/policy-eval",
+                    help="folder for results.json/.csv, pareto.png (default: %(default)s)")
     env_args(pe)
     pe.set_defaults(func=_cmd_policy_eval)
     return p
+
+
+def _close_progress_bars() -> None:
+    """End any progress bar an error interrupted, so the message starts its own line."""
+    if "tqdm" in sys.modules:
+        from tqdm import tqdm
+
+        for bar in list(getattr(tqdm, "_instances", ())):
+            bar.close()
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -714,14 +763,17 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return int(args.func(args) or 0)
     except (MainEnvError, OSError) as e:
+        _close_progress_bars()
         if args.debug:
             traceback.print_exc()
         print(f"main-env: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
+        _close_progress_bars()
         print("main-env: interrupted (finished work is kept; rerun to resume)", file=sys.stderr)
         return 130
     except Exception as e:  # an unexpected failure: still one line unless --debug
+        _close_progress_bars()
         if args.debug:
             raise
         print(f"main-env: internal error: {type(e).__name__}: {e} (rerun with --debug for "

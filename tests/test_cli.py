@@ -60,6 +60,44 @@ def test_help_of_every_command(argv):
         assert "--out" in text
 
 
+def test_building_the_parser_imports_neither_torch_nor_trimesh():
+    # `main-env --help` and every argument error are fast because the registries' names
+    # (presets, variants, codecs) load only when a value is checked.
+    code = ("import sys; from main_env.cli import build_parser; build_parser(); "
+            "print(sorted(m for m in ('torch', 'trimesh') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True).stdout
+    assert out.strip() == "[]"
+
+
+def test_unknown_policy_is_named_first(capsys):
+    assert main(["policy", "eval", "--policies", "nocomm,nosuchpolicy"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "unknown policy 'nosuchpolicy'" in err[0], err
+
+
+def test_an_error_starts_its_own_line_after_a_progress_bar(capsys):
+    from tqdm import tqdm
+
+    from main_env.cli import _close_progress_bars
+
+    bar = tqdm(total=3, desc="work")
+    bar.update(1)
+    _close_progress_bars()  # what main() does before printing an error
+    assert bar not in getattr(tqdm, "_instances", set())
+    assert capsys.readouterr().err.endswith("\n")
+
+
+def test_env_render_takes_any_registered_policy_and_writes_a_shareable_file(
+        tiny_root, tmp_path, capsys):
+    out = tmp_path / "ep.gif"
+    argv = ["env", "render", "--data", str(tiny_root), "--out", str(out), "--max-cycles",
+            "2", "--policy", "random1", "--quiet"]
+    assert main(argv) == 0
+    assert "(2 frames)" in capsys.readouterr().out
+    assert out.stat().st_mode & 0o044 == 0o044  # readable by others, as the PNGs are
+
+
 def test_parser_rejects_unknown_preset():
     with pytest.raises(SystemExit):
         build_parser().parse_args(["dataset", "generate", "--out", "x", "--preset", "nope"])

@@ -9,6 +9,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from main_env.data.store import _UMASK
+
 
 def write_video(path: str | os.PathLike, frames: list[np.ndarray], fps: float = 2.0) -> Path:
     """frames: uint8 (H, W, 3) RGB, all the same size. Written atomically."""
@@ -33,6 +35,7 @@ def write_video(path: str | os.PathLike, frames: list[np.ndarray], fps: float = 
             for f in frames:
                 writer.write(np.ascontiguousarray(f[..., ::-1]))
             writer.release()
+        os.chmod(tmp, 0o666 & ~_UMASK)  # mkstemp makes 0600; a picture is shareable
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):
