@@ -130,6 +130,10 @@ def test_every_readme_python_block_runs(tiny_root, tmp_path, monkeypatch, capsys
                                               f"max_cycles=2)")
         code = code.replace('"data/tiny"', repr(str(tiny_root)))
         exec(compile(code, "README.md", "exec"), {"__name__": "readme"})
+    # every printed line says something (the environment snippet once printed the
+    # infos of env.agents, empty after the last step: "{}")
+    printed = capsys.readouterr().out.splitlines()
+    assert printed and "{}" not in printed, printed
 
 
 def test_the_readme_lists_every_config_key():
