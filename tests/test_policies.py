@@ -91,14 +91,20 @@ def test_prefetch_batches_every_copy_then_steps_decode_nothing(cfg):
     assert shared.counts["decoded"] == after_prefetch
 
 
-def test_ppo_trains_saves_and_loads_safely(cfg, tmp_path):
+def test_ppo_trains_saves_and_loads_safely(cfg, tmp_path, monkeypatch):
+    import tempfile
+
     from main_env.policies.sb3 import load_policy
     from main_env.policies.train import PPOConfig, train_ppo
 
     small = {k: v for k, v in cfg.items() if k != "split"}
     pc = PPOConfig(timesteps=96, copies=2, n_steps=8, batch_size=48, n_epochs=1,
                    save_every=48, env={**small, "split": "train", "max_cycles": 4})
+    tmp = tmp_path / "tmp"
+    tmp.mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp))  # where SB3's default logger writes
     out = train_ppo(pc, tmp_path / "run", progress=False)
+    assert not list(tmp.glob("SB3-*"))  # two learn() chunks, no empty SB3-<timestamp> folder
     doc = json.loads((out / "run.json").read_text())
     assert doc["timesteps"] >= 96
     env = sp.parallel_env(**cfg)
@@ -114,6 +120,11 @@ def test_ppo_trains_saves_and_loads_safely(cfg, tmp_path):
         load_policy(out, sp.parallel_env(**{**cfg, "num_drones": 2}))
     with pytest.raises(CheckpointError, match="holds no policy"):
         load_policy(tmp_path, env)
+    # A torn weights file is named as such, by the checksum its JSON records.
+    weights = out / "policy.safetensors"
+    weights.write_bytes(weights.read_bytes()[:1000])
+    with pytest.raises(CheckpointError, match="policy.safetensors fails its checksum"):
+        load_policy(out, env)
 
 
 def test_supersuit_route_works_with_sb3(cfg):
@@ -240,6 +251,7 @@ def test_ppo_over_a_frozen_handshake_prior(cfg, tmp_path):
     env = sp.parallel_env(**cfg)
     policy, meta = load_policy(out, env)
     assert meta["extractor"]["prior_hidden"] == 64
+    assert meta["train_config"]["prior"] == str(tmp_path / "hs")  # not the shipped one
     scorer = HandshakePolicy(tmp_path / "hs").model
     obs, _ = env.reset(seed=0)
     own = torch.from_numpy(np.stack([o["own_key"] for o in obs.values()]))

@@ -6,6 +6,7 @@ file guards what the shipped weights do today, so a broken export fails here."""
 
 from __future__ import annotations
 
+import pytest
 import torch
 
 from main_env.learn.evaluate import evaluate_checkpoint
@@ -67,3 +68,22 @@ def test_shipped_main_beats_inpainting_with_the_oracles_peer(tiny):
     r = run_episodes(make_policy("oracle"), env, episodes=8, seed=0)
     assert r["agent_steps"] == 8 * 6 * 6
     assert r["gain_degraded"] > 0.5, r
+
+
+def test_shipped_policies_are_checksummed_and_name_no_machine_paths(tmp_path):
+    import json
+    import shutil
+
+    from main_env.errors import CheckpointError
+    from main_env.policies.base import WEIGHTS_DIR, make_policy
+
+    for doc_path in WEIGHTS_DIR.glob("*/*.json"):
+        text = doc_path.read_text()
+        assert '"/' not in text, f"{doc_path} stores an absolute path"
+        assert len(json.loads(text)["weights_sha256"]) == 64
+    torn = tmp_path / "handshake-lite"
+    shutil.copytree(WEIGHTS_DIR / "handshake-lite", torn)
+    weights = torn / "handshake.safetensors"
+    weights.write_bytes(weights.read_bytes()[:-7])
+    with pytest.raises(CheckpointError, match="fails its checksum"):
+        make_policy(f"handshake:{torn}")

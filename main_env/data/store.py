@@ -83,6 +83,18 @@ def sha256_file(path: Path) -> str:
     return h.hexdigest()
 
 
+def check_sha256(path: Path, expected: str | None, error: type[Exception]) -> None:
+    """Raise ``error`` if ``path`` is missing or (when ``expected`` is given: files
+    written before checksums were recorded have none) its sha256 differs."""
+    path = Path(path)
+    if not path.exists():
+        raise error(f"{path} is missing (its JSON is there; copy or retrain both)")
+    if expected is not None and (got := sha256_file(path)) != expected:
+        raise error(f"{path} fails its checksum (sha256 {got[:12]}..., its JSON says "
+                    f"{expected[:12]}...): truncated or overwritten; copy it again or "
+                    f"retrain it")
+
+
 # ---------------------------------------------------------------------------- reading
 def read_json(path: Path, error: type[Exception] = DatasetError):
     """The JSON document at ``path``; ``error`` names the file if it does not parse."""

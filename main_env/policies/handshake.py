@@ -30,7 +30,7 @@ import torch
 from torch import nn
 from tqdm.auto import tqdm
 
-from main_env.data.store import atomic_write_json
+from main_env.data.store import atomic_write_json, check_sha256, sha256_file
 from main_env.errors import CheckpointError, ConfigError
 from main_env.policies.base import NoComm, Policy
 
@@ -178,6 +178,7 @@ def train_handshake(env, cfg: HandshakeConfig, out: str | os.PathLike,
     d.mkdir(parents=True, exist_ok=True)
     tmp = d / ".handshake.tmp.safetensors"
     save_model(model, str(tmp))
+    digest = sha256_file(tmp)
     os.replace(tmp, d / "handshake.safetensors")
     fit = {"samples": int(len(y)), "positives": int(y.sum()), "train_loss": float(loss.detach()),
            "train_accuracy": float((pred == y.bool()).float().mean())}
@@ -187,7 +188,7 @@ def train_handshake(env, cfg: HandshakeConfig, out: str | os.PathLike,
     atomic_write_json(d / "handshake.json", {
         "format": FORMAT, "version": 2, "key_dim": int(own.shape[1]),
         "num_drones": env.n, "config": asdict(cfg), "fit": fit, "rule": cal["rule"],
-        "calibration": cal})
+        "calibration": cal, "weights_sha256": digest})
     return fit
 
 
@@ -209,11 +210,14 @@ class HandshakePolicy(Policy):
         self.meta = json.loads(info.read_text())
         if self.meta.get("format") != FORMAT:
             raise CheckpointError(f"{info} is not a handshake checkpoint")
+        weights = self.directory / "handshake.safetensors"
+        check_sha256(weights, self.meta.get("weights_sha256"), CheckpointError)
         self.model = HandshakeScorer(self.meta["key_dim"], self.meta["config"]["hidden"])
         try:
-            load_model(self.model, str(self.directory / "handshake.safetensors"))
+            load_model(self.model, str(weights))
         except Exception as e:
-            raise CheckpointError(f"cannot load {self.directory}: {e}") from None
+            raise CheckpointError(f"cannot load {weights} (not the scorer its "
+                                  f"handshake.json describes, or torn: {e})") from None
         self.model.eval()
         rule = self.meta.get("rule", DEFAULT_RULE)
         self.threshold = rule["threshold"] if threshold is None else threshold

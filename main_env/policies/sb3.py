@@ -29,7 +29,7 @@ from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from stable_baselines3.common.vec_env import VecEnv
 from torch import nn
 
-from main_env.data.store import read_json
+from main_env.data.store import check_sha256, read_json
 from main_env.errors import CheckpointError, ConfigError
 from main_env.policies.base import Policy
 
@@ -260,16 +260,17 @@ def save_policy(directory: str | os.PathLike, model, env, meta: dict | None = No
     """Write an SB3 model's policy as safetensors + JSON (no pickle)."""
     from safetensors.torch import save_model
 
-    from main_env.data.store import atomic_write_json
+    from main_env.data.store import atomic_write_json, sha256_file
 
     d = Path(directory)
     d.mkdir(parents=True, exist_ok=True)
     tmp = d / ".policy.tmp.safetensors"
     save_model(model.policy, str(tmp))  # the extractor is shared by pi and vf: deduplicated
+    digest = sha256_file(tmp)
     os.replace(tmp, d / "policy.safetensors")
     kw = model.policy_kwargs.get("features_extractor_kwargs", {})
     doc = {"format": FORMAT, "version": VERSION, "algo": "ppo", "layout": layout(env),
-           "extractor": dict(kw), **(meta or {})}
+           "extractor": dict(kw), "weights_sha256": digest, **(meta or {})}
     atomic_write_json(d / "policy.json", doc)
     return d
 
@@ -291,14 +292,17 @@ def load_policy(directory: str | os.PathLike, env):
     if doc.get("layout") != want:
         raise CheckpointError(f"policy {d} was trained for {doc.get('layout')}, but this "
                               f"environment has {want}")
+    weights = d / "policy.safetensors"
+    check_sha256(weights, doc.get("weights_sha256"), CheckpointError)
     a = env.possible_agents[0]
     kw = policy_kwargs(**doc.get("extractor", {}))
     policy = MultiInputActorCriticPolicy(env.observation_space(a), env.action_space(a),
                                          lambda _: 0.0, **kw)
     try:
-        load_model(policy, str(d / "policy.safetensors"))
+        load_model(policy, str(weights))
     except Exception as e:  # a torn file or another architecture
-        raise CheckpointError(f"cannot load {d / 'policy.safetensors'}: {e}") from None
+        raise CheckpointError(f"cannot load {weights} (not the network its policy.json "
+                              f"describes, or torn: {e})") from None
     policy.set_training_mode(False)
     return policy, doc
 

@@ -63,7 +63,18 @@ def _describe(value):
 def _doc(cfg: PPOConfig) -> dict:
     doc = config_to_dict(PPOConfig(**{**cfg.__dict__, "env": {}}))
     doc["env"] = {k: _describe(v) for k, v in cfg.env.items()}
+    if doc.get("prior") is not None:
+        doc["prior"] = _portable_prior(doc["prior"])
     return doc
+
+
+def _portable_prior(path: str) -> str:
+    """The shipped scorer by its name (``--prior handshake``), not by the absolute path of
+    the machine that trained the policy; any other folder as given."""
+    from main_env.policies.base import shipped
+
+    mine = shipped("handshake")
+    return "handshake" if mine is not None and Path(path).resolve() == mine.resolve() else path
 
 
 def _identity(cfg: PPOConfig) -> dict:
@@ -117,6 +128,12 @@ def train_ppo(cfg: PPOConfig, out: str | os.PathLike, progress: bool = True,
                     verbose=0, tensorboard_log=logdir)
         if cfg.prior is not None:
             model.policy.features_extractor.load_prior(cfg.prior)
+    if logdir is None:
+        # SB3's default logger makes an empty tempdir/SB3-<timestamp> folder at every
+        # learn() call even when it logs nothing; a logger with no outputs makes none.
+        from stable_baselines3.common.logger import Logger
+
+        model.set_logger(Logger(folder=None, output_formats=[]))
     t0 = time.perf_counter()
     resumed_from = int(model.num_timesteps)
     bar = _progress(cfg.timesteps, model.num_timesteps, progress)
