@@ -35,12 +35,36 @@ def _loop(env, steps: int, seed: int) -> tuple[int, float]:
     return agent_steps, time.perf_counter() - t0
 
 
-def bench_simple_spread(steps: int = 2000) -> dict:
-    from mpe2 import simple_spread_v3
+#: The reference every figure here was measured against: mpe2 1.1's ``simple_spread_v3``
+#: (the ``bench`` extra pins ``mpe2>=1.1,<1.2``; mpe2 1.2 renamed it ``simple_spread_v4``
+#: and changed how a success on the last cycle ends an episode).
+REFERENCE = "simple_spread_v3"
 
-    env = simple_spread_v3.parallel_env(N=6, max_cycles=25)
+
+def reference_env(num_agents: int = 6):
+    """mpe2's ``simple_spread_v3`` parallel env (N agents, 25 cycles) and mpe2's version;
+    ImportError naming the pin when the installed mpe2 has no such module."""
+    import importlib
+    import importlib.metadata
+
+    try:
+        version = importlib.metadata.version("mpe2")
+    except importlib.metadata.PackageNotFoundError:
+        raise ImportError("the speed reference needs mpe2: pip install -e '.[bench]'") from None
+    try:
+        mod = importlib.import_module(f"mpe2.{REFERENCE}")
+    except ImportError:
+        raise ImportError(f"mpe2 {version} has no {REFERENCE} (1.2 renamed it); the "
+                          f"measured reference is mpe2 1.1: pip install 'mpe2>=1.1,<1.2'"
+                          ) from None
+    return mod.parallel_env(N=num_agents, max_cycles=25), version
+
+
+def bench_simple_spread(steps: int = 2000) -> dict:
+    env, version = reference_env(6)
     n, sec = _loop(env, steps, 0)
-    return {"agent_steps": n, "seconds": sec, "agent_steps_per_s": n / sec}
+    return {"agent_steps": n, "seconds": sec, "agent_steps_per_s": n / sec,
+            "reference": f"mpe2 {version} {REFERENCE}"}
 
 
 def bench_swarm(data, steps: int = 60, num_drones: int = 6, model=None) -> dict:
@@ -91,6 +115,7 @@ def run(quick: bool = False, data=None) -> dict:
                ["cold_agent_steps_per_s"] for n in (range(2, 7) if not quick else (2, 6))}
     return {
         "simple_spread_v3_agent_steps_per_s": spread["agent_steps_per_s"],
+        "reference": spread["reference"],
         "swarm": ours,
         "warm_over_simple_spread": ours["warm_agent_steps_per_s"] / spread["agent_steps_per_s"],
         "cold_agent_steps_per_s_by_n": scaling,
@@ -108,7 +133,7 @@ def summary(r: dict) -> list[str]:
     s = r["swarm"]
     by_n = ", ".join(f"N={n}: {v:.1f}" for n, v in r["cold_agent_steps_per_s_by_n"].items())
     return [
-        f"| mpe2 simple_spread_v3, N=6, random actions | "
+        f"| {r.get('reference', 'mpe2 simple_spread_v3')}, N=6, random actions | "
         f"{r['simple_spread_v3_agent_steps_per_s']:.0f} agent-steps/s |",
         f"| swarm_perception_v0, N=6, random actions, cold | "
         f"{s['cold_agent_steps_per_s']:.1f} agent-steps/s |",
