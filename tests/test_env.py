@@ -118,6 +118,15 @@ def test_spaces_and_infos(make):
     assert env.state().shape == env.state_space.shape
 
 
+def test_message_sizes_count_what_is_sent():
+    from main_env.env.comm import HEADER_BYTES, feature_bytes, key_bytes
+
+    assert key_bytes(32, "fp32") == HEADER_BYTES + 128
+    assert key_bytes(32, "fp16") == HEADER_BYTES + 64
+    assert key_bytes(32, "int8") == HEADER_BYTES + 32 + 8  # the key's scale and offset
+    assert feature_bytes(4, 2, 2, "int8") == HEADER_BYTES + 16 + 4 * 8  # per channel
+
+
 def test_budget_drops_and_accounting(make):
     one = make().message_bytes  # features (+ the peer's switches for the default MAIN)
     env = make(bandwidth_budget=1.5 * one, degraded_agents=[0])  # one message fits

@@ -67,8 +67,10 @@ def switch_bytes(stages: list[tuple[int, int, int]]) -> int:
 
 
 def key_bytes(key_dim: int, codec: str) -> int:
-    """Bytes of one key (handshake) message."""
-    return HEADER_BYTES + key_dim * _bits(codec) // 8
+    """Bytes of one key (handshake) message: int8 adds its key's scale and offset (fp32),
+    as a feature message adds its channels'."""
+    side = 2 * 4 if codec == "int8" else 0
+    return HEADER_BYTES + key_dim * _bits(codec) // 8 + side
 
 
 def apply_codec(x: torch.Tensor, codec: str) -> torch.Tensor:
