@@ -11,7 +11,8 @@ from main_env import swarm_perception_v0
 from main_env.policies.base import make_policy
 from main_env.policies.evaluate import run_episodes
 
-parser = argparse.ArgumentParser(description=__doc__)
+parser = argparse.ArgumentParser(description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
 parser.add_argument("--data", default=None, help="a recorded dataset (default: demo preset)")
 parser.add_argument("--episodes", type=int, default=2)
 parser.add_argument("--max-cycles", type=int, default=16)

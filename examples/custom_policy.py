@@ -30,7 +30,8 @@ class NearestKey(Policy):
         return bits
 
 
-parser = argparse.ArgumentParser(description=__doc__)
+parser = argparse.ArgumentParser(description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
 parser.add_argument("--data", default=None, help="a recorded dataset (default: demo preset)")
 parser.add_argument("--episodes", type=int, default=2)
 parser.add_argument("--max-cycles", type=int, default=16)

@@ -8,7 +8,8 @@ import argparse
 
 from main_env import swarm_perception_v0
 
-parser = argparse.ArgumentParser(description=__doc__)
+parser = argparse.ArgumentParser(description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
 parser.add_argument("--data", default=None, help="a recorded dataset (default: demo preset)")
 parser.add_argument("--steps", type=int, default=20)
 args = parser.parse_args()

@@ -11,7 +11,8 @@ from main_env import swarm_perception_v0
 from main_env.env.video import write_video
 from main_env.policies.base import make_policy, to_env_action
 
-parser = argparse.ArgumentParser(description=__doc__)
+parser = argparse.ArgumentParser(description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
 parser.add_argument("--data", default=None, help="a recorded dataset (default: demo preset)")
 parser.add_argument("--policy", default="oracle", help="nocomm, allcomm, random1, oracle, ...")
 parser.add_argument("--max-cycles", type=int, default=16)

@@ -463,8 +463,9 @@ def build_parser() -> argparse.ArgumentParser:
     sub.required = True
 
     d = sub.add_parser("demo", help="record the demo dataset (cached), run the environment "
-                                    "with NoComm, AllComm, Oracle and the shipped PPO policy, "
-                                    "print IoU and bytes, draw the mosaic and the Pareto plot")
+                                    "with NoComm, AllComm, Oracle and the shipped handshake "
+                                    "and PPO policies, print IoU (with standard errors) and "
+                                    "bytes, draw the mosaic and the Pareto plot")
     d.add_argument("--out", default="demo", help="output folder (default: demo)")
     d.add_argument("--data", default=None, help="use this dataset instead of the demo preset")
     d.add_argument("--seed", type=int, default=0, help="seed of the dataset and the episodes")

@@ -151,6 +151,18 @@ def test_evaluation_writes_results_and_pareto(cfg, tmp_path):
     assert capped[0]["links_per_agent_step"] < free[0]["links_per_agent_step"]
     assert (tmp_path / "pareto.png").read_bytes()[:4] == b"\x89PNG"
     assert (tmp_path / "results.csv").read_text().startswith("policy,budget_bytes")
+    # Standard errors over the degraded agent-steps of both seeds, and the size said.
+    from main_env.policies.evaluate import markdown
+
+    row = free[0]
+    gains = np.concatenate([run_episodes(make_policy("allcomm"), sp.parallel_env(**cfg), 1,
+                                         s)["gain_values"] for s in (0, 1)])
+    assert row["degraded_agent_steps"] == len(gains) > 1
+    assert row["gain_degraded_se"] == pytest.approx(gains.std(ddof=1) / np.sqrt(len(gains)))
+    text = markdown(doc)
+    assert text.startswith(f"2 seed(s) x 1 test episode(s), full episodes; "
+                           f"{len(gains)} degraded agent-steps per policy")
+    assert f"{row['gain_degraded']:.2f} ± {row['gain_degraded_se']:.2f}" in text
 
 
 def test_handshake_learns_from_oracle_labels_and_checks_its_layout(cfg, tmp_path):

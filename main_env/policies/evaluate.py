@@ -2,7 +2,8 @@
 
 Every policy runs the same seeded test episodes (same episodes, degradations and link
 draws: the environment is reset with the same seeds), at each per-agent budget. Reported
-per (policy, budget), as mean and standard deviation over seeds: mIoU in the degraded
+per (policy, budget), as mean and standard deviation over seeds (and, for the degraded
+region, the standard error over degraded agent-steps pooled over seeds): mIoU in the degraded
 region over degraded agent-steps, mIoU over the whole frame over all agent-steps, the
 gain over the local output, megabytes received per agent per step, links per agent-step,
 the "who" accuracy (share of degraded agent-steps whose requests include a peer
@@ -54,13 +55,16 @@ def run_episodes(policy, env, episodes: int, seed: int) -> dict:
     def mean(v):
         return float(np.mean(v)) if len(v) else float("nan")
 
+    gains = 100 * (np.asarray(sums["deg"], float) - np.asarray(sums["deg_local"], float))
     return {"miou_degraded": 100 * mean(sums["deg"]),
             "gain_degraded": 100 * (mean(sums["deg"]) - mean(sums["deg_local"])),
             "miou_all": 100 * mean(sums["all"]), "mb_per_agent_step": mean(sums["rx"]) / 1e6,
             "links_per_agent_step": mean(sums["links"]),
             "who_accuracy": 100 * mean(sums["who"]),
             "clean_ask_rate": 100 * mean(sums["clean_ask"]),
-            "agent_steps": len(sums["all"])}
+            "agent_steps": len(sums["all"]),
+            # per degraded agent-step, for standard errors pooled over seeds
+            "gain_values": gains, "miou_degraded_values": 100 * np.asarray(sums["deg"], float)}
 
 
 def evaluate_policies(names: list[str], env_config: dict, budgets: list[float | None],
@@ -95,6 +99,10 @@ def evaluate_policies(names: list[str], env_config: dict, budgets: list[float | 
                 row[k] = float(np.nanmean(vals)) if np.isfinite(vals).any() else None
                 row[k + "_std"] = float(np.nanstd(vals)) if np.isfinite(vals).any() else None
             row["agent_steps"] = int(sum(r["agent_steps"] for r in per_seed))
+            for k in ("gain", "miou_degraded"):
+                row[f"{k}_degraded_se" if k == "gain" else f"{k}_se"] = _se(np.concatenate(
+                    [r[f"{k}_values"] for r in per_seed]))
+            row["degraded_agent_steps"] = int(sum(len(r["gain_values"]) for r in per_seed))
             rows.append(row)
         env.close()
     bar.close()
@@ -105,11 +113,30 @@ def evaluate_policies(names: list[str], env_config: dict, budgets: list[float | 
     return doc
 
 
+def _se(values: np.ndarray) -> float | None:
+    """Standard error of the mean over degraded agent-steps. Steps of one episode are
+    correlated (the same drones, rectangles and views), so read it as a lower bound on
+    the uncertainty; None with fewer than two steps."""
+    return float(np.std(values, ddof=1) / np.sqrt(len(values))) if len(values) > 1 else None
+
+
+def settings(doc: dict) -> str:
+    """One line saying how large the evaluation behind a table or figure is."""
+    cfg = doc.get("env_config", {})
+    steps = cfg.get("max_cycles", "None")
+    steps = "full episodes" if steps in ("None", None) else f"{steps} steps each"
+    deg = sorted({r.get("degraded_agent_steps") for r in doc["rows"]} - {None})
+    return (f"{len(doc['seeds'])} seed(s) x {doc['episodes_per_seed']} test episode(s), "
+            f"{steps}; {', '.join(map(str, deg)) or '?'} degraded agent-steps per policy; "
+            f"± is the standard error over those steps")
+
+
 def write_results(doc: dict, out: Path) -> None:
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_json(out / "results.json", doc)
     keys = ["policy", "budget_bytes", *[k for m in METRICS for k in (m, m + "_std")],
-            "agent_steps", "privileged"]
+            "gain_degraded_se", "miou_degraded_se", "agent_steps", "degraded_agent_steps",
+            "privileged"]
     tmp = out / ".results.tmp.csv"
     with open(tmp, "w", newline="") as f:
         w = csv.DictWriter(f, keys, extrasaction="ignore")
@@ -137,7 +164,7 @@ def pareto_png(doc: dict) -> bytes:
         rows = sorted(rows, key=lambda r: r["mb_per_agent_step"] or 0)
         x = [max(r["mb_per_agent_step"] or 0, 1e-4) for r in rows]
         y = [r["miou_degraded"] for r in rows]
-        e = [r["miou_degraded_std"] for r in rows]
+        e = [r.get("miou_degraded_se") or 0.0 for r in rows]
         label = name.split("/")[-1] + (" (privileged)" if rows[0]["privileged"] else "")
         ax.errorbar(x, y, yerr=e, marker="o", capsize=3, label=label)
     ax.set_xscale("log")
@@ -145,7 +172,10 @@ def pareto_png(doc: dict) -> bytes:
     ax.set_ylabel("mIoU in the degraded region (%)")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
-    fig.tight_layout()
+    ax.set_title("IoU against bandwidth, per policy", fontsize=10)
+    fig.text(0.01, 0.01, settings(doc).replace("±", "error bars:"), fontsize=6.5,
+             color="0.3", wrap=True)
+    fig.tight_layout(rect=(0, 0.04, 1, 1))
     buf = io.BytesIO()
     fig.savefig(buf, format="png")
     plt.close(fig)
@@ -153,7 +183,8 @@ def pareto_png(doc: dict) -> bytes:
 
 
 def markdown(doc: dict) -> str:
-    lines = ["| policy | budget (bytes) | mIoU degraded | gain | mIoU all | MB/agent/step | "
+    lines = [settings(doc) + ".", "",
+             "| policy | budget (bytes) | mIoU degraded | gain | mIoU all | MB/agent/step | "
              "links | who acc. | clean ask |", "|---|---|---|---|---|---|---|---|---|"]
 
     def f(v, p=2):
@@ -161,8 +192,9 @@ def markdown(doc: dict) -> str:
 
     for r in doc["rows"]:
         lines.append(f"| {r['policy']} | {r['budget_bytes'] or 'none'} | "
-                     f"{f(r['miou_degraded'])} ± {f(r['miou_degraded_std'])} | "
-                     f"{f(r['gain_degraded'])} | {f(r['miou_all'])} | "
+                     f"{f(r['miou_degraded'])} ± {f(r.get('miou_degraded_se'))} | "
+                     f"{f(r['gain_degraded'])} ± {f(r.get('gain_degraded_se'))} | "
+                     f"{f(r['miou_all'])} | "
                      f"{f(r['mb_per_agent_step'], 4)} | {f(r['links_per_agent_step'])} | "
                      f"{f(r['who_accuracy'], 1)} | {f(r['clean_ask_rate'], 1)} |")
     return "\n".join(lines) + "\n"
