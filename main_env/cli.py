@@ -51,6 +51,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     # One step of the best deployable policy, drawn as the environment renders it.
     env = swarm_perception_v0.parallel_env(**cfg, render_mode="rgb_array")
     policy = make_policy(names[-1] if ppo is not None else "allcomm")
+    env.render_caption = names[-1] if ppo is not None else "allcomm"
     obs, infos = env.reset(seed=args.seed)
     policy.reset(env, seed=args.seed)
     bits = policy.act_all(obs, infos)
@@ -281,6 +282,7 @@ def _cmd_env_render(args: argparse.Namespace) -> int:
     policy = make_policy(args.policy)
     env = _env_from_args(args, split=args.split, render_mode="rgb_array",
                          max_cycles=args.max_cycles)
+    env.render_caption = args.policy
     obs, infos = env.reset(seed=args.seed)
     policy.reset(env, seed=args.seed)
     frames = []

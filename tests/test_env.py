@@ -82,6 +82,29 @@ def test_max_cycles_and_render(make):
     assert pic.dtype == np.uint8 and pic.shape[2] == 3 and pic.shape[0] > 200
 
 
+def test_the_mosaic_writes_around_the_images_and_shows_the_legend():
+    from main_env.data.schema import CLASS_COLORS
+    from main_env.env.mosaic import DroneView, mosaic
+
+    cam = np.full((32, 32, 3), 7, np.uint8)  # colours nothing else in the picture uses
+    dirty = np.full((32, 32, 3), 8, np.uint8)
+    mask = np.zeros((32, 32), bool)
+    mask[8:20, 4:30] = True
+    seg = np.full((32, 32, 3), 9, np.uint8)
+    names = [f"drone_{d}" for d in range(6)]
+    views = [DroneView(name, dirty if d == 2 else cam, seg, mask if d == 2 else None, 0.4,
+                       0.3, senders=tuple(n for n in names if n != name),
+                       bytes_received=10**6) for d, name in enumerate(names)]
+    pic = mosaic(views, "episode t=0   policy: allcomm", scale=2)
+    # Every link on and every label written: no pixel of a clean camera is drawn over,
+    # and of the degraded one only its rectangle's outline (a thin border).
+    assert (pic == 7).all(-1).sum() == 5 * 64 * 64
+    assert 0.85 * 64 * 64 < (pic == 8).all(-1).sum() < 64 * 64
+    legend = pic[-3 * 22:]  # wrapped onto rows at this small width
+    for colour in CLASS_COLORS[1:]:
+        assert (legend == colour).all(-1).any()
+
+
 def test_same_seed_same_episodes_bit_for_bit(make):
     a = rollout(make(), seed=11, episodes=3)
     b = rollout(make(), seed=11, episodes=3)

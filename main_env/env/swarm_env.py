@@ -29,7 +29,6 @@ import math
 from dataclasses import dataclass, fields
 from typing import Any
 
-import cv2
 import gymnasium
 import numpy as np
 import torch
@@ -128,6 +127,8 @@ class SwarmPerceptionEnv(ParallelEnv):
         self._index = {a: i for i, a in enumerate(self.possible_agents)}
         self.agents: list[str] = []
         self.render_mode = cfg.render_mode
+        # Named in render()'s title when set (the environment cannot know who acts on it).
+        self.render_caption: str | None = None
         self.h, self.w = self.dataset.height, self.dataset.width
         k = self.model.net.feature_channels
         hs, ws = self.model.grid
@@ -486,7 +487,9 @@ class SwarmPerceptionEnv(ParallelEnv):
                 "degraded": i in self._degraded, "peer_coverage": cov,
                 "oracle_peers": best, "step_bytes_total": step_total, "t": t,
             }
-        self._last = {"t": t, "jobs": jobs, "granted": granted}
+        self._last = {"t": t, "jobs": jobs, "granted": granted, "delivered": delivered,
+                      "region": miou_reg, "region_local": miou_reg_local,
+                      "received": received, "step_bytes": step_total}
         self._t += 1
         self._cycle += 1
         done = self._cycle >= self._length
@@ -620,40 +623,29 @@ class SwarmPerceptionEnv(ParallelEnv):
         return self._mosaic()
 
     def _mosaic(self) -> np.ndarray:
+        from main_env.env.mosaic import DroneView, mosaic
+
         last = self._last
         t = last["t"] if last else min(self._t, self._t0 + self._length - 1)
-        cols = 3 if self.n > 4 else 2
-        rows = math.ceil(self.n / cols)
-        th, tw = self.h, 2 * self.w
-        canvas = np.full((rows * th + 20, cols * tw, 3), 24, np.uint8)
-        centres = []
+        segs = (self.perception.segment(last["jobs"], self._image) if last
+                else [None] * self.n)
+        views = []
         for d in range(self.n):
-            r, c = divmod(d, cols)
-            y, x = 20 + r * th, c * tw
-            img = self._image(self._frame_key(d, t))
-            seg = np.zeros_like(img)
-            if last:
-                seg = colorize(self.perception.segment([last["jobs"][d]], self._image)[0])
-            tile = np.concatenate([img, seg], axis=1).copy()
-            color = (255, 80, 80) if d in self._degraded else (255, 255, 255)
-            cv2.putText(tile, f"drone_{d}", (3, 12), cv2.FONT_HERSHEY_SIMPLEX, 0.4, color, 1,
-                        cv2.LINE_AA)
-            canvas[y:y + th, x:x + tw] = tile
-            centres.append((x + tw // 2, y + th // 2))
-        cv2.putText(canvas, f"{self._ep.name} t={t}", (4, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.45,
-                    (230, 230, 230), 1, cv2.LINE_AA)
+            views.append(DroneView(
+                name=f"drone_{d}", image=self._image(self._frame_key(d, t)),
+                segmentation=None if segs[d] is None else colorize(segs[d]),
+                mask=self._mask(d, t).astype(bool) if d in self._degraded else None,
+                region_miou=float(last["region"][d]) if last else None,
+                region_miou_local=float(last["region_local"][d]) if last else None,
+                senders=tuple(f"drone_{b}" for b in range(self.n)
+                              if last and last["delivered"][d, b]),
+                bytes_received=int(last["received"][d]) if last else 0))
+        title = f"{self._ep.name}  t={t}"
+        if self.render_caption:
+            title += f"   policy: {self.render_caption}"
         if last:
-            for a in range(self.n):
-                for b in range(self.n):
-                    if last["granted"][a, b]:
-                        cv2.arrowedLine(canvas, centres[b], centres[a], (255, 220, 0), 2,
-                                        cv2.LINE_AA, tipLength=0.06)
-                        mid = ((centres[a][0] + centres[b][0]) // 2,
-                               (centres[a][1] + centres[b][1]) // 2)
-                        cv2.putText(canvas, f"{self.message_bytes / 1e3:.0f} kB", mid,
-                                    cv2.FONT_HERSHEY_SIMPLEX, 0.35, (255, 220, 0), 1,
-                                    cv2.LINE_AA)
-        return canvas
+            title += f"   all links this step: {last['step_bytes'] / 1e3:,.0f} kB"
+        return mosaic(views, title)
 
     def close(self) -> None:
         self.dataset.close()
