@@ -6,11 +6,60 @@ import cv2
 import numpy as np
 
 from main_env.data.correspond import correspond, no_match, overlap_fraction
-from main_env.data.schema import CLASS_NAMES, NUM_CLASSES, colorize
+from main_env.data.schema import CLASS_COLORS, CLASS_NAMES, NUM_CLASSES, colorize
 from main_env.data.store import Dataset, Episode
 
+FONT = cv2.FONT_HERSHEY_SIMPLEX
+BG = (24, 24, 24)
+TEXT = (235, 235, 235)
+DIM = (150, 150, 150)
+RED = (255, 90, 90)
+MAX_DEPTH = 120.0
 
-def depth_picture(depth: np.ndarray, max_depth: float = 120.0) -> np.ndarray:
+
+def put_text(img: np.ndarray, s: str, xy: tuple[int, int], scale: float = 0.45,
+             color: tuple[int, int, int] = TEXT) -> None:
+    cv2.putText(img, s, xy, FONT, scale, color, 1, cv2.LINE_AA)
+
+
+def bar(width: int, text: str = "", height: int = 22, scale: float = 0.45,
+        color: tuple[int, int, int] = TEXT) -> np.ndarray:
+    """A dark strip with one line of text: captions go here, never onto an image."""
+    out = np.full((height, width, 3), BG, np.uint8)
+    if text:
+        put_text(out, text, (6, height - 7), scale, color)
+    return out
+
+
+def class_legend(width: int, extra: tuple[str, tuple[int, int, int]] | None = None
+                 ) -> np.ndarray:
+    """Colour swatch and name of every class (and an optional coloured note), wrapped onto
+    as many rows as ``width`` needs."""
+    items = [(tuple(int(c) for c in CLASS_COLORS[cid]), CLASS_NAMES[cid], TEXT)
+             for cid in range(1, NUM_CLASSES)]
+    if extra:
+        items.append((None, *extra))
+    rows, x = [[]], 6
+    for colour, name, ink in items:
+        w = (16 if colour else 0) + cv2.getTextSize(name, FONT, 0.42, 1)[0][0] + 14
+        if x + w > width and rows[-1]:
+            rows.append([])
+            x = 6
+        rows[-1].append((x, colour, name, ink))
+        x += w
+    out = np.full((22 * len(rows) + 4, width, 3), BG, np.uint8)
+    for r, row in enumerate(rows):
+        y = 22 * r
+        for x, colour, name, ink in row:
+            if colour:
+                cv2.rectangle(out, (x, y + 7), (x + 12, y + 19), colour, -1)
+                cv2.rectangle(out, (x, y + 7), (x + 12, y + 19), DIM, 1)
+                x += 16
+            put_text(out, name, (x, y + 18), 0.42, ink)
+    return out
+
+
+def depth_picture(depth: np.ndarray, max_depth: float = MAX_DEPTH) -> np.ndarray:
     """float32 (H, W) metres -> uint8 (H, W, 3) colour map (near bright, sky black)."""
     d = np.where(np.isfinite(depth), depth, max_depth)
     scaled = (255 * (1 - np.clip(d / max_depth, 0, 1))).astype(np.uint8)
@@ -19,49 +68,88 @@ def depth_picture(depth: np.ndarray, max_depth: float = 120.0) -> np.ndarray:
     return pic
 
 
-def _label(img: np.ndarray, text: str) -> np.ndarray:
-    img = img.copy()
-    cv2.putText(img, text, (3, 12), cv2.FONT_HERSHEY_SIMPLEX, 0.38, (255, 255, 255), 1,
-                cv2.LINE_AA)
-    return img
+def depth_scale(width: int, max_depth: float = MAX_DEPTH) -> np.ndarray:
+    """The depth colour map as a bar with metre ticks (black: no surface, the sky)."""
+    out = bar(width, height=40)
+    x0, x1 = 60, width - 70
+    ramp = np.linspace(0, max_depth, x1 - x0, dtype=np.float32)[None].repeat(10, 0)
+    out[6:16, x0:x1] = depth_picture(ramp, max_depth)
+    put_text(out, "depth", (6, 15), 0.42)
+    for m in np.linspace(0, max_depth, 5):
+        x = x0 + int(round(m / max_depth * (x1 - x0 - 1)))
+        cv2.line(out, (x, 16), (x, 20), DIM, 1)
+        put_text(out, f"{m:.0f} m", (max(x - 12, 0), 34), 0.38, DIM)
+    cv2.rectangle(out, (x1 + 12, 6), (x1 + 22, 16), (0, 0, 0), -1)
+    cv2.rectangle(out, (x1 + 12, 6), (x1 + 22, 16), DIM, 1)
+    put_text(out, "sky", (x1 + 26, 15), 0.38, DIM)
+    return out
 
 
 def correspondence_picture(episode: Episode, t: int, a: int, b: int, stride: int = 4,
-                           every: int = 4) -> np.ndarray:
-    """Views a and b side by side with lines between matched cells (every ``every``-th)."""
+                           every: int = 8, scale: int = 2) -> np.ndarray:
+    """Views a and b apart, with a line from each ``every``-th matched cell of a to the
+    cell of b it sees (exact ground truth), under a caption that says so."""
     fa, fb = episode.frame(t, a), episode.frame(t, b)
     corr = correspond(episode, (t, a), (t, b), stride)
     h, w = fa.rgb.shape[:2]
     ws = w // stride
     nm = no_match(h // stride, ws)
-    canvas = np.concatenate([fa.rgb, fb.rgb], axis=1).copy()
+    gap = 24
+    H, W = h * scale, w * scale
+    canvas = np.full((H, 2 * W + gap, 3), BG, np.uint8)
+    for k, rgb in enumerate((fa.rgb, fb.rgb)):
+        canvas[:, k * (W + gap):k * (W + gap) + W] = cv2.resize(
+            rgb, (W, H), interpolation=cv2.INTER_NEAREST)
     ys, xs = np.nonzero(corr != nm)
     keep = (ys % every == 0) & (xs % every == 0)
     rng = np.random.default_rng(0)
+    c = stride * scale
     for y, x in zip(ys[keep], xs[keep], strict=True):
-        target = int(corr[y, x])
-        by, bx = divmod(target, ws)
-        p0 = (int(x * stride + stride // 2), int(y * stride + stride // 2))
-        p1 = (int(bx * stride + stride // 2 + w), int(by * stride + stride // 2))
-        color = tuple(int(c) for c in rng.integers(80, 256, 3))
+        by, bx = divmod(int(corr[y, x]), ws)
+        p0 = (int(x * c + c // 2), int(y * c + c // 2))
+        p1 = (int(bx * c + c // 2 + W + gap), int(by * c + c // 2))
+        color = tuple(int(v) for v in rng.integers(90, 256, 3))
         cv2.line(canvas, p0, p1, color, 1, cv2.LINE_AA)
+        for p in (p0, p1):
+            cv2.circle(canvas, p, 2, color, -1, cv2.LINE_AA)
     frac = overlap_fraction(corr, nm)
-    return _label(canvas, f"t={t} drone {a} -> drone {b}: {100 * frac:.0f}% cells matched")
+    width = canvas.shape[1]
+    head = [bar(width, f"ground-truth correspondences at t={t}: drone {a} (left) -> "
+                       f"drone {b} (right)", scale=0.42),
+            bar(width, f"{100 * frac:.0f} % of cells matched; a line per {every}th cell",
+                scale=0.42, color=DIM)]
+    return np.concatenate([*head, canvas], axis=0)
 
 
 def timestep_picture(episode: Episode, t: int, scale: int = 2,
                      drones: int | None = None) -> np.ndarray:
     """uint8 RGB picture of one timestep: per drone (the first ``drones``, default all) a
-    row of rgb | semantic | depth, then the correspondence picture of the pair of distinct
+    row of camera | semantic labels | depth, captions in strips beside the images, a
+    class legend and a depth scale, then the correspondences of the pair of distinct
     drones that overlaps most."""
     arr = episode.timestep(t)
-    rows = []
-    for d in range(episode.num_drones if drones is None else min(drones, episode.num_drones)):
-        rows.append(np.concatenate([
-            _label(arr["rgb"][d], f"drone {d} rgb"),
-            _label(colorize(arr["semantic"][d]), "semantic"),
-            _label(depth_picture(arr["depth"][d]), "depth")], axis=1))
-    grid = np.concatenate(rows, axis=0)
+    h, w = arr["rgb"].shape[1:3]
+    H, W = h * scale, w * scale
+    side = 70
+    n = episode.num_drones if drones is None else min(drones, episode.num_drones)
+
+    def up(img):
+        return cv2.resize(img, (W, H), interpolation=cv2.INTER_NEAREST)
+
+    width = side + 3 * W + 2 * 4
+    heads = bar(width)
+    for k, name in enumerate(("camera", "semantic labels", "depth")):
+        put_text(heads, name, (side + k * (W + 4) + 6, 15))
+    rows = [bar(width, f"{episode.name}, t={t}", height=26, scale=0.5), heads]
+    for d in range(n):
+        row = np.full((H + 4, width, 3), BG, np.uint8)
+        put_text(row, f"drone {d}", (6, H // 2 + 5))
+        for k, img in enumerate((arr["rgb"][d], colorize(arr["semantic"][d]),
+                                 depth_picture(arr["depth"][d]))):
+            x = side + k * (W + 4)
+            row[:H, x:x + W] = up(img)
+        rows.append(row)
+    rows += [class_legend(width), depth_scale(width)]
     best, best_frac = (0, 1), -1.0
     for a in range(episode.num_drones):
         for b in range(episode.num_drones):
@@ -70,10 +158,12 @@ def timestep_picture(episode: Episode, t: int, scale: int = 2,
                 f = overlap_fraction(c, c.size)
                 if f > best_frac:
                     best, best_frac = (a, b), f
-    corr = correspondence_picture(episode, t, *best)
-    pad = np.zeros((corr.shape[0], grid.shape[1] - corr.shape[1], 3), np.uint8)
-    out = np.concatenate([grid, np.concatenate([corr, pad], axis=1)], axis=0)
-    return cv2.resize(out, None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST)
+    corr = correspondence_picture(episode, t, *best, scale=scale)
+    canvas = np.full((corr.shape[0], max(width, side + corr.shape[1]), 3), BG, np.uint8)
+    canvas[:, side:side + corr.shape[1]] = corr
+    corr = canvas[:, :width]
+    rows += [bar(width, height=8), corr]
+    return np.concatenate(rows, axis=0)
 
 
 def summarize(ds: Dataset, overlap_samples: int = 24) -> dict:

@@ -14,13 +14,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from main_env.data.schema import CLASS_COLORS, CLASS_NAMES
+from main_env.data.view import BG, DIM, RED, TEXT, bar, class_legend, put_text
 
-FONT = cv2.FONT_HERSHEY_SIMPLEX
-BG = (24, 24, 24)
-TEXT = (235, 235, 235)
-DIM = (150, 150, 150)
-RED = (255, 90, 90)
 LINK = (255, 210, 60)
 
 
@@ -38,10 +33,6 @@ class DroneView:
     bytes_received: int = 0  # features (and keys) received this step
 
 
-def _text(img, s, xy, scale=0.45, color=TEXT, thick=1):
-    cv2.putText(img, s, xy, FONT, scale, color, thick, cv2.LINE_AA)
-
-
 def _outline(img: np.ndarray, mask: np.ndarray, scale: int) -> None:
     ys, xs = np.nonzero(mask)
     if len(ys):
@@ -53,48 +44,23 @@ def _outline(img: np.ndarray, mask: np.ndarray, scale: int) -> None:
 def _header(view: DroneView, width: int) -> np.ndarray:
     h = np.full((54, width, 3), BG, np.uint8)
     degraded = view.mask is not None
-    _text(h, view.name + ("  degraded camera" if degraded else "  clean camera"), (4, 15),
+    put_text(h, view.name + ("  degraded camera" if degraded else "  clean camera"), (4, 15),
           color=RED if degraded else TEXT)
     if degraded and view.region_miou is not None:
         gain = 100 * (view.region_miou - (view.region_miou_local or 0.0))
-        _text(h, f"mIoU in its rectangle {100 * view.region_miou:.1f} "
+        put_text(h, f"mIoU in its rectangle {100 * view.region_miou:.1f} "
                  f"(own camera alone {100 * (view.region_miou_local or 0.0):.1f}, "
                  f"{gain:+.1f})", (4, 32), color=TEXT)
     elif degraded:
-        _text(h, "not stepped yet", (4, 32), color=DIM)
+        put_text(h, "not stepped yet", (4, 32), color=DIM)
     else:
-        _text(h, "needs no help", (4, 32), color=DIM)
+        put_text(h, "needs no help", (4, 32), color=DIM)
     if view.senders:
-        _text(h, f"received from {', '.join(view.senders)}: "
+        put_text(h, f"received from {', '.join(view.senders)}: "
                  f"{view.bytes_received / 1e3:,.0f} kB", (4, 49), color=LINK)
     else:
-        _text(h, "received no features", (4, 49), color=DIM)
+        put_text(h, "received no features", (4, 49), color=DIM)
     return h
-
-
-def _legend(width: int) -> np.ndarray:
-    """Colour swatch and name of every class, wrapped onto as many rows as the width needs."""
-    items = [(tuple(int(c) for c in CLASS_COLORS[cid]), CLASS_NAMES[cid], TEXT)
-             for cid in range(1, len(CLASS_NAMES))]
-    items.append((None, "red outline: the degraded rectangle", RED))
-    rows, x = [[]], 6
-    for colour, name, ink in items:
-        w = (16 if colour else 0) + cv2.getTextSize(name, FONT, 0.42, 1)[0][0] + 14
-        if x + w > width and rows[-1]:
-            rows.append([])
-            x = 6
-        rows[-1].append((x, colour, name, ink))
-        x += w
-    bar = np.full((22 * len(rows) + 4, width, 3), BG, np.uint8)
-    for r, row in enumerate(rows):
-        y = 22 * r
-        for x, colour, name, ink in row:
-            if colour:
-                cv2.rectangle(bar, (x, y + 7), (x + 12, y + 19), colour, -1)
-                cv2.rectangle(bar, (x, y + 7), (x + 12, y + 19), DIM, 1)
-                x += 16
-            _text(bar, name, (x, y + 18), 0.42, ink)
-    return bar
 
 
 def mosaic(views: list[DroneView], title: str, scale: int = 2, cols: int | None = None
@@ -119,14 +85,13 @@ def mosaic(views: list[DroneView], title: str, scale: int = 2, cols: int | None 
         panels.append(np.concatenate([_header(v, body.shape[1]), body], axis=0))
     tile_h, tile_w = panels[0].shape[:2]
     width = cols * tile_w + (cols + 1) * gap
-    top = np.full((28, width, 3), BG, np.uint8)
-    _text(top, title, (gap, 19), 0.55)
+    top = bar(width, title, height=28, scale=0.55)
     grid = np.full((rows * tile_h + (rows + 1) * gap, width, 3), BG, np.uint8)
     for d, p in enumerate(panels):
         r, c = divmod(d, cols)
         y, x = gap + r * (tile_h + gap), gap + c * (tile_w + gap)
         grid[y:y + tile_h, x:x + tile_w] = p
-    sub = np.full((16, width, 3), BG, np.uint8)
-    _text(sub, "each panel: the drone's camera (left) and its MAIN segmentation (right)",
-          (gap, 12), 0.4, DIM)
-    return np.concatenate([top, sub, grid, _legend(width)], axis=0)
+    sub = bar(width, "each panel: the drone's camera (left) and its MAIN segmentation "
+                     "(right)", height=16, scale=0.4, color=DIM)
+    legend = class_legend(width, extra=("red outline: the degraded rectangle", RED))
+    return np.concatenate([top, sub, grid, legend], axis=0)
