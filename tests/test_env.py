@@ -105,6 +105,7 @@ def test_the_mosaic_writes_around_the_images_and_shows_the_legend():
         assert (legend == colour).all(-1).any()
 
 
+@pytest.mark.slow
 def test_same_seed_same_episodes_bit_for_bit(make):
     a = rollout(make(), seed=11, episodes=3)
     b = rollout(make(), seed=11, episodes=3)

@@ -6,6 +6,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -18,6 +20,7 @@ def test_quickstart(tiny_root, tmp_path):
     assert len(lines) == 3 and "mIoU in the degraded region" in lines[0]
 
 
+@pytest.mark.slow
 def test_train_ppo(tiny_root, tmp_path):
     out = subprocess.run([sys.executable, str(ROOT / "examples" / "train_ppo.py"),
                           "--data", str(tiny_root), "--timesteps", "96", "--max-cycles", "3",

@@ -87,6 +87,7 @@ def test_the_readme_has_its_commands():
     assert sum(c.startswith("main-env ") for c in cmds) >= 10
 
 
+@pytest.mark.slow
 def test_every_readme_command_runs(tiny_root, tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
     ran = []

@@ -29,23 +29,27 @@ CLI = [sys.executable, "-c", "import sys; from main_env.cli import main; sys.exi
 
 
 # ----------------------------------------------------------------- bounded memory
+@pytest.mark.slow
 def test_soak_memory_and_caches_stay_bounded(tiny_root):
-    """3,000 agent-steps of random actions over 84 episodes in a fresh process, under a
-    128 MB cache limit that evicts (the issue's 20,000 steps take 15 minutes cold on 2
-    cores; docs/reliability.md)."""
+    """20,000 agent-steps of random actions over 556 episodes in a fresh process, under a
+    128 MB cache limit that evicts: about 18 minutes on 2 cores, so in the slow group
+    (docs/reliability.md)."""
     out = subprocess.run([sys.executable, str(HERE / "soak.py"), str(tiny_root),
-                          "--agent-steps", "3000", "--cache-mb", "128"],
-                         capture_output=True, text=True, timeout=1800)
+                          "--agent-steps", "20000", "--cache-mb", "128", "--series", "2000"],
+                         capture_output=True, text=True, timeout=3000)
     assert out.returncode == 0, out.stderr[-2000:]
     r = json.loads(out.stdout.strip().splitlines()[-1])
-    assert r["agent_steps"] >= 3000 and r["episodes"] > 50
+    assert r["agent_steps"] >= 20000 and r["episodes"] > 500
     assert r["peak_cache_bytes"] <= r["cache_limit_bytes"]
     assert r["evictions"] > 0  # the bound was reached and enforced
     assert r["open_shards"] <= r["max_open_shards"]
-    # Measured (docs/reliability.md): 20,000 agent-steps peak at 1,555 MB with RSS
-    # between 563 and 1,183 MB and no trend (2.8 GB before env.reset trimmed glibc's heap).
+    # Measured (docs/reliability.md): peak 1,555 MB, RSS between 563 and 1,183 MB and no
+    # trend (2.8 GB before env.reset trimmed glibc's heap).
     assert r["peak_rss_mb"] < 1800, r
-    assert r["rss_end_mb"] < 1400, r
+    series = r["series"]
+    early = max(p["rss_mb"] for p in series if p["agent_steps"] <= 10000)
+    late = max(p["rss_mb"] for p in series if p["agent_steps"] > 10000)
+    assert late < early + 300, series  # no growth from the first half to the second
 
 
 # ----------------------------------------------------------------- no lost work
@@ -106,6 +110,7 @@ def test_killed_model_training_resumes_to_the_same_weights(tiny_root, tmp_path):
     assert all(torch.equal(a[k], b[k]) for k in a)
 
 
+@pytest.mark.slow
 def test_killed_policy_training_continues_from_its_checkpoint(tiny_root, tmp_path):
     out = tmp_path / "ppo"
     args = ["policy", "train", "--algo", "ppo", "--data", str(tiny_root), "--num-drones",
@@ -308,6 +313,7 @@ def _digest_in(data: Path, *extra: str, **env_vars: str) -> str:
     return out.stdout.strip()
 
 
+@pytest.mark.slow
 def test_same_numbers_across_processes_and_hash_seeds(tiny_root, make):
     import importlib.util
 
