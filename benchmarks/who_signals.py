@@ -31,7 +31,7 @@ import numpy as np
 import torch
 
 from main_env import swarm_perception_v0
-from main_env.data.store import atomic_write_bytes, atomic_write_json
+from main_env.files import atomic_write_bytes, atomic_write_json
 from main_env.models.main import MAIN
 
 

@@ -23,8 +23,9 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
     from main_env import swarm_perception_v0
     from main_env.data.generate import ensure_preset
-    from main_env.data.store import Dataset, atomic_write_bytes
+    from main_env.data.store import Dataset
     from main_env.data.view import timestep_picture
+    from main_env.files import atomic_write_bytes
     from main_env.policies.base import make_policy, shipped, to_env_action
     from main_env.policies.evaluate import evaluate_policies, markdown, pareto_png
 
@@ -65,7 +66,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 def _write_png(path: Path, rgb) -> None:
     import cv2
 
-    from main_env.data.store import atomic_write_bytes
+    from main_env.files import atomic_write_bytes
 
     ok, buf = cv2.imencode(".png", rgb[..., ::-1])
     if not ok:
@@ -169,7 +170,8 @@ def _cmd_model_pretrain(args: argparse.Namespace) -> int:
     import torch
 
     from main_env.data.degrade import DegradationConfig
-    from main_env.data.store import Dataset, atomic_write_bytes, atomic_write_json
+    from main_env.data.store import Dataset
+    from main_env.files import atomic_write_bytes, atomic_write_json
     from main_env.learn.pretrain import (
         PretrainConfig,
         backbone_markdown,
@@ -205,7 +207,7 @@ def _cmd_model_pretrain(args: argparse.Namespace) -> int:
 
 
 def _cmd_model_eval(args: argparse.Namespace) -> int:
-    from main_env.data.store import atomic_write_bytes, atomic_write_json
+    from main_env.files import atomic_write_bytes, atomic_write_json
     from main_env.learn.evaluate import evaluate_checkpoint, markdown
 
     result = evaluate_checkpoint(args.ckpt, args.data, split=args.split, part=args.part,

@@ -13,8 +13,9 @@ from main_env.cli import main as cli_main
 from main_env.data import generate as gen
 from main_env.data.generate import generate, preset_config
 from main_env.data.schema import SCHEMA_VERSION
-from main_env.data.store import MANIFEST, Dataset, sha256_file, verify
+from main_env.data.store import MANIFEST, Dataset, verify
 from main_env.errors import ConfigError, DatasetError
+from main_env.files import sha256_file
 
 TWO_STEPS = dict(steps=2)
 

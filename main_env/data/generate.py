@@ -20,17 +20,9 @@ from tqdm.auto import tqdm
 from main_env import __version__
 from main_env.config import config_to_dict, derive_rng
 from main_env.data.schema import NUM_CLASSES, SCHEMA_VERSION, class_table_json
-from main_env.data.store import (
-    FORMAT_NAME,
-    MANIFEST,
-    atomic_write_bytes,
-    atomic_write_json,
-    read_manifest,
-    sha256_file,
-    shard_bytes,
-    timestep_member,
-)
+from main_env.data.store import FORMAT_NAME, MANIFEST, read_manifest, shard_bytes, timestep_member
 from main_env.errors import ConfigError, DatasetError
+from main_env.files import atomic_write_bytes, atomic_write_json, sha256_file
 from main_env.sim.city import City, CityConfig
 from main_env.sim.render import CameraConfig, LightConfig, PosedScene, Renderer
 from main_env.sim.swarm import SwarmConfig, fly

@@ -10,11 +10,8 @@ to a temporary file in the same folder and is renamed into place.
 
 from __future__ import annotations
 
-import hashlib
 import io
-import json
 import os
-import tempfile
 import zipfile
 from collections import OrderedDict
 from collections.abc import Iterator
@@ -30,36 +27,14 @@ from main_env.data.schema import (
     Frame,
 )
 from main_env.errors import DatasetError
+from main_env.files import read_json, sha256_file
 
 MANIFEST = "manifest.json"
 FORMAT_NAME = "main-env-dataset"
 _ZIP_DATE = (1980, 1, 1, 0, 0, 0)
-_UMASK = os.umask(0)
-os.umask(_UMASK)
 
 
 # ---------------------------------------------------------------------------- writing
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` via a temporary file in the same folder and a rename."""
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, 0o666 & ~_UMASK)  # mkstemp makes 0600; datasets are shareable
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
-def atomic_write_json(path: Path, obj: Any) -> None:
-    atomic_write_bytes(path, (json.dumps(obj, indent=2, sort_keys=True) + "\n").encode())
-
-
 def shard_bytes(arrays: dict[str, np.ndarray], compresslevel: int = 6) -> bytes:
     """A deterministic npz (zip of .npy members, fixed timestamps) as bytes."""
     buf = io.BytesIO()
@@ -75,35 +50,13 @@ def shard_bytes(arrays: dict[str, np.ndarray], compresslevel: int = 6) -> bytes:
     return buf.getvalue()
 
 
-def sha256_file(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
-def check_sha256(path: Path, expected: str | None, error: type[Exception]) -> None:
-    """Raise ``error`` if ``path`` is missing or (when ``expected`` is given: files
-    written before checksums were recorded have none) its sha256 differs."""
-    path = Path(path)
-    if not path.exists():
-        raise error(f"{path} is missing (its JSON is there; copy or retrain both)")
-    if expected is not None and (got := sha256_file(path)) != expected:
-        raise error(f"{path} fails its checksum (sha256 {got[:12]}..., its JSON says "
-                    f"{expected[:12]}...): truncated or overwritten; copy it again or "
-                    f"retrain it")
+
+
 
 
 # ---------------------------------------------------------------------------- reading
-def read_json(path: Path, error: type[Exception] = DatasetError):
-    """The JSON document at ``path``; ``error`` names the file if it does not parse."""
-    try:
-        return json.loads(Path(path).read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise error(f"{path} is not valid JSON ({e})") from None
-
-
 def read_manifest(root: Path) -> dict:
     """Read and check ``root/manifest.json``; raises DatasetError naming what is wrong."""
     root = Path(root)
@@ -117,7 +70,7 @@ def read_manifest(root: Path) -> dict:
     path = root / MANIFEST
     if not path.exists():
         raise DatasetError(f"{root} has no {MANIFEST}: it is not a main-env dataset folder")
-    manifest = read_json(path)
+    manifest = read_json(path, DatasetError)
     if not isinstance(manifest, dict) or manifest.get("format") != FORMAT_NAME:
         raise DatasetError(f"{path} is not a {FORMAT_NAME} manifest")
     version = manifest.get("schema_version")

@@ -26,8 +26,8 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from main_env.data.store import atomic_write_json, read_json
 from main_env.errors import ConfigError
+from main_env.files import atomic_write_json, read_json
 
 STORE = "store.json"
 FORMAT = "main-env-alignments"

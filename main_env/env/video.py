@@ -9,7 +9,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from main_env.data.store import _UMASK
+from main_env.files import make_shareable
 
 
 def write_video(path: str | os.PathLike, frames: list[np.ndarray], fps: float = 2.0) -> Path:
@@ -35,7 +35,7 @@ def write_video(path: str | os.PathLike, frames: list[np.ndarray], fps: float = 
             for f in frames:
                 writer.write(np.ascontiguousarray(f[..., ::-1]))
             writer.release()
-        os.chmod(tmp, 0o666 & ~_UMASK)  # mkstemp makes 0600; a picture is shareable
+        make_shareable(tmp)  # mkstemp makes 0600; a picture is shareable
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):

@@ -17,8 +17,9 @@ from torch.utils.data import default_collate
 
 from main_env import metrics
 from main_env.data.schema import colorize
-from main_env.data.store import Dataset, atomic_write_bytes
+from main_env.data.store import Dataset
 from main_env.errors import ConfigError
+from main_env.files import atomic_write_bytes
 from main_env.learn.evaluate import EVAL_SEED, degradation_of, sample_indices
 from main_env.learn.train import make_pairs, model_inputs
 from main_env.models.checkpoint import load_checkpoint

@@ -19,8 +19,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from main_env.config import config_to_dict
-from main_env.data.store import Dataset, atomic_write_bytes, atomic_write_json
+from main_env.data.store import Dataset
 from main_env.errors import ConfigError
+from main_env.files import atomic_write_bytes, atomic_write_json
 from main_env.learn.evaluate import PAPER_CLASSES, evaluate_checkpoint
 from main_env.learn.train import TrainConfig, train
 from main_env.models.variants import get_variant

@@ -18,8 +18,8 @@ import torch
 from safetensors.torch import load_file, save
 
 from main_env.data.schema import class_table_json
-from main_env.data.store import atomic_write_bytes, atomic_write_json, read_json
 from main_env.errors import CheckpointError, ConfigError
+from main_env.files import atomic_write_bytes, atomic_write_json, read_json
 from main_env.models.main import LEGACY_CONFIG, MainConfig
 from main_env.models.variants import build_model, get_variant
 

@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 from tqdm.auto import tqdm
 
-from main_env.data.store import atomic_write_bytes, atomic_write_json
+from main_env.files import atomic_write_bytes, atomic_write_json
 from main_env.policies.base import make_policy, to_env_action
 
 METRICS = ("miou_degraded", "gain_degraded", "miou_all", "mb_per_agent_step",

@@ -30,8 +30,8 @@ import torch
 from torch import nn
 from tqdm.auto import tqdm
 
-from main_env.data.store import atomic_write_json, check_sha256, sha256_file
 from main_env.errors import CheckpointError, ConfigError
+from main_env.files import atomic_write_json, check_sha256, sha256_file
 from main_env.policies.base import NoComm, Policy
 
 FORMAT = "main-env-handshake"

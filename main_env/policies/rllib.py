@@ -35,7 +35,7 @@ from ray.rllib.env.wrappers.pettingzoo_env import ParallelPettingZooEnv
 from ray.tune.registry import register_env
 from torch import nn
 
-from main_env.data.store import atomic_write_json
+from main_env.files import atomic_write_json
 from main_env.policies.sb3 import SwarmExtractor
 
 ENV_NAME = "swarm_perception_v0"

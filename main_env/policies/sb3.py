@@ -29,8 +29,8 @@ from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from stable_baselines3.common.vec_env import VecEnv
 from torch import nn
 
-from main_env.data.store import check_sha256, read_json
 from main_env.errors import CheckpointError, ConfigError
+from main_env.files import check_sha256, read_json
 from main_env.policies.base import Policy
 
 FORMAT = "main-env-policy"
@@ -260,7 +260,7 @@ def save_policy(directory: str | os.PathLike, model, env, meta: dict | None = No
     """Write an SB3 model's policy as safetensors + JSON (no pickle)."""
     from safetensors.torch import save_model
 
-    from main_env.data.store import atomic_write_json, sha256_file
+    from main_env.files import atomic_write_json, sha256_file
 
     d = Path(directory)
     d.mkdir(parents=True, exist_ok=True)

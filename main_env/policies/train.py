@@ -16,8 +16,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from main_env.config import config_to_dict
-from main_env.data.store import atomic_write_json
 from main_env.errors import CheckpointError, ConfigError
+from main_env.files import atomic_write_json
 
 
 @dataclass(frozen=True)
