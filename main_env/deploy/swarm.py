@@ -33,6 +33,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from main_env.env.comm import dequantize_int8, quantize_int8
 from main_env.errors import ConfigError
 
 #: Wire names of the codecs (the environment's ``codec`` values).
@@ -78,12 +79,8 @@ def encode_features(f: torch.Tensor, codec: str) -> list[bytes]:
     """Features (K, Hs, Ws) float32 as the codec sends them: frames of bytes."""
     if codec in DTYPES:
         return [f.numpy().astype(DTYPES[codec]).tobytes()]
-    if codec == "int8":  # per-channel affine, as comm.apply_codec
-        flat = f.flatten(-2)
-        lo = flat.amin(-1, keepdim=True)
-        hi = flat.amax(-1, keepdim=True)
-        scale = (hi - lo).clamp_min(1e-8) / 255.0
-        q = torch.round((flat - lo) / scale).clamp(0, 255).to(torch.uint8)
+    if codec == "int8":  # per-channel affine: comm's quantiser, as apply_codec rounds
+        q, lo, scale = quantize_int8(f)
         return [q.numpy().tobytes(), lo.numpy().tobytes(), scale.numpy().tobytes()]
     raise ConfigError(f"unknown codec {codec!r}; expected fp32, fp16 or int8")
 
@@ -94,10 +91,10 @@ def decode_features(frames: list[bytes], codec: str, shape: tuple) -> torch.Tens
         x = np.frombuffer(frames[0], DTYPES[codec]).reshape(shape)
         return torch.from_numpy(x.astype(np.float32))
     k = shape[0]
-    q = torch.from_numpy(np.frombuffer(frames[0], np.uint8).reshape(k, -1).copy()).float()
+    q = torch.from_numpy(np.frombuffer(frames[0], np.uint8).reshape(k, -1).copy())
     lo = torch.from_numpy(np.frombuffer(frames[1], np.float32).reshape(k, 1).copy())
     scale = torch.from_numpy(np.frombuffer(frames[2], np.float32).reshape(k, 1).copy())
-    return (q * scale + lo).view(shape)
+    return dequantize_int8(q, lo, scale).view(shape)
 
 
 # ---------------------------------------------------------------------- one drone

@@ -83,13 +83,26 @@ def apply_codec(x: torch.Tensor, codec: str) -> torch.Tensor:
     if codec == "fp16":
         return x.half().float()
     if codec == "int8":
-        flat = x.flatten(-2)
-        lo = flat.amin(-1, keepdim=True)
-        hi = flat.amax(-1, keepdim=True)
-        scale = (hi - lo).clamp_min(1e-8) / 255.0
-        q = torch.round((flat - lo) / scale).clamp(0, 255)
-        return (q * scale + lo).view_as(x)
+        return dequantize_int8(*quantize_int8(x)).view_as(x)
     raise ConfigError(f"unknown codec {codec!r}; expected one of {CODECS}")
+
+
+def quantize_int8(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The int8 codec's wire form of ``x`` (..., C, H, W): per channel, codes uint8
+    (..., C, H*W) and the float32 offset and scale (..., C, 1) that map 0..255 back onto
+    the channel's range (what the swarm runtime sends, and what ``apply_codec`` rounds
+    through)."""
+    flat = x.flatten(-2)
+    lo = flat.amin(-1, keepdim=True)
+    hi = flat.amax(-1, keepdim=True)
+    scale = (hi - lo).clamp_min(1e-8) / 255.0
+    q = torch.round((flat - lo) / scale).clamp(0, 255).to(torch.uint8)
+    return q, lo, scale
+
+
+def dequantize_int8(q: torch.Tensor, lo: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
+    """float32 (..., C, H*W) values of ``quantize_int8``'s codes."""
+    return q.float() * scale + lo
 
 
 def apply_key_codec(keys: np.ndarray, codec: str) -> np.ndarray:

@@ -18,6 +18,7 @@ from tqdm.auto import tqdm
 
 from main_env import metrics
 from main_env.data.degrade import DegradationConfig
+from main_env.data.schema import NUM_CLASSES
 from main_env.data.store import Dataset
 from main_env.learn.train import make_pairs, model_inputs
 from main_env.models.checkpoint import load_checkpoint
@@ -43,7 +44,7 @@ def evaluate(model: torch.nn.Module, pairs, max_samples: int = 1000, batch_size:
         model.to(device)
     dev = next(model.parameters()).device
     idx = sample_indices(len(pairs), max_samples)
-    c = model.net.cfg.num_classes if hasattr(model, "net") else 11
+    c = model.net.cfg.num_classes if hasattr(model, "net") else NUM_CLASSES
     conf_region = np.zeros((c, c), np.int64)
     conf_full = np.zeros((c, c), np.int64)
     corr_stats = np.zeros(4, np.int64)  # correct cells, cells, correct true matches, matches

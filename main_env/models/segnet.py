@@ -17,6 +17,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from main_env.data.schema import NUM_CLASSES
 from main_env.errors import CheckpointError, ConfigError
 
 #: VGG16 conv widths per block; the insertion point is after block 2.
@@ -34,7 +35,7 @@ _STD = torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1)
 @dataclass(frozen=True)
 class BackboneConfig:
     size: str = "lite"
-    num_classes: int = 11
+    num_classes: int = NUM_CLASSES
     in_channels: int = 3  # 6 for InputStack
     feature_multiplier: int = 1  # decode input is multiplier * K channels (FeatureStack: 2)
 
