@@ -458,12 +458,7 @@ class SwarmPerceptionEnv(ParallelEnv):
         received = feat_rx + key_rx
         sent = granted.sum(0) * self.message_bytes + key_rx
         lost = (granted & ~delivered).sum(1) * self.message_bytes
-        if cfg.reward_region == "degraded":
-            value, base = miou_reg, miou_reg_local
-        else:
-            value, base = miou, miou_local
-        score = value - base if cfg.reward == "iou_gain" else value
-        reward = score - cfg.lambda_bytes * received / 1e6
+        reward = self._reward(miou, miou_reg, miou_local, miou_reg_local, received)
         if cfg.team_reward:
             reward = np.full(n, reward.mean())
         step_total = int(granted.sum() * self.message_bytes + n * key_rx)
@@ -534,7 +529,7 @@ class SwarmPerceptionEnv(ParallelEnv):
         it requested exactly each subset of peer positions (in its peer order), with the
         budget and this step's link draws; nothing changes. BestSubset's search: every
         subset's segmentation is decoded, in one batch."""
-        cfg, t, n = self.config, self._t, self.n
+        t, n = self._t, self.n
         jobs, rx, local = [], [], []
         for a in agents:
             i, peers = self._index[a], self._peers[a]
@@ -547,12 +542,23 @@ class SwarmPerceptionEnv(ParallelEnv):
                           + (n - 1) * self.key_message_bytes)
             local.append(own[i])
         scores = self._scores(jobs + local, t)
-        col = 1 if cfg.reward_region == "degraded" else 0
-        value = scores[:len(jobs), col].reshape(len(agents), len(subsets))
-        base = scores[len(jobs):, col][:, None]
-        reward = (value - base if cfg.reward == "iou_gain" else value)
-        reward = reward - cfg.lambda_bytes * np.reshape(rx, value.shape) / 1e6
+        fused = scores[:len(jobs)].reshape(len(agents), len(subsets), 2)
+        base = scores[len(jobs):, None, :]  # (agents, 1, 2)
+        reward = self._reward(fused[..., 0], fused[..., 1], base[..., 0], base[..., 1],
+                              np.reshape(rx, fused.shape[:2]))
         return {a: reward[k] for k, a in enumerate(agents)}
+
+    def _reward(self, frame, region, frame_local, region_local, received) -> np.ndarray:
+        """The reward formula (``step`` and ``subset_rewards`` both use it): the fused
+        output's mIoU over ``reward_region``, less the local-only output's for
+        ``iou_gain``, less ``lambda_bytes`` per megabyte (10^6 bytes) received."""
+        cfg = self.config
+        if cfg.reward_region == "degraded":
+            value, base = region, region_local
+        else:
+            value, base = frame, frame_local
+        score = value - base if cfg.reward == "iou_gain" else value
+        return score - cfg.lambda_bytes * received / 1e6
 
     def peer_coverage(self) -> np.ndarray:
         """float32 (N, N-1): for the current timestep, the share of each degraded agent's
