@@ -31,6 +31,7 @@ import numpy as np
 import torch
 
 from main_env import swarm_perception_v0
+from main_env.env.perception import Message
 from main_env.files import atomic_write_bytes, atomic_write_json
 from main_env.models.main import MAIN
 
@@ -40,17 +41,18 @@ def main_shares(env, agent: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     takes from each peer, over the frame and inside the degraded region, and each peer's
     mean positive (match - no-match) margin in the region. Uses the environment's
     perception service directly (its caches and alignment store)."""
-    i, t = env._index[agent], env._t
-    own = env._frame_key(i, t)
-    msgs = [(env._frame_key(b, t), env.config.codec, None) for b in env._peers[agent]]
-    keys = [own] + [m[0] for m in msgs]
-    feats = dict(zip(keys, env.perception.features(keys, env._image), strict=True))
-    match = env.perception._matches([(own, m) for m in msgs], feats)
-    aligned = [MAIN.gather(feats[m[0]][None], match[(own, m)][0][None]) for m in msgs]
+    w = env.world
+    i, t = env.possible_agents.index(agent), w.t
+    own = w.frame_key(i, t)
+    msgs = [Message(w.frame_key(b, t), env.config.codec) for b in env.peer_order(agent)]
+    keys = [own] + [m.sender for m in msgs]
+    feats = dict(zip(keys, env.perception.features(keys, w.image), strict=True))
+    match = env.perception.matches([(own, m) for m in msgs], feats)
+    aligned = [MAIN.gather(feats[m.sender][None], match[(own, m)][0][None]) for m in msgs]
     _, src = MAIN.select(feats[own][None], aligned, [match[(own, m)][1][None] for m in msgs],
                          [match[(own, m)][2][None] for m in msgs])
     stride = env.h // env.model.grid[0]
-    mask = torch.from_numpy(env._mask(i, t)[stride // 2::stride, stride // 2::stride])
+    mask = torch.from_numpy(w.mask(i, t)[stride // 2::stride, stride // 2::stride])
     frame = np.array([(src[0] == k + 1).float().mean().item() for k in range(len(msgs))])
     region = np.array([(src[0][mask] == k + 1).float().mean().item()
                        for k in range(len(msgs))])
@@ -61,9 +63,9 @@ def main_shares(env, agent: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 def pose_signals(env, agent: str) -> tuple[np.ndarray, np.ndarray]:
     """Distance to each peer's camera (m) and angle between optical axes (rad)."""
-    i, t = env._index[agent], env._t
-    poses = [env._gt_frame(t, d).pose for d in range(env.n)]
-    peers = env._peers[agent]
+    i, t = env.possible_agents.index(agent), env.world.t
+    poses = [env.world.gt_frame(t, d).pose for d in range(env.n)]
+    peers = env.peer_order(agent)
     dist = np.array([np.linalg.norm(poses[b][:3, 3] - poses[i][:3, 3]) for b in peers])
     ang = np.array([np.arccos(np.clip(poses[i][:3, 2] @ poses[b][:3, 2], -1, 1))
                     for b in peers])
@@ -83,9 +85,9 @@ def collect(env, seeds: list[int]) -> list[dict]:
             for a in degraded:
                 frame, region, margin = main_shares(env, a)
                 dist, ang = pose_signals(env, a)
-                step.append({"seed": seed, "agent": a, "t": env._t,
+                step.append({"seed": seed, "agent": a, "t": env.world.t,
                              "gain": gains[a].tolist(),
-                             "coverage": coverage[env._index[a]].tolist(),
+                             "coverage": coverage[env.possible_agents.index(a)].tolist(),
                              "share_frame": frame.tolist(), "share_region": region.tolist(),
                              "margin_region": margin.tolist(), "distance": dist.tolist(),
                              "axis_angle": ang.tolist()})

@@ -288,7 +288,7 @@ def _cmd_env_render(args: argparse.Namespace) -> int:
     obs, infos = env.reset(seed=args.seed)
     policy.reset(env, seed=args.seed)
     frames = []
-    total = env._length
+    total = env.world.length
     with tqdm(total=total, desc="render", unit="step", disable=args.quiet) as bar:
         while env.agents:
             bits = policy.act_all(obs, infos)

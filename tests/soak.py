@@ -63,7 +63,7 @@ def main() -> None:
                                            cache_mb=args.cache_mb, degradation_pool=2,
                                            split="all")
     rng = np.random.default_rng(args.seed)
-    caches = [env.perception.cache, env._frames]
+    caches = [env.perception.cache, env.world.frames]
     limit = sum(c.max_bytes for c in caches)
     steps = episodes = 0
     peak_cache = 0

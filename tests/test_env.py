@@ -11,6 +11,7 @@ import torch
 from pettingzoo.test import api_test, max_cycles_test, parallel_api_test, render_test
 
 from main_env import swarm_perception_v0 as sp
+from main_env.env.perception import Job, Message
 from main_env.errors import ActionError, ConfigError
 from main_env.models.variants import build_model
 
@@ -272,9 +273,11 @@ def test_env_fusion_equals_the_models_forward(tiny, switches, smoother):
                                                            smoother=smoother)).eval()
     env = sp.parallel_env(data=tiny, model=m, num_drones=3, degraded_agents=[0])
     env.reset(seed=0)
-    a, b, c = (env._frame_key(d, env._t) for d in range(3))
-    got = env.perception.segment([(a, ((b, "fp32", None), (c, "fp32", None)))], env._image)[0]
-    img = [torch.from_numpy(env._image(k)).permute(2, 0, 1)[None] for k in (a, b, c)]
+    w = env.world
+    a, b, c = (w.frame_key(d, w.t) for d in range(3))
+    got = env.perception.segment([Job(a, (Message(b, "fp32"), Message(c, "fp32")))],
+                                 w.image)[0]
+    img = [torch.from_numpy(w.image(k)).permute(2, 0, 1)[None] for k in (a, b, c)]
     with torch.no_grad():
         out = m(img[0], torch.stack([img[1][0], img[2][0]])[None])
     assert (out["source"] > 0).any()  # the check means something only if peers were used

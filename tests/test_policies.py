@@ -61,8 +61,8 @@ def test_vec_env_seeds_copies_truncates_and_masks(cfg):
     obs = venv.reset()
     assert obs["image"].shape == (6, *venv.observation_space["image"].shape)
     a, b = venv.envs
-    assert (a._ep_index, a._t0, sorted(a._degraded)) != (b._ep_index, b._t0,
-                                                           sorted(b._degraded)) \
+    assert (a.world.episode_index, a.world.t0, sorted(a.world.degraded)) != (
+        b.world.episode_index, b.world.t0, sorted(b.world.degraded)) \
         or not np.array_equal(obs["image"][:3], obs["image"][3:])
     masks = get_action_masks(venv)  # what MaskablePPO calls
     assert masks.shape == (6, 4) and not masks[:, 1::2].any()  # 100 B carries no features

@@ -133,7 +133,7 @@ def test_killed_policy_training_continues_from_its_checkpoint(tiny_root, tmp_pat
 
 # ----------------------------------------------------------------- hostile inputs
 def _snapshot(env) -> tuple:
-    return (env._t, tuple(env.agents), env.state().tobytes(),
+    return (env.world.t, tuple(env.agents), env.state().tobytes(),
             json.dumps(env.np_random.bit_generator.state, default=str))
 
 
@@ -301,7 +301,7 @@ def test_faults_run_to_the_end_with_exact_accounting(make, faults):
                 assert np.isfinite(i["miou"])
                 if not i["delivered"]:  # nothing usable arrived: the local output
                     assert i["miou"] == i["miou_local"]
-        assert steps == env._length  # ran to the end of its window
+        assert steps == env.world.length  # ran to the end of its window
 
 
 # ----------------------------------------------------------------- determinism

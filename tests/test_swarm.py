@@ -36,7 +36,7 @@ def _env_run(cfg: SwarmConfig, drop: set[int] = frozenset(), after: int = 0):
         jobs = env._last["jobs"]
         if step >= after:
             jobs = [(a, tuple(m for m in msgs if m[0][2] not in drop)) for a, msgs in jobs]
-        preds.append(np.stack(env.perception.segment(jobs, env._image)))
+        preds.append(np.stack(env.perception.segment(jobs, env.world.image)))
         step += 1
     return np.stack(preds, 1), env
 

@@ -148,7 +148,7 @@ def _drone(index: int, cfg: SwarmConfig, ports_in, port_out, out_dir: str) -> No
 
     from main_env import swarm_perception_v0
     from main_env.env.comm import apply_key_codec
-    from main_env.env.perception import fuse, pack_indices
+    from main_env.env.perception import Received, fuse, pack_indices
     from main_env.policies.base import make_policy, to_env_action
 
     torch.set_num_threads(1)
@@ -211,15 +211,15 @@ def _drone(index: int, cfg: SwarmConfig, ports_in, port_out, out_dir: str) -> No
         return got
 
     log, preds = [], []
-    t0 = env._t0
+    world = env.world
+    t0 = world.t0
     key_dtype = DTYPES.get(env.config.key_codec, np.float32)
     with torch.no_grad():
-        for step in range(env._length):  # steps, or fewer where the episode is shorter
+        for step in range(world.length):  # steps, or fewer where the episode is shorter
             t = t0 + step
             if cfg.kill.get(index) == step:
                 os._exit(17)  # a crash: no goodbye, sockets vanish
-            key = env._frame_key(index, t)
-            image = env._image(key)
+            image = world.image(world.frame_key(index, t))
             img = torch.from_numpy(image[None]).permute(0, 3, 1, 2).contiguous()
             f, skips = model.encode(img)
             own_key = env.perception.pooled_keys([f[0]], grid)[0]
@@ -259,9 +259,9 @@ def _drone(index: int, cfg: SwarmConfig, ports_in, port_out, out_dir: str) -> No
                 index_, best, nomatch, _ = model.match(fa.expand(len(received), -1, -1, -1),
                                                        torch.cat([r[1] for r in received]),
                                                        with_logits=False)
-                msgs = [(r[1], index_[j:j + 1],
-                         best[j:j + 1], nomatch[j:j + 1], r[2])
-                        for j, r in enumerate(received)]
+                msgs = [Received(fb, index_[j:j + 1], best[j:j + 1], nomatch[j:j + 1],
+                                 peer_codes)
+                        for j, (_, fb, peer_codes) in enumerate(received)]
             else:
                 msgs = []
             fused, dec_skips = fuse(model, fa, skips, msgs)
@@ -287,8 +287,8 @@ def _drone(index: int, cfg: SwarmConfig, ports_in, port_out, out_dir: str) -> No
     with stats["lock"]:
         sent = stats["bytes_sent"]
     (out / f"drone{index}.json").write_text(json.dumps(
-        {"drone": index, "degraded": index in env._degraded, "steps": log,
-         "bytes_sent": sent, "episode": env._ep.name, "t0": int(t0)}))
+        {"drone": index, "degraded": index in world.degraded, "steps": log,
+         "bytes_sent": sent, "episode": world.episode.name, "t0": int(t0)}))
     for s in clients.values():
         s.close()
     server.close()

@@ -1,7 +1,7 @@
 """The perception service: MAIN inference for the environment, batched and cached.
 
 Everything is keyed by what determines it, so results are reused across steps, episodes
-and agents: a frame key ``(episode, t, drone, degradation)`` names an encoder input; the
+and agents: a ``FrameKey`` (``world.py``) names an encoder input; the
 encoder output (features plus the pooling indices the drone keeps for its own decoder) is
 cached per frame key, an alignment per (receiver frame, sender frame, codec), and a
 decoded segmentation per (receiver frame, delivered set). All misses of one step are
@@ -10,19 +10,53 @@ computed together: one encoder batch, one alignment batch, one decoder batch.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Hashable, Sequence
+from collections.abc import Callable, Sequence
+from typing import NamedTuple
 
 import numpy as np
 import torch
 
 from main_env.env.cache import ByteLRU
 from main_env.env.comm import apply_codec
+from main_env.env.world import FrameKey
 from main_env.models.main import MAIN, peer_switches, reset_switches, switch_codes
 
-FrameKey = Hashable
-#: A message a receiver fuses: (sender frame key, codec, fault) with fault None, "nan" or
-#: "zero" (fault injection of a broken sender).
-Message = tuple
+
+class Message(NamedTuple):
+    """A feature message a receiver fuses: the sender's frame, the codec it travelled
+    through, and an injected fault of a broken sender (None, "nan" or "zero")."""
+
+    sender: FrameKey
+    codec: str
+    fault: str | None = None
+
+
+class Job(NamedTuple):
+    """One segmentation to compute: a receiver's frame and the messages delivered to it
+    (none: the local-only output)."""
+
+    receiver: FrameKey
+    messages: tuple[Message, ...] = ()
+
+
+def _canonical(messages) -> tuple[Message, ...]:
+    """Messages in a fixed order (by sender drone, then time, codec and fault): the same
+    set of messages is one cache entry and one fusion order whatever the request order."""
+    return tuple(sorted(messages, key=lambda m: (m.sender.drone, m.sender.t, m.codec,
+                                                 str(m.fault))))
+
+
+class Received(NamedTuple):
+    """What ``fuse`` needs of one delivered message: the sender's features as received
+    (1, K, Hs, Ws), the match index (1, Hs, Ws) int64 of each receiver cell, the match
+    score and the no-match probability (1, Hs, Ws), and the sender's switch codes per
+    local stage int64 (1, C, h, w) (None unless ``switches="peer"``)."""
+
+    features: torch.Tensor
+    index: torch.Tensor
+    score: torch.Tensor
+    nomatch: torch.Tensor
+    codes: list | None = None
 
 
 def pack_indices(idx: torch.Tensor) -> np.ndarray:
@@ -58,16 +92,15 @@ def fuse(model: MAIN, fa: torch.Tensor, own: list, received: list) -> tuple:
     distributed swarm runtime, so both compute the same thing).
 
     fa: its features (1, K, Hs, Ws); own: its encoder's skips [(indices (1, C, h, w),
-    size)]; received: per message, in message order, (features as received (1, K, Hs, Ws),
-    match index (1, Hs, Ws) int64, match score (1, Hs, Ws), no-match probability
-    (1, Hs, Ws), the sender's switch codes per local stage int64 (1, C, h, w), or None
-    unless ``switches="peer"``). Returns (fused features, skips for the decoder)."""
-    aligned = [MAIN.gather(fb, index) for fb, index, *_ in received]
-    f, src = MAIN.select(fa, aligned, [r[2] for r in received], [r[3] for r in received])
+    size)]; received: a ``Received`` per message, in message order. Returns (fused
+    features, skips for the decoder)."""
+    aligned = [MAIN.gather(r.features, r.index) for r in received]
+    f, src = MAIN.select(fa, aligned, [r.score for r in received],
+                         [r.nomatch for r in received])
     if not (src > 0).any():
         return f, own
     if model.cfg.switches == "peer" and received:
-        codes = [MAIN.gather_codes(r[4], r[1]) for r in received]
+        codes = [MAIN.gather_codes(r.codes, r.index) for r in received]
         stacked = [torch.stack([c[k] for c in codes], 1) for k in range(len(own))]
         return f, peer_switches(own, src, stacked)
     if model.cfg.switches == "reset":
@@ -179,34 +212,34 @@ class PerceptionService:
         return g
 
     @torch.no_grad()
-    def segment(self, jobs: Sequence[tuple[FrameKey, tuple[Message, ...]]],
+    def segment(self, jobs: Sequence[Job],
                 image_of: Callable[[FrameKey], np.ndarray]) -> list[np.ndarray]:
-        """For each job (receiver frame key, delivered messages) the fused segmentation,
-        uint8 (H, W) class ids. An empty message tuple gives the local-only output."""
+        """For each ``Job`` the fused segmentation, uint8 (H, W) class ids. A job with no
+        messages gives the local-only output."""
         results: dict = {}
         todo = []
-        for job in dict.fromkeys((a, tuple(sorted(msgs, key=repr))) for a, msgs in jobs):
+        for job in dict.fromkeys(Job(a, _canonical(msgs)) for a, msgs in jobs):
             hit = self.cache.get(("seg",) + job)
             if hit is None:
                 todo.append(job)
             else:
                 results[job] = hit
         if todo:
-            senders = [m[0] for _, msgs in todo for m in msgs]
+            senders = [m.sender for _, msgs in todo for m in msgs]
             receivers = [a for a, _ in todo]
             feats = dict(zip(receivers + senders,
                              self.features(receivers + senders, image_of), strict=True))
             pairs = list(dict.fromkeys((a, m) for a, msgs in todo for m in msgs))
-            matches = self._matches(pairs, feats)
+            matches = self.matches(pairs, feats)
             fused, skips = [], []
             peer = self.model.cfg.switches == "peer"
             for a, msgs in todo:
                 received = []
                 for m in msgs:
                     index, b, nm = matches[(a, m)]
-                    received.append((self.received(feats[m[0]], m[1], m[2])[None], index[None],
-                                     b[None], nm[None],
-                                     self._codes(m[0], image_of) if peer else None))
+                    received.append(Received(
+                        self.received(feats[m.sender], m.codec, m.fault)[None], index[None],
+                        b[None], nm[None], self._codes(m.sender, image_of) if peer else None))
                 own = [(i[None], size) for i, size in self._skips(a, image_of)]
                 f, own = fuse(self.model, feats[a][None], own, received)
                 fused.append(f)
@@ -222,14 +255,19 @@ class PerceptionService:
                 pred = pred.copy()
                 self.cache.put(("seg",) + job, pred)
                 results[job] = pred
-        return [results[(a, tuple(sorted(msgs, key=repr)))] for a, msgs in jobs]
+        return [results[Job(a, _canonical(msgs))] for a, msgs in jobs]
 
-    def _matches(self, pairs: list, feats: dict) -> dict:
+    def matches(self, pairs: list, feats: dict) -> dict:
+        """Per (receiver key, Message) pair, MAIN's match of the receiver's cells into the
+        sender's features as received: (index int64 (Hs, Ws), match score, no-match
+        probability); ``feats`` holds both frames' features. Cached, then read from the
+        alignment store, then computed in one batch."""
         out, todo = {}, []
         for p in pairs:
             hit = self.cache.get(("m",) + p)
-            if hit is None and self.store is not None and p[1][2] is None:
-                stored = self.store.get(p[0], p[1][0])
+            receiver, message = p
+            if hit is None and self.store is not None and message.fault is None:
+                stored = self.store.get(receiver, message.sender)
                 if stored is not None:
                     hit = (stored[0].to(torch.int16), stored[1], stored[2])
                     self.cache.put(("m",) + p, hit)
@@ -239,7 +277,8 @@ class PerceptionService:
                 out[p] = hit
         if todo:
             fa = torch.stack([feats[a] for a, _ in todo])
-            fb = torch.stack([self.received(feats[m[0]], m[1], m[2]) for _, m in todo])
+            fb = torch.stack([self.received(feats[m.sender], m.codec, m.fault)
+                              for _, m in todo])
             index, best, nomatch, _ = self.model.match(fa, fb, with_logits=False)
             self.counts["aligned"] += len(todo)
             for i, p in enumerate(todo):

@@ -31,7 +31,7 @@ from main_env.files import atomic_write_json, read_json
 
 STORE = "store.json"
 FORMAT = "main-env-alignments"
-VERSION = 1
+VERSION = 2  # 2: clean frame keys carry all six FrameKey fields
 
 
 def model_fingerprint(model: torch.nn.Module) -> str:
@@ -113,22 +113,23 @@ def precompute(root: str | os.PathLike, env, splits: tuple[str, ...] | None = No
             counts["episodes_skipped"] += 1
             bar.update(1)
             continue
-        env._use_episode(ep)
+        world = env.world
+        world.use_episode(ep)
         pairs = []
         for t in range(ep.num_steps):
-            keys = [env.frame_keys(t, d) for d in range(env.n)]
+            keys = [world.frame_keys(t, d) for d in range(env.n)]
             for a in range(env.n):
                 for b in range(env.n):
                     if a != b:
                         pairs += [(ka, kb) for ka in keys[a] for kb in keys[b]
-                                  if env.can_coexist(ka, kb)]
+                                  if world.can_coexist(ka, kb)]
         hs, ws = model.grid
         index = np.empty((len(pairs), hs, ws), np.int16)
         scores = np.empty((len(pairs), 2, hs, ws), np.float32)
         with torch.no_grad():
             for s in range(0, len(pairs), batch):
                 chunk = pairs[s:s + batch]
-                feats = env.perception.features([k for p in chunk for k in p], env._image)
+                feats = env.perception.features([k for p in chunk for k in p], world.image)
                 fa = torch.stack(feats[0::2])
                 fb = torch.stack([env.perception.received(f, env.config.codec, None)
                                   for f in feats[1::2]])
@@ -180,7 +181,7 @@ class AlignmentStore:
         return self._episodes[name]
 
     def get(self, receiver, sender):
-        ep = self._episode(receiver[0])
+        ep = self._episode(receiver.episode)
         if ep is None:
             return None
         row = ep[0].get((receiver, sender))

@@ -36,13 +36,11 @@ from gymnasium.utils import seeding
 from pettingzoo import ParallelEnv
 
 from main_env import metrics
-from main_env.config import build_config, derive_rng, stable_hash
-from main_env.data.correspond import cell_correspondence, episode_motion, pixel_correspondence
-from main_env.data.degrade import DegradationConfig, Rect, apply, sample_rect
-from main_env.data.schema import Frame, colorize
+from main_env.config import build_config, derive_rng
+from main_env.data.degrade import DegradationConfig
+from main_env.data.schema import colorize
 from main_env.data.store import Dataset
 from main_env.env import memory
-from main_env.env.cache import ByteLRU
 from main_env.env.comm import (
     LinkConfig,
     apply_key_codec,
@@ -52,7 +50,8 @@ from main_env.env.comm import (
     key_bytes,
     switch_bytes,
 )
-from main_env.env.perception import PerceptionService
+from main_env.env.perception import Job, Message, PerceptionService
+from main_env.env.world import World
 from main_env.errors import ActionError, ConfigError
 from main_env.models.main import MAIN
 
@@ -109,18 +108,20 @@ class SwarmPerceptionEnv(ParallelEnv):
         self.dataset = self._open_data(cfg.data)
         self.model = self._open_model(cfg.model)
         self.perception = PerceptionService(self.model, cache_mb=cfg.cache_mb * 0.75)
-        self._frames = ByteLRU(int(cfg.cache_mb * 0.25 * 2**20))
+        self._deg_cfg = DegradationConfig(kind=cfg.degradation,
+                                          size=tuple(cfg.degradation_size))
+        # The recorded world (episodes, cameras, labels, degradations, ground truth); this
+        # class is the task on top: spaces, actions, the link, fusion and rewards.
+        self.world = World(self.dataset, cfg.split, cfg.num_drones, self._deg_cfg,
+                           cfg.degraded_agents, cfg.degradation_pool, cfg.degradation_drift,
+                           self.model.grid, self.model.no_match,
+                           int(cfg.cache_mb * 0.25 * 2**20))
         self.link = LinkConfig(codec=cfg.codec, key_codec=cfg.key_codec,
                                bandwidth_budget=cfg.bandwidth_budget,
                                swarm_budget=cfg.swarm_budget, drop_prob=cfg.drop_prob,
                                latency_steps=cfg.latency_steps)
-        self.episodes = self.dataset.split(cfg.split)
-        have = min(e.num_drones for e in self.episodes)
-        n = have if cfg.num_drones is None else cfg.num_drones
-        if not isinstance(n, (int, np.integer)) or not 2 <= n <= have:
-            raise ConfigError(f"num_drones must be an integer in 2..{have} (the dataset's "
-                              f"drones), got {n!r}")
-        self.n = int(n)
+        self.episodes = self.world.episodes
+        self.n = self.world.n
         self.possible_agents = [f"drone_{i}" for i in range(self.n)]
         self._peers = {a: tuple(j for j in range(self.n) if j != i)
                        for i, a in enumerate(self.possible_agents)}
@@ -158,8 +159,6 @@ class SwarmPerceptionEnv(ParallelEnv):
         self.state_space = gymnasium.spaces.Box(0, 255, (self.n, self.h, self.w, 4), np.uint8)
         self.np_random, self._seed = seeding.np_random(None)
         self._last = None
-        self._deg_cfg = DegradationConfig(kind=cfg.degradation,
-                                          size=tuple(cfg.degradation_size))
         self.store = None
         if cfg.precomputed is not None:
             from main_env.env.precompute import AlignmentStore
@@ -228,139 +227,20 @@ class SwarmPerceptionEnv(ParallelEnv):
         memory.trim()  # hand the last episode's freed tensors back (bounded RSS)
         if seed is not None:
             self.np_random, self._seed = seeding.np_random(seed)
-        cfg = self.config
         rng = self.np_random
-        self._ep_index = int(rng.integers(len(self.episodes)))
-        ep = self.episodes[self._ep_index]
-        self._use_episode(ep)
-        length = ep.num_steps if cfg.max_cycles is None else min(cfg.max_cycles, ep.num_steps)
-        start = 0
-        if cfg.random_start and length < ep.num_steps:
-            start = int(rng.integers(0, ep.num_steps - length + 1))
-        self._t0, self._t, self._length, self._cycle = start, start, length, 0
-        self._degraded = self._pick_degraded(rng)
-        pool = cfg.degradation_pool
-        self._variant = {d: (int(rng.integers(pool)) if pool > 0
-                             else int(rng.integers(2**62)))
-                         for d in self._degraded}
-        self._rects = {d: self._pool_rect(d, self._variant[d]) for d in self._degraded}
-        self._drift_rng = derive_rng(int(rng.integers(2**31)), 7)
+        self.world.start(rng, self.config.max_cycles, self.config.random_start)
         self._link_rng = derive_rng(int(rng.integers(2**31)), 8)
         self.agents = list(self.possible_agents)
         self._last = None
         obs = self._observe()
-        infos = {a: {"degraded": i in self._degraded} for i, a in enumerate(self.agents)}
+        infos = {a: {"degraded": i in self.world.degraded} for i, a in enumerate(self.agents)}
         return obs, infos
-
-    def _pick_degraded(self, rng) -> set[int]:
-        spec = self.config.degraded_agents
-        if isinstance(spec, (list, tuple)):
-            bad = [d for d in spec if not isinstance(d, (int, np.integer)) or not 0 <= d < self.n]
-            if bad:
-                raise ConfigError(f"degraded_agents lists {bad}, expected drone indices in "
-                                  f"0..{self.n - 1}")
-            return set(int(d) for d in spec)
-        if isinstance(spec, float) and 0.0 < spec < 1.0:
-            return set(np.flatnonzero(rng.random(self.n) < spec).tolist())
-        if isinstance(spec, (int, np.integer)) and 0 <= spec <= self.n:
-            return set(rng.choice(self.n, int(spec), replace=False).tolist())
-        raise ConfigError(f"degraded_agents must be a count in 0..{self.n}, a probability in "
-                          f"(0, 1) or a list of drone indices, got {spec!r}")
-
-    # ------------------------------------------------------------------ frames
-    def _use_episode(self, ep) -> None:
-        self._ep = ep
-
-    def _pool_rect(self, d: int, variant: int) -> Rect:
-        """The degradation rectangle of drone ``d``'s pool ``variant`` in this episode."""
-        r = derive_rng(stable_hash(self._ep.name), d, variant)
-        return sample_rect(r, self.h, self.w, self._deg_cfg)
-
-    def _degraded_key(self, d: int, t: int, variant: int, rect: Rect) -> tuple:
-        return (self._ep.name, t, d, self.config.degradation, variant,
-                (int(rect.y0), int(rect.x0), int(rect.y1), int(rect.x1)))
-
-    def frame_keys(self, t: int, d: int) -> list[tuple]:
-        """Every frame key drone ``d`` can show at ``t`` of the current episode (clean, and
-        each pool variant's degraded frame where the config can degrade it; drift 0)."""
-        spec, pool = self.config.degraded_agents, self.config.degradation_pool
-        if isinstance(spec, (list, tuple)):
-            clean, degraded = d not in spec, d in spec
-        elif isinstance(spec, (int, np.integer)) and not isinstance(spec, bool):
-            clean, degraded = spec < self.n, spec > 0
-        else:
-            clean = degraded = True
-        keys = [(self._ep.name, t, d, None)] if clean else []
-        if degraded:
-            keys += [self._degraded_key(d, t, v, self._pool_rect(d, v)) for v in range(pool)]
-        return keys
-
-    def can_coexist(self, key_a: tuple, key_b: tuple) -> bool:
-        """Whether two drones' frame keys can appear in one episode (two degraded frames
-        only where the config can degrade more than one drone)."""
-        if key_a[3] is None or key_b[3] is None:
-            return True
-        spec = self.config.degraded_agents
-        if isinstance(spec, (int, np.integer)) and not isinstance(spec, bool):
-            return spec >= 2
-        return True
-
-    def _timestep(self, t: int) -> dict:
-        """All drones' recorded arrays at t (rgb, semantic, depth, instance), cached."""
-        key = ("ts", self._ep.name, t)
-        hit = self._frames.get(key)
-        if hit is None:
-            hit = self._ep.timestep(t)
-            self._frames.put(key, hit)
-        return hit
-
-    def _gt_frame(self, t: int, d: int) -> Frame:
-        arr = self._timestep(t)
-        ep = self._ep
-        return Frame(arr["rgb"][d], arr["depth"][d], arr["semantic"][d], arr["instance"][d],
-                     ep.poses[t, d], ep.intrinsics[d], float(ep.times[t]))
-
-    def _frame_key(self, d: int, t: int) -> tuple:
-        if d in self._degraded:
-            return self._degraded_key(d, t, self._variant[d], self._rect(d, t))
-        return (self._ep.name, t, d, None)
-
-    def _rect(self, d: int, t: int) -> Rect:
-        rect = self._rects[d]
-        if self.config.degradation_drift <= 0 or t == self._t0:
-            return rect
-        # A deterministic random walk from the episode start (pure function of t).
-        steps = t - self._t0
-        r = derive_rng(stable_hash((self._ep.name, d, self._variant[d])), 9)
-        walk = np.cumsum(r.normal(0, self.config.degradation_drift, (steps, 2)), 0)[-1]
-        return rect.shifted(int(round(walk[0])), int(round(walk[1])), self.h, self.w)
-
-    def _image(self, key: tuple) -> np.ndarray:
-        """The camera image a frame key names: uint8 (H, W, 3), degraded if the key says.
-
-        The noise of a degraded frame is a pure function of its key."""
-        t, d = key[1], key[2]
-        rgb = self._timestep(t)["rgb"][d]
-        if key[3] is None:
-            return rgb
-        hit = self._frames.get(("img", key))
-        if hit is None:
-            y0, x0, y1, x1 = key[5]
-            hit, _ = apply(rgb, Rect(y0, x0, y1, x1), self._deg_cfg,
-                           derive_rng(stable_hash(key), 10))
-            self._frames.put(("img", key), hit)
-        return hit
-
-    def _mask(self, d: int, t: int) -> np.ndarray:
-        if d not in self._degraded:
-            return np.zeros((self.h, self.w), bool)
-        return self._rect(d, t).mask(self.h, self.w)
 
     # ------------------------------------------------------------------ observation
     def _observe(self) -> dict:
-        t = self._t
-        keys = [self._frame_key(d, t) for d in range(self.n)]
-        pooled = self.perception.keys(keys, self._image, self.config.key_grid)
+        t = self.world.t
+        keys = [self.world.frame_key(d, t) for d in range(self.n)]
+        pooled = self.perception.keys(keys, self.world.image, self.config.key_grid)
         # A peer's key arrives through the key codec (the bytes counted are that codec's).
         heard = apply_key_codec(pooled, self.config.key_codec)
         budget = np.array([1.0 if self.link.bandwidth_budget is None else
@@ -369,7 +249,7 @@ class SwarmPerceptionEnv(ParallelEnv):
         obs = {}
         for i, a in enumerate(self.agents):
             peers = list(self._peers[a])
-            obs[a] = {"image": self._image(keys[i]).copy(),
+            obs[a] = {"image": self.world.image(keys[i]).copy(),
                       "peer_keys": heard[peers],
                       "own_key": pooled[i].copy(),
                       "budget": budget.copy()}
@@ -447,7 +327,7 @@ class SwarmPerceptionEnv(ParallelEnv):
             raise ActionError("the episode is over: call reset() before step()")
         req = self._parse_actions(actions)  # validated before any state changes
         cfg = self.config
-        t = self._t
+        t = self.world.t
         n = self.n
         granted, delivered, t_send, jobs, local_jobs = self._plan(req, self._link_rng)
         scores = self._scores(jobs + local_jobs, t)  # (2N, 2): frame and region mIoU
@@ -462,7 +342,7 @@ class SwarmPerceptionEnv(ParallelEnv):
         if cfg.team_reward:
             reward = np.full(n, reward.mean())
         step_total = int(granted.sum() * self.message_bytes + n * key_rx)
-        coverage = self._coverage(t, t_send)
+        coverage = self.world.coverage(t, t_send)
         rewards, infos = {}, {}
         for i, a in enumerate(self.agents):
             peers = self._peers[a]
@@ -479,19 +359,16 @@ class SwarmPerceptionEnv(ParallelEnv):
                 "requested": [k for k, b in enumerate(peers) if req[i, b]],
                 "granted": [k for k, b in enumerate(peers) if granted[i, b]],
                 "delivered": [k for k, b in enumerate(peers) if delivered[i, b]],
-                "degraded": i in self._degraded, "peer_coverage": cov,
+                "degraded": i in self.world.degraded, "peer_coverage": cov,
                 "oracle_peers": best, "step_bytes_total": step_total, "t": t,
             }
         self._last = {"t": t, "jobs": jobs, "granted": granted, "delivered": delivered,
                       "region": miou_reg, "region_local": miou_reg_local,
                       "received": received, "step_bytes": step_total}
-        self._t += 1
-        self._cycle += 1
-        done = self._cycle >= self._length
+        done = self.world.advance()  # at the end, the cursor stays on the last frame
         terminations = {a: False for a in self.agents}
         truncations = {a: done for a in self.agents}
         if done:
-            self._t -= 1  # the final observation shows the last recorded frame
             obs = self._observe()
             self.agents = []
         else:
@@ -501,18 +378,18 @@ class SwarmPerceptionEnv(ParallelEnv):
     def _plan(self, req: np.ndarray, link_rng) -> tuple:
         """What a step with requests ``req`` does on the link and which segmentations it
         needs: (granted, delivered, t_send, fused jobs, local-only jobs)."""
-        cfg, t, n = self.config, self._t, self.n
+        cfg, t, n = self.config, self.world.t, self.n
         granted = grant(req, self.message_bytes, self.link)
         delivered = drop(granted, self.link, link_rng)
-        t_send = max(self._t0, t - cfg.latency_steps)
-        own = [self._frame_key(d, t) for d in range(n)]
+        t_send = max(self.world.t0, t - cfg.latency_steps)
+        own = [self.world.frame_key(d, t) for d in range(n)]
         jobs, local_jobs = [], []
         for a in range(n):
-            msgs = tuple((self._frame_key(b, t_send), cfg.codec,
-                          cfg.fault_kind if b in cfg.faulty_drones else None)
+            msgs = tuple(Message(self.world.frame_key(b, t_send), cfg.codec,
+                                 cfg.fault_kind if b in cfg.faulty_drones else None)
                          for b in range(n) if delivered[a, b])
-            jobs.append((own[a], msgs))
-            local_jobs.append((own[a], ()))
+            jobs.append(Job(own[a], msgs))
+            local_jobs.append(Job(own[a], ()))
         return granted, delivered, t_send, jobs, local_jobs
 
     def pending_jobs(self, actions: dict) -> list:
@@ -522,14 +399,14 @@ class SwarmPerceptionEnv(ParallelEnv):
         steps then find everything cached."""
         req = self._parse_actions(actions)
         _, _, _, jobs, local_jobs = self._plan(req, copy.deepcopy(self._link_rng))
-        return [j for j in jobs + local_jobs if self._frames.get(("score", j)) is None]
+        return [j for j in jobs + local_jobs if self.world.frames.get(("score", j)) is None]
 
     def subset_rewards(self, agents: list[str], subsets: list[tuple[int, ...]]) -> dict:
         """Per agent, float64 (len(subsets),): the reward this step would give the agent if
         it requested exactly each subset of peer positions (in its peer order), with the
         budget and this step's link draws; nothing changes. BestSubset's search: every
         subset's segmentation is decoded, in one batch."""
-        t, n = self._t, self.n
+        t, n = self.world.t, self.n
         jobs, rx, local = [], [], []
         for a in agents:
             i, peers = self._index[a], self._peers[a]
@@ -564,8 +441,8 @@ class SwarmPerceptionEnv(ParallelEnv):
         """float32 (N, N-1): for the current timestep, the share of each degraded agent's
         degraded cells each peer's view covers (ground truth; zeros for clean agents). The
         privileged signal the Oracle policy uses; the agents' observations never hold it."""
-        t = self._t
-        return self._coverage(t, max(self._t0, t - self.config.latency_steps))
+        t = self.world.t
+        return self.world.coverage(t, max(self.world.t0, t - self.config.latency_steps))
 
     def _scores(self, jobs: list, t: int) -> np.ndarray:
         """float64 (len(jobs), 2): mIoU over the frame and over the reward region of each
@@ -573,53 +450,33 @@ class SwarmPerceptionEnv(ParallelEnv):
         out = np.empty((len(jobs), 2))
         todo = []
         for i, job in enumerate(jobs):
-            hit = self._frames.get(("score", job))
+            hit = self.world.frames.get(("score", job))
             if hit is None:
                 todo.append(i)
             else:
                 out[i] = hit
         if todo:
-            preds = np.stack(self.perception.segment([jobs[i] for i in todo], self._image))
-            labels = self._timestep(t)["semantic"][[jobs[i][0][2] for i in todo]]
-            region = np.stack([self._mask(jobs[i][0][2], t) for i in todo])
+            preds = np.stack(self.perception.segment([jobs[i] for i in todo],
+                                                     self.world.image))
+            drones = [jobs[i].receiver.drone for i in todo]
+            labels = self.world.labels(t)[drones]
+            region = np.stack([self.world.mask(d, t) for d in drones])
             region[~region.any(axis=(1, 2))] = True  # clean agents: the whole frame
             frame = np.nan_to_num(metrics.mean_iou(metrics.batch_confusion(preds, labels)))
             reg = np.nan_to_num(metrics.mean_iou(metrics.batch_confusion(preds, labels,
                                                                          region)))
             for k, i in enumerate(todo):
                 out[i] = (frame[k], reg[k])
-                self._frames.put(("score", jobs[i]), out[i].copy())
-        return out
-
-    def _coverage(self, t: int, t_send: int) -> np.ndarray:
-        """float32 (N, N-1): share of each degraded agent's degraded cells that each peer's
-        (sent) view covers, from ground-truth correspondences; zeros for clean agents."""
-        n = self.n
-        out = np.zeros((n, n - 1), np.float32)
-        ep = self._ep
-        stride = self.h // self.model.grid[0]
-        for a in self._degraded:
-            mask = self._mask(a, t)[stride // 2::stride, stride // 2::stride]
-            if not mask.any():
-                continue
-            for k, b in enumerate(j for j in range(n) if j != a):
-                key = ("cov", ep.name, t, a, t_send, b)
-                corr = self._frames.get(key)
-                if corr is None:
-                    fa, fb = self._gt_frame(t, a), self._gt_frame(t_send, b)
-                    pix = pixel_correspondence(fa, fb, episode_motion(ep, t, t_send))
-                    corr = cell_correspondence(pix, fb.depth.shape, stride).astype(np.int16)
-                    self._frames.put(key, corr)
-                out[a, k] = float(np.mean(corr[mask] != self.model.no_match))
+                self.world.frames.put(("score", jobs[i]), out[i].copy())
         return out
 
     # ------------------------------------------------------------------ extras
     def state(self) -> np.ndarray:
-        t = min(self._t, self._t0 + self._length - 1)
+        t = self.world.last_t
         out = np.empty((self.n, self.h, self.w, 4), np.uint8)
         for d in range(self.n):
-            out[d, ..., :3] = self._image(self._frame_key(d, t))
-            out[d, ..., 3] = self._mask(d, t) * 255
+            out[d, ..., :3] = self.world.image(self.world.frame_key(d, t))
+            out[d, ..., 3] = self.world.mask(d, t) * 255
         return out
 
     def render(self):
@@ -632,21 +489,21 @@ class SwarmPerceptionEnv(ParallelEnv):
         from main_env.env.mosaic import DroneView, mosaic
 
         last = self._last
-        t = last["t"] if last else min(self._t, self._t0 + self._length - 1)
-        segs = (self.perception.segment(last["jobs"], self._image) if last
-                else [None] * self.n)
+        w = self.world
+        t = last["t"] if last else w.last_t
+        segs = (self.perception.segment(last["jobs"], w.image) if last else [None] * self.n)
         views = []
         for d in range(self.n):
             views.append(DroneView(
-                name=f"drone_{d}", image=self._image(self._frame_key(d, t)),
+                name=f"drone_{d}", image=w.image(w.frame_key(d, t)),
                 segmentation=None if segs[d] is None else colorize(segs[d]),
-                mask=self._mask(d, t).astype(bool) if d in self._degraded else None,
+                mask=w.mask(d, t) if d in w.degraded else None,
                 region_miou=float(last["region"][d]) if last else None,
                 region_miou_local=float(last["region_local"][d]) if last else None,
                 senders=tuple(f"drone_{b}" for b in range(self.n)
                               if last and last["delivered"][d, b]),
                 bytes_received=int(last["received"][d]) if last else 0))
-        title = f"{self._ep.name}  t={t}"
+        title = f"{w.episode.name}  t={t}"
         if self.render_caption:
             title += f"   policy: {self.render_caption}"
         if last:
@@ -660,12 +517,13 @@ class SwarmPerceptionEnv(ParallelEnv):
         # Caches are pure functions of their keys: a restored env recomputes them.
         state = self.__dict__.copy()
         state["perception"] = None
-        state["_frames"] = None
+        state["world"] = copy.copy(self.world)
+        state["world"].frames = None
         return state
 
     def __setstate__(self, state: dict) -> None:
         self.__dict__.update(state)
         self.perception = PerceptionService(self.model, cache_mb=self.config.cache_mb * 0.75)
         self.perception.store = self.store
-        self._frames = ByteLRU(int(self.config.cache_mb * 0.25 * 2**20))
+        self.world.fresh_cache()
 

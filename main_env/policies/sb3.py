@@ -127,11 +127,11 @@ class SwarmVecEnv(VecEnv):
         for e, a in zip(self.envs, acts, strict=True):
             for job in e.pending_jobs(a):
                 jobs.append(job)
-                owner[job[0]] = e
-                for m in job[1]:
-                    owner[m[0]] = e
+                owner[job.receiver] = e
+                for m in job.messages:
+                    owner[m.sender] = e
         if jobs:
-            self.envs[0].perception.segment(jobs, lambda key: owner[key]._image(key))
+            self.envs[0].perception.segment(jobs, lambda key: owner[key].world.image(key))
 
     # -------------------------------------------------------------- masks
     def action_masks_of(self, slot: int) -> np.ndarray:

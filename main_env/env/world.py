@@ -1,0 +1,261 @@
+"""The recorded world the environment plays back: which episode and window, which drones
+have a degraded camera this episode and where, what each drone's camera shows at each
+timestep, the labels, the degradation masks and the ground-truth coverage between views.
+
+It knows nothing of agents, actions, links or rewards (the task, ``swarm_env.py``), and
+nothing of MAIN beyond the size of its feature grid. Every camera frame the environment
+can show has a ``FrameKey``; the image a key names is a pure function of it, so MAIN's
+results can be cached and precomputed per key (``perception.py``, ``precompute.py``).
+
+    world = World(dataset, split="test", num_drones=6, ...)
+    world.start(rng, max_cycles=16, random_start=True)
+    key = world.frame_key(d, world.t)          # what drone d's camera shows now
+    img = world.image(key)                     # uint8 (H, W, 3), degraded if the key says
+    world.labels(world.t)                      # uint8 (N, H, W) semantic ids
+    world.coverage(world.t, world.t)           # float32 (N, N-1) ground-truth coverage
+    done = world.advance()
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+from main_env.config import derive_rng, stable_hash
+from main_env.data.correspond import cell_correspondence, episode_motion, pixel_correspondence
+from main_env.data.degrade import DegradationConfig, Rect, apply, sample_rect
+from main_env.data.schema import Frame
+from main_env.data.store import Dataset, Episode
+from main_env.env.cache import ByteLRU
+from main_env.errors import ConfigError
+
+
+class FrameKey(NamedTuple):
+    """Names one camera frame the environment can show. Clean frames have
+    ``degradation`` None (and no variant or rectangle); a degraded frame's noise is a pure
+    function of its key."""
+
+    episode: str
+    t: int
+    drone: int
+    degradation: str | None = None  # the degradation kind, None for the clean camera
+    variant: int | None = None  # the episode's pool variant of the drone's rectangle
+    rect: tuple[int, int, int, int] | None = None  # (y0, x0, y1, x1) pixels
+
+    @property
+    def degraded(self) -> bool:
+        return self.degradation is not None
+
+
+class World:
+    """The recorded swarm, one episode at a time (see the module docstring).
+
+    ``grid`` is the (rows, cols) of MAIN's feature cells and ``no_match`` its no-match
+    class: ground-truth coverage is counted on those cells."""
+
+    def __init__(self, dataset: Dataset, split: str, num_drones: int | None,
+                 degradation: DegradationConfig, degraded_agents, pool: int, drift: float,
+                 grid: tuple[int, int], no_match: int, cache_bytes: int) -> None:
+        self.dataset = dataset
+        self.episodes = dataset.split(split)
+        have = min(e.num_drones for e in self.episodes)
+        n = have if num_drones is None else num_drones
+        if not isinstance(n, (int, np.integer)) or not 2 <= n <= have:
+            raise ConfigError(f"num_drones must be an integer in 2..{have} (the dataset's "
+                              f"drones), got {n!r}")
+        self.n = int(n)
+        self.h, self.w = dataset.height, dataset.width
+        self.degradation = degradation
+        self.degraded_agents = degraded_agents
+        self.pool = pool
+        self.drift = drift
+        self.grid = grid
+        self.no_match = no_match
+        self.cache_bytes = cache_bytes
+        # Recorded timesteps, degraded images and ground-truth correspondences (and the
+        # environment's per-job scores) share one bound.
+        self.frames = ByteLRU(cache_bytes)
+        self.episode: Episode | None = None
+        self.episode_index = -1
+        self.t0 = self.t = self.length = self.cycle = 0
+        self.degraded: set[int] = set()
+        self.variant: dict[int, int] = {}
+        self.rects: dict[int, Rect] = {}
+
+    # ------------------------------------------------------------------ episodes
+    def start(self, rng: np.random.Generator, max_cycles: int | None,
+              random_start: bool) -> None:
+        """Draw an episode, its window, its degraded drones and their rectangles from
+        ``rng`` (in that order), and put the cursor at the window's first step."""
+        self.episode_index = int(rng.integers(len(self.episodes)))
+        ep = self.episodes[self.episode_index]
+        self.use_episode(ep)
+        length = ep.num_steps if max_cycles is None else min(max_cycles, ep.num_steps)
+        start = 0
+        if random_start and length < ep.num_steps:
+            start = int(rng.integers(0, ep.num_steps - length + 1))
+        self.t0, self.t, self.length, self.cycle = start, start, length, 0
+        self.degraded = self._pick_degraded(rng)
+        self.variant = {d: (int(rng.integers(self.pool)) if self.pool > 0
+                            else int(rng.integers(2**62)))
+                        for d in self.degraded}
+        self.rects = {d: self._pool_rect(d, self.variant[d]) for d in self.degraded}
+        rng.integers(2**31)  # the stream's place of a retired drift seed: same episodes
+
+    def use_episode(self, ep: Episode) -> None:
+        """Make ``ep`` current without drawing anything (the precompute walks episodes)."""
+        self.episode = ep
+
+    def advance(self) -> bool:
+        """One step on; True when the window is over (the cursor then stays on its last
+        recorded frame, which the final observation shows)."""
+        self.t += 1
+        self.cycle += 1
+        done = self.cycle >= self.length
+        if done:
+            self.t -= 1
+        return done
+
+    @property
+    def last_t(self) -> int:
+        """The window's current frame, never past its end."""
+        return min(self.t, self.t0 + self.length - 1)
+
+    def _pick_degraded(self, rng) -> set[int]:
+        spec = self.degraded_agents
+        if isinstance(spec, (list, tuple)):
+            bad = [d for d in spec if not isinstance(d, (int, np.integer)) or not 0 <= d < self.n]
+            if bad:
+                raise ConfigError(f"degraded_agents lists {bad}, expected drone indices in "
+                                  f"0..{self.n - 1}")
+            return set(int(d) for d in spec)
+        if isinstance(spec, float) and 0.0 < spec < 1.0:
+            return set(np.flatnonzero(rng.random(self.n) < spec).tolist())
+        if isinstance(spec, (int, np.integer)) and 0 <= spec <= self.n:
+            return set(rng.choice(self.n, int(spec), replace=False).tolist())
+        raise ConfigError(f"degraded_agents must be a count in 0..{self.n}, a probability in "
+                          f"(0, 1) or a list of drone indices, got {spec!r}")
+
+    # ------------------------------------------------------------------ frame keys
+    def _pool_rect(self, d: int, variant: int) -> Rect:
+        """The degradation rectangle of drone ``d``'s pool ``variant`` in this episode."""
+        r = derive_rng(stable_hash(self.episode.name), d, variant)
+        return sample_rect(r, self.h, self.w, self.degradation)
+
+    def _degraded_key(self, d: int, t: int, variant: int, rect: Rect) -> FrameKey:
+        return FrameKey(self.episode.name, t, d, self.degradation.kind, variant,
+                        (int(rect.y0), int(rect.x0), int(rect.y1), int(rect.x1)))
+
+    def frame_key(self, d: int, t: int) -> FrameKey:
+        """What drone ``d``'s camera shows at ``t`` of this episode."""
+        if d in self.degraded:
+            return self._degraded_key(d, t, self.variant[d], self.rect(d, t))
+        return FrameKey(self.episode.name, t, d)
+
+    def frame_keys(self, t: int, d: int) -> list[FrameKey]:
+        """Every frame key drone ``d`` can show at ``t`` of the current episode (clean, and
+        each pool variant's degraded frame where the config can degrade it; drift 0)."""
+        spec, pool = self.degraded_agents, self.pool
+        if isinstance(spec, (list, tuple)):
+            clean, degraded = d not in spec, d in spec
+        elif isinstance(spec, (int, np.integer)) and not isinstance(spec, bool):
+            clean, degraded = spec < self.n, spec > 0
+        else:
+            clean = degraded = True
+        keys = [FrameKey(self.episode.name, t, d)] if clean else []
+        if degraded:
+            keys += [self._degraded_key(d, t, v, self._pool_rect(d, v)) for v in range(pool)]
+        return keys
+
+    def can_coexist(self, key_a: FrameKey, key_b: FrameKey) -> bool:
+        """Whether two drones' frame keys can appear in one episode (two degraded frames
+        only where the config can degrade more than one drone)."""
+        if not key_a.degraded or not key_b.degraded:
+            return True
+        spec = self.degraded_agents
+        if isinstance(spec, (int, np.integer)) and not isinstance(spec, bool):
+            return spec >= 2
+        return True
+
+    def rect(self, d: int, t: int) -> Rect:
+        """Degraded drone ``d``'s rectangle at ``t`` (drifting if the config says)."""
+        rect = self.rects[d]
+        if self.drift <= 0 or t == self.t0:
+            return rect
+        # A deterministic random walk from the episode start (pure function of t).
+        steps = t - self.t0
+        r = derive_rng(stable_hash((self.episode.name, d, self.variant[d])), 9)
+        walk = np.cumsum(r.normal(0, self.drift, (steps, 2)), 0)[-1]
+        return rect.shifted(int(round(walk[0])), int(round(walk[1])), self.h, self.w)
+
+    # ------------------------------------------------------------------ what is seen
+    def timestep(self, t: int) -> dict:
+        """All drones' recorded arrays at t (rgb, semantic, depth, instance), cached."""
+        key = ("ts", self.episode.name, t)
+        hit = self.frames.get(key)
+        if hit is None:
+            hit = self.episode.timestep(t)
+            self.frames.put(key, hit)
+        return hit
+
+    def labels(self, t: int) -> np.ndarray:
+        """uint8 (N, H, W): every drone's semantic class ids at ``t``."""
+        return self.timestep(t)["semantic"]
+
+    def gt_frame(self, t: int, d: int) -> Frame:
+        """Drone ``d``'s recorded frame at ``t`` (ground truth: depth, pose, labels)."""
+        arr = self.timestep(t)
+        ep = self.episode
+        return Frame(arr["rgb"][d], arr["depth"][d], arr["semantic"][d], arr["instance"][d],
+                     ep.poses[t, d], ep.intrinsics[d], float(ep.times[t]))
+
+    def image(self, key: FrameKey) -> np.ndarray:
+        """The camera image a frame key names: uint8 (H, W, 3), degraded if the key says.
+
+        The noise of a degraded frame is a pure function of its key."""
+        rgb = self.timestep(key.t)["rgb"][key.drone]
+        if not key.degraded:
+            return rgb
+        hit = self.frames.get(("img", key))
+        if hit is None:
+            # seeded by the key's fields as a plain tuple (the seed of every recorded
+            # figure; a NamedTuple's repr would name its fields)
+            hit, _ = apply(rgb, Rect(*key.rect), self.degradation,
+                           derive_rng(stable_hash(tuple(key)), 10))
+            self.frames.put(("img", key), hit)
+        return hit
+
+    def mask(self, d: int, t: int) -> np.ndarray:
+        """bool (H, W): drone ``d``'s degraded rectangle at ``t`` (all False if clean)."""
+        if d not in self.degraded:
+            return np.zeros((self.h, self.w), bool)
+        return self.rect(d, t).mask(self.h, self.w)
+
+    def coverage(self, t: int, t_send: int) -> np.ndarray:
+        """float32 (N, N-1): share of each degraded drone's degraded cells (at ``t``) that
+        each peer's view (at ``t_send``, peers in ascending order) covers, from
+        ground-truth correspondences; zeros for clean drones."""
+        n = self.n
+        out = np.zeros((n, n - 1), np.float32)
+        ep = self.episode
+        stride = self.h // self.grid[0]
+        for a in self.degraded:
+            mask = self.mask(a, t)[stride // 2::stride, stride // 2::stride]
+            if not mask.any():
+                continue
+            for k, b in enumerate(j for j in range(n) if j != a):
+                key = ("cov", ep.name, t, a, t_send, b)
+                corr = self.frames.get(key)
+                if corr is None:
+                    fa, fb = self.gt_frame(t, a), self.gt_frame(t_send, b)
+                    pix = pixel_correspondence(fa, fb, episode_motion(ep, t, t_send))
+                    corr = cell_correspondence(pix, fb.depth.shape, stride).astype(np.int16)
+                    self.frames.put(key, corr)
+                out[a, k] = float(np.mean(corr[mask] != self.no_match))
+        return out
+
+    def fresh_cache(self) -> None:
+        """An empty frame cache of the same bound (after unpickling: caches are pure
+        functions of their keys and are recomputed)."""
+        self.frames = ByteLRU(self.cache_bytes)
