@@ -153,13 +153,23 @@ def test_message_sizes_count_what_is_sent():
 
 
 def test_budget_drops_and_accounting(make):
-    one = make().message_bytes  # features (+ the peer's switches for the default MAIN)
+    base = make()
+    one, keys = base.message_bytes, 5 * base.key_message_bytes  # (+ peer switches)
     env = make(bandwidth_budget=1.5 * one, degraded_agents=[0])  # one message fits
     env.reset(seed=0)
     _, _, _, _, info = env.step({a: np.ones(5, int) for a in env.agents})
     for a in env.possible_agents:
         assert info[a]["requested"] == [0, 1, 2, 3, 4]
         assert info[a]["granted"] == [0]  # ascending peer order, until the budget is spent
+        assert info[a]["bytes_received"] == one + keys <= 1.5 * one
+    # The keys an agent receives are charged first: a budget of exactly two messages
+    # carries one once the keys are paid (and two swarm-wide messages only one).
+    for cfg in ({"bandwidth_budget": 2 * one}, {"swarm_budget": 2 * one}):
+        env = make(degraded_agents=[0], **cfg)
+        env.reset(seed=0)
+        _, _, _, _, info = env.step({a: np.ones(5, int) for a in env.agents})
+        assert sum(len(info[a]["granted"]) for a in info) == (6 if "bandwidth_budget" in cfg
+                                                              else 1), cfg
     env = make(drop_prob=1.0)
     env.reset(seed=0)
     _, rew, _, _, info = env.step({a: np.ones(5, int) for a in env.agents})
@@ -213,7 +223,7 @@ def test_config_errors(make, tiny, model):
         make(colour="red")
     with pytest.raises(ConfigError, match="num_drones must be an integer in 2..6"):
         make(num_drones=7)
-    with pytest.raises(ConfigError, match="below one key"):
+    with pytest.raises(ConfigError, match="below the 5 keys every agent receives first"):
         make(bandwidth_budget=10)
     with pytest.raises(ConfigError, match="reward must be one of"):
         make(reward="accuracy")

@@ -56,7 +56,7 @@ def test_vec_env_seeds_copies_truncates_and_masks(cfg):
 
     from main_env.policies.sb3 import SwarmVecEnv
 
-    venv = SwarmVecEnv({**cfg, "max_cycles": 3, "bandwidth_budget": 100.0}, copies=2,
+    venv = SwarmVecEnv({**cfg, "max_cycles": 3, "bandwidth_budget": 300.0}, copies=2,
                        seed=4)
     obs = venv.reset()
     assert obs["image"].shape == (6, *venv.observation_space["image"].shape)
@@ -65,7 +65,7 @@ def test_vec_env_seeds_copies_truncates_and_masks(cfg):
         b.world.episode_index, b.world.t0, sorted(b.world.degraded)) \
         or not np.array_equal(obs["image"][:3], obs["image"][3:])
     masks = get_action_masks(venv)  # what MaskablePPO calls
-    assert masks.shape == (6, 4) and not masks[:, 1::2].any()  # 100 B carries no features
+    assert masks.shape == (6, 4) and not masks[:, 1::2].any()  # 300 B carries no features
     for _ in range(3):
         venv.step_async(np.ones((6, 2), np.int64))
         obs, rew, done, infos = venv.step_wait()

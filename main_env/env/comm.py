@@ -5,10 +5,12 @@ Bytes are counted here and nowhere else. A feature message of C x H x W values c
 channel); a key costs ``key_dim*bits/8`` plus the header. Codecs are applied to what is
 sent, so a lossy codec changes what the receiver fuses.
 
-Budget rule (documented order): each agent's granted requests are its requested peers in
-ascending peer order, each granted while its bytes fit in what is left of the agent's
-``bandwidth_budget`` for the step and of the swarm-wide ``swarm_budget``; agents are
-served in ascending agent order. A refused request costs nothing.
+Budget rule (documented order): every agent receives every peer's key first (the
+handshake: N-1 key messages, charged against its ``bandwidth_budget`` and the swarm's
+``swarm_budget`` before any feature); then each agent's granted requests are its
+requested peers in ascending peer order, each granted while its bytes fit in what is left
+of the agent's budget for the step and of the swarm-wide budget; agents are served in
+ascending agent order. A refused request costs nothing.
 """
 
 from __future__ import annotations
@@ -114,16 +116,19 @@ def apply_key_codec(keys: np.ndarray, codec: str) -> np.ndarray:
 
 
 def grant(requests: np.ndarray, message_bytes: int, link: LinkConfig,
-          budgets: np.ndarray | None = None) -> np.ndarray:
+          budgets: np.ndarray | None = None, key_message_bytes: int = 0) -> np.ndarray:
     """Apply the budget rule. requests: bool (N, N) with requests[a, b] = a asks b (the
     diagonal is ignored). budgets: per-agent budgets (N,) overriding the config's.
-    Returns granted bool (N, N)."""
+    ``key_message_bytes``: one key's bytes; the N-1 keys each agent receives are charged
+    first. Returns granted bool (N, N)."""
     n = requests.shape[0]
+    keys = (n - 1) * key_message_bytes  # what each agent's handshake already used
     granted = np.zeros_like(requests, dtype=bool)
     per_agent = (np.full(n, np.inf) if link.bandwidth_budget is None and budgets is None
                  else np.asarray(budgets if budgets is not None
-                                 else np.full(n, link.bandwidth_budget), dtype=float))
-    swarm_left = np.inf if link.swarm_budget is None else float(link.swarm_budget)
+                                 else np.full(n, link.bandwidth_budget), dtype=float) - keys)
+    swarm_left = (np.inf if link.swarm_budget is None
+                  else float(link.swarm_budget) - n * keys)
     for a in range(n):
         left = per_agent[a]
         for b in range(n):
@@ -134,6 +139,30 @@ def grant(requests: np.ndarray, message_bytes: int, link: LinkConfig,
                 left -= message_bytes
                 swarm_left -= message_bytes
     return granted
+
+
+@dataclass(frozen=True)
+class StepBytes:
+    """One step's bytes per agent (int64 (N,)) and on the whole link."""
+
+    received: np.ndarray  # delivered features + the N-1 keys
+    feature_received: np.ndarray
+    sent: np.ndarray  # granted features (delivered or lost) + the agent's key to each peer
+    lost: np.ndarray  # granted features the link dropped, by receiver
+    total: int  # every granted feature message and every key
+
+
+def account(granted: np.ndarray, delivered: np.ndarray, message_bytes: int,
+            key_message_bytes: int) -> StepBytes:
+    """The byte accounting of a step with ``granted`` and ``delivered`` bool (N, N)
+    (row: receiver, column: sender); sent = received + lost over the swarm."""
+    n = granted.shape[0]
+    keys = (n - 1) * key_message_bytes
+    feat = delivered.sum(1) * message_bytes
+    return StepBytes(received=feat + keys, feature_received=feat,
+                     sent=granted.sum(0) * message_bytes + keys,
+                     lost=(granted & ~delivered).sum(1) * message_bytes,
+                     total=int(granted.sum() * message_bytes + n * keys))
 
 
 def drop(granted: np.ndarray, link: LinkConfig, rng: np.random.Generator) -> np.ndarray:

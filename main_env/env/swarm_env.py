@@ -43,6 +43,7 @@ from main_env.data.store import Dataset
 from main_env.env import memory
 from main_env.env.comm import (
     LinkConfig,
+    account,
     apply_key_codec,
     drop,
     feature_bytes,
@@ -140,10 +141,11 @@ class SwarmPerceptionEnv(ParallelEnv):
                 _, skips = self.model.encode(torch.zeros(1, 3, self.h, self.w, dtype=torch.uint8))
             self.message_bytes += switch_bytes([tuple(i.shape[1:]) for i, _ in skips])
         self.key_message_bytes = key_bytes(self.key_dim, cfg.key_codec)
-        if cfg.bandwidth_budget is not None and 0 < cfg.bandwidth_budget < self.key_message_bytes:
-            raise ConfigError(f"bandwidth_budget {cfg.bandwidth_budget} bytes is below one key "
-                              f"message ({self.key_message_bytes} bytes); use 0 for no "
-                              f"features or at least one key")
+        keys = (self.n - 1) * self.key_message_bytes
+        if cfg.bandwidth_budget is not None and 0 < cfg.bandwidth_budget < keys:
+            raise ConfigError(f"bandwidth_budget {cfg.bandwidth_budget} bytes is below the "
+                              f"{self.n - 1} keys every agent receives first ({keys} bytes); "
+                              f"use 0 for keys only (no features) or at least {keys}")
         self.max_step_bytes = (self.n - 1) * self.message_bytes
         self._obs_space = gymnasium.spaces.Dict({
             "image": gymnasium.spaces.Box(0, 255, (self.h, self.w, 3), np.uint8),
@@ -333,15 +335,11 @@ class SwarmPerceptionEnv(ParallelEnv):
         scores = self._scores(jobs + local_jobs, t)  # (2N, 2): frame and region mIoU
         miou, miou_reg = scores[:n, 0], scores[:n, 1]
         miou_local, miou_reg_local = scores[n:, 0], scores[n:, 1]
-        key_rx = (n - 1) * self.key_message_bytes
-        feat_rx = delivered.sum(1) * self.message_bytes
-        received = feat_rx + key_rx
-        sent = granted.sum(0) * self.message_bytes + key_rx
-        lost = (granted & ~delivered).sum(1) * self.message_bytes
+        nbytes = account(granted, delivered, self.message_bytes, self.key_message_bytes)
+        received = nbytes.received
         reward = self._reward(miou, miou_reg, miou_local, miou_reg_local, received)
         if cfg.team_reward:
             reward = np.full(n, reward.mean())
-        step_total = int(granted.sum() * self.message_bytes + n * key_rx)
         coverage = self.world.coverage(t, t_send)
         rewards, infos = {}, {}
         for i, a in enumerate(self.agents):
@@ -353,18 +351,19 @@ class SwarmPerceptionEnv(ParallelEnv):
                 "miou": float(miou[i]), "miou_local": float(miou_local[i]),
                 "miou_degraded_region": float(miou_reg[i]),
                 "miou_degraded_region_local": float(miou_reg_local[i]),
-                "bytes_sent": int(sent[i]), "bytes_received": int(received[i]),
-                "feature_bytes_received": int(feat_rx[i]), "bytes_lost": int(lost[i]),
+                "bytes_sent": int(nbytes.sent[i]), "bytes_received": int(received[i]),
+                "feature_bytes_received": int(nbytes.feature_received[i]),
+                "bytes_lost": int(nbytes.lost[i]),
                 "log2_bytes_received": float(math.log2(max(1, received[i]))),
                 "requested": [k for k, b in enumerate(peers) if req[i, b]],
                 "granted": [k for k, b in enumerate(peers) if granted[i, b]],
                 "delivered": [k for k, b in enumerate(peers) if delivered[i, b]],
                 "degraded": i in self.world.degraded, "peer_coverage": cov,
-                "oracle_peers": best, "step_bytes_total": step_total, "t": t,
+                "oracle_peers": best, "step_bytes_total": nbytes.total, "t": t,
             }
         self._last = {"t": t, "jobs": jobs, "granted": granted, "delivered": delivered,
                       "region": miou_reg, "region_local": miou_reg_local,
-                      "received": received, "step_bytes": step_total}
+                      "received": received, "step_bytes": nbytes.total}
         done = self.world.advance()  # at the end, the cursor stays on the last frame
         terminations = {a: False for a in self.agents}
         truncations = {a: done for a in self.agents}
@@ -379,7 +378,8 @@ class SwarmPerceptionEnv(ParallelEnv):
         """What a step with requests ``req`` does on the link and which segmentations it
         needs: (granted, delivered, t_send, fused jobs, local-only jobs)."""
         cfg, t, n = self.config, self.world.t, self.n
-        granted = grant(req, self.message_bytes, self.link)
+        granted = grant(req, self.message_bytes, self.link,
+                        key_message_bytes=self.key_message_bytes)
         delivered = drop(granted, self.link, link_rng)
         t_send = max(self.world.t0, t - cfg.latency_steps)
         own = [self.world.frame_key(d, t) for d in range(n)]
@@ -413,10 +413,11 @@ class SwarmPerceptionEnv(ParallelEnv):
             for sub in subsets:
                 req = np.zeros((n, n), bool)
                 req[i, [peers[k] for k in sub]] = True
-                _, delivered, _, fused, own = self._plan(req, copy.deepcopy(self._link_rng))
+                granted, delivered, _, fused, own = self._plan(req,
+                                                               copy.deepcopy(self._link_rng))
                 jobs.append(fused[i])
-                rx.append(delivered[i].sum() * self.message_bytes
-                          + (n - 1) * self.key_message_bytes)
+                rx.append(account(granted, delivered, self.message_bytes,
+                                  self.key_message_bytes).received[i])
             local.append(own[i])
         scores = self._scores(jobs + local, t)
         fused = scores[:len(jobs)].reshape(len(agents), len(subsets), 2)

@@ -136,11 +136,12 @@ class SwarmVecEnv(VecEnv):
     # -------------------------------------------------------------- masks
     def action_masks_of(self, slot: int) -> np.ndarray:
         """Per-choice masks (MaskablePPO's format): a request choice is masked where the
-        agent's per-step budget cannot carry one feature message (a per-choice mask cannot
-        express 'at most k peers'; the budget rule then refuses the rest, in peer order)."""
+        agent's per-step budget, once its keys are paid, cannot carry one feature message
+        (a per-choice mask cannot express 'at most k peers'; the budget rule then refuses
+        the rest, in peer order)."""
         e = self.envs[slot // self.n]
-        budget = e.link.bandwidth_budget
-        can = budget is None or budget >= e.message_bytes
+        budget = e.link.bandwidth_budget  # the keys are charged first (env/comm.py)
+        can = budget is None or budget - (e.n - 1) * e.key_message_bytes >= e.message_bytes
         if e.config.single_request:
             return np.array([True] + [can] * (self.n - 1))
         return np.array([True, can] * (self.n - 1))
