@@ -143,6 +143,24 @@ def test_spaces_and_infos(make):
     assert env.state().shape == env.state_space.shape
 
 
+def test_the_docstring_table_lists_every_config_key_with_its_default():
+    import dataclasses
+
+    from main_env.env import swarm_env
+
+    rows = {}
+    for line in swarm_env.__doc__.splitlines():
+        parts = line.split(None, 2)
+        if len(parts) >= 2 and parts[0] in {f.name for f in dataclasses.fields(
+                swarm_env.EnvConfig)}:
+            key, rest = parts[0], line[len(parts[0]):].strip()
+            rows[key] = rest[:12].strip()  # the default column
+    fields = {f.name: f.default for f in dataclasses.fields(swarm_env.EnvConfig)}
+    assert set(rows) == set(fields)
+    for key, default in fields.items():
+        assert rows[key] == repr(default), (key, rows[key], default)
+
+
 def test_message_sizes_count_what_is_sent():
     from main_env.env.comm import HEADER_BYTES, feature_bytes, key_bytes
 

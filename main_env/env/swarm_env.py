@@ -19,7 +19,41 @@ procedure, and each agent is rewarded by the mIoU of its segmentation.
   minus ``lambda_bytes`` x megabytes received; per agent, or the team mean.
 - State: uint8 (N, H, W, 4): every drone's degraded image and its degradation mask x 255.
 
-Config keys are the fields of ``EnvConfig`` (unknown keys raise ConfigError listing them).
+Config keys are the fields of ``EnvConfig`` (unknown keys raise ConfigError listing them);
+``tests/test_env.py`` checks this table against it:
+
+==================  ============  ========================================================
+key                 default       meaning
+==================  ============  ========================================================
+data                None          dataset folder or ``Dataset``; None: the demo preset
+model               None          MAIN checkpoint stem or module; None: the shipped MAIN
+num_drones          None          2 .. the dataset's drones; None: all
+split               'train'       episodes drawn from: train, val, test or all
+max_cycles          None          steps per episode; None: the recorded length
+random_start        True          a shorter window starts at a random offset
+degraded_agents     1             a count, a probability in (0, 1) or a list of drones
+degradation         'noise'       noise, blur, blackout or fog
+degradation_size    (0.3, 0.6)    rectangle side range, fraction of the image side
+degradation_drift   0.0           pixels per step of the rectangle's random walk
+degradation_pool    8             rectangle variants per episode and drone; 0: fresh
+reward              'iou_gain'    iou_gain (over the local-only output) or iou
+reward_region       'degraded'    degraded (the rectangle; clean: whole frame) or frame
+lambda_bytes        0.0           reward cost per megabyte (10^6 bytes) received
+team_reward         False         every agent gets the mean reward
+single_request      False         Discrete(N) actions: ask one peer or none
+codec               'fp32'        feature codec: fp32, fp16 or int8
+key_codec           'fp16'        key codec
+key_grid            1             keys average-pooled to key_grid x key_grid
+bandwidth_budget    None          bytes an agent may receive per step (keys first)
+swarm_budget        None          bytes the swarm may move per step (keys first)
+drop_prob           0.0           probability a granted feature message is lost
+latency_steps       0             features arrive from this many steps earlier
+faulty_drones       ()            drones whose messages are broken
+fault_kind          'nan'         nan or zero: what a broken drone sends
+cache_mb            256.0         bound (MiB) on every cached MAIN result and frame
+precomputed         None          an alignment store (``main-env env precompute``)
+render_mode         None          'rgb_array' for ``render()``
+==================  ============  ========================================================
 """
 
 from __future__ import annotations
