@@ -26,8 +26,9 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     from main_env.data.store import Dataset
     from main_env.data.view import timestep_picture
     from main_env.files import atomic_write_bytes
-    from main_env.policies.base import make_policy, shipped, to_env_action
+    from main_env.policies.base import to_env_action
     from main_env.policies.evaluate import evaluate_policies, markdown, pareto_png
+    from main_env.policies.registry import make_policy, shipped
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -279,7 +280,8 @@ def _cmd_env_render(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if out.suffix.lower() not in (".mp4", ".gif"):
         raise ConfigError(f"--out {out} must end in .mp4 or .gif")
-    from main_env.policies.base import make_policy, to_env_action
+    from main_env.policies.base import to_env_action
+    from main_env.policies.registry import make_policy
 
     policy = make_policy(args.policy)
     env = _env_from_args(args, split=args.split, render_mode="rgb_array",
@@ -351,7 +353,7 @@ def _cmd_policy_train(args: argparse.Namespace) -> int:
         return 0
     tune = {k: getattr(args, k) for k in ("gamma", "ent_coef") if getattr(args, k) is not None}
     if args.prior is not None:
-        from main_env.policies.base import shipped
+        from main_env.policies.registry import shipped
 
         prior = shipped("handshake") if args.prior == "handshake" else args.prior
         if prior is None:
@@ -408,8 +410,8 @@ def _cmd_swarm_run(args: argparse.Namespace) -> int:
 
 
 def _cmd_policy_eval(args: argparse.Namespace) -> int:
-    from main_env.policies.base import make_policy
     from main_env.policies.evaluate import evaluate_policies, markdown
+    from main_env.policies.registry import make_policy
 
     for name in args.policies.split(","):  # an unknown name fails before any other work
         make_policy(name)

@@ -10,8 +10,9 @@ import pytest
 
 from main_env import swarm_perception_v0 as sp
 from main_env.errors import CheckpointError, ConfigError
-from main_env.policies.base import make_policy, to_env_action
+from main_env.policies.base import to_env_action
 from main_env.policies.evaluate import evaluate_policies, run_episodes
+from main_env.policies.registry import make_policy
 
 
 @pytest.fixture
@@ -231,7 +232,7 @@ def test_handshake_rule_spans_argmax_and_threshold():
 
 
 def test_bare_names_are_the_shipped_policies_and_unknown_names_list_the_known(cfg):
-    from main_env.policies.base import POLICIES, shipped
+    from main_env.policies.registry import POLICIES, shipped
 
     for kind in ("handshake", "ppo"):
         policy = make_policy(kind)

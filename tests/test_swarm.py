@@ -19,7 +19,8 @@ from main_env.deploy.swarm import (
 )
 from main_env.env.comm import apply_codec
 from main_env.errors import ConfigError
-from main_env.policies.base import make_policy, to_env_action
+from main_env.policies.base import to_env_action
+from main_env.policies.registry import make_policy
 
 
 def _env_run(cfg: SwarmConfig, drop: set[int] = frozenset(), after: int = 0):

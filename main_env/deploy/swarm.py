@@ -149,7 +149,8 @@ def _drone(index: int, cfg: SwarmConfig, ports_in, port_out, out_dir: str) -> No
     from main_env import swarm_perception_v0
     from main_env.env.comm import apply_key_codec
     from main_env.env.perception import Received, fuse, pack_indices
-    from main_env.policies.base import make_policy, to_env_action
+    from main_env.policies.base import to_env_action
+    from main_env.policies.registry import make_policy
 
     torch.set_num_threads(1)
     ctx = zmq.Context()
@@ -300,7 +301,7 @@ def run_swarm(cfg: SwarmConfig, out: str | os.PathLike, drones: int | None = Non
     """Start one process per drone, wait for them, and summarise what they logged into
     ``out``/swarm.json (per-drone segmentations in ``out``/droneI.npy)."""
     from main_env import swarm_perception_v0
-    from main_env.policies.base import make_policy
+    from main_env.policies.registry import make_policy
 
     probe = swarm_perception_v0.parallel_env(**cfg.env_config())
     n = probe.n

@@ -10,9 +10,6 @@ they are bounds, not deployable policies.
 from __future__ import annotations
 
 import itertools
-import re
-from pathlib import Path
-from typing import Any
 
 import numpy as np
 
@@ -135,53 +132,3 @@ class BestSubset(Policy):
             bits[list(best)] = 1
             out[a] = bits
         return out
-
-
-_RANDOM = re.compile(r"^random(\d+)$")
-_ORACLE = re.compile(r"^oracle(\d*)$")
-_BEST = re.compile(r"^bestsubset(\d*)$")
-POLICIES = ("nocomm", "allcomm", "randomK", "oracle[K]", "bestsubset[K]", "handshake[:PATH]",
-            "ppo[:PATH]")
-WEIGHTS_DIR = Path(__file__).parent / "weights"
-SHIPPED = {"ppo": ("ppo-lite", "policy.safetensors"),
-           "handshake": ("handshake-lite", "handshake.safetensors")}
-
-
-def shipped(kind: str) -> Path | None:
-    """The folder of the ``kind`` ("ppo" or "handshake") policy shipped with the package,
-    or None if the installed package has none."""
-    folder, weights = SHIPPED[kind]
-    d = WEIGHTS_DIR / folder
-    return d if (d / weights).exists() else None
-
-
-def make_policy(name: str, env: Any = None) -> Policy:
-    """A policy by name: ``nocomm``, ``allcomm``, ``random1`` (any k), ``oracle``,
-    ``bestsubset``, ``handshake:PATH``, ``ppo:PATH``; bare ``handshake`` and ``ppo`` are
-    the shipped ones."""
-    if name in SHIPPED:
-        d = shipped(name)
-        if d is None:
-            raise ConfigError(f"policy {name!r}: this installation ships no {name} weights "
-                              f"(expected {WEIGHTS_DIR / SHIPPED[name][0]}); give "
-                              f"{name}:PATH")
-        name = f"{name}:{d}"
-    if name == "nocomm":
-        return NoComm()
-    if name == "allcomm":
-        return AllComm()
-    if m := _RANDOM.match(name):
-        return RandomK(int(m.group(1)))
-    if m := _ORACLE.match(name):
-        return Oracle(int(m.group(1) or 1))
-    if m := _BEST.match(name):
-        return BestSubset(int(m.group(1)) if m.group(1) else None)
-    if name.startswith("ppo:"):
-        from main_env.policies.sb3 import PPOPolicy
-
-        return PPOPolicy(name[4:])
-    if name.startswith("handshake:"):
-        from main_env.policies.handshake import HandshakePolicy
-
-        return HandshakePolicy(name[len("handshake:"):])
-    raise ConfigError(f"unknown policy {name!r}; known: {', '.join(POLICIES)}")

@@ -36,7 +36,7 @@ from ray.tune.registry import register_env
 from torch import nn
 
 from main_env.files import atomic_write_json
-from main_env.policies.sb3 import SwarmExtractor
+from main_env.policies.extractor import SwarmExtractor
 
 ENV_NAME = "swarm_perception_v0"
 POLICY = "shared"

@@ -22,16 +22,13 @@ from functools import partial
 from pathlib import Path
 from typing import Any
 
-import gymnasium
 import numpy as np
-import torch
-from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from stable_baselines3.common.vec_env import VecEnv
-from torch import nn
 
 from main_env.errors import CheckpointError, ConfigError
 from main_env.files import check_sha256, read_json
 from main_env.policies.base import Policy
+from main_env.policies.extractor import SwarmExtractor
 
 FORMAT = "main-env-policy"
 VERSION = 1
@@ -176,66 +173,6 @@ class SwarmVecEnv(VecEnv):
     def close(self) -> None:
         for e in self.envs:
             e.close()
-
-
-class SwarmExtractor(BaseFeaturesExtractor):
-    """Features of the Dict observation: a small CNN on ``image`` (is my camera degraded,
-    and where), a shared MLP on each key (LayerNorm first: pooled features have no fixed
-    scale) with its product with the agent's own key (which peer looks like my view),
-    and the budget.
-
-    ``prior_hidden`` > 0 adds a frozen handshake scorer (``HandshakeScorer`` of that
-    width, its weights loaded by ``load_prior``): its logit for each peer joins that
-    peer's input to the shared MLP, so PPO learns when and how many to ask on top of a
-    who-score fit to the oracle's labels. The scorer is part of the policy's weights."""
-
-    def __init__(self, observation_space: gymnasium.spaces.Dict, cnn: int = 16,
-                 key_hidden: int = 32, prior_hidden: int = 0) -> None:
-        img = observation_space["image"].shape
-        self.channels_last = img[-1] == 3
-        peers, key_dim = observation_space["peer_keys"].shape
-        c = 3
-        features = 2 * cnn + peers * key_hidden + key_hidden + 1
-        super().__init__(observation_space, features)
-        self.cnn = nn.Sequential(
-            nn.Conv2d(c, cnn, 5, stride=4, padding=2), nn.ReLU(),
-            nn.Conv2d(cnn, 2 * cnn, 3, stride=2, padding=1), nn.ReLU(),
-            nn.Conv2d(2 * cnn, 2 * cnn, 3, stride=2, padding=1), nn.ReLU(),
-            nn.AdaptiveMaxPool2d(1), nn.Flatten())
-        self.norm = nn.LayerNorm(key_dim)
-        self.own = nn.Sequential(nn.Linear(key_dim, key_hidden), nn.ReLU())
-        self.prior = None
-        if prior_hidden:
-            from main_env.policies.handshake import HandshakeScorer
-
-            self.prior = HandshakeScorer(key_dim, prior_hidden).requires_grad_(False)
-        self.peer = nn.Sequential(nn.Linear(2 * key_dim + (self.prior is not None),
-                                            key_hidden), nn.ReLU())
-
-    def load_prior(self, directory: str | os.PathLike) -> None:
-        """Load (and freeze) the handshake scorer of ``directory`` into ``prior``."""
-        from main_env.policies.handshake import HandshakePolicy
-
-        scorer = HandshakePolicy(directory).model
-        mine = (self.prior.hidden, self.prior.norm.normalized_shape) if self.prior else None
-        if (scorer.hidden, scorer.norm.normalized_shape) != mine:
-            raise CheckpointError(f"{directory}: a scorer of width {scorer.hidden} on keys of "
-                                  f"{scorer.norm.normalized_shape[0]} numbers does not fit "
-                                  f"this extractor (prior width, key shape: {mine})")
-        self.prior.load_state_dict(scorer.state_dict())
-
-    def forward(self, obs: dict) -> torch.Tensor:
-        img = obs["image"].float()
-        if self.channels_last:  # SB3 has already scaled image spaces to [0, 1]
-            img = img.permute(0, 3, 1, 2)
-        own = self.norm(obs["own_key"])
-        peers = self.norm(obs["peer_keys"])
-        pair = [peers, peers * own[:, None]]
-        if self.prior is not None:
-            pair.append(self.prior(obs["own_key"], obs["peer_keys"])[..., None])
-        pair = torch.cat(pair, -1)
-        return torch.cat([self.cnn(img), self.peer(pair).flatten(1), self.own(own),
-                          obs["budget"]], 1)
 
 
 def policy_kwargs(cnn: int = 16, key_hidden: int = 32, prior_hidden: int = 0) -> dict:

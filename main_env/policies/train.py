@@ -71,7 +71,7 @@ def _doc(cfg: PPOConfig) -> dict:
 def _portable_prior(path: str) -> str:
     """The shipped scorer by its name (``--prior handshake``), not by the absolute path of
     the machine that trained the policy; any other folder as given."""
-    from main_env.policies.base import shipped
+    from main_env.policies.registry import shipped
 
     mine = shipped("handshake")
     return "handshake" if mine is not None and Path(path).resolve() == mine.resolve() else path
