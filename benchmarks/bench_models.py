@@ -66,7 +66,7 @@ def bench_timestep(size: str, drones: int = 6, repeats: int = 5,
     fused, source = select()
 
     def decode():
-        return model.decode(fused, skips, source)
+        return model.decode(fused, skips)
 
     stages = {"encode": encode, "align": align, "select": select, "decode": decode}
     out = {"size": size, "smoother": smoother, "threads": torch.get_num_threads(),

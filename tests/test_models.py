@@ -76,7 +76,7 @@ def test_an_identical_peer_is_aligned_onto_itself():
         # Every cell samples a feature equal to its own (itself or an exact duplicate).
         assert torch.allclose(aligned, fa)
         out = m(x, x)
-        assert torch.allclose(out["logits"], m.decode(fa, skips, out["source"]), atol=1e-5)
+        assert torch.allclose(out["logits"], m.decode(fa, skips), atol=1e-5)
 
 
 @pytest.mark.parametrize("switches", ["peer", "reset", "own"])

@@ -9,16 +9,10 @@ import numpy as np
 import pytest
 
 from main_env import swarm_perception_v0
-from main_env.deploy.swarm import (
-    SwarmConfig,
-    decode_features,
-    encode_features,
-    pack_codes,
-    run_swarm,
-    unpack_codes,
-)
+from main_env.deploy.swarm import SwarmConfig, decode_features, encode_features, run_swarm
 from main_env.env.comm import apply_codec
 from main_env.errors import ConfigError
+from main_env.models import switches
 from main_env.policies.base import to_env_action
 from main_env.policies.registry import make_policy
 
@@ -85,9 +79,13 @@ def test_wire_formats_round_trip_as_the_codecs():
         back = decode_features(encode_features(f, codec), codec, tuple(f.shape))
         assert torch.equal(back, apply_codec(f, codec)), codec
     codes = np.random.default_rng(0).integers(0, 4, (3, 5, 7)).astype(np.uint8)
-    blob = pack_codes(codes)
+    blob = switches.to_wire(codes)
     assert len(blob) == -(-codes.size // 4)
-    assert np.array_equal(unpack_codes(blob, codes.shape), codes)
+    assert np.array_equal(switches.from_wire(blob, codes.shape), codes)
+    # the uint8 codes a drone keeps decode back to its exact max-pooling indices
+    x = torch.randn(1, 3, 8, 12)
+    _, idx = torch.nn.functional.max_pool2d(x, 2, return_indices=True)
+    assert torch.equal(switches.unpack(switches.pack(idx[0])), idx[0])
 
 
 def test_bad_swarm_configs_are_clear_errors(tiny_root, tmp_path):

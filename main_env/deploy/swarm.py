@@ -60,21 +60,6 @@ class SwarmConfig:
 
 
 # ---------------------------------------------------------------------- wire format
-def pack_codes(codes: np.ndarray) -> bytes:
-    """uint8 codes 0..3 -> 2 bits each (the environment counts 2 bits per switch)."""
-    flat = codes.reshape(-1).astype(np.uint8)
-    pad = (-flat.size) % 4
-    flat = np.concatenate([flat, np.zeros(pad, np.uint8)]) if pad else flat
-    q = flat.reshape(-1, 4)
-    return (q[:, 0] | (q[:, 1] << 2) | (q[:, 2] << 4) | (q[:, 3] << 6)).astype(np.uint8).tobytes()
-
-
-def unpack_codes(blob: bytes, shape: tuple) -> np.ndarray:
-    b = np.frombuffer(blob, np.uint8)
-    q = np.stack([(b >> s) & 3 for s in (0, 2, 4, 6)], 1).reshape(-1)
-    return q[:int(np.prod(shape))].reshape(shape)
-
-
 def encode_features(f: torch.Tensor, codec: str) -> list[bytes]:
     """Features (K, Hs, Ws) float32 as the codec sends them: frames of bytes."""
     if codec in DTYPES:
@@ -148,7 +133,8 @@ def _drone(index: int, cfg: SwarmConfig, ports_in, port_out, out_dir: str) -> No
 
     from main_env import swarm_perception_v0
     from main_env.env.comm import apply_key_codec
-    from main_env.env.perception import Received, fuse, pack_indices
+    from main_env.env.perception import Received, fuse
+    from main_env.models import switches
     from main_env.policies.base import to_env_action
     from main_env.policies.registry import make_policy
 
@@ -224,11 +210,11 @@ def _drone(index: int, cfg: SwarmConfig, ports_in, port_out, out_dir: str) -> No
             img = torch.from_numpy(image[None]).permute(0, 3, 1, 2).contiguous()
             f, skips = model.encode(img)
             own_key = env.perception.pooled_keys([f[0]], grid)[0]
-            codes = [pack_indices(idx[0]) for idx, _ in skips]
+            codes = [switches.pack(idx[0]) for idx, _ in skips]
             k_ch, hs, ws = f.shape[1:]
             features = encode_features(f[0], cfg.codec)
             if model.cfg.switches == "peer":
-                features += [pack_codes(c) for c in codes]
+                features += [switches.to_wire(c) for c in codes]
             outbox.put(t, {"features": features,
                            "key": [apply_key_codec(own_key, env.config.key_codec)
                                    .astype(key_dtype)
@@ -253,7 +239,7 @@ def _drone(index: int, cfg: SwarmConfig, ports_in, port_out, out_dir: str) -> No
                 fb = decode_features(frames[:n_feat], cfg.codec, (k_ch, hs, ws))[None]
                 peer_codes = None
                 if model.cfg.switches == "peer":
-                    peer_codes = [torch.from_numpy(unpack_codes(blob, c.shape)).long()[None]
+                    peer_codes = [torch.from_numpy(switches.from_wire(blob, c.shape)).long()[None]
                                   for blob, c in zip(frames[n_feat:], codes, strict=True)]
                 received.append((b, fb, peer_codes))
             if received:

@@ -19,7 +19,8 @@ import torch
 from main_env.env.cache import ByteLRU
 from main_env.env.comm import apply_codec
 from main_env.env.world import FrameKey
-from main_env.models.main import MAIN, peer_switches, reset_switches, switch_codes
+from main_env.models import switches
+from main_env.models.main import MAIN
 
 
 class Message(NamedTuple):
@@ -59,34 +60,6 @@ class Received(NamedTuple):
     codes: list | None = None
 
 
-def pack_indices(idx: torch.Tensor) -> np.ndarray:
-    """2x2 max-pool indices (C, h, w) into a (C, 2h, 2w) plane -> uint8 offsets 0..3
-    (8x smaller than the int64 indices; the pooled drone keeps them for its decoder)."""
-    c, h, w = idx.shape
-    width = 2 * w
-    base = torch.from_numpy(_base(h, w)).long()
-    off = idx - base
-    return ((off >= width).to(torch.uint8) * 2 + (off % width).to(torch.uint8)).numpy()
-
-
-def unpack_indices(code: np.ndarray) -> torch.Tensor:
-    c, h, w = code.shape
-    lut = np.array([0, 1, 2 * w, 2 * w + 1], np.int64)
-    return torch.from_numpy(_base(h, w) + lut[code])
-
-
-_BASES: dict = {}
-
-
-def _base(h: int, w: int) -> np.ndarray:
-    """int64 (h, w): flat index of each 2x2 window's top-left input pixel."""
-    if (h, w) not in _BASES:
-        rows = np.arange(h)[:, None] * 2
-        cols = np.arange(w)[None, :] * 2
-        _BASES[(h, w)] = rows * (2 * w) + cols
-    return _BASES[(h, w)]
-
-
 def fuse(model: MAIN, fa: torch.Tensor, own: list, received: list) -> tuple:
     """One receiver's MAIN fusion of what arrived (shared by the environment and the
     distributed swarm runtime, so both compute the same thing).
@@ -95,17 +68,13 @@ def fuse(model: MAIN, fa: torch.Tensor, own: list, received: list) -> tuple:
     size)]; received: a ``Received`` per message, in message order. Returns (fused
     features, skips for the decoder)."""
     aligned = [MAIN.gather(r.features, r.index) for r in received]
-    f, src = MAIN.select(fa, aligned, [r.score for r in received],
-                         [r.nomatch for r in received])
-    if not (src > 0).any():
-        return f, own
+    stacked = None
     if model.cfg.switches == "peer" and received:
         codes = [MAIN.gather_codes(r.codes, r.index) for r in received]
         stacked = [torch.stack([c[k] for c in codes], 1) for k in range(len(own))]
-        return f, peer_switches(own, src, stacked)
-    if model.cfg.switches == "reset":
-        return f, reset_switches(own, src > 0)
-    return f, own
+    f, skips, _ = model.fuse(fa, own, aligned, [r.score for r in received],
+                             [r.nomatch for r in received], stacked)
+    return f, skips
 
 
 class PerceptionService:
@@ -139,7 +108,7 @@ class PerceptionService:
             f, skips = self.model.encode(batch)
             self.counts["encoded"] += len(missing)
             for i, k in enumerate(missing):
-                packed = tuple((pack_indices(idx[i]), tuple(size)) for idx, size in skips)
+                packed = tuple((switches.pack(idx[i]), tuple(size)) for idx, size in skips)
                 entry = (f[i].clone(), packed)
                 self.cache.put(("f", k), entry)
                 out[k] = entry[0]
@@ -152,7 +121,7 @@ class PerceptionService:
             hit = self.cache.get(("f", key))
             if hit is None:  # the cache is too small to hold even one entry
                 return self._encode_skips(key, image_of)
-        return [(unpack_indices(code), size) for code, size in hit[1]]
+        return [(switches.unpack(code), size) for code, size in hit[1]]
 
     def _codes(self, key: FrameKey, image_of) -> list[torch.Tensor]:
         """A sender's local-stage switch codes, per stage int64 (1, C, h, w) offsets 0..3."""
@@ -161,7 +130,7 @@ class PerceptionService:
             self.features([key], image_of)
             hit = self.cache.get(("f", key))
             if hit is None:
-                return [switch_codes(i[None], size) for i, size in
+                return [switches.switch_codes(i[None], size) for i, size in
                         self._encode_skips(key, image_of)]
         return [torch.from_numpy(code).long()[None] for code, _ in hit[1]]
 

@@ -72,6 +72,7 @@ from torch.nn import functional as F
 
 from main_env.errors import ConfigError
 from main_env.models.segnet import BackboneConfig, SegNet, check_images, check_inputs, normalize
+from main_env.models.switches import peer_switches, reset_switches, switch_codes
 
 
 @dataclass(frozen=True)
@@ -546,20 +547,29 @@ class MAIN(nn.Module):
         fused = torch.where(use[:, None], pick, fa)
         return fused, torch.where(use, j + 1, torch.zeros_like(j))
 
-    def decode(self, f: torch.Tensor, skips, source: torch.Tensor | None = None,
-               peer_codes: list[torch.Tensor] | None = None) -> torch.Tensor:
-        """Decode fused features f (B, K, Hs, Ws) with the local encoder's ``skips``.
+    def decode(self, f: torch.Tensor, skips) -> torch.Tensor:
+        """Decode features f (B, K, Hs, Ws) with ``skips`` (as ``fuse`` returns them)."""
+        return self.net.decode(f, skips)
 
-        ``source`` (B, Hs, Ws), as ``select`` returns it, marks the peer-fed cells; there
-        the local pooling switches are replaced (``switches``): by the sampled peers'
-        ``peer_codes`` (per local stage, int64 (B, V, C, h, w) window offsets 0..3, from
-        ``align_codes``; "peer") or by a fixed position ("reset")."""
-        if source is not None and (source > 0).any():
+    def fuse(self, fa: torch.Tensor, skips, aligned: list[torch.Tensor],
+             best: list[torch.Tensor], nomatch: list[torch.Tensor],
+             peer_codes: list[torch.Tensor] | None = None) -> tuple:
+        """MAIN's fusion after alignment, the one path training (``forward``), the
+        environment and the swarm runtime (``env.perception.fuse``) all take: the hard
+        per-cell selection among A's own feature and the ``aligned`` auxiliaries, then,
+        on the peer-fed cells, the pooling switches the decoder will use (``switches``):
+        the sampled peers' ``peer_codes`` (per local stage, int64 (B, V, C, h, w) window
+        offsets, from ``align_codes``; "peer"), a fixed position ("reset"), or A's own.
+
+        Returns (fused features (B, K, Hs, Ws), skips for ``decode``, source (B, Hs, Ws):
+        0 = own, j+1 = auxiliary j)."""
+        fused, source = self.select(fa, aligned, best, nomatch)
+        if (source > 0).any():
             if self.cfg.switches == "reset":
                 skips = reset_switches(skips, source > 0)
             elif self.cfg.switches == "peer" and peer_codes is not None:
                 skips = peer_switches(skips, source, peer_codes)
-        return self.net.decode(f, skips)
+        return fused, skips, source
 
     @staticmethod
     def align_codes(skips, index: torch.Tensor) -> list[torch.Tensor]:
@@ -620,12 +630,12 @@ class MAIN(nn.Module):
             nomatch = torch.where(on, 1.0 - hit, nomatch)
         aligned = self.gather(fb.flatten(0, 1), index)
         split = [t.unflatten(0, (b, v)) for t in (aligned, best, nomatch, logits)]
-        fused, source = self.select(fa, list(split[0].unbind(1)), list(split[1].unbind(1)),
-                                    list(split[2].unbind(1)))
         codes = None
         if self.cfg.switches == "peer":
             codes = [c.unflatten(0, (b, v)) for c in self.align_codes(skb, index)]
-        return {"logits": self.decode(fused, skips, source, codes), "corr_logits": split[3],
+        fused, dec_skips, source = self.fuse(fa, skips, *(list(t.unbind(1))
+                                                          for t in split[:3]), codes)
+        return {"logits": self.decode(fused, dec_skips), "corr_logits": split[3],
                 "source": source}
 
 
@@ -639,49 +649,3 @@ def _argmax_rows(z: torch.Tensor, grid: tuple[int, int]) -> tuple[torch.Tensor, 
     top, ry = view.amax(-1).max(-1)  # (...,)
     row = torch.gather(view, -2, ry[..., None, None].expand(*ry.shape, 1, wb)).squeeze(-2)
     return top, ry * wb + row.argmax(-1)
-
-
-def switch_codes(idx: torch.Tensor, size) -> torch.Tensor:
-    """2x2 max-pool indices (..., h, w) into an input of ``size`` -> the window offset of
-    each maximum, int64 0..3 (0 top-left, 1 top-right, 2 bottom-left, 3 bottom-right)."""
-    h, w = idx.shape[-2:]
-    width = size[-1]
-    base = _window_base(h, w, width, idx.device)
-    off = idx - base
-    return (off >= width).long() * 2 + off % width
-
-
-def _window_base(h: int, w: int, width: int, device) -> torch.Tensor:
-    ys = torch.arange(h, device=device).view(h, 1) * 2
-    xs = torch.arange(w, device=device).view(1, w) * 2
-    return ys * width + xs
-
-
-def peer_switches(skips: list, source: torch.Tensor, codes: list[torch.Tensor]) -> list:
-    """``skips`` with the switches of peer-fed cells (``source`` > 0: aux source - 1)
-    taken from that peer's sampled ``codes`` (per stage (B, V, C, h, w))."""
-    out = []
-    for (idx, size), peer in zip(skips, codes, strict=True):
-        h, w = idx.shape[-2:]
-        src = F.interpolate(source[:, None].float(), size=(h, w), mode="nearest").long()
-        j = (src - 1).clamp_min(0)[:, None].expand(-1, 1, peer.shape[2], -1, -1)
-        chosen = torch.gather(peer, 1, j).squeeze(1)
-        lut = torch.tensor([0, 1, size[-1], size[-1] + 1], device=idx.device)
-        peer_idx = _window_base(h, w, size[-1], idx.device) + lut[chosen]
-        out.append((torch.where(src > 0, peer_idx, idx), size))
-    return out
-
-
-def reset_switches(skips: list, cells: torch.Tensor) -> list:
-    """``skips`` (the local encoder's (indices, input size) per pooling stage) with the
-    indices of ``cells`` (B, Hs, Ws) bool, on the feature grid, set to the top-left of
-    each pooling window, so unpooling there places values at a fixed position."""
-    out = []
-    for idx, size in skips:
-        h, w = idx.shape[-2:]
-        here = F.interpolate(cells[:, None].float(), size=(h, w), mode="nearest") > 0.5
-        ys = torch.arange(h, device=idx.device).view(h, 1) * 2
-        xs = torch.arange(w, device=idx.device).view(1, w) * 2
-        fixed = (ys * size[-1] + xs).expand_as(idx)
-        out.append((torch.where(here, fixed, idx), size))
-    return out
