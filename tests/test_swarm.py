@@ -7,6 +7,9 @@ import json
 
 import numpy as np
 import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from main_env import swarm_perception_v0
 from main_env.deploy.swarm import SwarmConfig, decode_features, encode_features, run_swarm
@@ -98,3 +101,48 @@ def test_bad_swarm_configs_are_clear_errors(tiny_root, tmp_path):
     with pytest.raises(ConfigError, match="nocomm"):
         run_swarm(SwarmConfig(data=str(tiny_root), policy="telepathy"), tmp_path / "d")
     assert not (tmp_path / "c").exists() and not (tmp_path / "d").exists()
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.lists(st.binary(max_size=600), max_size=6), st.sampled_from(["fp32", "fp16", "int8"]),
+       st.booleans())
+def test_the_receive_path_refuses_malformed_frames_without_crashing(frames, codec, peer):
+    # Whatever arrives, a drone either decodes exactly what a codec sends or raises the
+    # one error it counts and drops (never another exception, never a hang).
+    from main_env.deploy.swarm import decode_message, parse_request
+    from main_env.env.comm import WireError
+
+    shape, code_shapes = (4, 3, 5), ([(2, 6, 10), (4, 3, 5)] if peer else [])
+    try:
+        f, codes = decode_message(frames, codec, shape, code_shapes)
+    except WireError:
+        pass
+    else:
+        assert f.shape == shape and f.dtype == torch.float32
+        assert [c.shape for c in codes] == code_shapes
+    request = parse_request(frames)
+    assert request is None or (request[2] in (b"key", b"feat") and request[3] >= 0)
+
+
+def test_a_codec_message_is_its_frames_and_the_frames_are_checked():
+    from main_env.env.comm import Codec, WireError, feature_bytes, key_bytes
+
+    torch.manual_seed(0)
+    f = torch.randn(8, 4, 4)
+    for name in ("fp32", "fp16", "int8"):
+        c = Codec(name)
+        frames = c.encode(f)
+        assert c.message_bytes(tuple(f.shape)) == feature_bytes(8, 4, 4, name) == (
+            32 + sum(len(x) for x in frames))  # the bytes charged are the bytes sent
+        assert torch.equal(c.decode(frames, tuple(f.shape)), c.apply(f))
+        with pytest.raises(WireError, match="bytes, expected"):
+            c.decode([frames[0][:-1], *frames[1:]], tuple(f.shape))  # truncated
+        with pytest.raises(WireError, match="frames, expected"):
+            c.decode(frames + [b"x"], tuple(f.shape))
+        key = torch.randn(1, 1, 32)
+        assert c.message_bytes((1, 1, 32)) == key_bytes(32, name) == 32 + sum(
+            len(x) for x in c.encode(key))
+    bad = Codec("int8").encode(f)
+    bad[2] = np.full(8, np.nan, np.float32).tobytes()
+    with pytest.raises(WireError, match="non-finite"):
+        Codec("int8").decode(bad, tuple(f.shape))

@@ -33,11 +33,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from main_env.env.comm import dequantize_int8, quantize_int8
+from main_env.env.comm import Codec, WireError
 from main_env.errors import ConfigError
-
-#: Wire names of the codecs (the environment's ``codec`` values).
-DTYPES = {"fp32": np.float32, "fp16": np.float16}
 
 
 @dataclass(frozen=True)
@@ -62,24 +59,32 @@ class SwarmConfig:
 # ---------------------------------------------------------------------- wire format
 def encode_features(f: torch.Tensor, codec: str) -> list[bytes]:
     """Features (K, Hs, Ws) float32 as the codec sends them: frames of bytes."""
-    if codec in DTYPES:
-        return [f.numpy().astype(DTYPES[codec]).tobytes()]
-    if codec == "int8":  # per-channel affine: comm's quantiser, as apply_codec rounds
-        q, lo, scale = quantize_int8(f)
-        return [q.numpy().tobytes(), lo.numpy().tobytes(), scale.numpy().tobytes()]
-    raise ConfigError(f"unknown codec {codec!r}; expected fp32, fp16 or int8")
+    return Codec(codec).encode(f)
 
 
 def decode_features(frames: list[bytes], codec: str, shape: tuple) -> torch.Tensor:
-    """The receiver's float32 features; equal to ``comm.apply_codec`` of the sent ones."""
-    if codec in DTYPES:
-        x = np.frombuffer(frames[0], DTYPES[codec]).reshape(shape)
-        return torch.from_numpy(x.astype(np.float32))
-    k = shape[0]
-    q = torch.from_numpy(np.frombuffer(frames[0], np.uint8).reshape(k, -1).copy())
-    lo = torch.from_numpy(np.frombuffer(frames[1], np.float32).reshape(k, 1).copy())
-    scale = torch.from_numpy(np.frombuffer(frames[2], np.float32).reshape(k, 1).copy())
-    return dequantize_int8(q, lo, scale).view(shape)
+    """The receiver's float32 features; equal to ``comm.apply_codec`` of the sent ones.
+    A malformed message raises ``WireError``."""
+    return Codec(codec).decode(frames, shape)
+
+
+def decode_message(frames: list[bytes], codec: str, shape: tuple, code_shapes: list
+                   ) -> tuple[torch.Tensor, list[np.ndarray]]:
+    """A feature reply: the features, then (``code_shapes`` given) one 2-bit frame of
+    switch codes per local stage. Every frame is checked; WireError otherwise."""
+    from main_env.models import switches
+
+    n = len(Codec(codec).frame_lengths(shape))
+    if len(frames) != n + len(code_shapes):
+        raise WireError(f"feature reply has {len(frames)} frames, expected "
+                        f"{n + len(code_shapes)}")
+    for i, (blob, s) in enumerate(zip(frames[n:], code_shapes, strict=True)):
+        if len(blob) != -(-int(np.prod(s)) // 4):  # 2 bits per switch
+            raise WireError(f"switch frame {i} holds {len(blob)} bytes, expected "
+                            f"{-(-int(np.prod(s)) // 4)}")
+    codes = [switches.from_wire(blob, s) for blob, s in zip(frames[n:], code_shapes,
+                                                           strict=True)]
+    return decode_features(frames[:n], codec, shape), codes
 
 
 # ---------------------------------------------------------------------- one drone
@@ -101,6 +106,18 @@ class _Outbox:
             return self.items.get(t)
 
 
+def parse_request(msg: list[bytes]) -> tuple[bytes, bytes, bytes, int] | None:
+    """A ROUTER's request [peer identity, request id, kind, timestep] checked field by
+    field, or None (wrong frame count, unknown kind, a timestep that is not a small
+    non-negative integer)."""
+    if len(msg) != 4 or msg[2] not in (b"key", b"feat") or len(msg[1]) > 32:
+        return None
+    t = msg[3]
+    if not (0 < len(t) <= 9 and t.isdigit()):
+        return None
+    return msg[0], msg[1], msg[2], int(t)
+
+
 def _serve(sock, outbox: _Outbox, stop: threading.Event, stats: dict) -> None:
     """Answer [request id, kind, t] with what the outbox holds for t (waits for it)."""
     import zmq
@@ -114,8 +131,13 @@ def _serve(sock, outbox: _Outbox, stop: threading.Event, stats: dict) -> None:
                     break
         keep = []
         for msg in pending:
-            ident, rid, kind, t = msg
-            item = outbox.get(int(t))
+            request = parse_request(msg)
+            if request is None:  # not [id, request id, b"key"|b"feat", t]: dropped
+                with stats["lock"]:
+                    stats["malformed_requests"] += 1
+                continue
+            ident, rid, kind, t = request
+            item = outbox.get(t)
             if item is None:
                 keep.append(msg)
                 continue
@@ -132,7 +154,6 @@ def _drone(index: int, cfg: SwarmConfig, ports_in, port_out, out_dir: str) -> No
     import zmq
 
     from main_env import swarm_perception_v0
-    from main_env.env.comm import apply_key_codec
     from main_env.env.perception import Received, fuse
     from main_env.models import switches
     from main_env.policies.base import to_env_action
@@ -166,7 +187,8 @@ def _drone(index: int, cfg: SwarmConfig, ports_in, port_out, out_dir: str) -> No
         s.connect(f"tcp://{cfg.host}:{ports[b]}")
         clients[b] = s
     outbox, stop = _Outbox(), threading.Event()
-    stats = {"lock": threading.Lock(), "bytes_sent": 0, "answered": 0}
+    stats = {"lock": threading.Lock(), "bytes_sent": 0, "answered": 0,
+             "malformed_requests": 0}
     thread = threading.Thread(target=_serve, args=(server, outbox, stop, stats), daemon=True)
     thread.start()
     rid = 0
@@ -200,7 +222,7 @@ def _drone(index: int, cfg: SwarmConfig, ports_in, port_out, out_dir: str) -> No
     log, preds = [], []
     world = env.world
     t0 = world.t0
-    key_dtype = DTYPES.get(env.config.key_codec, np.float32)
+    key_codec = Codec(env.config.key_codec)
     with torch.no_grad():
         for step in range(world.length):  # steps, or fewer where the episode is shorter
             t = t0 + step
@@ -215,16 +237,20 @@ def _drone(index: int, cfg: SwarmConfig, ports_in, port_out, out_dir: str) -> No
             features = encode_features(f[0], cfg.codec)
             if model.cfg.switches == "peer":
                 features += [switches.to_wire(c) for c in codes]
+            key_shape = (1, 1, own_key.size)  # a key is one channel of D numbers
             outbox.put(t, {"features": features,
-                           "key": [apply_key_codec(own_key, env.config.key_codec)
-                                   .astype(key_dtype)
-                                   .tobytes()]})
+                           "key": key_codec.encode(torch.from_numpy(own_key).view(key_shape))})
             # Handshake: every peer's key, as the environment's observation holds them.
             keys = ask(peers, b"key", t)
             heard = np.zeros((len(peers), own_key.size), np.float32)
+            malformed = []
             for k, b in enumerate(peers):
                 if b in keys:
-                    heard[k] = np.frombuffer(keys[b][0][0], key_dtype).astype(np.float32)
+                    try:
+                        heard[k] = key_codec.decode(keys[b][0], key_shape).view(-1).numpy()
+                    except WireError:
+                        malformed.append(b)
+                        del keys[b]
             obs = {"image": image.copy(), "peer_keys": heard, "own_key": own_key.copy(),
                    "budget": np.ones(1, np.float32)}
             bits = np.asarray(policy.act_all({agent: obs})[agent], np.int64)
@@ -233,15 +259,18 @@ def _drone(index: int, cfg: SwarmConfig, ports_in, port_out, out_dir: str) -> No
             replies = ask(want, b"feat", t)
             received = []
             fa = f
+            peer = model.cfg.switches == "peer"
             for b in sorted(replies):  # the environment's message order
                 frames, _ = replies[b]
-                n_feat = 1 if cfg.codec in DTYPES else 3
-                fb = decode_features(frames[:n_feat], cfg.codec, (k_ch, hs, ws))[None]
-                peer_codes = None
-                if model.cfg.switches == "peer":
-                    peer_codes = [torch.from_numpy(switches.from_wire(blob, c.shape)).long()[None]
-                                  for blob, c in zip(frames[n_feat:], codes, strict=True)]
-                received.append((b, fb, peer_codes))
+                try:  # a malformed reply is dropped and counted, never fused
+                    fb, blobs = decode_message(frames, cfg.codec, (k_ch, hs, ws),
+                                               [c.shape for c in codes] if peer else [])
+                except WireError:
+                    malformed.append(b)
+                    continue
+                peer_codes = ([torch.from_numpy(c).long()[None] for c in blobs] if peer
+                              else None)
+                received.append((b, fb[None], peer_codes))
             if received:
                 index_, best, nomatch, _ = model.match(fa.expand(len(received), -1, -1, -1),
                                                        torch.cat([r[1] for r in received]),
@@ -258,6 +287,7 @@ def _drone(index: int, cfg: SwarmConfig, ports_in, port_out, out_dir: str) -> No
                 "t": int(t), "action": np.asarray(action).tolist(), "asked": want,
                 "received": sorted(replies), "timed_out": sorted(set(want) - set(replies)),
                 "keys_missing": sorted(set(peers) - set(keys)),
+                "malformed": sorted(malformed),
                 "bytes_received": int(sum(len(x) for fr, _ in keys.values() for x in fr)
                                       + sum(len(x) for fr, _ in replies.values() for x in fr)),
                 "feature_bytes_received": int(sum(len(x) for fr, _ in replies.values()
@@ -272,10 +302,11 @@ def _drone(index: int, cfg: SwarmConfig, ports_in, port_out, out_dir: str) -> No
     out = Path(out_dir)
     np.save(out / f"drone{index}.npy", np.stack(preds))
     with stats["lock"]:
-        sent = stats["bytes_sent"]
+        sent, bad_requests = stats["bytes_sent"], stats["malformed_requests"]
     (out / f"drone{index}.json").write_text(json.dumps(
         {"drone": index, "degraded": index in world.degraded, "steps": log,
-         "bytes_sent": sent, "episode": world.episode.name, "t0": int(t0)}))
+         "bytes_sent": sent, "malformed_requests": bad_requests,
+         "episode": world.episode.name, "t0": int(t0)}))
     for s in clients.values():
         s.close()
     server.close()

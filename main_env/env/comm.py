@@ -50,15 +50,9 @@ class LinkConfig:
                 raise ConfigError(f"{name} must be >= 0 bytes or None, got {v}")
 
 
-def _bits(codec: str) -> int:
-    return {"fp32": 32, "fp16": 16, "int8": 8}[codec]
-
-
 def feature_bytes(channels: int, height: int, width: int, codec: str) -> int:
-    """Bytes of one feature-map message."""
-    payload = channels * height * width * _bits(codec) // 8
-    side = channels * 2 * 4 if codec == "int8" else 0  # per-channel scale and offset (fp32)
-    return HEADER_BYTES + payload + side
+    """Bytes of one feature-map message (int8: a scale and offset per channel)."""
+    return Codec(codec).message_bytes((channels, height, width))
 
 
 def switch_bytes(stages: list[tuple[int, int, int]]) -> int:
@@ -71,8 +65,7 @@ def switch_bytes(stages: list[tuple[int, int, int]]) -> int:
 def key_bytes(key_dim: int, codec: str) -> int:
     """Bytes of one key (handshake) message: int8 adds its key's scale and offset (fp32),
     as a feature message adds its channels'."""
-    side = 2 * 4 if codec == "int8" else 0
-    return HEADER_BYTES + key_dim * _bits(codec) // 8 + side
+    return Codec(codec).message_bytes((1, 1, key_dim))
 
 
 def apply_codec(x: torch.Tensor, codec: str) -> torch.Tensor:
@@ -105,6 +98,71 @@ def quantize_int8(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Te
 def dequantize_int8(q: torch.Tensor, lo: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
     """float32 (..., C, H*W) values of ``quantize_int8``'s codes."""
     return q.float() * scale + lo
+
+
+class WireError(ValueError):
+    """A received frame that is not what its codec sends (count, length or a non-finite
+    int8 range): the receiver drops the message and counts it, never crashes."""
+
+
+_DTYPES = {"fp32": np.float32, "fp16": np.float16}
+
+
+@dataclass(frozen=True)
+class Codec:
+    """One wire format: what a message of a float32 tensor (C, H, W) is on the wire
+    (``encode``: frames of bytes), what the receiver gets back (``decode``, which checks
+    every frame), and its size. The simulated link applies ``apply`` (equal to
+    decode(encode(x))) and charges ``message_bytes``; the swarm runtime sends the same
+    frames. A key of D numbers travels as shape (1, 1, D): int8 keys carry one range."""
+
+    name: str
+
+    def __post_init__(self) -> None:
+        if self.name not in CODECS:
+            raise ConfigError(f"unknown codec {self.name!r}; expected one of {CODECS}")
+
+    def encode(self, x: torch.Tensor) -> list[bytes]:
+        if self.name in _DTYPES:
+            return [x.detach().numpy().astype(_DTYPES[self.name]).tobytes()]
+        q, lo, scale = quantize_int8(x)
+        return [q.numpy().tobytes(), lo.numpy().tobytes(), scale.numpy().tobytes()]
+
+    def decode(self, frames: list[bytes], shape: tuple[int, int, int]) -> torch.Tensor:
+        """float32 ``shape`` from ``encode``'s frames; WireError names what is wrong."""
+        c, h, w = shape
+        want = self.frame_lengths(shape)
+        if len(frames) != len(want):
+            raise WireError(f"{self.name} message has {len(frames)} frames, expected "
+                            f"{len(want)}")
+        for i, (f, n) in enumerate(zip(frames, want, strict=True)):
+            if len(f) != n:
+                raise WireError(f"{self.name} frame {i} holds {len(f)} bytes, expected {n}")
+        if self.name in _DTYPES:
+            x = np.frombuffer(frames[0], _DTYPES[self.name]).reshape(shape)
+            return torch.from_numpy(x.astype(np.float32))
+        lo = np.frombuffer(frames[1], np.float32).reshape(c, 1)
+        scale = np.frombuffer(frames[2], np.float32).reshape(c, 1)
+        if not (np.isfinite(lo).all() and np.isfinite(scale).all() and (scale >= 0).all()):
+            raise WireError("int8 message with a non-finite or negative range")
+        q = torch.from_numpy(np.frombuffer(frames[0], np.uint8).reshape(c, h * w).copy())
+        return dequantize_int8(q, torch.from_numpy(lo.copy()),
+                               torch.from_numpy(scale.copy())).view(shape)
+
+    def frame_lengths(self, shape: tuple[int, int, int]) -> list[int]:
+        c, h, w = shape
+        if self.name in _DTYPES:
+            return [c * h * w * np.dtype(_DTYPES[self.name]).itemsize]
+        return [c * h * w, 4 * c, 4 * c]  # codes, then per-channel offset and scale
+
+    def message_bytes(self, shape: tuple[int, int, int]) -> int:
+        """Bytes of one message: the frames plus the fixed header."""
+        return HEADER_BYTES + sum(self.frame_lengths(shape))
+
+    def apply(self, x: torch.Tensor) -> torch.Tensor:
+        """What the receiver gets for ``x`` (..., C, H, W): decode(encode(x)), computed in
+        place of the round trip (tests/test_swarm.py checks they are equal)."""
+        return apply_codec(x, self.name)
 
 
 def apply_key_codec(keys: np.ndarray, codec: str) -> np.ndarray:
