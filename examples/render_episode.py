@@ -9,7 +9,7 @@ import argparse
 
 from main_env import swarm_perception_v0
 from main_env.env.video import write_video
-from main_env.policies.base import to_env_action
+from main_env.policies.base import policy_actions, reset_policy, to_env_action
 from main_env.policies.registry import make_policy
 
 parser = argparse.ArgumentParser(description=__doc__,
@@ -25,10 +25,10 @@ env = swarm_perception_v0.parallel_env(data=args.data, split="test",
                                        max_cycles=args.max_cycles, render_mode="rgb_array")
 policy = make_policy(args.policy, env)
 obs, infos = env.reset(seed=args.seed)
-policy.reset(env, seed=args.seed)
+reset_policy(policy, env, seed=args.seed)
 frames = []
 while env.agents:
-    bits = policy.act_all(obs, infos)
+    bits = policy_actions(policy, obs, infos)
     obs, rewards, terms, truncs, infos = env.step({a: to_env_action(env, b)
                                                    for a, b in bits.items()})
     frames.append(env.render())

@@ -26,7 +26,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     from main_env.data.store import Dataset
     from main_env.data.view import timestep_picture
     from main_env.files import atomic_write_bytes
-    from main_env.policies.base import to_env_action
+    from main_env.policies.base import policy_actions, reset_policy, to_env_action
     from main_env.policies.evaluate import evaluate_policies, markdown, pareto_png
     from main_env.policies.registry import make_policy, shipped
 
@@ -55,8 +55,8 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     policy = make_policy(names[-1] if ppo is not None else "allcomm")
     env.render_caption = names[-1] if ppo is not None else "allcomm"
     obs, infos = env.reset(seed=args.seed)
-    policy.reset(env, seed=args.seed)
-    bits = policy.act_all(obs, infos)
+    reset_policy(policy, env, seed=args.seed)
+    bits = policy_actions(policy, obs, infos)
     env.step({a: to_env_action(env, np.asarray(b)) for a, b in bits.items()})
     _write_png(out / "mosaic.png", env.render())
     print(f"demo finished in {time.perf_counter() - t0:.1f} s; wrote {out / 'mosaic.png'}, "
@@ -280,7 +280,7 @@ def _cmd_env_render(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if out.suffix.lower() not in (".mp4", ".gif"):
         raise ConfigError(f"--out {out} must end in .mp4 or .gif")
-    from main_env.policies.base import to_env_action
+    from main_env.policies.base import policy_actions, reset_policy, to_env_action
     from main_env.policies.registry import make_policy
 
     policy = make_policy(args.policy)
@@ -288,12 +288,12 @@ def _cmd_env_render(args: argparse.Namespace) -> int:
                          max_cycles=args.max_cycles)
     env.render_caption = args.policy
     obs, infos = env.reset(seed=args.seed)
-    policy.reset(env, seed=args.seed)
+    reset_policy(policy, env, seed=args.seed)
     frames = []
     total = env.world.length
     with tqdm(total=total, desc="render", unit="step", disable=args.quiet) as bar:
         while env.agents:
-            bits = policy.act_all(obs, infos)
+            bits = policy_actions(policy, obs, infos)
             obs, _, _, _, infos = env.step(
                 {a: to_env_action(env, np.asarray(b)) for a, b in bits.items()})
             frames.append(env.render())

@@ -10,7 +10,7 @@ import pytest
 
 from main_env import swarm_perception_v0 as sp
 from main_env.errors import CheckpointError, ConfigError
-from main_env.policies.base import to_env_action
+from main_env.policies.base import policy_actions, reset_policy, to_env_action
 from main_env.policies.evaluate import evaluate_policies, run_episodes
 from main_env.policies.registry import make_policy
 
@@ -39,8 +39,8 @@ def test_best_subset_is_the_per_step_upper_bound(cfg):
     env = sp.parallel_env(**cfg, degraded_agents=1, lambda_bytes=0.5)
     obs, _ = env.reset(seed=1)
     best = make_policy("bestsubset")
-    best.reset(env)
-    chosen = best.act_all(obs)
+    reset_policy(best, env)
+    chosen = policy_actions(best, obs)
     subsets = [(), (0,), (1,), (0, 1)]
     table = env.subset_rewards(list(obs), subsets)
     _, rew, _, _, _ = env.step(chosen)
@@ -285,3 +285,38 @@ def test_ppo_over_a_frozen_handshake_prior(cfg, tmp_path):
     with pytest.raises(CheckpointError, match="no handshake scorer"):
         train_ppo(PPOConfig(**{**pc.__dict__, "prior": str(tmp_path)}), tmp_path / "run2",
                   progress=False)
+
+
+def test_a_deployable_policy_sees_only_its_own_view(cfg):
+    """What evaluation hands a deployable policy: an AgentView (no environment, no ground
+    truth) and, per agent, its own link record; a privileged one gets the truth handle."""
+    from main_env.policies.base import OWN_INFO, AgentView, GroundTruth, Policy
+
+    seen = {"views": [], "infos": []}
+
+    class Spy(Policy):
+        name = "spy"
+
+        def reset(self, env, seed=None):
+            super().reset(env, seed)
+            seen["views"].append(env)
+
+        def act_all(self, obs, infos=None):
+            seen["infos"].append(infos)
+            return {a: np.ones(self.n - 1, np.int64) for a in obs}
+
+    env = sp.parallel_env(**{**cfg, "max_cycles": 3})
+    run_episodes(Spy(), env, episodes=1, seed=0)
+    view = seen["views"][0]
+    assert type(view) is AgentView
+    assert not any(hasattr(view, k) for k in ("peer_coverage", "subset_rewards", "world",
+                                              "perception", "step", "_truth"))
+    assert all(v is not env for v in vars(view).values())
+    first, *stepped = seen["infos"]
+    assert stepped and all(info == {} for info in first.values())  # not even "degraded"
+    for infos in stepped:  # every later step: the last step's own records
+        for info in infos.values():
+            assert set(info) <= set(OWN_INFO) and "requested" in info
+    oracle = make_policy("oracle")
+    run_episodes(oracle, env, episodes=1, seed=0)
+    assert isinstance(oracle.env, GroundTruth)

@@ -16,7 +16,7 @@ from main_env.deploy.swarm import SwarmConfig, decode_features, encode_features,
 from main_env.env.comm import apply_codec
 from main_env.errors import ConfigError
 from main_env.models import switches
-from main_env.policies.base import to_env_action
+from main_env.policies.base import policy_actions, reset_policy, to_env_action
 from main_env.policies.registry import make_policy
 
 
@@ -26,10 +26,10 @@ def _env_run(cfg: SwarmConfig, drop: set[int] = frozenset(), after: int = 0):
     env = swarm_perception_v0.parallel_env(**cfg.env_config())
     obs, infos = env.reset(seed=cfg.seed)
     policy = make_policy(cfg.policy, env)
-    policy.reset(env, seed=cfg.seed)
+    reset_policy(policy, env, seed=cfg.seed)
     preds, step = [], 0
     while env.agents:
-        acts = policy.act_all(obs, infos)
+        acts = policy_actions(policy, obs, infos)
         obs, _, _, _, infos = env.step({a: to_env_action(env, b) for a, b in acts.items()})
         jobs = env._last["jobs"]
         if step >= after:

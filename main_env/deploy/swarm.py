@@ -156,7 +156,7 @@ def _drone(index: int, cfg: SwarmConfig, ports_in, port_out, out_dir: str) -> No
     from main_env import swarm_perception_v0
     from main_env.env.perception import Received, fuse
     from main_env.models import switches
-    from main_env.policies.base import to_env_action
+    from main_env.policies.base import reset_policy, to_env_action
     from main_env.policies.registry import make_policy
 
     torch.set_num_threads(1)
@@ -178,7 +178,7 @@ def _drone(index: int, cfg: SwarmConfig, ports_in, port_out, out_dir: str) -> No
     if policy.privileged:
         raise ConfigError(f"policy {cfg.policy!r} reads ground truth; a deployed drone "
                           f"can only run a deployable policy")
-    policy.reset(env, seed=cfg.seed)
+    reset_policy(policy, env, seed=cfg.seed)  # an AgentView: nothing privileged
     peers = env.peer_order(agent)
     clients = {}
     for b in peers:

@@ -2,9 +2,17 @@
 
 Every policy emits request bits int64 (N-1,) in the environment's peer order
 (``env.peer_order(agent)``); ``to_env_action`` converts them for a ``single_request``
-environment (the first requested peer, 0 for nobody). Privileged policies (Oracle,
-BestSubset) read ground truth through the environment and say so in ``privileged``:
-they are bounds, not deployable policies.
+environment (the first requested peer, 0 for nobody).
+
+The privileged boundary is enforced by what a policy is handed, not by a flag it keeps:
+``reset_policy`` gives a deployable policy an ``AgentView`` (the swarm's size, peer
+order, spaces and link sizes: what a drone knows before it flies) and ``policy_actions``
+gives it each agent's observation and that agent's own link record only (``OWN_INFO``:
+what it asked, was granted and received, its bytes; never coverage, the oracle's peers
+or whether it is degraded). Privileged policies (Oracle, BestSubset: bounds, not
+deployable) get a ``GroundTruth`` handle instead, with the environment's coverage and
+subset rewards for the current step. Evaluation, the demo, ``env render`` and the swarm
+runtime all call through these two functions.
 """
 
 from __future__ import annotations
@@ -15,6 +23,70 @@ import numpy as np
 
 from main_env.errors import ConfigError
 
+#: The infos entries a deployable policy sees, each agent its own: its link record.
+OWN_INFO = ("requested", "granted", "delivered", "bytes_received", "feature_bytes_received",
+            "bytes_sent", "bytes_lost")
+
+
+class AgentView:
+    """What a deployed drone knows of the swarm it flies in, and all a deployable policy's
+    ``reset`` receives: N, the key size, each agent's peer order, the spaces, whether
+    actions are single requests, the message sizes and the per-agent budget."""
+
+    def __init__(self, env) -> None:
+        self.n = env.n
+        self.key_dim = env.key_dim
+        self.possible_agents = list(env.possible_agents)
+        self.single_request = bool(env.config.single_request)
+        self.message_bytes = env.message_bytes
+        self.key_message_bytes = env.key_message_bytes
+        self.bandwidth_budget = env.config.bandwidth_budget
+        a = self.possible_agents[0]
+        self._spaces = (env.observation_space(a), env.action_space(a))
+        self._peers = {a: list(env.peer_order(a)) for a in self.possible_agents}
+
+    def peer_order(self, agent: str) -> list[int]:
+        return list(self._peers[agent])
+
+    def observation_space(self, agent: str):
+        return self._spaces[0]
+
+    def action_space(self, agent: str):
+        return self._spaces[1]
+
+
+class GroundTruth(AgentView):
+    """The privileged handle (Oracle, BestSubset): an ``AgentView`` plus the
+    environment's ground truth for the current step."""
+
+    def __init__(self, env) -> None:
+        super().__init__(env)
+        self._truth = env
+
+    def peer_coverage(self) -> np.ndarray:
+        """float32 (N, N-1): share of each degraded agent's cells each peer covers."""
+        return self._truth.peer_coverage()
+
+    def subset_rewards(self, agents: list[str], subsets: list[tuple[int, ...]]) -> dict:
+        """Per agent, the reward each request subset would give this step."""
+        return self._truth.subset_rewards(agents, subsets)
+
+
+def reset_policy(policy: Policy, env, seed: int | None = None) -> None:
+    """``policy.reset`` with what it may know: a ``GroundTruth`` handle for a privileged
+    policy, an ``AgentView`` otherwise."""
+    policy.reset(GroundTruth(env) if policy.privileged else AgentView(env), seed)
+
+
+def policy_actions(policy: Policy, obs: dict, infos: dict | None = None) -> dict:
+    """``policy.act_all`` with what it may see: each agent's observation and, for a
+    deployable policy, that agent's own ``OWN_INFO`` entries of the last step's infos
+    (a privileged policy gets the infos whole)."""
+    infos = infos or {}
+    if not policy.privileged:
+        infos = {a: {k: i[k] for k in OWN_INFO if k in i} for a, i in infos.items()}
+    return policy.act_all(obs, infos)
+
 
 class Policy:
     """Maps observations to request bits. Subclasses implement ``act`` (one agent) or
@@ -24,7 +96,8 @@ class Policy:
     privileged = False
 
     def reset(self, env, seed: int | None = None) -> None:
-        """Called after each ``env.reset``; ``env`` is the (unwrapped) environment."""
+        """Called after each ``env.reset`` (through ``reset_policy``): ``env`` is an
+        ``AgentView``, or for a privileged policy a ``GroundTruth`` handle."""
         self.env = env
         self.n = env.n
 

@@ -23,7 +23,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from main_env.files import atomic_write_bytes, atomic_write_json
-from main_env.policies.base import to_env_action
+from main_env.policies.base import policy_actions, reset_policy, to_env_action
 from main_env.policies.registry import make_policy
 
 METRICS = ("miou_degraded", "gain_degraded", "miou_all", "mb_per_agent_step",
@@ -36,9 +36,9 @@ def run_episodes(policy, env, episodes: int, seed: int) -> dict:
             "clean_ask": []}
     for e in range(episodes):
         obs, infos = env.reset(seed=seed * 1000 + e)
-        policy.reset(env, seed=seed * 1000 + e)
+        reset_policy(policy, env, seed=seed * 1000 + e)
         while env.agents:
-            bits = policy.act_all(obs, infos)
+            bits = policy_actions(policy, obs, infos)
             obs, _, _, _, infos = env.step({a: to_env_action(env, b) for a, b in bits.items()})
             for info in infos.values():
                 sums["all"].append(info["miou"])

@@ -32,7 +32,7 @@ from tqdm.auto import tqdm
 
 from main_env.errors import CheckpointError, ConfigError
 from main_env.files import atomic_write_json, check_sha256, sha256_file
-from main_env.policies.base import NoComm, Policy
+from main_env.policies.base import NoComm, Policy, policy_actions, reset_policy
 
 FORMAT = "main-env-handshake"
 
@@ -88,9 +88,9 @@ def collect(env, episodes: int, seed: int, progress: bool = True):
     bar = tqdm(total=episodes, desc="handshake data", unit="episode", disable=not progress)
     for e in range(episodes):
         obs, infos = env.reset(seed=seed * 100_000 + e)
-        policy.reset(env)
+        reset_policy(policy, env)
         while env.agents:
-            acts = policy.act_all(obs)
+            acts = policy_actions(policy, obs)
             before = obs
             obs, _, _, _, infos = env.step(acts)
             for a, info in infos.items():
