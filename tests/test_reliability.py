@@ -31,15 +31,16 @@ CLI = [sys.executable, "-c", "import sys; from main_env.cli import main; sys.exi
 # ----------------------------------------------------------------- bounded memory
 @pytest.mark.slow
 def test_soak_memory_and_caches_stay_bounded(tiny_root):
-    """20,000 agent-steps of random actions over 556 episodes in a fresh process, under a
-    128 MB cache limit that evicts: about 18 minutes on 2 cores, so in the slow group
-    (docs/reliability.md)."""
+    """10,000 agent-steps of random actions over 278 episodes in a fresh process, under a
+    128 MB cache limit that evicts: about 9 minutes on 2 cores, so in the slow group (the
+    documented 20,000-step soak takes 18, which would put CI near its 45-minute budget;
+    docs/reliability.md)."""
     out = subprocess.run([sys.executable, str(HERE / "soak.py"), str(tiny_root),
-                          "--agent-steps", "20000", "--cache-mb", "128", "--series", "2000"],
+                          "--agent-steps", "10000", "--cache-mb", "128", "--series", "1000"],
                          capture_output=True, text=True, timeout=3000)
     assert out.returncode == 0, out.stderr[-2000:]
     r = json.loads(out.stdout.strip().splitlines()[-1])
-    assert r["agent_steps"] >= 20000 and r["episodes"] > 500
+    assert r["agent_steps"] >= 10000 and r["episodes"] > 250
     assert r["peak_cache_bytes"] <= r["cache_limit_bytes"]
     assert r["evictions"] > 0  # the bound was reached and enforced
     assert r["open_shards"] <= r["max_open_shards"]
@@ -47,8 +48,8 @@ def test_soak_memory_and_caches_stay_bounded(tiny_root):
     # trend (2.8 GB before env.reset trimmed glibc's heap).
     assert r["peak_rss_mb"] < 1800, r
     series = r["series"]
-    early = max(p["rss_mb"] for p in series if p["agent_steps"] <= 10000)
-    late = max(p["rss_mb"] for p in series if p["agent_steps"] > 10000)
+    early = max(p["rss_mb"] for p in series if p["agent_steps"] <= 5000)
+    late = max(p["rss_mb"] for p in series if p["agent_steps"] > 5000)
     assert late < early + 300, series  # no growth from the first half to the second
 
 
