@@ -1,0 +1,73 @@
+"""Helpers the command groups share: the registries' names as lazy argparse choices,
+writing a picture, and environment configs from options."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from main_env.errors import MainEnvError
+
+
+class _Choices:
+    """A registry's names, read from its module only when argparse needs them (checking a
+    value, an invalid-choice message, that subcommand's ``--help``), so building the
+    parser imports neither torch nor trimesh and ``main-env --help`` stays fast. Give the
+    argument a ``metavar``: without one, ``add_argument`` formats the choices at once."""
+
+    def __init__(self, module: str, name: str, keep_order: bool = False):
+        self.module, self.name, self.keep_order = module, name, keep_order
+
+    def _names(self) -> list[str]:
+        import importlib
+
+        names = list(getattr(importlib.import_module(self.module), self.name))
+        return names if self.keep_order else sorted(names)
+
+    def __iter__(self):
+        return iter(self._names())
+
+    def __contains__(self, value: object) -> bool:
+        return value in self._names()
+
+    def __len__(self) -> int:
+        return len(self._names())
+
+
+PRESET_CHOICES = _Choices("main_env.data.generate", "PRESETS")
+CODEC_CHOICES = _Choices("main_env.env.comm", "CODECS", keep_order=True)
+VARIANT_CHOICES = _Choices("main_env.models.variants", "VARIANTS")
+
+
+PRESET_CHOICES = _Choices("main_env.data.generate", "PRESETS")
+CODEC_CHOICES = _Choices("main_env.env.comm", "CODECS", keep_order=True)
+VARIANT_CHOICES = _Choices("main_env.models.variants", "VARIANTS")
+
+
+def _write_png(path: Path, rgb) -> None:
+    import cv2
+
+    from main_env.files import atomic_write_bytes
+
+    ok, buf = cv2.imencode(".png", rgb[..., ::-1])
+    if not ok:
+        raise MainEnvError(f"could not encode a PNG for {path}")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_bytes(path, buf.tobytes())
+
+
+def _env_from_args(args: argparse.Namespace, **extra):
+    from main_env import swarm_perception_v0
+
+    config = {"data": args.data, "model": args.model, **extra}
+    return swarm_perception_v0.parallel_env(**config)
+
+
+def _env_config(args: argparse.Namespace) -> dict:
+    cfg = {"data": args.data, "model": args.model}
+    for key in ("num_drones", "lambda_bytes", "precomputed", "max_cycles", "codec",
+                "degradation_pool", "key_grid"):
+        value = getattr(args, key, None)
+        if value is not None:
+            cfg[key] = value
+    return cfg

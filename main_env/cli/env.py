@@ -1,0 +1,90 @@
+"""`main-env env`: render an episode, precompute an alignment store."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from main_env.cli.common import CODEC_CHOICES, _env_from_args
+
+
+def _cmd_env_render(args: argparse.Namespace) -> int:
+    import numpy as np
+    from tqdm.auto import tqdm
+
+    from main_env.env.video import write_video
+    from main_env.errors import ConfigError
+
+    out = Path(args.out)
+    if out.suffix.lower() not in (".mp4", ".gif"):
+        raise ConfigError(f"--out {out} must end in .mp4 or .gif")
+    from main_env.policies.base import policy_actions, reset_policy, to_env_action
+    from main_env.policies.registry import make_policy
+
+    policy = make_policy(args.policy)
+    env = _env_from_args(args, split=args.split, render_mode="rgb_array",
+                         max_cycles=args.max_cycles)
+    env.render_caption = args.policy
+    obs, infos = env.reset(seed=args.seed)
+    reset_policy(policy, env, seed=args.seed)
+    frames = []
+    total = env.world.length
+    with tqdm(total=total, desc="render", unit="step", disable=args.quiet) as bar:
+        while env.agents:
+            bits = policy_actions(policy, obs, infos)
+            obs, _, _, _, infos = env.step(
+                {a: to_env_action(env, np.asarray(b)) for a, b in bits.items()})
+            frames.append(env.render())
+            bar.update(1)
+    write_video(out, frames, fps=env.metadata["render_fps"])
+    print(f"wrote {out} ({len(frames)} frames)")
+    return 0
+
+
+def _cmd_env_precompute(args: argparse.Namespace) -> int:
+    from main_env.env.precompute import precompute
+
+    extra = {"degradation_pool": args.pool, "codec": args.codec}
+    if args.num_drones is not None:
+        extra["num_drones"] = args.num_drones
+    env = _env_from_args(args, **extra)
+    splits = tuple(args.split.split(",")) if args.split else None
+    counts = precompute(args.out, env, splits=splits, progress=not args.quiet)
+    print(f"{args.out}: {counts['episodes_written']} episodes written, "
+          f"{counts['episodes_skipped']} already there, {counts['pairs']} alignments; use it "
+          f"with parallel_env(precomputed={str(args.out)!r}, degradation_pool={args.pool}, "
+          f"codec={args.codec!r}, ...)")
+    return 0
+
+
+def add(sub) -> None:
+    """This group's subcommands, on the top-level parser's ``sub``."""
+    en = sub.add_parser("env", help="run the swarm_perception_v0 environment")
+    esub = en.add_subparsers(dest="env_command", metavar="ACTION")
+    esub.required = True
+    r = esub.add_parser("render", help="write one episode's mosaic as .mp4 or .gif")
+    r.add_argument("--out", required=True, help="episode.mp4 or episode.gif")
+    r.add_argument("--data", default=None, help="dataset (default: the cached demo preset)")
+    r.add_argument("--model", default=None, help="MAIN checkpoint (default: the shipped one)")
+    r.add_argument("--split", default="test")
+    r.add_argument("--policy", default="oracle",
+                   help="any policy name `policy eval` takes: nocomm, allcomm, randomK, "
+                        "oracle[K], handshake[:PATH], ppo[:PATH] (default: %(default)s)")
+    r.add_argument("--max-cycles", type=int, default=None)
+    r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--quiet", action="store_true")
+    r.set_defaults(func=_cmd_env_render)
+    pc = esub.add_parser("precompute", help="align every frame pair of a dataset once, on "
+                                            "disk, so environment steps run warm (resumable)")
+    pc.add_argument("--out", required=True, help="the alignment store folder")
+    pc.add_argument("--data", default=None, help="dataset (default: the cached demo preset)")
+    pc.add_argument("--model", default=None, help="MAIN checkpoint (default: the shipped one)")
+    pc.add_argument("--split", default=None,
+                    help="comma-separated parts to cover (default: train,val,test)")
+    pc.add_argument("--pool", type=int, default=8,
+                    help="degradation_pool of the environments that will use it")
+    pc.add_argument("--codec", default="fp32", choices=CODEC_CHOICES, metavar="CODEC",
+                    help="%(choices)s (default: fp32)")
+    pc.add_argument("--num-drones", type=int, default=None)
+    pc.add_argument("--quiet", action="store_true")
+    pc.set_defaults(func=_cmd_env_precompute)

@@ -1,0 +1,126 @@
+"""`main-env policy`: train and evaluate communication policies."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from main_env.cli.common import _env_config
+
+
+def _cmd_policy_train(args: argparse.Namespace) -> int:
+    from main_env.errors import ConfigError
+    from main_env.policies.train import PPOConfig, train_ppo
+
+    if args.algo == "handshake":
+        ppo_only = [f"--{k.replace('_', '-')}" for k in ("gamma", "ent_coef", "prior")
+                    if getattr(args, k) is not None]
+        if ppo_only:
+            raise ConfigError(f"{', '.join(ppo_only)}: PPO options, not used by --algo "
+                              f"handshake")
+        from main_env import swarm_perception_v0
+        from main_env.policies.handshake import HandshakeConfig, train_handshake
+
+        env = swarm_perception_v0.parallel_env(**_env_config(args), split="train")
+        fit = train_handshake(env, HandshakeConfig(episodes=args.episodes, seed=args.seed),
+                              args.out, progress=not args.quiet)
+        rule = fit["rule"]
+        print(f"wrote {Path(args.out) / 'handshake.safetensors'} (use it as "
+              f"handshake:{args.out}); fit on {fit['samples']} agent-steps, train accuracy "
+              f"{100 * fit['train_accuracy']:.1f}%; rule: ask peers with p > "
+              f"{rule['threshold']} and p >= {rule['relative']} x the best")
+        return 0
+    tune = {k: getattr(args, k) for k in ("gamma", "ent_coef") if getattr(args, k) is not None}
+    if args.prior is not None:
+        from main_env.policies.registry import shipped
+
+        prior = shipped("handshake") if args.prior == "handshake" else args.prior
+        if prior is None:
+            raise ConfigError("--prior handshake: this installation ships no handshake "
+                              "scorer; give its folder")
+        tune["prior"] = str(Path(prior).resolve())  # one spelling, so resumes match
+    cfg = PPOConfig(timesteps=args.timesteps, copies=args.copies, seed=args.seed,
+                    save_every=args.save_every, env={**_env_config(args), "split": "train"},
+                    **tune)
+    out = train_ppo(cfg, args.out, progress=not args.quiet, tensorboard=args.tensorboard,
+                    max_seconds=args.max_minutes * 60 if args.max_minutes else None)
+    print(f"wrote {out / 'policy.safetensors'} (use it as ppo:{out})")
+    return 0
+
+
+def _cmd_policy_eval(args: argparse.Namespace) -> int:
+    from main_env.policies.evaluate import evaluate_policies, markdown
+    from main_env.policies.registry import make_policy
+
+    for name in args.policies.split(","):  # an unknown name fails before any other work
+        make_policy(name)
+    budgets = [None if b in ("none", "inf") else float(b) for b in args.budgets.split(",")]
+    seeds = tuple(range(args.seed, args.seed + args.seeds))
+    doc = evaluate_policies(args.policies.split(","), _env_config(args), budgets,
+                            episodes=args.episodes, seeds=seeds, out=args.out,
+                            progress=not args.quiet)
+    print(markdown(doc), end="")
+    print(f"wrote {Path(args.out) / 'results.json'}, results.csv and pareto.png")
+    return 0
+
+
+def add(sub) -> None:
+    """This group's subcommands, on the top-level parser's ``sub``."""
+    po = sub.add_parser("policy", help="train and evaluate communication policies")
+    psub = po.add_subparsers(dest="policy_command", metavar="ACTION")
+    psub.required = True
+
+    def env_args(q):
+        q.add_argument("--data", default=None, help="dataset (default: the cached demo preset)")
+        q.add_argument("--model", default=None, help="MAIN checkpoint (default: the shipped one)")
+        q.add_argument("--num-drones", type=int, default=None)
+        q.add_argument("--lambda-bytes", type=float, default=None,
+                       help="reward penalty per megabyte received")
+        q.add_argument("--precomputed", default=None,
+                       help="an alignment store from `main-env env precompute`")
+        q.add_argument("--max-cycles", type=int, default=None)
+        q.add_argument("--pool", dest="degradation_pool", type=int, default=None,
+                       help="degradation_pool (must match a --precomputed store's)")
+        q.add_argument("--key-grid", dest="key_grid", type=int, default=None,
+                       help="keys pooled to a GRID x GRID grid (default 1: one vector)")
+        q.add_argument("--quiet", action="store_true")
+
+    pt = psub.add_parser("train", help="train a shared policy with stable-baselines3 "
+                                       "(resumable from --out)")
+    pt.add_argument("--algo", default="ppo", choices=["ppo", "handshake"],
+                    help="ppo (stable-baselines3) or handshake (a key/query scorer fit to "
+                         "the oracle's labels)")
+    pt.add_argument("--episodes", type=int, default=60,
+                    help="handshake: training episodes to collect labels from")
+    pt.add_argument("--timesteps", type=int, default=100_000, help="agent-steps in all")
+    pt.add_argument("--out", required=True, help="run folder (resumed if it exists)")
+    pt.add_argument("--copies", type=int, default=2, help="environment copies")
+    pt.add_argument("--seed", type=int, default=0)
+    pt.add_argument("--save-every", type=int, default=10_000)
+    pt.add_argument("--max-minutes", type=float, default=None,
+                    help="stop after the checkpoint that passes this (resume later)")
+    pt.add_argument("--tensorboard", action="store_true", help="write logs to OUT/tb")
+    pt.add_argument("--gamma", type=float, default=None,
+                    help="ppo: discount (default 0.9; 0 treats each step as a bandit, since "
+                         "requests do not change later frames without a budget)")
+    pt.add_argument("--ent-coef", type=float, default=None,
+                    help="ppo: entropy bonus (default 0.01)")
+    pt.add_argument("--prior", default=None, metavar="DIR",
+                    help="ppo: a handshake scorer (its folder, or 'handshake' for the shipped "
+                         "one) whose frozen per-peer scores join the policy's features")
+    env_args(pt)
+    pt.set_defaults(func=_cmd_policy_train)
+
+    pe = psub.add_parser("eval", help="IoU against bandwidth for several policies")
+    pe.add_argument("--policies", default="nocomm,allcomm,random1,oracle",
+                    help="comma-separated: nocomm, allcomm, randomK, oracle, bestsubset, "
+                         "handshake[:PATH], ppo[:PATH] (bare: the shipped weights)")
+    pe.add_argument("--budgets", default="none",
+                    help="comma-separated bytes per agent per step ('none': unlimited)")
+    pe.add_argument("--episodes", type=int, default=4, help="episodes per seed")
+    pe.add_argument("--seed", type=int, default=0, help="first seed")
+    pe.add_argument("--seeds", type=int, default=3, help="number of seeds")
+    pe.add_argument("--out", default="runs/policy-eval",
+                    help="folder for results.json/.csv, pareto.png (default: %(default)s)")
+    env_args(pe)
+    pe.set_defaults(func=_cmd_policy_eval)
