@@ -33,17 +33,20 @@ def _env_run(cfg: SwarmConfig, drop: set[int] = frozenset(), after: int = 0):
         obs, _, _, _, infos = env.step({a: to_env_action(env, b) for a, b in acts.items()})
         jobs = env._last["jobs"]
         if step >= after:
-            jobs = [(a, tuple(m for m in msgs if m[0][2] not in drop)) for a, msgs in jobs]
+            jobs = [(a, tuple(m for m in msgs if m.sender.drone not in drop))
+                    for a, msgs in jobs]
         preds.append(np.stack(env.perception.segment(jobs, env.world.image)))
         step += 1
     return np.stack(preds, 1), env
 
 
-@pytest.mark.parametrize("codec", ["fp16", "int8"])
-def test_drone_processes_segment_exactly_as_the_environment(tiny_root, tmp_path, codec):
+@pytest.mark.parametrize(("codec", "curve"), [("fp16", "off"), ("int8", "on")])
+def test_drone_processes_segment_exactly_as_the_environment(tiny_root, tmp_path, codec,
+                                                            curve):
     cfg = SwarmConfig(data=str(tiny_root), steps=2, policy="allcomm", codec=codec,
-                      timeout_s=60)
+                      timeout_s=60, curve=curve)
     doc = run_swarm(cfg, tmp_path / "swarm")
+    assert doc["curve"] == (curve == "on")  # every link authenticated and encrypted
     assert [d["exitcode"] for d in doc["per_drone"]] == [0] * 6
     want, env = _env_run(cfg)
     for i in range(env.n):
@@ -146,3 +149,58 @@ def test_a_codec_message_is_its_frames_and_the_frames_are_checked():
     bad[2] = np.full(8, np.nan, np.float32).tobytes()
     with pytest.raises(WireError, match="non-finite"):
         Codec("int8").decode(bad, tuple(f.shape))
+
+
+def test_with_curve_a_process_without_the_swarms_keys_is_refused():
+    import zmq
+
+    from main_env.deploy.swarm import (
+        SwarmKeys,
+        secure_client,
+        secure_server,
+        start_authenticator,
+    )
+
+    keys = SwarmKeys.generate(2)
+    ctx = zmq.Context()
+    auth = start_authenticator(ctx, keys)
+    server = ctx.socket(zmq.ROUTER)
+    server.setsockopt(zmq.LINGER, 0)
+    secure_server(server, keys, 0)
+    port = server.bind_to_random_port("tcp://127.0.0.1")
+
+    def ask(configure) -> bool:
+        s = ctx.socket(zmq.DEALER)
+        s.setsockopt(zmq.LINGER, 0)
+        configure(s)
+        s.connect(f"tcp://127.0.0.1:{port}")
+        s.send_multipart([b"1", b"key", b"0"])
+        got = False
+        if server.poll(1500):
+            ident, *msg = server.recv_multipart()
+            assert msg == [b"1", b"key", b"0"]
+            server.send_multipart([ident, b"reply"])
+            got = s.poll(1500) and s.recv_multipart() == [b"reply"]
+        s.close()
+        return bool(got)
+
+    foreign = SwarmKeys.generate(2)
+    try:
+        assert ask(lambda s: secure_client(s, keys, 0))  # the swarm's own client
+        assert not ask(lambda s: None)  # no CURVE at all
+        # CURVE with the server's public key but a client key of another swarm
+        assert not ask(lambda s: secure_client(s, SwarmKeys(keys.servers, foreign.client), 0))
+    finally:
+        server.close()
+        auth.stop()
+        ctx.term()
+
+
+def test_swarm_keys_are_made_once_per_folder_and_checked(tmp_path):
+    from main_env.deploy.swarm import SwarmKeys
+
+    a = SwarmKeys.in_folder(tmp_path, 3)
+    assert (tmp_path / "swarm-keys.json").stat().st_mode & 0o077 == 0  # secret: owner only
+    assert SwarmKeys.in_folder(tmp_path, 3) == a
+    with pytest.raises(ConfigError, match="keys for 3 drones; this swarm has 6"):
+        SwarmKeys.in_folder(tmp_path, 6)

@@ -21,7 +21,7 @@ def _cmd_swarm_run(args: argparse.Namespace) -> int:
         kill[int(d)] = int(t)
     cfg = SwarmConfig(data=args.data, split=args.split, seed=args.seed, steps=args.steps,
                       policy=args.policy, codec=args.codec, timeout_s=args.timeout,
-                      host=args.host, kill=kill)
+                      host=args.host, kill=kill, curve=args.curve, keys=args.keys)
     doc = run_swarm(cfg, args.out, drones=args.drones)
     tot = doc["totals"]
     for d in doc["per_drone"]:
@@ -42,7 +42,8 @@ def _cmd_swarm_run(args: argparse.Namespace) -> int:
     print(f"{doc['drones']} drones, {doc['wall_seconds']:.1f} s: {tot['feature_requests']} "
           f"feature requests, {tot['timeouts']} timed out, "
           f"{tot['bytes_received'] / 1e6:.2f} MB on the wire, median latency "
-          f"{med if med is not None else float('nan'):.1f} ms; wrote {args.out}/swarm.json")
+          f"{med if med is not None else float('nan'):.1f} ms"
+          f"{', CURVE-encrypted' if doc['curve'] else ''}; wrote {args.out}/swarm.json")
     failed = [d for d in doc["per_drone"] if d["exitcode"] != 0 and d["killed_at"] is None]
     return 1 if failed else 0
 
@@ -67,6 +68,12 @@ def add(sub) -> None:
     sr.add_argument("--timeout", type=float, default=5.0,
                     help="seconds a drone waits for a peer's reply")
     sr.add_argument("--host", default="127.0.0.1", help="interface the drones bind")
+    sr.add_argument("--curve", default="auto", choices=["auto", "on", "off"],
+                    help="ZeroMQ CURVE (authenticated, encrypted links): auto = on unless "
+                         "--host is loopback")
+    sr.add_argument("--keys", default=None, metavar="DIR",
+                    help="the swarm's CURVE keys (made there if absent; copy the folder to "
+                         "every host); default: fresh keys per run")
     sr.add_argument("--kill", action="append", metavar="DRONE@STEP",
                     help="fault injection: that drone's process dies at that step")
     sr.add_argument("--out", default="runs/swarm")

@@ -47,6 +47,12 @@ class SwarmConfig:
     codec: str = "fp16"
     timeout_s: float = 5.0
     host: str = "127.0.0.1"
+    # ZeroMQ CURVE on every link (authenticated and encrypted): "auto" turns it on when
+    # the drones bind anything but loopback; "on" or "off" force it.
+    curve: str = "auto"
+    # A folder of the swarm's CURVE keys (made there on first use, then read: copy it to
+    # every host of a multi-host run); None: fresh keys for this run only.
+    keys: str | None = None
     # Fault injection: drone -> timestep at which its process dies (os._exit, no goodbye).
     kill: dict = field(default_factory=dict)
     env: dict = field(default_factory=dict)  # further EnvConfig keywords
@@ -54,6 +60,82 @@ class SwarmConfig:
     def env_config(self) -> dict:
         return {"data": self.data, "split": self.split, "max_cycles": self.steps,
                 "codec": self.codec, **self.env}
+
+    def uses_curve(self) -> bool:
+        if self.curve not in ("auto", "on", "off"):
+            raise ConfigError(f"curve must be auto, on or off, got {self.curve!r}")
+        loopback = self.host in ("127.0.0.1", "localhost", "::1")
+        return self.curve == "on" or (self.curve == "auto" and not loopback)
+
+
+# ---------------------------------------------------------------------- link security
+@dataclass(frozen=True)
+class SwarmKeys:
+    """The CURVE keys of one swarm: a (public, secret) pair per drone's server socket and
+    one client pair every drone's requests use (z85 text). A drone's server answers only
+    clients presenting the swarm's client key, and every frame is encrypted, so a process
+    without these keys can neither inject nor read features."""
+
+    servers: tuple[tuple[bytes, bytes], ...]
+    client: tuple[bytes, bytes]
+
+    @classmethod
+    def generate(cls, n: int) -> SwarmKeys:
+        import zmq
+
+        return cls(tuple(zmq.curve_keypair() for _ in range(n)), zmq.curve_keypair())
+
+    @classmethod
+    def in_folder(cls, folder: str | os.PathLike, n: int) -> SwarmKeys:
+        """The keys of ``folder``/swarm-keys.json, made (mode 0600) if it has none yet."""
+        path = Path(folder) / "swarm-keys.json"
+        if not path.exists():
+            keys = cls.generate(n)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+            with os.fdopen(fd, "w") as f:
+                json.dump({"servers": [[p.decode(), s.decode()] for p, s in keys.servers],
+                           "client": [k.decode() for k in keys.client]}, f)
+            return keys
+        doc = json.loads(path.read_text())
+        keys = cls(tuple((p.encode(), s.encode()) for p, s in doc["servers"]),
+                   tuple(k.encode() for k in doc["client"]))
+        if len(keys.servers) != n:
+            raise ConfigError(f"{path} holds keys for {len(keys.servers)} drones; this swarm "
+                              f"has {n} (make a new folder)")
+        return keys
+
+
+def secure_server(sock, keys: SwarmKeys, index: int) -> None:
+    """Make drone ``index``'s ROUTER a CURVE server (before it binds)."""
+    sock.curve_publickey, sock.curve_secretkey = keys.servers[index]
+    sock.curve_server = True
+
+
+def secure_client(sock, keys: SwarmKeys, peer: int) -> None:
+    """Make a DEALER a CURVE client of drone ``peer``'s server (before it connects)."""
+    sock.curve_publickey, sock.curve_secretkey = keys.client
+    sock.curve_serverkey = keys.servers[peer][0]
+
+
+class _SwarmClients:
+    """ZAP credentials: only the swarm's client key is let in."""
+
+    def __init__(self, keys: SwarmKeys) -> None:
+        self.allowed = keys.client[0]
+
+    def callback(self, domain: str, key: bytes) -> bool:
+        return key == self.allowed
+
+
+def start_authenticator(ctx, keys: SwarmKeys):
+    """A ZAP handler on ``ctx`` refusing every CURVE client but the swarm's; stop() it."""
+    from zmq.auth.thread import ThreadAuthenticator
+
+    auth = ThreadAuthenticator(ctx)
+    auth.start()
+    auth.configure_curve_callback(domain="*", credentials_provider=_SwarmClients(keys))
+    return auth
 
 
 # ---------------------------------------------------------------------- wire format
@@ -149,7 +231,8 @@ def _serve(sock, outbox: _Outbox, stop: threading.Event, stats: dict) -> None:
         pending = keep
 
 
-def _drone(index: int, cfg: SwarmConfig, ports_in, port_out, out_dir: str) -> None:
+def _drone(index: int, cfg: SwarmConfig, ports_in, port_out, out_dir: str,
+           keys: SwarmKeys | None = None) -> None:
     """One drone's process (see the module docstring)."""
     import zmq
 
@@ -161,8 +244,11 @@ def _drone(index: int, cfg: SwarmConfig, ports_in, port_out, out_dir: str) -> No
 
     torch.set_num_threads(1)
     ctx = zmq.Context()
+    auth = start_authenticator(ctx, keys) if keys is not None else None
     server = ctx.socket(zmq.ROUTER)
     server.setsockopt(zmq.LINGER, 0)
+    if keys is not None:
+        secure_server(server, keys, index)
     port = server.bind_to_random_port(f"tcp://{cfg.host}")
     port_out.put((index, port))
     ports = ports_in.get()  # every drone's port, once all have bound
@@ -184,6 +270,8 @@ def _drone(index: int, cfg: SwarmConfig, ports_in, port_out, out_dir: str) -> No
     for b in peers:
         s = ctx.socket(zmq.DEALER)
         s.setsockopt(zmq.LINGER, 0)
+        if keys is not None:
+            secure_client(s, keys, b)
         s.connect(f"tcp://{cfg.host}:{ports[b]}")
         clients[b] = s
     outbox, stop = _Outbox(), threading.Event()
@@ -310,6 +398,8 @@ def _drone(index: int, cfg: SwarmConfig, ports_in, port_out, out_dir: str) -> No
     for s in clients.values():
         s.close()
     server.close()
+    if auth is not None:
+        auth.stop()
     ctx.term()
 
 
@@ -335,9 +425,12 @@ def run_swarm(cfg: SwarmConfig, out: str | os.PathLike, drones: int | None = Non
         raise ConfigError(f"kill names drones {bad}; expected indices in 0..{n - 1}")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    keys = None
+    if cfg.uses_curve():
+        keys = SwarmKeys.in_folder(cfg.keys, n) if cfg.keys else SwarmKeys.generate(n)
     ctx = mp.get_context("spawn")
     port_q, ports_qs = ctx.Queue(), [ctx.Queue() for _ in range(n)]
-    procs = [ctx.Process(target=_drone, args=(i, cfg, ports_qs[i], port_q, str(out)),
+    procs = [ctx.Process(target=_drone, args=(i, cfg, ports_qs[i], port_q, str(out), keys),
                          name=f"drone{i}") for i in range(n)]
     t_start = time.perf_counter()
     for p in procs:
@@ -358,7 +451,8 @@ def run_swarm(cfg: SwarmConfig, out: str | os.PathLike, drones: int | None = Non
         drones_doc.append({"drone": i, "exitcode": p.exitcode,
                            "killed_at": cfg.kill.get(i), "log": doc})
     summary = {"config": {**asdict(cfg), "kill": {str(k): v for k, v in cfg.kill.items()}},
-               "drones": n, "wall_seconds": wall, "per_drone": drones_doc}
+               "curve": keys is not None, "drones": n, "wall_seconds": wall,
+               "per_drone": drones_doc}
     summary["totals"] = _totals(drones_doc)
     (out / "swarm.json").write_text(json.dumps(summary, indent=1))
     return summary
