@@ -30,7 +30,7 @@ def test_shipped_weights_are_small_and_load():
 
 def test_shipped_backbone_segments_vehicles_in_unseen_frames(tiny):
     # The backbone every retrained row starts from: it must segment the small classes
-    # the plain loss never learned (measured on swarm-city-v1 test cities: car 27, bus 35).
+    # the plain loss never learned (measured on swarm-city-v1 test cities: car 39, bus 47).
     from main_env.learn.pretrain import evaluate_backbone
 
     model, meta = load_checkpoint(shipped_checkpoint("backbone"), "backbone", "lite")
