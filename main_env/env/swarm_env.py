@@ -75,6 +75,7 @@ from main_env.data.degrade import DegradationConfig
 from main_env.data.schema import colorize
 from main_env.data.store import Dataset
 from main_env.env import memory
+from main_env.env.actions import parse_actions
 from main_env.env.comm import (
     LinkConfig,
     account,
@@ -293,70 +294,8 @@ class SwarmPerceptionEnv(ParallelEnv):
 
     # ------------------------------------------------------------------ step
     def _parse_actions(self, actions: dict) -> np.ndarray:
-        if not isinstance(actions, dict):
-            raise ActionError(f"actions must be a dict agent -> action, got "
-                              f"{type(actions).__name__}")
-        unknown = [a for a in actions if a not in self.agents]
-        if unknown:
-            raise ActionError(f"actions for unknown or finished agent(s) {unknown}; live agents "
-                              f"are {self.agents}")
-        missing = [a for a in self.agents if a not in actions]
-        if missing:
-            raise ActionError(f"no action for agent(s) {missing}; every live agent must act")
-        fast = self._parse_fast(actions)
-        if fast is not None:
-            return fast
-        req = np.zeros((self.n, self.n), bool)
-        for a, act in actions.items():
-            i = self.possible_agents.index(a)
-            peers = self.peer_order(a)
-            arr = np.asarray(act)
-            if arr.dtype.kind not in "biuf":
-                raise ActionError(f"{a}: action must be numeric, got dtype {arr.dtype}")
-            if arr.dtype.kind == "f" and (not np.all(np.isfinite(arr))
-                                          or not np.all(arr == np.round(arr))):
-                raise ActionError(f"{a}: action must hold integers, got {arr.tolist()}")
-            if self.config.single_request:
-                if arr.size != 1 or arr.ndim > 1:
-                    raise ActionError(f"{a}: expected one integer in 0..{self.n - 1} "
-                                      f"(Discrete({self.n})), got shape {arr.shape}")
-                k = int(arr.reshape(()))
-                if not 0 <= k < self.n:
-                    raise ActionError(f"{a}: action {k} outside 0..{self.n - 1}")
-                if k > 0:
-                    req[i, peers[k - 1]] = True
-            else:
-                if arr.shape != (self.n - 1,):
-                    raise ActionError(f"{a}: expected shape ({self.n - 1},) of 0/1 request bits "
-                                      f"(MultiDiscrete), got shape {arr.shape}")
-                if not np.all((arr == 0) | (arr == 1)):
-                    raise ActionError(f"{a}: request bits must be 0 or 1, got {arr.tolist()}")
-                req[i, peers] = arr.astype(bool)
-        return req
-
-    def _parse_fast(self, actions: dict) -> np.ndarray | None:
-        """The request matrix in one vectorised check when every action is an integer
-        array of the right shape holding 0/1 bits (the common case); None otherwise, and
-        the per-agent checks then name what is wrong."""
-        if self.config.single_request:
-            return None
-        n = self.n
-        rows = []
-        for a in self.agents:
-            arr = actions[a]
-            if (type(arr) is not np.ndarray or arr.dtype.kind not in "iub"
-                    or arr.shape != (n - 1,)):
-                return None
-            rows.append(arr)
-        bits = np.stack(rows)
-        if bits.dtype.kind != "b" and not ((bits == 0) | (bits == 1)).all():
-            return None
-        live = [self._index[a] for a in self.agents]
-        rows_full = np.zeros((len(live), n), bool)  # bits in peer order skip the diagonal
-        rows_full[~np.eye(n, dtype=bool)[live]] = bits.astype(bool).reshape(-1)
-        req = np.zeros((n, n), bool)
-        req[live] = rows_full
-        return req
+        return parse_actions(actions, self.agents, self.possible_agents, self._peers,
+                             self.config.single_request)
 
     def step(self, actions: dict):
         if not self.agents:

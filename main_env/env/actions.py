@@ -1,0 +1,83 @@
+"""Parsing a step's actions: every live agent's request bits (or single request) checked
+and turned into the request matrix the link works on."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from main_env.errors import ActionError
+
+
+def parse_actions(actions: dict, agents: list[str], possible_agents: list[str],
+                  peers: dict[str, tuple[int, ...]], single_request: bool) -> np.ndarray:
+    """The request matrix bool (N, N) (row: asker, column: asked) of a step's ``actions``
+    for the live ``agents``; ActionError names the agent and what is wrong with its
+    action (a dict, every live agent and no other, numeric integers, the space's shape
+    and range) before anything changes."""
+    n = len(possible_agents)
+    if not isinstance(actions, dict):
+        raise ActionError(f"actions must be a dict agent -> action, got "
+                          f"{type(actions).__name__}")
+    unknown = [a for a in actions if a not in agents]
+    if unknown:
+        raise ActionError(f"actions for unknown or finished agent(s) {unknown}; live agents "
+                          f"are {agents}")
+    missing = [a for a in agents if a not in actions]
+    if missing:
+        raise ActionError(f"no action for agent(s) {missing}; every live agent must act")
+    fast = _parse_fast(actions, agents, possible_agents, single_request)
+    if fast is not None:
+        return fast
+    req = np.zeros((n, n), bool)
+    for a, act in actions.items():
+        i = possible_agents.index(a)
+        order = peers[a]
+        arr = np.asarray(act)
+        if arr.dtype.kind not in "biuf":
+            raise ActionError(f"{a}: action must be numeric, got dtype {arr.dtype}")
+        if arr.dtype.kind == "f" and (not np.all(np.isfinite(arr))
+                                      or not np.all(arr == np.round(arr))):
+            raise ActionError(f"{a}: action must hold integers, got {arr.tolist()}")
+        if single_request:
+            if arr.size != 1 or arr.ndim > 1:
+                raise ActionError(f"{a}: expected one integer in 0..{n - 1} "
+                                  f"(Discrete({n})), got shape {arr.shape}")
+            k = int(arr.reshape(()))
+            if not 0 <= k < n:
+                raise ActionError(f"{a}: action {k} outside 0..{n - 1}")
+            if k > 0:
+                req[i, order[k - 1]] = True
+        else:
+            if arr.shape != (n - 1,):
+                raise ActionError(f"{a}: expected shape ({n - 1},) of 0/1 request bits "
+                                  f"(MultiDiscrete), got shape {arr.shape}")
+            if not np.all((arr == 0) | (arr == 1)):
+                raise ActionError(f"{a}: request bits must be 0 or 1, got {arr.tolist()}")
+            req[i, list(order)] = arr.astype(bool)
+    return req
+
+
+def _parse_fast(actions: dict, agents: list[str], possible_agents: list[str],
+                single_request: bool) -> np.ndarray | None:
+    """The request matrix in one vectorised check when every action is an integer
+    array of the right shape holding 0/1 bits (the common case); None otherwise, and
+    the per-agent checks then name what is wrong."""
+    if single_request:
+        return None
+    n = len(possible_agents)
+    rows = []
+    for a in agents:
+        arr = actions[a]
+        if (type(arr) is not np.ndarray or arr.dtype.kind not in "iub"
+                or arr.shape != (n - 1,)):
+            return None
+        rows.append(arr)
+    bits = np.stack(rows)
+    if bits.dtype.kind != "b" and not ((bits == 0) | (bits == 1)).all():
+        return None
+    live = [possible_agents.index(a) for a in agents]
+    rows_full = np.zeros((len(live), n), bool)  # bits in peer order skip the diagonal
+    rows_full[~np.eye(n, dtype=bool)[live]] = bits.astype(bool).reshape(-1)
+    req = np.zeros((n, n), bool)
+    req[live] = rows_full
+    return req
