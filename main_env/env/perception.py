@@ -68,10 +68,11 @@ def fuse(model: MAIN, fa: torch.Tensor, own: list, received: list) -> tuple:
     size)]; received: a ``Received`` per message, in message order. Returns (fused
     features, skips for the decoder)."""
     aligned = [MAIN.gather(r.features, r.index) for r in received]
-    stacked = None
-    if model.cfg.switches == "peer" and received:
+
+    def stacked():  # the peers' switches, gathered only if a cell is peer-fed
         codes = [MAIN.gather_codes(r.codes, r.index) for r in received]
-        stacked = [torch.stack([c[k] for c in codes], 1) for k in range(len(own))]
+        return [torch.stack([c[k] for c in codes], 1) for k in range(len(own))]
+
     f, skips, _ = model.fuse(fa, own, aligned, [r.score for r in received],
                              [r.nomatch for r in received], stacked)
     return f, skips

@@ -553,13 +553,15 @@ class MAIN(nn.Module):
 
     def fuse(self, fa: torch.Tensor, skips, aligned: list[torch.Tensor],
              best: list[torch.Tensor], nomatch: list[torch.Tensor],
-             peer_codes: list[torch.Tensor] | None = None) -> tuple:
+             peer_codes=None) -> tuple:
         """MAIN's fusion after alignment, the one path training (``forward``), the
         environment and the swarm runtime (``env.perception.fuse``) all take: the hard
         per-cell selection among A's own feature and the ``aligned`` auxiliaries, then,
         on the peer-fed cells, the pooling switches the decoder will use (``switches``):
         the sampled peers' ``peer_codes`` (per local stage, int64 (B, V, C, h, w) window
         offsets, from ``align_codes``; "peer"), a fixed position ("reset"), or A's own.
+        ``peer_codes`` may be a zero-argument function returning them: it is called only
+        if some cell is peer-fed, so a step that fuses nothing gathers no switches.
 
         Returns (fused features (B, K, Hs, Ws), skips for ``decode``, source (B, Hs, Ws):
         0 = own, j+1 = auxiliary j)."""
@@ -568,7 +570,8 @@ class MAIN(nn.Module):
             if self.cfg.switches == "reset":
                 skips = reset_switches(skips, source > 0)
             elif self.cfg.switches == "peer" and peer_codes is not None:
-                skips = peer_switches(skips, source, peer_codes)
+                codes = peer_codes() if callable(peer_codes) else peer_codes
+                skips = peer_switches(skips, source, codes)
         return fused, skips, source
 
     @staticmethod
@@ -630,9 +633,9 @@ class MAIN(nn.Module):
             nomatch = torch.where(on, 1.0 - hit, nomatch)
         aligned = self.gather(fb.flatten(0, 1), index)
         split = [t.unflatten(0, (b, v)) for t in (aligned, best, nomatch, logits)]
-        codes = None
-        if self.cfg.switches == "peer":
-            codes = [c.unflatten(0, (b, v)) for c in self.align_codes(skb, index)]
+        def codes():
+            return [c.unflatten(0, (b, v)) for c in self.align_codes(skb, index)]
+
         fused, dec_skips, source = self.fuse(fa, skips, *(list(t.unbind(1))
                                                           for t in split[:3]), codes)
         return {"logits": self.decode(fused, dec_skips), "corr_logits": split[3],
