@@ -31,7 +31,7 @@ def _env_run(cfg: SwarmConfig, drop: set[int] = frozenset(), after: int = 0):
     while env.agents:
         acts = policy_actions(policy, obs, infos)
         obs, _, _, _, infos = env.step({a: to_env_action(env, b) for a, b in acts.items()})
-        jobs = env._last["jobs"]
+        jobs = env.last_step.jobs
         if step >= after:
             jobs = [(a, tuple(m for m in msgs if m.sender.drone not in drop))
                     for a, msgs in jobs]

@@ -173,6 +173,15 @@ def apply_key_codec(keys: np.ndarray, codec: str) -> np.ndarray:
     return apply_codec(x, codec).reshape(keys.shape).numpy()
 
 
+def after_keys(budget, n: int, key_message_bytes: int):
+    """What a per-agent budget (bytes, scalar or array; None: unlimited, inf) leaves for
+    feature messages once the N-1 keys each agent receives are paid: keys are charged
+    first, so every budget rule (``grant``, action masks) starts from this."""
+    if budget is None:
+        return np.inf
+    return np.asarray(budget, dtype=float) - (n - 1) * key_message_bytes
+
+
 def grant(requests: np.ndarray, message_bytes: int, link: LinkConfig,
           budgets: np.ndarray | None = None, key_message_bytes: int = 0) -> np.ndarray:
     """Apply the budget rule. requests: bool (N, N) with requests[a, b] = a asks b (the
@@ -180,13 +189,13 @@ def grant(requests: np.ndarray, message_bytes: int, link: LinkConfig,
     ``key_message_bytes``: one key's bytes; the N-1 keys each agent receives are charged
     first. Returns granted bool (N, N)."""
     n = requests.shape[0]
-    keys = (n - 1) * key_message_bytes  # what each agent's handshake already used
     granted = np.zeros_like(requests, dtype=bool)
-    per_agent = (np.full(n, np.inf) if link.bandwidth_budget is None and budgets is None
-                 else np.asarray(budgets if budgets is not None
-                                 else np.full(n, link.bandwidth_budget), dtype=float) - keys)
+    per_agent = np.broadcast_to(after_keys(budgets if budgets is not None
+                                           else link.bandwidth_budget, n, key_message_bytes),
+                                (n,))
+    # the swarm pays every agent's keys first
     swarm_left = (np.inf if link.swarm_budget is None
-                  else float(link.swarm_budget) - n * keys)
+                  else float(link.swarm_budget) - n * (n - 1) * key_message_bytes)
     for a in range(n):
         left = per_agent[a]
         for b in range(n):

@@ -3,18 +3,23 @@ fused segmentation, with what a reader needs written around the images, never on
 the policy, each drone's state, its degraded-region mIoU against its local-only output,
 whom it received features from and how many bytes, and the class legend.
 
-A pure function of arrays, so the environment, the demo and anyone's own loop draw the
-same picture.
+``mosaic`` is a pure function of arrays, so the environment, the demo and anyone's own
+loop draw the same picture; ``step_mosaic`` assembles it from the world and a ``LastStep``.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING, NamedTuple
 
 import cv2
 import numpy as np
 
+from main_env.data.schema import colorize
 from main_env.data.view import BG, DIM, RED, TEXT, bar, class_legend, put_text
+
+if TYPE_CHECKING:
+    from main_env.env.world import World
 
 LINK = (255, 210, 60)
 
@@ -95,3 +100,40 @@ def mosaic(views: list[DroneView], title: str, scale: int = 2, cols: int | None 
                      "(right)", height=16, scale=0.4, color=DIM)
     legend = class_legend(width, extra=("red outline: the degraded rectangle", RED))
     return np.concatenate([top, sub, grid, legend], axis=0)
+
+
+class LastStep(NamedTuple):
+    """What the environment's last step did, as ``render()`` draws it."""
+
+    t: int
+    jobs: list  # the fused segmentation job of each drone
+    delivered: np.ndarray  # bool (N, N): features delivered to row from column
+    region: np.ndarray  # fused degraded-region mIoU per drone (fraction)
+    region_local: np.ndarray  # the local-only output's
+    received: np.ndarray  # bytes each drone received
+    step_bytes: int  # every link's bytes this step
+
+
+def step_mosaic(world: World, last: LastStep | None, segmentations: list | None,
+                caption: str | None = None) -> np.ndarray:
+    """The mosaic of the world's current frames after ``last`` (None: before any step),
+    ``segmentations`` the label maps of ``last.jobs``; ``caption`` names the policy."""
+    w = world
+    t = last.t if last else w.last_t
+    views = []
+    for d in range(w.n):
+        delivered = last.delivered[d] if last else np.zeros(w.n, bool)
+        views.append(DroneView(
+            name=f"drone_{d}", image=w.image(w.frame_key(d, t)),
+            segmentation=colorize(segmentations[d]) if last else None,
+            mask=w.mask(d, t) if d in w.degraded else None,
+            region_miou=float(last.region[d]) if last else None,
+            region_miou_local=float(last.region_local[d]) if last else None,
+            senders=tuple(f"drone_{b}" for b in np.flatnonzero(delivered)),
+            bytes_received=int(last.received[d]) if last else 0))
+    title = f"{w.episode.name}  t={t}"
+    if caption:
+        title += f"   policy: {caption}"
+    if last:
+        title += f"   all links this step: {last.step_bytes / 1e3:,.0f} kB"
+    return mosaic(views, title)

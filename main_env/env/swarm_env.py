@@ -60,7 +60,6 @@ from __future__ import annotations
 
 import copy
 import math
-from dataclasses import dataclass, fields
 from typing import Any
 
 import gymnasium
@@ -69,11 +68,7 @@ import torch
 from gymnasium.utils import seeding
 from pettingzoo import ParallelEnv
 
-from main_env import metrics
 from main_env.config import build_config, derive_rng
-from main_env.data.degrade import DegradationConfig
-from main_env.data.schema import colorize
-from main_env.data.store import Dataset
 from main_env.env import memory
 from main_env.env.actions import parse_actions
 from main_env.env.comm import (
@@ -86,51 +81,20 @@ from main_env.env.comm import (
     key_bytes,
     switch_bytes,
 )
+from main_env.env.config import (
+    EnvConfig,
+    check,
+    compute_reward,
+    config_keys,
+    open_data,
+    open_model,
+)
+from main_env.env.mosaic import LastStep
 from main_env.env.perception import Job, Message, PerceptionService
 from main_env.env.world import World
 from main_env.errors import ActionError, ConfigError
-from main_env.models.main import MAIN
 
-REWARDS = ("iou_gain", "iou")
-REGIONS = ("degraded", "frame")
-
-
-@dataclass(frozen=True)
-class EnvConfig:
-    """Every configuration key of the environment (see docs/environment.md)."""
-
-    data: Any = None  # dataset folder or Dataset; None: the cached `demo` preset
-    model: Any = None  # checkpoint stem or a MAIN module; None: the shipped lite MAIN
-    num_drones: int | None = None
-    split: str = "train"
-    max_cycles: int | None = None
-    random_start: bool = True
-    degraded_agents: Any = 1  # a count, a probability in (0, 1), or a list of drone indices
-    degradation: str = "noise"
-    degradation_size: tuple[float, float] = (0.3, 0.6)
-    degradation_drift: float = 0.0  # pixels per step (random walk of the rectangle)
-    degradation_pool: int = 8  # variants per (episode, drone), so caches warm up; 0: fresh
-    reward: str = "iou_gain"
-    reward_region: str = "degraded"
-    lambda_bytes: float = 0.0  # reward penalty per megabyte received
-    team_reward: bool = False
-    single_request: bool = False
-    codec: str = "fp32"
-    key_codec: str = "fp16"
-    key_grid: int = 1
-    bandwidth_budget: float | None = None
-    swarm_budget: float | None = None
-    drop_prob: float = 0.0
-    latency_steps: int = 0
-    faulty_drones: tuple[int, ...] = ()
-    fault_kind: str = "nan"
-    cache_mb: float = 256.0
-    precomputed: str | None = None  # an alignment store (`main-env env precompute`)
-    render_mode: str | None = None
-
-
-def config_keys() -> list[str]:
-    return [f.name for f in fields(EnvConfig)]
+__all__ = ["SwarmPerceptionEnv", "EnvConfig", "config_keys"]
 
 
 class SwarmPerceptionEnv(ParallelEnv):
@@ -140,15 +104,13 @@ class SwarmPerceptionEnv(ParallelEnv):
     def __init__(self, **kwargs: Any) -> None:
         super().__init__()
         self.config = cfg = build_config(EnvConfig, kwargs)
-        self._check(cfg)
-        self.dataset = self._open_data(cfg.data)
-        self.model = self._open_model(cfg.model)
+        check(cfg)
+        self.dataset = open_data(cfg.data)
+        self.model = open_model(cfg.model)
         self.perception = PerceptionService(self.model, cache_mb=cfg.cache_mb * 0.75)
-        self._deg_cfg = DegradationConfig(kind=cfg.degradation,
-                                          size=tuple(cfg.degradation_size))
         # The recorded world (episodes, cameras, labels, degradations, ground truth); this
         # class is the task on top: spaces, actions, the link, fusion and rewards.
-        self.world = World(self.dataset, cfg.split, cfg.num_drones, self._deg_cfg,
+        self.world = World(self.dataset, cfg.split, cfg.num_drones, cfg.degradation_config(),
                            cfg.degraded_agents, cfg.degradation_pool, cfg.degradation_drift,
                            self.model.grid, self.model.no_match,
                            int(cfg.cache_mb * 0.25 * 2**20))
@@ -195,58 +157,13 @@ class SwarmPerceptionEnv(ParallelEnv):
         self.action_spaces = {a: self._act_space for a in self.possible_agents}
         self.state_space = gymnasium.spaces.Box(0, 255, (self.n, self.h, self.w, 4), np.uint8)
         self.np_random, self._seed = seeding.np_random(None)
-        self._last = None
+        self.last_step: LastStep | None = None  # what render() draws
         self.store = None
         if cfg.precomputed is not None:
             from main_env.env.precompute import AlignmentStore
 
             self.store = AlignmentStore(cfg.precomputed, self)
             self.perception.store = self.store
-
-    # ------------------------------------------------------------------ setup helpers
-    @staticmethod
-    def _check(cfg: EnvConfig) -> None:
-        if cfg.reward not in REWARDS:
-            raise ConfigError(f"reward must be one of {REWARDS}, got {cfg.reward!r}")
-        if cfg.reward_region not in REGIONS:
-            raise ConfigError(f"reward_region must be one of {REGIONS}, got "
-                              f"{cfg.reward_region!r}")
-        if cfg.render_mode not in (None, "rgb_array"):
-            raise ConfigError(f"render_mode must be None or 'rgb_array', got {cfg.render_mode!r}")
-        if cfg.max_cycles is not None and (not isinstance(cfg.max_cycles, (int, np.integer))
-                                           or cfg.max_cycles < 1):
-            raise ConfigError(f"max_cycles must be a positive integer, got {cfg.max_cycles!r}")
-        if cfg.fault_kind not in ("nan", "zero"):
-            raise ConfigError(f"fault_kind must be 'nan' or 'zero', got {cfg.fault_kind!r}")
-        if cfg.key_grid < 1:
-            raise ConfigError(f"key_grid must be >= 1, got {cfg.key_grid}")
-        if cfg.cache_mb <= 0:
-            raise ConfigError(f"cache_mb must be positive, got {cfg.cache_mb}")
-        DegradationConfig(kind=cfg.degradation, size=tuple(cfg.degradation_size))
-
-    @staticmethod
-    def _open_data(data) -> Dataset:
-        if data is None:
-            from main_env.data.generate import ensure_preset
-
-            return Dataset(ensure_preset("demo"))
-        return data if isinstance(data, Dataset) else Dataset(data)
-
-    @staticmethod
-    def _open_model(model) -> MAIN:
-        if isinstance(model, MAIN):
-            return model.eval()
-        if isinstance(model, torch.nn.Module):
-            raise ConfigError(f"model is a {type(model).__name__}; the environment fuses with "
-                              f"MAIN (pass a MAIN module or a MAIN checkpoint)")
-        from main_env.models.checkpoint import load_checkpoint, shipped_checkpoint
-
-        stem = shipped_checkpoint("main") if model is None else model
-        loaded, _ = load_checkpoint(stem)
-        if not isinstance(loaded, MAIN):
-            raise ConfigError(f"model {stem} is a {loaded.variant} checkpoint; the environment "
-                              f"fuses with MAIN")
-        return loaded
 
     # ------------------------------------------------------------------ spaces
     def observation_space(self, agent: str) -> gymnasium.spaces.Space:
@@ -268,7 +185,7 @@ class SwarmPerceptionEnv(ParallelEnv):
         self.world.start(rng, self.config.max_cycles, self.config.random_start)
         self._link_rng = derive_rng(int(rng.integers(2**31)), 8)
         self.agents = list(self.possible_agents)
-        self._last = None
+        self.last_step = None
         obs = self._observe()
         infos = {a: {"degraded": i in self.world.degraded} for i, a in enumerate(self.agents)}
         return obs, infos
@@ -305,12 +222,12 @@ class SwarmPerceptionEnv(ParallelEnv):
         t = self.world.t
         n = self.n
         granted, delivered, t_send, jobs, local_jobs = self._plan(req, self._link_rng)
-        scores = self._scores(jobs + local_jobs, t)  # (2N, 2): frame and region mIoU
+        scores = self._scores(jobs + local_jobs)  # (2N, 2): frame and region mIoU
         miou, miou_reg = scores[:n, 0], scores[:n, 1]
         miou_local, miou_reg_local = scores[n:, 0], scores[n:, 1]
         nbytes = account(granted, delivered, self.message_bytes, self.key_message_bytes)
         received = nbytes.received
-        reward = self._reward(miou, miou_reg, miou_local, miou_reg_local, received)
+        reward = compute_reward(cfg, miou, miou_reg, miou_local, miou_reg_local, received)
         if cfg.team_reward:
             reward = np.full(n, reward.mean())
         coverage = self.world.coverage(t, t_send)
@@ -334,17 +251,14 @@ class SwarmPerceptionEnv(ParallelEnv):
                 "degraded": i in self.world.degraded, "peer_coverage": cov,
                 "oracle_peers": best, "step_bytes_total": nbytes.total, "t": t,
             }
-        self._last = {"t": t, "jobs": jobs, "granted": granted, "delivered": delivered,
-                      "region": miou_reg, "region_local": miou_reg_local,
-                      "received": received, "step_bytes": nbytes.total}
+        self.last_step = LastStep(t, jobs, delivered, miou_reg, miou_reg_local, received,
+                                  nbytes.total)
         done = self.world.advance()  # at the end, the cursor stays on the last frame
         terminations = {a: False for a in self.agents}
         truncations = {a: done for a in self.agents}
+        obs = self._observe()
         if done:
-            obs = self._observe()
             self.agents = []
-        else:
-            obs = self._observe()
         return obs, rewards, terminations, truncations, infos
 
     def _plan(self, req: np.ndarray, link_rng) -> tuple:
@@ -372,14 +286,14 @@ class SwarmPerceptionEnv(ParallelEnv):
         steps then find everything cached."""
         req = self._parse_actions(actions)
         _, _, _, jobs, local_jobs = self._plan(req, copy.deepcopy(self._link_rng))
-        return [j for j in jobs + local_jobs if self.world.frames.get(("score", j)) is None]
+        return [j for j in jobs + local_jobs if not self.world.scored(j)]
 
     def subset_rewards(self, agents: list[str], subsets: list[tuple[int, ...]]) -> dict:
         """Per agent, float64 (len(subsets),): the reward this step would give the agent if
         it requested exactly each subset of peer positions (in its peer order), with the
         budget and this step's link draws; nothing changes. BestSubset's search: every
         subset's segmentation is decoded, in one batch."""
-        t, n = self.world.t, self.n
+        n = self.n
         jobs, rx, local = [], [], []
         for a in agents:
             i, peers = self._index[a], self._peers[a]
@@ -392,24 +306,12 @@ class SwarmPerceptionEnv(ParallelEnv):
                 rx.append(account(granted, delivered, self.message_bytes,
                                   self.key_message_bytes).received[i])
             local.append(own[i])
-        scores = self._scores(jobs + local, t)
+        scores = self._scores(jobs + local)
         fused = scores[:len(jobs)].reshape(len(agents), len(subsets), 2)
         base = scores[len(jobs):, None, :]  # (agents, 1, 2)
-        reward = self._reward(fused[..., 0], fused[..., 1], base[..., 0], base[..., 1],
-                              np.reshape(rx, fused.shape[:2]))
+        reward = compute_reward(self.config, fused[..., 0], fused[..., 1], base[..., 0],
+                                base[..., 1], np.reshape(rx, fused.shape[:2]))
         return {a: reward[k] for k, a in enumerate(agents)}
-
-    def _reward(self, frame, region, frame_local, region_local, received) -> np.ndarray:
-        """The reward formula (``step`` and ``subset_rewards`` both use it): the fused
-        output's mIoU over ``reward_region``, less the local-only output's for
-        ``iou_gain``, less ``lambda_bytes`` per megabyte (10^6 bytes) received."""
-        cfg = self.config
-        if cfg.reward_region == "degraded":
-            value, base = region, region_local
-        else:
-            value, base = frame, frame_local
-        score = value - base if cfg.reward == "iou_gain" else value
-        return score - cfg.lambda_bytes * received / 1e6
 
     def peer_coverage(self) -> np.ndarray:
         """float32 (N, N-1): for the current timestep, the share of each degraded agent's
@@ -418,31 +320,11 @@ class SwarmPerceptionEnv(ParallelEnv):
         t = self.world.t
         return self.world.coverage(t, max(self.world.t0, t - self.config.latency_steps))
 
-    def _scores(self, jobs: list, t: int) -> np.ndarray:
+    def _scores(self, jobs: list) -> np.ndarray:
         """float64 (len(jobs), 2): mIoU over the frame and over the reward region of each
         job's segmentation; cached per job, so a warm step decodes nothing."""
-        out = np.empty((len(jobs), 2))
-        todo = []
-        for i, job in enumerate(jobs):
-            hit = self.world.frames.get(("score", job))
-            if hit is None:
-                todo.append(i)
-            else:
-                out[i] = hit
-        if todo:
-            preds = np.stack(self.perception.segment([jobs[i] for i in todo],
-                                                     self.world.image))
-            drones = [jobs[i].receiver.drone for i in todo]
-            labels = self.world.labels(t)[drones]
-            region = np.stack([self.world.mask(d, t) for d in drones])
-            region[~region.any(axis=(1, 2))] = True  # clean agents: the whole frame
-            frame = np.nan_to_num(metrics.mean_iou(metrics.batch_confusion(preds, labels)))
-            reg = np.nan_to_num(metrics.mean_iou(metrics.batch_confusion(preds, labels,
-                                                                         region)))
-            for k, i in enumerate(todo):
-                out[i] = (frame[k], reg[k])
-                self.world.frames.put(("score", jobs[i]), out[i].copy())
-        return out
+        return self.world.scores(jobs, lambda todo: self.perception.segment(todo,
+                                                                            self.world.image))
 
     # ------------------------------------------------------------------ extras
     def state(self) -> np.ndarray:
@@ -457,32 +339,11 @@ class SwarmPerceptionEnv(ParallelEnv):
         if self.render_mode is None:
             gymnasium.logger.warn("render() called without render_mode='rgb_array'")
             return None
-        return self._mosaic()
+        from main_env.env.mosaic import step_mosaic
 
-    def _mosaic(self) -> np.ndarray:
-        from main_env.env.mosaic import DroneView, mosaic
-
-        last = self._last
-        w = self.world
-        t = last["t"] if last else w.last_t
-        segs = (self.perception.segment(last["jobs"], w.image) if last else [None] * self.n)
-        views = []
-        for d in range(self.n):
-            views.append(DroneView(
-                name=f"drone_{d}", image=w.image(w.frame_key(d, t)),
-                segmentation=None if segs[d] is None else colorize(segs[d]),
-                mask=w.mask(d, t) if d in w.degraded else None,
-                region_miou=float(last["region"][d]) if last else None,
-                region_miou_local=float(last["region_local"][d]) if last else None,
-                senders=tuple(f"drone_{b}" for b in range(self.n)
-                              if last and last["delivered"][d, b]),
-                bytes_received=int(last["received"][d]) if last else 0))
-        title = f"{w.episode.name}  t={t}"
-        if self.render_caption:
-            title += f"   policy: {self.render_caption}"
-        if last:
-            title += f"   all links this step: {last['step_bytes'] / 1e3:,.0f} kB"
-        return mosaic(views, title)
+        last = self.last_step
+        segs = self.perception.segment(last.jobs, self.world.image) if last else None
+        return step_mosaic(self.world, last, segs, self.render_caption)
 
     def close(self) -> None:
         self.dataset.close()

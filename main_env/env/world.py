@@ -18,10 +18,12 @@ results can be cached and precomputed per key (``perception.py``, ``precompute.p
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import NamedTuple
 
 import numpy as np
 
+from main_env import metrics
 from main_env.config import derive_rng, stable_hash
 from main_env.data.correspond import cell_correspondence, episode_motion, pixel_correspondence
 from main_env.data.degrade import DegradationConfig, Rect, apply, sample_rect
@@ -254,6 +256,38 @@ class World:
                     self.frames.put(key, corr)
                 out[a, k] = float(np.mean(corr[mask] != self.no_match))
         return out
+
+    def scores(self, jobs: list, segment: Callable[[list], list]) -> np.ndarray:
+        """float64 (len(jobs), 2): the mIoU over the whole frame and over the receiver's
+        degraded rectangle (the whole frame for a clean camera) of each job's
+        segmentation, from the labels at the jobs' timestep. ``jobs`` are hashable records
+        with a ``receiver`` FrameKey; ``segment`` maps a list of them to their label
+        predictions and is called only for jobs not yet scored (scores are cached)."""
+        out = np.empty((len(jobs), 2))
+        todo = []
+        for i, job in enumerate(jobs):
+            hit = self.frames.get(("score", job))
+            if hit is None:
+                todo.append(i)
+            else:
+                out[i] = hit
+        if todo:
+            preds = np.stack(segment([jobs[i] for i in todo]))
+            receivers = [jobs[i].receiver for i in todo]
+            labels = np.stack([self.labels(k.t)[k.drone] for k in receivers])
+            region = np.stack([self.mask(k.drone, k.t) for k in receivers])
+            region[~region.any(axis=(1, 2))] = True  # clean cameras: the whole frame
+            frame = np.nan_to_num(metrics.mean_iou(metrics.batch_confusion(preds, labels)))
+            reg = np.nan_to_num(metrics.mean_iou(metrics.batch_confusion(preds, labels,
+                                                                         region)))
+            for k, i in enumerate(todo):
+                out[i] = (frame[k], reg[k])
+                self.frames.put(("score", jobs[i]), out[i].copy())
+        return out
+
+    def scored(self, job) -> bool:
+        """Whether ``job``'s scores are cached (a step needing it decodes nothing)."""
+        return self.frames.get(("score", job)) is not None
 
     def fresh_cache(self) -> None:
         """An empty frame cache of the same bound (after unpickling: caches are pure

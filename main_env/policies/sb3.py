@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 from stable_baselines3.common.vec_env import VecEnv
 
+from main_env.env.comm import after_keys
 from main_env.errors import CheckpointError, ConfigError
 from main_env.files import check_sha256, read_json
 from main_env.policies.base import Policy
@@ -137,8 +138,8 @@ class SwarmVecEnv(VecEnv):
         (a per-choice mask cannot express 'at most k peers'; the budget rule then refuses
         the rest, in peer order)."""
         e = self.envs[slot // self.n]
-        budget = e.link.bandwidth_budget  # the keys are charged first (env/comm.py)
-        can = budget is None or budget - (e.n - 1) * e.key_message_bytes >= e.message_bytes
+        can = bool(after_keys(e.link.bandwidth_budget, e.n, e.key_message_bytes)
+                   >= e.message_bytes)
         if e.config.single_request:
             return np.array([True] + [can] * (self.n - 1))
         return np.array([True, can] * (self.n - 1))
