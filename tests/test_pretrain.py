@@ -120,6 +120,36 @@ def test_rows_train_from_the_backbone_with_its_class_weights(tiny, backbone, tmp
     assert meta["train_config"]["backbone"] == str(backbone)
 
 
+def test_a_run_continuing_a_weighted_run_weights_its_loss_alike(tiny, backbone, tmp_path):
+    import argparse
+
+    from main_env.cli.model import _train_class_weighting
+
+    base = dict(variant="main", split="sequence", iterations=1, batch_size=2)
+    train(TrainConfig(**base, backbone=str(backbone), class_weighting="median"), tiny,
+          tmp_path / "first", progress=False)
+    first = read_meta(tmp_path / "first")
+    assert first["class_frequency"] == read_meta(backbone)["class_frequency"]
+    # Continuing it (--init) with and without the weighting trains different weights, and
+    # the continuation records the frequencies for the next one.
+    for w in ("median", "none"):
+        train(TrainConfig(**base, init=str(tmp_path / "first"), class_weighting=w), tiny,
+              tmp_path / w, progress=False)
+    a = load_checkpoint(tmp_path / "median", "main")[0].state_dict()
+    b = load_checkpoint(tmp_path / "none", "main")[0].state_dict()
+    assert any(not torch.equal(a[k], b[k]) for k in a)
+    assert read_meta(tmp_path / "median")["class_frequency"] == first["class_frequency"]
+    # The CLI's default: sqrt where frequencies exist, none where they do not.
+    args = argparse.Namespace(class_weighting=None, backbone=None, init=str(tmp_path / "first"))
+    assert _train_class_weighting(args) == "sqrt"
+    train(TrainConfig(**base), tiny, tmp_path / "scratch", progress=False)
+    args.init = str(tmp_path / "scratch")
+    assert _train_class_weighting(args) == "none"
+    with pytest.raises(ConfigError, match="records no class frequencies"):
+        train(TrainConfig(**base, init=str(tmp_path / "scratch"), class_weighting="sqrt"),
+              tiny, tmp_path / "refused", progress=False)
+
+
 def test_backbone_evaluation_on_test_frames(tiny, backbone, tmp_path):
     bb, _ = load_checkpoint(backbone, "backbone")
     res = evaluate_backbone(bb, tiny, "test", samples=8, progress=False)

@@ -9,6 +9,22 @@ from pathlib import Path
 from main_env.cli.common import VARIANT_CHOICES
 
 
+def _train_class_weighting(args: argparse.Namespace) -> str:
+    """--class-weighting as asked; unset: sqrt where class frequencies exist (a backbone,
+    or an --init checkpoint trained from one), else none. An explicit weighting without
+    frequencies is refused by train() with the reason."""
+    if args.class_weighting is not None:
+        return args.class_weighting
+    if args.backbone:
+        return "sqrt"
+    if args.init:
+        from main_env.learn.train import init_class_frequency
+        from main_env.models.checkpoint import read_meta
+
+        return "sqrt" if init_class_frequency(read_meta(args.init)) else "none"
+    return "none"
+
+
 def _cmd_model_train(args: argparse.Namespace) -> int:
     from main_env.data.degrade import DegradationConfig
     from main_env.learn.train import TrainConfig, train
@@ -21,7 +37,7 @@ def _cmd_model_train(args: argparse.Namespace) -> int:
                       views=args.views, smoother=args.smoother or "",
                       init=str(args.init) if args.init else None,
                       backbone=str(args.backbone) if args.backbone else None,
-                      class_weighting=args.class_weighting if args.backbone else "none",
+                      class_weighting=_train_class_weighting(args),
                       degradation=DegradationConfig(kind=args.degradation))
     weights = train(cfg, args.data, args.out, progress=not args.quiet,
                     vgg_weights=args.vgg_weights, max_iterations_this_run=args.max_iterations,
@@ -165,8 +181,10 @@ def add(sub) -> None:
     t.add_argument("--backbone", default=None,
                    help="start the SegNet from this pretrained backbone (main-env model "
                         "pretrain); the variant's own parts start fresh")
-    t.add_argument("--class-weighting", default="sqrt", choices=["none", "median", "sqrt"],
-                   help="with --backbone: per-class loss weights from its class frequencies")
+    t.add_argument("--class-weighting", default=None, choices=["none", "median", "sqrt"],
+                   help="per-class loss weights from the class frequencies of --backbone or "
+                        "of the run --init continues (default: sqrt where they exist, else "
+                        "none)")
     t.add_argument("--degradation", default="noise", choices=["noise", "blur", "blackout",
                                                                "fog"])
     t.add_argument("--seed", type=int, default=0)

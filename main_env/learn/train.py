@@ -95,9 +95,10 @@ class TrainConfig:
         get_variant(self.variant)
         if self.backbone and self.init:
             raise ConfigError("backbone and init both set; a run starts from one of them")
-        if self.class_weighting != "none" and not self.backbone:
+        if self.class_weighting != "none" and not (self.backbone or self.init):
             raise ConfigError(f"class_weighting {self.class_weighting!r} takes its class "
-                              f"frequencies from a backbone; set backbone too")
+                              f"frequencies from a backbone (or from the run an init "
+                              f"checkpoint continues); set backbone too")
         if self.split not in SPLITS:
             raise ConfigError(f"unknown split {self.split!r}; expected one of {SPLITS}")
         if self.iterations < 1 or self.batch_size < 1:
@@ -195,18 +196,23 @@ def train(cfg: TrainConfig, data: str | os.PathLike | Dataset, out: str | os.Pat
                         main_config=_main_config(cfg))
     if vgg_weights:
         model.net.load_vgg16_bn(vgg_weights)
-    seg_class_weight = None
+    seg_class_weight, frequency = None, None
     if cfg.init:
-        loaded = load_checkpoint(cfg.init, cfg.variant, cfg.size)[0]
+        loaded, init_meta = load_checkpoint(cfg.init, cfg.variant, cfg.size)
         if getattr(loaded, "cfg", None) != getattr(model, "cfg", None):
             raise CheckpointError(f"--init {cfg.init} has MAIN config {loaded.cfg}, this "
                                   f"variant {model.cfg}; expected the same layout")
         model.load_state_dict(loaded.state_dict())
+        frequency = init_class_frequency(init_meta)
     if cfg.backbone:
-        bb_meta = init_from_backbone(model, cfg.backbone)
-        if cfg.class_weighting != "none":
-            freq = [bb_meta.get("class_frequency", {}).get(n, 0.0) for n in CLASS_NAMES]
-            seg_class_weight = class_weights(freq, cfg.class_weighting).to(dev)
+        frequency = init_from_backbone(model, cfg.backbone).get("class_frequency")
+    if cfg.class_weighting != "none":
+        if not frequency:
+            raise ConfigError(f"class_weighting {cfg.class_weighting!r}: {cfg.init} records "
+                              f"no class frequencies (it was not trained from a backbone); "
+                              f"use class_weighting 'none' or start from a backbone")
+        seg_class_weight = class_weights([frequency.get(n, 0.0) for n in CLASS_NAMES],
+                                         cfg.class_weighting).to(dev)
     model.to(dev)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     weights, _ = paths(out)
@@ -229,6 +235,8 @@ def train(cfg: TrainConfig, data: str | os.PathLike | Dataset, out: str | os.Pat
     pairs.preload(progress=progress and rank == 0)
     meta = {"train_config": cfg_doc, "dataset": _dataset_id(ds), "split": cfg.split,
             "processes": world, "device": dev.type}
+    if frequency:  # so a run continuing this one (--init) weights its loss alike
+        meta["class_frequency"] = frequency
     stop = cfg.iterations if max_iterations_this_run is None else min(
         cfg.iterations, start + max_iterations_this_run)
     bar = tqdm(total=cfg.iterations, initial=start, desc=f"train {cfg.variant}/{cfg.split}",
@@ -295,6 +303,25 @@ def _gather_digests(model: torch.nn.Module, world: int) -> list[str]:
     out: list = [None] * world
     torch.distributed.all_gather_object(out, state_digest(model))
     return out
+
+
+def init_class_frequency(meta: dict, depth: int = 8) -> dict | None:
+    """The class frequencies of the run an ``init`` checkpoint (its ``meta``) came from:
+    recorded in it, or, for checkpoints written before they were, those of the backbone
+    its training config names or of the checkpoint it was itself started from (followed
+    back ``depth`` links at most), where those can still be read; else None."""
+    if meta.get("class_frequency"):
+        return meta["class_frequency"]
+    cfg = meta.get("train_config") or {}
+    for stem in (cfg.get("backbone"), cfg.get("init")):
+        if stem and depth > 0:
+            try:
+                found = init_class_frequency(read_meta(stem), depth - 1)
+            except (CheckpointError, OSError):
+                found = None
+            if found:
+                return found
+    return None
 
 
 def _resume(cfg: TrainConfig, cfg_doc: dict, out, model, opt, state_path: Path,
