@@ -208,9 +208,10 @@ def train(cfg: TrainConfig, data: str | os.PathLike | Dataset, out: str | os.Pat
         frequency = init_from_backbone(model, cfg.backbone).get("class_frequency")
     if cfg.class_weighting != "none":
         if not frequency:
-            raise ConfigError(f"class_weighting {cfg.class_weighting!r}: {cfg.init} records "
-                              f"no class frequencies (it was not trained from a backbone); "
-                              f"use class_weighting 'none' or start from a backbone")
+            raise ConfigError(f"class_weighting {cfg.class_weighting!r}: {cfg.backbone or cfg.init}"
+                              f" records no class frequencies (not a backbone, nor trained "
+                              f"from one); use class_weighting 'none' or start from a "
+                              f"backbone")
         seg_class_weight = class_weights([frequency.get(n, 0.0) for n in CLASS_NAMES],
                                          cfg.class_weighting).to(dev)
     model.to(dev)
