@@ -103,11 +103,21 @@ def test_killed_model_training_resumes_to_the_same_weights(tiny_root, tmp_path):
 
     assert _kill_when(CLI + args + ["--out", str(tmp_path / "killed")],
                       after_first_checkpoint)
+    state = tmp_path / "killed.train.pt"
+    try:
+        at_kill = {"checkpoint": json.loads(meta.read_text()).get("iteration")}
+    except (OSError, ValueError):
+        at_kill = {"checkpoint": "unreadable"}
+    at_kill["state"] = (torch.load(state, weights_only=True)["iteration"] if state.exists()
+                        else None)
     assert main(args + ["--out", str(tmp_path / "killed")]) == 0
     assert main(args + ["--out", str(tmp_path / "straight")]) == 0
     a = load_checkpoint(tmp_path / "killed", "main", "lite")[0].state_dict()
     b = load_checkpoint(tmp_path / "straight", "main", "lite")[0].state_dict()
-    assert all(torch.equal(a[k], b[k]) for k in a)
+    differ = [k for k in a if not torch.equal(a[k], b[k])]
+    # (failed once in a full run and never on a rerun: say where the kill fell and what
+    # differs, should it recur)
+    assert not differ, (at_kill, differ[:8], len(differ))
 
 
 @pytest.mark.slow
