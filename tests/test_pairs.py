@@ -93,3 +93,39 @@ def test_cross_pairs_filtered_by_overlap(tiny, tmp_path):
         CrossPairs(tiny, "train", min_overlap=1.5)
     with pytest.raises(ConfigError, match="lower min_overlap"):
         CrossPairs(tiny, "train", min_overlap=1.0)
+
+
+def test_a_turned_auxiliary_view_keeps_its_correspondences(tiny):
+    from main_env.data.correspond import pixel_correspondence
+    from main_env.data.pairs import rotate_view
+
+    ep = tiny.split("train")[0]
+    a, b = ep.frame(3, 0), ep.frame(2, 0)
+    pix = pixel_correspondence(a, b)
+    same = rotate_view(b.rgb, b.semantic, pix, 0.0)
+    assert np.array_equal(same[1], b.semantic) and np.array_equal(same[2], pix)
+    nm = pix.size
+    ok = pix != nm
+
+    def agree(sem, corr):  # A's label equals the label at its match in B
+        hit = corr != nm
+        return float(np.mean(a.semantic[hit] == sem.ravel()[corr[hit]])), hit.sum()
+
+    base, _ = agree(b.semantic, pix)
+    for angle in (35.0, -120.0):
+        rgb, sem, corr = rotate_view(b.rgb, b.semantic, pix, angle)
+        assert rgb.shape == b.rgb.shape and rgb.dtype == np.uint8
+        rate, kept = agree(sem, corr)
+        assert rate > base - 0.02, (angle, rate, base)  # the matches turned with the view
+        assert 0 < kept < ok.sum()  # some matches leave the turned image
+        assert not np.array_equal(sem, b.semantic)
+    # In training samples: a per-sample angle, the same whenever the sample is read, and
+    # the cell correspondences of the turned view.
+    plain = SequencePairs(tiny, "train", seed=0)
+    turned = SequencePairs(tiny, "train", seed=0, aux_rotation=90.0)
+    s, r = plain[4], turned[4]
+    assert torch.equal(s["primary"], r["primary"]) and not torch.equal(s["aux"], r["aux"])
+    assert torch.equal(turned[4]["aux"], r["aux"]) and torch.equal(turned[4]["corr"], r["corr"])
+    assert not torch.equal(s["corr"], r["corr"])
+    with pytest.raises(ConfigError, match="aux_rotation"):
+        SequencePairs(tiny, "train", aux_rotation=200.0)

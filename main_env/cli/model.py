@@ -35,6 +35,7 @@ def _cmd_model_train(args: argparse.Namespace) -> int:
                       corr_degraded_weight=args.corr_degraded_weight,
                       min_overlap=args.min_overlap, checkpoint_every=args.checkpoint_every,
                       views=args.views, smoother=args.smoother or "",
+                      aux_rotation=args.aux_rotation,
                       init=str(args.init) if args.init else None,
                       backbone=str(args.backbone) if args.backbone else None,
                       class_weighting=_train_class_weighting(args),
@@ -187,6 +188,9 @@ def add(sub) -> None:
                         "none)")
     t.add_argument("--degradation", default="noise", choices=["noise", "blur", "blackout",
                                                                "fog"])
+    t.add_argument("--aux-rotation", type=float, default=0.0, metavar="DEG",
+                   help="Sequence/Cross pairs: turn each auxiliary view by a random angle "
+                        "up to DEG degrees, its correspondences with it (0: off)")
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--vgg-weights", default=None,
                    help="local torchvision vgg16_bn state dict to initialise the encoder")

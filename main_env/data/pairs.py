@@ -44,7 +44,7 @@ class _Samples(TorchDataset):
 
     def __init__(self, data: Dataset | AirSimMap | str | os.PathLike, split: str = "train",
                  degradation: DegradationConfig | None = None, seed: int = 0,
-                 stride: int = 4) -> None:
+                 stride: int = 4, aux_rotation: float = 0.0) -> None:
         # A recorded Dataset, an AirSimMap, or a path to a recorded dataset.
         self.data = Dataset(data) if isinstance(data, (str, os.PathLike)) else data
         self.split = split
@@ -55,6 +55,12 @@ class _Samples(TorchDataset):
             raise ConfigError(f"stride {stride} must divide the image size "
                               f"{self.data.height}x{self.data.width}")
         self.stride = stride
+        if not 0.0 <= aux_rotation <= 180.0:
+            raise ConfigError(f"aux_rotation must be in [0, 180] degrees, got {aux_rotation}")
+        # Pairs only: the auxiliary view turned about its centre by an angle drawn per
+        # sample in [-aux_rotation, aux_rotation] degrees, its correspondences turned
+        # with it (``rotate_view``), so matching sees the headings other drones fly at.
+        self.aux_rotation = float(aux_rotation)
         self._cache: OrderedDict[tuple[int, int], dict] = OrderedDict()
         self.items: list[tuple[int, ...]] = []
 
@@ -115,10 +121,16 @@ class _Samples(TorchDataset):
               aux_id: int) -> dict:
         """Sample i: primary view (t, drone) degraded, one auxiliary view, targets."""
         out = self._primary(i, e, *primary)
-        aux = self._frame(e, *aux_view)
-        out["aux"] = _chw(aux.rgb)
-        out["aux_label"] = torch.from_numpy(aux.semantic.astype(np.int64))
-        out["corr"] = torch.from_numpy(self._corr(e, primary, aux_view))
+        fa, aux = self._frame(e, *primary), self._frame(e, *aux_view)
+        pix = pixel_correspondence(fa, aux, episode_motion(self.episodes[e], primary[0],
+                                                           aux_view[0]))
+        rgb, semantic = aux.rgb, aux.semantic
+        if self.aux_rotation > 0:
+            angle = derive_rng(self.seed, 7, i).uniform(-self.aux_rotation, self.aux_rotation)
+            rgb, semantic, pix = rotate_view(rgb, semantic, pix, angle)
+        out["aux"] = _chw(rgb)
+        out["aux_label"] = torch.from_numpy(semantic.astype(np.int64))
+        out["corr"] = torch.from_numpy(cell_correspondence(pix, aux.depth.shape, self.stride))
         out["index"] = torch.tensor([e, primary[0], primary[1], aux_id])
         return out
 
@@ -126,6 +138,30 @@ class _Samples(TorchDataset):
         if not -len(self) <= i < len(self):
             raise IndexError(f"sample {i} is outside 0..{len(self) - 1}")
         return i % len(self)
+
+
+def rotate_view(rgb: np.ndarray, semantic: np.ndarray, pixel_corr: np.ndarray,
+                angle: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """An auxiliary view turned by ``angle`` degrees (counter-clockwise) about its centre:
+    the image (bilinear; black outside), its labels (nearest; unlabeled outside) and the
+    pixel correspondences into it (``pixel_correspondence``'s layout: the pixel nearest
+    each matched pixel's turned position, NO_MATCH where that leaves the image)."""
+    import cv2
+
+    h, w = semantic.shape
+    m = cv2.getRotationMatrix2D((w / 2.0, h / 2.0), float(angle), 1.0)
+    rgb = cv2.warpAffine(rgb, m, (w, h), flags=cv2.INTER_LINEAR, borderValue=(0, 0, 0))
+    semantic = cv2.warpAffine(semantic, m, (w, h), flags=cv2.INTER_NEAREST, borderValue=0)
+    nm = h * w
+    flat = pixel_corr.ravel()
+    ok = flat != nm
+    v, u = np.divmod(np.where(ok, flat, 0), w)
+    # OpenCV's pixel (u, v) is the point (u, v): the turned point's nearest pixel
+    x = np.rint(m[0, 0] * u + m[0, 1] * v + m[0, 2]).astype(np.int64)
+    y = np.rint(m[1, 0] * u + m[1, 1] * v + m[1, 2]).astype(np.int64)
+    ok &= (x >= 0) & (x < w) & (y >= 0) & (y < h)
+    target = np.clip(y, 0, h - 1) * w + np.clip(x, 0, w - 1)
+    return rgb, semantic, np.where(ok, target, nm).reshape(pixel_corr.shape)
 
 
 def _chw(image: np.ndarray) -> torch.Tensor:

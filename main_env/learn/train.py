@@ -90,6 +90,10 @@ class TrainConfig:
     class_weighting: str = "none"
     # MAIN variants: the smoother layout ("dense" or "compact"; "" keeps the variant's).
     smoother: str = ""
+    # Sequence and Cross pairs: turn each auxiliary view by a random angle in
+    # [-aux_rotation, aux_rotation] degrees (its correspondences with it), so matching
+    # learns the headings other drones fly at from pairs that overlap (0: off).
+    aux_rotation: float = 0.0
 
     def __post_init__(self) -> None:
         get_variant(self.variant)
@@ -107,16 +111,21 @@ class TrainConfig:
 
 def make_pairs(data, split: str, part: str, seed: int, degradation: DegradationConfig,
                k: int = 1, min_overlap: float = 0.0, progress: bool = False,
-               views: int | None = None):
+               views: int | None = None, aux_rotation: float = 0.0):
     """The sample dataset of ``split`` ("sequence", "cross" or "multiview") on episodes
     of ``part``."""
     if split == "multiview":
+        if aux_rotation:
+            raise ConfigError("aux_rotation turns the auxiliary view of Sequence and Cross "
+                              "pairs; multiview samples do not take it (set it to 0)")
         return MultiViewSamples(data, part, views=views, degradation=degradation, seed=seed)
     if split == "sequence":
-        return SequencePairs(data, part, k=k, degradation=degradation, seed=seed)
+        return SequencePairs(data, part, k=k, degradation=degradation, seed=seed,
+                             aux_rotation=aux_rotation)
     if split == "cross":
         return CrossPairs(data, part, degradation=degradation, seed=seed,
-                          min_overlap=min_overlap, progress=progress)
+                          min_overlap=min_overlap, progress=progress,
+                          aux_rotation=aux_rotation)
     raise ConfigError(f"unknown split {split!r}; expected one of {SPLITS}")
 
 
@@ -232,7 +241,7 @@ def train(cfg: TrainConfig, data: str | os.PathLike | Dataset, out: str | os.Pat
             model, device_ids=[dev.index] if dev.type == "cuda" else None,
             find_unused_parameters=False)
     pairs = make_pairs(ds, cfg.split, "train", cfg.seed, cfg.degradation, cfg.k,
-                       cfg.min_overlap, progress, cfg.views)
+                       cfg.min_overlap, progress, cfg.views, cfg.aux_rotation)
     pairs.preload(progress=progress and rank == 0)
     meta = {"train_config": cfg_doc, "dataset": _dataset_id(ds), "split": cfg.split,
             "processes": world, "device": dev.type}
