@@ -101,10 +101,14 @@ class _Samples(TorchDataset):
         return Frame(arr["rgb"][d], arr["depth"][d], arr["semantic"][d], arr["instance"][d],
                      ep.poses[t, d], ep.intrinsics[d], float(ep.times[t]))
 
-    def _corr(self, e: int, a: tuple[int, int], b: tuple[int, int]) -> np.ndarray:
+    def _pixel_corr(self, e: int, a: tuple[int, int], b: tuple[int, int]) -> np.ndarray:
+        """Pixel correspondences from view a = (t, drone) into view b of episode e."""
         fa, fb = self._frame(e, *a), self._frame(e, *b)
-        pix = pixel_correspondence(fa, fb, episode_motion(self.episodes[e], a[0], b[0]))
-        return cell_correspondence(pix, fb.depth.shape, self.stride)
+        return pixel_correspondence(fa, fb, episode_motion(self.episodes[e], a[0], b[0]))
+
+    def _corr(self, e: int, a: tuple[int, int], b: tuple[int, int]) -> np.ndarray:
+        return cell_correspondence(self._pixel_corr(e, a, b), self._frame(e, *b).depth.shape,
+                                   self.stride)
 
     def _primary(self, i: int, e: int, t: int, d: int) -> dict:
         frame = self._frame(e, t, d)
@@ -121,9 +125,8 @@ class _Samples(TorchDataset):
               aux_id: int) -> dict:
         """Sample i: primary view (t, drone) degraded, one auxiliary view, targets."""
         out = self._primary(i, e, *primary)
-        fa, aux = self._frame(e, *primary), self._frame(e, *aux_view)
-        pix = pixel_correspondence(fa, aux, episode_motion(self.episodes[e], primary[0],
-                                                           aux_view[0]))
+        aux = self._frame(e, *aux_view)
+        pix = self._pixel_corr(e, primary, aux_view)
         rgb, semantic = aux.rgb, aux.semantic
         if self.aux_rotation > 0:
             angle = derive_rng(self.seed, 7, i).uniform(-self.aux_rotation, self.aux_rotation)

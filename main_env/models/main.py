@@ -633,7 +633,8 @@ class MAIN(nn.Module):
             nomatch = torch.where(on, 1.0 - hit, nomatch)
         aligned = self.gather(fb.flatten(0, 1), index)
         split = [t.unflatten(0, (b, v)) for t in (aligned, best, nomatch, logits)]
-        def codes():
+
+        def codes():  # the peers' switches, gathered only if a cell is peer-fed
             return [c.unflatten(0, (b, v)) for c in self.align_codes(skb, index)]
 
         fused, dec_skips, source = self.fuse(fa, skips, *(list(t.unbind(1))
