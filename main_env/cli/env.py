@@ -1,4 +1,4 @@
-"""`main-env env`: render an episode, precompute an alignment store."""
+"""`main-env env`: render an episode, precompute an alignment store or an outcome table."""
 
 from __future__ import annotations
 
@@ -47,8 +47,23 @@ def _cmd_env_precompute(args: argparse.Namespace) -> int:
     extra = {"degradation_pool": args.pool, "codec": args.codec}
     if args.num_drones is not None:
         extra["num_drones"] = args.num_drones
+    if args.outcomes:
+        extra.update(latency_steps=args.latency_steps, degraded_agents=args.degraded_agents)
+        if args.precomputed:
+            extra["precomputed"] = args.precomputed
     env = _env_from_args(args, **extra)
     splits = tuple(args.split.split(",")) if args.split else None
+    if args.outcomes:
+        from main_env.env.outcomes import build_outcomes
+
+        counts = build_outcomes(args.out, env, splits=splits, progress=not args.quiet)
+        print(f"{args.out}: {counts['episodes_written']} episodes written, "
+              f"{counts['episodes_skipped']} already there, {counts['outcomes']} outcomes "
+              f"from {counts['segmentations']} segmentations; use it with "
+              f"parallel_env(outcomes={str(args.out)!r}, degradation_pool={args.pool}, "
+              f"codec={args.codec!r}, degraded_agents={args.degraded_agents}, "
+              f"latency_steps={args.latency_steps}, ...)")
+        return 0
     counts = precompute(args.out, env, splits=splits, progress=not args.quiet)
     print(f"{args.out}: {counts['episodes_written']} episodes written, "
           f"{counts['episodes_skipped']} already there, {counts['pairs']} alignments; use it "
@@ -86,5 +101,14 @@ def add(sub) -> None:
     pc.add_argument("--codec", default="fp32", choices=CODEC_CHOICES, metavar="CODEC",
                     help="%(choices)s (default: fp32)")
     pc.add_argument("--num-drones", type=int, default=None)
+    pc.add_argument("--outcomes", action="store_true",
+                    help="write an outcome table instead: every score a step can produce, "
+                         "so steps run without MAIN (parallel_env(outcomes=OUT))")
+    pc.add_argument("--degraded-agents", type=int, default=1,
+                    help="--outcomes: degraded drones per episode (default: %(default)s)")
+    pc.add_argument("--latency-steps", type=int, default=0,
+                    help="--outcomes: latency_steps of the environments that will use it")
+    pc.add_argument("--precomputed", default=None,
+                    help="--outcomes: an alignment store to read alignments from")
     pc.add_argument("--quiet", action="store_true")
     pc.set_defaults(func=_cmd_env_precompute)

@@ -239,6 +239,7 @@ def _drone(index: int, cfg: SwarmConfig, ports_in, port_out, out_dir: str,
     from main_env import swarm_perception_v0
     from main_env.env.perception import Received, fuse
     from main_env.models import switches
+    from main_env.models.segnet import class_ids
     from main_env.policies.base import reset_policy, to_env_action
     from main_env.policies.registry import make_policy
 
@@ -369,7 +370,7 @@ def _drone(index: int, cfg: SwarmConfig, ports_in, port_out, out_dir: str,
             else:
                 msgs = []
             fused, dec_skips = fuse(model, fa, skips, msgs)
-            pred = model.decode(fused, dec_skips).argmax(1)[0].to(torch.uint8).numpy()
+            pred = class_ids(model.decode(fused, dec_skips))[0].numpy()
             preds.append(pred)
             log.append({
                 "t": int(t), "action": np.asarray(action).tolist(), "asked": want,

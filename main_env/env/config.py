@@ -57,6 +57,7 @@ class EnvConfig:
     fault_kind: str = "nan"
     cache_mb: float = 256.0
     precomputed: str | os.PathLike | None = None  # an alignment store (`env precompute`)
+    outcomes: str | os.PathLike | None = None  # an outcome table (`env precompute --outcomes`)
     render_mode: str | None = None
 
     def degradation_config(self) -> DegradationConfig:

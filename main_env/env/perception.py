@@ -21,6 +21,7 @@ from main_env.env.comm import apply_codec
 from main_env.env.world import FrameKey
 from main_env.models import switches
 from main_env.models.main import MAIN
+from main_env.models.segnet import class_ids
 
 
 class Message(NamedTuple):
@@ -61,12 +62,14 @@ class Received(NamedTuple):
 
 
 def fuse(model: MAIN, fa: torch.Tensor, own: list, received: list) -> tuple:
-    """One receiver's MAIN fusion of what arrived (shared by the environment and the
-    distributed swarm runtime, so both compute the same thing).
+    """MAIN's fusion of what arrived at B receivers that each got the same number of
+    messages (shared by the environment and the distributed swarm runtime, so both
+    compute the same thing; every operation is per receiver, so a batch gives each
+    receiver what it would get alone).
 
-    fa: its features (1, K, Hs, Ws); own: its encoder's skips [(indices (1, C, h, w),
-    size)]; received: a ``Received`` per message, in message order. Returns (fused
-    features, skips for the decoder)."""
+    fa: their features (B, K, Hs, Ws); own: their encoders' skips [(indices (B, C, h, w),
+    size)]; received: a ``Received`` per message slot, batched over the receivers, in
+    message order. Returns (fused features, skips for the decoder)."""
     aligned = [MAIN.gather(r.features, r.index) for r in received]
 
     def stacked():  # the peers' switches, gathered only if a cell is peer-fed
@@ -201,24 +204,22 @@ class PerceptionService:
                              self.features(receivers + senders, image_of), strict=True))
             pairs = list(dict.fromkeys((a, m) for a, msgs in todo for m in msgs))
             matches = self.matches(pairs, feats)
+            # Receivers with the same number of messages fuse in one batch; then one
+            # decoder batch for all.
+            groups: dict[int, list[Job]] = {}
+            for job in todo:
+                groups.setdefault(len(job.messages), []).append(job)
+            todo = [job for group in groups.values() for job in group]
             fused, skips = [], []
-            peer = self.model.cfg.switches == "peer"
-            for a, msgs in todo:
-                received = []
-                for m in msgs:
-                    index, b, nm = matches[(a, m)]
-                    received.append(Received(
-                        self.received(feats[m.sender], m.codec, m.fault)[None], index[None],
-                        b[None], nm[None], self._codes(m.sender, image_of) if peer else None))
-                own = [(i[None], size) for i, size in self._skips(a, image_of)]
-                f, own = fuse(self.model, feats[a][None], own, received)
+            for group in groups.values():
+                f, s = self._fuse_group(group, feats, matches, image_of)
                 fused.append(f)
-                skips.append(own)
+                skips.append(s)
             batched = [(torch.cat([s[i][0] for s in skips]), skips[0][i][1])
                        for i in range(len(skips[0]))]
             logits = self.model.decode(torch.cat(fused), batched)
             self.counts["decoded"] += len(todo)
-            preds = logits.argmax(1).to(torch.uint8).numpy()
+            preds = class_ids(logits).numpy()
             for job, pred in zip(todo, preds, strict=True):
                 # A row of the batch would keep the whole batch alive while the cache
                 # counts one row: own the copy, so the cache's bound is the memory's.
@@ -226,6 +227,26 @@ class PerceptionService:
                 self.cache.put(("seg",) + job, pred)
                 results[job] = pred
         return [results[Job(a, _canonical(msgs))] for a, msgs in jobs]
+
+    def _fuse_group(self, group: list, feats: dict, matches: dict, image_of) -> tuple:
+        """``fuse`` for receivers that each got the same number of messages."""
+        peer = self.model.cfg.switches == "peer"
+        received = []
+        for j in range(len(group[0].messages)):
+            slot = [(a, msgs[j]) for a, msgs in group]
+            index, best, nomatch = (torch.stack([matches[p][i] for p in slot])
+                                    for i in range(3))
+            codes = None
+            if peer:
+                per = [self._codes(m.sender, image_of) for _, m in slot]
+                codes = [torch.cat([c[k] for c in per]) for k in range(len(per[0]))]
+            received.append(Received(
+                torch.stack([self.received(feats[m.sender], m.codec, m.fault)
+                             for _, m in slot]), index, best, nomatch, codes))
+        own = [self._skips(a, image_of) for a, _ in group]
+        own = [(torch.stack([o[k][0] for o in own]), own[0][k][1]) for k in range(len(own[0]))]
+        fa = torch.stack([feats[a] for a, _ in group])
+        return fuse(self.model, fa, own, received)
 
     def matches(self, pairs: list, feats: dict) -> dict:
         """Per (receiver key, Message) pair, MAIN's match of the receiver's cells into the

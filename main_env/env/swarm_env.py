@@ -52,6 +52,7 @@ faulty_drones       ()            drones whose messages are broken
 fault_kind          'nan'         nan or zero: what a broken drone sends
 cache_mb            256.0         bound (MiB) on every cached MAIN result and frame
 precomputed         None          an alignment store (``main-env env precompute``)
+outcomes            None          an outcome table (``env precompute --outcomes``)
 render_mode         None          'rgb_array' for ``render()``
 ==================  ============  ========================================================
 """
@@ -164,6 +165,12 @@ class SwarmPerceptionEnv(ParallelEnv):
 
             self.store = AlignmentStore(cfg.precomputed, self)
             self.perception.store = self.store
+        # Every score a step can need, looked up (env/outcomes.py); misses run live.
+        self.outcomes = None
+        if cfg.outcomes is not None:
+            from main_env.env.outcomes import OutcomeTable
+
+            self.outcomes = OutcomeTable(cfg.outcomes, self)
 
     # ------------------------------------------------------------------ spaces
     def observation_space(self, agent: str) -> gymnasium.spaces.Space:
@@ -230,7 +237,7 @@ class SwarmPerceptionEnv(ParallelEnv):
         reward = compute_reward(cfg, miou, miou_reg, miou_local, miou_reg_local, received)
         if cfg.team_reward:
             reward = np.full(n, reward.mean())
-        coverage = self.world.coverage(t, t_send)
+        coverage = self._coverage(t, t_send)
         rewards, infos = {}, {}
         for i, a in enumerate(self.agents):
             peers = self._peers[a]
@@ -286,7 +293,9 @@ class SwarmPerceptionEnv(ParallelEnv):
         steps then find everything cached."""
         req = self._parse_actions(actions)
         _, _, _, jobs, local_jobs = self._plan(req, copy.deepcopy(self._link_rng))
-        return [j for j in jobs + local_jobs if not self.world.scored(j)]
+        table = self.outcomes
+        return [j for j in jobs + local_jobs if not self.world.scored(j)
+                and (table is None or table.lookup(j, self.world) is None)]
 
     def subset_rewards(self, agents: list[str], subsets: list[tuple[int, ...]]) -> dict:
         """Per agent, float64 (len(subsets),): the reward this step would give the agent if
@@ -318,11 +327,24 @@ class SwarmPerceptionEnv(ParallelEnv):
         degraded cells each peer's view covers (ground truth; zeros for clean agents). The
         privileged signal the Oracle policy uses; the agents' observations never hold it."""
         t = self.world.t
-        return self.world.coverage(t, max(self.world.t0, t - self.config.latency_steps))
+        return self._coverage(t, max(self.world.t0, t - self.config.latency_steps))
+
+    def _coverage(self, t: int, t_send: int) -> np.ndarray:
+        if self.outcomes is not None:
+            hit = self.outcomes.coverage(self.world, t, t_send)
+            if hit is not None:
+                return hit
+        return self.world.coverage(t, t_send)
 
     def _scores(self, jobs: list) -> np.ndarray:
+        if self.outcomes is not None:
+            return self.outcomes.scores(jobs, self.world, self.score_jobs)
+        return self.score_jobs(jobs)
+
+    def score_jobs(self, jobs: list) -> np.ndarray:
         """float64 (len(jobs), 2): mIoU over the frame and over the reward region of each
-        job's segmentation; cached per job, so a warm step decodes nothing."""
+        job's segmentation, computed by MAIN (never from an outcome table); cached per
+        job, so a warm step decodes nothing."""
         return self.world.scores(jobs, lambda todo: self.perception.segment(todo,
                                                                             self.world.image))
 

@@ -98,12 +98,23 @@ class World:
         if random_start and length < ep.num_steps:
             start = int(rng.integers(0, ep.num_steps - length + 1))
         self.t0, self.t, self.length, self.cycle = start, start, length, 0
-        self.degraded = self._pick_degraded(rng)
-        self.variant = {d: (int(rng.integers(self.pool)) if self.pool > 0
+        degraded = self._pick_degraded(rng)
+        self.configure({d: (int(rng.integers(self.pool)) if self.pool > 0
                             else int(rng.integers(2**62)))
-                        for d in self.degraded}
-        self.rects = {d: self._pool_rect(d, self.variant[d]) for d in self.degraded}
+                        for d in degraded})
         rng.integers(2**31)  # the stream's place of a retired drift seed: same episodes
+
+    def configure(self, variants: dict[int, int]) -> None:
+        """Degrade exactly the drones of ``variants`` ({drone: pool variant}) in the
+        current episode (``start`` draws them; the outcome-table builder walks them all)."""
+        self.degraded = set(variants)
+        self.variant = dict(variants)
+        self.rects = {d: self._pool_rect(d, v) for d, v in variants.items()}
+
+    @property
+    def configuration(self) -> tuple[tuple[int, int], ...]:
+        """The degraded drones and their pool variants, ((drone, variant), ...) sorted."""
+        return tuple(sorted(self.variant.items()))
 
     def use_episode(self, ep: Episode) -> None:
         """Make ``ep`` current without drawing anything (the precompute walks episodes)."""
@@ -234,6 +245,13 @@ class World:
             return np.zeros((self.h, self.w), bool)
         return self.rect(d, t).mask(self.h, self.w)
 
+    def key_mask(self, key: FrameKey) -> np.ndarray:
+        """bool (H, W): the degraded rectangle a frame key names (all False if clean);
+        equal to ``mask(key.drone, key.t)`` for the keys ``frame_key`` makes."""
+        if not key.degraded:
+            return np.zeros((self.h, self.w), bool)
+        return Rect(*key.rect).mask(self.h, self.w)
+
     def coverage(self, t: int, t_send: int) -> np.ndarray:
         """float32 (N, N-1): share of each degraded drone's degraded cells (at ``t``) that
         each peer's view (at ``t_send``, peers in ascending order) covers, from
@@ -275,7 +293,7 @@ class World:
             preds = np.stack(segment([jobs[i] for i in todo]))
             receivers = [jobs[i].receiver for i in todo]
             labels = np.stack([self.labels(k.t)[k.drone] for k in receivers])
-            region = np.stack([self.mask(k.drone, k.t) for k in receivers])
+            region = np.stack([self.key_mask(k) for k in receivers])
             region[~region.any(axis=(1, 2))] = True  # clean cameras: the whole frame
             frame = np.nan_to_num(metrics.mean_iou(metrics.batch_confusion(preds, labels)))
             reg = np.nan_to_num(metrics.mean_iou(metrics.batch_confusion(preds, labels,

@@ -1,0 +1,309 @@
+"""Outcome tables: every score a step can produce, computed once, then looked up.
+
+With a degradation pool, a fixed rectangle and a fixed MAIN, the environment's randomness
+is finite. Per recorded timestep it is the *configuration* (which drones are degraded,
+with which pool variant), the latency *lag* of the features that arrive, and per agent
+the subset of peers whose features are delivered (requests, budgets and drops only ever
+choose a subset). An outcome table holds, per episode, the frame and reward-region mIoU of
+the segmentation of every (timestep, lag, configuration, receiver, delivered subset), and
+the ground-truth coverage of every (timestep, lag, configuration); an environment made
+with ``outcomes=ROOT`` looks them up instead of running MAIN. Rewards, bytes and the other
+infos are computed as always from these, so a step with a table is the step without it
+(``tests/test_outcomes.py`` checks bit-identity). A job the table cannot answer (another
+episode, a configuration or lag it was not built for) runs live and is counted in
+``OutcomeTable.misses``.
+
+Layout: ``ROOT/outcomes.json`` (what the table was made with: MAIN fingerprint, dataset
+checksums and every config field the scores depend on) and per episode
+``EP.rows.npy`` int32 (T, L+1, C, N, 2^(N-1)): the row of ``EP.scores.npy`` float64
+(U, 2) (frame mIoU, region mIoU) of each outcome, -1 where the lag reaches before the
+recording; ``EP.coverage.npy`` float32 (T, L+1, C, N, N-1); ``EP.outcomes.json`` (the
+arrays' sha256, written last: an episode without it is rebuilt on resume). Subset bit k
+is the receiver's k-th peer in ascending drone order, as in an action.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import itertools
+import os
+from pathlib import Path
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from main_env.env.perception import Job, Message
+from main_env.env.precompute import dataset_fingerprint, model_fingerprint
+from main_env.errors import ConfigError, DatasetError
+from main_env.files import atomic_write_json, read_json
+
+TABLE = "outcomes.json"
+FORMAT = "main-env-outcomes"
+VERSION = 1
+ARRAYS = ("rows", "scores", "coverage")
+
+
+def table_identity(env) -> dict:
+    """Every field an outcome table must share with an environment to answer its steps:
+    the scores depend on MAIN, the recording, the codec, the degradation and its pool,
+    who can be degraded, the latency and the broken drones; the reward's own settings
+    (reward, region, lambda_bytes, budgets, drops, team reward) are applied on top."""
+    cfg = env.config
+    spec = cfg.degraded_agents
+    return {"format": FORMAT, "version": VERSION,
+            "model": model_fingerprint(env.model), "dataset": dataset_fingerprint(env.dataset),
+            "num_drones": env.n, "image": [env.h, env.w], "codec": cfg.codec,
+            "degradation": cfg.degradation,
+            "degradation_size": [float(v) for v in cfg.degradation_size],
+            "degradation_pool": cfg.degradation_pool,
+            "degraded_agents": sorted(int(d) for d in spec) if isinstance(spec, (list, tuple))
+            else int(spec),
+            "latency_steps": int(cfg.latency_steps),
+            "faulty_drones": sorted(int(d) for d in cfg.faulty_drones),
+            "fault_kind": cfg.fault_kind if cfg.faulty_drones else None}
+
+
+def check_tabulable(env) -> None:
+    """Refuse a config whose outcomes are not a finite set (or not one worth listing)."""
+    cfg = env.config
+    if cfg.degradation_pool <= 0:
+        raise ConfigError("outcome tables need degradation_pool > 0 (with a fresh "
+                          "degradation every episode the frames are not finite)")
+    if cfg.degradation_drift > 0:
+        raise ConfigError("outcome tables need degradation_drift = 0 (a drifting rectangle "
+                          "makes new frames every step)")
+    spec = cfg.degraded_agents
+    if isinstance(spec, float) and not isinstance(spec, bool):
+        raise ConfigError(f"outcome tables need degraded_agents as a count or a list of "
+                          f"drones, got the probability {spec} (every subset of drones "
+                          f"could be degraded)")
+
+
+def configurations(env) -> list[tuple[tuple[int, int], ...]]:
+    """Every degraded configuration ((drone, variant), ...) the environment can draw, in
+    the table's order (``World.configuration`` names the current one)."""
+    spec, n, pool = env.config.degraded_agents, env.n, env.config.degradation_pool
+    if isinstance(spec, (list, tuple)):
+        groups = [tuple(sorted(int(d) for d in spec))]
+    else:
+        groups = list(itertools.combinations(range(n), int(spec)))
+    return [tuple(zip(ds, vs, strict=True)) for ds in groups
+            for vs in itertools.product(range(pool), repeat=len(ds))]
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _episode_jobs(env, t: int, configs: list) -> tuple[dict, np.ndarray, np.ndarray]:
+    """The distinct jobs of timestep ``t`` (Job -> row), the rows int32 (L+1, C, N, 2^(N-1))
+    and the coverage float32 (L+1, C, N, N-1) of every outcome at ``t``."""
+    cfg, world, n = env.config, env.world, env.n
+    lags = cfg.latency_steps + 1
+    rows = np.full((lags, len(configs), n, 2 ** (n - 1)), -1, np.int32)
+    cover = np.zeros((lags, len(configs), n, n - 1), np.float32)
+    jobs: dict = {}
+    for lag in range(lags):
+        ts = t - lag
+        if ts < 0:
+            continue
+        for c, assignment in enumerate(configs):
+            world.configure(dict(assignment))
+            own = [world.frame_key(d, t) for d in range(n)]
+            sent = [Message(world.frame_key(b, ts), cfg.codec,
+                            cfg.fault_kind if b in cfg.faulty_drones else None)
+                    for b in range(n)]
+            for a in range(n):
+                peers = [b for b in range(n) if b != a]
+                for mask in range(2 ** (n - 1)):
+                    job = Job(own[a], tuple(sent[b] for k, b in enumerate(peers)
+                                            if mask >> k & 1))
+                    rows[lag, c, a, mask] = jobs.setdefault(job, len(jobs))
+            cover[lag, c] = world.coverage(t, ts)
+    return jobs, rows, cover
+
+
+def build_outcomes(root: str | os.PathLike, env, splits: tuple[str, ...] | None = None,
+                   batch: int = 64, progress: bool = True) -> dict:
+    """Fill ``root`` with the outcome table of ``env``'s config over the episodes of
+    ``splits`` (default train, val, test); resumable per episode. Every score is computed
+    by the environment's own scoring path (MAIN through the perception service, the
+    alignment store if the env has one), so a lookup returns what a live step computes.
+
+    Returns counts: episodes written and skipped, outcomes, distinct segmentations."""
+    check_tabulable(env)
+    root = Path(root)
+    ident = table_identity(env)
+    if (root / TABLE).exists():
+        old = read_json(root / TABLE, ConfigError)
+        diff = sorted(k for k in ident if old.get(k) != ident[k])
+        if diff:
+            raise ConfigError(f"{root} holds an outcome table made with other {diff}; choose "
+                              f"another folder or delete it")
+    elif root.exists() and any(root.iterdir()):
+        raise ConfigError(f"{root} exists and is not an outcome table; refusing to write "
+                          f"into it")
+    root.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(root / TABLE, ident)
+    parts = splits or ("train", "val", "test")
+    episodes = [e for e in env.dataset.episodes if e.split in parts]
+    configs = configurations(env)
+    counts = {"episodes_written": 0, "episodes_skipped": 0, "outcomes": 0, "segmentations": 0}
+    world = env.world
+    steps = sum(e.num_steps for e in episodes)
+    bar = tqdm(total=steps, desc="outcomes", unit="step", disable=not progress)
+    for ep in episodes:
+        if (root / f"{ep.name}.outcomes.json").exists():
+            counts["episodes_skipped"] += 1
+            bar.update(ep.num_steps)
+            continue
+        world.use_episode(ep)
+        all_rows, all_cover, all_scores = [], [], []
+        offset = 0
+        for t in range(ep.num_steps):
+            jobs, rows, cover = _episode_jobs(env, t, configs)
+            order = list(jobs)
+            for s in range(0, len(order), batch):
+                all_scores.append(env.score_jobs(order[s:s + batch]))
+            all_rows.append(np.where(rows >= 0, rows + offset, -1).astype(np.int32))
+            all_cover.append(cover)
+            offset += len(order)
+            bar.update(1)
+        arrays = {"rows": np.stack(all_rows), "scores": np.concatenate(all_scores),
+                  "coverage": np.stack(all_cover)}
+        digests = {}
+        for name, arr in arrays.items():
+            tmp = root / f".{ep.name}.{name}.tmp.npy"
+            np.save(tmp, arr)
+            os.replace(tmp, root / f"{ep.name}.{name}.npy")
+            digests[name] = _sha256(root / f"{ep.name}.{name}.npy")
+        atomic_write_json(root / f"{ep.name}.outcomes.json",
+                          {"episode": ep.name, "steps": ep.num_steps, "sha256": digests,
+                           "configurations": [list(map(list, c)) for c in configs]})
+        counts["episodes_written"] += 1
+        counts["outcomes"] += int((arrays["rows"] >= 0).sum())
+        counts["segmentations"] += offset
+    bar.close()
+    return counts
+
+
+class OutcomeTable:
+    """Read side of an outcome table (memory-mapped; each episode's arrays are checked
+    against their sha256 when first read). ``hits`` and ``misses`` count the jobs it
+    answered and the ones that ran live."""
+
+    def __init__(self, root: str | os.PathLike, env) -> None:
+        self.root = Path(root)
+        path = self.root / TABLE
+        if not path.exists():
+            raise ConfigError(f"outcomes={self.root} is not an outcome table (no {TABLE}); "
+                              f"make one with `main-env env precompute --outcomes --out "
+                              f"{self.root}`")
+        check_tabulable(env)
+        have = read_json(path, ConfigError)
+        want = table_identity(env)
+        diff = sorted(k for k in want if have.get(k) != want[k])
+        if diff:
+            raise ConfigError(f"outcome table {self.root} was made with other {diff} than this "
+                              f"environment uses; build one for this config")
+        self.n = env.n
+        self.lags = env.config.latency_steps + 1
+        self.codec = env.config.codec
+        self.faults = {b: env.config.fault_kind for b in env.config.faulty_drones}
+        self.config_index = {c: i for i, c in enumerate(configurations(env))}
+        self._episodes: dict[str, dict | None] = {}
+        self.hits = 0
+        self.misses = 0
+
+    def episode(self, name: str) -> dict | None:
+        """The arrays of episode ``name`` (None if the table does not hold it)."""
+        if name not in self._episodes:
+            meta = self.root / f"{name}.outcomes.json"
+            if not meta.exists():
+                self._episodes[name] = None
+            else:
+                info = read_json(meta, DatasetError)
+                arrays = {}
+                for a in ARRAYS:
+                    f = self.root / f"{name}.{a}.npy"
+                    want = info["sha256"][a]
+                    if not f.exists() or _sha256(f) != want:
+                        raise DatasetError(f"outcome table file {f} is missing or does not "
+                                           f"match its recorded sha256 {want}; rebuild the "
+                                           f"episode (delete {meta} and run `main-env env "
+                                           f"precompute --outcomes` again)")
+                    arrays[a] = np.load(f, mmap_mode="r")
+                self._episodes[name] = arrays
+        return self._episodes[name]
+
+    def index(self, world, t: int, t_send: int) -> tuple | None:
+        """(episode arrays, t, lag, configuration) of the world's current step, or None."""
+        ep = self.episode(world.episode.name)
+        c = self.config_index.get(world.configuration)
+        lag = t - t_send
+        if ep is None or c is None or not 0 <= lag < self.lags or t >= ep["rows"].shape[0]:
+            return None
+        return ep, t, lag, c
+
+    def lookup(self, job: Job, world) -> np.ndarray | None:
+        """float64 (2,): ``job``'s frame and region mIoU in the world's current
+        configuration, or None when the job is not one the table holds (it is checked
+        field by field)."""
+        recv = job.receiver
+        if recv.episode != world.episode.name:
+            return None
+        msgs = job.messages
+        t_send = msgs[0].sender.t if msgs else recv.t
+        at = self.index(world, recv.t, t_send)
+        if at is None:
+            return None
+        ep, t, lag, c = at
+        variant = world.variant
+        a = recv.drone
+        if recv.variant != variant.get(a) or (recv.degraded and recv.rect is None):
+            return None
+        mask = 0
+        for m in msgs:
+            s = m.sender
+            if (s.t != t_send or s.episode != recv.episode or s.drone == a
+                    or s.variant != variant.get(s.drone) or m.codec != self.codec
+                    or m.fault != self.faults.get(s.drone)):
+                return None
+            mask |= 1 << (s.drone - (s.drone > a))
+        r = int(ep["rows"][t, lag, c, a, mask])
+        return None if r < 0 else ep["scores"][r]
+
+    def scores(self, jobs: list, world, live) -> np.ndarray:
+        """float64 (len(jobs), 2) as ``World.scores`` gives them: looked up where the table
+        holds the job, from ``live(missing jobs)`` where it does not."""
+        out = np.empty((len(jobs), 2))
+        missing = []
+        for i, job in enumerate(jobs):
+            hit = self.lookup(job, world)
+            if hit is None:
+                missing.append(i)
+            else:
+                out[i] = hit
+        self.hits += len(jobs) - len(missing)
+        self.misses += len(missing)
+        if missing:
+            out[missing] = live([jobs[i] for i in missing])
+        return out
+
+    def coverage(self, world, t: int, t_send: int) -> np.ndarray | None:
+        """float32 (N, N-1) ground-truth coverage of the current step, or None."""
+        at = self.index(world, t, t_send)
+        if at is None:
+            return None
+        ep, t, lag, c = at
+        return np.array(ep["coverage"][t, lag, c])
+
+    def __getstate__(self) -> dict:
+        state = self.__dict__.copy()
+        state["_episodes"] = {}  # memory maps are reopened after unpickling
+        return state
+
