@@ -109,3 +109,21 @@ def test_a_table_for_another_config_or_a_damaged_one_is_refused(tiny, table, tmp
     with pytest.raises(DatasetError, match=rf"{scores.name}.*sha256 [0-9a-f]{{64}}"):
         env.reset(seed=0)
         env.step({a: env.action_space(a).sample() for a in env.agents})
+
+
+def test_a_jobs_scores_do_not_depend_on_its_batch(tiny):
+    # Caches, alignment stores and outcome tables hold one result per job: MAIN runs at
+    # fixed batch sizes, so a job scored alone equals the same job scored among others
+    # (with batches of varying size, some of these jobs' alignments moved).
+    from main_env.env.outcomes import _episode_jobs, configurations
+
+    cfg = dict(TABLE_CFG, faulty_drones=())
+    env = sp.parallel_env(data=tiny, **cfg)
+    env.world.use_episode(env.episodes[0])
+    jobs = [j for j in _episode_jobs(env, 4, configurations(env))[0] if len(j.messages) == 2]
+    together = env.score_jobs(jobs)
+    alone = sp.parallel_env(data=tiny, **cfg, model=env.model)
+    alone.world.use_episode(env.episodes[0])
+    for job, want in zip(jobs, together, strict=True):
+        alone.perception.cache.clear()  # (each job is new to the score cache)
+        assert np.array_equal(alone.score_jobs([job])[0], want), job

@@ -319,7 +319,7 @@ def _drone(index: int, cfg: SwarmConfig, ports_in, port_out, out_dir: str,
                 os._exit(17)  # a crash: no goodbye, sockets vanish
             image = world.image(world.frame_key(index, t))
             img = torch.from_numpy(image[None]).permute(0, 3, 1, 2).contiguous()
-            f, skips = model.encode(img)
+            f, skips = model.infer_encode(img)
             own_key = env.perception.pooled_keys([f[0]], grid)[0]
             codes = [switches.pack(idx[0]) for idx, _ in skips]
             k_ch, hs, ws = f.shape[1:]
@@ -361,16 +361,15 @@ def _drone(index: int, cfg: SwarmConfig, ports_in, port_out, out_dir: str,
                               else None)
                 received.append((b, fb[None], peer_codes))
             if received:
-                index_, best, nomatch, _ = model.match(fa.expand(len(received), -1, -1, -1),
-                                                       torch.cat([r[1] for r in received]),
-                                                       with_logits=False)
+                index_, best, nomatch = model.infer_match(
+                    fa.expand(len(received), -1, -1, -1), torch.cat([r[1] for r in received]))
                 msgs = [Received(fb, index_[j:j + 1], best[j:j + 1], nomatch[j:j + 1],
                                  peer_codes)
                         for j, (_, fb, peer_codes) in enumerate(received)]
             else:
                 msgs = []
             fused, dec_skips = fuse(model, fa, skips, msgs)
-            pred = class_ids(model.decode(fused, dec_skips))[0].numpy()
+            pred = class_ids(model.infer_decode(fused, dec_skips))[0].numpy()
             preds.append(pred)
             log.append({
                 "t": int(t), "action": np.asarray(action).tolist(), "asked": want,

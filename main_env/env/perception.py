@@ -109,7 +109,7 @@ class PerceptionService:
         if missing:
             imgs = np.stack([image_of(k) for k in missing])
             batch = torch.from_numpy(imgs).permute(0, 3, 1, 2).contiguous()
-            f, skips = self.model.encode(batch)
+            f, skips = self.model.infer_encode(batch)
             self.counts["encoded"] += len(missing)
             for i, k in enumerate(missing):
                 packed = tuple((switches.pack(idx[i]), tuple(size)) for idx, size in skips)
@@ -141,7 +141,7 @@ class PerceptionService:
     @torch.no_grad()
     def _encode_skips(self, key, image_of) -> list:
         img = torch.from_numpy(image_of(key)[None]).permute(0, 3, 1, 2).contiguous()
-        _, skips = self.model.encode(img)
+        _, skips = self.model.infer_encode(img)
         return [(idx[0], size) for idx, size in skips]
 
     def keys(self, frames: Sequence[FrameKey], image_of: Callable[[FrameKey], np.ndarray],
@@ -217,7 +217,7 @@ class PerceptionService:
                 skips.append(s)
             batched = [(torch.cat([s[i][0] for s in skips]), skips[0][i][1])
                        for i in range(len(skips[0]))]
-            logits = self.model.decode(torch.cat(fused), batched)
+            logits = self.model.infer_decode(torch.cat(fused), batched)
             self.counts["decoded"] += len(todo)
             preds = class_ids(logits).numpy()
             for job, pred in zip(todo, preds, strict=True):
@@ -270,7 +270,7 @@ class PerceptionService:
             fa = torch.stack([feats[a] for a, _ in todo])
             fb = torch.stack([self.received(feats[m.sender], m.codec, m.fault)
                               for _, m in todo])
-            index, best, nomatch, _ = self.model.match(fa, fb, with_logits=False)
+            index, best, nomatch = self.model.infer_match(fa, fb)
             self.counts["aligned"] += len(todo)
             for i, p in enumerate(todo):
                 entry = (index[i].to(torch.int16), best[i].clone(), nomatch[i].clone())

@@ -133,7 +133,7 @@ def precompute(root: str | os.PathLike, env, splits: tuple[str, ...] | None = No
                 fa = torch.stack(feats[0::2])
                 fb = torch.stack([env.perception.received(f, env.config.codec, None)
                                   for f in feats[1::2]])
-                idx, best, nomatch, _ = model.match(fa, fb, with_logits=False)
+                idx, best, nomatch = model.infer_match(fa, fb)
                 index[s:s + len(chunk)] = idx.numpy()
                 scores[s:s + len(chunk), 0] = best.numpy()
                 scores[s:s + len(chunk), 1] = nomatch.numpy()

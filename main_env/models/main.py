@@ -459,6 +459,56 @@ class MAIN(nn.Module):
             z = z + torch.where(wins, hot, torch.full_like(hot, -big))
         return torch.cat([z, torch.zeros_like(z[..., :1])], -1)  # no-match: 0
 
+    # ---- inference at fixed batch sizes (the environment, its tables, the runtime) -----
+    # CPU kernels choose their algorithm and blocking by batch size, so an image's result
+    # would depend on how many others it was batched with (measured: the same job's
+    # degraded-region mIoU 0.3956 alone and 0.4090 in a batch of 8, the alignment's
+    # argmax having moved). Inference therefore runs in chunks of a fixed size, the last
+    # padded with copies of its final item; at a fixed size the results were the same
+    # whatever the companions and positions. What a frame, pair or job gives is then a
+    # function of it alone (on a given machine and thread count), which caches, stores
+    # and outcome tables rely on. Sizes: the fastest per item on 2 cores (ms/item at
+    # batch 1/4/8: encode 3.1/2.5/2.8, match 11.5/14.2/16.5, decode 10.5/7.2/8.0).
+    CHUNK = {"encode": 4, "match": 1, "decode": 4}
+
+    @staticmethod
+    def _chunks(x: torch.Tensor, size: int) -> tuple[torch.Tensor, int]:
+        extra = -x.shape[0] % size
+        return (torch.cat([x, x[-1:].expand(extra, *x.shape[1:])]) if extra else x,
+                x.shape[0])
+
+    @torch.no_grad()
+    def infer_encode(self, image: torch.Tensor):
+        """``encode`` at the fixed batch size (see CHUNK)."""
+        k = self.CHUNK["encode"]
+        x, b = self._chunks(image, k)
+        outs = [self.encode(x[i:i + k]) for i in range(0, len(x), k)]
+        f = torch.cat([o[0] for o in outs])[:b]
+        skips = [(torch.cat([o[1][s][0] for o in outs])[:b], outs[0][1][s][1])
+                 for s in range(len(outs[0][1]))]
+        return f, skips
+
+    @torch.no_grad()
+    def infer_match(self, fa: torch.Tensor, fb: torch.Tensor):
+        """``match(fa, fb, with_logits=False)`` at the fixed batch size: (index, match
+        score, no-match probability)."""
+        k = self.CHUNK["match"]
+        a, b = self._chunks(fa, k)
+        c, _ = self._chunks(fb, k)
+        outs = [self.match(a[i:i + k], c[i:i + k], with_logits=False)[:3]
+                for i in range(0, len(a), k)]
+        return tuple(torch.cat([o[j] for o in outs])[:b] for j in range(3))
+
+    @torch.no_grad()
+    def infer_decode(self, f: torch.Tensor, skips) -> torch.Tensor:
+        """``decode`` at the fixed batch size."""
+        k = self.CHUNK["decode"]
+        x, b = self._chunks(f, k)
+        padded = [(self._chunks(i, k)[0], size) for i, size in skips]
+        outs = [self.decode(x[j:j + k], [(i[j:j + k], size) for i, size in padded])
+                for j in range(0, len(x), k)]
+        return torch.cat(outs)[:b]
+
     def match(self, fa: torch.Tensor, fb: torch.Tensor, with_logits: bool = True):
         """Per A cell, B's best cell. Returns (index (B, Hs, Ws) int64 into B's cells,
         match score (B, Hs, Ws), no-match probability (B, Hs, Ws), corr logits
