@@ -184,28 +184,31 @@ def after_keys(budget, n: int, key_message_bytes: int):
 
 def grant(requests: np.ndarray, message_bytes: int, link: LinkConfig,
           budgets: np.ndarray | None = None, key_message_bytes: int = 0) -> np.ndarray:
-    """Apply the budget rule. requests: bool (N, N) with requests[a, b] = a asks b (the
-    diagonal is ignored). budgets: per-agent budgets (N,) overriding the config's.
-    ``key_message_bytes``: one key's bytes; the N-1 keys each agent receives are charged
-    first. Returns granted bool (N, N)."""
-    n = requests.shape[0]
-    granted = np.zeros_like(requests, dtype=bool)
-    per_agent = np.broadcast_to(after_keys(budgets if budgets is not None
-                                           else link.bandwidth_budget, n, key_message_bytes),
-                                (n,))
+    """Apply the budget rule. requests: bool (..., N, N) with requests[a, b] = a asks b
+    (the diagonal is ignored; leading axes are independent swarms). budgets: per-agent
+    budgets (N,) or (..., N) overriding the config's. ``key_message_bytes``: one key's
+    bytes; the N-1 keys each agent receives are charged first. Returns granted bool
+    (..., N, N).
+
+    Every feature message has the same size, so the rule is counting: an agent's k-th
+    request (in peer order) fits its budget iff k messages do, and a request within its
+    agent's budget is granted iff the swarm's budget holds every such request up to it
+    (agents in order). Comparing k * message_bytes with what is left is exact (whole
+    numbers of bytes), so this equals granting one message at a time."""
+    requests = np.asarray(requests, bool)
+    n = requests.shape[-1]
+    req = requests & ~np.eye(n, dtype=bool)
+    left = after_keys(budgets if budgets is not None else link.bandwidth_budget, n,
+                      key_message_bytes)
+    left = np.broadcast_to(left, req.shape[:-1])[..., None]
+    fits = req & (np.cumsum(req, -1) * float(message_bytes) <= left)
+    if link.swarm_budget is None:
+        return fits
     # the swarm pays every agent's keys first
-    swarm_left = (np.inf if link.swarm_budget is None
-                  else float(link.swarm_budget) - n * (n - 1) * key_message_bytes)
-    for a in range(n):
-        left = per_agent[a]
-        for b in range(n):
-            if b == a or not requests[a, b]:
-                continue
-            if message_bytes <= left and message_bytes <= swarm_left:
-                granted[a, b] = True
-                left -= message_bytes
-                swarm_left -= message_bytes
-    return granted
+    swarm_left = float(link.swarm_budget) - n * (n - 1) * key_message_bytes
+    flat = fits.reshape(*fits.shape[:-2], n * n)
+    order = np.cumsum(flat, -1) * float(message_bytes)
+    return (flat & (order <= swarm_left)).reshape(fits.shape)
 
 
 @dataclass(frozen=True)
@@ -216,20 +219,22 @@ class StepBytes:
     feature_received: np.ndarray
     sent: np.ndarray  # granted features (delivered or lost) + the agent's key to each peer
     lost: np.ndarray  # granted features the link dropped, by receiver
-    total: int  # every granted feature message and every key
+    total: int | np.ndarray  # every granted feature message and every key
 
 
 def account(granted: np.ndarray, delivered: np.ndarray, message_bytes: int,
             key_message_bytes: int) -> StepBytes:
-    """The byte accounting of a step with ``granted`` and ``delivered`` bool (N, N)
-    (row: receiver, column: sender); sent = received + lost over the swarm."""
-    n = granted.shape[0]
+    """The byte accounting of a step with ``granted`` and ``delivered`` bool (..., N, N)
+    (row: receiver, column: sender; leading axes are independent swarms, whose ``total``
+    is then an array); sent = received + lost over the swarm."""
+    n = granted.shape[-1]
     keys = (n - 1) * key_message_bytes
-    feat = delivered.sum(1) * message_bytes
+    feat = delivered.sum(-1) * message_bytes
+    total = granted.sum((-2, -1)) * message_bytes + n * keys
     return StepBytes(received=feat + keys, feature_received=feat,
-                     sent=granted.sum(0) * message_bytes + keys,
-                     lost=(granted & ~delivered).sum(1) * message_bytes,
-                     total=int(granted.sum() * message_bytes + n * keys))
+                     sent=granted.sum(-2) * message_bytes + keys,
+                     lost=(granted & ~delivered).sum(-1) * message_bytes,
+                     total=int(total) if np.ndim(total) == 0 else total)
 
 
 def drop(granted: np.ndarray, link: LinkConfig, rng: np.random.Generator) -> np.ndarray:

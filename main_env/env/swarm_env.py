@@ -271,20 +271,29 @@ class SwarmPerceptionEnv(ParallelEnv):
     def _plan(self, req: np.ndarray, link_rng) -> tuple:
         """What a step with requests ``req`` does on the link and which segmentations it
         needs: (granted, delivered, t_send, fused jobs, local-only jobs)."""
-        cfg, t, n = self.config, self.world.t, self.n
         granted = grant(req, self.message_bytes, self.link,
                         key_message_bytes=self.key_message_bytes)
         delivered = drop(granted, self.link, link_rng)
-        t_send = max(self.world.t0, t - cfg.latency_steps)
-        own = [self.world.frame_key(d, t) for d in range(n)]
-        jobs, local_jobs = [], []
-        for a in range(n):
-            msgs = tuple(Message(self.world.frame_key(b, t_send), cfg.codec,
-                                 cfg.fault_kind if b in cfg.faulty_drones else None)
-                         for b in range(n) if delivered[a, b])
-            jobs.append(Job(own[a], msgs))
-            local_jobs.append(Job(own[a], ()))
+        t_send = self.t_send
+        jobs, local_jobs = self.jobs_for(delivered, t_send)
         return granted, delivered, t_send, jobs, local_jobs
+
+    @property
+    def t_send(self) -> int:
+        """The timestep whose features arrive this step (``latency_steps`` back, never
+        before the window's start)."""
+        return max(self.world.t0, self.world.t - self.config.latency_steps)
+
+    def jobs_for(self, delivered: np.ndarray, t_send: int) -> tuple[list, list]:
+        """The segmentations a step with ``delivered`` bool (N, N) (row: receiver) and
+        features from ``t_send`` needs: (fused jobs, local-only jobs), one per drone."""
+        cfg, t, n = self.config, self.world.t, self.n
+        own = [self.world.frame_key(d, t) for d in range(n)]
+        sent = [Message(self.world.frame_key(b, t_send), cfg.codec,
+                        cfg.fault_kind if b in cfg.faulty_drones else None) for b in range(n)]
+        jobs = [Job(own[a], tuple(sent[b] for b in range(n) if delivered[a, b]))
+                for a in range(n)]
+        return jobs, [Job(own[a], ()) for a in range(n)]
 
     def pending_jobs(self, actions: dict) -> list:
         """The segmentation jobs ``step(actions)`` will need, without changing any state
@@ -326,8 +335,7 @@ class SwarmPerceptionEnv(ParallelEnv):
         """float32 (N, N-1): for the current timestep, the share of each degraded agent's
         degraded cells each peer's view covers (ground truth; zeros for clean agents). The
         privileged signal the Oracle policy uses; the agents' observations never hold it."""
-        t = self.world.t
-        return self._coverage(t, max(self.world.t0, t - self.config.latency_steps))
+        return self._coverage(self.world.t, self.t_send)
 
     def _coverage(self, t: int, t_send: int) -> np.ndarray:
         if self.outcomes is not None:

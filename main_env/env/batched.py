@@ -1,0 +1,257 @@
+"""Many copies of ``swarm_perception_v0`` stepped together: arrays in, arrays out.
+
+``BatchedSwarm(copies, seed, **config)`` holds ``copies`` environments of N drones (each
+its own seed, ``seed + k``, its own episodes and link draws; one MAIN and one cache for
+all) and steps them with one array of actions. With an outcome table
+(``outcomes=ROOT``) a step is array lookups: the link rule, the table's scores and
+coverage, the reward formula and the byte accounting run vectorised over every copy
+and agent, and MAIN does not run. Without a table, or for a step the table cannot
+answer, the copies' segmentations are computed in one batch and each copy steps as a
+ParallelEnv would. Either way the numbers are those of ``parallel_env(**config)`` copies
+reset with ``seed + k`` and then without a seed (``tests/test_batched.py``).
+
+    venv = BatchedSwarm(copies=64, seed=0, outcomes="runs/outcomes", split="train")
+    obs = venv.reset()                          # dict of arrays (copies, N, ...)
+    obs, rew, term, trunc, info = venv.step(actions)  # actions int (copies, N, N-1)
+
+``step`` resets a copy whose episode ended (same-step autoreset): its row of ``obs`` is the
+new episode's first observation and ``info["final_obs"]`` holds the last one of every
+copy (rows of copies that did not end are the current observation). ``info`` is a dict
+of arrays with the ParallelEnv infos' names (``requested`` etc. as bool (copies, N, N-1)
+in peer order) plus ``done`` bool (copies,).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from main_env.env.comm import account, apply_key_codec, drop, grant
+from main_env.env.config import compute_reward
+from main_env.errors import ActionError, ConfigError
+
+
+class BatchedSwarm:
+    """``copies`` environments stepped with arrays (see the module docstring)."""
+
+    def __init__(self, copies: int = 8, seed: int = 0, **config) -> None:
+        from main_env import swarm_perception_v0
+
+        if not isinstance(copies, (int, np.integer)) or copies < 1:
+            raise ConfigError(f"copies must be a positive integer, got {copies!r}")
+        first = swarm_perception_v0.parallel_env(**config)
+        config = dict(config, model=first.model)
+        self.envs = [first] + [swarm_perception_v0.parallel_env(**config)
+                               for _ in range(copies - 1)]
+        for e in self.envs[1:]:  # one cache, one table (its memory maps opened once)
+            e.perception = first.perception
+            e.outcomes = first.outcomes
+        self.copies, self.n = int(copies), first.n
+        self.seed = seed
+        self.config = first.config
+        self.possible_agents = list(first.possible_agents)
+        self.observation_space = first.observation_space(self.possible_agents[0])
+        self.action_space = first.action_space(self.possible_agents[0])
+        n = self.n
+        self._peers = np.array([[b for b in range(n) if b != a] for a in range(n)])
+        self._offdiag = ~np.eye(n, dtype=bool)
+        self._bit = 1 << np.arange(n - 1)
+        self.table = first.outcomes
+        self._arrays: dict | None = None
+        self.lookups = 0  # steps answered by the table
+        self.live_steps = 0  # steps that ran MAIN (no table, or one it could not answer)
+        self._obs: dict | None = None
+
+    # ------------------------------------------------------------------ episodes
+    def reset(self, seed: int | None = None) -> dict[str, np.ndarray]:
+        """Reset every copy (copy k with ``seed + k``; default: the constructor's seed) and
+        return the first observations, arrays (copies, N, ...)."""
+        base = self.seed if seed is None else seed
+        for k, e in enumerate(self.envs):
+            e.reset(seed=base + k)
+        self._obs = self._observe()
+        return self._obs
+
+    def _observe(self) -> dict[str, np.ndarray]:
+        """Every copy's observations, as each ParallelEnv's ``_observe`` makes them."""
+        b, n = self.copies, self.n
+        env0 = self.envs[0]
+        grid, codec = self.config.key_grid, self.config.key_codec
+        keys = [[e.world.frame_key(d, e.world.t) for d in range(n)] for e in self.envs]
+        pooled = np.stack([e.perception.keys(k, e.world.image, grid)
+                           for e, k in zip(self.envs, keys, strict=True)])
+        heard = apply_key_codec(pooled, codec)
+        image = np.empty((b, n, env0.h, env0.w, 3), np.uint8)
+        for c, (e, ks) in enumerate(zip(self.envs, keys, strict=True)):
+            for d, key in enumerate(ks):
+                image[c, d] = e.world.image(key)
+        budget = env0.link.bandwidth_budget
+        level = 1.0 if budget is None else min(1.0, budget / env0.max_step_bytes)
+        return {"image": image, "peer_keys": heard[:, self._peers],
+                "own_key": pooled, "budget": np.full((b, n, 1), level, np.float32)}
+
+    # ------------------------------------------------------------------ step
+    def _requests(self, actions) -> np.ndarray:
+        """bool (copies, N, N) requests of an action array, checked."""
+        b, n = self.copies, self.n
+        act = np.asarray(actions)
+        if act.dtype.kind not in "biu":
+            raise ActionError(f"actions must be an integer array, got dtype {act.dtype}")
+        req = np.zeros((b, n, n), bool)
+        if self.config.single_request:
+            if act.shape != (b, n):
+                raise ActionError(f"actions must have shape ({b}, {n}) (copies, drones) of "
+                                  f"Discrete({n}) choices, got {act.shape}")
+            if act.min() < 0 or act.max() >= n:
+                raise ActionError(f"actions must lie in 0..{n - 1}, got {act.min()}.."
+                                  f"{act.max()}")
+            c, a = np.nonzero(act > 0)
+            req[c, a, self._peers[a, act[c, a] - 1]] = True
+            return req
+        if act.shape != (b, n, n - 1):
+            raise ActionError(f"actions must have shape ({b}, {n}, {n - 1}) (copies, drones, "
+                              f"peers) of 0/1 request bits, got {act.shape}")
+        if not ((act == 0) | (act == 1)).all():
+            raise ActionError("request bits must be 0 or 1")
+        req[:, self._offdiag] = act.reshape(b, -1).astype(bool)
+        return req
+
+    def step(self, actions) -> tuple:
+        """Step every copy; see the module docstring for what comes back."""
+        if self._obs is None:
+            raise ActionError("call reset() before step()")
+        req = self._requests(actions)
+        out = self._step_table(req) if self.table is not None else None
+        if out is None:
+            out = self._step_live(req)
+            self.live_steps += 1
+        else:
+            self.lookups += 1
+        rewards, infos = out
+        done = np.array([e.world.advance() for e in self.envs])
+        final = self._observe()
+        for k in np.flatnonzero(done):
+            self.envs[k].reset()  # no seed: the copy's own stream goes on
+        obs = self._observe() if done.any() else final
+        infos["done"] = done
+        infos["final_obs"] = final
+        self._obs = obs
+        term = np.zeros((self.copies, self.n), bool)
+        trunc = np.repeat(done[:, None], self.n, 1)
+        return obs, rewards, term, trunc, infos
+
+    def _links(self, req: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        env0 = self.envs[0]
+        granted = grant(req, env0.message_bytes, env0.link,
+                        key_message_bytes=env0.key_message_bytes)
+        delivered = granted
+        if env0.link.drop_prob > 0:  # (with none, the draws cannot change anything)
+            delivered = np.stack([drop(g, e.link, e._link_rng)
+                                  for g, e in zip(granted, self.envs, strict=True)])
+        return granted, delivered
+
+    def _table_arrays(self) -> dict | None:
+        """The table's episodes as dense arrays over every episode of the copies' split
+        (None when it lacks one of them: such steps run live)."""
+        if self._arrays is None:
+            eps = self.envs[0].episodes
+            parts = [self.table.episode(ep.name) for ep in eps]
+            if any(p is None for p in parts):
+                self._arrays = {}
+            else:
+                offsets = np.cumsum([0] + [len(p["scores"]) for p in parts[:-1]])
+                self._arrays = {
+                    "index": {ep.name: i for i, ep in enumerate(eps)},
+                    "rows": [np.asarray(p["rows"]).astype(np.int64) + o
+                             for p, o in zip(parts, offsets, strict=True)],
+                    "scores": np.concatenate([np.asarray(p["scores"]) for p in parts]),
+                    "coverage": [np.asarray(p["coverage"]) for p in parts]}
+        return self._arrays or None
+
+    def _step_table(self, req: np.ndarray) -> tuple | None:
+        arrays = self._table_arrays()
+        if arrays is None:
+            return None
+        n = self.n
+        index = self.table.config_index
+        spots = []
+        for e in self.envs:
+            w = e.world
+            c = index.get(w.configuration)
+            if c is None:
+                return None
+            spots.append((arrays["index"][w.episode.name], w.t, w.t - e.t_send, c))
+        rows = np.stack([arrays["rows"][e][t, lag, c] for e, t, lag, c in spots])  # (B, N, M)
+        if (rows[:, :, 0] < 0).any():
+            return None
+        granted, delivered = self._links(req)
+        bits = delivered[:, self._offdiag].reshape(self.copies, n, n - 1)
+        mask = (bits * self._bit).sum(-1)
+        fused = arrays["scores"][np.take_along_axis(rows, mask[..., None], 2)[..., 0]]
+        local = arrays["scores"][rows[:, :, 0]]
+        coverage = np.stack([arrays["coverage"][e][t, lag, c] for e, t, lag, c in spots])
+        for e in self.envs:
+            e.outcomes.hits += 2 * n
+        return self._finish(req, granted, delivered, fused, local, coverage)
+
+    def _step_live(self, req: np.ndarray) -> tuple:
+        """Every copy's segmentations in one batch, then each copy's own scoring."""
+        granted, delivered = self._links(req)
+        fused, local, coverage, jobs = [], [], [], []
+        plans = []
+        for e, d in zip(self.envs, delivered, strict=True):
+            mine = sum(e.jobs_for(d, e.t_send), [])
+            plans.append((e, mine))
+            jobs += [(e, j) for j in mine if not e.world.scored(j)]
+        if jobs:
+            owner = {}
+            for e, j in jobs:
+                owner[j.receiver] = e
+                for m in j.messages:
+                    owner[m.sender] = e
+            self.envs[0].perception.segment([j for _, j in jobs],
+                                            lambda key: owner[key].world.image(key))
+        for e, mine in plans:
+            s = e._scores(mine)
+            fused.append(s[:self.n])
+            local.append(s[self.n:])
+            coverage.append(e._coverage(e.world.t, e.t_send))
+        return self._finish(req, granted, delivered, np.stack(fused), np.stack(local),
+                            np.stack(coverage))
+
+    def _finish(self, req, granted, delivered, fused, local, coverage) -> tuple:
+        """Rewards and infos from the scores, as ParallelEnv.step computes them."""
+        env0, cfg, n = self.envs[0], self.config, self.n
+        nbytes = account(granted, delivered, env0.message_bytes, env0.key_message_bytes)
+        received = nbytes.received
+        reward = compute_reward(cfg, fused[..., 0], fused[..., 1], local[..., 0],
+                                local[..., 1], received)
+        if cfg.team_reward:
+            reward = np.repeat(reward.mean(1, keepdims=True), n, 1)
+        off = self._offdiag
+        degraded = np.zeros((self.copies, n), bool)
+        for k, e in enumerate(self.envs):
+            degraded[k, list(e.world.degraded)] = True
+        top = coverage.max(-1, keepdims=True)
+        infos = {
+            "miou": fused[..., 0], "miou_local": local[..., 0],
+            "miou_degraded_region": fused[..., 1], "miou_degraded_region_local": local[..., 1],
+            "bytes_sent": nbytes.sent, "bytes_received": received,
+            "feature_bytes_received": nbytes.feature_received, "bytes_lost": nbytes.lost,
+            # math.log2, as the ParallelEnv's infos (numpy's may differ in the last bit)
+            "log2_bytes_received": np.array([math.log2(max(1, r)) for r in received.flat]
+                                            ).reshape(received.shape),
+            "requested": req[:, off].reshape(self.copies, n, n - 1),
+            "granted": granted[:, off].reshape(self.copies, n, n - 1),
+            "delivered": delivered[:, off].reshape(self.copies, n, n - 1),
+            "degraded": degraded, "peer_coverage": coverage,
+            "oracle_peers": (coverage > 0) & (coverage == top),
+            "step_bytes_total": nbytes.total,
+            "t": np.array([e.world.t for e in self.envs])}
+        return reward, infos
+
+    # ------------------------------------------------------------------ extras
+    def close(self) -> None:
+        for e in self.envs:
+            e.close()
