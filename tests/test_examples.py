@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -62,3 +64,23 @@ def test_render_episode(tiny_root, tmp_path):
     text = _run("render_episode.py", "--data", tiny_root, "--max-cycles", "2", "--out",
                 tmp_path / "e.gif", cwd=tmp_path)
     assert "2 frames" in text and (tmp_path / "e.gif").stat().st_size > 1000
+
+
+def test_single_file_ppo_trains_on_an_outcome_table(tiny_root, tmp_path):
+    from main_env import swarm_perception_v0 as sp
+    from main_env.env.outcomes import build_outcomes
+
+    env = {"num_drones": 3, "degradation_pool": 2}
+    build_outcomes(tmp_path / "table", sp.parallel_env(data=str(tiny_root), **env),
+                   splits=("train", "test"), progress=False)
+    text = _run("ppo_who2ask.py", "--data", tiny_root, "--outcomes", tmp_path / "table",
+                "--num-drones", 3, "--degradation-pool", 2, "--copies", 2, "--num-steps", 6,
+                "--total-steps", 72, "--eval-episodes", 1, "--out", tmp_path / "run",
+                cwd=tmp_path)
+    assert "update 2/2" in text
+    metrics = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    assert metrics["live_steps"] == 0 and metrics["table_lookups"] == 12
+    assert metrics["agent_steps"] == 72 and metrics["degraded_agent_steps"] == 2 * 6  # 2 copies x 6 steps
+    assert np.isfinite(metrics["gain_degraded"]) and 0 <= metrics["clean_ask_rate"] <= 100
+    assert list((tmp_path / "run" / "tb").glob("events.out.tfevents.*"))
+    assert (tmp_path / "run" / "agent.safetensors").exists()

@@ -53,6 +53,7 @@ def test_table_steps_are_the_live_steps(tiny, table, extra):
     assert same(a, b)
     assert live.perception.counts["decoded"] > 0
     assert looked.perception.counts["decoded"] == 0 and looked.outcomes.misses == 0
+    assert looked.perception.counts["encoded"] == 0  # the observation keys too
     assert looked.outcomes.hits > 0
     rewards = [r for entry in a if entry[0] != "reset" for r in entry[1].values()]
     assert len(set(rewards)) > 3  # the comparison is over scores that vary

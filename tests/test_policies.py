@@ -75,21 +75,28 @@ def test_vec_env_seeds_copies_truncates_and_masks(cfg):
     assert obs["image"].shape[0] == 6 and rew.dtype == np.float32
 
 
-def test_prefetch_batches_every_copy_then_steps_decode_nothing(cfg):
+def test_vec_env_decodes_every_copy_in_one_batch(cfg, monkeypatch):
     from main_env.policies.sb3 import SwarmVecEnv
 
     venv = SwarmVecEnv(cfg, copies=2, seed=0)
     venv.reset()
-    venv.step_async(np.ones((6, 2), np.int64))
-    acts = [venv._env_actions(k) for k in range(2)]
     shared = venv.envs[0].perception
     assert venv.envs[1].perception is shared
-    venv._prefetch(acts)
-    after_prefetch = shared.counts["decoded"]
-    assert after_prefetch > 0
-    for k, e in enumerate(venv.envs):
-        e.step(acts[k])
-    assert shared.counts["decoded"] == after_prefetch
+    decoded = []
+    segment = shared.segment
+
+    def spy(jobs, image_of):
+        before = shared.counts["decoded"]
+        out = segment(jobs, image_of)
+        decoded.append(shared.counts["decoded"] - before)
+        return out
+
+    monkeypatch.setattr(shared, "segment", spy)
+    venv.step_async(np.ones((6, 2), np.int64))
+    venv.step_wait()
+    # both copies' fused and local-only jobs in the first call; the copies' own scoring
+    # then finds them cached
+    assert decoded[0] > 6 and sum(decoded[1:]) == 0
 
 
 def test_ppo_trains_saves_and_loads_safely(cfg, tmp_path, monkeypatch):

@@ -47,6 +47,7 @@ class BatchedSwarm:
         for e in self.envs[1:]:  # one cache, one table (its memory maps opened once)
             e.perception = first.perception
             e.outcomes = first.outcomes
+            e.world.frames = first.world.frames  # recorded frames: read once for all
         self.copies, self.n = int(copies), first.n
         self.seed = seed
         self.config = first.config
@@ -64,12 +65,19 @@ class BatchedSwarm:
         self._obs: dict | None = None
 
     # ------------------------------------------------------------------ episodes
-    def reset(self, seed: int | None = None) -> dict[str, np.ndarray]:
-        """Reset every copy (copy k with ``seed + k``; default: the constructor's seed) and
-        return the first observations, arrays (copies, N, ...)."""
-        base = self.seed if seed is None else seed
+    def reset(self, seed: int | None = None, seeds: list | None = None,
+              options: list | None = None) -> dict[str, np.ndarray]:
+        """Reset every copy and return the first observations, arrays (copies, N, ...).
+        Copy k is seeded with ``seed + k`` (default: the constructor's seed), or with
+        ``seeds[k]`` when a list is given (None: the copy's stream goes on)."""
+        if seeds is None:
+            base = self.seed if seed is None else seed
+            seeds = [base + k for k in range(self.copies)]
+        if len(seeds) != self.copies:
+            raise ConfigError(f"seeds must hold one entry per copy ({self.copies}), got "
+                              f"{len(seeds)}")
         for k, e in enumerate(self.envs):
-            e.reset(seed=base + k)
+            e.reset(seed=seeds[k], options=None if options is None else options[k])
         self._obs = self._observe()
         return self._obs
 
@@ -77,10 +85,9 @@ class BatchedSwarm:
         """Every copy's observations, as each ParallelEnv's ``_observe`` makes them."""
         b, n = self.copies, self.n
         env0 = self.envs[0]
-        grid, codec = self.config.key_grid, self.config.key_codec
+        codec = self.config.key_codec
         keys = [[e.world.frame_key(d, e.world.t) for d in range(n)] for e in self.envs]
-        pooled = np.stack([e.perception.keys(k, e.world.image, grid)
-                           for e, k in zip(self.envs, keys, strict=True)])
+        pooled = np.stack([e.pooled_keys(k) for e, k in zip(self.envs, keys, strict=True)])
         heard = apply_key_codec(pooled, codec)
         image = np.empty((b, n, env0.h, env0.w, 3), np.uint8)
         for c, (e, ks) in enumerate(zip(self.envs, keys, strict=True)):

@@ -6,7 +6,8 @@ with which pool variant), the latency *lag* of the features that arrive, and per
 the subset of peers whose features are delivered (requests, budgets and drops only ever
 choose a subset). An outcome table holds, per episode, the frame and reward-region mIoU of
 the segmentation of every (timestep, lag, configuration, receiver, delivered subset), and
-the ground-truth coverage of every (timestep, lag, configuration); an environment made
+the ground-truth coverage of every (timestep, lag, configuration), and the keys the
+observations hold; an environment made
 with ``outcomes=ROOT`` looks them up instead of running MAIN. Rewards, bytes and the other
 infos are computed as always from these, so a step with a table is the step without it
 (``tests/test_outcomes.py`` checks bit-identity). A job the table cannot answer (another
@@ -17,8 +18,10 @@ Layout: ``ROOT/outcomes.json`` (what the table was made with: MAIN fingerprint, 
 checksums and every config field the scores depend on) and per episode
 ``EP.rows.npy`` int32 (T, L+1, C, N, 2^(N-1)): the row of ``EP.scores.npy`` float64
 (U, 2) (frame mIoU, region mIoU) of each outcome, -1 where the lag reaches before the
-recording; ``EP.coverage.npy`` float32 (T, L+1, C, N, N-1); ``EP.outcomes.json`` (the
-arrays' sha256, written last: an episode without it is rebuilt on resume). Subset bit k
+recording; ``EP.coverage.npy`` float32 (T, L+1, C, N, N-1); ``EP.keys.npy`` float32
+(T, N, pool+1, D), every drone's pooled key, clean and per pool variant (so observations
+need no encoder either); ``EP.outcomes.json`` (the arrays' sha256, written last: an
+episode without it is rebuilt on resume). Subset bit k
 is the receiver's k-th peer in ascending drone order, as in an action.
 """
 
@@ -39,14 +42,15 @@ from main_env.files import atomic_write_json, read_json
 
 TABLE = "outcomes.json"
 FORMAT = "main-env-outcomes"
-VERSION = 1
-ARRAYS = ("rows", "scores", "coverage")
+VERSION = 2  # 2: the observation keys
+ARRAYS = ("rows", "scores", "coverage", "keys")
 
 
 def table_identity(env) -> dict:
     """Every field an outcome table must share with an environment to answer its steps:
     the scores depend on MAIN, the recording, the codec, the degradation and its pool,
-    who can be degraded, the latency and the broken drones; the reward's own settings
+    who can be degraded, the latency and the broken drones, the keys on the key grid;
+    the reward's own settings
     (reward, region, lambda_bytes, budgets, drops, team reward) are applied on top."""
     cfg = env.config
     spec = cfg.degraded_agents
@@ -58,7 +62,7 @@ def table_identity(env) -> dict:
             "degradation_pool": cfg.degradation_pool,
             "degraded_agents": sorted(int(d) for d in spec) if isinstance(spec, (list, tuple))
             else int(spec),
-            "latency_steps": int(cfg.latency_steps),
+            "latency_steps": int(cfg.latency_steps), "key_grid": int(cfg.key_grid),
             "faulty_drones": sorted(int(d) for d in cfg.faulty_drones),
             "fault_kind": cfg.fault_kind if cfg.faulty_drones else None}
 
@@ -127,6 +131,15 @@ def _episode_jobs(env, t: int, configs: list) -> tuple[dict, np.ndarray, np.ndar
     return jobs, rows, cover
 
 
+def _step_keys(env, t: int) -> np.ndarray:
+    """float32 (N, pool + 1, D): every drone's pooled key at ``t``, clean (index 0) and
+    degraded by each pool variant (index 1 + v), as the observation computes them."""
+    world = env.world
+    frames = [k for d in range(env.n) for k in world.pool_keys(t, d)]
+    keys = env.perception.keys(frames, world.image, env.config.key_grid)
+    return keys.reshape(env.n, env.config.degradation_pool + 1, -1)
+
+
 def build_outcomes(root: str | os.PathLike, env, splits: tuple[str, ...] | None = None,
                    batch: int = 64, progress: bool = True) -> dict:
     """Fill ``root`` with the outcome table of ``env``'s config over the episodes of
@@ -162,9 +175,10 @@ def build_outcomes(root: str | os.PathLike, env, splits: tuple[str, ...] | None 
             bar.update(ep.num_steps)
             continue
         world.use_episode(ep)
-        all_rows, all_cover, all_scores = [], [], []
+        all_rows, all_cover, all_scores, all_keys = [], [], [], []
         offset = 0
         for t in range(ep.num_steps):
+            all_keys.append(_step_keys(env, t))
             jobs, rows, cover = _episode_jobs(env, t, configs)
             order = list(jobs)
             for s in range(0, len(order), batch):
@@ -174,7 +188,7 @@ def build_outcomes(root: str | os.PathLike, env, splits: tuple[str, ...] | None 
             offset += len(order)
             bar.update(1)
         arrays = {"rows": np.stack(all_rows), "scores": np.concatenate(all_scores),
-                  "coverage": np.stack(all_cover)}
+                  "coverage": np.stack(all_cover), "keys": np.stack(all_keys)}
         digests = {}
         for name, arr in arrays.items():
             tmp = root / f".{ep.name}.{name}.tmp.npy"
@@ -293,6 +307,16 @@ class OutcomeTable:
         if missing:
             out[missing] = live([jobs[i] for i in missing])
         return out
+
+    def keys(self, world, t: int) -> np.ndarray | None:
+        """float32 (N, D): every drone's pooled key at ``t`` in the current configuration
+        (what the observation's keys are made of), or None."""
+        ep = self.episode(world.episode.name)
+        if ep is None or self.config_index.get(world.configuration) is None \
+                or t >= ep["keys"].shape[0]:
+            return None
+        variant = [1 + world.variant[d] if d in world.variant else 0 for d in range(self.n)]
+        return np.array(ep["keys"][t, np.arange(self.n), variant])
 
     def coverage(self, world, t: int, t_send: int) -> np.ndarray | None:
         """float32 (N, N-1) ground-truth coverage of the current step, or None."""

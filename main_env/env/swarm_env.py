@@ -201,7 +201,7 @@ class SwarmPerceptionEnv(ParallelEnv):
     def _observe(self) -> dict:
         t = self.world.t
         keys = [self.world.frame_key(d, t) for d in range(self.n)]
-        pooled = self.perception.keys(keys, self.world.image, self.config.key_grid)
+        pooled = self.pooled_keys(keys)
         # A peer's key arrives through the key codec (the bytes counted are that codec's).
         heard = apply_key_codec(pooled, self.config.key_codec)
         budget = np.array([1.0 if self.link.bandwidth_budget is None else
@@ -215,6 +215,15 @@ class SwarmPerceptionEnv(ParallelEnv):
                       "own_key": pooled[i].copy(),
                       "budget": budget.copy()}
         return obs
+
+    def pooled_keys(self, keys: list) -> np.ndarray:
+        """float32 (N, D): the keys of the current frames ``keys`` (one per drone), from
+        the outcome table where it holds them, else from the encoder (cached)."""
+        if self.outcomes is not None:
+            hit = self.outcomes.keys(self.world, self.world.t)
+            if hit is not None:
+                return hit
+        return self.perception.keys(keys, self.world.image, self.config.key_grid)
 
     # ------------------------------------------------------------------ step
     def _parse_actions(self, actions: dict) -> np.ndarray:

@@ -181,6 +181,12 @@ class World:
             keys += [self._degraded_key(d, t, v, self._pool_rect(d, v)) for v in range(pool)]
         return keys
 
+    def pool_keys(self, t: int, d: int) -> list[FrameKey]:
+        """Drone ``d``'s clean frame key at ``t`` and each pool variant's degraded one
+        (whether or not the config can degrade ``d``; drift 0)."""
+        return [FrameKey(self.episode.name, t, d)] + [
+            self._degraded_key(d, t, v, self._pool_rect(d, v)) for v in range(self.pool)]
+
     def can_coexist(self, key_a: FrameKey, key_b: FrameKey) -> bool:
         """Whether two drones' frame keys can appear in one episode (two degraded frames
         only where the config can degrade more than one drone)."""
@@ -212,6 +218,16 @@ class World:
             self.frames.put(key, hit)
         return hit
 
+    def rgb(self, t: int) -> np.ndarray:
+        """uint8 (N, H, W, 3): every drone's camera at ``t``, read alone (a step that looks
+        its scores up needs no labels, depth or instances), cached."""
+        key = ("rgb", self.episode.name, t)
+        hit = self.frames.get(key)
+        if hit is None:
+            hit = self.episode.timestep(t, ("rgb",))["rgb"]
+            self.frames.put(key, hit)
+        return hit
+
     def labels(self, t: int) -> np.ndarray:
         """uint8 (N, H, W): every drone's semantic class ids at ``t``."""
         return self.timestep(t)["semantic"]
@@ -227,7 +243,7 @@ class World:
         """The camera image a frame key names: uint8 (H, W, 3), degraded if the key says.
 
         The noise of a degraded frame is a pure function of its key."""
-        rgb = self.timestep(key.t)["rgb"][key.drone]
+        rgb = self.rgb(key.t)[key.drone]
         if not key.degraded:
             return rgb
         hit = self.frames.get(("img", key))

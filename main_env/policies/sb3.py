@@ -1,14 +1,15 @@
 """Stable-Baselines3 for swarm_perception_v0: a VecEnv adapter, a features extractor, and
 the PPO policy's safe checkpoint format.
 
-``SwarmVecEnv`` turns ``copies`` ParallelEnvs of N drones into one SB3 ``VecEnv`` of
+``SwarmVecEnv`` turns ``copies`` environments of N drones into one SB3 ``VecEnv`` of
 ``copies * N`` slots (slot ``k * N + i`` is drone i of copy k; one shared policy, as in
-parameter sharing). It does what SuperSuit's ``concat_vec_envs_v1`` does not: each copy
-has its own seed (``seed + k``), so copies walk different episodes; truncation sets
-``TimeLimit.truncated`` and keeps ``terminal_observation`` so values bootstrap;
-``has_attr``/``env_method("action_masks")`` serve sb3-contrib's MaskablePPO; and the
-copies share one model and one PerceptionService, so every segmentation a step of all
-copies needs is computed in one batched pass before the copies step.
+parameter sharing), on ``env.batched.BatchedSwarm``. It does what SuperSuit's
+``concat_vec_envs_v1`` does not: each copy has its own seed (``seed + k``), so copies
+walk different episodes; truncation sets ``TimeLimit.truncated`` and keeps
+``terminal_observation`` so values bootstrap; ``has_attr``/``env_method("action_masks")``
+serve sb3-contrib's MaskablePPO; and every segmentation a step of all copies needs is
+computed in one batch, or, with an outcome table (``outcomes=`` in the config), looked
+up.
 
 Policy checkpoints are ``DIR/policy.safetensors`` (the SB3 policy's state dict) and
 ``DIR/policy.json`` (what it was trained on: N, spaces, extractor settings); loading
@@ -36,100 +37,67 @@ VERSION = 1
 
 
 class SwarmVecEnv(VecEnv):
-    """``copies`` environments x N drones as one VecEnv (see the module docstring)."""
+    """``copies`` environments x N drones as one VecEnv (see the module docstring), over
+    a ``BatchedSwarm`` (arrays in and out; with ``outcomes=`` in the config, steps are
+    table lookups)."""
 
     def __init__(self, config: dict | None = None, copies: int = 2, seed: int = 0) -> None:
-        from main_env import swarm_perception_v0
+        from main_env.env.batched import BatchedSwarm
 
         config = dict(config or {})
         if copies < 1:
             raise ConfigError(f"copies must be >= 1, got {copies}")
-        first = swarm_perception_v0.parallel_env(**config)
-        config["model"] = first.model  # one model for every copy
-        self.envs = [first] + [swarm_perception_v0.parallel_env(**config)
-                               for _ in range(copies - 1)]
-        for e in self.envs[1:]:
-            e.perception = first.perception
-        self.n = first.n
+        self.batched = BatchedSwarm(copies, seed=seed, **config)
+        self.envs = self.batched.envs
+        self.n = self.batched.n
         self.copies = copies
         self.base_seed = seed
-        agent = first.possible_agents[0]
-        super().__init__(copies * self.n, first.observation_space(agent),
-                         first.action_space(agent))
-        self._keys = list(self.observation_space.spaces)
+        super().__init__(copies * self.n, self.batched.observation_space,
+                         self.batched.action_space)
         self._actions: np.ndarray | None = None
         self._started = False
 
     # -------------------------------------------------------------- stepping
-    def _stack(self, per_copy: list[dict]) -> dict[str, np.ndarray]:
-        return {k: np.stack([obs[a][k] for obs, e in zip(per_copy, self.envs, strict=True)
-                             for a in e.possible_agents]) for k in self._keys}
+    def _flat(self, obs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        return {k: v.reshape(self.num_envs, *v.shape[2:]) for k, v in obs.items()}
 
     def reset(self):
-        obs = []
+        n = self.n
+        seeds = [self._seeds[k * n] for k in range(self.copies)]
+        if not self._started:  # the first reset seeds copy k with seed + k
+            seeds = [self.base_seed + k if s is None else s for k, s in enumerate(seeds)]
+        obs = self.batched.reset(seeds=seeds, options=[self._options[k * n] or None
+                                                       for k in range(self.copies)])
         for k, e in enumerate(self.envs):
-            seed = self._seeds[k * self.n]
-            if seed is None and not self._started:
-                seed = self.base_seed + k
-            o, infos = e.reset(seed=seed, options=self._options[k * self.n] or None)
-            obs.append(o)
-            for i, a in enumerate(e.possible_agents):
-                self.reset_infos[k * self.n + i] = infos[a]
+            for i in range(n):
+                self.reset_infos[k * n + i] = {"degraded": i in e.world.degraded}
         self._started = True
         self._reset_seeds()
         self._reset_options()
-        self._last_obs = obs
-        return self._stack(obs)
+        return self._flat(obs)
 
     def step_async(self, actions: np.ndarray) -> None:
         self._actions = np.asarray(actions)
 
-    def _env_actions(self, k: int) -> dict:
-        e = self.envs[k]
-        rows = self._actions[k * self.n:(k + 1) * self.n]
-        if e.config.single_request:
-            return {a: int(np.asarray(rows[i]).reshape(())) for i, a in
-                    enumerate(e.possible_agents)}
-        return {a: np.asarray(rows[i], np.int64) for i, a in enumerate(e.possible_agents)}
-
     def step_wait(self):
-        acts = [self._env_actions(k) for k in range(self.copies)]
-        self._prefetch(acts)
-        n = self.n
-        obs_out, rewards = [], np.zeros(self.num_envs, np.float32)
-        dones = np.zeros(self.num_envs, bool)
-        infos: list[dict[str, Any]] = [{} for _ in range(self.num_envs)]
-        for k, e in enumerate(self.envs):
-            obs, rew, term, trunc, info = e.step(acts[k])
-            for i, a in enumerate(e.possible_agents):
+        n, b = self.n, self.copies
+        act = self._actions.astype(np.int64)
+        act = act.reshape(b, n) if self.envs[0].config.single_request else act.reshape(b, n, -1)
+        obs, rew, term, trunc, info = self.batched.step(act)
+        final = info.pop("final_obs")
+        done = info.pop("done")
+        # One dict per slot, as SB3 expects (array rows and numbers; bits as bool rows).
+        flat = {k: (v.reshape(self.num_envs, *v.shape[2:]) if v.ndim >= 2
+                    else np.repeat(v, n)) for k, v in info.items()}
+        infos: list[dict[str, Any]] = [{k: v[s] for k, v in flat.items()}
+                                       for s in range(self.num_envs)]
+        for k in np.flatnonzero(done):
+            for i in range(n):
                 s = k * n + i
-                rewards[s] = rew[a]
-                infos[s] = dict(info[a])
-                dones[s] = term[a] or trunc[a]
-            if not e.agents:  # the episode ended for every drone at once
-                for i, a in enumerate(e.possible_agents):
-                    s = k * n + i
-                    infos[s]["terminal_observation"] = obs[a]
-                    infos[s]["TimeLimit.truncated"] = bool(trunc[a] and not term[a])
-                obs, reset_infos = e.reset(seed=self._seeds[k * n],
-                                           options=self._options[k * n] or None)
-                for i, a in enumerate(e.possible_agents):
-                    self.reset_infos[k * n + i] = reset_infos[a]
-            obs_out.append(obs)
-        self._last_obs = obs_out
-        return self._stack(obs_out), rewards, dones, infos
-
-    def _prefetch(self, acts: list[dict]) -> None:
-        """Every segmentation the copies' steps need, in one batch (shared cache)."""
-        jobs, owner = [], {}
-        for e, a in zip(self.envs, acts, strict=True):
-            for job in e.pending_jobs(a):
-                jobs.append(job)
-                owner[job.receiver] = e
-                for m in job.messages:
-                    owner[m.sender] = e
-        if jobs:
-            self.envs[0].perception.segment(jobs, lambda key: owner[key].world.image(key))
+                infos[s]["terminal_observation"] = {key: v[k, i] for key, v in final.items()}
+                infos[s]["TimeLimit.truncated"] = bool(trunc[k, i] and not term[k, i])
+        dones = (term | trunc).reshape(-1)
+        return self._flat(obs), rew.reshape(-1).astype(np.float32), dones, infos
 
     # -------------------------------------------------------------- masks
     def action_masks_of(self, slot: int) -> np.ndarray:

@@ -1,0 +1,270 @@
+"""Who-to-ask PPO in one file, CleanRL-style: plain torch, read top to bottom, one policy
+shared by every drone, every hyperparameter a command-line flag, TensorBoard logging.
+
+    main-env env precompute --outcomes --out runs/outcomes --split train,test
+    python examples/ppo_who2ask.py --outcomes runs/outcomes --total-steps 2000000
+
+Each drone sees its (possibly degraded) image, the peers' keys and its own, and asks any
+subset of peers (one Bernoulli per peer bit); its reward is the mIoU gain of MAIN's fusion
+over its local output (the environment's default). It trains on ``BatchedSwarm``: with an
+outcome table every step is a lookup, without one MAIN runs. A drone's requests change
+its reward now and nothing later (the episode is a recording), so the default discount
+is 0: the value is the expected reward of the current view. The run ends with the metrics
+of ``main-env policy eval`` on the test split (gain over the local output on degraded
+drones, with its standard error; megabytes and links per agent-step; who accuracy; the
+clean-ask rate) and writes them, the weights and the flags to ``--out``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+from torch.distributions import Bernoulli
+
+from main_env.env.batched import BatchedSwarm
+
+
+@dataclass
+class Args:
+    out: str = "runs/ppo_who2ask"  # weights, flags, metrics and TensorBoard logs
+    data: str | None = None  # dataset folder (default: the demo preset)
+    outcomes: str | None = None  # outcome table (default: live MAIN, slow)
+    model: str | None = None  # MAIN checkpoint (default: the shipped one)
+    seed: int = 1
+    copies: int = 16  # environment copies; one rollout slot per copy and drone
+    total_steps: int = 200_000  # agent-steps to train for
+    num_steps: int = 32  # steps per copy per rollout
+    lr: float = 3e-4
+    anneal_lr: bool = True
+    gamma: float = 0.0  # requests change only the current reward
+    gae_lambda: float = 0.95
+    minibatches: int = 4
+    epochs: int = 4
+    clip: float = 0.2
+    ent_coef: float = 0.01
+    vf_coef: float = 0.5
+    max_grad_norm: float = 0.5
+    lambda_bytes: float = 0.0  # reward cost per megabyte received
+    num_drones: int | None = None  # default: the dataset's
+    degradation_pool: int = 8  # as the outcome table was built
+    hidden: int = 64
+    eval_episodes: int = 8  # per copy, on the test split
+    threads: int = 2
+    tensorboard: bool = True
+
+
+def parse_args() -> Args:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    for f in dataclasses.fields(Args):
+        flag = "--" + f.name.replace("_", "-")
+        if f.type == "bool":
+            parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=f.default)
+        else:
+            kind = int if "int" in f.type else float if "float" in f.type else str
+            parser.add_argument(flag, type=kind, default=f.default)
+    return Args(**vars(parser.parse_args()))
+
+
+class Agent(nn.Module):
+    """Shared by every drone. A small CNN on a 4x-downsampled image (is my camera degraded,
+    and where), a shared MLP per key, one logit per peer from [peer, peer x own, image,
+    budget] (the same weights for every peer), a value from [own, mean peer, image]."""
+
+    def __init__(self, key_dim: int, hidden: int) -> None:
+        super().__init__()
+        self.cnn = nn.Sequential(
+            nn.AvgPool2d(4), nn.Conv2d(3, 16, 3, 2, 1), nn.ReLU(),
+            nn.Conv2d(16, 32, 3, 2, 1), nn.ReLU(), nn.AdaptiveMaxPool2d(1), nn.Flatten())
+        self.key = nn.Sequential(nn.LayerNorm(key_dim), nn.Linear(key_dim, hidden), nn.ReLU())
+        self.actor = nn.Sequential(nn.Linear(2 * hidden + 33, hidden), nn.ReLU(),
+                                   nn.Linear(hidden, 1))
+        self.critic = nn.Sequential(nn.Linear(2 * hidden + 32, hidden), nn.ReLU(),
+                                    nn.Linear(hidden, 1))
+
+    def forward(self, obs: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+        """obs: image uint8 (S, H, W, 3), peer_keys (S, P, D), own_key (S, D), budget
+        (S, 1). Returns the request logits (S, P) and the value (S,)."""
+        img = self.cnn(obs["image"].permute(0, 3, 1, 2).float() / 255.0)
+        own = self.key(obs["own_key"])
+        peers = self.key(obs["peer_keys"])
+        p = peers.shape[1]
+        per_peer = torch.cat([peers, peers * own[:, None],
+                              img[:, None].expand(-1, p, -1),
+                              obs["budget"][:, None].expand(-1, p, -1)], -1)
+        logits = self.actor(per_peer)[..., 0]
+        value = self.critic(torch.cat([own, peers.mean(1), img], -1))[:, 0]
+        return logits, value
+
+
+def to_torch(obs: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
+    """Arrays (copies, N, ...) -> tensors (copies * N, ...): one row per drone slot."""
+    return {k: torch.from_numpy(np.ascontiguousarray(v.reshape(-1, *v.shape[2:])))
+            for k, v in obs.items()}
+
+
+def evaluate(agent: Agent, args: Args, copies: int) -> dict:
+    """``policy eval``'s metrics of the deterministic policy (ask where p > 0.5) on the
+    test split: ``eval_episodes`` whole episodes per copy."""
+    env = BatchedSwarm(copies, seed=10_000 + args.seed, split="test", random_start=False,
+                       **env_config(args))
+    obs = env.reset()
+    gains, rx, links, who, clean_ask, all_miou = [], [], [], [], [], []
+    finished = np.zeros(copies, int)
+    while finished.min() < args.eval_episodes:
+        with torch.no_grad():
+            logits, _ = agent(to_torch(obs))
+        act = (logits > 0).numpy().astype(np.int64).reshape(copies, env.n, env.n - 1)
+        obs, _, _, _, info = env.step(act)
+        deg = info["degraded"]
+        gains += list(100 * (info["miou_degraded_region"][deg]
+                             - info["miou_degraded_region_local"][deg]))
+        rx += list(info["bytes_received"].ravel())
+        links += list(info["delivered"].sum(-1).ravel())
+        all_miou += list(100 * info["miou"].ravel())
+        hit = (info["requested"] & info["oracle_peers"]).any(-1)
+        has_oracle = info["oracle_peers"].any(-1) & deg
+        who += list(hit[has_oracle])
+        clean_ask += list(info["requested"].any(-1)[~deg])
+        finished += info["done"]
+    g = np.asarray(gains)
+    return {"gain_degraded": float(g.mean()), "gain_degraded_se": float(g.std(ddof=1)
+                                                                        / np.sqrt(len(g))),
+            "degraded_agent_steps": len(g), "miou_all": float(np.mean(all_miou)),
+            "mb_per_agent_step": float(np.mean(rx) / 1e6),
+            "links_per_agent_step": float(np.mean(links)),
+            "who_accuracy": 100 * float(np.mean(who)) if who else float("nan"),
+            "clean_ask_rate": 100 * float(np.mean(clean_ask)) if clean_ask else float("nan")}
+
+
+def env_config(args: Args) -> dict:
+    return {"data": args.data, "model": args.model, "outcomes": args.outcomes,
+            "lambda_bytes": args.lambda_bytes, "num_drones": args.num_drones,
+            "degradation_pool": args.degradation_pool}
+
+
+def main(args: Args) -> dict:
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(args.seed)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    writer = None
+    if args.tensorboard:
+        from torch.utils.tensorboard import SummaryWriter
+
+        writer = SummaryWriter(str(out / "tb"))
+        writer.add_text("flags", json.dumps(dataclasses.asdict(args), indent=1))
+
+    env = BatchedSwarm(args.copies, seed=args.seed, split="train", **env_config(args))
+    n = env.n
+    slots = args.copies * n
+    key_dim = env.observation_space["own_key"].shape[0]
+    agent = Agent(key_dim, args.hidden)
+    optimizer = torch.optim.Adam(agent.parameters(), lr=args.lr, eps=1e-5)
+
+    batch = args.num_steps * slots
+    updates = max(1, args.total_steps // batch)
+    obs = env.reset()
+    store_obs = {k: torch.zeros((args.num_steps, slots, *v.shape[2:]),
+                                dtype=torch.from_numpy(v).dtype) for k, v in obs.items()}
+    actions = torch.zeros((args.num_steps, slots, n - 1))
+    logprobs = torch.zeros((args.num_steps, slots))
+    rewards = torch.zeros((args.num_steps, slots))
+    dones = torch.zeros((args.num_steps, slots))
+    values = torch.zeros((args.num_steps, slots))
+    start = time.time()
+    step = 0
+    for update in range(1, updates + 1):
+        if args.anneal_lr:
+            optimizer.param_groups[0]["lr"] = args.lr * (1.0 - (update - 1.0) / updates)
+        # ---- rollout
+        for s in range(args.num_steps):
+            o = to_torch(obs)
+            for k, v in o.items():
+                store_obs[k][s] = v
+            with torch.no_grad():
+                logits, value = agent(o)
+            dist = Bernoulli(logits=logits)
+            act = dist.sample()
+            actions[s], logprobs[s], values[s] = act, dist.log_prob(act).sum(-1), value
+            obs, rew, term, trunc, info = env.step(
+                act.numpy().astype(np.int64).reshape(args.copies, n, n - 1))
+            rewards[s] = torch.from_numpy(rew.reshape(-1)).float()
+            dones[s] = torch.from_numpy((term | trunc).reshape(-1)).float()
+            step += slots
+        # ---- advantages (GAE; a truncated episode bootstraps on the value of its last
+        # observation, which with gamma = 0 does not matter)
+        with torch.no_grad():
+            _, next_value = agent(to_torch(obs))
+        adv = torch.zeros_like(rewards)
+        last = torch.zeros(slots)
+        for s in reversed(range(args.num_steps)):
+            nxt = next_value if s == args.num_steps - 1 else values[s + 1]
+            live = 1.0 - dones[s]
+            delta = rewards[s] + args.gamma * nxt * live - values[s]
+            last = delta + args.gamma * args.gae_lambda * live * last
+            adv[s] = last
+        returns = adv + values
+        # ---- update
+        flat = {k: v.reshape(batch, *v.shape[2:]) for k, v in store_obs.items()}
+        b_act, b_logp = actions.reshape(batch, n - 1), logprobs.reshape(batch)
+        b_adv, b_ret = adv.reshape(batch), returns.reshape(batch)
+        size = batch // args.minibatches
+        for _ in range(args.epochs):
+            order = torch.randperm(batch)
+            for lo in range(0, batch, size):
+                idx = order[lo:lo + size]
+                logits, value = agent({k: v[idx] for k, v in flat.items()})
+                dist = Bernoulli(logits=logits)
+                logp = dist.log_prob(b_act[idx]).sum(-1)
+                ratio = (logp - b_logp[idx]).exp()
+                a = b_adv[idx]
+                a = (a - a.mean()) / (a.std() + 1e-8)
+                pg_loss = torch.max(-a * ratio,
+                                    -a * ratio.clamp(1 - args.clip, 1 + args.clip)).mean()
+                v_loss = 0.5 * ((value - b_ret[idx]) ** 2).mean()
+                entropy = dist.entropy().sum(-1).mean()
+                loss = pg_loss + args.vf_coef * v_loss - args.ent_coef * entropy
+                optimizer.zero_grad()
+                loss.backward()
+                nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm)
+                optimizer.step()
+        sps = step / (time.time() - start)
+        if writer is not None:
+            writer.add_scalar("charts/mean_reward", rewards.mean().item(), step)
+            writer.add_scalar("charts/asks_per_agent_step", actions.sum(-1).mean().item(), step)
+            writer.add_scalar("losses/policy", pg_loss.item(), step)
+            writer.add_scalar("losses/value", v_loss.item(), step)
+            writer.add_scalar("losses/entropy", entropy.item(), step)
+            writer.add_scalar("charts/agent_steps_per_second", sps, step)
+        print(f"update {update}/{updates}  agent-steps {step}  reward "
+              f"{rewards.mean().item():+.4f}  asks {actions.sum(-1).mean().item():.2f}  "
+              f"{sps:.0f} agent-steps/s", flush=True)
+
+    metrics = evaluate(agent, args, min(args.copies, 8))
+    metrics.update(agent_steps=step, seconds=time.time() - start,
+                   agent_steps_per_second=step / (time.time() - start),
+                   table_lookups=env.lookups, live_steps=env.live_steps)
+    from safetensors.torch import save_model
+
+    save_model(agent, str(out / "agent.safetensors"))
+    (out / "args.json").write_text(json.dumps(dataclasses.asdict(args), indent=1) + "\n")
+    (out / "metrics.json").write_text(json.dumps(metrics, indent=1) + "\n")
+    if writer is not None:
+        for k, v in metrics.items():
+            writer.add_scalar(f"eval/{k}", v, step)
+        writer.close()
+    print(json.dumps(metrics, indent=1))
+    return metrics
+
+
+if __name__ == "__main__":
+    main(parse_args())
