@@ -14,11 +14,14 @@ import os
 import time
 from pathlib import Path
 
-from benchmarks import bench_env, bench_models, bench_sim
+from benchmarks import bench_env, bench_models, bench_outcomes, bench_sim
 from benchmarks.machine import describe, pin_to_one_core
 
 HERE = Path(__file__).parent
-BENCHES = {"sim": (bench_sim, True), "models": (bench_models, False), "env": (bench_env, False)}
+# outcomes (tables and RL speed) is not in the default run: its first run builds a table
+# (about 12 minutes on 2 cores); `--only outcomes`.
+BENCHES = {"sim": (bench_sim, True), "models": (bench_models, False), "env": (bench_env, False),
+           "outcomes": (bench_outcomes, False)}
 
 
 @contextlib.contextmanager

@@ -39,6 +39,8 @@ class Args:
     outcomes: str | None = None  # outcome table (default: live MAIN, slow)
     model: str | None = None  # MAIN checkpoint (default: the shipped one)
     seed: int = 1
+    train_split: str = "train"
+    eval_split: str = "test"
     copies: int = 16  # environment copies; one rollout slot per copy and drone
     total_steps: int = 200_000  # agent-steps to train for
     num_steps: int = 32  # steps per copy per rollout
@@ -113,8 +115,9 @@ def to_torch(obs: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
 
 def evaluate(agent: Agent, args: Args, copies: int) -> dict:
     """``policy eval``'s metrics of the deterministic policy (ask where p > 0.5) on the
-    test split: ``eval_episodes`` whole episodes per copy."""
-    env = BatchedSwarm(copies, seed=10_000 + args.seed, split="test", random_start=False,
+    evaluation split: ``eval_episodes`` whole episodes per copy."""
+    env = BatchedSwarm(copies, seed=10_000 + args.seed, split=args.eval_split,
+                       random_start=False,
                        **env_config(args))
     obs = env.reset()
     gains, rx, links, who, clean_ask, all_miou = [], [], [], [], [], []
@@ -163,7 +166,8 @@ def main(args: Args) -> dict:
         writer = SummaryWriter(str(out / "tb"))
         writer.add_text("flags", json.dumps(dataclasses.asdict(args), indent=1))
 
-    env = BatchedSwarm(args.copies, seed=args.seed, split="train", **env_config(args))
+    env = BatchedSwarm(args.copies, seed=args.seed, split=args.train_split,
+                       **env_config(args))
     n = env.n
     slots = args.copies * n
     key_dim = env.observation_space["own_key"].shape[0]

@@ -80,7 +80,8 @@ def test_single_file_ppo_trains_on_an_outcome_table(tiny_root, tmp_path):
     assert "update 2/2" in text
     metrics = json.loads((tmp_path / "run" / "metrics.json").read_text())
     assert metrics["live_steps"] == 0 and metrics["table_lookups"] == 12
-    assert metrics["agent_steps"] == 72 and metrics["degraded_agent_steps"] == 2 * 6  # 2 copies x 6 steps
+    # evaluation: 2 copies x one 6-step test episode, one degraded drone each
+    assert metrics["agent_steps"] == 72 and metrics["degraded_agent_steps"] == 2 * 6
     assert np.isfinite(metrics["gain_degraded"]) and 0 <= metrics["clean_ask_rate"] <= 100
     assert list((tmp_path / "run" / "tb").glob("events.out.tfevents.*"))
     assert (tmp_path / "run" / "agent.safetensors").exists()

@@ -1,0 +1,132 @@
+"""Steps at RL speed: an outcome table, stepped by ``BatchedSwarm``, against mpe2.
+
+On the demo preset's test split with the shipped MAIN, an outcome table is built (pool 1,
+one degraded drone: the lookup cost does not depend on the pool; the build's cost per
+segmentation does not either, so the full table's build time is that figure times its
+segmentation count, reported too). Measured in one run: random-action stepping with the
+table (``BatchedSwarm`` at several copy counts; the ParallelEnv with the table) and
+mpe2 1.1's ``simple_spread_v3`` (N = 6); SB3's PPO (``SwarmVecEnv``) and the single-file
+PPO (``examples/ppo_who2ask.py``) end to end (rollouts and updates) on the table.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import time
+from pathlib import Path
+
+import numpy as np
+
+from benchmarks.bench_env import _loop, bench_simple_spread
+
+HERE = Path(__file__).resolve().parent
+
+
+def _table(data, pool: int) -> tuple[Path, dict]:
+    """The benchmark's table in the user cache (built once per MAIN and dataset)."""
+    from main_env import swarm_perception_v0 as sp
+    from main_env.data.generate import cache_dir
+    from main_env.env.outcomes import build_outcomes
+    from main_env.env.precompute import model_fingerprint
+
+    env = sp.parallel_env(data=data, degradation_pool=pool, split="test")
+    root = cache_dir() / "bench" / f"outcomes-test-pool{pool}-{model_fingerprint(env.model)[:12]}"
+    t0 = time.perf_counter()
+    counts = build_outcomes(root, env, splits=("test",), progress=False)
+    seconds = time.perf_counter() - t0
+    size = sum(f.stat().st_size for f in root.iterdir())
+    return root, {"build_seconds": seconds, "bytes": size, **counts}
+
+
+def _batched(config: dict, copies: int, steps: int) -> float:
+    from main_env.env.batched import BatchedSwarm
+
+    venv = BatchedSwarm(copies, seed=0, **config)
+    venv.reset()
+    n = venv.n
+    rng = np.random.default_rng(0)
+    actions = rng.integers(0, 2, (steps, copies, n, n - 1))
+    for a in actions[:10]:  # first touches: memory maps, frame reads
+        venv.step(a)
+    t0 = time.perf_counter()
+    for a in actions:
+        venv.step(a)
+    assert venv.live_steps == 0, "the table did not answer every step"
+    return steps * copies * n / (time.perf_counter() - t0)
+
+
+def _sb3_ppo(config: dict, timesteps: int) -> float:
+    from stable_baselines3 import PPO
+
+    from main_env.policies.sb3 import SwarmVecEnv, policy_kwargs
+
+    venv = SwarmVecEnv(config, copies=16, seed=0)
+    model = PPO("MultiInputPolicy", venv, n_steps=32, batch_size=512, n_epochs=4,
+                gamma=0.9, policy_kwargs=policy_kwargs(), verbose=0, seed=0, device="cpu")
+    t0 = time.perf_counter()
+    model.learn(timesteps)
+    return model.num_timesteps / (time.perf_counter() - t0)
+
+
+def _single_file_ppo(config: dict, timesteps: int, out: Path) -> float:
+    spec = importlib.util.spec_from_file_location("ppo_who2ask",
+                                                  HERE.parent / "examples" / "ppo_who2ask.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    args = mod.Args(out=str(out), data=config["data"], outcomes=str(config["outcomes"]),
+                    degradation_pool=config["degradation_pool"], copies=16,
+                    total_steps=timesteps, eval_episodes=1, tensorboard=False,
+                    train_split="test")  # the split the benchmark's table holds
+    t0 = time.perf_counter()
+    metrics = mod.main(args)
+    return metrics["agent_steps"] / (time.perf_counter() - t0)
+
+
+def run(quick: bool = False, data=None) -> dict:
+    import tempfile
+
+    from main_env.data.generate import ensure_preset
+
+    data = data or str(ensure_preset("demo"))
+    pool = 1
+    root, build = _table(data, pool)
+    config = {"data": data, "split": "test", "degradation_pool": pool, "outcomes": str(root)}
+    steps = 20 if quick else 200
+    out = {"table": {**build, "root": str(root)}}
+    out["simple_spread"] = bench_simple_spread(500 if quick else 4000)
+    ref = out["simple_spread"]["agent_steps_per_s"]
+    for copies in (16, 64):
+        rate = _batched(config, copies, steps)
+        out[f"batched_{copies}"] = {"agent_steps_per_s": rate, "vs_simple_spread": rate / ref}
+    from main_env import swarm_perception_v0 as sp
+
+    env = sp.parallel_env(**config)
+    _loop(env, 10, 0)
+    n, seconds = _loop(env, steps, 1)
+    out["parallel_env"] = {"agent_steps_per_s": n / seconds, "vs_simple_spread": n / seconds / ref}
+    ts = 2048 if quick else 24_576
+    out["sb3_ppo"] = {"agent_steps_per_s": _sb3_ppo(config, ts), "timesteps": ts}
+    with tempfile.TemporaryDirectory() as tmp:
+        out["single_file_ppo"] = {"agent_steps_per_s": _single_file_ppo(
+            config, ts, Path(tmp)), "timesteps": ts}
+    return out
+
+
+def summary(r: dict) -> list[str]:
+    t = r["table"]
+    per = t["build_seconds"] / max(1, t["segmentations"])
+    lines = [
+        f"| outcome table, demo test split, pool 1 | built in {t['build_seconds']:.0f} s "
+        f"({t['segmentations']} segmentations, {per * 1e3:.1f} ms each), "
+        f"{t['bytes'] / 1e6:.1f} MB |",
+        f"| mpe2 simple_spread_v3, N=6, random | "
+        f"{r['simple_spread']['agent_steps_per_s']:.0f} agent-steps/s |"]
+    for k in ("batched_16", "batched_64", "parallel_env"):
+        lines.append(f"| {k.replace('_', ' ')} on the table, random | "
+                     f"{r[k]['agent_steps_per_s']:.0f} agent-steps/s = "
+                     f"{r[k]['vs_simple_spread']:.2f}x mpe2 |")
+    lines += [f"| SB3 PPO on the table (16 copies, rollouts + updates) | "
+              f"{r['sb3_ppo']['agent_steps_per_s']:.0f} agent-steps/s |",
+              f"| examples/ppo_who2ask.py on the table | "
+              f"{r['single_file_ppo']['agent_steps_per_s']:.0f} agent-steps/s |"]
+    return lines
