@@ -154,7 +154,7 @@ class BatchedSwarm:
                         key_message_bytes=env0.key_message_bytes)
         delivered = granted
         if env0.link.drop_prob > 0:  # (with none, the draws cannot change anything)
-            delivered = np.stack([drop(g, e.link, e._link_rng)
+            delivered = np.stack([drop(g, e.link, e.link_rng)
                                   for g, e in zip(granted, self.envs, strict=True)])
         return granted, delivered
 
@@ -220,10 +220,10 @@ class BatchedSwarm:
             self.envs[0].perception.segment([j for _, j in jobs],
                                             lambda key: owner[key].world.image(key))
         for e, mine in plans:
-            s = e._scores(mine)
+            s = e.scores(mine)
             fused.append(s[:self.n])
             local.append(s[self.n:])
-            coverage.append(e._coverage(e.world.t, e.t_send))
+            coverage.append(e.coverage(e.world.t, e.t_send))
         return self._finish(req, granted, delivered, np.stack(fused), np.stack(local),
                             np.stack(coverage))
 

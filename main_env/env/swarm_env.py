@@ -190,7 +190,8 @@ class SwarmPerceptionEnv(ParallelEnv):
             self.np_random, self._seed = seeding.np_random(seed)
         rng = self.np_random
         self.world.start(rng, self.config.max_cycles, self.config.random_start)
-        self._link_rng = derive_rng(int(rng.integers(2**31)), 8)
+        # the link's own stream (drops): public so a batched step draws what step() would
+        self.link_rng = derive_rng(int(rng.integers(2**31)), 8)
         self.agents = list(self.possible_agents)
         self.last_step = None
         obs = self._observe()
@@ -237,8 +238,8 @@ class SwarmPerceptionEnv(ParallelEnv):
         cfg = self.config
         t = self.world.t
         n = self.n
-        granted, delivered, t_send, jobs, local_jobs = self._plan(req, self._link_rng)
-        scores = self._scores(jobs + local_jobs)  # (2N, 2): frame and region mIoU
+        granted, delivered, t_send, jobs, local_jobs = self._plan(req, self.link_rng)
+        scores = self.scores(jobs + local_jobs)  # (2N, 2): frame and region mIoU
         miou, miou_reg = scores[:n, 0], scores[:n, 1]
         miou_local, miou_reg_local = scores[n:, 0], scores[n:, 1]
         nbytes = account(granted, delivered, self.message_bytes, self.key_message_bytes)
@@ -246,7 +247,7 @@ class SwarmPerceptionEnv(ParallelEnv):
         reward = compute_reward(cfg, miou, miou_reg, miou_local, miou_reg_local, received)
         if cfg.team_reward:
             reward = np.full(n, reward.mean())
-        coverage = self._coverage(t, t_send)
+        coverage = self.coverage(t, t_send)
         rewards, infos = {}, {}
         for i, a in enumerate(self.agents):
             peers = self._peers[a]
@@ -310,7 +311,7 @@ class SwarmPerceptionEnv(ParallelEnv):
         jobs of many copies in one batch through a shared PerceptionService, so their
         steps then find everything cached."""
         req = self._parse_actions(actions)
-        _, _, _, jobs, local_jobs = self._plan(req, copy.deepcopy(self._link_rng))
+        _, _, _, jobs, local_jobs = self._plan(req, copy.deepcopy(self.link_rng))
         table = self.outcomes
         return [j for j in jobs + local_jobs if not self.world.scored(j)
                 and (table is None or table.lookup(j, self.world) is None)]
@@ -328,12 +329,12 @@ class SwarmPerceptionEnv(ParallelEnv):
                 req = np.zeros((n, n), bool)
                 req[i, [peers[k] for k in sub]] = True
                 granted, delivered, _, fused, own = self._plan(req,
-                                                               copy.deepcopy(self._link_rng))
+                                                               copy.deepcopy(self.link_rng))
                 jobs.append(fused[i])
                 rx.append(account(granted, delivered, self.message_bytes,
                                   self.key_message_bytes).received[i])
             local.append(own[i])
-        scores = self._scores(jobs + local)
+        scores = self.scores(jobs + local)
         fused = scores[:len(jobs)].reshape(len(agents), len(subsets), 2)
         base = scores[len(jobs):, None, :]  # (agents, 1, 2)
         reward = compute_reward(self.config, fused[..., 0], fused[..., 1], base[..., 0],
@@ -344,16 +345,20 @@ class SwarmPerceptionEnv(ParallelEnv):
         """float32 (N, N-1): for the current timestep, the share of each degraded agent's
         degraded cells each peer's view covers (ground truth; zeros for clean agents). The
         privileged signal the Oracle policy uses; the agents' observations never hold it."""
-        return self._coverage(self.world.t, self.t_send)
+        return self.coverage(self.world.t, self.t_send)
 
-    def _coverage(self, t: int, t_send: int) -> np.ndarray:
+    def coverage(self, t: int, t_send: int) -> np.ndarray:
+        """float32 (N, N-1): ground-truth coverage of the degraded drones' cells at ``t``
+        by each peer's view at ``t_send`` (from the outcome table where it holds it)."""
         if self.outcomes is not None:
             hit = self.outcomes.coverage(self.world, t, t_send)
             if hit is not None:
                 return hit
         return self.world.coverage(t, t_send)
 
-    def _scores(self, jobs: list) -> np.ndarray:
+    def scores(self, jobs: list) -> np.ndarray:
+        """float64 (len(jobs), 2): frame and reward-region mIoU of each job's
+        segmentation, from the outcome table where it holds the job, else from MAIN."""
         if self.outcomes is not None:
             return self.outcomes.scores(jobs, self.world, self.score_jobs)
         return self.score_jobs(jobs)
