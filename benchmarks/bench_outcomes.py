@@ -12,6 +12,7 @@ PPO (``examples/ppo_who2ask.py``) end to end (rollouts and updates) on the table
 from __future__ import annotations
 
 import importlib.util
+import sys
 import time
 from pathlib import Path
 
@@ -26,16 +27,15 @@ def _table(data, pool: int) -> tuple[Path, dict]:
     """The benchmark's table in the user cache (built once per MAIN and dataset)."""
     from main_env import swarm_perception_v0 as sp
     from main_env.data.generate import cache_dir
-    from main_env.env.outcomes import build_outcomes
+    from main_env.env.outcomes import build_outcomes, table_cost
     from main_env.env.precompute import model_fingerprint
 
     env = sp.parallel_env(data=data, degradation_pool=pool, split="test")
     root = cache_dir() / "bench" / f"outcomes-test-pool{pool}-{model_fingerprint(env.model)[:12]}"
-    t0 = time.perf_counter()
     counts = build_outcomes(root, env, splits=("test",), progress=False)
-    seconds = time.perf_counter() - t0
     size = sum(f.stat().st_size for f in root.iterdir())
-    return root, {"build_seconds": seconds, "bytes": size, **counts}
+    # the build's own record (a table built by an earlier run is reused)
+    return root, {"bytes": size, **counts, **table_cost(root)}
 
 
 def _batched(config: dict, copies: int, steps: int) -> float:
@@ -72,6 +72,7 @@ def _single_file_ppo(config: dict, timesteps: int, out: Path) -> float:
     spec = importlib.util.spec_from_file_location("ppo_who2ask",
                                                   HERE.parent / "examples" / "ppo_who2ask.py")
     mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod  # (its dataclass looks its module up)
     spec.loader.exec_module(mod)
     args = mod.Args(out=str(out), data=config["data"], outcomes=str(config["outcomes"]),
                     degradation_pool=config["degradation_pool"], copies=16,
@@ -114,11 +115,14 @@ def run(quick: bool = False, data=None) -> dict:
 
 def summary(r: dict) -> list[str]:
     t = r["table"]
-    per = t["build_seconds"] / max(1, t["segmentations"])
+    if t["segmentations"]:
+        per = t["build_seconds"] / t["segmentations"]
+        built = (f"built in {t['build_seconds']:.0f} s ({t['segmentations']} segmentations, "
+                 f"{per * 1e3:.1f} ms each)")
+    else:
+        built = "built before build times were recorded"
     lines = [
-        f"| outcome table, demo test split, pool 1 | built in {t['build_seconds']:.0f} s "
-        f"({t['segmentations']} segmentations, {per * 1e3:.1f} ms each), "
-        f"{t['bytes'] / 1e6:.1f} MB |",
+        f"| outcome table, demo test split, pool 1 | {built}, {t['bytes'] / 1e6:.1f} MB |",
         f"| mpe2 simple_spread_v3, N=6, random | "
         f"{r['simple_spread']['agent_steps_per_s']:.0f} agent-steps/s |"]
     for k in ("batched_16", "batched_64", "parallel_env"):

@@ -30,9 +30,11 @@ from __future__ import annotations
 import hashlib
 import itertools
 import os
+import time
 from pathlib import Path
 
 import numpy as np
+import torch
 from tqdm.auto import tqdm
 
 from main_env.env.perception import Job, Message
@@ -175,6 +177,7 @@ def build_outcomes(root: str | os.PathLike, env, splits: tuple[str, ...] | None 
             bar.update(ep.num_steps)
             continue
         world.use_episode(ep)
+        started = time.perf_counter()
         all_rows, all_cover, all_scores, all_keys = [], [], [], []
         offset = 0
         for t in range(ep.num_steps):
@@ -197,12 +200,26 @@ def build_outcomes(root: str | os.PathLike, env, splits: tuple[str, ...] | None 
             digests[name] = _sha256(root / f"{ep.name}.{name}.npy")
         atomic_write_json(root / f"{ep.name}.outcomes.json",
                           {"episode": ep.name, "steps": ep.num_steps, "sha256": digests,
+                           "segmentations": offset,
+                           "build_seconds": round(time.perf_counter() - started, 1),
+                           "torch_threads": torch.get_num_threads(),
                            "configurations": [list(map(list, c)) for c in configs]})
         counts["episodes_written"] += 1
         counts["outcomes"] += int((arrays["rows"] >= 0).sum())
         counts["segmentations"] += offset
     bar.close()
     return counts
+
+
+def table_cost(root: str | os.PathLike) -> dict:
+    """What building the table at ``root`` took: distinct segmentations and seconds,
+    summed over its finished episodes (those that recorded them)."""
+    segs = secs = 0.0
+    for meta in Path(root).glob("*.outcomes.json"):
+        info = read_json(meta, DatasetError)
+        segs += info.get("segmentations", 0)
+        secs += info.get("build_seconds", 0.0)
+    return {"segmentations": int(segs), "build_seconds": secs}
 
 
 class OutcomeTable:
