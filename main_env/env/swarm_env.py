@@ -305,17 +305,6 @@ class SwarmPerceptionEnv(ParallelEnv):
                 for a in range(n)]
         return jobs, [Job(own[a], ()) for a in range(n)]
 
-    def pending_jobs(self, actions: dict) -> list:
-        """The segmentation jobs ``step(actions)`` will need, without changing any state
-        (the link's random draws are made on a copy). A vectorised wrapper computes the
-        jobs of many copies in one batch through a shared PerceptionService, so their
-        steps then find everything cached."""
-        req = self._parse_actions(actions)
-        _, _, _, jobs, local_jobs = self._plan(req, copy.deepcopy(self.link_rng))
-        table = self.outcomes
-        return [j for j in jobs + local_jobs if not self.world.scored(j)
-                and (table is None or table.lookup(j, self.world) is None)]
-
     def subset_rewards(self, agents: list[str], subsets: list[tuple[int, ...]]) -> dict:
         """Per agent, float64 (len(subsets),): the reward this step would give the agent if
         it requested exactly each subset of peer positions (in its peer order), with the
