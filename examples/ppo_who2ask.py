@@ -76,15 +76,22 @@ def parse_args() -> Args:
     return Args(**vars(parser.parse_args()))
 
 
+def shrink(image: torch.Tensor) -> torch.Tensor:
+    """uint8 (S, H, W, 3) -> float (S, 3, H/4, W/4) in [0, 1]: what the policy looks at,
+    computed once per agent-step when it is collected (not again in every epoch)."""
+    return nn.functional.avg_pool2d(image.permute(0, 3, 1, 2).float(), 4) / 255.0
+
+
 class Agent(nn.Module):
-    """Shared by every drone. A small CNN on a 4x-downsampled image (is my camera degraded,
-    and where), a shared MLP per key, one logit per peer from [peer, peer x own, image,
-    budget] (the same weights for every peer), a value from [own, mean peer, image]."""
+    """Shared by every drone. A small CNN on the 4x-downsampled image (is my camera
+    degraded, and where), a shared MLP per key, one logit per peer from [peer, peer x own,
+    image, budget] (the same weights for every peer), a value from [own, mean peer,
+    image]."""
 
     def __init__(self, key_dim: int, hidden: int) -> None:
         super().__init__()
         self.cnn = nn.Sequential(
-            nn.AvgPool2d(4), nn.Conv2d(3, 16, 3, 2, 1), nn.ReLU(),
+            nn.Conv2d(3, 16, 3, 2, 1), nn.ReLU(),
             nn.Conv2d(16, 32, 3, 2, 1), nn.ReLU(), nn.AdaptiveMaxPool2d(1), nn.Flatten())
         self.key = nn.Sequential(nn.LayerNorm(key_dim), nn.Linear(key_dim, hidden), nn.ReLU())
         self.actor = nn.Sequential(nn.Linear(2 * hidden + 33, hidden), nn.ReLU(),
@@ -93,9 +100,9 @@ class Agent(nn.Module):
                                     nn.Linear(hidden, 1))
 
     def forward(self, obs: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
-        """obs: image uint8 (S, H, W, 3), peer_keys (S, P, D), own_key (S, D), budget
+        """obs: image as ``shrink`` makes it, peer_keys (S, P, D), own_key (S, D), budget
         (S, 1). Returns the request logits (S, P) and the value (S,)."""
-        img = self.cnn(obs["image"].permute(0, 3, 1, 2).float() / 255.0)
+        img = self.cnn(obs["image"])
         own = self.key(obs["own_key"])
         peers = self.key(obs["peer_keys"])
         p = peers.shape[1]
@@ -108,9 +115,12 @@ class Agent(nn.Module):
 
 
 def to_torch(obs: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
-    """Arrays (copies, N, ...) -> tensors (copies * N, ...): one row per drone slot."""
-    return {k: torch.from_numpy(np.ascontiguousarray(v.reshape(-1, *v.shape[2:])))
-            for k, v in obs.items()}
+    """Arrays (copies, N, ...) -> tensors (copies * N, ...): one row per drone slot, the
+    image shrunk."""
+    out = {k: torch.from_numpy(np.ascontiguousarray(v.reshape(-1, *v.shape[2:])))
+           for k, v in obs.items()}
+    out["image"] = shrink(out["image"])
+    return out
 
 
 def evaluate(agent: Agent, args: Args, copies: int) -> dict:
@@ -177,8 +187,7 @@ def main(args: Args) -> dict:
     batch = args.num_steps * slots
     updates = max(1, args.total_steps // batch)
     obs = env.reset()
-    store_obs = {k: torch.zeros((args.num_steps, slots, *v.shape[2:]),
-                                dtype=torch.from_numpy(v).dtype) for k, v in obs.items()}
+    store_obs = {k: torch.zeros((args.num_steps, *v.shape)) for k, v in to_torch(obs).items()}
     actions = torch.zeros((args.num_steps, slots, n - 1))
     logprobs = torch.zeros((args.num_steps, slots))
     rewards = torch.zeros((args.num_steps, slots))
