@@ -27,7 +27,6 @@ is the receiver's k-th peer in ascending drone order, as in an action.
 
 from __future__ import annotations
 
-import hashlib
 import itertools
 import os
 import time
@@ -38,9 +37,14 @@ import torch
 from tqdm.auto import tqdm
 
 from main_env.env.perception import Job, Message
-from main_env.env.precompute import dataset_fingerprint, model_fingerprint
+from main_env.env.precompute import (
+    claim_folder,
+    dataset_fingerprint,
+    identity_diff,
+    model_fingerprint,
+)
 from main_env.errors import ConfigError, DatasetError
-from main_env.files import atomic_write_json, read_json
+from main_env.files import atomic_write_json, read_json, sha256_file
 
 TABLE = "outcomes.json"
 FORMAT = "main-env-outcomes"
@@ -97,14 +101,6 @@ def configurations(env) -> list[tuple[tuple[int, int], ...]]:
             for vs in itertools.product(range(pool), repeat=len(ds))]
 
 
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
 def _episode_jobs(env, t: int, configs: list) -> tuple[dict, np.ndarray, np.ndarray]:
     """The distinct jobs of timestep ``t`` (Job -> row), the rows int32 (L+1, C, N, 2^(N-1))
     and the coverage float32 (L+1, C, N, N-1) of every outcome at ``t``."""
@@ -152,18 +148,7 @@ def build_outcomes(root: str | os.PathLike, env, splits: tuple[str, ...] | None 
     Returns counts: episodes written and skipped, outcomes, distinct segmentations."""
     check_tabulable(env)
     root = Path(root)
-    ident = table_identity(env)
-    if (root / TABLE).exists():
-        old = read_json(root / TABLE, ConfigError)
-        diff = sorted(k for k in ident if old.get(k) != ident[k])
-        if diff:
-            raise ConfigError(f"{root} holds an outcome table made with other {diff}; choose "
-                              f"another folder or delete it")
-    elif root.exists() and any(root.iterdir()):
-        raise ConfigError(f"{root} exists and is not an outcome table; refusing to write "
-                          f"into it")
-    root.mkdir(parents=True, exist_ok=True)
-    atomic_write_json(root / TABLE, ident)
+    claim_folder(root, TABLE, table_identity(env), "an outcome table", "an outcome table")
     parts = splits or ("train", "val", "test")
     episodes = [e for e in env.dataset.episodes if e.split in parts]
     configs = configurations(env)
@@ -197,7 +182,7 @@ def build_outcomes(root: str | os.PathLike, env, splits: tuple[str, ...] | None 
             tmp = root / f".{ep.name}.{name}.tmp.npy"
             np.save(tmp, arr)
             os.replace(tmp, root / f"{ep.name}.{name}.npy")
-            digests[name] = _sha256(root / f"{ep.name}.{name}.npy")
+            digests[name] = sha256_file(root / f"{ep.name}.{name}.npy")
         atomic_write_json(root / f"{ep.name}.outcomes.json",
                           {"episode": ep.name, "steps": ep.num_steps, "sha256": digests,
                            "segmentations": offset,
@@ -237,7 +222,7 @@ class OutcomeTable:
         check_tabulable(env)
         have = read_json(path, ConfigError)
         want = table_identity(env)
-        diff = sorted(k for k in want if have.get(k) != want[k])
+        diff = identity_diff(have, want)
         if diff:
             raise ConfigError(f"outcome table {self.root} was made with other {diff} than this "
                               f"environment uses; build one for this config")
@@ -262,7 +247,7 @@ class OutcomeTable:
                 for a in ARRAYS:
                     f = self.root / f"{name}.{a}.npy"
                     want = info["sha256"][a]
-                    if not f.exists() or _sha256(f) != want:
+                    if not f.exists() or sha256_file(f) != want:
                         raise DatasetError(f"outcome table file {f} is missing or does not "
                                            f"match its recorded sha256 {want}; rebuild the "
                                            f"episode (delete {meta} and run `main-env env "

@@ -73,6 +73,26 @@ def _check_precomputable(env) -> None:
                           "makes new frames every step)")
 
 
+def identity_diff(have: dict, want: dict) -> list[str]:
+    """The fields of ``want`` that ``have`` (a store's recorded identity) disagrees on."""
+    return sorted(k for k in want if have.get(k) != want[k])
+
+
+def claim_folder(root: Path, marker: str, ident: dict, held: str, kind: str) -> None:
+    """Make ``root`` a store of ``ident`` (its identity JSON ``marker``), or go on filling
+    the one already there; refuse a store made with another identity (naming the fields)
+    and a folder holding anything else (which is left untouched)."""
+    if (root / marker).exists():
+        diff = identity_diff(read_json(root / marker, ConfigError), ident)
+        if diff:
+            raise ConfigError(f"{root} holds {held} made with other {diff}; choose "
+                              f"another folder or delete it")
+    elif root.exists() and any(root.iterdir()):
+        raise ConfigError(f"{root} exists and is not {kind}; refusing to write into it")
+    root.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(root / marker, ident)
+
+
 def _json_key(key):
     """A (nested) tuple key as JSON lists, numbers as Python ints."""
     if isinstance(key, tuple):
@@ -91,18 +111,7 @@ def precompute(root: str | os.PathLike, env, splits: tuple[str, ...] | None = No
     Returns counts: episodes written and skipped, pairs aligned."""
     _check_precomputable(env)
     root = Path(root)
-    ident = store_identity(env)
-    if (root / STORE).exists():
-        old = read_json(root / STORE, ConfigError)
-        diff = sorted(k for k in ident if old.get(k) != ident[k])
-        if diff:
-            raise ConfigError(f"{root} holds alignments made with other {diff}; choose "
-                              f"another folder or delete it")
-    elif root.exists() and any(root.iterdir()):
-        raise ConfigError(f"{root} exists and is not an alignment store; refusing to write "
-                          f"into it")
-    root.mkdir(parents=True, exist_ok=True)
-    atomic_write_json(root / STORE, ident)
+    claim_folder(root, STORE, store_identity(env), "alignments", "an alignment store")
     parts = splits or ("train", "val", "test")
     episodes = [e for e in env.dataset.episodes if e.split in parts]
     counts = {"episodes_written": 0, "episodes_skipped": 0, "pairs": 0}
@@ -161,7 +170,7 @@ class AlignmentStore:
                               f"make one with `main-env env precompute --out {self.root}`")
         have = read_json(path, ConfigError)
         want = store_identity(env)
-        diff = sorted(k for k in want if have.get(k) != want[k])
+        diff = identity_diff(have, want)
         if diff:
             raise ConfigError(f"precomputed store {self.root} was made with other {diff} than "
                               f"this environment uses; precompute again for this config")
