@@ -163,13 +163,21 @@ def test_evaluation_writes_results_and_pareto(cfg, tmp_path):
     from main_env.policies.evaluate import markdown
 
     row = free[0]
-    gains = np.concatenate([run_episodes(make_policy("allcomm"), sp.parallel_env(**cfg), 1,
-                                         s)["gain_values"] for s in (0, 1)])
+    runs = [run_episodes(make_policy("allcomm"), sp.parallel_env(**cfg), 1, s)["gain_values"]
+            for s in (0, 1)]
+    gains = np.concatenate(runs)
     assert row["degraded_agent_steps"] == len(gains) > 1
-    assert row["gain_degraded_se"] == pytest.approx(gains.std(ddof=1) / np.sqrt(len(gains)))
+    assert row["gain_degraded_se_steps"] == pytest.approx(gains.std(ddof=1)
+                                                          / np.sqrt(len(gains)))
+    # The headline error treats each episode run as one sample (equal-length runs here:
+    # the standard error of the two runs' means).
+    assert len(runs[0]) == len(runs[1]) and row["episode_runs"] == 2
+    means = np.array([r.mean() for r in runs])
+    assert row["gain_degraded_se"] == pytest.approx(means.std(ddof=1) / np.sqrt(2))
     text = markdown(doc)
     assert text.startswith(f"2 seed(s) x 1 test episode(s), full episodes; "
                            f"{len(gains)} degraded agent-steps per policy")
+    assert "standard error over episode runs" in text
     assert f"{row['gain_degraded']:.2f} ± {row['gain_degraded_se']:.2f}" in text
 
 
@@ -327,3 +335,20 @@ def test_a_deployable_policy_sees_only_its_own_view(cfg):
     oracle = make_policy("oracle")
     run_episodes(oracle, env, episodes=1, seed=0)
     assert isinstance(oracle.env, GroundTruth)
+
+
+def test_cluster_standard_error():
+    from main_env.policies.evaluate import _cluster_se, _se
+
+    rng = np.random.default_rng(0)
+    v = rng.normal(size=50)
+    # One step per run: the usual standard error.
+    assert _cluster_se(v, np.arange(50)) == pytest.approx(_se(v))
+    # Runs whose steps move together: wider than the steps' error, and the runs' means
+    # decide it (equal sizes: their standard error exactly).
+    runs = np.repeat(np.arange(5), 10)
+    shifted = v + np.repeat(rng.normal(scale=3, size=5), 10)
+    means = shifted.reshape(5, 10).mean(1)
+    assert _cluster_se(shifted, runs) == pytest.approx(means.std(ddof=1) / np.sqrt(5))
+    assert _cluster_se(shifted, runs) > 2 * _se(shifted)
+    assert _cluster_se(v, np.zeros(50, int)) is None

@@ -65,8 +65,8 @@ def _env_from_args(args: argparse.Namespace, **extra):
 
 def _env_config(args: argparse.Namespace) -> dict:
     cfg = {"data": args.data, "model": args.model}
-    for key in ("num_drones", "lambda_bytes", "precomputed", "max_cycles", "codec",
-                "degradation_pool", "key_grid"):
+    for key in ("num_drones", "lambda_bytes", "precomputed", "outcomes", "max_cycles",
+                "codec", "degradation_pool", "key_grid"):
         value = getattr(args, key, None)
         if value is not None:
             cfg[key] = value

@@ -55,7 +55,8 @@ def _cmd_policy_eval(args: argparse.Namespace) -> int:
     for name in args.policies.split(","):  # an unknown name fails before any other work
         make_policy(name)
     budgets = [None if b in ("none", "inf") else float(b) for b in args.budgets.split(",")]
-    seeds = tuple(range(args.seed, args.seed + args.seeds))
+    n_seeds = args.seeds if args.seeds is not None else (64 if args.outcomes else 3)
+    seeds = tuple(range(args.seed, args.seed + n_seeds))
     doc = evaluate_policies(args.policies.split(","), _env_config(args), budgets,
                             episodes=args.episodes, seeds=seeds, out=args.out,
                             progress=not args.quiet)
@@ -78,6 +79,9 @@ def add(sub) -> None:
                        help="reward penalty per megabyte received")
         q.add_argument("--precomputed", default=None,
                        help="an alignment store from `main-env env precompute`")
+        q.add_argument("--outcomes", default=None, metavar="DIR",
+                       help="an outcome table from `main-env env precompute --outcomes`: "
+                            "steps are lookups (what it lacks runs live, counted)")
         q.add_argument("--max-cycles", type=int, default=None)
         q.add_argument("--pool", dest="degradation_pool", type=int, default=None,
                        help="degradation_pool (must match a --precomputed store's)")
@@ -119,7 +123,10 @@ def add(sub) -> None:
                     help="comma-separated bytes per agent per step ('none': unlimited)")
     pe.add_argument("--episodes", type=int, default=4, help="episodes per seed")
     pe.add_argument("--seed", type=int, default=0, help="first seed")
-    pe.add_argument("--seeds", type=int, default=3, help="number of seeds")
+    pe.add_argument("--seeds", type=int, default=None,
+                    help="number of seeds (default: 64 with --outcomes, where a step is a "
+                         "lookup and 64 x 4 episode runs bring the gain's standard error "
+                         "under 0.3 points; 3 with live MAIN)")
     pe.add_argument("--out", default="runs/policy-eval",
                     help="folder for results.json/.csv, pareto.png (default: %(default)s)")
     env_args(pe)

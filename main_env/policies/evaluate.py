@@ -2,13 +2,14 @@
 
 Every policy runs the same seeded test episodes (same episodes, degradations and link
 draws: the environment is reset with the same seeds), at each per-agent budget. Reported
-per (policy, budget), as mean and standard deviation over seeds (and, for the degraded
-region, the standard error over degraded agent-steps pooled over seeds): mIoU in the degraded
+per (policy, budget), as mean and standard deviation over seeds: mIoU in the degraded
 region over degraded agent-steps, mIoU over the whole frame over all agent-steps, the
 gain over the local output, megabytes received per agent per step, links per agent-step,
 the "who" accuracy (share of degraded agent-steps whose requests include a peer
 covering the most degraded cells, When2com's selection accuracy) and the share of clean
-agent-steps that asked for help.
+agent-steps that asked for help. For the degraded region also standard errors: over
+episode runs (the honest one: the steps of a run share its drones, rectangle and views)
+and over degraded agent-steps as if independent (a lower bound).
 """
 
 from __future__ import annotations
@@ -33,7 +34,7 @@ METRICS = ("miou_degraded", "gain_degraded", "miou_all", "mb_per_agent_step",
 def run_episodes(policy, env, episodes: int, seed: int) -> dict:
     """One seed: ``episodes`` episodes of ``policy`` on ``env``; the metrics above."""
     sums = {"deg": [], "deg_local": [], "all": [], "rx": [], "links": [], "who": [],
-            "clean_ask": []}
+            "clean_ask": [], "run": []}
     for e in range(episodes):
         obs, infos = env.reset(seed=seed * 1000 + e)
         reset_policy(policy, env, seed=seed * 1000 + e)
@@ -47,6 +48,7 @@ def run_episodes(policy, env, episodes: int, seed: int) -> dict:
                 if info["degraded"]:
                     sums["deg"].append(info["miou_degraded_region"])
                     sums["deg_local"].append(info["miou_degraded_region_local"])
+                    sums["run"].append(e)
                     if info["oracle_peers"]:
                         sums["who"].append(bool(set(info["requested"])
                                                 & set(info["oracle_peers"])))
@@ -65,7 +67,8 @@ def run_episodes(policy, env, episodes: int, seed: int) -> dict:
             "clean_ask_rate": 100 * mean(sums["clean_ask"]),
             "agent_steps": len(sums["all"]),
             # per degraded agent-step, for standard errors pooled over seeds
-            "gain_values": gains, "miou_degraded_values": 100 * np.asarray(sums["deg"], float)}
+            "gain_values": gains, "miou_degraded_values": 100 * np.asarray(sums["deg"], float),
+            "run_values": np.asarray(sums["run"], int)}
 
 
 def evaluate_policies(names: list[str], env_config: dict, budgets: list[float | None],
@@ -88,6 +91,8 @@ def evaluate_policies(names: list[str], env_config: dict, budgets: list[float | 
         for name in names:
             policy = make_policy(name, env)
             per_seed = []
+            table = env.outcomes
+            hits0, misses0 = (table.hits, table.misses) if table is not None else (0, 0)
             t0 = time.perf_counter()
             for s in seeds:
                 per_seed.append(run_episodes(policy, env, episodes, s))
@@ -95,14 +100,22 @@ def evaluate_policies(names: list[str], env_config: dict, budgets: list[float | 
             row = {"policy": name, "budget_bytes": budget, "seeds": list(seeds),
                    "episodes_per_seed": episodes, "privileged": policy.privileged,
                    "seconds": time.perf_counter() - t0}
+            if table is not None:  # scores looked up, and those that ran live MAIN
+                row["table_hits"] = table.hits - hits0
+                row["table_misses"] = table.misses - misses0
             for k in METRICS:
                 vals = np.array([r[k] for r in per_seed], float)
                 row[k] = float(np.nanmean(vals)) if np.isfinite(vals).any() else None
                 row[k + "_std"] = float(np.nanstd(vals)) if np.isfinite(vals).any() else None
             row["agent_steps"] = int(sum(r["agent_steps"] for r in per_seed))
-            for k in ("gain", "miou_degraded"):
-                row[f"{k}_degraded_se" if k == "gain" else f"{k}_se"] = _se(np.concatenate(
-                    [r[f"{k}_values"] for r in per_seed]))
+            runs = np.concatenate([r["run_values"] + i * episodes
+                                   for i, r in enumerate(per_seed)])
+            for k, field in (("gain", "gain_degraded_se"),
+                             ("miou_degraded", "miou_degraded_se")):
+                values = np.concatenate([r[f"{k}_values"] for r in per_seed])
+                row[field] = _cluster_se(values, runs)
+                row[field + "_steps"] = _se(values)
+            row["episode_runs"] = len(seeds) * episodes
             row["degraded_agent_steps"] = int(sum(len(r["gain_values"]) for r in per_seed))
             rows.append(row)
         env.close()
@@ -115,10 +128,23 @@ def evaluate_policies(names: list[str], env_config: dict, budgets: list[float | 
 
 
 def _se(values: np.ndarray) -> float | None:
-    """Standard error of the mean over degraded agent-steps. Steps of one episode are
-    correlated (the same drones, rectangles and views), so read it as a lower bound on
-    the uncertainty; None with fewer than two steps."""
+    """Standard error of the mean over degraded agent-steps as if they were independent.
+    Steps of one episode are correlated (the same drones, rectangles and views), so this
+    is a lower bound on the uncertainty; None with fewer than two steps."""
     return float(np.std(values, ddof=1) / np.sqrt(len(values))) if len(values) > 1 else None
+
+
+def _cluster_se(values: np.ndarray, clusters: np.ndarray) -> float | None:
+    """Standard error of the mean of ``values`` with the episode run as the independent
+    unit (the cluster-robust, linearised estimate: runs may hold different numbers of
+    degraded steps). It is what the figure moves by from one set of seeds to another;
+    None with fewer than two runs."""
+    ids, inverse = np.unique(clusters, return_inverse=True)
+    if len(ids) < 2:
+        return None
+    resid = np.bincount(inverse, weights=values - values.mean(), minlength=len(ids))
+    c = len(ids)
+    return float(np.sqrt(c / (c - 1) * np.sum(resid ** 2)) / len(values))
 
 
 def settings(doc: dict) -> str:
@@ -129,15 +155,18 @@ def settings(doc: dict) -> str:
     deg = sorted({r.get("degraded_agent_steps") for r in doc["rows"]} - {None})
     return (f"{len(doc['seeds'])} seed(s) x {doc['episodes_per_seed']} test episode(s), "
             f"{steps}; {', '.join(map(str, deg)) or '?'} degraded agent-steps per policy; "
-            f"± is the standard error over those steps")
+            + ("± is the standard error over episode runs" if any(
+                "episode_runs" in r for r in doc["rows"])
+               else "± is the standard error over those steps"))
 
 
 def write_results(doc: dict, out: Path) -> None:
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_json(out / "results.json", doc)
     keys = ["policy", "budget_bytes", *[k for m in METRICS for k in (m, m + "_std")],
-            "gain_degraded_se", "miou_degraded_se", "agent_steps", "degraded_agent_steps",
-            "privileged"]
+            "gain_degraded_se", "miou_degraded_se", "gain_degraded_se_steps",
+            "miou_degraded_se_steps", "agent_steps", "degraded_agent_steps", "episode_runs",
+            "privileged", "table_hits", "table_misses"]
     tmp = out / ".results.tmp.csv"
     with open(tmp, "w", newline="") as f:
         w = csv.DictWriter(f, keys, extrasaction="ignore")
