@@ -5,8 +5,9 @@ one degraded drone: the lookup cost does not depend on the pool; the build's cos
 segmentation does not either, so the full table's build time is that figure times its
 segmentation count, reported too). Measured in one run: random-action stepping with the
 table (``BatchedSwarm`` at several copy counts; the ParallelEnv with the table) and
-mpe2 1.1's ``simple_spread_v3`` (N = 6); SB3's PPO (``SwarmVecEnv``) and the single-file
-PPO (``examples/ppo_who2ask.py``) end to end (rollouts and updates) on the table.
+mpe2 1.1's ``simple_spread_v3`` (N = 6); SB3's PPO (``SwarmVecEnv``, images at full
+size and pooled 4 x 4 as ``policy train`` now defaults to) and the single-file PPO
+(``examples/ppo_who2ask.py``) end to end (rollouts and updates) on the table.
 """
 
 from __future__ import annotations
@@ -55,12 +56,12 @@ def _batched(config: dict, copies: int, steps: int) -> float:
     return steps * copies * n / (time.perf_counter() - t0)
 
 
-def _sb3_ppo(config: dict, timesteps: int) -> float:
+def _sb3_ppo(config: dict, timesteps: int, image_pool: int) -> float:
     from stable_baselines3 import PPO
 
     from main_env.policies.sb3 import SwarmVecEnv, policy_kwargs
 
-    venv = SwarmVecEnv(config, copies=16, seed=0)
+    venv = SwarmVecEnv(config, copies=16, seed=0, image_pool=image_pool)
     model = PPO("MultiInputPolicy", venv, n_steps=32, batch_size=512, n_epochs=4,
                 gamma=0.9, policy_kwargs=policy_kwargs(), verbose=0, seed=0, device="cpu")
     t0 = time.perf_counter()
@@ -106,7 +107,9 @@ def run(quick: bool = False, data=None) -> dict:
     n, seconds = _loop(env, steps, 1)
     out["parallel_env"] = {"agent_steps_per_s": n / seconds, "vs_simple_spread": n / seconds / ref}
     ts = 2048 if quick else 24_576
-    out["sb3_ppo"] = {"agent_steps_per_s": _sb3_ppo(config, ts), "timesteps": ts}
+    for pool in (1, 4):  # full-size images (the first policies' layout); train_ppo's default
+        out[f"sb3_ppo_pool{pool}"] = {"agent_steps_per_s": _sb3_ppo(config, ts, pool),
+                                      "timesteps": ts, "image_pool": pool}
     with tempfile.TemporaryDirectory() as tmp:
         out["single_file_ppo"] = {"agent_steps_per_s": _single_file_ppo(
             config, ts, Path(tmp)), "timesteps": ts}
@@ -129,8 +132,11 @@ def summary(r: dict) -> list[str]:
         lines.append(f"| {k.replace('_', ' ')} on the table, random | "
                      f"{r[k]['agent_steps_per_s']:.0f} agent-steps/s = "
                      f"{r[k]['vs_simple_spread']:.2f}x mpe2 |")
-    lines += [f"| SB3 PPO on the table (16 copies, rollouts + updates) | "
-              f"{r['sb3_ppo']['agent_steps_per_s']:.0f} agent-steps/s |",
+    lines += [f"| SB3 PPO on the table (16 copies, rollouts + updates), images "
+              f"{'full size' if p == 1 else f'pooled {p} x {p}'} | "
+              f"{r[f'sb3_ppo_pool{p}']['agent_steps_per_s']:.0f} agent-steps/s |"
+              for p in (1, 4) if f"sb3_ppo_pool{p}" in r]
+    lines += [
               f"| examples/ppo_who2ask.py on the table | "
               f"{r['single_file_ppo']['agent_steps_per_s']:.0f} agent-steps/s |"]
     return lines

@@ -40,6 +40,7 @@ def _cmd_policy_train(args: argparse.Namespace) -> int:
                               "scorer; give its folder")
         tune["prior"] = str(Path(prior).resolve())  # one spelling, so resumes match
     cfg = PPOConfig(timesteps=args.timesteps, copies=args.copies, seed=args.seed,
+                    image_pool=args.image_pool,
                     save_every=args.save_every, env={**_env_config(args), "split": "train"},
                     **tune)
     out = train_ppo(cfg, args.out, progress=not args.quiet, tensorboard=args.tensorboard,
@@ -99,6 +100,9 @@ def add(sub) -> None:
     pt.add_argument("--timesteps", type=int, default=100_000, help="agent-steps in all")
     pt.add_argument("--out", required=True, help="run folder (resumed if it exists)")
     pt.add_argument("--copies", type=int, default=2, help="environment copies")
+    pt.add_argument("--image-pool", type=int, default=4,
+                    help="ppo: the policy sees each image pooled N x N, once per step "
+                         "(default %(default)s: 32 x 32; 1: full size, as before)")
     pt.add_argument("--seed", type=int, default=0)
     pt.add_argument("--save-every", type=int, default=10_000)
     pt.add_argument("--max-minutes", type=float, default=None,

@@ -29,12 +29,16 @@ class SwarmExtractor(BaseFeaturesExtractor):
                  key_hidden: int = 32, prior_hidden: int = 0) -> None:
         img = observation_space["image"].shape
         self.channels_last = img[-1] == 3
+        side = img[0] if self.channels_last else img[1]
         peers, key_dim = observation_space["peer_keys"].shape
         c = 3
         features = 2 * cnn + peers * key_hidden + key_hidden + 1
         super().__init__(observation_space, features)
+        # The first layer's stride: 4 on full 128 x 128 images (as the first policies had),
+        # 2 on images the VecEnv pooled to 32 x 32 (16 x 16 after it); the same weights.
         self.cnn = nn.Sequential(
-            nn.Conv2d(c, cnn, 5, stride=4, padding=2), nn.ReLU(),
+            nn.Conv2d(c, cnn, 5, stride=4 if side >= 128 else max(1, side // 16),
+                      padding=2), nn.ReLU(),
             nn.Conv2d(cnn, 2 * cnn, 3, stride=2, padding=1), nn.ReLU(),
             nn.Conv2d(2 * cnn, 2 * cnn, 3, stride=2, padding=1), nn.ReLU(),
             nn.AdaptiveMaxPool2d(1), nn.Flatten())

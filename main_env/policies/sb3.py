@@ -11,6 +11,11 @@ serve sb3-contrib's MaskablePPO; and every segmentation a step of all copies nee
 computed in one batch, or, with an outcome table (``outcomes=`` in the config), looked
 up.
 
+``image_pool=k`` hands the policy each image average-pooled k x k (uint8), computed once
+when a step is collected: SB3 stores, converts and convolves every observation again in
+every epoch, and at 128 x 128 that, not the environment, bounded training on an outcome
+table. A checkpoint records its ``image_pool`` and ``PPOPolicy`` pools the same way.
+
 Policy checkpoints are ``DIR/policy.safetensors`` (the SB3 policy's state dict) and
 ``DIR/policy.json`` (what it was trained on: N, spaces, extractor settings); loading
 builds the policy from the JSON and never unpickles anything.
@@ -23,6 +28,7 @@ from functools import partial
 from pathlib import Path
 from typing import Any
 
+import gymnasium
 import numpy as np
 from stable_baselines3.common.vec_env import VecEnv
 
@@ -36,29 +42,62 @@ FORMAT = "main-env-policy"
 VERSION = 1
 
 
+def pool_image(image: np.ndarray, k: int) -> np.ndarray:
+    """uint8 (..., H, W, C) -> uint8 (..., H/k, W/k, C), each k x k block's mean rounded
+    half up (``k`` = 1: the image itself)."""
+    if k == 1:
+        return image
+    *lead, h, w, c = image.shape
+    if h % k or w % k:
+        raise ConfigError(f"image_pool {k} does not divide the {h} x {w} image")
+    import torch
+
+    x = torch.from_numpy(np.ascontiguousarray(image).reshape(-1, h, w, c)).permute(0, 3, 1, 2)
+    sums = torch.nn.functional.avg_pool2d(x.float(), k, divisor_override=1)  # exact
+    out = torch.div(sums + (k * k) // 2, k * k, rounding_mode="floor").to(torch.uint8)
+    return out.permute(0, 2, 3, 1).numpy().reshape(*lead, h // k, w // k, c)
+
+
+def pooled_space(space: gymnasium.spaces.Dict, k: int) -> gymnasium.spaces.Dict:
+    """The observation space with its image pooled ``k`` x ``k``."""
+    if k == 1:
+        return space
+    h, w, c = space["image"].shape
+    if h % k or w % k:
+        raise ConfigError(f"image_pool {k} does not divide the {h} x {w} image")
+    return gymnasium.spaces.Dict({**space.spaces, "image": gymnasium.spaces.Box(
+        0, 255, (h // k, w // k, c), np.uint8)})
+
+
 class SwarmVecEnv(VecEnv):
     """``copies`` environments x N drones as one VecEnv (see the module docstring), over
     a ``BatchedSwarm`` (arrays in and out; with ``outcomes=`` in the config, steps are
-    table lookups)."""
+    table lookups); images pooled ``image_pool`` x ``image_pool``."""
 
-    def __init__(self, config: dict | None = None, copies: int = 2, seed: int = 0) -> None:
+    def __init__(self, config: dict | None = None, copies: int = 2, seed: int = 0,
+                 image_pool: int = 1) -> None:
         from main_env.env.batched import BatchedSwarm
 
         config = dict(config or {})
         if copies < 1:
             raise ConfigError(f"copies must be >= 1, got {copies}")
+        if image_pool < 1:
+            raise ConfigError(f"image_pool must be >= 1, got {image_pool}")
         self.batched = BatchedSwarm(copies, seed=seed, **config)
         self.envs = self.batched.envs
         self.n = self.batched.n
         self.copies = copies
         self.base_seed = seed
-        super().__init__(copies * self.n, self.batched.observation_space,
+        self.image_pool = image_pool
+        super().__init__(copies * self.n,
+                         pooled_space(self.batched.observation_space, image_pool),
                          self.batched.action_space)
         self._actions: np.ndarray | None = None
         self._started = False
 
     # -------------------------------------------------------------- stepping
     def _flat(self, obs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        obs = {**obs, "image": pool_image(obs["image"], self.image_pool)}
         return {k: v.reshape(self.num_envs, *v.shape[2:]) for k, v in obs.items()}
 
     def reset(self):
@@ -91,6 +130,8 @@ class SwarmVecEnv(VecEnv):
                     else np.repeat(v, n)) for k, v in info.items()}
         infos: list[dict[str, Any]] = [{k: v[s] for k, v in flat.items()}
                                        for s in range(self.num_envs)]
+        if done.any():
+            final = {**final, "image": pool_image(final["image"], self.image_pool)}
         for k in np.flatnonzero(done):
             for i in range(n):
                 s = k * n + i
@@ -152,10 +193,11 @@ def policy_kwargs(cnn: int = 16, key_hidden: int = 32, prior_hidden: int = 0) ->
             "net_arch": {"pi": [64], "vf": [64]}}
 
 
-def layout(env) -> dict:
-    """The observation/action layout a policy checkpoint must match."""
+def layout(env, image_pool: int = 1) -> dict:
+    """The observation/action layout a policy checkpoint must match (its image as the
+    policy sees it, pooled ``image_pool`` x ``image_pool``)."""
     a = env.possible_agents[0]
-    obs = env.observation_space(a)
+    obs = pooled_space(env.observation_space(a), image_pool)
     act = env.action_space(a)
     return {"num_drones": env.n,
             "observation": {k: list(v.shape) for k, v in obs.spaces.items()},
@@ -163,7 +205,8 @@ def layout(env) -> dict:
                        "n": int(act.n) if hasattr(act, "n") else [int(v) for v in act.nvec]}}
 
 
-def save_policy(directory: str | os.PathLike, model, env, meta: dict | None = None) -> Path:
+def save_policy(directory: str | os.PathLike, model, env, meta: dict | None = None,
+                image_pool: int = 1) -> Path:
     """Write an SB3 model's policy as safetensors + JSON (no pickle)."""
     from safetensors.torch import save_model
 
@@ -176,8 +219,11 @@ def save_policy(directory: str | os.PathLike, model, env, meta: dict | None = No
     digest = sha256_file(tmp)
     os.replace(tmp, d / "policy.safetensors")
     kw = model.policy_kwargs.get("features_extractor_kwargs", {})
-    doc = {"format": FORMAT, "version": VERSION, "algo": "ppo", "layout": layout(env),
-           "extractor": dict(kw), "weights_sha256": digest, **(meta or {})}
+    doc = {"format": FORMAT, "version": VERSION, "algo": "ppo",
+           "layout": layout(env, image_pool), "extractor": dict(kw),
+           "weights_sha256": digest, **(meta or {})}
+    if image_pool != 1:  # absent otherwise, so older checkpoints read as they were
+        doc["image_pool"] = image_pool
     atomic_write_json(d / "policy.json", doc)
     return d
 
@@ -195,7 +241,13 @@ def load_policy(directory: str | os.PathLike, env):
     doc = read_json(info, CheckpointError)
     if doc.get("format") != FORMAT:
         raise CheckpointError(f"{info} is not a main-env policy checkpoint")
-    want = layout(env)
+    pool = doc.get("image_pool", 1)
+    if not isinstance(pool, int) or pool < 1:
+        raise CheckpointError(f"{info}: image_pool must be a positive integer, got {pool!r}")
+    try:
+        want = layout(env, pool)
+    except ConfigError as e:
+        raise CheckpointError(f"policy {d}: {e}") from None
     if doc.get("layout") != want:
         raise CheckpointError(f"policy {d} was trained for {doc.get('layout')}, but this "
                               f"environment has {want}")
@@ -203,8 +255,8 @@ def load_policy(directory: str | os.PathLike, env):
     check_sha256(weights, doc.get("weights_sha256"), CheckpointError)
     a = env.possible_agents[0]
     kw = policy_kwargs(**doc.get("extractor", {}))
-    policy = MultiInputActorCriticPolicy(env.observation_space(a), env.action_space(a),
-                                         lambda _: 0.0, **kw)
+    policy = MultiInputActorCriticPolicy(pooled_space(env.observation_space(a), pool),
+                                         env.action_space(a), lambda _: 0.0, **kw)
     try:
         load_model(policy, str(weights))
     except Exception as e:  # a torn file or another architecture
@@ -232,5 +284,6 @@ class PPOPolicy(Policy):
         agents = list(obs)
         keys = list(obs[agents[0]])
         batch = {k: np.stack([obs[a][k] for a in agents]) for k in keys}
+        batch["image"] = pool_image(batch["image"], self.meta.get("image_pool", 1))
         acts, _ = self.policy.predict(batch, deterministic=True)
         return {a: np.asarray(acts[i], np.int64) for i, a in enumerate(agents)}

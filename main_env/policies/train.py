@@ -34,11 +34,14 @@ class PPOConfig:
     seed: int = 0
     save_every: int = 10_000
     prior: str | None = None  # a handshake scorer's folder: frozen who-scores as features
+    image_pool: int = 4  # the policy sees images pooled 4 x 4 (32 x 32), pooled once
     env: dict = field(default_factory=dict)  # swarm_perception_v0 config
 
     def __post_init__(self) -> None:
         if self.timesteps < 1 or self.copies < 1 or self.n_steps < 2:
             raise ConfigError("timesteps, copies must be >= 1 and n_steps >= 2")
+        if self.image_pool < 1:
+            raise ConfigError(f"image_pool must be >= 1, got {self.image_pool}")
         if not 0.0 <= self.gamma <= 1.0 or not self.ent_coef >= 0:
             raise ConfigError(f"gamma must be in [0, 1] and ent_coef >= 0, got gamma="
                               f"{self.gamma}, ent_coef={self.ent_coef}")
@@ -83,6 +86,8 @@ def _identity(cfg: PPOConfig) -> dict:
     doc.pop("save_every")
     if doc.get("prior") is None:  # runs from before priors existed resume as they were
         doc.pop("prior", None)
+    if doc.get("image_pool") == 1:  # likewise runs from before pooled images
+        doc.pop("image_pool")
     return doc
 
 
@@ -104,7 +109,7 @@ def train_ppo(cfg: PPOConfig, out: str | os.PathLike, progress: bool = True,
             diff = sorted(k for k in set(have) | set(want) if have.get(k) != want.get(k))
             raise CheckpointError(f"{out} holds a run with another config (differs in "
                                   f"{', '.join(diff)}); choose another --out or delete it")
-    venv = SwarmVecEnv(cfg.env, copies=cfg.copies, seed=cfg.seed)
+    venv = SwarmVecEnv(cfg.env, copies=cfg.copies, seed=cfg.seed, image_pool=cfg.image_pool)
     prior_hidden = 0
     if cfg.prior is not None:
         from main_env.policies.handshake import HandshakePolicy
@@ -144,7 +149,8 @@ def train_ppo(cfg: PPOConfig, out: str | os.PathLike, progress: bool = True,
         model.save(tmp)
         os.replace(tmp, zip_path)
         save_policy(out, model, venv.envs[0], {"timesteps": int(model.num_timesteps),
-                                               "train_config": _doc(cfg)})
+                                               "train_config": _doc(cfg)},
+                    image_pool=cfg.image_pool)
         atomic_write_json(run_doc, {"identity": _identity(cfg),
                                     "timesteps": int(model.num_timesteps),
                                     "resumed_from": resumed_from,
