@@ -1,0 +1,65 @@
+#!/usr/bin/env bash
+# Re-fit the who-to-ask policies to a MAIN (by default the shipped one), at table speed:
+# build the outcome tables of the demo preset's train and test splits for that MAIN, fit
+# the handshake scorer on the train table, train PPO over it (stable-baselines3, images
+# pooled 4 x 4), and evaluate every policy on the test table (64 seeds x 4 episodes).
+# Each phase resumes: the table by episode, PPO by checkpoint, so a stopped run is rerun
+# with the same OUT. With SHIP=1 the two policies are then copied over the shipped ones.
+#
+#   scripts/refit_policies.sh                     # OUT=runs/refit, the shipped MAIN
+#   MODEL=runs/env-main-bb-w OUT=runs/refit-bbw scripts/refit_policies.sh
+#   TINY=1 OUT=/tmp/refit scripts/refit_policies.sh   # a smoke run (tests/test_refit.py)
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+OUT=${OUT:-runs/refit}
+POOL=${POOL:-4}
+LAMBDA=${LAMBDA:-0.01}
+HS_EPISODES=${HS_EPISODES:-60}
+PPO_STEPS=${PPO_STEPS:-3000000}
+PPO_MINUTES=${PPO_MINUTES:-40}
+COPIES=${COPIES:-16}
+SAVE_EVERY=${SAVE_EVERY:-100000}
+POLICIES=${POLICIES:-nocomm,allcomm,random1,random2,oracle}
+BUDGETS=${BUDGETS:-none,160000}
+EVAL_SEEDS=${EVAL_SEEDS:-64}
+EVAL_EPISODES=${EVAL_EPISODES:-4}
+COMMON=(--pool "$POOL")
+[[ -n "${MODEL:-}" ]] && COMMON+=(--model "$MODEL")
+[[ -n "${DATA:-}" ]] && COMMON+=(--data "$DATA")
+if [[ "${TINY:-0}" == 1 ]]; then
+  DATA=${DATA:-$OUT/tiny}
+  [[ -f "$DATA/manifest.json" ]] || main-env dataset generate --preset tiny --out "$DATA"
+  COMMON=(--pool 1 --data "$DATA" --num-drones 3)
+  [[ -n "${MODEL:-}" ]] && COMMON+=(--model "$MODEL")
+  HS_EPISODES=2 PPO_STEPS=96 COPIES=2 SAVE_EVERY=48 EVAL_SEEDS=2 EVAL_EPISODES=1
+  POLICIES=nocomm,oracle BUDGETS=none
+fi
+mkdir -p "$OUT"
+log() { echo "[refit $(date +%H:%M:%S)] $*" | tee -a "$OUT/refit.log"; }
+TABLE="$OUT/outcomes"
+
+log "outcome tables (train, test) in $TABLE"
+main-env env precompute --outcomes --split train,test --out "$TABLE" "${COMMON[@]}" --quiet
+
+log "handshake scorer ($HS_EPISODES train episodes)"
+main-env policy train --algo handshake --episodes "$HS_EPISODES" --out "$OUT/handshake" \
+  --outcomes "$TABLE" --lambda-bytes "$LAMBDA" "${COMMON[@]}" --quiet
+
+log "PPO over the scorer ($PPO_STEPS agent-steps or $PPO_MINUTES minutes)"
+main-env policy train --algo ppo --timesteps "$PPO_STEPS" --copies "$COPIES" \
+  --save-every "$SAVE_EVERY" --max-minutes "$PPO_MINUTES" --out "$OUT/ppo" \
+  --prior "$OUT/handshake" --outcomes "$TABLE" --lambda-bytes "$LAMBDA" "${COMMON[@]}" --quiet
+
+log "evaluation on the test table ($EVAL_SEEDS seeds x $EVAL_EPISODES episodes)"
+main-env policy eval --outcomes "$TABLE" --lambda-bytes "$LAMBDA" "${COMMON[@]}" \
+  --policies "$POLICIES,handshake:$OUT/handshake,ppo:$OUT/ppo" --budgets "$BUDGETS" \
+  --seeds "$EVAL_SEEDS" --episodes "$EVAL_EPISODES" --out "$OUT/eval" --quiet
+
+if [[ "${SHIP:-0}" == 1 ]]; then
+  W=main_env/policies/weights
+  cp "$OUT/handshake/handshake.safetensors" "$OUT/handshake/handshake.json" "$W/handshake-lite/"
+  cp "$OUT/ppo/policy.safetensors" "$OUT/ppo/policy.json" "$W/ppo-lite/"
+  log "shipped: $W/handshake-lite, $W/ppo-lite"
+fi
+log "all done: $OUT/eval/results.json"

@@ -1,0 +1,33 @@
+"""The policy re-fit pipeline (scripts/refit_policies.sh) at a tiny size: tables, the
+handshake fit, PPO and the evaluation all run, and every evaluated step is a lookup."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def test_refit_pipeline_runs_on_its_tables(tmp_path):
+    env = {**os.environ, "TINY": "1", "OUT": str(tmp_path / "refit"),
+           "PATH": f"{Path(sys.executable).parent}:{os.environ.get('PATH', '')}"}
+    run = subprocess.run(["bash", str(ROOT / "scripts" / "refit_policies.sh")], env=env,
+                         capture_output=True, text=True, timeout=900)
+    assert run.returncode == 0, run.stdout[-2000:] + run.stderr[-2000:]
+    out = tmp_path / "refit"
+    doc = json.loads((out / "eval" / "results.json").read_text())
+    names = [r["policy"] for r in doc["rows"]]
+    assert names == ["nocomm", "oracle", f"handshake:{out}/handshake", f"ppo:{out}/ppo"]
+    assert all(r["table_hits"] > 0 and r["table_misses"] == 0 for r in doc["rows"])
+    ppo = json.loads((out / "ppo" / "policy.json").read_text())
+    assert ppo["image_pool"] == 4 and ppo["train_config"]["env"]["outcomes"]
+    assert (out / "handshake" / "handshake.safetensors").exists()
+    assert "all done" in (out / "refit.log").read_text()
+    # Rerun: the table is complete, so no episode is rebuilt.
+    again = subprocess.run(["bash", str(ROOT / "scripts" / "refit_policies.sh")], env=env,
+                           capture_output=True, text=True, timeout=900)
+    assert again.returncode == 0 and "0 episodes written" in again.stdout
