@@ -49,11 +49,14 @@ def _batched(config: dict, copies: int, steps: int) -> float:
     actions = rng.integers(0, 2, (steps, copies, n, n - 1))
     for a in actions[:10]:  # first touches: memory maps, frame reads
         venv.step(a)
-    t0 = time.perf_counter()
-    for a in actions:
-        venv.step(a)
+    rates = []
+    for _ in range(3):  # the median of three rounds: one round moves by up to 20 %
+        t0 = time.perf_counter()
+        for a in actions:
+            venv.step(a)
+        rates.append(steps * copies * n / (time.perf_counter() - t0))
     assert venv.live_steps == 0, "the table did not answer every step"
-    return steps * copies * n / (time.perf_counter() - t0)
+    return float(np.median(rates))
 
 
 def _sb3_ppo(config: dict, timesteps: int, image_pool: int) -> float:
