@@ -4,7 +4,8 @@
 # the handshake scorer on the train table, train PPO over it (stable-baselines3, images
 # pooled 4 x 4), and evaluate every policy on the test table (64 seeds x 4 episodes).
 # Each phase resumes: the table by episode, PPO by checkpoint, so a stopped run is rerun
-# with the same OUT. With SHIP=1 the two policies are then copied over the shipped ones.
+# with the same OUT. With SHIP=1 the two policies are then copied over the shipped ones
+# (or into WEIGHTS=DIR).
 #
 #   scripts/refit_policies.sh                     # OUT=runs/refit, the shipped MAIN
 #   MODEL=runs/env-main-bb-w OUT=runs/refit-bbw scripts/refit_policies.sh
@@ -57,9 +58,28 @@ main-env policy eval --outcomes "$TABLE" --lambda-bytes "$LAMBDA" "${COMMON[@]}"
   --seeds "$EVAL_SEEDS" --episodes "$EVAL_EPISODES" --out "$OUT/eval" --quiet
 
 if [[ "${SHIP:-0}" == 1 ]]; then
-  W=main_env/policies/weights
-  cp "$OUT/handshake/handshake.safetensors" "$OUT/handshake/handshake.json" "$W/handshake-lite/"
-  cp "$OUT/ppo/policy.safetensors" "$OUT/ppo/policy.json" "$W/ppo-lite/"
-  log "shipped: $W/handshake-lite, $W/ppo-lite"
+  # The weights as they are; their JSON with paths relative to the repository (a shipped
+  # file names no machine's absolute path: tests/test_shipped.py).
+  python - "$OUT" "${WEIGHTS:-main_env/policies/weights}" <<'PY'
+import json, os, shutil, sys
+from pathlib import Path
+
+out, w = Path(sys.argv[1]), Path(sys.argv[2])
+
+def portable(v):
+    if isinstance(v, str) and v.startswith("/"):
+        return os.path.relpath(v)
+    if isinstance(v, dict):
+        return {k: portable(x) for k, x in v.items()}
+    return [portable(x) for x in v] if isinstance(v, list) else v
+
+for src, dst, stem in ((out / "handshake", w / "handshake-lite", "handshake"),
+                       (out / "ppo", w / "ppo-lite", "policy")):
+    dst.mkdir(parents=True, exist_ok=True)
+    shutil.copyfile(src / f"{stem}.safetensors", dst / f"{stem}.safetensors")
+    doc = portable(json.loads((src / f"{stem}.json").read_text()))
+    (dst / f"{stem}.json").write_text(json.dumps(doc, indent=2, sort_keys=True) + "\n")
+    print(f"shipped {dst}")
+PY
 fi
 log "all done: $OUT/eval/results.json"

@@ -13,7 +13,8 @@ ROOT = Path(__file__).resolve().parent.parent
 
 
 def test_refit_pipeline_runs_on_its_tables(tmp_path):
-    env = {**os.environ, "TINY": "1", "OUT": str(tmp_path / "refit"),
+    env = {**os.environ, "TINY": "1", "OUT": str(tmp_path / "refit"), "SHIP": "1",
+           "WEIGHTS": str(tmp_path / "weights"),
            "PATH": f"{Path(sys.executable).parent}:{os.environ.get('PATH', '')}"}
     run = subprocess.run(["bash", str(ROOT / "scripts" / "refit_policies.sh")], env=env,
                          capture_output=True, text=True, timeout=900)
@@ -27,6 +28,15 @@ def test_refit_pipeline_runs_on_its_tables(tmp_path):
     assert ppo["image_pool"] == 4 and ppo["train_config"]["env"]["outcomes"]
     assert (out / "handshake" / "handshake.safetensors").exists()
     assert "all done" in (out / "refit.log").read_text()
+    # Shipped as the package ships them: same weights, JSON naming no absolute path.
+    for folder, stem in (("handshake-lite", "handshake"), ("ppo-lite", "policy")):
+        src = out / ("handshake" if stem == "handshake" else "ppo")
+        dst = tmp_path / "weights" / folder
+        assert (dst / f"{stem}.safetensors").read_bytes() == (
+            src / f"{stem}.safetensors").read_bytes()
+        text = (dst / f"{stem}.json").read_text()
+        assert '"/' not in text
+    assert '"/' in (out / "ppo" / "policy.json").read_text()  # (its table's path, made relative)
     # Rerun: the table is complete, so no episode is rebuilt.
     again = subprocess.run(["bash", str(ROOT / "scripts" / "refit_policies.sh")], env=env,
                            capture_output=True, text=True, timeout=900)
