@@ -25,17 +25,16 @@ POLICIES=${POLICIES:-nocomm,allcomm,random1,random2,oracle}
 BUDGETS=${BUDGETS:-none,160000}
 EVAL_SEEDS=${EVAL_SEEDS:-64}
 EVAL_EPISODES=${EVAL_EPISODES:-4}
-COMMON=(--pool "$POOL")
-[[ -n "${MODEL:-}" ]] && COMMON+=(--model "$MODEL")
-[[ -n "${DATA:-}" ]] && COMMON+=(--data "$DATA")
+COMMON=()
 if [[ "${TINY:-0}" == 1 ]]; then
   DATA=${DATA:-$OUT/tiny}
   [[ -f "$DATA/manifest.json" ]] || main-env dataset generate --preset tiny --out "$DATA"
-  COMMON=(--pool 1 --data "$DATA" --num-drones 3)
-  [[ -n "${MODEL:-}" ]] && COMMON+=(--model "$MODEL")
-  HS_EPISODES=2 PPO_STEPS=96 COPIES=2 SAVE_EVERY=48 EVAL_SEEDS=2 EVAL_EPISODES=1
-  POLICIES=nocomm,oracle BUDGETS=none
+  POOL=1 HS_EPISODES=2 PPO_STEPS=96 COPIES=2 SAVE_EVERY=48 EVAL_SEEDS=2 EVAL_EPISODES=1
+  POLICIES=nocomm,oracle BUDGETS=none COMMON=(--num-drones 3)
 fi
+COMMON+=(--pool "$POOL")
+[[ -n "${MODEL:-}" ]] && COMMON+=(--model "$MODEL")
+[[ -n "${DATA:-}" ]] && COMMON+=(--data "$DATA")
 mkdir -p "$OUT"
 log() { echo "[refit $(date +%H:%M:%S)] $*" | tee -a "$OUT/refit.log"; }
 TABLE="$OUT/outcomes"

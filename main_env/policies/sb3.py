@@ -42,20 +42,25 @@ FORMAT = "main-env-policy"
 VERSION = 1
 
 
+def _pooled_side(h: int, w: int, k: int) -> tuple[int, int]:
+    if h % k or w % k:
+        raise ConfigError(f"image_pool {k} does not divide the {h} x {w} image")
+    return h // k, w // k
+
+
 def pool_image(image: np.ndarray, k: int) -> np.ndarray:
     """uint8 (..., H, W, C) -> uint8 (..., H/k, W/k, C), each k x k block's mean rounded
     half up (``k`` = 1: the image itself)."""
     if k == 1:
         return image
     *lead, h, w, c = image.shape
-    if h % k or w % k:
-        raise ConfigError(f"image_pool {k} does not divide the {h} x {w} image")
+    ph, pw = _pooled_side(h, w, k)
     import torch
 
     x = torch.from_numpy(np.ascontiguousarray(image).reshape(-1, h, w, c)).permute(0, 3, 1, 2)
     sums = torch.nn.functional.avg_pool2d(x.float(), k, divisor_override=1)  # exact
     out = torch.div(sums + (k * k) // 2, k * k, rounding_mode="floor").to(torch.uint8)
-    return out.permute(0, 2, 3, 1).numpy().reshape(*lead, h // k, w // k, c)
+    return out.permute(0, 2, 3, 1).numpy().reshape(*lead, ph, pw, c)
 
 
 def pooled_space(space: gymnasium.spaces.Dict, k: int) -> gymnasium.spaces.Dict:
@@ -63,10 +68,8 @@ def pooled_space(space: gymnasium.spaces.Dict, k: int) -> gymnasium.spaces.Dict:
     if k == 1:
         return space
     h, w, c = space["image"].shape
-    if h % k or w % k:
-        raise ConfigError(f"image_pool {k} does not divide the {h} x {w} image")
     return gymnasium.spaces.Dict({**space.spaces, "image": gymnasium.spaces.Box(
-        0, 255, (h // k, w // k, c), np.uint8)})
+        0, 255, (*_pooled_side(h, w, k), c), np.uint8)})
 
 
 class SwarmVecEnv(VecEnv):
