@@ -57,6 +57,8 @@ class Args:
     lambda_bytes: float = 0.0  # reward cost per megabyte received
     num_drones: int | None = None  # default: the dataset's
     degradation_pool: int = 8  # as the outcome table was built
+    key_source: str = "pooled"  # pooled encoder features or learned keys (a key model)
+    key_model: str | None = None  # with key_source learned (default: the shipped one)
     hidden: int = 64
     eval_episodes: int = 8  # per copy, on the test split
     threads: int = 2
@@ -161,7 +163,8 @@ def evaluate(agent: Agent, args: Args, copies: int) -> dict:
 def env_config(args: Args) -> dict:
     return {"data": args.data, "model": args.model, "outcomes": args.outcomes,
             "lambda_bytes": args.lambda_bytes, "num_drones": args.num_drones,
-            "degradation_pool": args.degradation_pool}
+            "degradation_pool": args.degradation_pool, "key_source": args.key_source,
+            "key_model": args.key_model}
 
 
 def main(args: Args) -> dict:

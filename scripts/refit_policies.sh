@@ -10,6 +10,8 @@
 #   scripts/refit_policies.sh                     # OUT=runs/refit, the shipped MAIN
 #   MODEL=runs/env-main-bb-w OUT=runs/refit-bbw scripts/refit_policies.sh
 #   TINY=1 OUT=/tmp/refit scripts/refit_policies.sh   # a smoke run (tests/test_refit.py)
+#   KEYS=runs/keys SCORES_FROM=runs/refit/outcomes OUT=runs/refit-learned \
+#     HS_LABELS=reward scripts/refit_policies.sh   # on learned keys, scores copied
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -25,6 +27,7 @@ POLICIES=${POLICIES:-nocomm,allcomm,random1,random2,oracle}
 BUDGETS=${BUDGETS:-none,160000}
 EVAL_SEEDS=${EVAL_SEEDS:-64}
 EVAL_EPISODES=${EVAL_EPISODES:-4}
+HS_LABELS=${HS_LABELS:-oracle}
 COMMON=()
 if [[ "${TINY:-0}" == 1 ]]; then
   DATA=${DATA:-$OUT/tiny}
@@ -35,16 +38,20 @@ fi
 COMMON+=(--pool "$POOL")
 [[ -n "${MODEL:-}" ]] && COMMON+=(--model "$MODEL")
 [[ -n "${DATA:-}" ]] && COMMON+=(--data "$DATA")
+[[ -n "${KEYS:-}" ]] && COMMON+=(--key-source learned --key-model "$KEYS")
+FROM=()
+[[ -n "${SCORES_FROM:-}" ]] && FROM=(--scores-from "$SCORES_FROM")
 mkdir -p "$OUT"
 log() { echo "[refit $(date +%H:%M:%S)] $*" | tee -a "$OUT/refit.log"; }
 TABLE="$OUT/outcomes"
 
 log "outcome tables (train, test) in $TABLE"
-main-env env precompute --outcomes --split train,test --out "$TABLE" "${COMMON[@]}" --quiet
+main-env env precompute --outcomes --split train,test --out "$TABLE" "${COMMON[@]}" \
+  "${FROM[@]}" --quiet
 
 log "handshake scorer ($HS_EPISODES train episodes)"
 main-env policy train --algo handshake --episodes "$HS_EPISODES" --out "$OUT/handshake" \
-  --outcomes "$TABLE" --lambda-bytes "$LAMBDA" "${COMMON[@]}" --quiet
+  --labels "$HS_LABELS" --outcomes "$TABLE" --lambda-bytes "$LAMBDA" "${COMMON[@]}" --quiet
 
 log "PPO over the scorer ($PPO_STEPS agent-steps or $PPO_MINUTES minutes)"
 main-env policy train --algo ppo --timesteps "$PPO_STEPS" --copies "$COPIES" \

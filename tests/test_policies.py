@@ -278,7 +278,7 @@ def test_bare_names_are_the_shipped_policies_and_unknown_names_list_the_known(cf
     for kind in ("handshake", "ppo"):
         policy = make_policy(kind)
         assert str(shipped(kind)) in policy.name
-        with pytest.raises(CheckpointError, match="N=6|.num_drones.: 6"):  # six drones
+        with pytest.raises(CheckpointError, match="N=6|num_drones 6 there"):  # six drones
             policy.reset(sp.parallel_env(**cfg))
     with pytest.raises(ConfigError, match="known: " + ", ".join(POLICIES).replace("[", r"\[")
                        .replace("]", r"\]")):

@@ -63,10 +63,20 @@ def _env_from_args(args: argparse.Namespace, **extra):
     return swarm_perception_v0.parallel_env(**config)
 
 
+def add_key_args(q) -> None:
+    """--key-source and --key-model, the environment's key options."""
+    q.add_argument("--key-source", dest="key_source", default=None,
+                   choices=["pooled", "learned"],
+                   help="keys: pooled encoder features (default) or learned (a key model)")
+    q.add_argument("--key-model", dest="key_model", default=None, metavar="STEM",
+                   help="with --key-source learned: the key model (`main-env model keys`; "
+                        "default: the shipped one)")
+
+
 def _env_config(args: argparse.Namespace) -> dict:
     cfg = {"data": args.data, "model": args.model}
     for key in ("num_drones", "lambda_bytes", "precomputed", "outcomes", "max_cycles",
-                "codec", "degradation_pool", "key_grid"):
+                "codec", "degradation_pool", "key_grid", "key_source", "key_model"):
         value = getattr(args, key, None)
         if value is not None:
             cfg[key] = value

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from main_env.cli.common import CODEC_CHOICES, _env_from_args
+from main_env.cli.common import CODEC_CHOICES, _env_from_args, add_key_args
 
 
 def _cmd_env_render(args: argparse.Namespace) -> int:
@@ -47,6 +47,9 @@ def _cmd_env_precompute(args: argparse.Namespace) -> int:
     extra = {"degradation_pool": args.pool, "codec": args.codec}
     if args.num_drones is not None:
         extra["num_drones"] = args.num_drones
+    for key in ("key_source", "key_model"):
+        if getattr(args, key) is not None:
+            extra[key] = getattr(args, key)
     if args.outcomes:
         extra.update(latency_steps=args.latency_steps, degraded_agents=args.degraded_agents)
         if args.precomputed:
@@ -56,7 +59,8 @@ def _cmd_env_precompute(args: argparse.Namespace) -> int:
     if args.outcomes:
         from main_env.env.outcomes import build_outcomes
 
-        counts = build_outcomes(args.out, env, splits=splits, progress=not args.quiet)
+        counts = build_outcomes(args.out, env, splits=splits, progress=not args.quiet,
+                                scores_from=args.scores_from)
         print(f"{args.out}: {counts['episodes_written']} episodes written, "
               f"{counts['episodes_skipped']} already there, {counts['outcomes']} outcomes "
               f"from {counts['segmentations']} segmentations; use it with "
@@ -110,5 +114,9 @@ def add(sub) -> None:
                     help="--outcomes: latency_steps of the environments that will use it")
     pc.add_argument("--precomputed", default=None,
                     help="--outcomes: an alignment store to read alignments from")
+    add_key_args(pc)
+    pc.add_argument("--scores-from", default=None, metavar="TABLE",
+                    help="--outcomes: copy the scores from TABLE (the same config with other "
+                         "keys) and compute only the keys: a learned-key table in seconds")
     pc.add_argument("--quiet", action="store_true")
     pc.set_defaults(func=_cmd_env_precompute)

@@ -127,6 +127,33 @@ def _cmd_model_table(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_model_keys(args: argparse.Namespace) -> int:
+    import json
+
+    from main_env import swarm_perception_v0
+    from main_env.errors import ConfigError
+    from main_env.files import read_json
+    from main_env.learn.keys import KeyTrainConfig, train_keys
+
+    env_cfg = {"data": args.data, "model": args.model, "split": args.split}
+    if args.outcomes:  # the environment the table was made for
+        ident = read_json(Path(args.outcomes) / "outcomes.json", ConfigError)
+        env_cfg.update(outcomes=args.outcomes, num_drones=ident.get("num_drones"),
+                       degradation_pool=ident.get("degradation_pool"),
+                       degraded_agents=ident.get("degraded_agents", 1))
+    else:
+        env_cfg.update(degradation_pool=args.pool, num_drones=args.num_drones)
+    env = swarm_perception_v0.parallel_env(**{k: v for k, v in env_cfg.items()
+                                              if v is not None})
+    cfg = KeyTrainConfig(key_dim=args.key_dim, hidden=args.hidden, epochs=args.epochs,
+                         val_episodes=args.val_episodes, seed=args.seed)
+    rec = train_keys(env, cfg, args.out, target=args.target, progress=not args.quiet)
+    print(json.dumps({"best": rec["best"], "seconds": rec["seconds"]}, indent=2))
+    print(f"wrote {args.out}.safetensors (+ .json); use it with key_source='learned', "
+          f"key_model='{args.out}'")
+    return 0
+
+
 def _cmd_model_figure(args: argparse.Namespace) -> int:
     from main_env.errors import ConfigError
     from main_env.learn.figure import qualitative
@@ -269,6 +296,31 @@ def add(sub) -> None:
                     help="DataLoader processes building training batches (for a GPU; the "
                          "batches are the same as with 0)")
     tb.set_defaults(func=_cmd_model_table)
+
+    ky = msub.add_parser("keys", help="train learned keys and queries for MAIN (what a drone "
+                         "broadcasts and what a receiver compares them against)")
+    ky.add_argument("--out", required=True, help="the key model's stem (STEM.safetensors)")
+    ky.add_argument("--outcomes", default=None,
+                    help="an outcome table of the split (`env precompute --outcomes`): the "
+                         "gain targets, and the pool, drones and degraded count it was made "
+                         "with")
+    ky.add_argument("--target", default="gain", choices=["gain", "coverage"],
+                    help="gain: MAIN's gain per peer (needs --outcomes); coverage: the "
+                         "ground-truth share of the degraded cells a peer sees")
+    ky.add_argument("--data", default=None, help="dataset (default: the cached demo preset)")
+    ky.add_argument("--model", default=None, help="MAIN checkpoint (default: the shipped one)")
+    ky.add_argument("--split", default="train")
+    ky.add_argument("--pool", type=int, default=2,
+                    help="degradation variants per episode and drone (without --outcomes)")
+    ky.add_argument("--num-drones", type=int, default=None)
+    ky.add_argument("--key-dim", type=int, default=16, help="numbers per key (default 16)")
+    ky.add_argument("--hidden", type=int, default=64)
+    ky.add_argument("--epochs", type=int, default=40)
+    ky.add_argument("--val-episodes", type=int, default=1,
+                    help="the split's last episodes, held out to choose the epoch")
+    ky.add_argument("--seed", type=int, default=0)
+    ky.add_argument("--quiet", action="store_true")
+    ky.set_defaults(func=_cmd_model_keys)
 
     fg = msub.add_parser("figure", help="degraded primary, auxiliary, truth and each "
                          "model's output for a few test pairs (the paper's Figure 1)")

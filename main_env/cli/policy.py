@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from main_env.cli.common import _env_config
+from main_env.cli.common import _env_config, add_key_args
 
 
 def _cmd_policy_train(args: argparse.Namespace) -> int:
@@ -22,7 +22,8 @@ def _cmd_policy_train(args: argparse.Namespace) -> int:
         from main_env.policies.handshake import HandshakeConfig, train_handshake
 
         env = swarm_perception_v0.parallel_env(**_env_config(args), split="train")
-        fit = train_handshake(env, HandshakeConfig(episodes=args.episodes, seed=args.seed),
+        fit = train_handshake(env, HandshakeConfig(episodes=args.episodes, seed=args.seed,
+                                                   labels=args.labels or "oracle"),
                               args.out, progress=not args.quiet)
         rule = fit["rule"]
         print(f"wrote {Path(args.out) / 'handshake.safetensors'} (use it as "
@@ -30,6 +31,8 @@ def _cmd_policy_train(args: argparse.Namespace) -> int:
               f"{100 * fit['train_accuracy']:.1f}%; rule: ask peers with p > "
               f"{rule['threshold']} and p >= {rule['relative']} x the best")
         return 0
+    if args.labels is not None:
+        raise ConfigError("--labels: a handshake option, not used by --algo ppo")
     tune = {k: getattr(args, k) for k in ("gamma", "ent_coef") if getattr(args, k) is not None}
     if args.prior is not None:
         from main_env.policies.registry import shipped
@@ -88,6 +91,7 @@ def add(sub) -> None:
                        help="degradation_pool (must match a --precomputed store's)")
         q.add_argument("--key-grid", dest="key_grid", type=int, default=None,
                        help="keys pooled to a GRID x GRID grid (default 1: one vector)")
+        add_key_args(q)
         q.add_argument("--quiet", action="store_true")
 
     pt = psub.add_parser("train", help="train a shared policy with stable-baselines3 "
@@ -97,6 +101,9 @@ def add(sub) -> None:
                          "the oracle's labels)")
     pt.add_argument("--episodes", type=int, default=60,
                     help="handshake: training episodes to collect labels from")
+    pt.add_argument("--labels", default=None, choices=["oracle", "reward"],
+                    help="handshake: fit to the coverage oracle's peers (default) or to the "
+                         "best single peer by reward")
     pt.add_argument("--timesteps", type=int, default=100_000, help="agent-steps in all")
     pt.add_argument("--out", required=True, help="run folder (resumed if it exists)")
     pt.add_argument("--copies", type=int, default=2, help="environment copies")

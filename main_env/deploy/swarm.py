@@ -320,7 +320,8 @@ def _drone(index: int, cfg: SwarmConfig, ports_in, port_out, out_dir: str,
             image = world.image(world.frame_key(index, t))
             img = torch.from_numpy(image[None]).permute(0, 3, 1, 2).contiguous()
             f, skips = model.infer_encode(img)
-            own_key = env.perception.pooled_keys([f[0]], grid)[0]
+            sent, query = env.perception.describe([f[0]], grid)
+            own_key, query = sent[0], query[0]
             codes = [switches.pack(idx[0]) for idx, _ in skips]
             k_ch, hs, ws = f.shape[1:]
             features = encode_features(f[0], cfg.codec)
@@ -340,7 +341,7 @@ def _drone(index: int, cfg: SwarmConfig, ports_in, port_out, out_dir: str,
                     except WireError:
                         malformed.append(b)
                         del keys[b]
-            obs = {"image": image.copy(), "peer_keys": heard, "own_key": own_key.copy(),
+            obs = {"image": image.copy(), "peer_keys": heard, "own_key": query.copy(),
                    "budget": np.ones(1, np.float32)}
             bits = np.asarray(policy.act_all({agent: obs})[agent], np.int64)
             action = to_env_action(env, bits)

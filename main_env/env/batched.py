@@ -87,8 +87,10 @@ class BatchedSwarm:
         env0 = self.envs[0]
         codec = self.config.key_codec
         keys = [[e.world.frame_key(d, e.world.t) for d in range(n)] for e in self.envs]
-        pooled = np.stack([e.pooled_keys(k) for e, k in zip(self.envs, keys, strict=True)])
-        heard = apply_key_codec(pooled, codec)
+        both = [e.descriptors(k) for e, k in zip(self.envs, keys, strict=True)]
+        sent = np.stack([k for k, _ in both])
+        queries = np.stack([q for _, q in both])
+        heard = apply_key_codec(sent, codec)
         image = np.empty((b, n, env0.h, env0.w, 3), np.uint8)
         for c, (e, ks) in enumerate(zip(self.envs, keys, strict=True)):
             for d, key in enumerate(ks):
@@ -96,7 +98,7 @@ class BatchedSwarm:
         budget = env0.link.bandwidth_budget
         level = 1.0 if budget is None else min(1.0, budget / env0.max_step_bytes)
         return {"image": image, "peer_keys": heard[:, self._peers],
-                "own_key": pooled, "budget": np.full((b, n, 1), level, np.float32)}
+                "own_key": queries, "budget": np.full((b, n, 1), level, np.float32)}
 
     # ------------------------------------------------------------------ step
     def _requests(self, actions) -> np.ndarray:

@@ -23,6 +23,7 @@ if TYPE_CHECKING:
 REWARDS = ("iou_gain", "iou")
 REGIONS = ("degraded", "frame")
 FAULT_KINDS = ("nan", "zero")
+KEY_SOURCES = ("pooled", "learned")
 
 
 @dataclass(frozen=True)
@@ -49,6 +50,8 @@ class EnvConfig:
     codec: str = "fp32"
     key_codec: str = "fp16"
     key_grid: int = 1
+    key_source: str = "pooled"  # pooled (encoder features averaged) or learned (a KeyNet)
+    key_model: str | os.PathLike | None = None  # the KeyNet for learned; None: shipped
     bandwidth_budget: float | None = None
     swarm_budget: float | None = None
     drop_prob: float = 0.0
@@ -84,6 +87,15 @@ def check(cfg: EnvConfig) -> None:
         raise ConfigError(f"fault_kind must be one of {FAULT_KINDS}, got {cfg.fault_kind!r}")
     if cfg.key_grid < 1:
         raise ConfigError(f"key_grid must be >= 1, got {cfg.key_grid}")
+    if cfg.key_source not in KEY_SOURCES:
+        raise ConfigError(f"key_source must be one of {KEY_SOURCES}, got {cfg.key_source!r}")
+    if cfg.key_source == "learned" and cfg.key_grid != 1:
+        raise ConfigError(f"key_grid {cfg.key_grid} pools the encoder's features; learned "
+                          f"keys have their own size (the key model's key_dim): use "
+                          f"key_grid=1 with key_source='learned'")
+    if cfg.key_model is not None and cfg.key_source != "learned":
+        raise ConfigError("key_model names a learned key model; set key_source='learned' "
+                          "to use it")
     if cfg.cache_mb <= 0:
         raise ConfigError(f"cache_mb must be positive, got {cfg.cache_mb}")
     cfg.degradation_config()  # raises on an unknown kind or a bad size range

@@ -50,6 +50,9 @@ TABLE = "outcomes.json"
 FORMAT = "main-env-outcomes"
 VERSION = 2  # 2: the observation keys
 ARRAYS = ("rows", "scores", "coverage", "keys")
+# Identity fields a table records only when they differ from these (a pooled-key table's
+# identity is the one tables had before learned keys existed); compared with them filled in.
+IDENTITY_DEFAULTS = {"key_source": "pooled", "key_model": None}
 
 
 def table_identity(env) -> dict:
@@ -70,7 +73,16 @@ def table_identity(env) -> dict:
             else int(spec),
             "latency_steps": int(cfg.latency_steps), "key_grid": int(cfg.key_grid),
             "faulty_drones": sorted(int(d) for d in cfg.faulty_drones),
-            "fault_kind": cfg.fault_kind if cfg.faulty_drones else None}
+            "fault_kind": cfg.fault_kind if cfg.faulty_drones else None,
+            **({"key_source": "learned", "key_model": env.key_model_id}
+               if cfg.key_source == "learned" else {})}
+
+
+def _arrays(ident: dict) -> tuple[str, ...]:
+    """The arrays an episode of a table with identity ``ident`` holds (learned keys come
+    with the drones' queries)."""
+    learned = ident.get("key_source", IDENTITY_DEFAULTS["key_source"]) == "learned"
+    return ARRAYS + ("queries",) if learned else ARRAYS
 
 
 def check_tabulable(env) -> None:
@@ -129,26 +141,64 @@ def _episode_jobs(env, t: int, configs: list) -> tuple[dict, np.ndarray, np.ndar
     return jobs, rows, cover
 
 
-def _step_keys(env, t: int) -> np.ndarray:
-    """float32 (N, pool + 1, D): every drone's pooled key at ``t``, clean (index 0) and
-    degraded by each pool variant (index 1 + v), as the observation computes them."""
+def _step_keys(env, t: int) -> tuple[np.ndarray, np.ndarray]:
+    """(keys, queries) float32 (N, pool + 1, D): every drone's key and query at ``t``,
+    clean (index 0) and degraded by each pool variant (index 1 + v), as the observation
+    computes them (a pooled key is its own query)."""
     world = env.world
     frames = [k for d in range(env.n) for k in world.pool_keys(t, d)]
-    keys = env.perception.keys(frames, world.image, env.config.key_grid)
-    return keys.reshape(env.n, env.config.degradation_pool + 1, -1)
+    keys, queries = env.perception.keys(frames, world.image, env.config.key_grid)
+    shape = (env.n, env.config.degradation_pool + 1, -1)
+    return keys.reshape(shape), queries.reshape(shape)
+
+
+def _keyless(ident: dict) -> dict:
+    return {k: v for k, v in ident.items() if k not in IDENTITY_DEFAULTS}
+
+
+def _source_scores(src: Path, name: str) -> dict:
+    """rows, scores and coverage of episode ``name`` of the table at ``src``, checked."""
+    meta = src / f"{name}.outcomes.json"
+    if not meta.exists():
+        raise ConfigError(f"scores_from={src} holds no finished {name}; build that table "
+                          f"for the split first")
+    info = read_json(meta, DatasetError)
+    out = {}
+    for a in ("rows", "scores", "coverage"):
+        f = src / f"{name}.{a}.npy"
+        if not f.exists() or sha256_file(f) != info["sha256"][a]:
+            raise DatasetError(f"outcome table file {f} is missing or does not match its "
+                               f"recorded sha256 {info['sha256'][a]}")
+        out[a] = np.load(f)
+    return out
 
 
 def build_outcomes(root: str | os.PathLike, env, splits: tuple[str, ...] | None = None,
-                   batch: int = 64, progress: bool = True) -> dict:
+                   batch: int = 64, progress: bool = True,
+                   scores_from: str | os.PathLike | None = None) -> dict:
     """Fill ``root`` with the outcome table of ``env``'s config over the episodes of
     ``splits`` (default train, val, test); resumable per episode. Every score is computed
     by the environment's own scoring path (MAIN through the perception service, the
     alignment store if the env has one), so a lookup returns what a live step computes.
+    Scores do not depend on the keys, so with ``scores_from`` (a table of the same config
+    with other keys, e.g. pooled ones) they are copied from it and only the keys and
+    queries are computed: a learned-key table in seconds.
 
     Returns counts: episodes written and skipped, outcomes, distinct segmentations."""
     check_tabulable(env)
     root = Path(root)
-    claim_folder(root, TABLE, table_identity(env), "an outcome table", "an outcome table")
+    ident = table_identity(env)
+    src = None
+    if scores_from is not None:
+        src = Path(scores_from)
+        if not (src / TABLE).exists():
+            raise ConfigError(f"scores_from={src} is not an outcome table (no {TABLE})")
+        diff = identity_diff(_keyless(read_json(src / TABLE, ConfigError)), _keyless(ident))
+        if diff:
+            raise ConfigError(f"scores_from={src} was made with other {diff} than this "
+                              f"environment uses; its scores are not this config's")
+    claim_folder(root, TABLE, ident, "an outcome table", "an outcome table",
+                 defaults=IDENTITY_DEFAULTS)
     parts = splits or ("train", "val", "test")
     episodes = [e for e in env.dataset.episodes if e.split in parts]
     configs = configurations(env)
@@ -163,10 +213,16 @@ def build_outcomes(root: str | os.PathLike, env, splits: tuple[str, ...] | None 
             continue
         world.use_episode(ep)
         started = time.perf_counter()
-        all_rows, all_cover, all_scores, all_keys = [], [], [], []
+        all_rows, all_cover, all_scores, all_keys, all_queries = [], [], [], [], []
         offset = 0
+        copied = _source_scores(src, ep.name) if src is not None else None
         for t in range(ep.num_steps):
-            all_keys.append(_step_keys(env, t))
+            keys, queries = _step_keys(env, t)
+            all_keys.append(keys)
+            all_queries.append(queries)
+            if copied is not None:
+                bar.update(1)
+                continue
             jobs, rows, cover = _episode_jobs(env, t, configs)
             order = list(jobs)
             for s in range(0, len(order), batch):
@@ -175,8 +231,11 @@ def build_outcomes(root: str | os.PathLike, env, splits: tuple[str, ...] | None 
             all_cover.append(cover)
             offset += len(order)
             bar.update(1)
-        arrays = {"rows": np.stack(all_rows), "scores": np.concatenate(all_scores),
-                  "coverage": np.stack(all_cover), "keys": np.stack(all_keys)}
+        arrays = ({**copied, "keys": np.stack(all_keys)} if copied is not None else
+                  {"rows": np.stack(all_rows), "scores": np.concatenate(all_scores),
+                   "coverage": np.stack(all_cover), "keys": np.stack(all_keys)})
+        if "queries" in _arrays(ident):
+            arrays["queries"] = np.stack(all_queries)
         digests = {}
         for name, arr in arrays.items():
             tmp = root / f".{ep.name}.{name}.tmp.npy"
@@ -188,7 +247,8 @@ def build_outcomes(root: str | os.PathLike, env, splits: tuple[str, ...] | None 
                            "segmentations": offset,
                            "build_seconds": round(time.perf_counter() - started, 1),
                            "torch_threads": torch.get_num_threads(),
-                           "configurations": [list(map(list, c)) for c in configs]})
+                           "configurations": [list(map(list, c)) for c in configs],
+                           **({"scores_from": str(src)} if src is not None else {})})
         counts["episodes_written"] += 1
         counts["outcomes"] += int((arrays["rows"] >= 0).sum())
         counts["segmentations"] += offset
@@ -222,7 +282,7 @@ class OutcomeTable:
         check_tabulable(env)
         have = read_json(path, ConfigError)
         want = table_identity(env)
-        diff = identity_diff(have, want)
+        diff = identity_diff(have, want, IDENTITY_DEFAULTS)
         if diff:
             raise ConfigError(f"outcome table {self.root} was made with other {diff} than this "
                               f"environment uses; build one for this config")
@@ -231,6 +291,7 @@ class OutcomeTable:
         self.codec = env.config.codec
         self.faults = {b: env.config.fault_kind for b in env.config.faulty_drones}
         self.config_index = {c: i for i, c in enumerate(configurations(env))}
+        self.arrays = _arrays(want)
         self._episodes: dict[str, dict | None] = {}
         self.hits = 0
         self.misses = 0
@@ -244,7 +305,7 @@ class OutcomeTable:
             else:
                 info = read_json(meta, DatasetError)
                 arrays = {}
-                for a in ARRAYS:
+                for a in self.arrays:
                     f = self.root / f"{name}.{a}.npy"
                     want = info["sha256"][a]
                     if not f.exists() or sha256_file(f) != want:
@@ -310,15 +371,18 @@ class OutcomeTable:
             out[missing] = live([jobs[i] for i in missing])
         return out
 
-    def keys(self, world, t: int) -> np.ndarray | None:
-        """float32 (N, D): every drone's pooled key at ``t`` in the current configuration
-        (what the observation's keys are made of), or None."""
+    def keys(self, world, t: int) -> tuple[np.ndarray, np.ndarray] | None:
+        """(keys, queries) float32 (N, D): every drone's key and query at ``t`` in the
+        current configuration (what the observation's keys are made of), or None."""
         ep = self.episode(world.episode.name)
         if ep is None or self.config_index.get(world.configuration) is None \
                 or t >= ep["keys"].shape[0]:
             return None
         variant = [1 + world.variant[d] if d in world.variant else 0 for d in range(self.n)]
-        return np.array(ep["keys"][t, np.arange(self.n), variant])
+        keys = np.array(ep["keys"][t, np.arange(self.n), variant])
+        if "queries" not in ep:
+            return keys, keys
+        return keys, np.array(ep["queries"][t, np.arange(self.n), variant])
 
     def coverage(self, world, t: int, t_send: int) -> np.ndarray | None:
         """float32 (N, N-1) ground-truth coverage of the current step, or None."""

@@ -91,6 +91,7 @@ class PerceptionService:
         self.cache = ByteLRU(int(cache_mb * 2**20))
         self.counts = {"encoded": 0, "aligned": 0, "decoded": 0}
         self.store = None  # an AlignmentStore (precomputed alignments), read on LRU misses
+        self.key_net = None  # a KeyNet: learned keys and queries instead of pooled keys
 
     # ---------------------------------------------------------------- features
     @torch.no_grad()
@@ -145,9 +146,9 @@ class PerceptionService:
         return [(idx[0], size) for idx, size in skips]
 
     def keys(self, frames: Sequence[FrameKey], image_of: Callable[[FrameKey], np.ndarray],
-             grid: int = 1) -> np.ndarray:
-        """The broadcast descriptors of ``frames`` (``pooled_keys`` of their features),
-        float32 (len, K * grid * grid), cached per frame."""
+             grid: int = 1) -> tuple[np.ndarray, np.ndarray]:
+        """(keys, queries) float32 (len, D) of ``frames`` (``describe`` of their
+        features), cached per frame."""
         out: dict = {}
         missing = []
         for k in dict.fromkeys(frames):
@@ -157,12 +158,27 @@ class PerceptionService:
             else:
                 out[k] = hit
         if missing:
-            pooled = self.pooled_keys(self.features(missing, image_of), grid)
-            for k, row in zip(missing, pooled, strict=True):
-                row = row.copy()  # not a view of the batch (see segment)
-                self.cache.put(("k", grid, k), row)
-                out[k] = row
-        return np.stack([out[k] for k in frames])
+            keys, queries = self.describe(self.features(missing, image_of), grid)
+            for k, key, query in zip(missing, keys, queries, strict=True):
+                pair = np.stack([key, query])  # not a view of the batch (see segment)
+                self.cache.put(("k", grid, k), pair)
+                out[k] = pair
+        both = np.stack([out[k] for k in frames])
+        return both[:, 0], both[:, 1]
+
+    @torch.no_grad()
+    def describe(self, features: Sequence[torch.Tensor],
+                 grid: int = 1) -> tuple[np.ndarray, np.ndarray]:
+        """(keys, queries) float32 (len, D) of feature maps: without a key net the pooled
+        key, which is also the drone's own query; with one, its learned key and query
+        (one frame at a time, so a frame's key never depends on what it was batched
+        with)."""
+        if self.key_net is None:
+            k = self.pooled_keys(features, grid)
+            return k, k
+        keys = [self.key_net.keys(f[None])[0] for f in features]
+        queries = [self.key_net.queries(f[None])[0] for f in features]
+        return torch.stack(keys).numpy(), torch.stack(queries).numpy()
 
     @staticmethod
     def pooled_keys(features: Sequence[torch.Tensor], grid: int = 1) -> np.ndarray:

@@ -73,17 +73,22 @@ def _check_precomputable(env) -> None:
                           "makes new frames every step)")
 
 
-def identity_diff(have: dict, want: dict) -> list[str]:
-    """The fields of ``want`` that ``have`` (a store's recorded identity) disagrees on."""
+def identity_diff(have: dict, want: dict, defaults: dict | None = None) -> list[str]:
+    """The fields of ``want`` that ``have`` (a store's recorded identity) disagrees on;
+    fields of ``defaults`` count as recorded with that value where either omits them."""
+    if defaults:
+        have, want = {**defaults, **have}, {**defaults, **want}
     return sorted(k for k in want if have.get(k) != want[k])
 
 
-def claim_folder(root: Path, marker: str, ident: dict, held: str, kind: str) -> None:
+def claim_folder(root: Path, marker: str, ident: dict, held: str, kind: str,
+                 defaults: dict | None = None) -> None:
     """Make ``root`` a store of ``ident`` (its identity JSON ``marker``), or go on filling
-    the one already there; refuse a store made with another identity (naming the fields)
-    and a folder holding anything else (which is left untouched)."""
+    the one already there; refuse a store made with another identity (naming the fields;
+    ``defaults`` as in ``identity_diff``) and a folder holding anything else (which is
+    left untouched)."""
     if (root / marker).exists():
-        diff = identity_diff(read_json(root / marker, ConfigError), ident)
+        diff = identity_diff(read_json(root / marker, ConfigError), ident, defaults)
         if diff:
             raise ConfigError(f"{root} holds {held} made with other {diff}; choose "
                               f"another folder or delete it")

@@ -10,7 +10,9 @@ procedure, and each agent is rewarded by the mIoU of its segmentation.
   default all).
 - Observation: ``Dict(image uint8 (H, W, 3), peer_keys float32 (N-1, key_dim),
   own_key float32 (key_dim,), budget float32 (1,))``; the image is the agent's own camera
-  after degradation; the agent is not told whether it is degraded.
+  after degradation; the agent is not told whether it is degraded. ``own_key`` is what the
+  agent compares its peers' keys against: its own pooled key, or with
+  ``key_source='learned'`` its query (computed on board, never sent).
 - Action: ``MultiDiscrete([2] * (N-1))``, bit k asks ``peer_order(agent)[k]``; with
   ``single_request=True``, ``Discrete(N)``: 0 asks nobody, k asks peer k-1.
 - Peer order: ascending drone index without the agent, e.g. drone_2 -> (0, 1, 3, 4, 5).
@@ -44,6 +46,8 @@ single_request      False         Discrete(N) actions: ask one peer or none
 codec               'fp32'        feature codec: fp32, fp16 or int8
 key_codec           'fp16'        key codec
 key_grid            1             keys average-pooled to key_grid x key_grid
+key_source          'pooled'      pooled (features averaged) or learned (a key model)
+key_model           None          learned key model stem; None: the shipped one
 bandwidth_budget    None          bytes an agent may receive per step (keys first)
 swarm_budget        None          bytes the swarm may move per step (keys first)
 drop_prob           0.0           probability a granted feature message is lost
@@ -133,6 +137,10 @@ class SwarmPerceptionEnv(ParallelEnv):
         k = self.model.net.feature_channels
         hs, ws = self.model.grid
         self.key_dim = k * cfg.key_grid * cfg.key_grid
+        self.key_source = cfg.key_source
+        self.key_model_id = None  # the learned key model's fingerprint
+        if cfg.key_source == "learned":
+            self._open_key_model(cfg.key_model)
         self.message_bytes = feature_bytes(k, hs, ws, cfg.codec)
         if self.model.cfg.switches == "peer":  # the sender's local pooling switches too
             with torch.no_grad():
@@ -172,6 +180,18 @@ class SwarmPerceptionEnv(ParallelEnv):
 
             self.outcomes = OutcomeTable(cfg.outcomes, self)
 
+    def _open_key_model(self, stem) -> None:
+        """Load the learned keys (refused if trained for another MAIN or feature width)."""
+        from main_env.env.precompute import model_fingerprint
+        from main_env.models.keys import fingerprint, load_keys, shipped_keys
+
+        net, _ = load_keys(shipped_keys() if stem is None else stem,
+                           main_fingerprint=model_fingerprint(self.model),
+                           channels=self.model.net.feature_channels)
+        self.perception.key_net = net
+        self.key_dim = net.cfg.key_dim
+        self.key_model_id = fingerprint(net)
+
     # ------------------------------------------------------------------ spaces
     def observation_space(self, agent: str) -> gymnasium.spaces.Space:
         return self._obs_space
@@ -202,9 +222,9 @@ class SwarmPerceptionEnv(ParallelEnv):
     def _observe(self) -> dict:
         t = self.world.t
         keys = [self.world.frame_key(d, t) for d in range(self.n)]
-        pooled = self.pooled_keys(keys)
+        sent, queries = self.descriptors(keys)
         # A peer's key arrives through the key codec (the bytes counted are that codec's).
-        heard = apply_key_codec(pooled, self.config.key_codec)
+        heard = apply_key_codec(sent, self.config.key_codec)
         budget = np.array([1.0 if self.link.bandwidth_budget is None else
                            min(1.0, self.link.bandwidth_budget / self.max_step_bytes)],
                           np.float32)
@@ -213,13 +233,15 @@ class SwarmPerceptionEnv(ParallelEnv):
             peers = list(self._peers[a])
             obs[a] = {"image": self.world.image(keys[i]).copy(),
                       "peer_keys": heard[peers],
-                      "own_key": pooled[i].copy(),
+                      "own_key": queries[i].copy(),
                       "budget": budget.copy()}
         return obs
 
-    def pooled_keys(self, keys: list) -> np.ndarray:
-        """float32 (N, D): the keys of the current frames ``keys`` (one per drone), from
-        the outcome table where it holds them, else from the encoder (cached)."""
+    def descriptors(self, keys: list) -> tuple[np.ndarray, np.ndarray]:
+        """(keys, queries) float32 (N, D) of the current frames ``keys`` (one per drone):
+        what each drone broadcasts and what it compares its peers' keys against (its own
+        pooled key, or its learned query), from the outcome table where it holds them,
+        else from the encoder (cached)."""
         if self.outcomes is not None:
             hit = self.outcomes.keys(self.world, self.world.t)
             if hit is not None:

@@ -31,11 +31,14 @@ OWN_INFO = ("requested", "granted", "delivered", "bytes_received", "feature_byte
 class AgentView:
     """What a deployed drone knows of the swarm it flies in, and all a deployable policy's
     ``reset`` receives: N, the key size, each agent's peer order, the spaces, whether
-    actions are single requests, the message sizes and the per-agent budget."""
+    actions are single requests, the key source, the message sizes and the per-agent
+    budget."""
 
     def __init__(self, env) -> None:
         self.n = env.n
         self.key_dim = env.key_dim
+        self.key_source = env.key_source  # pooled or learned
+        self.key_model_id = env.key_model_id  # the learned key model's fingerprint, or None
         self.possible_agents = list(env.possible_agents)
         self.single_request = bool(env.config.single_request)
         self.message_bytes = env.message_bytes

@@ -6,7 +6,9 @@ peer; score_j = <q, k_j> / sqrt(d) + b. It is trained by supervised learning aga
 oracle labels on the training episodes (label 1 for the peers covering most of the
 agent's degraded cells, 0 for every other peer and for every peer of a clean agent), so
 it has to learn both *when* (is my own view degraded, from my own key) and *whom* (which
-peer sees what I miss).
+peer sees what I miss). With ``labels="reward"`` the label is the reward's own instead:
+1 for the single peer whose request this step would reward most, where that reward is
+positive (``env.subset_rewards``: with an outcome table a lookup).
 
 Which peers to ask given the scores is one rule with two numbers: ask peer j iff
 p_j > ``threshold`` and p_j >= ``relative`` x max_k p_k. ``relative`` 1 is When2com's
@@ -63,6 +65,12 @@ class HandshakeConfig:
     hidden: int = 64
     seed: int = 0
     calibrate_episodes: int = 12  # held-out training episodes that choose the rule; 0: none
+    labels: str = "oracle"  # oracle: the coverage oracle's peers; reward: the best single
+    # peer by this step's reward, where asking it pays (env.subset_rewards; a table makes
+    # that a lookup)
+
+
+LABELS = ("oracle", "reward")
 
 
 THRESHOLDS = (0.3, 0.5, 0.7)
@@ -81,9 +89,14 @@ def choose(p: np.ndarray, threshold: float, relative: float) -> np.ndarray:
     return ((p > threshold) & (p >= relative * top)).astype(np.int64)
 
 
-def collect(env, episodes: int, seed: int, progress: bool = True):
-    """(own keys (S, D), peer keys (S, P, D), labels (S, P)) from NoComm rollouts."""
+def collect(env, episodes: int, seed: int, progress: bool = True, labels_from: str = "oracle"):
+    """(own keys (S, D), peer keys (S, P, D), labels (S, P)) from NoComm rollouts: the
+    oracle's peers, or (``labels_from="reward"``) the single peer whose request this step
+    would reward most, if that reward is positive."""
+    if labels_from not in LABELS:
+        raise ConfigError(f"labels must be one of {LABELS}, got {labels_from!r}")
     own, peers, labels = [], [], []
+    singles = [(k,) for k in range(env.n - 1)]
     policy = NoComm()
     bar = tqdm(total=episodes, desc="handshake data", unit="episode", disable=not progress)
     for e in range(episodes):
@@ -92,10 +105,15 @@ def collect(env, episodes: int, seed: int, progress: bool = True):
         while env.agents:
             acts = policy_actions(policy, obs)
             before = obs
+            paid = (env.subset_rewards(list(env.agents), singles)
+                    if labels_from == "reward" else None)
             obs, _, _, _, infos = env.step(acts)
             for a, info in infos.items():
                 lab = np.zeros(env.n - 1, np.float32)
-                lab[info["oracle_peers"]] = 1.0
+                if paid is None:
+                    lab[info["oracle_peers"]] = 1.0
+                elif paid[a].max() > 0:
+                    lab[int(paid[a].argmax())] = 1.0
                 own.append(before[a]["own_key"])
                 peers.append(before[a]["peer_keys"])
                 labels.append(lab)
@@ -158,7 +176,7 @@ def train_handshake(env, cfg: HandshakeConfig, out: str | os.PathLike,
     ``calibrate_episodes`` is 0); write ``out``/handshake.{safetensors,json}."""
     from safetensors.torch import save_model
 
-    own, peers, labels = collect(env, cfg.episodes, cfg.seed, progress)
+    own, peers, labels = collect(env, cfg.episodes, cfg.seed, progress, cfg.labels)
     torch.manual_seed(cfg.seed)
     model = HandshakeScorer(own.shape[1], cfg.hidden)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
@@ -187,6 +205,7 @@ def train_handshake(env, cfg: HandshakeConfig, out: str | os.PathLike,
     fit["rule"] = cal["rule"]
     atomic_write_json(d / "handshake.json", {
         "format": FORMAT, "version": 2, "key_dim": int(own.shape[1]),
+        "key_source": env.key_source, "key_model": env.key_model_id,
         "num_drones": env.n, "config": asdict(cfg), "fit": fit, "rule": cal["rule"],
         "calibration": cal, "weights_sha256": digest})
     return fit
@@ -225,11 +244,17 @@ class HandshakePolicy(Policy):
 
     def reset(self, env, seed=None):
         super().reset(env, seed)
-        if env.n != self.meta["num_drones"] or env.key_dim != self.meta["key_dim"]:
+        have = {"N": self.meta["num_drones"], "key_dim": self.meta["key_dim"],
+                "key_source": self.meta.get("key_source", "pooled"),
+                "key_model": self.meta.get("key_model")}
+        want = {"N": env.n, "key_dim": env.key_dim, "key_source": env.key_source,
+                "key_model": env.key_model_id}
+        diff = [k for k in have if have[k] != want[k]]
+        if diff:
             raise CheckpointError(
-                f"handshake scorer {self.directory} was trained for N={self.meta['num_drones']}"
-                f", key_dim={self.meta['key_dim']}; this environment has N={env.n}, "
-                f"key_dim={env.key_dim}")
+                f"handshake scorer {self.directory} was trained for "
+                + ", ".join(f"{k}={have[k]}" for k in diff) + "; this environment has "
+                + ", ".join(f"{k}={want[k]}" for k in diff))
 
     def act_all(self, obs, infos=None):
         agents = list(obs)

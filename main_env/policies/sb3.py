@@ -202,10 +202,13 @@ def layout(env, image_pool: int = 1) -> dict:
     a = env.possible_agents[0]
     obs = pooled_space(env.observation_space(a), image_pool)
     act = env.action_space(a)
-    return {"num_drones": env.n,
-            "observation": {k: list(v.shape) for k, v in obs.spaces.items()},
-            "action": {"type": type(act).__name__,
-                       "n": int(act.n) if hasattr(act, "n") else [int(v) for v in act.nvec]}}
+    out = {"num_drones": env.n,
+           "observation": {k: list(v.shape) for k, v in obs.spaces.items()},
+           "action": {"type": type(act).__name__,
+                      "n": int(act.n) if hasattr(act, "n") else [int(v) for v in act.nvec]}}
+    if env.key_source != "pooled":  # absent for pooled keys, as layouts always were
+        out["keys"] = {"source": env.key_source, "model": env.key_model_id}
+    return out
 
 
 def save_policy(directory: str | os.PathLike, model, env, meta: dict | None = None,
@@ -251,9 +254,14 @@ def load_policy(directory: str | os.PathLike, env):
         want = layout(env, pool)
     except ConfigError as e:
         raise CheckpointError(f"policy {d}: {e}") from None
-    if doc.get("layout") != want:
-        raise CheckpointError(f"policy {d} was trained for {doc.get('layout')}, but this "
-                              f"environment has {want}")
+    have = doc.get("layout") or {}
+    if have != want:
+        diff = sorted(k for k in set(have) | set(want) if have.get(k) != want.get(k))
+        raise CheckpointError(
+            f"policy {d} was trained for another environment: "
+            + "; ".join(f"{k} {have.get(k, 'pooled' if k == 'keys' else None)} there, "
+                        f"{want.get(k, 'pooled' if k == 'keys' else None)} here"
+                        for k in diff))
     weights = d / "policy.safetensors"
     check_sha256(weights, doc.get("weights_sha256"), CheckpointError)
     a = env.possible_agents[0]

@@ -1,0 +1,225 @@
+"""Training the learned keys (``main-env model keys``): a ``KeyNet`` fitted, MAIN fixed, to
+MAIN's exact per-peer gains read from a training-split outcome table (target ``gain``) or
+to the ground-truth coverage, which needs no table and so can use any dataset's training
+split (target ``coverage``).
+
+Data: per (episode, timestep) every drone's feature map, clean and per pool variant (MAIN's
+encoder, average-pooled ``pool`` x ``pool`` and held in float16), and per (degraded
+configuration, receiver, peer) the gain in region mIoU points of fusing that one peer's
+features over the receiver's local output (lag 0). A batch is a set of timesteps: each
+frame's key and query are computed once and every (configuration, receiver) of the
+timestep is scored against them. The loss is the Huber loss of the score against
+gain / ``GAIN_SCALE``; clean receivers (five per configuration) weigh one fifth of a
+degraded one each, so *when* to ask is learned without drowning *whom*.
+
+The last ``val_episodes`` training episodes are held out; the epoch kept is the one whose
+argmax peer gains most on them (degraded receivers). Nothing here reads the test split.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from main_env.env.outcomes import configurations
+from main_env.env.precompute import model_fingerprint
+from main_env.errors import ConfigError
+from main_env.models.keys import GAIN_SCALE, KeyConfig, KeyNet, save_keys
+
+
+@dataclass(frozen=True)
+class KeyTrainConfig:
+    key_dim: int = 16
+    hidden: int = 64
+    pool: int = 4
+    epochs: int = 40
+    batch_steps: int = 32  # timesteps per batch
+    lr: float = 2e-3
+    weight_decay: float = 1e-4
+    clean_weight: float = 0.2  # a clean receiver's weight next to a degraded one's
+    val_episodes: int = 1  # the split's last episodes (the demo preset has 3 for training)
+    seed: int = 0
+
+
+def key_data(env, pool: int, progress: bool = True) -> dict:
+    """Everything the fit reads, from ``env``'s split. Returns features float16
+    (S, N, V, K, h, w) (S timesteps, V = 1 + pool variants), coverage float32 (S, C, N, P)
+    (ground truth: the share of the receiver's degraded cells each peer sees), gains
+    float32 (S, C, N, P) in points (only when ``env`` has an outcome table, else None),
+    the frame index (C, N) of each drone per configuration, the peers (N, P), and the
+    episode of each timestep."""
+    table = env.outcomes
+    world, n = env.world, env.n
+    configs = configurations(env)
+    variant = np.zeros((len(configs), n), np.int64)
+    for c, assignment in enumerate(configs):
+        for d, v in assignment:
+            variant[c, d] = 1 + v
+    peers = np.array([[b for b in range(n) if b != a] for a in range(n)])
+    episodes = [e for e in world.episodes if table is None or table.episode(e.name) is not None]
+    if not episodes:
+        raise ConfigError(f"outcome table {table.root} holds none of the {env.config.split} "
+                          f"split's episodes; build it with --split {env.config.split}")
+    feats, gains, cover, owner = [], [], [], []
+    steps = sum(e.num_steps for e in episodes)
+    bar = tqdm(total=steps, desc="key data", unit="step", disable=not progress)
+    with torch.no_grad():
+        for i, ep in enumerate(episodes):
+            world.use_episode(ep)
+            arrays = table.episode(ep.name) if table is not None else None
+            rows, scores = ((np.asarray(arrays["rows"]), np.asarray(arrays["scores"]))
+                            if arrays is not None else (None, None))
+            for t in range(ep.num_steps):
+                frames = [k for d in range(n) for k in world.pool_keys(t, d)]
+                imgs = torch.from_numpy(np.stack([world.image(k) for k in frames]))
+                f, _ = env.model.infer_encode(imgs.permute(0, 3, 1, 2).contiguous())
+                f = torch.nn.functional.avg_pool2d(f.float(), pool)
+                feats.append(f.half().reshape(n, -1, *f.shape[1:]).numpy())
+                if arrays is not None:
+                    region = scores[rows[t, 0], 1]  # (C, N, 2^P)
+                    single = region[..., 1 << np.arange(n - 1)]  # (C, N, P)
+                    gains.append(((single - region[..., :1]) * 100).astype(np.float32))
+                    cover.append(np.asarray(arrays["coverage"][t, 0]))
+                else:
+                    cov = np.zeros((len(configs), n, n - 1), np.float32)
+                    for c, assignment in enumerate(configs):
+                        world.configure(dict(assignment))
+                        cov[c] = world.coverage(t, t)
+                    cover.append(cov)
+                owner.append(i)
+                bar.update(1)
+    bar.close()
+    return {"features": np.stack(feats), "gains": np.stack(gains) if gains else None,
+            "coverage": np.stack(cover), "variant": variant, "peers": peers,
+            "episode": np.array(owner), "episodes": [e.name for e in episodes]}
+
+
+def _forward(net: KeyNet, data: dict, steps: np.ndarray) -> torch.Tensor:
+    """Predicted gains (len(steps), C, N, P) in GAIN_SCALE units."""
+    f = torch.from_numpy(data["features"][steps])  # (B, N, V, K, h, w)
+    b, n, v = f.shape[:3]
+    flat = f.reshape(b * n * v, *f.shape[3:]).float()
+    keys = net.keys(flat, pooled=True).reshape(b, n, v, -1)
+    queries = net.queries(flat, pooled=True).reshape(b, n, v, -1)
+    variant = torch.from_numpy(data["variant"])  # (C, N)
+    peers = torch.from_numpy(data["peers"])  # (N, P)
+    drones = torch.arange(n)
+    q = queries[:, drones[None, :], variant]  # (B, C, N, D)
+    kv = keys[:, drones[None, :], variant]  # (B, C, N, D): each drone's key per config
+    k = kv[:, :, peers]  # (B, C, N, P, D)
+    c = variant.shape[0]
+    s = net.score(q.reshape(-1, q.shape[-1]), k.reshape(-1, n - 1, k.shape[-1]))
+    return s.reshape(b, c, n, n - 1)
+
+
+def _auc(pos: np.ndarray, neg: np.ndarray) -> float:
+    """P(a score from ``pos`` > one from ``neg``), ties counted half (Mann-Whitney)."""
+    both = np.concatenate([pos, neg])
+    order = both.argsort(kind="stable")
+    ranks = np.empty(len(both))
+    ranks[order] = np.arange(1, len(both) + 1)
+    for v in np.unique(both):  # average the ranks of ties
+        tie = both == v
+        if tie.sum() > 1:
+            ranks[tie] = ranks[tie].mean()
+    return float((ranks[:len(pos)].sum() - len(pos) * (len(pos) + 1) / 2)
+                 / (len(pos) * len(neg)))
+
+
+def evaluate_keys(net: KeyNet, data: dict, steps: np.ndarray, batch: int = 64) -> dict:
+    """On ``steps``, for degraded receivers: the coverage of the peer the keys score best
+    against the best coverage (what the Oracle asks), how often that peer is the Oracle's;
+    with gains, the mean gain (points) of the keys' peer, of the Oracle's peer and of the
+    hindsight best one. And the AUC with which a receiver's best score tells degraded
+    receivers from clean ones (when to ask)."""
+    net.eval()
+    with torch.no_grad():
+        pred = torch.cat([_forward(net, data, steps[i:i + batch])
+                          for i in range(0, len(steps), batch)]).numpy()
+    degraded = data["variant"] > 0  # (C, N)
+    pd, cd = pred[:, degraded], data["coverage"][steps][:, degraded]  # (S, R, P)
+    pick = pd.argmax(-1)[..., None]
+    oracle = cd.argmax(-1)[..., None]
+    out = {"pick_coverage": float(np.take_along_axis(cd, pick, -1).mean()),
+           "oracle_coverage": float(cd.max(-1).mean()),
+           "pick_is_oracle": float((pick == oracle).mean()),
+           "when_auc": _auc(pd.max(-1).ravel(), pred[:, ~degraded].max(-1).ravel()),
+           "receivers": int(pick.size)}
+    if data["gains"] is not None:
+        gd = data["gains"][steps][:, degraded]
+        out.update({"pick_gain": float(np.take_along_axis(gd, pick, -1).mean()),
+                    "oracle_gain": float(np.take_along_axis(gd, oracle, -1).mean()),
+                    "best_gain": float(gd.max(-1).mean())})
+    return out
+
+
+TARGETS = ("gain", "coverage")
+
+
+def train_keys(env, cfg: KeyTrainConfig, out: str | os.PathLike, target: str = "gain",
+               progress: bool = True, data: dict | None = None) -> dict:
+    """Fit a KeyNet on ``env``'s split to ``target``: MAIN's gain per peer (needs the
+    environment's outcome table; the score is in units of GAIN_SCALE points) or the
+    ground-truth coverage (any dataset; the score is the predicted share). Keep the epoch
+    whose best-scored peer does best on the held-out episodes (gain, else coverage);
+    write ``out``.{safetensors,json}. Returns the record."""
+    if target not in TARGETS:
+        raise ConfigError(f"target must be one of {TARGETS}, got {target!r}")
+    started = time.perf_counter()
+    data = data if data is not None else key_data(env, cfg.pool, progress)
+    if target == "gain" and data["gains"] is None:
+        raise ConfigError("target 'gain' reads MAIN's gains from an outcome table; make the "
+                          "environment with outcomes=TABLE (`main-env env precompute "
+                          "--outcomes --split train`) or train on target 'coverage'")
+    n_eps = len(data["episodes"])
+    if not 0 < cfg.val_episodes < n_eps:
+        raise ConfigError(f"val_episodes must be in 1..{n_eps - 1} (the split has {n_eps} "
+                          f"episodes), got {cfg.val_episodes}")
+    is_val = data["episode"] >= n_eps - cfg.val_episodes
+    fit_steps, val_steps = np.flatnonzero(~is_val), np.flatnonzero(is_val)
+    torch.manual_seed(cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
+    k = data["features"].shape[3]
+    net = KeyNet(KeyConfig(channels=k, key_dim=cfg.key_dim, hidden=cfg.hidden, pool=cfg.pool))
+    opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, cfg.epochs)
+    degraded = torch.from_numpy(data["variant"] > 0)
+    weight = torch.where(degraded, 1.0, cfg.clean_weight)[None, :, :, None]
+    goal = data["gains"] / GAIN_SCALE if target == "gain" else data["coverage"]
+    select = "pick_gain" if data["gains"] is not None else "pick_coverage"
+    best, best_state, history = None, None, []
+    for epoch in tqdm(range(cfg.epochs), desc="key fit", disable=not progress):
+        net.train()
+        order = rng.permutation(fit_steps)
+        total = 0.0
+        for i in range(0, len(order), cfg.batch_steps):
+            steps = order[i:i + cfg.batch_steps]
+            pred = _forward(net, data, steps)
+            loss = (torch.nn.functional.huber_loss(pred, torch.from_numpy(goal[steps]),
+                                                   reduction="none", delta=1.0)
+                    * weight).sum() / weight.expand_as(pred).sum()
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            total += float(loss.detach()) * len(steps)
+        sched.step()
+        metrics = evaluate_keys(net, data, val_steps)
+        history.append({"epoch": epoch + 1, "loss": total / len(fit_steps), **metrics})
+        if best is None or metrics[select] > best[select]:
+            best = history[-1]
+            best_state = {k: v.clone() for k, v in net.state_dict().items()}
+    net.load_state_dict(best_state)
+    net.eval()
+    record = {"target": target, "train": asdict(cfg), "split": env.config.split,
+              "episodes": data["episodes"], "val_episodes": data["episodes"][-cfg.val_episodes:],
+              "selected_by": select, "best": best, "history": history,
+              "table": str(env.outcomes.root) if env.outcomes is not None else None,
+              "pool_variants": int(data["features"].shape[2] - 1),
+              "seconds": round(time.perf_counter() - started, 1)}
+    save_keys(out, net, model_fingerprint(env.model), record)
+    return record

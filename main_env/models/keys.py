@@ -1,0 +1,163 @@
+"""Learned keys and queries: what a drone broadcasts about its view, and what a receiver
+compares its peers' keys against (Who2com's key/query split, learned here for MAIN).
+
+The pooled key the environment sends by default is the encoder's feature map averaged to
+one vector: a class histogram that says little about *where* a drone looks. A ``KeyNet``
+has two small heads on the same feature map (K x H/4 x W/4): the **key head** (run by the
+sender; its ``key_dim`` numbers are the key message) and the **query head** (run by the
+receiver on its own, possibly degraded, features; never sent). Each head pools the map
+``pool`` x ``pool``, runs two 3x3 convolutions and keeps the channel-wise mean and max, so
+it sees the layout of the view, not only its average. ``score(q, k)`` =
+<q, k> / sqrt(key_dim) + b predicts MAIN's gain from fusing that one peer, in units of
+10 mIoU points over the reward region.
+
+It is trained with MAIN fixed, on the training split's outcome table (``main-env model
+keys``): per (timestep, degraded configuration, receiver, peer) the table holds the exact
+region mIoU with that peer's features and without any, so the target is MAIN's own gain,
+not a proxy. Clean receivers are in the data too (their gain is about 0), so the query also
+learns *when* asking pays. A checkpoint records the MAIN it was trained for (fingerprint),
+and an environment with another MAIN refuses it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+from safetensors.torch import load_file, save
+from torch import nn
+
+from main_env.errors import CheckpointError
+from main_env.files import atomic_write_bytes, atomic_write_json, check_sha256, read_json
+
+FORMAT = "main-env-keys"
+VERSION = 1
+WEIGHTS_DIR = Path(__file__).with_name("weights")
+GAIN_SCALE = 10.0  # the score's unit, in mIoU points
+
+
+@dataclass(frozen=True)
+class KeyConfig:
+    channels: int  # MAIN's feature channels (the heads' input)
+    key_dim: int = 16  # numbers per key (and per query)
+    hidden: int = 64
+    pool: int = 4  # the feature map is average-pooled pool x pool first
+
+
+def _head(cfg: KeyConfig) -> nn.Sequential:
+    h = cfg.hidden
+    return nn.Sequential(
+        nn.BatchNorm2d(cfg.channels),
+        nn.Conv2d(cfg.channels, h, 3, padding=1), nn.ReLU(),
+        nn.Conv2d(h, h, 3, stride=2, padding=1), nn.ReLU())
+
+
+class KeyNet(nn.Module):
+    def __init__(self, cfg: KeyConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.key_head, self.query_head = _head(cfg), _head(cfg)
+        self.key_out = nn.Linear(2 * cfg.hidden, cfg.key_dim)
+        self.query_out = nn.Linear(2 * cfg.hidden, cfg.key_dim)
+        self.bias = nn.Parameter(torch.zeros(()))
+
+    @staticmethod
+    def _summary(x: torch.Tensor) -> torch.Tensor:
+        return torch.cat([x.mean((2, 3)), x.amax((2, 3))], 1)
+
+    def pool(self, f: torch.Tensor) -> torch.Tensor:
+        """Feature maps (B, K, h, w) as both heads read them: float32, pooled."""
+        return nn.functional.avg_pool2d(f.float(), self.cfg.pool)
+
+    def keys(self, f: torch.Tensor, pooled: bool = False) -> torch.Tensor:
+        """Feature maps (B, K, h, w) (already ``pool``-ed with ``pooled``) -> keys float32
+        (B, key_dim)."""
+        return self.key_out(self._summary(self.key_head(f.float() if pooled else self.pool(f))))
+
+    def queries(self, f: torch.Tensor, pooled: bool = False) -> torch.Tensor:
+        """Feature maps (B, K, h, w) -> queries float32 (B, key_dim), as ``keys``."""
+        x = f.float() if pooled else self.pool(f)
+        return self.query_out(self._summary(self.query_head(x)))
+
+    def score(self, q: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
+        """Queries (B, D) and keys (B, P, D) -> predicted gains (B, P), in GAIN_SCALE
+        points."""
+        return torch.einsum("bd,bpd->bp", q, k) / self.cfg.key_dim ** 0.5 + self.bias
+
+
+def fingerprint(net: KeyNet) -> str:
+    """sha256 over the config and the weights (as the MAIN fingerprint is made)."""
+    h = hashlib.sha256(repr(net.cfg).encode())
+    for name, t in sorted(net.state_dict().items()):
+        h.update(f"{name}:{t.dtype}:{tuple(t.shape)}".encode())
+        h.update(t.detach().contiguous().cpu().reshape(-1).view(torch.uint8).numpy().tobytes())
+    return h.hexdigest()
+
+
+def paths(stem: str | os.PathLike) -> tuple[Path, Path]:
+    p = Path(stem)
+    if p.suffix in (".safetensors", ".json"):
+        p = p.with_suffix("")
+    return p.with_suffix(".safetensors"), p.with_suffix(".json")
+
+
+def save_keys(stem: str | os.PathLike, net: KeyNet, main_fingerprint: str,
+              meta: dict | None = None, half: bool = False) -> Path:
+    """Write the weights (float16 with ``half``) and a JSON naming the config, the MAIN it
+    was trained for and ``meta``."""
+    weights, info = paths(stem)
+    weights.parent.mkdir(parents=True, exist_ok=True)
+    state = {k: (v.half() if half else v).detach().cpu().contiguous()
+             for k, v in net.state_dict().items()}
+    blob = save(state)
+    atomic_write_bytes(weights, blob)
+    atomic_write_json(info, {"format": FORMAT, "version": VERSION,
+                             "config": dataclasses.asdict(net.cfg), "main": main_fingerprint,
+                             "dtype": "float16" if half else "float32",
+                             "weights_sha256": hashlib.sha256(blob).hexdigest(),
+                             **(meta or {})})
+    return weights
+
+
+def load_keys(stem: str | os.PathLike, main_fingerprint: str | None = None,
+              channels: int | None = None) -> tuple[KeyNet, dict]:
+    """(KeyNet in eval mode, its JSON). Refuses a torn pair, another format, and (when
+    given) another MAIN or feature width, naming the field."""
+    weights, info = paths(stem)
+    if not weights.exists() or not info.exists():
+        raise CheckpointError(f"key model {stem}: expected {weights.name} and {info.name} "
+                              f"(make one with `main-env model keys`)")
+    doc = read_json(info, CheckpointError)
+    if not isinstance(doc, dict) or doc.get("format") != FORMAT:
+        raise CheckpointError(f"{info} is not a key model (format {FORMAT!r})")
+    if doc.get("version", 0) > VERSION:
+        raise CheckpointError(f"{info} has key-model version {doc['version']}, newer than "
+                              f"this main-env reads ({VERSION})")
+    if not doc.get("weights_sha256"):
+        raise CheckpointError(f"{info} records no weights_sha256 (not written by main-env)")
+    check_sha256(weights, doc["weights_sha256"], CheckpointError)
+    cfg = KeyConfig(**doc["config"])
+    if channels is not None and cfg.channels != channels:
+        raise CheckpointError(f"key model {stem} reads channels={cfg.channels} feature "
+                              f"maps; this MAIN makes {channels}")
+    if main_fingerprint is not None and doc.get("main") != main_fingerprint:
+        raise CheckpointError(f"key model {stem} was trained for the MAIN with fingerprint "
+                              f"main={str(doc.get('main'))[:12]}; this environment's MAIN is "
+                              f"{main_fingerprint[:12]} (train keys for it with `main-env "
+                              f"model keys`)")
+    net = KeyNet(cfg)
+    state = {k: v.float() for k, v in load_file(str(weights)).items()}
+    try:
+        net.load_state_dict(state)
+    except RuntimeError as e:
+        raise CheckpointError(f"cannot load {weights} into the KeyNet its JSON describes: "
+                              f"{e}") from None
+    return net.eval(), doc
+
+
+def shipped_keys(size: str = "lite") -> Path:
+    return WEIGHTS_DIR / f"keys-{size}"
