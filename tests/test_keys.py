@@ -1,4 +1,4 @@
-"""Learned keys and queries (models/keys.py, learn/keys.py) and the environment's
+"""Learned keys and queries (models/keys.py, env/keyfit.py) and the environment's
 ``key_source='learned'``: trained on an outcome table, counted on the wire, tabulated
 like pooled keys, and refused where they do not belong."""
 
@@ -11,9 +11,9 @@ from test_env import rollout, same
 
 from main_env import swarm_perception_v0 as sp
 from main_env.cli import main
+from main_env.env.keyfit import KeyTrainConfig, _auc, _forward, key_data, train_keys
 from main_env.env.outcomes import build_outcomes
 from main_env.errors import CheckpointError, ConfigError
-from main_env.learn.keys import KeyTrainConfig, _auc, _forward, key_data, train_keys
 from main_env.models.keys import KeyConfig, KeyNet, load_keys, save_keys
 
 # Two drones keep the tables cheap (each alignment runs MAIN's smoother); the scoring of
@@ -163,6 +163,8 @@ def test_key_models_are_refused_for_another_main_or_when_torn(tiny, trained, mod
         load_keys(tmp_path / "k")
     with pytest.raises(CheckpointError, match="channels=32"):
         load_keys(d / "keys", channels=8)
+    with pytest.raises(ConfigError, match="needs key_model"):  # none ships yet
+        sp.parallel_env(data=tiny, key_source="learned", **CFG)
     with pytest.raises(ConfigError, match="key_grid"):
         sp.parallel_env(data=tiny, key_source="learned", key_grid=2, **CFG)
     with pytest.raises(ConfigError, match="key_source"):

@@ -69,8 +69,7 @@ def add_key_args(q) -> None:
                    choices=["pooled", "learned"],
                    help="keys: pooled encoder features (default) or learned (a key model)")
     q.add_argument("--key-model", dest="key_model", default=None, metavar="STEM",
-                   help="with --key-source learned: the key model (`main-env model keys`; "
-                        "default: the shipped one)")
+                   help="with --key-source learned: the key model (`main-env model keys`)")
 
 
 def _env_config(args: argparse.Namespace) -> dict:

@@ -131,9 +131,9 @@ def _cmd_model_keys(args: argparse.Namespace) -> int:
     import json
 
     from main_env import swarm_perception_v0
+    from main_env.env.keyfit import KeyTrainConfig, train_keys
     from main_env.errors import ConfigError
     from main_env.files import read_json
-    from main_env.learn.keys import KeyTrainConfig, train_keys
 
     env_cfg = {"data": args.data, "model": args.model, "split": args.split}
     if args.outcomes:  # the environment the table was made for

@@ -51,7 +51,7 @@ class EnvConfig:
     key_codec: str = "fp16"
     key_grid: int = 1
     key_source: str = "pooled"  # pooled (encoder features averaged) or learned (a KeyNet)
-    key_model: str | os.PathLike | None = None  # the KeyNet for learned; None: shipped
+    key_model: str | os.PathLike | None = None  # the KeyNet for learned (none ships yet)
     bandwidth_budget: float | None = None
     swarm_budget: float | None = None
     drop_prob: float = 0.0

@@ -47,7 +47,7 @@ codec               'fp32'        feature codec: fp32, fp16 or int8
 key_codec           'fp16'        key codec
 key_grid            1             keys average-pooled to key_grid x key_grid
 key_source          'pooled'      pooled (features averaged) or learned (a key model)
-key_model           None          learned key model stem; None: the shipped one
+key_model           None          learned key model stem (needed with learned)
 bandwidth_budget    None          bytes an agent may receive per step (keys first)
 swarm_budget        None          bytes the swarm may move per step (keys first)
 drop_prob           0.0           probability a granted feature message is lost
@@ -185,7 +185,13 @@ class SwarmPerceptionEnv(ParallelEnv):
         from main_env.env.precompute import model_fingerprint
         from main_env.models.keys import fingerprint, load_keys, shipped_keys
 
-        net, _ = load_keys(shipped_keys() if stem is None else stem,
+        if stem is None:
+            stem = shipped_keys()
+            if not stem.with_suffix(".json").exists():
+                raise ConfigError("key_source='learned' needs key_model=STEM: no key model "
+                                  "ships with this version (make one with `main-env model "
+                                  "keys`)")
+        net, _ = load_keys(stem,
                            main_fingerprint=model_fingerprint(self.model),
                            channels=self.model.net.feature_channels)
         self.perception.key_net = net

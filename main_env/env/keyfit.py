@@ -1,4 +1,4 @@
-"""Training the learned keys (``main-env model keys``): a ``KeyNet`` fitted, MAIN fixed, to
+"""Fitting the learned keys (``main-env model keys``): a ``KeyNet`` fitted, MAIN fixed, to
 MAIN's exact per-peer gains read from a training-split outcome table (target ``gain``) or
 to the ground-truth coverage, which needs no table and so can use any dataset's training
 split (target ``coverage``).
@@ -9,8 +9,9 @@ configuration, receiver, peer) the gain in region mIoU points of fusing that one
 features over the receiver's local output (lag 0). A batch is a set of timesteps: each
 frame's key and query are computed once and every (configuration, receiver) of the
 timestep is scored against them. The loss is the Huber loss of the score against
-gain / ``GAIN_SCALE``; clean receivers (five per configuration) weigh one fifth of a
-degraded one each, so *when* to ask is learned without drowning *whom*.
+gain / ``GAIN_SCALE`` (or the coverage share); clean receivers (five per configuration)
+weigh one fifth of a degraded one each, so *when* to ask is learned without drowning
+*whom*.
 
 The last ``val_episodes`` training episodes are held out; the epoch kept is the one whose
 argmax peer gains most on them (degraded receivers). Nothing here reads the test split.
