@@ -320,19 +320,19 @@ def _drone(index: int, cfg: SwarmConfig, ports_in, port_out, out_dir: str,
             image = world.image(world.frame_key(index, t))
             img = torch.from_numpy(image[None]).permute(0, 3, 1, 2).contiguous()
             f, skips = model.infer_encode(img)
-            sent, query = env.perception.describe([f[0]], grid)
-            own_key, query = sent[0], query[0]
+            keys_, queries = env.perception.describe([f[0]], grid)
+            key, query = keys_[0], queries[0]  # what it broadcasts; what it compares with
             codes = [switches.pack(idx[0]) for idx, _ in skips]
             k_ch, hs, ws = f.shape[1:]
             features = encode_features(f[0], cfg.codec)
             if model.cfg.switches == "peer":
                 features += [switches.to_wire(c) for c in codes]
-            key_shape = (1, 1, own_key.size)  # a key is one channel of D numbers
+            key_shape = (1, 1, key.size)  # a key is one channel of D numbers
             outbox.put(t, {"features": features,
-                           "key": key_codec.encode(torch.from_numpy(own_key).view(key_shape))})
+                           "key": key_codec.encode(torch.from_numpy(key).view(key_shape))})
             # Handshake: every peer's key, as the environment's observation holds them.
             keys = ask(peers, b"key", t)
-            heard = np.zeros((len(peers), own_key.size), np.float32)
+            heard = np.zeros((len(peers), key.size), np.float32)
             malformed = []
             for k, b in enumerate(peers):
                 if b in keys:
