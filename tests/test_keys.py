@@ -69,6 +69,31 @@ def test_forward_scores_each_receiver_against_its_peers_frames():
                     assert torch.allclose(got[s, c, a, k], want, atol=1e-5)
 
 
+def test_the_rank_loss_picks_the_best_of_nobody_and_each_peer():
+    from main_env.env.keyfit import _loss
+
+    pred = torch.tensor([[[[2.0, -1.0], [0.5, 0.5]]]])  # (B=1, C=1, N=2, P=2)
+    goal = torch.tensor([[[[0.3, 0.1], [-0.2, -0.1]]]])  # receiver 0: peer 0; 1: nobody
+    weight = torch.tensor([[[[1.0], [0.5]]]])
+    want = [torch.logsumexp(torch.tensor([0.0, 2.0, -1.0]), 0) - 2.0,
+            torch.logsumexp(torch.tensor([0.0, 0.5, 0.5]), 0) - 0.0]
+    got = _loss(pred, goal, weight, "rank")
+    assert torch.allclose(got, (want[0] * 1.0 + want[1] * 0.5) / 1.5)
+    huber = _loss(pred, goal, weight, "huber")
+    per = torch.nn.functional.huber_loss(pred, goal, reduction="none")
+    assert torch.allclose(huber, (per * weight).sum() / 3.0)
+
+
+def test_the_pooled_path_reads_the_pooled_key():
+    net = KeyNet(KeyConfig(channels=4, key_dim=3, hidden=8, pool=1, pooled_path=True)).eval()
+    f = torch.randn(2, 4, 6, 6)
+    with torch.no_grad():
+        net.key_out.weight.zero_()
+        net.key_out.weight[:, -4:] = torch.eye(3, 4)  # read only the input's mean
+        net.key_out.bias.zero_()
+        assert torch.allclose(net.keys(f), f.mean((2, 3))[:, :3], atol=1e-6)
+
+
 def test_auc_is_the_mann_whitney_statistic():
     rng = np.random.default_rng(1)
     pos, neg = rng.integers(0, 5, 30).astype(float), rng.integers(0, 5, 40).astype(float)

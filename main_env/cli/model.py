@@ -146,7 +146,8 @@ def _cmd_model_keys(args: argparse.Namespace) -> int:
     env = swarm_perception_v0.parallel_env(**{k: v for k, v in env_cfg.items()
                                               if v is not None})
     cfg = KeyTrainConfig(key_dim=args.key_dim, hidden=args.hidden, epochs=args.epochs,
-                         val_episodes=args.val_episodes, seed=args.seed)
+                         val_episodes=args.val_episodes, seed=args.seed, loss=args.loss,
+                         pooled_path=args.pooled_path)
     rec = train_keys(env, cfg, args.out, target=args.target, progress=not args.quiet)
     print(json.dumps({"best": rec["best"], "seconds": rec["seconds"]}, indent=2))
     print(f"wrote {args.out}.safetensors (+ .json); use it with key_source='learned', "
@@ -318,6 +319,11 @@ def add(sub) -> None:
     ky.add_argument("--epochs", type=int, default=40)
     ky.add_argument("--val-episodes", type=int, default=1,
                     help="the split's last episodes, held out to choose the epoch")
+    ky.add_argument("--loss", default="huber", choices=["huber", "rank"],
+                    help="huber: regress each peer's target; rank: pick the best of asking "
+                         "nobody and each peer (a softmax over them)")
+    ky.add_argument("--pooled-path", action="store_true",
+                    help="the heads' output layers also read the pooled key")
     ky.add_argument("--seed", type=int, default=0)
     ky.add_argument("--quiet", action="store_true")
     ky.set_defaults(func=_cmd_model_keys)

@@ -45,6 +45,27 @@ class KeyTrainConfig:
     clean_weight: float = 0.2  # a clean receiver's weight next to a degraded one's
     val_episodes: int = 1  # the split's last episodes (the demo preset has 3 for training)
     seed: int = 0
+    pooled_path: bool = False  # the heads also read the pooled key (KeyConfig.pooled_path)
+    loss: str = "huber"  # huber: regress the target; rank: pick the best of "nobody" + peers
+
+
+LOSSES = ("huber", "rank")
+
+
+def _loss(pred: torch.Tensor, goal: torch.Tensor, weight: torch.Tensor, kind: str):
+    """The fit's loss over (B, C, N, P) scores. ``huber``: each score against its target.
+    ``rank``: per receiver a softmax over asking nobody (logit 0, value 0) and each peer
+    (logit = its score), cross-entropy against the best of them by target, so one loss
+    says *when* (nobody is best for a clean drone) and *whom*."""
+    if kind == "huber":
+        per = torch.nn.functional.huber_loss(pred, goal, reduction="none", delta=1.0)
+        return (per * weight).sum() / weight.expand_as(pred).sum()
+    logits = torch.cat([torch.zeros_like(pred[..., :1]), pred], -1)
+    best = torch.cat([torch.zeros_like(goal[..., :1]), goal], -1).argmax(-1)
+    ce = torch.nn.functional.cross_entropy(logits.reshape(-1, logits.shape[-1]),
+                                           best.reshape(-1), reduction="none")
+    w = weight[..., 0].expand(pred.shape[:-1])
+    return (ce.reshape(w.shape) * w).sum() / w.sum()
 
 
 def key_data(env, pool: int, progress: bool = True) -> dict:
@@ -171,6 +192,8 @@ def train_keys(env, cfg: KeyTrainConfig, out: str | os.PathLike, target: str = "
     write ``out``.{safetensors,json}. Returns the record."""
     if target not in TARGETS:
         raise ConfigError(f"target must be one of {TARGETS}, got {target!r}")
+    if cfg.loss not in LOSSES:
+        raise ConfigError(f"loss must be one of {LOSSES}, got {cfg.loss!r}")
     started = time.perf_counter()
     data = data if data is not None else key_data(env, cfg.pool, progress)
     if target == "gain" and data["gains"] is None:
@@ -186,7 +209,8 @@ def train_keys(env, cfg: KeyTrainConfig, out: str | os.PathLike, target: str = "
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
     k = data["features"].shape[3]
-    net = KeyNet(KeyConfig(channels=k, key_dim=cfg.key_dim, hidden=cfg.hidden, pool=cfg.pool))
+    net = KeyNet(KeyConfig(channels=k, key_dim=cfg.key_dim, hidden=cfg.hidden, pool=cfg.pool,
+                           pooled_path=cfg.pooled_path))
     opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, cfg.epochs)
     degraded = torch.from_numpy(data["variant"] > 0)
@@ -201,9 +225,7 @@ def train_keys(env, cfg: KeyTrainConfig, out: str | os.PathLike, target: str = "
         for i in range(0, len(order), cfg.batch_steps):
             steps = order[i:i + cfg.batch_steps]
             pred = _forward(net, data, steps)
-            loss = (torch.nn.functional.huber_loss(pred, torch.from_numpy(goal[steps]),
-                                                   reduction="none", delta=1.0)
-                    * weight).sum() / weight.expand_as(pred).sum()
+            loss = _loss(pred, torch.from_numpy(goal[steps]), weight, cfg.loss)
             opt.zero_grad()
             loss.backward()
             opt.step()

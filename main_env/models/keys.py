@@ -46,6 +46,7 @@ class KeyConfig:
     key_dim: int = 16  # numbers per key (and per query)
     hidden: int = 64
     pool: int = 4  # the feature map is average-pooled pool x pool first
+    pooled_path: bool = False  # the output layers also read the map's mean (the pooled key)
 
 
 def _head(cfg: KeyConfig) -> nn.Sequential:
@@ -61,13 +62,19 @@ class KeyNet(nn.Module):
         super().__init__()
         self.cfg = cfg
         self.key_head, self.query_head = _head(cfg), _head(cfg)
-        self.key_out = nn.Linear(2 * cfg.hidden, cfg.key_dim)
-        self.query_out = nn.Linear(2 * cfg.hidden, cfg.key_dim)
+        width = 2 * cfg.hidden + (cfg.channels if cfg.pooled_path else 0)
+        self.key_out = nn.Linear(width, cfg.key_dim)
+        self.query_out = nn.Linear(width, cfg.key_dim)
         self.bias = nn.Parameter(torch.zeros(()))
 
-    @staticmethod
-    def _summary(x: torch.Tensor) -> torch.Tensor:
-        return torch.cat([x.mean((2, 3)), x.amax((2, 3))], 1)
+    def _summary(self, head: nn.Module, x: torch.Tensor) -> torch.Tensor:
+        """The head's channel-wise mean and max over space (and, with ``pooled_path``, the
+        input map's own mean: what the pooled key is)."""
+        y = head(x)
+        parts = [y.mean((2, 3)), y.amax((2, 3))]
+        if self.cfg.pooled_path:
+            parts.append(x.mean((2, 3)))
+        return torch.cat(parts, 1)
 
     def pool(self, f: torch.Tensor) -> torch.Tensor:
         """Feature maps (B, K, h, w) as both heads read them: float32, pooled."""
@@ -76,12 +83,12 @@ class KeyNet(nn.Module):
     def keys(self, f: torch.Tensor, pooled: bool = False) -> torch.Tensor:
         """Feature maps (B, K, h, w) (already ``pool``-ed with ``pooled``) -> keys float32
         (B, key_dim)."""
-        return self.key_out(self._summary(self.key_head(f.float() if pooled else self.pool(f))))
+        return self.key_out(self._summary(self.key_head, f.float() if pooled else self.pool(f)))
 
     def queries(self, f: torch.Tensor, pooled: bool = False) -> torch.Tensor:
         """Feature maps (B, K, h, w) -> queries float32 (B, key_dim), as ``keys``."""
         x = f.float() if pooled else self.pool(f)
-        return self.query_out(self._summary(self.query_head(x)))
+        return self.query_out(self._summary(self.query_head, x))
 
     def score(self, q: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
         """Queries (B, D) and keys (B, P, D) -> predicted gains (B, P), in GAIN_SCALE
