@@ -183,7 +183,7 @@ class SwarmPerceptionEnv(ParallelEnv):
     def _open_key_model(self, stem) -> None:
         """Load the learned keys (refused if trained for another MAIN or feature width)."""
         from main_env.env.precompute import model_fingerprint
-        from main_env.models.keys import fingerprint, load_keys, shipped_keys
+        from main_env.models.keys import load_keys, shipped_keys
 
         if stem is None:
             stem = shipped_keys()
@@ -196,7 +196,7 @@ class SwarmPerceptionEnv(ParallelEnv):
                            channels=self.model.net.feature_channels)
         self.perception.key_net = net
         self.key_dim = net.cfg.key_dim
-        self.key_model_id = fingerprint(net)
+        self.key_model_id = model_fingerprint(net)  # config + weights, as MAIN's
 
     # ------------------------------------------------------------------ spaces
     def observation_space(self, agent: str) -> gymnasium.spaces.Space:

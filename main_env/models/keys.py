@@ -96,15 +96,6 @@ class KeyNet(nn.Module):
         return torch.einsum("bd,bpd->bp", q, k) / self.cfg.key_dim ** 0.5 + self.bias
 
 
-def fingerprint(net: KeyNet) -> str:
-    """sha256 over the config and the weights (as the MAIN fingerprint is made)."""
-    h = hashlib.sha256(repr(net.cfg).encode())
-    for name, t in sorted(net.state_dict().items()):
-        h.update(f"{name}:{t.dtype}:{tuple(t.shape)}".encode())
-        h.update(t.detach().contiguous().cpu().reshape(-1).view(torch.uint8).numpy().tobytes())
-    return h.hexdigest()
-
-
 def paths(stem: str | os.PathLike) -> tuple[Path, Path]:
     p = Path(stem)
     if p.suffix in (".safetensors", ".json"):
