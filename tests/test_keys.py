@@ -11,9 +11,16 @@ from test_env import rollout, same
 
 from main_env import swarm_perception_v0 as sp
 from main_env.cli import main
-from main_env.env.keyfit import KeyTrainConfig, _auc, _forward, key_data, train_keys
+from main_env.env.keyfit import (
+    KeyTrainConfig,
+    _auc,
+    _forward,
+    cached_key_data,
+    key_data,
+    train_keys,
+)
 from main_env.env.outcomes import build_outcomes
-from main_env.errors import CheckpointError, ConfigError
+from main_env.errors import CheckpointError, ConfigError, DatasetError
 from main_env.models.keys import KeyConfig, KeyNet, load_keys, save_keys
 
 # Two drones keep the tables cheap (each alignment runs MAIN's smoother); the scoring of
@@ -234,3 +241,32 @@ def test_reward_labels_are_the_best_single_peer_where_asking_pays(tiny):
     assert 0 < labels.sum() < len(labels)  # some steps pay, some do not
     with pytest.raises(ConfigError, match="labels"):
         collect(env, 1, seed=2, progress=False, labels_from="coverage")
+
+
+def test_the_fit_data_cache_returns_what_it_stored_and_refuses_another_env(tiny, trained,
+                                                                            tmp_path):
+    d, data, _ = trained
+    env = sp.parallel_env(data=tiny, split="train", outcomes=str(d / "table"), **CFG)
+    cache = tmp_path / "fit.npz"
+    first = cached_key_data(env, 4, cache, progress=False)
+    again = cached_key_data(env, 4, cache, progress=False)  # read back, not recomputed
+    for k, v in data.items():
+        if isinstance(v, np.ndarray):
+            np.testing.assert_array_equal(again[k], v)
+            np.testing.assert_array_equal(first[k], v)
+    assert again["episodes"] == data["episodes"]
+    before = cache.read_bytes()
+    with pytest.raises(ConfigError, match=r"other \['pool'\]"):
+        cached_key_data(env, 2, cache, progress=False)
+    clean = sp.parallel_env(data=tiny, split="train", **CFG)  # no table: no gains
+    with pytest.raises(ConfigError, match=r"other \['gains'\]"):
+        cached_key_data(clean, 4, cache, progress=False)
+    assert cache.read_bytes() == before  # a refused cache is left as it was
+    cache.write_bytes(before[:-8])
+    with pytest.raises(DatasetError, match="sha256"):
+        cached_key_data(env, 4, cache, progress=False)
+    with pytest.raises(ConfigError, match=".npz"):
+        cached_key_data(env, 4, tmp_path / "fit.bin", progress=False)
+    nogain = cached_key_data(clean, 4, tmp_path / "clean.npz", progress=False)
+    assert cached_key_data(clean, 4, tmp_path / "clean.npz", progress=False)["gains"] is None
+    np.testing.assert_array_equal(nogain["coverage"], data["coverage"])

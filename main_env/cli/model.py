@@ -148,7 +148,8 @@ def _cmd_model_keys(args: argparse.Namespace) -> int:
     cfg = KeyTrainConfig(key_dim=args.key_dim, hidden=args.hidden, epochs=args.epochs,
                          val_episodes=args.val_episodes, seed=args.seed, loss=args.loss,
                          pooled_path=args.pooled_path)
-    rec = train_keys(env, cfg, args.out, target=args.target, progress=not args.quiet)
+    rec = train_keys(env, cfg, args.out, target=args.target, progress=not args.quiet,
+                     cache=args.cache)
     print(json.dumps({"best": rec["best"], "seconds": rec["seconds"]}, indent=2))
     print(f"wrote {args.out}.safetensors (+ .json); use it with key_source='learned', "
           f"key_model='{args.out}'")
@@ -324,6 +325,9 @@ def add(sub) -> None:
                          "nobody and each peer (a softmax over them)")
     ky.add_argument("--pooled-path", action="store_true",
                     help="the heads' output layers also read the pooled key")
+    ky.add_argument("--cache", default=None, metavar="FILE.npz",
+                    help="keep the fit data (MAIN's features of every frame) here and reuse "
+                         "it in later fits of the same MAIN, data, split and pool")
     ky.add_argument("--seed", type=int, default=0)
     ky.add_argument("--quiet", action="store_true")
     ky.set_defaults(func=_cmd_model_keys)

@@ -19,17 +19,20 @@ argmax peer gains most on them (degraded receivers). Nothing here reads the test
 
 from __future__ import annotations
 
+import io
 import os
 import time
 from dataclasses import asdict, dataclass
+from pathlib import Path
 
 import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from main_env.env.outcomes import configurations
-from main_env.env.precompute import model_fingerprint
-from main_env.errors import ConfigError
+from main_env.env.outcomes import configurations, table_identity
+from main_env.env.precompute import identity_diff, model_fingerprint
+from main_env.errors import ConfigError, DatasetError
+from main_env.files import atomic_write_bytes, atomic_write_json, read_json, sha256_file
 from main_env.models.keys import GAIN_SCALE, KeyConfig, KeyNet, save_keys
 
 
@@ -121,6 +124,55 @@ def key_data(env, pool: int, progress: bool = True) -> dict:
             "episode": np.array(owner), "episodes": [e.name for e in episodes]}
 
 
+CACHE_FORMAT = "main-env-key-data"
+
+
+def key_data_identity(env, pool: int) -> dict:
+    """What a cached ``key_data`` depends on: MAIN, the recording and split, the frames'
+    degradations (the environment's table identity covers them) and the feature pooling;
+    and whether gains were read from an outcome table (any table the environment accepts
+    has this identity, so holds the same gains)."""
+    ident = table_identity(env)
+    ident.update(format=CACHE_FORMAT, split=env.config.split, pool=int(pool),
+                 gains=env.outcomes is not None)
+    return ident
+
+
+def cached_key_data(env, pool: int, cache: str | os.PathLike, progress: bool = True) -> dict:
+    """``key_data`` read from ``cache`` (an .npz with a .json identity beside it) when it
+    was made for this environment and pool, else computed and written there. A cache made
+    for another environment is refused naming the fields, never overwritten; one whose
+    bytes do not match their recorded sha256 is refused too."""
+    path = Path(cache)
+    if path.suffix != ".npz":
+        raise ConfigError(f"key data cache must be an .npz file, got {path}")
+    meta = path.with_suffix(".json")
+    want = key_data_identity(env, pool)
+    if meta.exists():
+        have = read_json(meta, DatasetError)
+        diff = identity_diff(have.get("identity", {}), want)
+        if diff:
+            raise ConfigError(f"key data cache {path} was made with other {diff}; choose "
+                              f"another file or delete {path} and {meta}")
+        if not path.exists() or sha256_file(path) != have["sha256"]:
+            raise DatasetError(f"key data cache {path} is missing or does not match its "
+                               f"recorded sha256 {have['sha256']}; delete {meta} to rebuild it")
+        with np.load(path, allow_pickle=False) as z:
+            data = {k: z[k] for k in z.files}
+        data["episodes"] = list(have["episodes"])
+        if "gains" not in data:
+            data["gains"] = None
+        return data
+    data = key_data(env, pool, progress)
+    buf = io.BytesIO()
+    np.savez(buf, **{k: v for k, v in data.items() if k != "episodes" and v is not None})
+    path.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_bytes(path, buf.getvalue())
+    atomic_write_json(meta, {"identity": want, "episodes": data["episodes"],
+                             "sha256": sha256_file(path)})
+    return data
+
+
 def _forward(net: KeyNet, data: dict, steps: np.ndarray) -> torch.Tensor:
     """Predicted gains (len(steps), C, N, P) in GAIN_SCALE units."""
     f = torch.from_numpy(data["features"][steps])  # (B, N, V, K, h, w)
@@ -184,18 +236,23 @@ TARGETS = ("gain", "coverage")
 
 
 def train_keys(env, cfg: KeyTrainConfig, out: str | os.PathLike, target: str = "gain",
-               progress: bool = True, data: dict | None = None) -> dict:
+               progress: bool = True, data: dict | None = None,
+               cache: str | os.PathLike | None = None) -> dict:
     """Fit a KeyNet on ``env``'s split to ``target``: MAIN's gain per peer (needs the
     environment's outcome table; the score is in units of GAIN_SCALE points) or the
     ground-truth coverage (any dataset; the score is the predicted share). Keep the epoch
     whose best-scored peer does best on the held-out episodes (gain, else coverage);
-    write ``out``.{safetensors,json}. Returns the record."""
+    write ``out``.{safetensors,json}. ``cache``: an .npz where the fit data (MAIN's
+    pooled features of every frame: most of a large fit's time) is kept between fits
+    (``cached_key_data``). Returns the record."""
     if target not in TARGETS:
         raise ConfigError(f"target must be one of {TARGETS}, got {target!r}")
     if cfg.loss not in LOSSES:
         raise ConfigError(f"loss must be one of {LOSSES}, got {cfg.loss!r}")
     started = time.perf_counter()
-    data = data if data is not None else key_data(env, cfg.pool, progress)
+    if data is None:
+        data = (cached_key_data(env, cfg.pool, cache, progress) if cache is not None
+                else key_data(env, cfg.pool, progress))
     if target == "gain" and data["gains"] is None:
         raise ConfigError("target 'gain' reads MAIN's gains from an outcome table; make the "
                           "environment with outcomes=TABLE (`main-env env precompute "

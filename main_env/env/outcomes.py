@@ -156,20 +156,32 @@ def _keyless(ident: dict) -> dict:
     return {k: v for k, v in ident.items() if k not in IDENTITY_DEFAULTS}
 
 
-def _source_scores(src: Path, name: str) -> dict:
-    """rows, scores and coverage of episode ``name`` of the table at ``src``, checked."""
-    meta = src / f"{name}.outcomes.json"
+def _read_episode(root: Path, name: str, arrays: tuple[str, ...],
+                  mmap_mode: str | None = None) -> dict | None:
+    """``arrays`` of episode ``name`` of the table at ``root``, each checked against its
+    recorded sha256; None if the table holds no finished ``name``."""
+    meta = root / f"{name}.outcomes.json"
     if not meta.exists():
-        raise ConfigError(f"scores_from={src} holds no finished {name}; build that table "
-                          f"for the split first")
+        return None
     info = read_json(meta, DatasetError)
     out = {}
-    for a in ("rows", "scores", "coverage"):
-        f = src / f"{name}.{a}.npy"
-        if not f.exists() or sha256_file(f) != info["sha256"][a]:
+    for a in arrays:
+        f = root / f"{name}.{a}.npy"
+        want = info["sha256"][a]
+        if not f.exists() or sha256_file(f) != want:
             raise DatasetError(f"outcome table file {f} is missing or does not match its "
-                               f"recorded sha256 {info['sha256'][a]}")
-        out[a] = np.load(f)
+                               f"recorded sha256 {want}; rebuild the episode (delete {meta} "
+                               f"and run `main-env env precompute --outcomes` again)")
+        out[a] = np.load(f, mmap_mode=mmap_mode)
+    return out
+
+
+def _source_scores(src: Path, name: str) -> dict:
+    """rows, scores and coverage of episode ``name`` of the table at ``src``, checked."""
+    out = _read_episode(src, name, ("rows", "scores", "coverage"))
+    if out is None:
+        raise ConfigError(f"scores_from={src} holds no finished {name}; build that table "
+                          f"for the split first")
     return out
 
 
@@ -299,22 +311,7 @@ class OutcomeTable:
     def episode(self, name: str) -> dict | None:
         """The arrays of episode ``name`` (None if the table does not hold it)."""
         if name not in self._episodes:
-            meta = self.root / f"{name}.outcomes.json"
-            if not meta.exists():
-                self._episodes[name] = None
-            else:
-                info = read_json(meta, DatasetError)
-                arrays = {}
-                for a in self.arrays:
-                    f = self.root / f"{name}.{a}.npy"
-                    want = info["sha256"][a]
-                    if not f.exists() or sha256_file(f) != want:
-                        raise DatasetError(f"outcome table file {f} is missing or does not "
-                                           f"match its recorded sha256 {want}; rebuild the "
-                                           f"episode (delete {meta} and run `main-env env "
-                                           f"precompute --outcomes` again)")
-                    arrays[a] = np.load(f, mmap_mode="r")
-                self._episodes[name] = arrays
+            self._episodes[name] = _read_episode(self.root, name, self.arrays, "r")
         return self._episodes[name]
 
     def index(self, world, t: int, t_send: int) -> tuple | None:
