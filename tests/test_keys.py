@@ -270,3 +270,14 @@ def test_the_fit_data_cache_returns_what_it_stored_and_refuses_another_env(tiny,
     nogain = cached_key_data(clean, 4, tmp_path / "clean.npz", progress=False)
     assert cached_key_data(clean, 4, tmp_path / "clean.npz", progress=False)["gains"] is None
     np.testing.assert_array_equal(nogain["coverage"], data["coverage"])
+
+
+def test_live_gains_are_the_tables_for_degraded_receivers(tiny, trained):
+    d, data, _ = trained
+    live = key_data(sp.parallel_env(data=tiny, split="train", **CFG), pool=4, progress=False,
+                    live_gains=True)
+    degraded = data["variant"] > 0  # (C, N): clean receivers are not scored live (0)
+    np.testing.assert_allclose(live["gains"][:, degraded], data["gains"][:, degraded],
+                               rtol=1e-6, atol=1e-9)
+    assert not live["gains"][:, ~degraded].any()
+    np.testing.assert_array_equal(live["features"], data["features"])

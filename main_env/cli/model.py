@@ -149,7 +149,7 @@ def _cmd_model_keys(args: argparse.Namespace) -> int:
                          val_episodes=args.val_episodes, seed=args.seed, loss=args.loss,
                          pooled_path=args.pooled_path)
     rec = train_keys(env, cfg, args.out, target=args.target, progress=not args.quiet,
-                     cache=args.cache)
+                     cache=args.cache, live_gains=args.live_gains)
     print(json.dumps({"best": rec["best"], "seconds": rec["seconds"]}, indent=2))
     print(f"wrote {args.out}.safetensors (+ .json); use it with key_source='learned', "
           f"key_model='{args.out}'")
@@ -325,6 +325,9 @@ def add(sub) -> None:
                          "nobody and each peer (a softmax over them)")
     ky.add_argument("--pooled-path", action="store_true",
                     help="the heads' output layers also read the pooled key")
+    ky.add_argument("--live-gains", action="store_true",
+                    help="--target gain without --outcomes: MAIN scores each single peer of "
+                         "each degraded receiver (no table; about 6 decodes per receiver)")
     ky.add_argument("--cache", default=None, metavar="FILE.npz",
                     help="keep the fit data (MAIN's features of every frame) here and reuse "
                          "it in later fits of the same MAIN, data, split and pool")

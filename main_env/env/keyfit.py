@@ -1,7 +1,8 @@
 """Fitting the learned keys (``main-env model keys``): a ``KeyNet`` fitted, MAIN fixed, to
-MAIN's exact per-peer gains read from a training-split outcome table (target ``gain``) or
-to the ground-truth coverage, which needs no table and so can use any dataset's training
-split (target ``coverage``).
+MAIN's exact per-peer gains read from a training-split outcome table (target ``gain``; or,
+with ``live_gains``, computed by MAIN for each single peer of each degraded receiver, which
+needs no table), or to the ground-truth coverage, which needs no MAIN run and so can use
+any dataset's training split cheaply (target ``coverage``).
 
 Data: per (episode, timestep) every drone's feature map, clean and per pool variant (MAIN's
 encoder, average-pooled ``pool`` x ``pool`` and held in float16), and per (degraded
@@ -71,13 +72,34 @@ def _loss(pred: torch.Tensor, goal: torch.Tensor, weight: torch.Tensor, kind: st
     return (ce.reshape(w.shape) * w).sum() / w.sum()
 
 
-def key_data(env, pool: int, progress: bool = True) -> dict:
+def _live_gains(env, t: int, configs: list) -> np.ndarray:
+    """MAIN's gains (points, float32 (C, N, P)) at ``t`` of fusing each single peer over
+    the degraded receivers' local outputs, computed live (lag 0, no faults); clean
+    receivers are not scored and get 0 (their asking is what the clean weight and the
+    rank loss's "nobody" teach against)."""
+    from main_env.env.perception import Job, Message
+
+    world, n, cfg = env.world, env.n, env.config
+    gains = np.zeros((len(configs), n, n - 1), np.float32)
+    for c, assignment in enumerate(configs):
+        world.configure(dict(assignment))
+        for a, _ in assignment:
+            own = world.frame_key(a, t)
+            jobs = [Job(own)] + [Job(own, (Message(world.frame_key(b, t), cfg.codec),))
+                                 for b in range(n) if b != a]
+            region = env.score_jobs(jobs)[:, 1]
+            gains[c, a] = (region[1:] - region[0]) * 100
+    return gains
+
+
+def key_data(env, pool: int, progress: bool = True, live_gains: bool = False) -> dict:
     """Everything the fit reads, from ``env``'s split. Returns features float16
     (S, N, V, K, h, w) (S timesteps, V = 1 + pool variants), coverage float32 (S, C, N, P)
     (ground truth: the share of the receiver's degraded cells each peer sees), gains
-    float32 (S, C, N, P) in points (only when ``env`` has an outcome table, else None),
-    the frame index (C, N) of each drone per configuration, the peers (N, P), and the
-    episode of each timestep."""
+    float32 (S, C, N, P) in points (from ``env``'s outcome table; with ``live_gains`` and
+    no table, computed by MAIN for single peers of degraded receivers: ``_live_gains``;
+    else None), the frame index (C, N) of each drone per configuration, the peers (N, P),
+    and the episode of each timestep."""
     table = env.outcomes
     world, n = env.world, env.n
     configs = configurations(env)
@@ -116,6 +138,8 @@ def key_data(env, pool: int, progress: bool = True) -> dict:
                         world.configure(dict(assignment))
                         cov[c] = world.coverage(t, t)
                     cover.append(cov)
+                    if live_gains:
+                        gains.append(_live_gains(env, t, configs))
                 owner.append(i)
                 bar.update(1)
     bar.close()
@@ -127,18 +151,19 @@ def key_data(env, pool: int, progress: bool = True) -> dict:
 CACHE_FORMAT = "main-env-key-data"
 
 
-def key_data_identity(env, pool: int) -> dict:
+def key_data_identity(env, pool: int, live_gains: bool = False) -> dict:
     """What a cached ``key_data`` depends on: MAIN, the recording and split, the frames'
     degradations (the environment's table identity covers them) and the feature pooling;
-    and whether gains were read from an outcome table (any table the environment accepts
-    has this identity, so holds the same gains)."""
+    and where the gains came from: an outcome table (any table the environment accepts has
+    this identity, so holds the same gains), MAIN live, or nowhere."""
     ident = table_identity(env)
     ident.update(format=CACHE_FORMAT, split=env.config.split, pool=int(pool),
-                 gains=env.outcomes is not None)
+                 gains="table" if env.outcomes is not None else "live" if live_gains else None)
     return ident
 
 
-def cached_key_data(env, pool: int, cache: str | os.PathLike, progress: bool = True) -> dict:
+def cached_key_data(env, pool: int, cache: str | os.PathLike, progress: bool = True,
+                    live_gains: bool = False) -> dict:
     """``key_data`` read from ``cache`` (an .npz with a .json identity beside it) when it
     was made for this environment and pool, else computed and written there. A cache made
     for another environment is refused naming the fields, never overwritten; one whose
@@ -147,7 +172,7 @@ def cached_key_data(env, pool: int, cache: str | os.PathLike, progress: bool = T
     if path.suffix != ".npz":
         raise ConfigError(f"key data cache must be an .npz file, got {path}")
     meta = path.with_suffix(".json")
-    want = key_data_identity(env, pool)
+    want = key_data_identity(env, pool, live_gains)
     if meta.exists():
         have = read_json(meta, DatasetError)
         diff = identity_diff(have.get("identity", {}), want)
@@ -163,7 +188,7 @@ def cached_key_data(env, pool: int, cache: str | os.PathLike, progress: bool = T
         if "gains" not in data:
             data["gains"] = None
         return data
-    data = key_data(env, pool, progress)
+    data = key_data(env, pool, progress, live_gains)
     buf = io.BytesIO()
     np.savez(buf, **{k: v for k, v in data.items() if k != "episodes" and v is not None})
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -237,26 +262,29 @@ TARGETS = ("gain", "coverage")
 
 def train_keys(env, cfg: KeyTrainConfig, out: str | os.PathLike, target: str = "gain",
                progress: bool = True, data: dict | None = None,
-               cache: str | os.PathLike | None = None) -> dict:
+               cache: str | os.PathLike | None = None, live_gains: bool = False) -> dict:
     """Fit a KeyNet on ``env``'s split to ``target``: MAIN's gain per peer (needs the
     environment's outcome table; the score is in units of GAIN_SCALE points) or the
     ground-truth coverage (any dataset; the score is the predicted share). Keep the epoch
     whose best-scored peer does best on the held-out episodes (gain, else coverage);
     write ``out``.{safetensors,json}. ``cache``: an .npz where the fit data (MAIN's
     pooled features of every frame: most of a large fit's time) is kept between fits
-    (``cached_key_data``). Returns the record."""
+    (``cached_key_data``). ``live_gains``: target ``gain`` without a table, MAIN scoring
+    each single peer of each degraded receiver (``_live_gains``). Returns the record."""
     if target not in TARGETS:
         raise ConfigError(f"target must be one of {TARGETS}, got {target!r}")
     if cfg.loss not in LOSSES:
         raise ConfigError(f"loss must be one of {LOSSES}, got {cfg.loss!r}")
     started = time.perf_counter()
     if data is None:
-        data = (cached_key_data(env, cfg.pool, cache, progress) if cache is not None
-                else key_data(env, cfg.pool, progress))
+        live = live_gains and env.outcomes is None
+        data = (cached_key_data(env, cfg.pool, cache, progress, live) if cache is not None
+                else key_data(env, cfg.pool, progress, live))
     if target == "gain" and data["gains"] is None:
         raise ConfigError("target 'gain' reads MAIN's gains from an outcome table; make the "
                           "environment with outcomes=TABLE (`main-env env precompute "
-                          "--outcomes --split train`) or train on target 'coverage'")
+                          "--outcomes --split train`), compute single-peer gains live "
+                          "(live_gains=True, --live-gains) or train on target 'coverage'")
     n_eps = len(data["episodes"])
     if not 0 < cfg.val_episodes < n_eps:
         raise ConfigError(f"val_episodes must be in 1..{n_eps - 1} (the split has {n_eps} "
@@ -299,6 +327,7 @@ def train_keys(env, cfg: KeyTrainConfig, out: str | os.PathLike, target: str = "
               "episodes": data["episodes"], "val_episodes": data["episodes"][-cfg.val_episodes:],
               "selected_by": select, "best": best, "history": history,
               "table": str(env.outcomes.root) if env.outcomes is not None else None,
+              "live_gains": bool(live_gains and env.outcomes is None),
               "pool_variants": int(data["features"].shape[2] - 1),
               "seconds": round(time.perf_counter() - started, 1)}
     save_keys(out, net, model_fingerprint(env.model), record)
