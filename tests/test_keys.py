@@ -244,12 +244,17 @@ def test_reward_labels_are_the_best_single_peer_where_asking_pays(tiny):
 
 
 def test_the_fit_data_cache_returns_what_it_stored_and_refuses_another_env(tiny, trained,
-                                                                            tmp_path):
+                                                                            tmp_path,
+                                                                            monkeypatch):
+    import main_env.env.keyfit as keyfit
+
     d, data, _ = trained
     env = sp.parallel_env(data=tiny, split="train", outcomes=str(d / "table"), **CFG)
     cache = tmp_path / "fit.npz"
     first = cached_key_data(env, 4, cache, progress=False)
-    again = cached_key_data(env, 4, cache, progress=False)  # read back, not recomputed
+    with monkeypatch.context() as m:  # read back, not recomputed
+        m.setattr(keyfit, "key_data", lambda *a, **k: pytest.fail("recomputed"))
+        again = cached_key_data(env, 4, cache, progress=False)
     for k, v in data.items():
         if isinstance(v, np.ndarray):
             np.testing.assert_array_equal(again[k], v)

@@ -62,7 +62,9 @@ def test_drone_processes_segment_exactly_as_the_environment(tiny_root, tmp_path,
 
 
 def test_a_killed_drone_makes_peers_time_out_and_fuse_without_it(tiny_root, tmp_path):
-    cfg = SwarmConfig(data=str(tiny_root), steps=3, policy="allcomm", timeout_s=1.0,
+    # The timeout leaves live drones room to answer on loaded cores: at 1 s, with the two
+    # cores shared by other jobs, a live peer's reply was late once in two sessions.
+    cfg = SwarmConfig(data=str(tiny_root), steps=3, policy="allcomm", timeout_s=4.0,
                       kill={3: 1})
     doc = run_swarm(cfg, tmp_path / "swarm")
     codes = [d["exitcode"] for d in doc["per_drone"]]

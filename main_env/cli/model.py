@@ -330,7 +330,7 @@ def add(sub) -> None:
                          "each degraded receiver (no table; about 6 decodes per receiver)")
     ky.add_argument("--cache", default=None, metavar="FILE.npz",
                     help="keep the fit data (MAIN's features of every frame) here and reuse "
-                         "it in later fits of the same MAIN, data, split and pool")
+                         "it in later fits of the same MAIN, data, split, pool and gains")
     ky.add_argument("--seed", type=int, default=0)
     ky.add_argument("--quiet", action="store_true")
     ky.set_defaults(func=_cmd_model_keys)
