@@ -31,6 +31,7 @@ import torch
 from tqdm.auto import tqdm
 
 from main_env.env.outcomes import configurations, table_identity
+from main_env.env.perception import Job, Message
 from main_env.env.precompute import identity_diff, model_fingerprint
 from main_env.errors import ConfigError, DatasetError
 from main_env.files import atomic_write_bytes, atomic_write_json, read_json, sha256_file
@@ -77,8 +78,6 @@ def _live_gains(env, t: int, configs: list) -> np.ndarray:
     the degraded receivers' local outputs, computed live (lag 0, no faults); clean
     receivers are not scored and get 0 (their asking is what the clean weight and the
     rank loss's "nobody" teach against)."""
-    from main_env.env.perception import Job, Message
-
     world, n, cfg = env.world, env.n, env.config
     gains = np.zeros((len(configs), n, n - 1), np.float32)
     for c, assignment in enumerate(configs):

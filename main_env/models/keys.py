@@ -83,7 +83,8 @@ class KeyNet(nn.Module):
     def keys(self, f: torch.Tensor, pooled: bool = False) -> torch.Tensor:
         """Feature maps (B, K, h, w) (already ``pool``-ed with ``pooled``) -> keys float32
         (B, key_dim)."""
-        return self.key_out(self._summary(self.key_head, f.float() if pooled else self.pool(f)))
+        x = f.float() if pooled else self.pool(f)
+        return self.key_out(self._summary(self.key_head, x))
 
     def queries(self, f: torch.Tensor, pooled: bool = False) -> torch.Tensor:
         """Feature maps (B, K, h, w) -> queries float32 (B, key_dim), as ``keys``."""
