@@ -286,3 +286,41 @@ def test_live_gains_are_the_tables_for_degraded_receivers(tiny, trained):
                                rtol=1e-6, atol=1e-9)
     assert not live["gains"][:, ~degraded].any()
     np.testing.assert_array_equal(live["features"], data["features"])
+
+
+def test_a_stopped_fit_data_run_resumes_by_episode(tiny, trained, tmp_path, monkeypatch):
+    import main_env.env.keyfit as keyfit
+
+    d, data, _ = trained
+    env = sp.parallel_env(data=tiny, split="train", outcomes=str(d / "table"), **CFG)
+    assert len(data["episodes"]) >= 2
+    cache = tmp_path / "fit.npz"
+    real, calls = keyfit._episode_data, []
+
+    def stop_after_first(env, ep, *a):
+        if calls:
+            raise KeyboardInterrupt  # the run is stopped in its second episode
+        calls.append(ep.name)
+        return real(env, ep, *a)
+
+    with monkeypatch.context() as m, pytest.raises(KeyboardInterrupt):
+        m.setattr(keyfit, "_episode_data", stop_after_first)
+        cached_key_data(env, 4, cache, progress=False)
+    parts = tmp_path / "fit.parts"
+    assert not cache.exists() and (parts / f"{data['episodes'][0]}.npz").exists()
+    with pytest.raises(ConfigError, match=r"parts .* other \['pool'\]"):
+        cached_key_data(env, 2, cache, progress=False)  # the parts are this pool's
+    redone = []
+
+    def record(env, ep, *a):
+        redone.append(ep.name)
+        return real(env, ep, *a)
+
+    with monkeypatch.context() as m:
+        m.setattr(keyfit, "_episode_data", record)
+        again = cached_key_data(env, 4, cache, progress=False)
+    assert redone == data["episodes"][1:]  # the first episode was read back
+    for k, v in data.items():
+        if isinstance(v, np.ndarray):
+            np.testing.assert_array_equal(again[k], v)
+    assert cache.exists() and not parts.exists()

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import io
 import os
+import shutil
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -91,14 +92,51 @@ def _live_gains(env, t: int, configs: list) -> np.ndarray:
     return gains
 
 
-def key_data(env, pool: int, progress: bool = True, live_gains: bool = False) -> dict:
+def _episode_data(env, ep, configs: list, pool: int, live_gains: bool, bar) -> dict:
+    """``key_data``'s arrays for one episode: features (T, N, V, K, h, w) float16,
+    coverage (T, C, N, P) and gains (T, C, N, P) or None."""
+    world, n, table = env.world, env.n, env.outcomes
+    world.use_episode(ep)
+    arrays = table.episode(ep.name) if table is not None else None
+    rows, scores = ((np.asarray(arrays["rows"]), np.asarray(arrays["scores"]))
+                    if arrays is not None else (None, None))
+    feats, gains, cover = [], [], []
+    with torch.no_grad():
+        for t in range(ep.num_steps):
+            frames = [k for d in range(n) for k in world.pool_keys(t, d)]
+            imgs = torch.from_numpy(np.stack([world.image(k) for k in frames]))
+            f, _ = env.model.infer_encode(imgs.permute(0, 3, 1, 2).contiguous())
+            f = torch.nn.functional.avg_pool2d(f.float(), pool)
+            feats.append(f.half().reshape(n, -1, *f.shape[1:]).numpy())
+            if arrays is not None:
+                region = scores[rows[t, 0], 1]  # (C, N, 2^P)
+                single = region[..., 1 << np.arange(n - 1)]  # (C, N, P)
+                gains.append(((single - region[..., :1]) * 100).astype(np.float32))
+                cover.append(np.asarray(arrays["coverage"][t, 0]))
+            else:
+                cov = np.zeros((len(configs), n, n - 1), np.float32)
+                for c, assignment in enumerate(configs):
+                    world.configure(dict(assignment))
+                    cov[c] = world.coverage(t, t)
+                cover.append(cov)
+                if live_gains:
+                    gains.append(_live_gains(env, t, configs))
+            bar.update(1)
+    return {"features": np.stack(feats), "coverage": np.stack(cover),
+            "gains": np.stack(gains) if gains else None}
+
+
+def key_data(env, pool: int, progress: bool = True, live_gains: bool = False,
+             parts: str | os.PathLike | None = None) -> dict:
     """Everything the fit reads, from ``env``'s split. Returns features float16
     (S, N, V, K, h, w) (S timesteps, V = 1 + pool variants), coverage float32 (S, C, N, P)
     (ground truth: the share of the receiver's degraded cells each peer sees), gains
     float32 (S, C, N, P) in points (from ``env``'s outcome table; with ``live_gains`` and
     no table, computed by MAIN for single peers of degraded receivers: ``_live_gains``;
     else None), the frame index (C, N) of each drone per configuration, the peers (N, P),
-    and the episode of each timestep."""
+    and the episode of each timestep. ``parts``: a folder where each episode's arrays are
+    written as it is done and read back instead of recomputed, so a stopped run resumes by
+    episode (the caller checks that the folder was made for this environment)."""
     table = env.outcomes
     world, n = env.world, env.n
     configs = configurations(env)
@@ -111,40 +149,41 @@ def key_data(env, pool: int, progress: bool = True, live_gains: bool = False) ->
     if not episodes:
         raise ConfigError(f"outcome table {table.root} holds none of the {env.config.split} "
                           f"split's episodes; build it with --split {env.config.split}")
-    feats, gains, cover, owner = [], [], [], []
-    steps = sum(e.num_steps for e in episodes)
+    folder = Path(parts) if parts is not None else None
+    done = {}
+    if folder is not None:
+        for ep in episodes:
+            part = folder / f"{ep.name}.npz"
+            if part.exists():
+                try:
+                    with np.load(part, allow_pickle=False) as z:
+                        done[ep.name] = {k: z[k] for k in z.files}
+                except (OSError, ValueError) as err:
+                    raise DatasetError(f"key data part {part} is unreadable ({err}); delete "
+                                       f"it to recompute that episode") from err
+                done[ep.name].setdefault("gains", None)
+    steps = sum(e.num_steps for e in episodes if e.name not in done)
     bar = tqdm(total=steps, desc="key data", unit="step", disable=not progress)
-    with torch.no_grad():
-        for i, ep in enumerate(episodes):
-            world.use_episode(ep)
-            arrays = table.episode(ep.name) if table is not None else None
-            rows, scores = ((np.asarray(arrays["rows"]), np.asarray(arrays["scores"]))
-                            if arrays is not None else (None, None))
-            for t in range(ep.num_steps):
-                frames = [k for d in range(n) for k in world.pool_keys(t, d)]
-                imgs = torch.from_numpy(np.stack([world.image(k) for k in frames]))
-                f, _ = env.model.infer_encode(imgs.permute(0, 3, 1, 2).contiguous())
-                f = torch.nn.functional.avg_pool2d(f.float(), pool)
-                feats.append(f.half().reshape(n, -1, *f.shape[1:]).numpy())
-                if arrays is not None:
-                    region = scores[rows[t, 0], 1]  # (C, N, 2^P)
-                    single = region[..., 1 << np.arange(n - 1)]  # (C, N, P)
-                    gains.append(((single - region[..., :1]) * 100).astype(np.float32))
-                    cover.append(np.asarray(arrays["coverage"][t, 0]))
-                else:
-                    cov = np.zeros((len(configs), n, n - 1), np.float32)
-                    for c, assignment in enumerate(configs):
-                        world.configure(dict(assignment))
-                        cov[c] = world.coverage(t, t)
-                    cover.append(cov)
-                    if live_gains:
-                        gains.append(_live_gains(env, t, configs))
-                owner.append(i)
-                bar.update(1)
+    per = []
+    for ep in episodes:
+        if ep.name in done:
+            per.append(done[ep.name])
+            continue
+        got = _episode_data(env, ep, configs, pool, live_gains, bar)
+        if folder is not None:
+            buf = io.BytesIO()
+            np.savez(buf, **{k: v for k, v in got.items() if v is not None})
+            atomic_write_bytes(folder / f"{ep.name}.npz", buf.getvalue())
+        per.append(got)
     bar.close()
-    return {"features": np.stack(feats), "gains": np.stack(gains) if gains else None,
-            "coverage": np.stack(cover), "variant": variant, "peers": peers,
-            "episode": np.array(owner), "episodes": [e.name for e in episodes]}
+    has_gains = all(p["gains"] is not None for p in per)
+    return {"features": np.concatenate([p["features"] for p in per]),
+            "gains": np.concatenate([p["gains"] for p in per]) if has_gains else None,
+            "coverage": np.concatenate([p["coverage"] for p in per]), "variant": variant,
+            "peers": peers,
+            "episode": np.concatenate([np.full(len(p["features"]), i)
+                                       for i, p in enumerate(per)]),
+            "episodes": [e.name for e in episodes]}
 
 
 CACHE_FORMAT = "main-env-key-data"
@@ -166,7 +205,9 @@ def cached_key_data(env, pool: int, cache: str | os.PathLike, progress: bool = T
     """``key_data`` read from ``cache`` (an .npz with a .json identity beside it) when it
     was made for this environment and pool, else computed and written there. A cache made
     for another environment is refused naming the fields, never overwritten; one whose
-    bytes do not match their recorded sha256 is refused too."""
+    bytes do not match their recorded sha256 is refused too. While it is computed, each
+    finished episode is kept in ``<stem>.parts/`` beside it, so a stopped run resumes by
+    episode; the folder is removed once the cache is written."""
     path = Path(cache)
     if path.suffix != ".npz":
         raise ConfigError(f"key data cache must be an .npz file, got {path}")
@@ -187,13 +228,25 @@ def cached_key_data(env, pool: int, cache: str | os.PathLike, progress: bool = T
         if "gains" not in data:
             data["gains"] = None
         return data
-    data = key_data(env, pool, progress, live_gains)
+    parts = path.with_name(path.stem + ".parts")
+    parts_meta = parts / "identity.json"
+    if parts_meta.exists():
+        diff = identity_diff(read_json(parts_meta, DatasetError).get("identity", {}), want)
+        if diff:
+            raise ConfigError(f"key data parts {parts} (a stopped fit's finished episodes) "
+                              f"were made with other {diff}; choose another cache file or "
+                              f"delete {parts}")
+    else:
+        parts.mkdir(parents=True, exist_ok=True)
+        atomic_write_json(parts_meta, {"identity": want})
+    data = key_data(env, pool, progress, live_gains, parts=parts)
     buf = io.BytesIO()
     np.savez(buf, **{k: v for k, v in data.items() if k != "episodes" and v is not None})
     path.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_bytes(path, buf.getvalue())
     atomic_write_json(meta, {"identity": want, "episodes": data["episodes"],
                              "sha256": sha256_file(path)})
+    shutil.rmtree(parts)
     return data
 
 
