@@ -12,7 +12,10 @@ its reward now and nothing later (the episode is a recording), so the default di
 is 0: the value is the expected reward of the current view. The run ends with the metrics
 of ``main-env policy eval`` on the test split (gain over the local output on degraded
 drones, with its standard error; megabytes and links per agent-step; who accuracy; the
-clean-ask rate) and writes them, the weights and the flags to ``--out``.
+clean-ask rate) and writes them, the weights and the flags to ``--out``. With
+``--select-split val`` the policy is scored on that held-out split every
+``--select-every`` updates and the best-scoring update is the one evaluated and written
+(at table speed PPO can fit a small training split; the demo preset's has 3 episodes).
 """
 
 from __future__ import annotations
@@ -61,6 +64,9 @@ class Args:
     key_model: str | None = None  # with key_source learned (default: the shipped one)
     hidden: int = 64
     eval_episodes: int = 8  # per copy, on the test split
+    select_split: str | None = None  # e.g. val: keep the update that scores best there
+    select_every: int = 10  # updates between held-out scores (and after the last)
+    select_episodes: int = 2  # per copy, on the select split
     threads: int = 2
     tensorboard: bool = True
 
@@ -125,20 +131,23 @@ def to_torch(obs: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
     return out
 
 
-def evaluate(agent: Agent, args: Args, copies: int) -> dict:
+def evaluate(agent: Agent, args: Args, copies: int, split: str | None = None,
+             episodes: int | None = None) -> dict:
     """``policy eval``'s metrics of the deterministic policy (ask where p > 0.5) on the
-    evaluation split: ``eval_episodes`` whole episodes per copy."""
-    env = BatchedSwarm(copies, seed=10_000 + args.seed, split=args.eval_split,
+    evaluation split (or ``split``): ``eval_episodes`` (or ``episodes``) whole episodes per
+    copy, with the mean reward per agent-step (what PPO maximises)."""
+    env = BatchedSwarm(copies, seed=10_000 + args.seed, split=split or args.eval_split,
                        random_start=False,
                        **env_config(args))
     obs = env.reset()
-    gains, rx, links, who, clean_ask, all_miou = [], [], [], [], [], []
+    gains, rx, links, who, clean_ask, all_miou, reward = [], [], [], [], [], [], []
     finished = np.zeros(copies, int)
-    while finished.min() < args.eval_episodes:
+    while finished.min() < (episodes or args.eval_episodes):
         with torch.no_grad():
             logits, _ = agent(to_torch(obs))
         act = (logits > 0).numpy().astype(np.int64).reshape(copies, env.n, env.n - 1)
-        obs, _, _, _, info = env.step(act)
+        obs, rew, _, _, info = env.step(act)
+        reward += list(rew.ravel())
         deg = info["degraded"]
         gains += list(100 * (info["miou_degraded_region"][deg]
                              - info["miou_degraded_region_local"][deg]))
@@ -154,6 +163,7 @@ def evaluate(agent: Agent, args: Args, copies: int) -> dict:
     return {"gain_degraded": float(g.mean()), "gain_degraded_se": float(g.std(ddof=1)
                                                                         / np.sqrt(len(g))),
             "degraded_agent_steps": len(g), "miou_all": float(np.mean(all_miou)),
+            "reward_per_agent_step": float(np.mean(reward)),
             "mb_per_agent_step": float(np.mean(rx) / 1e6),
             "links_per_agent_step": float(np.mean(links)),
             "who_accuracy": 100 * float(np.mean(who)) if who else float("nan"),
@@ -198,6 +208,7 @@ def main(args: Args) -> dict:
     values = torch.zeros((args.num_steps, slots))
     start = time.time()
     step = 0
+    best, history = None, []  # held-out selection: (score, update, step, weights)
     for update in range(1, updates + 1):
         if args.anneal_lr:
             optimizer.param_groups[0]["lr"] = args.lr * (1.0 - (update - 1.0) / updates)
@@ -264,8 +275,26 @@ def main(args: Args) -> dict:
         print(f"update {update}/{updates}  agent-steps {step}  reward "
               f"{rewards.mean().item():+.4f}  asks {actions.sum(-1).mean().item():.2f}  "
               f"{sps:.0f} agent-steps/s", flush=True)
+        if args.select_split and (update % args.select_every == 0 or update == updates):
+            held = evaluate(agent, args, min(args.copies, 8), args.select_split,
+                            args.select_episodes)
+            history.append({"update": update, "agent_steps": step, **held})
+            if writer is not None:
+                writer.add_scalar(f"{args.select_split}/reward",
+                                  held["reward_per_agent_step"], step)
+            if best is None or held["reward_per_agent_step"] > best[0]:
+                best = (held["reward_per_agent_step"], update, step,
+                        {k: v.clone() for k, v in agent.state_dict().items()})
+            print(f"  {args.select_split}: reward {held['reward_per_agent_step']:+.4f}  "
+                  f"gain {held['gain_degraded']:+.2f}  (best at update {best[1]})",
+                  flush=True)
 
+    if best is not None:  # the update that did best on the held-out split
+        agent.load_state_dict(best[3])
     metrics = evaluate(agent, args, min(args.copies, 8))
+    if best is not None:
+        metrics.update(selected_update=best[1], selected_agent_steps=best[2],
+                       selection=history)
     metrics.update(agent_steps=step, seconds=time.time() - start,
                    agent_steps_per_second=step / (time.time() - start),
                    table_lookups=env.lookups, live_steps=env.live_steps)
@@ -276,7 +305,8 @@ def main(args: Args) -> dict:
     (out / "metrics.json").write_text(json.dumps(metrics, indent=1) + "\n")
     if writer is not None:
         for k, v in metrics.items():
-            writer.add_scalar(f"eval/{k}", v, step)
+            if isinstance(v, (int, float)):
+                writer.add_scalar(f"eval/{k}", v, step)
         writer.close()
     print(json.dumps(metrics, indent=1))
     return metrics

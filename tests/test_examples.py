@@ -72,13 +72,18 @@ def test_single_file_ppo_trains_on_an_outcome_table(tiny_root, tmp_path):
 
     env = {"num_drones": 3, "degradation_pool": 2}
     build_outcomes(tmp_path / "table", sp.parallel_env(data=str(tiny_root), **env),
-                   splits=("train", "test"), progress=False)
+                   splits=("train", "val", "test"), progress=False)
     text = _run("ppo_who2ask.py", "--data", tiny_root, "--outcomes", tmp_path / "table",
                 "--num-drones", 3, "--degradation-pool", 2, "--copies", 2, "--num-steps", 6,
                 "--total-steps", 72, "--eval-episodes", 1, "--out", tmp_path / "run",
+                "--select-split", "val", "--select-every", 1, "--select-episodes", 1,
                 cwd=tmp_path)
     assert "update 2/2" in text
     metrics = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    # held-out selection: scored after each update, the best one kept and evaluated
+    scores = [h["reward_per_agent_step"] for h in metrics["selection"]]
+    assert [h["update"] for h in metrics["selection"]] == [1, 2]
+    assert metrics["selected_update"] == 1 + int(np.argmax(scores))
     assert metrics["live_steps"] == 0 and metrics["table_lookups"] == 12
     # evaluation: 2 copies x one 6-step test episode, one degraded drone each
     assert metrics["agent_steps"] == 72 and metrics["degraded_agent_steps"] == 2 * 6

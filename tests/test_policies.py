@@ -161,6 +161,32 @@ def test_ppo_trains_saves_and_loads_safely(cfg, tmp_path, monkeypatch):
         load_policy(out, env)
 
 
+def test_ppo_keeps_the_checkpoint_best_on_the_held_out_split(cfg, tmp_path):
+    from main_env.policies.sb3 import load_policy
+    from main_env.policies.train import PPOConfig, _score_checkpoint, train_ppo
+
+    small = {k: v for k, v in cfg.items() if k != "split"}
+    pc = PPOConfig(timesteps=144, copies=2, n_steps=8, batch_size=48, n_epochs=1,
+                   save_every=48, lr=3e-2, env={**small, "split": "train", "max_cycles": 4},
+                   select_split="val", select_seeds=2, select_episodes=1)
+    out = train_ppo(pc, tmp_path / "run", progress=False)
+    sel = json.loads((out / "selection.json").read_text())
+    steps = [h["timesteps"] for h in sel["history"]]
+    assert steps == sorted(steps) and len(steps) == 3  # one score per checkpoint
+    assert sel["best"] == max(sel["history"], key=lambda h: h["reward"])
+    val = sp.parallel_env(**{**small, "split": "val", "max_cycles": 4})
+    _, meta = load_policy(out / "best", val)
+    assert meta["timesteps"] == sel["best"]["timesteps"]
+    again = _score_checkpoint(pc, out / "best", val)  # the kept weights are the scored ones
+    assert again["reward"] == pytest.approx(sel["best"]["reward"], abs=1e-12)
+    train_ppo(PPOConfig(**{**pc.__dict__, "timesteps": 192}), out, progress=False)
+    assert len(json.loads((out / "selection.json").read_text())["history"]) == 4  # resumed
+    with pytest.raises(CheckpointError, match="select_seeds"):
+        train_ppo(PPOConfig(**{**pc.__dict__, "select_seeds": 3}), out, progress=False)
+    with pytest.raises(ConfigError, match="training split"):
+        PPOConfig(**{**pc.__dict__, "select_split": "train"})
+
+
 def test_supersuit_route_works_with_sb3(cfg):
     import supersuit as ss
     from stable_baselines3 import PPO

@@ -1,5 +1,6 @@
 """The policy re-fit pipeline (scripts/refit_policies.sh) at a tiny size: tables, the
-handshake fit, PPO and the evaluation all run, and every evaluated step is a lookup."""
+handshake fit, PPO with held-out checkpoint selection and the evaluation all run, and
+every evaluated step is a lookup."""
 
 from __future__ import annotations
 
@@ -22,21 +23,26 @@ def test_refit_pipeline_runs_on_its_tables(tmp_path):
     out = tmp_path / "refit"
     doc = json.loads((out / "eval" / "results.json").read_text())
     names = [r["policy"] for r in doc["rows"]]
-    assert names == ["nocomm", "oracle", f"handshake:{out}/handshake", f"ppo:{out}/ppo"]
+    assert names == ["nocomm", "oracle", f"handshake:{out}/handshake", f"ppo:{out}/ppo/best"]
     assert all(r["table_hits"] > 0 and r["table_misses"] == 0 for r in doc["rows"])
-    ppo = json.loads((out / "ppo" / "policy.json").read_text())
+    ppo = json.loads((out / "ppo" / "best" / "policy.json").read_text())
     assert ppo["image_pool"] == 4 and ppo["train_config"]["env"]["outcomes"]
+    # the evaluated (and shipped) PPO is the checkpoint best on the val split
+    sel = json.loads((out / "ppo" / "selection.json").read_text())
+    assert sel["split"] == "val" and len(sel["history"]) >= 1
+    assert ppo["timesteps"] == sel["best"]["timesteps"]
     assert (out / "handshake" / "handshake.safetensors").exists()
     assert "all done" in (out / "refit.log").read_text()
     # Shipped as the package ships them: same weights, JSON naming no absolute path.
     for folder, stem in (("handshake-lite", "handshake"), ("ppo-lite", "policy")):
-        src = out / ("handshake" if stem == "handshake" else "ppo")
+        src = out / ("handshake" if stem == "handshake" else "ppo/best")
         dst = tmp_path / "weights" / folder
         assert (dst / f"{stem}.safetensors").read_bytes() == (
             src / f"{stem}.safetensors").read_bytes()
         text = (dst / f"{stem}.json").read_text()
         assert '"/' not in text
-    assert '"/' in (out / "ppo" / "policy.json").read_text()  # (its table's path, made relative)
+    # (its table's path, made relative when shipped)
+    assert '"/' in (out / "ppo" / "best" / "policy.json").read_text()
     # Rerun: the table is complete, so no episode is rebuilt.
     again = subprocess.run(["bash", str(ROOT / "scripts" / "refit_policies.sh")], env=env,
                            capture_output=True, text=True, timeout=900)

@@ -34,6 +34,13 @@ def _cmd_policy_train(args: argparse.Namespace) -> int:
     if args.labels is not None:
         raise ConfigError("--labels: a handshake option, not used by --algo ppo")
     tune = {k: getattr(args, k) for k in ("gamma", "ent_coef") if getattr(args, k) is not None}
+    if args.select_split is not None:
+        tune.update(select_split=args.select_split, select_seeds=args.select_seeds,
+                    select_episodes=args.select_episodes,
+                    select_outcomes=str(Path(args.select_outcomes).resolve())
+                    if args.select_outcomes else None)
+    elif args.select_outcomes is not None:
+        raise ConfigError("--select-outcomes: give the held-out split with --select-split")
     if args.prior is not None:
         from main_env.policies.registry import shipped
 
@@ -49,6 +56,14 @@ def _cmd_policy_train(args: argparse.Namespace) -> int:
     out = train_ppo(cfg, args.out, progress=not args.quiet, tensorboard=args.tensorboard,
                     max_seconds=args.max_minutes * 60 if args.max_minutes else None)
     print(f"wrote {out / 'policy.safetensors'} (use it as ppo:{out})")
+    if args.select_split is not None:
+        import json
+
+        best = json.loads((out / "selection.json").read_text())["best"]
+        print(f"best on the {args.select_split} split: {out / 'best'} (use it as "
+              f"ppo:{out / 'best'}), at {best['timesteps']} agent-steps, reward "
+              f"{best['reward']:+.4f} per agent-step, degraded gain "
+              f"{best['gain_degraded']:+.2f} points")
     return 0
 
 
@@ -123,6 +138,16 @@ def add(sub) -> None:
     pt.add_argument("--prior", default=None, metavar="DIR",
                     help="ppo: a handshake scorer (its folder, or 'handshake' for the shipped "
                          "one) whose frozen per-peer scores join the policy's features")
+    pt.add_argument("--select-split", default=None, choices=["val", "test"],
+                    help="ppo: score every checkpoint on this held-out split and keep the "
+                         "best (by mean reward per agent-step) in OUT/best")
+    pt.add_argument("--select-outcomes", default=None, metavar="DIR",
+                    help="ppo: the outcome table the held-out split is scored through "
+                         "(default: --outcomes; it must hold that split)")
+    pt.add_argument("--select-seeds", type=int, default=16,
+                    help="ppo: seeds per checkpoint score (default %(default)s)")
+    pt.add_argument("--select-episodes", type=int, default=2,
+                    help="ppo: episodes per seed (default %(default)s)")
     env_args(pt)
     pt.set_defaults(func=_cmd_policy_train)
 

@@ -34,13 +34,15 @@ METRICS = ("miou_degraded", "gain_degraded", "miou_all", "mb_per_agent_step",
 def run_episodes(policy, env, episodes: int, seed: int) -> dict:
     """One seed: ``episodes`` episodes of ``policy`` on ``env``; the metrics above."""
     sums = {"deg": [], "deg_local": [], "all": [], "rx": [], "links": [], "who": [],
-            "clean_ask": [], "run": []}
+            "clean_ask": [], "run": [], "reward": []}
     for e in range(episodes):
         obs, infos = env.reset(seed=seed * 1000 + e)
         reset_policy(policy, env, seed=seed * 1000 + e)
         while env.agents:
             bits = policy_actions(policy, obs, infos)
-            obs, _, _, _, infos = env.step({a: to_env_action(env, b) for a, b in bits.items()})
+            obs, rewards, _, _, infos = env.step({a: to_env_action(env, b)
+                                                  for a, b in bits.items()})
+            sums["reward"].extend(rewards.values())
             for info in infos.values():
                 sums["all"].append(info["miou"])
                 sums["rx"].append(info["bytes_received"])
@@ -66,6 +68,7 @@ def run_episodes(policy, env, episodes: int, seed: int) -> dict:
             "who_accuracy": 100 * mean(sums["who"]),
             "clean_ask_rate": 100 * mean(sums["clean_ask"]),
             "agent_steps": len(sums["all"]),
+            "reward_per_agent_step": mean(sums["reward"]),  # what PPO maximises
             # per degraded agent-step, for standard errors pooled over seeds
             "gain_values": gains, "miou_degraded_values": 100 * np.asarray(sums["deg"], float),
             "run_values": np.asarray(sums["run"], int)}

@@ -2,7 +2,9 @@
 
 Reads top to bottom: the config, the vectorised environment (``SwarmVecEnv``: ``copies``
 environments x N drones as one VecEnv), the loop in chunks of ``save_every`` timesteps
-with a checkpoint after each. ``OUT/ppo.zip`` is SB3's own resumable format (it holds
+with a checkpoint after each (and, with ``select_split``, its score on that held-out split,
+the best kept in ``OUT/best``: table-speed PPO fits a small training split, so the last
+checkpoint need not be the best one). ``OUT/ppo.zip`` is SB3's own resumable format (it holds
 pickled objects: only ever load your own runs); ``OUT/policy.safetensors`` + ``.json``
 is the safe export that evaluation, the demo and the shipped weights use.
 """
@@ -14,6 +16,8 @@ import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+
+import numpy as np
 
 from main_env.config import config_to_dict
 from main_env.errors import CheckpointError, ConfigError
@@ -36,12 +40,27 @@ class PPOConfig:
     prior: str | None = None  # a handshake scorer's folder: frozen who-scores as features
     image_pool: int = 4  # the policy sees images pooled 4 x 4 (32 x 32), pooled once
     env: dict = field(default_factory=dict)  # swarm_perception_v0 config
+    # Held-out checkpoint selection: after each checkpoint the policy is run on this split
+    # (deterministic, seeds 0..select_seeds-1, select_episodes each; through
+    # select_outcomes, else the training env's table) and the best by mean reward per
+    # agent-step is kept in OUT/best. None: no selection (OUT holds the last checkpoint).
+    select_split: str | None = None
+    select_outcomes: str | None = None
+    select_seeds: int = 16
+    select_episodes: int = 2
 
     def __post_init__(self) -> None:
         if self.timesteps < 1 or self.copies < 1 or self.n_steps < 2:
             raise ConfigError("timesteps, copies must be >= 1 and n_steps >= 2")
         if self.image_pool < 1:
             raise ConfigError(f"image_pool must be >= 1, got {self.image_pool}")
+        if self.select_split is not None and self.select_split == self.env.get("split",
+                                                                              "train"):
+            raise ConfigError(f"select_split {self.select_split!r} is the training split; "
+                              f"select on a held-out one (val)")
+        if self.select_seeds < 1 or self.select_episodes < 1:
+            raise ConfigError(f"select_seeds and select_episodes must be >= 1, got "
+                              f"{self.select_seeds} and {self.select_episodes}")
         if not 0.0 <= self.gamma <= 1.0 or not self.ent_coef >= 0:
             raise ConfigError(f"gamma must be in [0, 1] and ent_coef >= 0, got gamma="
                               f"{self.gamma}, ent_coef={self.ent_coef}")
@@ -88,7 +107,48 @@ def _identity(cfg: PPOConfig) -> dict:
         doc.pop("prior", None)
     if doc.get("image_pool") == 1:  # likewise runs from before pooled images
         doc.pop("image_pool")
+    if doc.get("select_split") is None:  # and runs from before held-out selection
+        for k in ("select_split", "select_outcomes", "select_seeds", "select_episodes"):
+            doc.pop(k, None)
     return doc
+
+
+def _selection_env(cfg: PPOConfig):
+    """The held-out environment checkpoints are scored on; refuses a table that lacks
+    the split (every step would run MAIN live)."""
+    from main_env import swarm_perception_v0
+
+    env_cfg = {**cfg.env, "split": cfg.select_split}
+    if cfg.select_outcomes is not None:
+        env_cfg["outcomes"] = cfg.select_outcomes
+    env = swarm_perception_v0.parallel_env(**env_cfg)
+    table = env.outcomes
+    if table is not None:
+        lacking = [e.name for e in env.world.episodes if table.episode(e.name) is None]
+        if lacking:
+            env.close()
+            raise ConfigError(f"outcome table {table.root} lacks the {cfg.select_split} "
+                              f"split's episodes {lacking}; build them with `main-env env "
+                              f"precompute --outcomes --split {cfg.select_split} --out "
+                              f"{table.root}` (same options) or pass select_outcomes")
+    return env
+
+
+def _score_checkpoint(cfg: PPOConfig, out: Path, env) -> dict:
+    """The checkpoint in ``out`` on the held-out split: mean reward per agent-step (what
+    PPO maximises, the selection score) and the degraded drones' gain, over seeds."""
+    from main_env.policies.evaluate import run_episodes
+    from main_env.policies.sb3 import PPOPolicy
+
+    policy = PPOPolicy(out)
+    runs = [run_episodes(policy, env, cfg.select_episodes, s) for s in range(cfg.select_seeds)]
+    reward = np.array([r["reward_per_agent_step"] for r in runs])
+    return {"reward": float(reward.mean()),
+            "reward_se": float(reward.std(ddof=1) / np.sqrt(len(reward)))
+            if len(reward) > 1 else None,
+            "gain_degraded": float(np.nanmean([r["gain_degraded"] for r in runs])),
+            "links_per_agent_step": float(np.mean([r["links_per_agent_step"] for r in runs])),
+            "clean_ask_rate": float(np.nanmean([r["clean_ask_rate"] for r in runs]))}
 
 
 def train_ppo(cfg: PPOConfig, out: str | os.PathLike, progress: bool = True,
@@ -109,6 +169,10 @@ def train_ppo(cfg: PPOConfig, out: str | os.PathLike, progress: bool = True,
             diff = sorted(k for k in set(have) | set(want) if have.get(k) != want.get(k))
             raise CheckpointError(f"{out} holds a run with another config (differs in "
                                   f"{', '.join(diff)}); choose another --out or delete it")
+    select_env = _selection_env(cfg) if cfg.select_split is not None else None
+    selection_doc = out / "selection.json"
+    selection = (json.loads(selection_doc.read_text()) if select_env is not None
+                 and selection_doc.exists() else {"history": [], "best": None})
     venv = SwarmVecEnv(cfg.env, copies=cfg.copies, seed=cfg.seed, image_pool=cfg.image_pool)
     prior_hidden = 0
     if cfg.prior is not None:
@@ -151,6 +215,19 @@ def train_ppo(cfg: PPOConfig, out: str | os.PathLike, progress: bool = True,
         save_policy(out, model, venv.envs[0], {"timesteps": int(model.num_timesteps),
                                                "train_config": _doc(cfg)},
                     image_pool=cfg.image_pool)
+        if select_env is not None:
+            score = {"timesteps": int(model.num_timesteps),
+                     **_score_checkpoint(cfg, out, select_env)}
+            selection["history"].append(score)
+            if selection["best"] is None or score["reward"] > selection["best"]["reward"]:
+                selection["best"] = score
+                save_policy(out / "best", model, venv.envs[0],
+                            {"timesteps": int(model.num_timesteps), "train_config": _doc(cfg),
+                             "selected_on": {k: score[k] for k in score}},
+                            image_pool=cfg.image_pool)
+            atomic_write_json(selection_doc, {"split": cfg.select_split,
+                                              "seeds": cfg.select_seeds,
+                                              "episodes": cfg.select_episodes, **selection})
         atomic_write_json(run_doc, {"identity": _identity(cfg),
                                     "timesteps": int(model.num_timesteps),
                                     "resumed_from": resumed_from,
@@ -159,6 +236,8 @@ def train_ppo(cfg: PPOConfig, out: str | os.PathLike, progress: bool = True,
             break
     bar.bar.close()
     venv.close()
+    if select_env is not None:
+        select_env.close()
     return out
 
 
