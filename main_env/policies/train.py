@@ -54,8 +54,7 @@ class PPOConfig:
             raise ConfigError("timesteps, copies must be >= 1 and n_steps >= 2")
         if self.image_pool < 1:
             raise ConfigError(f"image_pool must be >= 1, got {self.image_pool}")
-        if self.select_split is not None and self.select_split == self.env.get("split",
-                                                                              "train"):
+        if self.select_split is not None and self.select_split == self.env.get("split", "train"):
             raise ConfigError(f"select_split {self.select_split!r} is the training split; "
                               f"select on a held-out one (val)")
         if self.select_seeds < 1 or self.select_episodes < 1:
@@ -223,7 +222,7 @@ def train_ppo(cfg: PPOConfig, out: str | os.PathLike, progress: bool = True,
                 selection["best"] = score
                 save_policy(out / "best", model, venv.envs[0],
                             {"timesteps": int(model.num_timesteps), "train_config": _doc(cfg),
-                             "selected_on": {k: score[k] for k in score}},
+                             "selected_on": dict(score)},
                             image_pool=cfg.image_pool)
             atomic_write_json(selection_doc, {"split": cfg.select_split,
                                               "seeds": cfg.select_seeds,
