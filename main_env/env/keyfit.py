@@ -156,8 +156,7 @@ def key_data(env, pool: int, progress: bool = True, live_gains: bool = False,
             part = folder / f"{ep.name}.npz"
             if part.exists():
                 try:
-                    with np.load(part, allow_pickle=False) as z:
-                        done[ep.name] = {k: z[k] for k in z.files}
+                    done[ep.name] = _read_npz(part)
                 except (OSError, ValueError) as err:
                     raise DatasetError(f"key data part {part} is unreadable ({err}); delete "
                                        f"it to recompute that episode") from err
@@ -171,9 +170,7 @@ def key_data(env, pool: int, progress: bool = True, live_gains: bool = False,
             continue
         got = _episode_data(env, ep, configs, pool, live_gains, bar)
         if folder is not None:
-            buf = io.BytesIO()
-            np.savez(buf, **{k: v for k, v in got.items() if v is not None})
-            atomic_write_bytes(folder / f"{ep.name}.npz", buf.getvalue())
+            _write_npz(folder / f"{ep.name}.npz", got)
         per.append(got)
     bar.close()
     has_gains = all(p["gains"] is not None for p in per)
@@ -187,6 +184,18 @@ def key_data(env, pool: int, progress: bool = True, live_gains: bool = False,
 
 
 CACHE_FORMAT = "main-env-key-data"
+
+
+def _write_npz(path: Path, arrays: dict) -> None:
+    """``arrays`` (None values left out) as one .npz, written atomically."""
+    buf = io.BytesIO()
+    np.savez(buf, **{k: v for k, v in arrays.items() if v is not None})
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def _read_npz(path: Path) -> dict:
+    with np.load(path, allow_pickle=False) as z:
+        return {k: z[k] for k in z.files}
 
 
 def key_data_identity(env, pool: int, live_gains: bool = False) -> dict:
@@ -222,8 +231,7 @@ def cached_key_data(env, pool: int, cache: str | os.PathLike, progress: bool = T
         if not path.exists() or sha256_file(path) != have["sha256"]:
             raise DatasetError(f"key data cache {path} is missing or does not match its "
                                f"recorded sha256 {have['sha256']}; delete {meta} to rebuild it")
-        with np.load(path, allow_pickle=False) as z:
-            data = {k: z[k] for k in z.files}
+        data = _read_npz(path)
         data["episodes"] = list(have["episodes"])
         if "gains" not in data:
             data["gains"] = None
@@ -240,10 +248,8 @@ def cached_key_data(env, pool: int, cache: str | os.PathLike, progress: bool = T
         parts.mkdir(parents=True, exist_ok=True)
         atomic_write_json(parts_meta, {"identity": want})
     data = key_data(env, pool, progress, live_gains, parts=parts)
-    buf = io.BytesIO()
-    np.savez(buf, **{k: v for k, v in data.items() if k != "episodes" and v is not None})
     path.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_bytes(path, buf.getvalue())
+    _write_npz(path, {k: v for k, v in data.items() if k != "episodes"})
     atomic_write_json(meta, {"identity": want, "episodes": data["episodes"],
                              "sha256": sha256_file(path)})
     shutil.rmtree(parts)
