@@ -79,6 +79,43 @@ def test_what_the_table_lacks_runs_live_and_is_counted(tiny, table):
         sp.parallel_env(data=tiny, **TABLE_CFG), seed=5, episodes=1))
 
 
+def test_a_table_of_first_steps_answers_short_windows_and_training_refuses_more(
+        tiny, tmp_path):
+    from main_env.policies.train import check_covered
+
+    root = tmp_path / "first"
+    env = sp.parallel_env(data=tiny, **TABLE_CFG)
+    counts = build_outcomes(root, env, splits=("test",), progress=False, max_steps=2)
+    assert counts["outcomes"] == (2 * 2 - 1) * 6 * 3 * 4  # two steps, the first one lag
+    short = dict(TABLE_CFG, max_cycles=2, random_start=False)
+    looked = sp.parallel_env(data=tiny, **short, outcomes=str(root))
+    assert same(rollout(sp.parallel_env(data=tiny, **short), seed=3, episodes=2),
+                rollout(looked, seed=3, episodes=2))
+    assert looked.outcomes.misses == 0 and looked.outcomes.hits > 0
+    check_covered(looked, "the test split")  # every step it can take is looked up
+    name = looked.world.episodes[0].name
+    steps = looked.world.episodes[0].num_steps
+    # a longer window, or a short one that may start anywhere in the recording
+    for wider, reach in (({"max_cycles": 3, "random_start": False}, 3),
+                         ({"max_cycles": 2}, steps)):
+        env = sp.parallel_env(data=tiny, **dict(TABLE_CFG, **wider), outcomes=str(root))
+        assert env.outcomes.uncovered(env) == [
+            f"{name} (holds 2 of the {reach} steps its windows reach)"]
+        with pytest.raises(ConfigError, match=r"cannot answer every step of the test split.*"
+                                              r"max_cycles <= its steps"):
+            check_covered(env, "the test split")
+    again = build_outcomes(root, sp.parallel_env(data=tiny, **TABLE_CFG), splits=("test",),
+                           progress=False, max_steps=1)
+    assert again["episodes_skipped"] == 1  # it holds more than asked
+    whole = build_outcomes(root, sp.parallel_env(data=tiny, **TABLE_CFG), splits=("test",),
+                           progress=False)
+    assert whole["episodes_written"] == 1  # rebuilt whole
+    env = sp.parallel_env(data=tiny, **TABLE_CFG, outcomes=str(root))
+    assert env.outcomes.uncovered(env) == []
+    with pytest.raises(ConfigError, match="max_steps must be a positive integer"):
+        build_outcomes(tmp_path / "t", env, progress=False, max_steps=0)
+
+
 def test_a_table_for_another_config_or_a_damaged_one_is_refused(tiny, table, tmp_path):
     root, _ = table
     with pytest.raises(ConfigError, match=r"other \['codec'\]"):

@@ -79,4 +79,6 @@ def _env_config(args: argparse.Namespace) -> dict:
         value = getattr(args, key, None)
         if value is not None:
             cfg[key] = value
+    if getattr(args, "fixed_start", False):
+        cfg["random_start"] = False
     return cfg

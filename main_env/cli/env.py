@@ -43,6 +43,7 @@ def _cmd_env_render(args: argparse.Namespace) -> int:
 
 def _cmd_env_precompute(args: argparse.Namespace) -> int:
     from main_env.env.precompute import precompute
+    from main_env.errors import ConfigError
 
     extra = {"degradation_pool": args.pool, "codec": args.codec}
     if args.num_drones is not None:
@@ -54,19 +55,23 @@ def _cmd_env_precompute(args: argparse.Namespace) -> int:
         extra.update(latency_steps=args.latency_steps, degraded_agents=args.degraded_agents)
         if args.precomputed:
             extra["precomputed"] = args.precomputed
+    if args.max_steps is not None and not args.outcomes:
+        raise ConfigError("--max-steps: an outcome-table option (give --outcomes)")
     env = _env_from_args(args, **extra)
     splits = tuple(args.split.split(",")) if args.split else None
     if args.outcomes:
         from main_env.env.outcomes import build_outcomes
 
         counts = build_outcomes(args.out, env, splits=splits, progress=not args.quiet,
-                                scores_from=args.scores_from)
+                                scores_from=args.scores_from, max_steps=args.max_steps)
         print(f"{args.out}: {counts['episodes_written']} episodes written, "
               f"{counts['episodes_skipped']} already there, {counts['outcomes']} outcomes "
               f"from {counts['segmentations']} segmentations; use it with "
               f"parallel_env(outcomes={str(args.out)!r}, degradation_pool={args.pool}, "
               f"codec={args.codec!r}, degraded_agents={args.degraded_agents}, "
-              f"latency_steps={args.latency_steps}, ...)")
+              f"latency_steps={args.latency_steps}"
+              + (f", max_cycles={args.max_steps}, random_start=False" if args.max_steps else "")
+              + ", ...)")
         return 0
     counts = precompute(args.out, env, splits=splits, progress=not args.quiet)
     print(f"{args.out}: {counts['episodes_written']} episodes written, "
@@ -118,5 +123,9 @@ def add(sub) -> None:
     pc.add_argument("--scores-from", default=None, metavar="TABLE",
                     help="--outcomes: copy the scores from TABLE (the same config with other "
                          "keys) and compute only the keys: a learned-key table in seconds")
+    pc.add_argument("--max-steps", type=int, default=None, metavar="M",
+                    help="--outcomes: only each episode's first M timesteps (for "
+                         "environments with max_cycles <= M and random_start=False: short "
+                         "windows of many cities for the cost of a few whole episodes)")
     pc.add_argument("--quiet", action="store_true")
     pc.set_defaults(func=_cmd_env_precompute)

@@ -100,8 +100,12 @@ def add(sub) -> None:
                        help="an alignment store from `main-env env precompute`")
         q.add_argument("--outcomes", default=None, metavar="DIR",
                        help="an outcome table from `main-env env precompute --outcomes`: "
-                            "steps are lookups (what it lacks runs live, counted)")
+                            "steps are lookups (in eval what it lacks runs live, counted; "
+                            "train refuses a table that cannot answer every step)")
         q.add_argument("--max-cycles", type=int, default=None)
+        q.add_argument("--fixed-start", action="store_true",
+                       help="every episode window starts at the recording's first step "
+                            "(random_start=False; what a table of first steps needs)")
         q.add_argument("--pool", dest="degradation_pool", type=int, default=None,
                        help="degradation_pool (must match a --precomputed store's)")
         q.add_argument("--key-grid", dest="key_grid", type=int, default=None,

@@ -187,17 +187,24 @@ def _source_scores(src: Path, name: str) -> dict:
 
 def build_outcomes(root: str | os.PathLike, env, splits: tuple[str, ...] | None = None,
                    batch: int = 64, progress: bool = True,
-                   scores_from: str | os.PathLike | None = None) -> dict:
+                   scores_from: str | os.PathLike | None = None,
+                   max_steps: int | None = None) -> dict:
     """Fill ``root`` with the outcome table of ``env``'s config over the episodes of
     ``splits`` (default train, val, test); resumable per episode. Every score is computed
     by the environment's own scoring path (MAIN through the perception service, the
     alignment store if the env has one), so a lookup returns what a live step computes.
     Scores do not depend on the keys, so with ``scores_from`` (a table of the same config
     with other keys, e.g. pooled ones) they are copied from it and only the keys and
-    queries are computed: a learned-key table in seconds.
+    queries are computed: a learned-key table in seconds. ``max_steps`` tabulates only
+    each episode's first ``max_steps`` timesteps (for environments with ``max_cycles <=
+    max_steps`` and ``random_start=False``: many short windows of many cities for the
+    cost of a few whole episodes); an episode already held with fewer steps is rebuilt.
 
     Returns counts: episodes written and skipped, outcomes, distinct segmentations."""
     check_tabulable(env)
+    if max_steps is not None and (not isinstance(max_steps, (int, np.integer))
+                                  or max_steps < 1):
+        raise ConfigError(f"max_steps must be a positive integer or None, got {max_steps!r}")
     root = Path(root)
     ident = table_identity(env)
     src = None
@@ -216,19 +223,26 @@ def build_outcomes(root: str | os.PathLike, env, splits: tuple[str, ...] | None 
     configs = configurations(env)
     counts = {"episodes_written": 0, "episodes_skipped": 0, "outcomes": 0, "segmentations": 0}
     world = env.world
-    steps = sum(e.num_steps for e in episodes)
-    bar = tqdm(total=steps, desc="outcomes", unit="step", disable=not progress)
+    def length(ep) -> int:
+        return ep.num_steps if max_steps is None else min(max_steps, ep.num_steps)
+
+    bar = tqdm(total=sum(length(e) for e in episodes), desc="outcomes", unit="step",
+               disable=not progress)
     for ep in episodes:
-        if (root / f"{ep.name}.outcomes.json").exists():
+        meta = root / f"{ep.name}.outcomes.json"
+        if meta.exists() and read_json(meta, DatasetError).get("steps", 0) >= length(ep):
             counts["episodes_skipped"] += 1
-            bar.update(ep.num_steps)
+            bar.update(length(ep))
             continue
         world.use_episode(ep)
         started = time.perf_counter()
         all_rows, all_cover, all_scores, all_keys, all_queries = [], [], [], [], []
         offset = 0
         copied = _source_scores(src, ep.name) if src is not None else None
-        for t in range(ep.num_steps):
+        if copied is not None and copied["rows"].shape[0] < length(ep):
+            raise ConfigError(f"scores_from={src} holds {copied['rows'].shape[0]} steps of "
+                              f"{ep.name}, fewer than the {length(ep)} asked for")
+        for t in range(length(ep)):
             keys, queries = _step_keys(env, t)
             all_keys.append(keys)
             all_queries.append(queries)
@@ -243,6 +257,8 @@ def build_outcomes(root: str | os.PathLike, env, splits: tuple[str, ...] | None 
             all_cover.append(cover)
             offset += len(order)
             bar.update(1)
+        if copied is not None:
+            copied = {k: v[:length(ep)] if k != "scores" else v for k, v in copied.items()}
         arrays = ({**copied, "keys": np.stack(all_keys)} if copied is not None else
                   {"rows": np.stack(all_rows), "scores": np.concatenate(all_scores),
                    "coverage": np.stack(all_cover), "keys": np.stack(all_keys)})
@@ -255,7 +271,8 @@ def build_outcomes(root: str | os.PathLike, env, splits: tuple[str, ...] | None 
             os.replace(tmp, root / f"{ep.name}.{name}.npy")
             digests[name] = sha256_file(root / f"{ep.name}.{name}.npy")
         atomic_write_json(root / f"{ep.name}.outcomes.json",
-                          {"episode": ep.name, "steps": ep.num_steps, "sha256": digests,
+                          {"episode": ep.name, "steps": length(ep),
+                           "episode_steps": ep.num_steps, "sha256": digests,
                            "segmentations": offset,
                            "build_seconds": round(time.perf_counter() - started, 1),
                            "torch_threads": torch.get_num_threads(),
@@ -313,6 +330,25 @@ class OutcomeTable:
         if name not in self._episodes:
             self._episodes[name] = _read_episode(self.root, name, self.arrays, "r")
         return self._episodes[name]
+
+    def uncovered(self, env) -> list[str]:
+        """The episodes of ``env``'s split whose steps the table cannot all answer (not
+        built, or built for fewer timesteps than ``env``'s windows reach), each named
+        with what it holds; empty when every step ``env`` can take is looked up."""
+        cfg, out = env.config, []
+        for ep in env.world.episodes:
+            arrays = self.episode(ep.name)
+            if arrays is None:
+                out.append(f"{ep.name} (not built)")
+                continue
+            held = arrays["rows"].shape[0]
+            reach = ep.num_steps
+            if cfg.max_cycles is not None and not (cfg.random_start
+                                                   and cfg.max_cycles < ep.num_steps):
+                reach = min(cfg.max_cycles, ep.num_steps)
+            if reach > held:
+                out.append(f"{ep.name} (holds {held} of the {reach} steps its windows reach)")
+        return out
 
     def index(self, world, t: int, t_send: int) -> tuple | None:
         """(episode arrays, t, lag, configuration) of the world's current step, or None."""

@@ -121,16 +121,28 @@ def _selection_env(cfg: PPOConfig):
     if cfg.select_outcomes is not None:
         env_cfg["outcomes"] = cfg.select_outcomes
     env = swarm_perception_v0.parallel_env(**env_cfg)
-    table = env.outcomes
-    if table is not None:
-        lacking = [e.name for e in env.world.episodes if table.episode(e.name) is None]
-        if lacking:
-            env.close()
-            raise ConfigError(f"outcome table {table.root} lacks the {cfg.select_split} "
-                              f"split's episodes {lacking}; build them with `main-env env "
-                              f"precompute --outcomes --split {cfg.select_split} --out "
-                              f"{table.root}` (same options) or pass select_outcomes")
+    try:
+        check_covered(env, f"the {cfg.select_split} split", "or pass select_outcomes")
+    except ConfigError:
+        env.close()
+        raise
     return env
+
+
+def check_covered(env, what: str, other: str = "") -> None:
+    """Refuse an environment with an outcome table that cannot answer all its steps (the
+    rest would run MAIN live, hundreds of times slower)."""
+    table = env.outcomes
+    if table is None:
+        return
+    lacking = table.uncovered(env)
+    if lacking:
+        split = env.config.split
+        raise ConfigError(f"outcome table {table.root} cannot answer every step of {what}: "
+                          f"{', '.join(lacking)}; build them with `main-env env precompute "
+                          f"--outcomes --split {split} --out {table.root}` (same options; "
+                          f"a table of first steps needs max_cycles <= its steps and "
+                          f"random_start=False){' ' + other if other else ''}")
 
 
 def _score_checkpoint(cfg: PPOConfig, out: Path, env) -> dict:
@@ -173,6 +185,11 @@ def train_ppo(cfg: PPOConfig, out: str | os.PathLike, progress: bool = True,
     selection = (json.loads(selection_doc.read_text()) if select_env is not None
                  and selection_doc.exists() else {"history": [], "best": None})
     venv = SwarmVecEnv(cfg.env, copies=cfg.copies, seed=cfg.seed, image_pool=cfg.image_pool)
+    try:
+        check_covered(venv.envs[0], "the training split")
+    except ConfigError:
+        venv.close()
+        raise
     prior_hidden = 0
     if cfg.prior is not None:
         from main_env.policies.handshake import HandshakePolicy
