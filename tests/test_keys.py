@@ -170,6 +170,14 @@ def test_learned_key_tables_are_the_live_steps_and_stay_apart(tiny, tiny_root, t
     assert same(live, rollout(env, seed=3, episodes=2))
     assert env.perception.counts["encoded"] == 0 and env.outcomes.misses == 0
     assert np.load(tmp_path / "lt" / "episode_0003.queries.npy").shape[-1] == 16
+    # spatial pooled keys from the same scores (scores do not depend on the key grid)
+    grid = {**cfg, "key_grid": 2}
+    build_outcomes(tmp_path / "g2", sp.parallel_env(data=tiny, **grid), splits=("test",),
+                   progress=False, scores_from=tmp_path / "pt")
+    env = sp.parallel_env(data=tiny, **grid, outcomes=str(tmp_path / "g2"))
+    assert same(rollout(sp.parallel_env(data=tiny, **grid), seed=3, episodes=1),
+                rollout(env, seed=3, episodes=1))
+    assert env.outcomes.misses == 0 and env.perception.counts["encoded"] == 0
     with pytest.raises(ConfigError, match="degradation_pool"):
         build_outcomes(tmp_path / "lt3", sp.parallel_env(data=tiny, **{
                            **cfg, **learned, "degradation_pool": 2}),

@@ -48,7 +48,7 @@ def _cmd_env_precompute(args: argparse.Namespace) -> int:
     extra = {"degradation_pool": args.pool, "codec": args.codec}
     if args.num_drones is not None:
         extra["num_drones"] = args.num_drones
-    for key in ("key_source", "key_model"):
+    for key in ("key_source", "key_model", "key_grid"):
         if getattr(args, key) is not None:
             extra[key] = getattr(args, key)
     if args.outcomes:
@@ -120,9 +120,13 @@ def add(sub) -> None:
     pc.add_argument("--precomputed", default=None,
                     help="--outcomes: an alignment store to read alignments from")
     add_key_args(pc)
+    pc.add_argument("--key-grid", dest="key_grid", type=int, default=None,
+                    help="--outcomes: the observations' keys pooled to a GRID x GRID grid "
+                         "(default 1)")
     pc.add_argument("--scores-from", default=None, metavar="TABLE",
                     help="--outcomes: copy the scores from TABLE (the same config with other "
-                         "keys) and compute only the keys: a learned-key table in seconds")
+                         "keys: source, model or grid) and compute only the keys: a "
+                         "learned-key table in seconds")
     pc.add_argument("--max-steps", type=int, default=None, metavar="M",
                     help="--outcomes: only each episode's first M timesteps (for "
                          "environments with max_cycles <= M and random_start=False: short "

@@ -152,8 +152,13 @@ def _step_keys(env, t: int) -> tuple[np.ndarray, np.ndarray]:
     return keys.reshape(shape), queries.reshape(shape)
 
 
+# The identity fields only the keys depend on (a table's scores are the same whatever
+# keys the observations hold, so ``scores_from`` may differ in them).
+KEY_FIELDS = ("key_source", "key_model", "key_grid")
+
+
 def _keyless(ident: dict) -> dict:
-    return {k: v for k, v in ident.items() if k not in IDENTITY_DEFAULTS}
+    return {k: v for k, v in ident.items() if k not in KEY_FIELDS}
 
 
 def _read_episode(root: Path, name: str, arrays: tuple[str, ...],
