@@ -228,6 +228,7 @@ def build_outcomes(root: str | os.PathLike, env, splits: tuple[str, ...] | None 
     configs = configurations(env)
     counts = {"episodes_written": 0, "episodes_skipped": 0, "outcomes": 0, "segmentations": 0}
     world = env.world
+
     def length(ep) -> int:
         return ep.num_steps if max_steps is None else min(max_steps, ep.num_steps)
 
@@ -239,6 +240,9 @@ def build_outcomes(root: str | os.PathLike, env, splits: tuple[str, ...] | None 
             counts["episodes_skipped"] += 1
             bar.update(length(ep))
             continue
+        # An episode rebuilt for more steps stops counting as built until it is written
+        # again (its old digests would name the new arrays damaged if this stopped).
+        meta.unlink(missing_ok=True)
         world.use_episode(ep)
         started = time.perf_counter()
         all_rows, all_cover, all_scores, all_keys, all_queries = [], [], [], [], []
