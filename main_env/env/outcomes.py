@@ -43,6 +43,7 @@ from main_env.env.precompute import (
     identity_diff,
     model_fingerprint,
 )
+from main_env.env.world import window
 from main_env.errors import ConfigError, DatasetError
 from main_env.files import atomic_write_json, read_json, sha256_file
 
@@ -240,9 +241,6 @@ def build_outcomes(root: str | os.PathLike, env, splits: tuple[str, ...] | None 
             counts["episodes_skipped"] += 1
             bar.update(length(ep))
             continue
-        # An episode rebuilt for more steps stops counting as built until it is written
-        # again (its old digests would name the new arrays damaged if this stopped).
-        meta.unlink(missing_ok=True)
         world.use_episode(ep)
         started = time.perf_counter()
         all_rows, all_cover, all_scores, all_keys, all_queries = [], [], [], [], []
@@ -274,6 +272,9 @@ def build_outcomes(root: str | os.PathLike, env, splits: tuple[str, ...] | None 
         if "queries" in _arrays(ident):
             arrays["queries"] = np.stack(all_queries)
         digests = {}
+        # An episode rebuilt for more steps stops counting as built while its arrays are
+        # replaced (its old digests would name the new arrays damaged if this stopped).
+        meta.unlink(missing_ok=True)
         for name, arr in arrays.items():
             tmp = root / f".{ep.name}.{name}.tmp.npy"
             np.save(tmp, arr)
@@ -351,10 +352,8 @@ class OutcomeTable:
                 out.append(f"{ep.name} (not built)")
                 continue
             held = arrays["rows"].shape[0]
-            reach = ep.num_steps
-            if cfg.max_cycles is not None and not (cfg.random_start
-                                                   and cfg.max_cycles < ep.num_steps):
-                reach = min(cfg.max_cycles, ep.num_steps)
+            length, shifts = window(ep.num_steps, cfg.max_cycles, cfg.random_start)
+            reach = ep.num_steps if shifts else length
             if reach > held:
                 out.append(f"{ep.name} (holds {held} of the {reach} steps its windows reach)")
         return out

@@ -50,6 +50,14 @@ class FrameKey(NamedTuple):
         return self.degradation is not None
 
 
+
+def window(num_steps: int, max_cycles: int | None, random_start: bool) -> tuple[int, bool]:
+    """An episode window's length in a recording of ``num_steps``, and whether it may
+    start later than the first step (``World.start`` draws where; an outcome table of
+    first steps answers only windows that cannot)."""
+    length = num_steps if max_cycles is None else min(max_cycles, num_steps)
+    return length, bool(random_start and length < num_steps)
+
 class World:
     """The recorded swarm, one episode at a time (see the module docstring).
 
@@ -93,10 +101,8 @@ class World:
         self.episode_index = int(rng.integers(len(self.episodes)))
         ep = self.episodes[self.episode_index]
         self.use_episode(ep)
-        length = ep.num_steps if max_cycles is None else min(max_cycles, ep.num_steps)
-        start = 0
-        if random_start and length < ep.num_steps:
-            start = int(rng.integers(0, ep.num_steps - length + 1))
+        length, shifts = window(ep.num_steps, max_cycles, random_start)
+        start = int(rng.integers(0, ep.num_steps - length + 1)) if shifts else 0
         self.t0, self.t, self.length, self.cycle = start, start, length, 0
         degraded = self._pick_degraded(rng)
         self.configure({d: (int(rng.integers(self.pool)) if self.pool > 0
