@@ -50,13 +50,13 @@ class FrameKey(NamedTuple):
         return self.degradation is not None
 
 
-
 def window(num_steps: int, max_cycles: int | None, random_start: bool) -> tuple[int, bool]:
     """An episode window's length in a recording of ``num_steps``, and whether it may
     start later than the first step (``World.start`` draws where; an outcome table of
     first steps answers only windows that cannot)."""
     length = num_steps if max_cycles is None else min(max_cycles, num_steps)
     return length, bool(random_start and length < num_steps)
+
 
 class World:
     """The recorded swarm, one episode at a time (see the module docstring).
