@@ -108,9 +108,9 @@ def test_vec_env_decodes_every_copy_in_one_batch(cfg, monkeypatch):
     decoded = []
     segment = shared.segment
 
-    def spy(jobs, image_of):
+    def spy(jobs, image_of, *sensors):
         before = shared.counts["decoded"]
-        out = segment(jobs, image_of)
+        out = segment(jobs, image_of, *sensors)
         decoded.append(shared.counts["decoded"] - before)
         return out
 

@@ -72,10 +72,46 @@ def add_key_args(q) -> None:
                    help="with --key-source learned: the key model (`main-env model keys`)")
 
 
+def _pose_noise(text: str) -> tuple[float, float]:
+    try:
+        metres, degrees = (float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected METRES,DEGREES (e.g. 0.2,0.2), got "
+                                         f"{text!r}") from None
+    return metres, degrees
+
+
+def add_registration_args(q) -> None:
+    """The registered swarm's options (``alignment``, ``pose_noise``, ``depth_noise``,
+    ``pose_noise_pool``); a table or store must have been made with the same ones."""
+    q.add_argument("--alignment", default=None, choices=["learned", "pose", "pose+learned"],
+                   help="how peers are aligned: learned (MAIN's matching, the paper's; "
+                        "default), pose (registered: pose and depth) or pose+learned (the "
+                        "pose warp refined by MAIN's features); an outcome table must have "
+                        "been built with the same")
+    q.add_argument("--pose-noise", dest="pose_noise", type=_pose_noise, default=None,
+                   metavar="M,DEG", help="registered: pose error sigma, metres and degrees "
+                                         "(default 0.2,0.2); must match a table's")
+    q.add_argument("--depth-noise", dest="depth_noise", type=float, default=None,
+                   metavar="SIGMA", help="registered: relative depth error (default 0); "
+                                         "must match a table's")
+    q.add_argument("--pose-pool", dest="pose_noise_pool", type=int, default=None,
+                   metavar="P", help="registered: pose draws per episode (default 8); must "
+                                     "match a table's")
+    q.add_argument("--window-radius", dest="window_radius", type=int, default=None,
+                   metavar="R", help="pose+learned: cells searched around the warp's "
+                                     "prediction (default 8); must match a table's")
+
+
+REGISTRATION_KEYS = ("alignment", "pose_noise", "depth_noise", "pose_noise_pool",
+                     "window_radius")
+
+
 def _env_config(args: argparse.Namespace) -> dict:
     cfg = {"data": args.data, "model": args.model}
     for key in ("num_drones", "lambda_bytes", "precomputed", "outcomes", "max_cycles",
-                "codec", "degradation_pool", "key_grid", "key_source", "key_model"):
+                "codec", "degradation_pool", "key_grid", "key_source", "key_model",
+                *REGISTRATION_KEYS):
         value = getattr(args, key, None)
         if value is not None:
             cfg[key] = value

@@ -5,7 +5,13 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from main_env.cli.common import CODEC_CHOICES, _env_from_args, add_key_args
+from main_env.cli.common import (
+    CODEC_CHOICES,
+    REGISTRATION_KEYS,
+    _env_from_args,
+    add_key_args,
+    add_registration_args,
+)
 
 
 def _cmd_env_render(args: argparse.Namespace) -> int:
@@ -48,7 +54,7 @@ def _cmd_env_precompute(args: argparse.Namespace) -> int:
     extra = {"degradation_pool": args.pool, "codec": args.codec}
     if args.num_drones is not None:
         extra["num_drones"] = args.num_drones
-    for key in ("key_source", "key_model", "key_grid"):
+    for key in ("key_source", "key_model", "key_grid", *REGISTRATION_KEYS):
         if getattr(args, key) is not None:
             extra[key] = getattr(args, key)
     if args.outcomes:
@@ -120,6 +126,7 @@ def add(sub) -> None:
     pc.add_argument("--precomputed", default=None,
                     help="--outcomes: an alignment store to read alignments from")
     add_key_args(pc)
+    add_registration_args(pc)
     pc.add_argument("--key-grid", dest="key_grid", type=int, default=None,
                     help="--outcomes: the observations' keys pooled to a GRID x GRID grid "
                          "(default 1)")

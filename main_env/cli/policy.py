@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from main_env.cli.common import _env_config, add_key_args
+from main_env.cli.common import _env_config, add_key_args, add_registration_args
 
 
 def _cmd_policy_train(args: argparse.Namespace) -> int:
@@ -111,6 +111,7 @@ def add(sub) -> None:
         q.add_argument("--key-grid", dest="key_grid", type=int, default=None,
                        help="keys pooled to a GRID x GRID grid (default 1: one vector)")
         add_key_args(q)
+        add_registration_args(q)
         q.add_argument("--quiet", action="store_true")
 
     pt = psub.add_parser("train", help="train a shared policy with stable-baselines3 "

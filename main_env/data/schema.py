@@ -74,6 +74,23 @@ class Frame:
         return self.rgb.shape[0], self.rgb.shape[1]
 
 
+@dataclass(frozen=True)
+class SensorRecord:
+    """What one drone has on board at one timestep, apart from ground truth: its camera
+    image ``rgb`` uint8 (H, W, 3) (degraded where its lens is dirty), ``depth`` float32
+    (H, W) metres from its depth camera (``inf`` where nothing is hit, ``nan`` where the
+    reading is not to be trusted), ``pose`` float64 (4, 4) world-from-camera as the drone
+    itself estimates it (OpenCV axes, as ``Frame.pose``), ``K`` float64 (3, 3) and ``t``
+    seconds. Labels, instances, exact poses and correspondences are ground truth and
+    never part of it (``data/sensors.py`` makes one from a ``Frame``)."""
+
+    rgb: np.ndarray
+    depth: np.ndarray
+    pose: np.ndarray
+    K: np.ndarray
+    t: float
+
+
 #: Per-timestep arrays of a shard: name -> (dtype, shape after the leading drone axis).
 #: ``H`` and ``W`` are substituted by the camera size.
 TIMESTEP_FIELDS: dict[str, tuple[str, tuple]] = {

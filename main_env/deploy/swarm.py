@@ -413,6 +413,11 @@ def run_swarm(cfg: SwarmConfig, out: str | os.PathLike, drones: int | None = Non
 
     probe = swarm_perception_v0.parallel_env(**cfg.env_config())
     n = probe.n
+    if probe.config.registered:
+        raise ConfigError(f"alignment={probe.config.alignment!r}: the swarm runtime does not "
+                          f"carry registered requests yet (a request would carry the "
+                          f"receiver's pose, a reply the sender's warp); run the "
+                          f"environment for registered modes, or alignment='learned' here")
     if make_policy(cfg.policy, probe).privileged:  # unknown names: ConfigError there
         raise ConfigError(f"policy {cfg.policy!r} reads ground truth (a bound, not a "
                           f"deployable policy); expected nocomm, allcomm, randomK, "

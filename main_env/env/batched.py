@@ -219,8 +219,12 @@ class BatchedSwarm:
                 owner[j.receiver] = e
                 for m in j.messages:
                     owner[m.sender] = e
+            sensors = None
+            if self.envs[0].world.registered:
+                def sensors(key, draw):
+                    return owner[key].world.sensor(key, draw)
             self.envs[0].perception.segment([j for _, j in jobs],
-                                            lambda key: owner[key].world.image(key))
+                                            lambda key: owner[key].world.image(key), sensors)
         for e, mine in plans:
             s = e.scores(mine)
             fused.append(s[:self.n])

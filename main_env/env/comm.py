@@ -24,6 +24,8 @@ from main_env.errors import ConfigError
 
 CODECS = ("fp32", "fp16", "int8")
 HEADER_BYTES = 32  # sender, receiver, timestep, shape, codec: a fixed message header
+POSE_BYTES = 48  # a pose estimate: rotation (3 x 3) and position (3), fp32
+INTRINSICS_BYTES = 16  # fx, fy, cx, cy (fp32)
 
 
 @dataclass(frozen=True)
@@ -60,6 +62,14 @@ def switch_bytes(stages: list[tuple[int, int, int]]) -> int:
     (``switches="peer"``): 2 bits per channel and 2x2 window of each local stage, given as
     (channels, height, width) of the pooled output; sent losslessly whatever the codec."""
     return sum(c * h * w * 2 for c, h, w in stages) // 8
+
+
+def registration_bytes(depth_shape: tuple[int, int]) -> int:
+    """Bytes a registered reply (``alignment="pose"``, ``send="all"``) adds beside the
+    features: the sender's pose estimate and intrinsics, and its depth map sub-sampled to
+    ``depth_shape`` (fp16; ``models.registration.received_geometry``), from which the
+    receiver warps the sender's cells into its own grid with its own pose estimate."""
+    return POSE_BYTES + INTRINSICS_BYTES + 2 * depth_shape[0] * depth_shape[1]
 
 
 def key_bytes(key_dim: int, codec: str) -> int:

@@ -14,6 +14,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from main_env.data.degrade import DegradationConfig
+from main_env.data.sensors import SensorNoise
 from main_env.data.store import Dataset
 from main_env.errors import ConfigError
 
@@ -24,6 +25,12 @@ REWARDS = ("iou_gain", "iou")
 REGIONS = ("degraded", "frame")
 FAULT_KINDS = ("nan", "zero")
 KEY_SOURCES = ("pooled", "learned")
+#: How a receiver aligns a peer's features: MAIN's learned cross-drone matching (the
+#: paper's, unregistered) or the registered warp by pose and depth (``models/registration.py``).
+ALIGNMENTS = ("learned", "pose", "pose+learned")
+#: pose_noise of a registered swarm when none is given: 0.2 m / 0.2 degrees, the default
+#: of V2X-ViT's and CoAlign's pose-error benchmarks.
+DEFAULT_POSE_NOISE = (0.2, 0.2)
 
 
 @dataclass(frozen=True)
@@ -62,9 +69,26 @@ class EnvConfig:
     precomputed: str | os.PathLike | None = None  # an alignment store (`env precompute`)
     outcomes: str | os.PathLike | None = None  # an outcome table (`env precompute --outcomes`)
     render_mode: str | None = None
+    # The registered swarm: how peers are aligned, and the drones' sensor errors.
+    alignment: str = "learned"  # learned (the paper's MAIN) or pose (registered warp)
+    pose_noise: tuple[float, float] | None = None  # (metres, degrees); None: 0.2, 0.2
+    depth_noise: float = 0.0  # relative depth error (sigma) of the depth cameras
+    pose_noise_pool: int = 8  # pose draws per episode (as degradation_pool); 0: fresh
+    window_radius: int = 8  # pose+learned: sender cells searched around the warp's
 
     def degradation_config(self) -> DegradationConfig:
         return DegradationConfig(kind=self.degradation, size=tuple(self.degradation_size))
+
+    @property
+    def registered(self) -> bool:
+        return self.alignment != "learned"
+
+    def sensor_noise(self) -> SensorNoise | None:
+        """The drones' sensor errors of a registered swarm (None when unregistered)."""
+        if not self.registered:
+            return None
+        metres, degrees = DEFAULT_POSE_NOISE if self.pose_noise is None else self.pose_noise
+        return SensorNoise(position_m=metres, rotation_deg=degrees, depth_rel=self.depth_noise)
 
 
 def config_keys() -> list[str]:
@@ -99,6 +123,42 @@ def check(cfg: EnvConfig) -> None:
     if cfg.cache_mb <= 0:
         raise ConfigError(f"cache_mb must be positive, got {cfg.cache_mb}")
     cfg.degradation_config()  # raises on an unknown kind or a bad size range
+    _check_registration(cfg)
+
+
+def _check_registration(cfg: EnvConfig) -> None:
+    if cfg.alignment not in ALIGNMENTS:
+        raise ConfigError(f"alignment must be one of {ALIGNMENTS}, got {cfg.alignment!r}")
+    if cfg.pose_noise is not None:
+        pn = cfg.pose_noise
+        if isinstance(pn, (str, bytes)) or not hasattr(pn, "__len__") or len(pn) != 2:
+            raise ConfigError(f"pose_noise must be (metres, degrees), two numbers >= 0, got "
+                              f"{pn!r}")
+    if not isinstance(cfg.pose_noise_pool, (int, np.integer)) or isinstance(
+            cfg.pose_noise_pool, bool) or cfg.pose_noise_pool < 0:
+        raise ConfigError(f"pose_noise_pool must be an integer >= 0, got "
+                          f"{cfg.pose_noise_pool!r}")
+    if isinstance(cfg.window_radius, bool) or not isinstance(cfg.window_radius, (
+            int, np.integer)) or not 1 <= cfg.window_radius <= 16:
+        raise ConfigError(f"window_radius must be an integer in 1..16 (cells), got "
+                          f"{cfg.window_radius!r}")
+    if not cfg.registered:
+        # the unregistered MAIN reads no pose or depth: noise there would silently do nothing
+        if cfg.pose_noise is not None or cfg.depth_noise != 0:
+            raise ConfigError(f"pose_noise and depth_noise apply to a registered swarm; "
+                              f"alignment={cfg.alignment!r} reads no pose or depth (set "
+                              f"alignment='pose' to use them)")
+        return
+    if cfg.precomputed is not None:
+        raise ConfigError("precomputed alignment stores hold MAIN's learned alignments; a "
+                          "registered alignment is computed from the drones' poses (drop "
+                          "precomputed)")
+    metres, degrees = DEFAULT_POSE_NOISE if cfg.pose_noise is None else cfg.pose_noise
+    for name, v in (("pose_noise[0] (metres)", metres), ("pose_noise[1] (degrees)", degrees),
+                    ("depth_noise", cfg.depth_noise)):
+        if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) \
+                or not np.isfinite(v) or v < 0:
+            raise ConfigError(f"{name} must be a finite number >= 0, got {v!r}")
 
 
 def open_data(data: str | os.PathLike | Dataset | None) -> Dataset:

@@ -82,10 +82,11 @@ def _live_gains(env, t: int, configs: list) -> np.ndarray:
     world, n, cfg = env.world, env.n, env.config
     gains = np.zeros((len(configs), n, n - 1), np.float32)
     for c, assignment in enumerate(configs):
-        world.configure(dict(assignment))
-        for a, _ in assignment:
+        world.set_configuration(assignment)
+        for a in sorted(world.degraded):
             own = world.frame_key(a, t)
-            jobs = [Job(own)] + [Job(own, (Message(world.frame_key(b, t), cfg.codec),))
+            jobs = [Job(own)] + [Job(own, (Message(world.frame_key(b, t), cfg.codec, None,
+                                                   world.pose_draw),))
                                  for b in range(n) if b != a]
             region = env.score_jobs(jobs)[:, 1]
             gains[c, a] = (region[1:] - region[0]) * 100
@@ -116,7 +117,7 @@ def _episode_data(env, ep, configs: list, pool: int, live_gains: bool, bar) -> d
             else:
                 cov = np.zeros((len(configs), n, n - 1), np.float32)
                 for c, assignment in enumerate(configs):
-                    world.configure(dict(assignment))
+                    world.set_configuration(assignment)
                     cov[c] = world.coverage(t, t)
                 cover.append(cov)
                 if live_gains:

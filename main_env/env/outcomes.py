@@ -53,7 +53,9 @@ VERSION = 2  # 2: the observation keys
 ARRAYS = ("rows", "scores", "coverage", "keys")
 # Identity fields a table records only when they differ from these (a pooled-key table's
 # identity is the one tables had before learned keys existed); compared with them filled in.
-IDENTITY_DEFAULTS = {"key_source": "pooled", "key_model": None}
+IDENTITY_DEFAULTS = {"key_source": "pooled", "key_model": None, "alignment": "learned",
+                     "pose_noise": None, "depth_noise": 0.0, "pose_noise_pool": None,
+                     "window_radius": None}
 
 
 def table_identity(env) -> dict:
@@ -76,7 +78,19 @@ def table_identity(env) -> dict:
             "faulty_drones": sorted(int(d) for d in cfg.faulty_drones),
             "fault_kind": cfg.fault_kind if cfg.faulty_drones else None,
             **({"key_source": "learned", "key_model": env.key_model_id}
-               if cfg.key_source == "learned" else {})}
+               if cfg.key_source == "learned" else {}),
+            **(_registration_identity(env) if cfg.registered else {})}
+
+
+def _registration_identity(env) -> dict:
+    """A registered swarm's identity fields: the alignment and the sensor errors drawn."""
+    noise = env.config.sensor_noise()
+    return {"alignment": env.config.alignment,
+            "pose_noise": [float(noise.position_m), float(noise.rotation_deg)],
+            "depth_noise": float(noise.depth_rel),
+            "pose_noise_pool": int(env.config.pose_noise_pool),
+            **({"window_radius": int(env.config.window_radius)}
+               if env.config.alignment == "pose+learned" else {})}
 
 
 def _arrays(ident: dict) -> tuple[str, ...]:
@@ -95,6 +109,10 @@ def check_tabulable(env) -> None:
     if cfg.degradation_drift > 0:
         raise ConfigError("outcome tables need degradation_drift = 0 (a drifting rectangle "
                           "makes new frames every step)")
+    if cfg.registered and cfg.pose_noise_pool <= 0:
+        raise ConfigError("outcome tables of a registered swarm need pose_noise_pool > 0 "
+                          "(with fresh pose errors every episode the outcomes are not "
+                          "finite)")
     spec = cfg.degraded_agents
     if isinstance(spec, float) and not isinstance(spec, bool):
         raise ConfigError(f"outcome tables need degraded_agents as a count or a list of "
@@ -103,15 +121,20 @@ def check_tabulable(env) -> None:
 
 
 def configurations(env) -> list[tuple[tuple[int, int], ...]]:
-    """Every degraded configuration ((drone, variant), ...) the environment can draw, in
-    the table's order (``World.configuration`` names the current one)."""
+    """Every degraded configuration ((drone, variant), ...) the environment can draw, and
+    in a registered swarm each with every pose draw (("pose", draw) last), in the table's
+    order (``World.configuration`` names the current one)."""
     spec, n, pool = env.config.degraded_agents, env.n, env.config.degradation_pool
     if isinstance(spec, (list, tuple)):
         groups = [tuple(sorted(int(d) for d in spec))]
     else:
         groups = list(itertools.combinations(range(n), int(spec)))
-    return [tuple(zip(ds, vs, strict=True)) for ds in groups
-            for vs in itertools.product(range(pool), repeat=len(ds))]
+    configs = [tuple(zip(ds, vs, strict=True)) for ds in groups
+               for vs in itertools.product(range(pool), repeat=len(ds))]
+    if env.config.registered:
+        configs = [c + (("pose", v),) for c in configs
+                   for v in range(env.config.pose_noise_pool)]
+    return configs
 
 
 def _episode_jobs(env, t: int, configs: list) -> tuple[dict, np.ndarray, np.ndarray]:
@@ -127,10 +150,11 @@ def _episode_jobs(env, t: int, configs: list) -> tuple[dict, np.ndarray, np.ndar
         if ts < 0:
             continue
         for c, assignment in enumerate(configs):
-            world.configure(dict(assignment))
+            world.set_configuration(assignment)
             own = [world.frame_key(d, t) for d in range(n)]
             sent = [Message(world.frame_key(b, ts), cfg.codec,
-                            cfg.fault_kind if b in cfg.faulty_drones else None)
+                            cfg.fault_kind if b in cfg.faulty_drones else None,
+                            world.pose_draw)
                     for b in range(n)]
             for a in range(n):
                 peers = [b for b in range(n) if b != a]
@@ -389,7 +413,7 @@ class OutcomeTable:
             s = m.sender
             if (s.t != t_send or s.episode != recv.episode or s.drone == a
                     or s.variant != variant.get(s.drone) or m.codec != self.codec
-                    or m.fault != self.faults.get(s.drone)):
+                    or m.fault != self.faults.get(s.drone) or m.pose_draw != world.pose_draw):
                 return None
             mask |= 1 << (s.drone - (s.drone > a))
         r = int(ep["rows"][t, lag, c, a, mask])

@@ -16,21 +16,34 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
+from main_env.data.sensors import dirt_estimate
 from main_env.env.cache import ByteLRU
 from main_env.env.comm import apply_codec
 from main_env.env.world import FrameKey
 from main_env.models import switches
 from main_env.models.main import MAIN
+from main_env.models.registration import (
+    DEPTH_FACTOR,
+    MIN_AGREEMENT,
+    Alignment,
+    agreement,
+    received_geometry,
+    refine_pose,
+    warp,
+)
 from main_env.models.segnet import class_ids
 
 
 class Message(NamedTuple):
     """A feature message a receiver fuses: the sender's frame, the codec it travelled
-    through, and an injected fault of a broken sender (None, "nan" or "zero")."""
+    through, an injected fault of a broken sender (None, "nan" or "zero"), and in a
+    registered swarm the episode's pose draw whose pose and depth estimates align it
+    (None: unregistered, MAIN's learned matching aligns it)."""
 
     sender: FrameKey
     codec: str
     fault: str | None = None
+    pose_draw: int | None = None
 
 
 class Job(NamedTuple):
@@ -92,6 +105,13 @@ class PerceptionService:
         self.counts = {"encoded": 0, "aligned": 0, "decoded": 0}
         self.store = None  # an AlignmentStore (precomputed alignments), read on LRU misses
         self.key_net = None  # a KeyNet: learned keys and queries instead of pooled keys
+        # A registered swarm's alignment of messages that name a pose draw: "pose" (the
+        # warp) or "pose+learned" (the warp, refined by MAIN's features in a window of
+        # this radius); set by the environment.
+        self.alignment = "pose"
+        self.window_radius = 8
+        # pose refinements fitted, kept, and peers refused as unconfirmed
+        self.refinements = {"tried": 0, "kept": 0, "refused": 0}
 
     # ---------------------------------------------------------------- features
     @torch.no_grad()
@@ -201,10 +221,12 @@ class PerceptionService:
         return g
 
     @torch.no_grad()
-    def segment(self, jobs: Sequence[Job],
-                image_of: Callable[[FrameKey], np.ndarray]) -> list[np.ndarray]:
+    def segment(self, jobs: Sequence[Job], image_of: Callable[[FrameKey], np.ndarray],
+                sensor_of: Callable | None = None) -> list[np.ndarray]:
         """For each ``Job`` the fused segmentation, uint8 (H, W) class ids. A job with no
-        messages gives the local-only output."""
+        messages gives the local-only output. ``sensor_of(key, pose draw)`` ->
+        ``SensorRecord`` gives a registered swarm's on-board sensors, which align the
+        messages that name a pose draw (``registered``)."""
         results: dict = {}
         todo = []
         for job in dict.fromkeys(Job(a, _canonical(msgs)) for a, msgs in jobs):
@@ -219,7 +241,7 @@ class PerceptionService:
             feats = dict(zip(receivers + senders,
                              self.features(receivers + senders, image_of), strict=True))
             pairs = list(dict.fromkeys((a, m) for a, msgs in todo for m in msgs))
-            matches = self.matches(pairs, feats)
+            matches = self.matches(pairs, feats, sensor_of)
             # Receivers with the same number of messages fuse in one batch; then one
             # decoder batch for all.
             groups: dict[int, list[Job]] = {}
@@ -264,7 +286,7 @@ class PerceptionService:
         fa = torch.stack([feats[a] for a, _ in group])
         return fuse(self.model, fa, own, received)
 
-    def matches(self, pairs: list, feats: dict) -> dict:
+    def matches(self, pairs: list, feats: dict, sensor_of: Callable | None = None) -> dict:
         """Per (receiver key, Message) pair, MAIN's match of the receiver's cells into the
         sender's features as received: (index int64 (Hs, Ws), match score, no-match
         probability); ``feats`` holds both frames' features. Cached, then read from the
@@ -273,6 +295,9 @@ class PerceptionService:
         for p in pairs:
             hit = self.cache.get(("m",) + p)
             receiver, message = p
+            if hit is None and message.pose_draw is not None:
+                hit = self.registered(receiver, message, sensor_of, feats)
+                self.cache.put(("m",) + p, hit)
             if hit is None and self.store is not None and message.fault is None:
                 stored = self.store.get(receiver, message.sender)
                 if stored is not None:
@@ -293,3 +318,50 @@ class PerceptionService:
                 self.cache.put(("m",) + p, entry)
                 out[p] = entry
         return {p: (v[0].long(), v[1], v[2]) for p, v in out.items()}
+
+    def registered(self, receiver: FrameKey, message: Message, sensor_of,
+                   feats: dict) -> tuple:
+        """The registered alignment of ``message``'s sender into ``receiver``'s grid
+        (``models/registration.py``) under the message's pose draw, from the receiver's
+        pose estimate and what the reply carries of the sender's geometry: the warp, and
+        with ``alignment="pose+learned"`` the warp redone from the receiver's pose as
+        re-estimated by MAIN's features (``refine_pose``: windowed matches of the cells
+        outside the receiver's own dirt estimate). As ``matches`` keeps it: (index int16
+        (Hs, Ws), score, no-match float32). A cell where nothing landed keeps index 0 with
+        score 0, so selection never takes it (as forced correspondences are clamped in
+        ``MAIN.forward``)."""
+        if sensor_of is None:
+            raise RuntimeError("a registered message needs sensor_of (the drones' sensors)")
+        rx = sensor_of(receiver, message.pose_draw)
+        tx = received_geometry(sensor_of(message.sender, message.pose_draw))
+        stride = rx.rgb.shape[0] // self.model.grid[0]
+        shape = rx.rgb.shape[:2]
+        sstride = stride // DEPTH_FACTOR
+        al = warp(tx, rx.pose, rx.K, shape, stride, sender_stride=sstride)
+        if self.alignment == "pose+learned":
+            fa = feats[receiver].numpy()
+            fb = self.received(feats[message.sender], message.codec, message.fault).numpy()
+            if np.isfinite(fb).all():
+                clean = ~dirt_estimate(rx.rgb, stride)
+                ref = refine_pose(fa, fb, al, clean, rx.pose, rx.K, tx, stride,
+                                  self.window_radius)
+                self.refinements["tried"] += 1
+                agree = agreement(fa, fb, al, clean)[0]
+                if ref.pose is not None:
+                    again = warp(tx, ref.pose, rx.K, shape, stride, sender_stride=sstride)
+                    better = agreement(fa, fb, again, clean)[0]
+                    # the re-estimated pose only where MAIN's features confirm it more
+                    # (with a small error the estimate may already be the better one)
+                    if better > agree:
+                        al, agree = again, better
+                        self.refinements["kept"] += 1
+                # a peer whose alignment MAIN's features do not confirm is refused (a
+                # wrong warp does harm: at 5 m / 5 degrees -7 points where it stood)
+                if agree < MIN_AGREEMENT:
+                    al = Alignment(al.index, np.zeros_like(al.score),
+                                   np.ones_like(al.nomatch))
+                    self.refinements["refused"] += 1
+        self.counts["aligned"] += 1
+        index = np.where(al.index < self.model.no_match, al.index, 0)
+        return (torch.from_numpy(index.astype(np.int16)), torch.from_numpy(al.score),
+                torch.from_numpy(al.nomatch))

@@ -58,6 +58,11 @@ cache_mb            256.0         bound (MiB) on every cached MAIN result and fr
 precomputed         None          an alignment store (``main-env env precompute``)
 outcomes            None          an outcome table (``env precompute --outcomes``)
 render_mode         None          'rgb_array' for ``render()``
+alignment           'learned'     learned (MAIN's, the paper's), pose or pose+learned
+pose_noise          None          (metres, degrees) pose error; None: (0.2, 0.2) if registered
+depth_noise         0.0           relative depth error of the depth cameras (registered)
+pose_noise_pool     8             pose draws per episode (registered); 0: fresh
+window_radius       8             pose+learned: search radius (cells) around the warp
 ==================  ============  ========================================================
 """
 
@@ -84,6 +89,7 @@ from main_env.env.comm import (
     feature_bytes,
     grant,
     key_bytes,
+    registration_bytes,
     switch_bytes,
 )
 from main_env.env.config import (
@@ -98,6 +104,7 @@ from main_env.env.mosaic import LastStep
 from main_env.env.perception import Job, Message, PerceptionService
 from main_env.env.world import World
 from main_env.errors import ActionError, ConfigError
+from main_env.models.registration import DEPTH_FACTOR
 
 __all__ = ["SwarmPerceptionEnv", "EnvConfig", "config_keys"]
 
@@ -112,13 +119,14 @@ class SwarmPerceptionEnv(ParallelEnv):
         check(cfg)
         self.dataset = open_data(cfg.data)
         self.model = open_model(cfg.model)
-        self.perception = PerceptionService(self.model, cache_mb=cfg.cache_mb * 0.75)
+        self.perception = self._perception()
         # The recorded world (episodes, cameras, labels, degradations, ground truth); this
         # class is the task on top: spaces, actions, the link, fusion and rewards.
         self.world = World(self.dataset, cfg.split, cfg.num_drones, cfg.degradation_config(),
                            cfg.degraded_agents, cfg.degradation_pool, cfg.degradation_drift,
                            self.model.grid, self.model.no_match,
-                           int(cfg.cache_mb * 0.25 * 2**20))
+                           int(cfg.cache_mb * 0.25 * 2**20), cfg.sensor_noise(),
+                           cfg.pose_noise_pool)
         self.link = LinkConfig(codec=cfg.codec, key_codec=cfg.key_codec,
                                bandwidth_budget=cfg.bandwidth_budget,
                                swarm_budget=cfg.swarm_budget, drop_prob=cfg.drop_prob,
@@ -146,6 +154,9 @@ class SwarmPerceptionEnv(ParallelEnv):
             with torch.no_grad():
                 _, skips = self.model.encode(torch.zeros(1, 3, self.h, self.w, dtype=torch.uint8))
             self.message_bytes += switch_bytes([tuple(i.shape[1:]) for i, _ in skips])
+        if cfg.registered:  # the sender's pose, intrinsics and depth travel too
+            self.message_bytes += registration_bytes((self.h // DEPTH_FACTOR,
+                                                      self.w // DEPTH_FACTOR))
         self.key_message_bytes = key_bytes(self.key_dim, cfg.key_codec)
         keys = (self.n - 1) * self.key_message_bytes
         if cfg.bandwidth_budget is not None and 0 < cfg.bandwidth_budget < keys:
@@ -179,6 +190,13 @@ class SwarmPerceptionEnv(ParallelEnv):
             from main_env.env.outcomes import OutcomeTable
 
             self.outcomes = OutcomeTable(cfg.outcomes, self)
+
+    def _perception(self) -> PerceptionService:
+        cfg = self.config
+        service = PerceptionService(self.model, cache_mb=cfg.cache_mb * 0.75)
+        if cfg.registered:
+            service.alignment, service.window_radius = cfg.alignment, cfg.window_radius
+        return service
 
     def _open_key_model(self, stem) -> None:
         """Load the learned keys (refused if trained for another MAIN or feature width)."""
@@ -218,6 +236,7 @@ class SwarmPerceptionEnv(ParallelEnv):
         self.world.start(rng, self.config.max_cycles, self.config.random_start)
         # the link's own stream (drops): public so a batched step draws what step() would
         self.link_rng = derive_rng(int(rng.integers(2**31)), 8)
+        self.world.draw_pose(rng)  # registered swarms: the episode's pose draw, drawn last
         self.agents = list(self.possible_agents)
         self.last_step = None
         obs = self._observe()
@@ -328,7 +347,8 @@ class SwarmPerceptionEnv(ParallelEnv):
         cfg, t, n = self.config, self.world.t, self.n
         own = [self.world.frame_key(d, t) for d in range(n)]
         sent = [Message(self.world.frame_key(b, t_send), cfg.codec,
-                        cfg.fault_kind if b in cfg.faulty_drones else None) for b in range(n)]
+                        cfg.fault_kind if b in cfg.faulty_drones else None,
+                        self.world.pose_draw) for b in range(n)]
         jobs = [Job(own[a], tuple(sent[b] for b in range(n) if delivered[a, b]))
                 for a in range(n)]
         return jobs, [Job(own[a], ()) for a in range(n)]
@@ -384,8 +404,13 @@ class SwarmPerceptionEnv(ParallelEnv):
         """float64 (len(jobs), 2): mIoU over the frame and over the reward region of each
         job's segmentation, computed by MAIN (never from an outcome table); cached per
         job, so a warm step decodes nothing."""
-        return self.world.scores(jobs, lambda todo: self.perception.segment(todo,
-                                                                            self.world.image))
+        return self.world.scores(jobs, lambda todo: self.perception.segment(
+            todo, self.world.image, self.sensor_of))
+
+    @property
+    def sensor_of(self):
+        """``World.sensor`` in a registered swarm (what aligns its messages), else None."""
+        return self.world.sensor if self.world.registered else None
 
     # ------------------------------------------------------------------ extras
     def state(self) -> np.ndarray:
@@ -403,7 +428,8 @@ class SwarmPerceptionEnv(ParallelEnv):
         from main_env.env.mosaic import step_mosaic
 
         last = self.last_step
-        segs = self.perception.segment(last.jobs, self.world.image) if last else None
+        segs = (self.perception.segment(last.jobs, self.world.image, self.sensor_of)
+                if last else None)
         return step_mosaic(self.world, last, segs, self.render_caption)
 
     def close(self) -> None:
@@ -419,7 +445,7 @@ class SwarmPerceptionEnv(ParallelEnv):
 
     def __setstate__(self, state: dict) -> None:
         self.__dict__.update(state)
-        self.perception = PerceptionService(self.model, cache_mb=self.config.cache_mb * 0.75)
+        self.perception = self._perception()
         self.perception.store = self.store
         self.world.fresh_cache()
 

@@ -13,6 +13,13 @@ results can be cached and precomputed per key (``perception.py``, ``precompute.p
     img = world.image(key)                     # uint8 (H, W, 3), degraded if the key says
     world.labels(world.t)                      # uint8 (N, H, W) semantic ids
     world.coverage(world.t, world.t)           # float32 (N, N-1) ground-truth coverage
+    world.sensor(key, world.pose_draw)         # SensorRecord: what drone d has on board
+
+In a registered swarm (``sensor_noise`` given) each episode also draws a *pose draw*
+(``pose_pool`` variants per episode, as the degradation pool; 0: a fresh one every
+episode): the drones' pose and depth errors are a pure function of (episode, draw,
+drone, timestep), so one draw is one independent error per drone and timestep, and a
+cached or tabulated result can name the errors it was computed with.
     done = world.advance()
 """
 
@@ -27,7 +34,8 @@ from main_env import metrics
 from main_env.config import derive_rng, stable_hash
 from main_env.data.correspond import cell_correspondence, episode_motion, pixel_correspondence
 from main_env.data.degrade import DegradationConfig, Rect, apply, sample_rect
-from main_env.data.schema import Frame
+from main_env.data.schema import Frame, SensorRecord
+from main_env.data.sensors import SensorNoise, sensor_record
 from main_env.data.store import Dataset, Episode
 from main_env.env.cache import ByteLRU
 from main_env.errors import ConfigError
@@ -66,7 +74,8 @@ class World:
 
     def __init__(self, dataset: Dataset, split: str, num_drones: int | None,
                  degradation: DegradationConfig, degraded_agents, pool: int, drift: float,
-                 grid: tuple[int, int], no_match: int, cache_bytes: int) -> None:
+                 grid: tuple[int, int], no_match: int, cache_bytes: int,
+                 sensor_noise: SensorNoise | None = None, pose_pool: int = 8) -> None:
         self.dataset = dataset
         self.episodes = dataset.split(split)
         have = min(e.num_drones for e in self.episodes)
@@ -92,6 +101,10 @@ class World:
         self.degraded: set[int] = set()
         self.variant: dict[int, int] = {}
         self.rects: dict[int, Rect] = {}
+        # A registered swarm's sensor errors (None: unregistered, poses play no part).
+        self.sensor_noise = sensor_noise
+        self.pose_pool = pose_pool
+        self.pose_draw: int | None = None
 
     # ------------------------------------------------------------------ episodes
     def start(self, rng: np.random.Generator, max_cycles: int | None,
@@ -118,9 +131,28 @@ class World:
         self.rects = {d: self._pool_rect(d, v) for d, v in variants.items()}
 
     @property
-    def configuration(self) -> tuple[tuple[int, int], ...]:
-        """The degraded drones and their pool variants, ((drone, variant), ...) sorted."""
-        return tuple(sorted(self.variant.items()))
+    def registered(self) -> bool:
+        return self.sensor_noise is not None
+
+    def draw_pose(self, rng: np.random.Generator) -> None:
+        """Draw this episode's pose draw (registered swarms only; one draw from ``rng``,
+        none otherwise, so an unregistered episode's stream is unchanged)."""
+        if self.registered:
+            self.pose_draw = (int(rng.integers(self.pose_pool)) if self.pose_pool > 0
+                              else int(rng.integers(2**62)))
+
+    @property
+    def configuration(self) -> tuple[tuple, ...]:
+        """The degraded drones and their pool variants, ((drone, variant), ...) sorted,
+        and in a registered swarm the pose draw last, as ("pose", draw)."""
+        deg = tuple(sorted(self.variant.items()))
+        return deg + (("pose", self.pose_draw),) if self.registered else deg
+
+    def set_configuration(self, config: tuple[tuple, ...]) -> None:
+        """Make ``config`` (as ``configuration`` names it) the current one."""
+        self.configure({d: v for d, v in config if d != "pose"})
+        if self.registered:
+            self.pose_draw = next(v for d, v in config if d == "pose")
 
     def use_episode(self, ep: Episode) -> None:
         """Make ``ep`` current without drawing anything (the precompute walks episodes)."""
@@ -244,6 +276,24 @@ class World:
         ep = self.episode
         return Frame(arr["rgb"][d], arr["depth"][d], arr["semantic"][d], arr["instance"][d],
                      ep.poses[t, d], ep.intrinsics[d], float(ep.times[t]))
+
+    def sensor(self, key: FrameKey, draw: int) -> SensorRecord:
+        """What the drone of ``key`` has on board at its timestep under pose draw ``draw``:
+        its camera image (degraded if the key says), its depth and pose estimate with
+        this world's ``sensor_noise`` and no depth reading inside its dirty rectangle
+        (``data/sensors.py``); a pure function of (key, draw), cached."""
+        if not self.registered:
+            raise ConfigError("sensor records need a registered swarm (sensor_noise)")
+        cache = ("sensor", key, draw)
+        hit = self.frames.get(cache)
+        if hit is None:
+            frame = self.gt_frame(key.t, key.drone)
+            rng = derive_rng(stable_hash((self.episode.name, "sensor", int(draw))), key.drone,
+                             key.t)
+            dirty = self.key_mask(key) if key.degraded else None
+            hit = sensor_record(frame, self.image(key), self.sensor_noise, rng, dirty)
+            self.frames.put(cache, hit)
+        return hit
 
     def image(self, key: FrameKey) -> np.ndarray:
         """The camera image a frame key names: uint8 (H, W, 3), degraded if the key says.
