@@ -105,6 +105,30 @@ def bench_precomputed(data, steps: int = 64, num_drones: int = 6) -> dict:
             "aligned_without": plain.perception.counts["aligned"]}
 
 
+#: The alignments (and send modes) whose cold stepping ``bench_alignments`` compares.
+ALIGNMENT_MODES = ({"alignment": "learned"}, {"alignment": "pose"},
+                   {"alignment": "pose", "send": "needed"}, {"alignment": "pose+learned"})
+
+
+def bench_alignments(data, steps: int = 64, num_drones: int = 6) -> dict:
+    """Cold stepping (a fresh environment, random requests, no store or table) of each
+    alignment in ``ALIGNMENT_MODES``, at the default pose noise, in one run."""
+    from main_env import swarm_perception_v0
+
+    out = {}
+    model = None
+    for mode in ALIGNMENT_MODES:
+        env = swarm_perception_v0.parallel_env(data=data, model=model, num_drones=num_drones,
+                                               cache_mb=1024, **mode)
+        model = env.model
+        n, cold = _loop(env, steps, 0)
+        name = mode["alignment"] + (f", send={mode['send']}" if "send" in mode else "")
+        out[name] = {"agent_steps": n, "cold_seconds": cold,
+                     "cold_agent_steps_per_s": n / cold,
+                     "perception": dict(env.perception.counts)}
+    return out
+
+
 def run(quick: bool = False, data=None) -> dict:
     from main_env.data.generate import ensure_preset
 
@@ -120,6 +144,7 @@ def run(quick: bool = False, data=None) -> dict:
         "warm_over_simple_spread": ours["warm_agent_steps_per_s"] / spread["agent_steps_per_s"],
         "cold_agent_steps_per_s_by_n": scaling,
         **({} if quick else {"precomputed": bench_precomputed(data, steps=64)}),
+        "cold_by_alignment": bench_alignments(data, steps=8 if quick else 64),
     }
 
 

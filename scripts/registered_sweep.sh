@@ -5,6 +5,7 @@
 # episodes), live MAIN (each job computed once and cached). Resumable: a finished row
 # (OUT/ALIGN-NOISE/results.json) is skipped. Usage: scripts/registered_sweep.sh [OUT]
 #   ALIGNMENTS="pose pose+learned" NOISES="0,0 0.2,0.2 1,1 2,2 5,5" SEEDS=64 EPISODES=4
+#   CACHE_MB=4096 (every distinct job of a row stays cached: none is computed twice)
 set -euo pipefail
 OUT=${1:-runs/registered-sweep}
 ALIGNMENTS=${ALIGNMENTS:-"pose pose+learned"}
@@ -19,6 +20,7 @@ for align in $ALIGNMENTS; do
     echo "== $align $noise -> $dir"
     /usr/bin/time -f "%e s" main-env policy eval --policies "$POLICIES" --pool 1 \
       --alignment "$align" --pose-noise "$noise" --pose-pool 1 \
-      --seeds "$SEEDS" --episodes "$EPISODES" --out "$dir" --quiet "${@:2}"
+      --seeds "$SEEDS" --episodes "$EPISODES" --cache-mb "${CACHE_MB:-4096}" --out "$dir" \
+      --quiet "${@:2}"
   done
 done

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from test_env import rollout, same
 
 from main_env import swarm_perception_v0 as sp
@@ -263,3 +265,196 @@ def test_the_pose_learned_mode_refines_or_refuses_every_fused_peer(tiny):
     assert r["tried"] == 6 and r["kept"] + r["refused"] <= 6
     # random MAIN weights: features that confirm little, so some peer is refused
     assert r["refused"] > 0
+
+
+def test_the_dirt_estimate_finds_the_noise_rectangle_and_not_clean_views(tiny):
+    from main_env.data.sensors import dirt_estimate
+
+    env = sp.parallel_env(data=tiny, split="all", degradation_pool=0)
+    tp = fp = fn = flagged_clean = clean = 0
+    for seed in range(6):
+        env.reset(seed=seed)
+        w = env.world
+        for d in range(w.n):
+            est = dirt_estimate(w.image(w.frame_key(d, w.t)), 4)
+            true = w.mask(d, w.t)[2::4, 2::4]
+            tp, fp, fn = tp + (est & true).sum(), fp + (est & ~true).sum(), fn + (~est & true).sum()
+            if not true.any():
+                clean += 1
+                flagged_clean += est.any()
+    assert tp / (tp + fp) > 0.85 and tp / (tp + fn) > 0.9
+    assert flagged_clean <= 0.05 * clean
+
+
+def test_a_cell_reply_is_its_bytes_and_a_malformed_one_is_refused():
+    import torch
+
+    from main_env.env.comm import HEADER_BYTES, CellReply, WireError, needed_reply_bytes
+
+    rng = np.random.default_rng(0)
+    cells = np.sort(rng.choice(1024, 50, replace=False))
+    votes = np.stack([rng.integers(9, 17, 50), np.zeros(50, int)])
+    feats = torch.from_numpy(rng.standard_normal((32, 50)).astype(np.float32))
+    for codec in ("fp32", "fp16", "int8"):
+        wire = CellReply(codec, 32, 1024, 16)
+        frames = wire.encode(cells, votes, feats)
+        assert HEADER_BYTES + sum(len(f) for f in frames) + -(-50 * 24 // 8) == \
+            needed_reply_bytes(50, 32, codec, 24)  # bytes counted = bytes sent
+        c, v, f = wire.decode(frames)
+        assert np.array_equal(c, cells) and np.array_equal(v, votes) and f.shape == (32, 50)
+    wire = CellReply("fp32", 32, 1024, 16)
+    frames = wire.encode(cells, votes, feats)
+    for bad, why in [
+        ([np.array([3, 2000], "<i2").tobytes(), *frames[1:]], "outside"),
+        ([np.array([5, 5], "<i2").tobytes(), *frames[1:]], "strictly increasing"),
+        ([frames[0][:-1], *frames[1:]], "int16"),
+        ([frames[0], frames[1][:-2], *frames[2:]], "votes frame"),
+        ([frames[0], np.full(100, 12, np.uint8).tobytes(), *frames[2:]], "votes sum"),
+        ([frames[0], frames[1], frames[2][:-4]], "bytes, expected"),
+        (frames[:1], "at least 2"),
+    ]:
+        with pytest.raises(WireError, match=why):
+            wire.decode(bad)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.lists(st.binary(max_size=300), max_size=5), st.sampled_from(["fp32", "fp16", "int8"]))
+def test_the_cell_reply_decoder_refuses_any_malformed_frames_without_crashing(frames, codec):
+    from main_env.env.comm import CellReply, WireError
+
+    wire = CellReply(codec, 4, 64, 16)
+    try:
+        cells, votes, feats = wire.decode(frames)
+    except WireError:
+        return
+    assert ((cells >= 0) & (cells < 64)).all() and (np.diff(cells) > 0).all()
+    assert votes.shape == (2, len(cells)) and feats.shape == (4, len(cells))
+
+
+NEEDED = {**REG, "send": "needed", "pose_noise": (0.0, 0.0)}
+
+
+@pytest.mark.parametrize("alignment", ["learned", "pose+learned"])
+def test_needed_cells_need_the_pose_alignment(alignment):
+    with pytest.raises(ConfigError, match="send='needed' needs alignment='pose'"):
+        sp.parallel_env(data="/nonexistent", alignment=alignment, send="needed")
+    with pytest.raises(ConfigError, match="send must be one of"):
+        sp.parallel_env(data="/nonexistent", alignment="pose", send="some")
+
+
+def test_a_needed_reply_carries_only_the_asked_cells_and_counts_them(tiny):
+    from main_env.env.comm import needed_reply_bytes, needed_request_bytes
+
+    env = sp.parallel_env(data=tiny, **NEEDED, degraded_agents=[0])
+    full = sp.parallel_env(data=tiny, **{**NEEDED, "send": "all"}, degraded_agents=[0])
+    env.reset(seed=1)
+    full.reset(seed=1)
+    acts = {ag: np.ones(2, np.int64) for ag in env.agents}
+    own, sent = env.messages(env.t_send)  # this step's frames and messages
+    _, rew, _, _, infos = env.step(acts)
+    _, rew_all, _, _, infos_all = full.step(acts)
+    k = env.model.net.feature_channels
+    for a, ag in enumerate(env.possible_agents):
+        peers = env.peer_order(ag)
+        cells = env.perception.sent_cells([(own[a], sent[b]) for b in peers], env.sensor_of)
+        want = sum(needed_reply_bytes(c, k, "fp32", env._switch_bits) for c in cells)
+        assert infos[ag]["feature_bytes_received"] == want
+        if a == 0:  # the degraded drone: some cells, far fewer bytes than whole maps
+            assert 0 < max(cells) < 1024
+            assert want < infos_all[ag]["feature_bytes_received"] / 3
+        # each granted request's pose and mask is counted as sent by its receiver
+        assert infos[ag]["bytes_sent"] >= 2 * needed_request_bytes(1024)
+        if max(cells) == 0:  # nothing arrived that could be fused
+            assert infos[ag]["miou"] == infos[ag]["miou_local"]
+
+
+@pytest.fixture(scope="module")
+def needed_table(tiny, tmp_path_factory):
+    root = tmp_path_factory.mktemp("outcomes") / "needed"
+    build_outcomes(root, sp.parallel_env(data=tiny, **NEEDED), splits=("test",),
+                   progress=False)
+    return root
+
+
+def test_a_needed_table_steps_as_live_and_batched_copies_do(tiny, needed_table):
+    extra = {"bandwidth_budget": 60_000}  # budgets grant by each reply's own size
+    live = sp.parallel_env(data=tiny, **NEEDED, **extra)
+    looked = sp.parallel_env(data=tiny, **NEEDED, **extra, outcomes=str(needed_table))
+    a, b = rollout(live, seed=4, episodes=3), rollout(looked, seed=4, episodes=3)
+    assert same(a, b) and looked.outcomes.misses == 0
+    for table in (None, str(needed_table)):
+        venv = BatchedSwarm(copies=2, seed=3, data=tiny, **NEEDED, **extra, outcomes=table)
+        envs = [sp.parallel_env(data=tiny, **NEEDED, **extra) for _ in range(2)]
+        venv.reset()
+        for k, e in enumerate(envs):
+            e.reset(seed=3 + k)
+        rng = np.random.default_rng(1)
+        for _ in range(3):
+            acts = rng.integers(0, 2, (2, 3, 2))
+            _, rew, _, _, info = venv.step(acts)
+            for k, e in enumerate(envs):
+                _, r, _, _, inf = e.step({ag: acts[k, i] for i, ag in enumerate(e.agents)})
+                assert np.allclose(rew[k], [r[ag] for ag in e.possible_agents])
+                assert np.array_equal(info["bytes_received"][k],
+                                      [inf[ag]["bytes_received"] for ag in e.possible_agents])
+
+
+def test_a_registered_reply_geometry_is_its_counted_bytes_and_is_checked(tiny):
+    from main_env.env.comm import WireError, decode_geometry, encode_geometry
+    from main_env.models.registration import received_geometry
+
+    ep = tiny.split("test")[0]
+    f = ep.frame(1, 2)
+    rec = sensor_record(f, f.rgb, SensorNoise(0.5, 0.5), np.random.default_rng(0))
+    geo = received_geometry(rec)
+    frames = encode_geometry(geo.pose, geo.K, geo.depth)
+    assert sum(len(x) for x in frames) + 0 == registration_bytes((64, 64))
+    pose, K, depth = decode_geometry(frames, (64, 64))
+    # what the wire brings back is what the environment's receiver warps with
+    assert np.array_equal(pose, geo.pose) and np.array_equal(K, geo.K)
+    assert np.array_equal(depth, geo.depth, equal_nan=True)
+    bad_pose = np.array(geo.pose)
+    bad_pose[:3, :3] *= 2
+    for bad, why in [(frames[:2], "3"), ([frames[0][:-4], *frames[1:]], "pose frame"),
+                     (encode_geometry(bad_pose, geo.K, geo.depth), "orthonormal"),
+                     (encode_geometry(geo.pose, np.zeros((3, 3)), geo.depth), "focal")]:
+        with pytest.raises(WireError, match=why):
+            decode_geometry(bad, (64, 64))
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.binary(max_size=80), max_size=4))
+def test_the_geometry_decoder_refuses_any_malformed_frames_without_crashing(frames):
+    from main_env.env.comm import WireError, decode_geometry
+
+    try:
+        pose, K, depth = decode_geometry(frames, (4, 4))
+    except WireError:
+        return
+    assert pose.shape == (4, 4) and K.shape == (3, 3) and depth.shape == (4, 4)
+
+
+def test_a_registered_evaluation_aligns_pairs_by_pose(tiny):
+    import torch
+
+    from main_env.data.pairs import CrossPairs
+    from main_env.learn.evaluate import evaluate, registered_corr
+    from main_env.models.variants import build_model
+
+    torch.manual_seed(0)
+    model = build_model("main", "lite").eval()
+    pairs = CrossPairs(tiny, "test", min_overlap=0.3)
+    idx = np.arange(min(6, len(pairs)))
+    batch = [pairs[int(i)] for i in idx]
+    primary = torch.stack([b["primary"] for b in batch])
+    aux = torch.stack([b["aux"] for b in batch])
+    got = registered_corr(model, pairs, idx, primary, aux, "pose", (0.0, 0.0))[:, 0].numpy()
+    truth = np.stack([b["corr"].numpy() for b in batch])
+    near = [within_one_cell(g, t, (32, 32)) for g, t in zip(got, truth, strict=True)]
+    assert np.nanmean(near) > 0.95
+    res = evaluate(model, pairs, max_samples=4, progress=False, alignment="pose",
+                   pose_noise=(0.2, 0.2))
+    assert res["correspondence"]["degraded_within_one_cell"] >= 0
+    with pytest.raises(ConfigError, match="aligns a MAIN"):
+        evaluate(build_model("inpainting", "lite"), pairs, max_samples=2, progress=False,
+                 alignment="pose")

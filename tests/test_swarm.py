@@ -35,16 +35,19 @@ def _env_run(cfg: SwarmConfig, drop: set[int] = frozenset(), after: int = 0):
         if step >= after:
             jobs = [(a, tuple(m for m in msgs if m.sender.drone not in drop))
                     for a, msgs in jobs]
-        preds.append(np.stack(env.perception.segment(jobs, env.world.image)))
+        preds.append(np.stack(env.perception.segment(jobs, env.world.image, env.sensor_of)))
         step += 1
     return np.stack(preds, 1), env
 
 
-@pytest.mark.parametrize(("codec", "curve"), [("fp16", "off"), ("int8", "on")])
+@pytest.mark.parametrize(("codec", "curve", "extra"), [
+    ("fp16", "off", {}), ("int8", "on", {}),
+    # a registered swarm: replies carry the sender's geometry, drones warp and refine
+    ("fp16", "off", {"alignment": "pose+learned", "pose_noise": (1.0, 1.0)})])
 def test_drone_processes_segment_exactly_as_the_environment(tiny_root, tmp_path, codec,
-                                                            curve):
+                                                            curve, extra):
     cfg = SwarmConfig(data=str(tiny_root), steps=2, policy="allcomm", codec=codec,
-                      timeout_s=60, curve=curve)
+                      timeout_s=60, curve=curve, env=extra)
     doc = run_swarm(cfg, tmp_path / "swarm")
     assert doc["curve"] == (curve == "on")  # every link authenticated and encrypted
     assert [d["exitcode"] for d in doc["per_drone"]] == [0] * 6

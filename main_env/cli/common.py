@@ -111,7 +111,7 @@ def _env_config(args: argparse.Namespace) -> dict:
     cfg = {"data": args.data, "model": args.model}
     for key in ("num_drones", "lambda_bytes", "precomputed", "outcomes", "max_cycles",
                 "codec", "degradation_pool", "key_grid", "key_source", "key_model",
-                *REGISTRATION_KEYS):
+                "cache_mb", *REGISTRATION_KEYS):
         value = getattr(args, key, None)
         if value is not None:
             cfg[key] = value

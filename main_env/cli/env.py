@@ -9,6 +9,7 @@ from main_env.cli.common import (
     CODEC_CHOICES,
     REGISTRATION_KEYS,
     _env_from_args,
+    _write_png,
     add_key_args,
     add_registration_args,
 )
@@ -22,26 +23,44 @@ def _cmd_env_render(args: argparse.Namespace) -> int:
     from main_env.errors import ConfigError
 
     out = Path(args.out)
-    if out.suffix.lower() not in (".mp4", ".gif"):
-        raise ConfigError(f"--out {out} must end in .mp4 or .gif")
+    if out.suffix.lower() not in (".mp4", ".gif", ".png"):
+        raise ConfigError(f"--out {out} must end in .mp4 or .gif (the episode) or .png (the "
+                          f"mosaic of step --step)")
+    if args.step is not None and out.suffix.lower() != ".png":
+        raise ConfigError("--step: the step of a .png mosaic (give --out FILE.png)")
     from main_env.policies.base import policy_actions, reset_policy, to_env_action
     from main_env.policies.registry import make_policy
 
     policy = make_policy(args.policy)
+    extra = {k: getattr(args, k) for k in REGISTRATION_KEYS if getattr(args, k) is not None}
     env = _env_from_args(args, split=args.split, render_mode="rgb_array",
-                         max_cycles=args.max_cycles)
+                         max_cycles=args.max_cycles, **extra)
     env.render_caption = args.policy
     obs, infos = env.reset(seed=args.seed)
     reset_policy(policy, env, seed=args.seed)
     frames = []
     total = env.world.length
-    with tqdm(total=total, desc="render", unit="step", disable=args.quiet) as bar:
+    still = out.suffix.lower() == ".png"
+    step = 0 if args.step is None else args.step
+    if still and not 0 <= step < total:
+        raise ConfigError(f"--step {step}: the episode has steps 0..{total - 1}")
+    with tqdm(total=step + 1 if still else total, desc="render", unit="step",
+              disable=args.quiet) as bar:
         while env.agents:
             bits = policy_actions(policy, obs, infos)
             obs, _, _, _, infos = env.step(
                 {a: to_env_action(env, np.asarray(b)) for a, b in bits.items()})
-            frames.append(env.render())
             bar.update(1)
+            if still and len(frames) < step:
+                frames.append(None)  # a step before the one drawn
+                continue
+            frames.append(env.render())
+            if still:
+                break
+    if still:
+        _write_png(out, frames[-1])
+        print(f"wrote {out} (step {step})")
+        return 0
     write_video(out, frames, fps=env.metadata["render_fps"])
     print(f"wrote {out} ({len(frames)} frames)")
     return 0
@@ -102,6 +121,9 @@ def add(sub) -> None:
                         "oracle[K], handshake[:PATH], ppo[:PATH] (default: %(default)s)")
     r.add_argument("--max-cycles", type=int, default=None)
     r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--step", type=int, default=None,
+                   help="with --out FILE.png: the step whose mosaic is drawn (default 0)")
+    add_registration_args(r)
     r.add_argument("--quiet", action="store_true")
     r.set_defaults(func=_cmd_env_render)
     pc = esub.add_parser("precompute", help="align every frame pair of a dataset once, on "

@@ -6,7 +6,7 @@ import argparse
 import dataclasses
 from pathlib import Path
 
-from main_env.cli.common import VARIANT_CHOICES
+from main_env.cli.common import VARIANT_CHOICES, _pose_noise
 
 
 def _train_class_weighting(args: argparse.Namespace) -> str:
@@ -96,14 +96,17 @@ def _cmd_model_eval(args: argparse.Namespace) -> int:
 
     result = evaluate_checkpoint(args.ckpt, args.data, split=args.split, part=args.part,
                                  max_samples=args.samples, progress=not args.quiet,
-                                 min_overlap=args.min_overlap)
+                                 min_overlap=args.min_overlap, alignment=args.alignment,
+                                 pose_noise=args.pose_noise)
     text = markdown(result)
     print(text)
     if args.out:
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
         stem = f"{result['variant']}-{args.split}" + (
-            f"-overlap{round(100 * args.min_overlap)}" if args.min_overlap else "")
+            f"-overlap{round(100 * args.min_overlap)}" if args.min_overlap else "") + (
+            f"-{args.alignment.replace('+', '-')}-{args.pose_noise[0]:g}"
+            if args.alignment != "learned" else "")
         atomic_write_json(out / f"{stem}.json", result)
         atomic_write_bytes(out / f"{stem}.md", text.encode())
         print(f"wrote {out / stem}.json and .md")
@@ -272,6 +275,11 @@ def add(sub) -> None:
                    help="Cross split: evaluate only pairs whose views overlap by at least "
                         "this fraction")
     e.add_argument("--out", default=None, help="folder for JSON and Markdown results")
+    e.add_argument("--alignment", default="learned", choices=["learned", "pose", "pose+learned"],
+                   help="a MAIN's alignment: learned (its own matching, default) or a "
+                        "registered swarm's, from the views' depth and noisy poses")
+    e.add_argument("--pose-noise", type=_pose_noise, default=(0.0, 0.0), metavar="M,DEG",
+                   help="with a registered --alignment: pose error sigma (default 0,0)")
     e.add_argument("--quiet", action="store_true")
     e.set_defaults(func=_cmd_model_eval)
     tb = msub.add_parser("table", help="train and evaluate every row of the paper's Table I")

@@ -103,6 +103,10 @@ def add(sub) -> None:
                             "steps are lookups (in eval what it lacks runs live, counted; "
                             "train refuses a table that cannot answer every step)")
         q.add_argument("--max-cycles", type=int, default=None)
+        q.add_argument("--cache-mb", dest="cache_mb", type=float, default=None,
+                       help="bound (MiB) on the cached MAIN results and frames (default "
+                            "256); a live evaluation that revisits more frames than fit "
+                            "recomputes them")
         q.add_argument("--fixed-start", action="store_true",
                        help="every episode window starts at the recording's first step "
                             "(random_start=False; what a table of first steps needs)")

@@ -95,6 +95,15 @@ class _Samples(TorchDataset):
                 self._timestep(e, t)
         return True
 
+    def frame(self, e: int, t: int, d: int) -> Frame:
+        """Drone ``d``'s recorded frame at ``t`` of episode ``e`` (of ``episodes``)."""
+        return self._frame(e, t, d)
+
+    def views(self, i: int) -> tuple[int, tuple[int, int], tuple[int, int]]:
+        """Sample i's episode (index into ``episodes``) and its primary and auxiliary
+        views (t, drone)."""
+        raise NotImplementedError(f"{type(self).__name__} has no single auxiliary view")
+
     def _frame(self, e: int, t: int, d: int) -> Frame:
         ep = self.episodes[e]
         arr = self._timestep(e, t)
@@ -189,6 +198,10 @@ class SequencePairs(_Samples):
         e, t, d = self.items[i]
         return self._pair(i, e, (t, d), (t - self.k, d), t - self.k)
 
+    def views(self, i: int) -> tuple[int, tuple[int, int], tuple[int, int]]:
+        e, t, d = self.items[self._check_index(i)]
+        return e, (t, d), (t - self.k, d)
+
 
 class CrossPairs(_Samples):
     """The Cross split: two different drones at the same t, every ordered pair, or with
@@ -222,6 +235,10 @@ class CrossPairs(_Samples):
         i = self._check_index(i)
         e, t, a, b = self.items[i]
         return self._pair(i, e, (t, a), (t, b), b)
+
+    def views(self, i: int) -> tuple[int, tuple[int, int], tuple[int, int]]:
+        e, t, a, b = self.items[self._check_index(i)]
+        return e, (t, a), (t, b)
 
 
 class MultiViewSamples(_Samples):

@@ -11,8 +11,11 @@ for its own requests. Per timestep a drone
 3. requests those peers' features, serialized with the environment's codec (fp32, fp16
    or int8, as bytes on the wire; switch codes packed 2 bits each), waiting at most
    ``timeout_s`` for each;
-4. aligns what arrived with MAIN, fuses (``perception.fuse``, the environment's own code)
-   and decodes locally.
+4. aligns what arrived with MAIN (in a registered swarm, ``alignment="pose"`` or
+   ``"pose+learned"``: each reply also carries the sender's pose estimate, intrinsics and
+   sub-sampled depth, and the drone warps it with its own pose estimate, the
+   environment's ``registration.register``), fuses (``perception.fuse``, the
+   environment's own code) and decodes locally.
 
 A peer that does not answer in time (killed, hung) is skipped: the drone fuses what did
 arrive, or keeps its local output. Every drone logs the bytes it put on and took off the
@@ -237,8 +240,11 @@ def _drone(index: int, cfg: SwarmConfig, ports_in, port_out, out_dir: str,
     import zmq
 
     from main_env import swarm_perception_v0
+    from main_env.data.schema import SensorRecord
+    from main_env.env.comm import decode_geometry, encode_geometry
     from main_env.env.perception import Received, fuse
     from main_env.models import switches
+    from main_env.models.registration import DEPTH_FACTOR, received_geometry, register
     from main_env.models.segnet import class_ids
     from main_env.policies.base import reset_policy, to_env_action
     from main_env.policies.registry import make_policy
@@ -310,6 +316,9 @@ def _drone(index: int, cfg: SwarmConfig, ports_in, port_out, out_dir: str,
 
     log, preds = [], []
     world = env.world
+    registered = env.config.registered
+    stride = env.h // model.grid[0]
+    depth_shape = (env.h // DEPTH_FACTOR, env.w // DEPTH_FACTOR)
     t0 = world.t0
     key_codec = Codec(env.config.key_codec)
     with torch.no_grad():
@@ -327,6 +336,10 @@ def _drone(index: int, cfg: SwarmConfig, ports_in, port_out, out_dir: str,
             features = encode_features(f[0], cfg.codec)
             if model.cfg.switches == "peer":
                 features += [switches.to_wire(c) for c in codes]
+            if registered:  # its pose estimate, intrinsics and sub-sampled depth too
+                own = world.sensor(world.frame_key(index, t), world.pose_draw)
+                geo = received_geometry(own)
+                features += encode_geometry(geo.pose, geo.K, geo.depth)
             key_shape = (1, 1, key.size)  # a key is one channel of D numbers
             outbox.put(t, {"features": features,
                            "key": key_codec.encode(torch.from_numpy(key).view(key_shape))})
@@ -353,6 +366,12 @@ def _drone(index: int, cfg: SwarmConfig, ports_in, port_out, out_dir: str,
             for b in sorted(replies):  # the environment's message order
                 frames, _ = replies[b]
                 try:  # a malformed reply is dropped and counted, never fused
+                    geometry = None
+                    if registered:
+                        pose, K, depth = decode_geometry(frames[-3:], depth_shape)
+                        geometry = SensorRecord(np.zeros((0, 0, 3), np.uint8), depth, pose,
+                                                K, 0.0)
+                        frames = frames[:-3]
                     fb, blobs = decode_message(frames, cfg.codec, (k_ch, hs, ws),
                                                [c.shape for c in codes] if peer else [])
                 except WireError:
@@ -360,13 +379,26 @@ def _drone(index: int, cfg: SwarmConfig, ports_in, port_out, out_dir: str,
                     continue
                 peer_codes = ([torch.from_numpy(c).long()[None] for c in blobs] if peer
                               else None)
-                received.append((b, fb[None], peer_codes))
-            if received:
+                received.append((b, fb[None], peer_codes, geometry))
+            if received and registered:
+                # the one registered alignment the environment computes, from this
+                # drone's own sensors and what each reply carried
+                own = world.sensor(world.frame_key(index, t), world.pose_draw)
+                msgs = []
+                for _, fb, peer_codes, geometry in received:
+                    got = register(own, geometry, env.config.alignment, stride,
+                                   fa[0].numpy(), fb[0].numpy(), env.config.window_radius)
+                    al = got.alignment
+                    idx = np.where(al.index < model.no_match, al.index, 0)
+                    msgs.append(Received(fb, torch.from_numpy(idx)[None].long(),
+                                         torch.from_numpy(al.score)[None],
+                                         torch.from_numpy(al.nomatch)[None], peer_codes))
+            elif received:
                 index_, best, nomatch = model.infer_match(
                     fa.expand(len(received), -1, -1, -1), torch.cat([r[1] for r in received]))
                 msgs = [Received(fb, index_[j:j + 1], best[j:j + 1], nomatch[j:j + 1],
                                  peer_codes)
-                        for j, (_, fb, peer_codes) in enumerate(received)]
+                        for j, (_, fb, peer_codes, _) in enumerate(received)]
             else:
                 msgs = []
             fused, dec_skips = fuse(model, fa, skips, msgs)
@@ -413,11 +445,10 @@ def run_swarm(cfg: SwarmConfig, out: str | os.PathLike, drones: int | None = Non
 
     probe = swarm_perception_v0.parallel_env(**cfg.env_config())
     n = probe.n
-    if probe.config.registered:
-        raise ConfigError(f"alignment={probe.config.alignment!r}: the swarm runtime does not "
-                          f"carry registered requests yet (a request would carry the "
-                          f"receiver's pose, a reply the sender's warp); run the "
-                          f"environment for registered modes, or alignment='learned' here")
+    if probe.config.send == "needed":
+        raise ConfigError("send='needed': the swarm runtime does not carry cell requests "
+                          "yet (a request would carry the receiver's pose and cell mask); "
+                          "run the environment for it, or send='all' here")
     if make_policy(cfg.policy, probe).privileged:  # unknown names: ConfigError there
         raise ConfigError(f"policy {cfg.policy!r} reads ground truth (a bound, not a "
                           f"deployable policy); expected nocomm, allcomm, randomK, "

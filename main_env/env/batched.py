@@ -152,7 +152,10 @@ class BatchedSwarm:
 
     def _links(self, req: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         env0 = self.envs[0]
-        granted = grant(req, env0.message_bytes, env0.link,
+        # one size for every message, or (send="needed") each copy's per pair
+        self._sizes = env0.message_bytes if env0.config.send != "needed" else np.stack(
+            [e.pair_bytes(r, e.t_send) for e, r in zip(self.envs, req, strict=True)])
+        granted = grant(req, self._sizes, env0.link,
                         key_message_bytes=env0.key_message_bytes)
         delivered = granted
         if env0.link.drop_prob > 0:  # (with none, the draws cannot change anything)
@@ -236,7 +239,8 @@ class BatchedSwarm:
     def _finish(self, req, granted, delivered, fused, local, coverage) -> tuple:
         """Rewards and infos from the scores, as ParallelEnv.step computes them."""
         env0, cfg, n = self.envs[0], self.config, self.n
-        nbytes = account(granted, delivered, env0.message_bytes, env0.key_message_bytes)
+        nbytes = account(granted, delivered, self._sizes, env0.key_message_bytes,
+                         env0.request_bytes)
         received = nbytes.received
         reward = compute_reward(cfg, fused[..., 0], fused[..., 1], local[..., 0],
                                 local[..., 1], received)

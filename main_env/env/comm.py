@@ -72,6 +72,114 @@ def registration_bytes(depth_shape: tuple[int, int]) -> int:
     return POSE_BYTES + INTRINSICS_BYTES + 2 * depth_shape[0] * depth_shape[1]
 
 
+def encode_geometry(pose: np.ndarray, K: np.ndarray, depth: np.ndarray) -> list[bytes]:
+    """A registered reply's geometry as frames: the pose (rotation row-major, then
+    position; float32), the intrinsics (fx, fy, cx, cy; float32) and the depth map
+    (float16, ``models.registration.received_geometry``'s); ``registration_bytes``
+    counts them."""
+    return [np.concatenate([pose[:3, :3].ravel(), pose[:3, 3]]).astype("<f4").tobytes(),
+            np.array([K[0, 0], K[1, 1], K[0, 2], K[1, 2]], "<f4").tobytes(),
+            np.asarray(depth, "<f2").tobytes()]
+
+
+def decode_geometry(frames: list[bytes], depth_shape: tuple[int, int]
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(pose float64 (4, 4), K float64 (3, 3), depth float32 ``depth_shape``) from
+    ``encode_geometry``'s frames; WireError names a frame of the wrong size, a
+    non-finite pose or intrinsics, or a rotation that is not one."""
+    want = [48, 16, 2 * depth_shape[0] * depth_shape[1]]
+    if len(frames) != 3:
+        raise WireError(f"geometry has {len(frames)} frames, expected 3")
+    for name, f, n in zip(("pose", "intrinsics", "depth"), frames, want, strict=True):
+        if len(f) != n:
+            raise WireError(f"geometry {name} frame holds {len(f)} bytes, expected {n}")
+    v = np.frombuffer(frames[0], "<f4").astype(np.float64)
+    k = np.frombuffer(frames[1], "<f4").astype(np.float64)
+    if not (np.isfinite(v).all() and np.isfinite(k).all() and (k[:2] > 0).all()):
+        raise WireError("geometry with a non-finite pose or non-positive focal lengths")
+    pose = np.eye(4)
+    pose[:3, :3] = v[:9].reshape(3, 3)
+    pose[:3, 3] = v[9:]
+    if np.abs(pose[:3, :3] @ pose[:3, :3].T - np.eye(3)).max() > 1e-3:
+        raise WireError("geometry pose's rotation is not orthonormal")
+    K = np.array([[k[0], 0.0, k[2]], [0.0, k[1], k[3]], [0.0, 0.0, 1.0]])
+    depth = np.frombuffer(frames[2], "<f2").astype(np.float32).reshape(depth_shape)
+    return pose, K, depth
+
+
+def mask_bytes(cells: int) -> int:
+    """Bytes of a bitmask over ``cells`` cells (one bit each)."""
+    return -(-cells // 8)
+
+
+def needed_request_bytes(receiver_cells: int) -> int:
+    """A ``send="needed"`` request: a header, the receiver's pose estimate and intrinsics,
+    and the bitmask of the cells it wants (its dirt estimate)."""
+    return HEADER_BYTES + POSE_BYTES + INTRINSICS_BYTES + mask_bytes(receiver_cells)
+
+
+def switch_cell_bits(stages: list[tuple[int, int, int]], grid: tuple[int, int]) -> int:
+    """Switch bits that travel with one feature cell of ``grid``: 2 per channel and 2 x 2
+    window of each local stage ((channels, height, width) of its pooled output) that the
+    cell covers."""
+    return sum(c * (h // grid[0]) * (w // grid[1]) * 2 for c, h, w in stages)
+
+
+def needed_reply_bytes(cells: int, channels: int, codec: str, switch_bits: int) -> int:
+    """A ``send="needed"`` reply of ``cells`` cells (``CellReply``): their features (the
+    codec over a (channels, 1, cells) map, int8 with its range per channel, plus the
+    header), per cell the receiver cell it fills (int16) and its two votes (uint8), and
+    the cells' pooling switches (``switch_bits`` each, packed)."""
+    return (Codec(codec).message_bytes((channels, 1, cells)) + 4 * cells
+            + -(-cells * switch_bits // 8))
+
+
+class CellReply:
+    """The wire form of a ``send="needed"`` reply's cell list: frames [cells int16 (M,)
+    receiver cell indices, strictly increasing; votes uint8 (2, M) match and no-match
+    votes; then the feature codec's frames of a (channels, 1, M) map]. ``decode`` checks
+    every frame against ``grid_cells`` and ``channels`` and raises ``WireError`` naming
+    what is wrong: a peer's malformed list is dropped, never fused."""
+
+    def __init__(self, codec: str, channels: int, grid_cells: int, max_votes: int) -> None:
+        self.codec = Codec(codec)
+        self.channels, self.grid_cells, self.max_votes = channels, grid_cells, max_votes
+
+    def encode(self, cells: np.ndarray, votes: np.ndarray, features: torch.Tensor
+               ) -> list[bytes]:
+        """cells int (M,) increasing, votes int (2, M), features float32 (channels, M)."""
+        m = len(cells)
+        return ([np.asarray(cells, "<i2").tobytes(), np.asarray(votes, np.uint8).tobytes()]
+                + self.codec.encode(features.reshape(self.channels, 1, m)))
+
+    def decode(self, frames: list[bytes]) -> tuple[np.ndarray, np.ndarray, torch.Tensor]:
+        """(cells int64 (M,), votes int64 (2, M), features float32 (channels, M))."""
+        if len(frames) < 2:
+            raise WireError(f"cell reply has {len(frames)} frames, expected at least 2")
+        if len(frames[0]) % 2:
+            raise WireError(f"cell list of {len(frames[0])} bytes: not whole int16 indices")
+        cells = np.frombuffer(frames[0], "<i2").astype(np.int64)
+        m = len(cells)
+        if m and (cells.min() < 0 or cells.max() >= self.grid_cells):
+            raise WireError(f"cell list names cells outside 0..{self.grid_cells - 1}")
+        if m > 1 and (np.diff(cells) <= 0).any():
+            raise WireError("cell list is not strictly increasing (a repeated or unordered "
+                            "cell)")
+        if len(frames[1]) != 2 * m:
+            raise WireError(f"votes frame holds {len(frames[1])} bytes, expected {2 * m} for "
+                            f"{m} cells")
+        votes = np.frombuffer(frames[1], np.uint8).astype(np.int64).reshape(2, m)
+        if m and (votes.sum(0) > self.max_votes).any():
+            raise WireError(f"a cell's votes sum past the {self.max_votes} pixels of a cell")
+        features = self.codec.decode(list(frames[2:]), (self.channels, 1, m))
+        return cells, votes, features.reshape(self.channels, m)
+
+    def frame_bytes(self, cells: int) -> int:
+        """Bytes of ``encode``'s frames for ``cells`` cells (the header and switches are
+        counted by ``needed_reply_bytes``)."""
+        return 4 * cells + sum(self.codec.frame_lengths((self.channels, 1, cells)))
+
+
 def key_bytes(key_dim: int, codec: str) -> int:
     """Bytes of one key (handshake) message: int8 adds its key's scale and offset (fp32),
     as a feature message adds its channels'."""
@@ -195,7 +303,8 @@ def after_keys(budget, n: int, key_message_bytes: int):
 def grant(requests: np.ndarray, message_bytes: int, link: LinkConfig,
           budgets: np.ndarray | None = None, key_message_bytes: int = 0) -> np.ndarray:
     """Apply the budget rule. requests: bool (..., N, N) with requests[a, b] = a asks b
-    (the diagonal is ignored; leading axes are independent swarms). budgets: per-agent
+    (the diagonal is ignored; leading axes are independent swarms). message_bytes: one
+    size for every message, or (``send="needed"``) per pair (..., N, N). budgets: per-agent
     budgets (N,) or (..., N) overriding the config's. ``key_message_bytes``: one key's
     bytes; the N-1 keys each agent receives are charged first. Returns granted bool
     (..., N, N).
@@ -211,13 +320,21 @@ def grant(requests: np.ndarray, message_bytes: int, link: LinkConfig,
     left = after_keys(budgets if budgets is not None else link.bandwidth_budget, n,
                       key_message_bytes)
     left = np.broadcast_to(left, req.shape[:-1])[..., None]
-    fits = req & (np.cumsum(req, -1) * float(message_bytes) <= left)
+    per_pair = np.ndim(message_bytes) > 0
+    if per_pair:  # send="needed": each message its own size, in the same order
+        size = np.asarray(message_bytes, float)
+        fits = req & (np.cumsum(req * size, -1) <= left)
+    else:
+        fits = req & (np.cumsum(req, -1) * float(message_bytes) <= left)
     if link.swarm_budget is None:
         return fits
     # the swarm pays every agent's keys first
     swarm_left = float(link.swarm_budget) - n * (n - 1) * key_message_bytes
     flat = fits.reshape(*fits.shape[:-2], n * n)
-    order = np.cumsum(flat, -1) * float(message_bytes)
+    if per_pair:
+        order = np.cumsum(flat * np.broadcast_to(size, fits.shape).reshape(flat.shape), -1)
+    else:
+        order = np.cumsum(flat, -1) * float(message_bytes)
     return (flat & (order <= swarm_left)).reshape(fits.shape)
 
 
@@ -233,12 +350,26 @@ class StepBytes:
 
 
 def account(granted: np.ndarray, delivered: np.ndarray, message_bytes: int,
-            key_message_bytes: int) -> StepBytes:
+            key_message_bytes: int, request_bytes: int = 0) -> StepBytes:
     """The byte accounting of a step with ``granted`` and ``delivered`` bool (..., N, N)
     (row: receiver, column: sender; leading axes are independent swarms, whose ``total``
-    is then an array); sent = received + lost over the swarm."""
+    is then an array), ``message_bytes`` one size or per pair (..., N, N) (a pair's
+    message counts at its sender as sent); sent = received + lost (+ requests) over the
+    swarm.
+    ``request_bytes`` (``send="needed"``: a request carries the receiver's pose and cell
+    mask) is counted as sent by the receiver of each granted message and in the total;
+    requests are never charged as received (the reward's penalty is on what arrives)."""
     n = granted.shape[-1]
     keys = (n - 1) * key_message_bytes
+    if np.ndim(message_bytes) > 0:  # per pair (send="needed")
+        size = np.asarray(message_bytes, np.int64)
+        feat = (delivered * size).sum(-1)
+        asks = granted.sum(-1) * request_bytes
+        total = (granted * size).sum((-2, -1)) + asks.sum(-1) + n * keys
+        return StepBytes(received=feat + keys, feature_received=feat,
+                         sent=(granted * size).sum(-2) + asks + keys,
+                         lost=((granted & ~delivered) * size).sum(-1),
+                         total=int(total) if np.ndim(total) == 0 else total)
     feat = delivered.sum(-1) * message_bytes
     total = granted.sum((-2, -1)) * message_bytes + n * keys
     return StepBytes(received=feat + keys, feature_received=feat,

@@ -31,6 +31,9 @@ ALIGNMENTS = ("learned", "pose", "pose+learned")
 #: pose_noise of a registered swarm when none is given: 0.2 m / 0.2 degrees, the default
 #: of V2X-ViT's and CoAlign's pose-error benchmarks.
 DEFAULT_POSE_NOISE = (0.2, 0.2)
+#: What a granted registered request brings back: the sender's whole feature map, or only
+#: the cells its warp sends into the cells the receiver asked for.
+SENDS = ("all", "needed")
 
 
 @dataclass(frozen=True)
@@ -75,6 +78,7 @@ class EnvConfig:
     depth_noise: float = 0.0  # relative depth error (sigma) of the depth cameras
     pose_noise_pool: int = 8  # pose draws per episode (as degradation_pool); 0: fresh
     window_radius: int = 8  # pose+learned: sender cells searched around the warp's
+    send: str = "all"  # all (the whole feature map) or needed (alignment="pose" only)
 
     def degradation_config(self) -> DegradationConfig:
         return DegradationConfig(kind=self.degradation, size=tuple(self.degradation_size))
@@ -142,6 +146,15 @@ def _check_registration(cfg: EnvConfig) -> None:
             int, np.integer)) or not 1 <= cfg.window_radius <= 16:
         raise ConfigError(f"window_radius must be an integer in 1..16 (cells), got "
                           f"{cfg.window_radius!r}")
+    if cfg.send not in SENDS:
+        raise ConfigError(f"send must be one of {SENDS}, got {cfg.send!r}")
+    if cfg.send == "needed" and cfg.alignment != "pose":
+        why = ("without poses a sender cannot know which of its cells land in the "
+               "receiver's dirty ones" if cfg.alignment == "learned" else
+               "its refinement matches the receiver's clean cells against the sender's "
+               "features around them, which a reply of the needed cells lacks")
+        raise ConfigError(f"send='needed' needs alignment='pose', got "
+                          f"alignment={cfg.alignment!r}: {why}")
     if not cfg.registered:
         # the unregistered MAIN reads no pose or depth: noise there would silently do nothing
         if cfg.pose_noise is not None or cfg.depth_noise != 0:

@@ -55,7 +55,7 @@ ARRAYS = ("rows", "scores", "coverage", "keys")
 # identity is the one tables had before learned keys existed); compared with them filled in.
 IDENTITY_DEFAULTS = {"key_source": "pooled", "key_model": None, "alignment": "learned",
                      "pose_noise": None, "depth_noise": 0.0, "pose_noise_pool": None,
-                     "window_radius": None}
+                     "window_radius": None, "send": "all"}
 
 
 def table_identity(env) -> dict:
@@ -90,14 +90,17 @@ def _registration_identity(env) -> dict:
             "depth_noise": float(noise.depth_rel),
             "pose_noise_pool": int(env.config.pose_noise_pool),
             **({"window_radius": int(env.config.window_radius)}
-               if env.config.alignment == "pose+learned" else {})}
+               if env.config.alignment == "pose+learned" else {}),
+            **({"send": "needed"} if env.config.send == "needed" else {})}
 
 
 def _arrays(ident: dict) -> tuple[str, ...]:
     """The arrays an episode of a table with identity ``ident`` holds (learned keys come
     with the drones' queries)."""
     learned = ident.get("key_source", IDENTITY_DEFAULTS["key_source"]) == "learned"
-    return ARRAYS + ("queries",) if learned else ARRAYS
+    out = ARRAYS + ("queries",) if learned else ARRAYS
+    # send="needed": each reply's size depends on the cells it fills
+    return out + ("cells",) if ident.get("send") == "needed" else out
 
 
 def check_tabulable(env) -> None:
@@ -137,13 +140,15 @@ def configurations(env) -> list[tuple[tuple[int, int], ...]]:
     return configs
 
 
-def _episode_jobs(env, t: int, configs: list) -> tuple[dict, np.ndarray, np.ndarray]:
-    """The distinct jobs of timestep ``t`` (Job -> row), the rows int32 (L+1, C, N, 2^(N-1))
-    and the coverage float32 (L+1, C, N, N-1) of every outcome at ``t``."""
+def _episode_jobs(env, t: int, configs: list) -> tuple:
+    """The distinct jobs of timestep ``t`` (Job -> row), the rows int32 (L+1, C, N, 2^(N-1)),
+    the coverage float32 (L+1, C, N, N-1) of every outcome at ``t``, and with
+    ``send="needed"`` the cells int16 (L+1, C, N, N) each reply carries (else -1)."""
     cfg, world, n = env.config, env.world, env.n
     lags = cfg.latency_steps + 1
     rows = np.full((lags, len(configs), n, 2 ** (n - 1)), -1, np.int32)
     cover = np.zeros((lags, len(configs), n, n - 1), np.float32)
+    cells = np.full((lags, len(configs), n, n), -1, np.int16)
     jobs: dict = {}
     for lag in range(lags):
         ts = t - lag
@@ -163,7 +168,13 @@ def _episode_jobs(env, t: int, configs: list) -> tuple[dict, np.ndarray, np.ndar
                                             if mask >> k & 1))
                     rows[lag, c, a, mask] = jobs.setdefault(job, len(jobs))
             cover[lag, c] = world.coverage(t, ts)
-    return jobs, rows, cover
+            if cfg.send == "needed":
+                pairs = [(a, b) for a in range(n) for b in range(n) if a != b]
+                got = env.perception.sent_cells([(own[a], sent[b]) for a, b in pairs],
+                                                env.sensor_of)
+                for (a, b), k in zip(pairs, got, strict=True):
+                    cells[lag, c, a, b] = k
+    return jobs, rows, cover, cells
 
 
 def _step_keys(env, t: int) -> tuple[np.ndarray, np.ndarray]:
@@ -268,6 +279,7 @@ def build_outcomes(root: str | os.PathLike, env, splits: tuple[str, ...] | None 
         world.use_episode(ep)
         started = time.perf_counter()
         all_rows, all_cover, all_scores, all_keys, all_queries = [], [], [], [], []
+        all_cells = []
         offset = 0
         copied = _source_scores(src, ep.name) if src is not None else None
         if copied is not None and copied["rows"].shape[0] < length(ep):
@@ -280,7 +292,8 @@ def build_outcomes(root: str | os.PathLike, env, splits: tuple[str, ...] | None 
             if copied is not None:
                 bar.update(1)
                 continue
-            jobs, rows, cover = _episode_jobs(env, t, configs)
+            jobs, rows, cover, cells = _episode_jobs(env, t, configs)
+            all_cells.append(cells)
             order = list(jobs)
             for s in range(0, len(order), batch):
                 all_scores.append(env.score_jobs(order[s:s + batch]))
@@ -295,6 +308,11 @@ def build_outcomes(root: str | os.PathLike, env, splits: tuple[str, ...] | None 
                    "coverage": np.stack(all_cover), "keys": np.stack(all_keys)})
         if "queries" in _arrays(ident):
             arrays["queries"] = np.stack(all_queries)
+        if "cells" in _arrays(ident):
+            if copied is not None:
+                raise ConfigError("scores_from copies scores between key sources; a "
+                                  "send='needed' table is built whole")
+            arrays["cells"] = np.stack(all_cells)
         digests = {}
         # An episode rebuilt for more steps stops counting as built while its arrays are
         # replaced (its old digests would name the new arrays damaged if this stopped).
@@ -448,6 +466,15 @@ class OutcomeTable:
         if "queries" not in ep:
             return keys, keys
         return keys, np.array(ep["queries"][t, np.arange(self.n), variant])
+
+    def cells(self, world, t: int, t_send: int) -> np.ndarray | None:
+        """int64 (N, N): the cells each ``send="needed"`` reply of the current step carries
+        (row: receiver), or None."""
+        at = self.index(world, t, t_send)
+        if at is None or "cells" not in at[0]:
+            return None
+        ep, t, lag, c = at
+        return np.asarray(ep["cells"][t, lag, c]).astype(np.int64)
 
     def coverage(self, world, t: int, t_send: int) -> np.ndarray | None:
         """float32 (N, N-1) ground-truth coverage of the current step, or None."""

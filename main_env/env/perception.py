@@ -22,15 +22,7 @@ from main_env.env.comm import apply_codec
 from main_env.env.world import FrameKey
 from main_env.models import switches
 from main_env.models.main import MAIN
-from main_env.models.registration import (
-    DEPTH_FACTOR,
-    MIN_AGREEMENT,
-    Alignment,
-    agreement,
-    received_geometry,
-    refine_pose,
-    warp,
-)
+from main_env.models.registration import Alignment, received_geometry, register, warp
 from main_env.models.segnet import class_ids
 
 
@@ -110,6 +102,7 @@ class PerceptionService:
         # this radius); set by the environment.
         self.alignment = "pose"
         self.window_radius = 8
+        self.send = "all"  # or "needed": a reply holds only the cells a request names
         # pose refinements fitted, kept, and peers refused as unconfirmed
         self.refinements = {"tried": 0, "kept": 0, "refused": 0}
 
@@ -220,6 +213,24 @@ class PerceptionService:
             return torch.zeros_like(g)
         return g
 
+    @staticmethod
+    def needed(f: torch.Tensor, codec: str, fault, index: torch.Tensor, sent: torch.Tensor
+               ) -> torch.Tensor:
+        """What a ``send="needed"`` reply brings of a sender's features (K, Hs, Ws): the
+        values at the sender cells ``index`` (Hs, Ws) of the receiver cells ``sent`` bool
+        (Hs, Ws), through the codec as the (K, 1, M) map the reply carries, then any
+        fault; nan at every other sender cell (nothing arrived there, and MAIN never
+        selects a non-finite feature)."""
+        k = f.shape[0]
+        cells = index[sent]
+        if cells.numel() == 0:
+            return torch.full_like(f, float("nan"))
+        values = f.reshape(k, -1)[:, cells]
+        got = PerceptionService.received(values.reshape(k, 1, -1), codec, fault).reshape(k, -1)
+        out = torch.full_like(f, float("nan")).reshape(k, -1)
+        out[:, cells] = got
+        return out.view_as(f)
+
     @torch.no_grad()
     def segment(self, jobs: Sequence[Job], image_of: Callable[[FrameKey], np.ndarray],
                 sensor_of: Callable | None = None) -> list[np.ndarray]:
@@ -278,9 +289,15 @@ class PerceptionService:
             if peer:
                 per = [self._codes(m.sender, image_of) for _, m in slot]
                 codes = [torch.cat([c[k] for c in per]) for k in range(len(per[0]))]
-            received.append(Received(
-                torch.stack([self.received(feats[m.sender], m.codec, m.fault)
-                             for _, m in slot]), index, best, nomatch, codes))
+            if self.send == "needed":
+                sent = [(b > n) for b, n in zip(best, nomatch, strict=True)]
+                arrived = torch.stack([self.needed(feats[m.sender], m.codec, m.fault, i, c)
+                                       for (_, m), i, c in zip(slot, index, sent,
+                                                               strict=True)])
+            else:
+                arrived = torch.stack([self.received(feats[m.sender], m.codec, m.fault)
+                                       for _, m in slot])
+            received.append(Received(arrived, index, best, nomatch, codes))
         own = [self._skips(a, image_of) for a, _ in group]
         own = [(torch.stack([o[k][0] for o in own]), own[0][k][1]) for k in range(len(own[0]))]
         fa = torch.stack([feats[a] for a, _ in group])
@@ -324,7 +341,9 @@ class PerceptionService:
         """The registered alignment of ``message``'s sender into ``receiver``'s grid
         (``models/registration.py``) under the message's pose draw, from the receiver's
         pose estimate and what the reply carries of the sender's geometry: the warp, and
-        with ``alignment="pose+learned"`` the warp redone from the receiver's pose as
+        with ``send="needed"`` the sender's own warp of its whole depth map, kept on the
+        cells of the receiver's dirt estimate (what its request asks for); with
+        ``alignment="pose+learned"`` the warp redone from the receiver's pose as
         re-estimated by MAIN's features (``refine_pose``: windowed matches of the cells
         outside the receiver's own dirt estimate). As ``matches`` keeps it: (index int16
         (Hs, Ws), score, no-match float32). A cell where nothing landed keeps index 0 with
@@ -333,35 +352,42 @@ class PerceptionService:
         if sensor_of is None:
             raise RuntimeError("a registered message needs sensor_of (the drones' sensors)")
         rx = sensor_of(receiver, message.pose_draw)
-        tx = received_geometry(sensor_of(message.sender, message.pose_draw))
         stride = rx.rgb.shape[0] // self.model.grid[0]
-        shape = rx.rgb.shape[:2]
-        sstride = stride // DEPTH_FACTOR
-        al = warp(tx, rx.pose, rx.K, shape, stride, sender_stride=sstride)
+        if self.send == "needed":
+            # the sender warps with its own whole depth map and the request's pose, and
+            # answers only for the cells the request's mask (the dirt estimate) names
+            al = warp(sensor_of(message.sender, message.pose_draw), rx.pose, rx.K,
+                      rx.rgb.shape[:2], stride)
+            wanted = dirt_estimate(rx.rgb, stride)
+            return self._keep(Alignment(al.index,
+                                        np.where(wanted, al.score, 0).astype(np.float32),
+                                        np.where(wanted, al.nomatch, 1).astype(np.float32)))
+        fa = fb = None
         if self.alignment == "pose+learned":
             fa = feats[receiver].numpy()
             fb = self.received(feats[message.sender], message.codec, message.fault).numpy()
-            if np.isfinite(fb).all():
-                clean = ~dirt_estimate(rx.rgb, stride)
-                ref = refine_pose(fa, fb, al, clean, rx.pose, rx.K, tx, stride,
-                                  self.window_radius)
-                self.refinements["tried"] += 1
-                agree = agreement(fa, fb, al, clean)[0]
-                if ref.pose is not None:
-                    again = warp(tx, ref.pose, rx.K, shape, stride, sender_stride=sstride)
-                    better = agreement(fa, fb, again, clean)[0]
-                    # the re-estimated pose only where MAIN's features confirm it more
-                    # (with a small error the estimate may already be the better one)
-                    if better > agree:
-                        al, agree = again, better
-                        self.refinements["kept"] += 1
-                # a peer whose alignment MAIN's features do not confirm is refused (a
-                # wrong warp does harm: at 5 m / 5 degrees -7 points where it stood)
-                if agree < MIN_AGREEMENT:
-                    al = Alignment(al.index, np.zeros_like(al.score),
-                                   np.ones_like(al.nomatch))
-                    self.refinements["refused"] += 1
+        got = register(rx, received_geometry(sensor_of(message.sender, message.pose_draw)),
+                       self.alignment, stride, fa, fb, self.window_radius)
+        for k in ("tried", "kept", "refused"):
+            self.refinements[k] += getattr(got, k)
+        al = got.alignment
+        return self._keep(al)
+
+    def _keep(self, al: Alignment) -> tuple:
         self.counts["aligned"] += 1
         index = np.where(al.index < self.model.no_match, al.index, 0)
         return (torch.from_numpy(index.astype(np.int16)), torch.from_numpy(al.score),
                 torch.from_numpy(al.nomatch))
+
+    def sent_cells(self, pairs: list, sensor_of) -> list[int]:
+        """Per (receiver key, registered Message) pair, how many cells a ``send="needed"``
+        reply carries (the receiver cells its alignment fills); alignments are cached as
+        ``matches`` keeps them."""
+        out = []
+        for p in pairs:
+            hit = self.cache.get(("m",) + p)
+            if hit is None:
+                hit = self.registered(p[0], p[1], sensor_of, {})
+                self.cache.put(("m",) + p, hit)
+            out.append(int((hit[1] > hit[2]).sum()))
+        return out

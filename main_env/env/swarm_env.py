@@ -63,6 +63,7 @@ pose_noise          None          (metres, degrees) pose error; None: (0.2, 0.2)
 depth_noise         0.0           relative depth error of the depth cameras (registered)
 pose_noise_pool     8             pose draws per episode (registered); 0: fresh
 window_radius       8             pose+learned: search radius (cells) around the warp
+send                'all'         all (whole feature maps) or needed (pose: asked cells)
 ==================  ============  ========================================================
 """
 
@@ -89,8 +90,11 @@ from main_env.env.comm import (
     feature_bytes,
     grant,
     key_bytes,
+    needed_reply_bytes,
+    needed_request_bytes,
     registration_bytes,
     switch_bytes,
+    switch_cell_bits,
 )
 from main_env.env.config import (
     EnvConfig,
@@ -150,13 +154,21 @@ class SwarmPerceptionEnv(ParallelEnv):
         if cfg.key_source == "learned":
             self._open_key_model(cfg.key_model)
         self.message_bytes = feature_bytes(k, hs, ws, cfg.codec)
+        with torch.no_grad():
+            _, skips = self.model.encode(torch.zeros(1, 3, self.h, self.w, dtype=torch.uint8))
         if self.model.cfg.switches == "peer":  # the sender's local pooling switches too
-            with torch.no_grad():
-                _, skips = self.model.encode(torch.zeros(1, 3, self.h, self.w, dtype=torch.uint8))
             self.message_bytes += switch_bytes([tuple(i.shape[1:]) for i, _ in skips])
         if cfg.registered:  # the sender's pose, intrinsics and depth travel too
             self.message_bytes += registration_bytes((self.h // DEPTH_FACTOR,
                                                       self.w // DEPTH_FACTOR))
+        # send="needed": a request carries the receiver's pose and cell mask, a reply only
+        # the cells it fills (its size per pair and step: ``pair_bytes``)
+        self.request_bytes = 0
+        if cfg.send == "needed":
+            self.request_bytes = needed_request_bytes(hs * ws)
+            self._switch_bits = (switch_cell_bits([tuple(i.shape[1:]) for i, _ in skips],
+                                                  (hs, ws))
+                                 if self.model.cfg.switches == "peer" else 0)
         self.key_message_bytes = key_bytes(self.key_dim, cfg.key_codec)
         keys = (self.n - 1) * self.key_message_bytes
         if cfg.bandwidth_budget is not None and 0 < cfg.bandwidth_budget < keys:
@@ -196,6 +208,7 @@ class SwarmPerceptionEnv(ParallelEnv):
         service = PerceptionService(self.model, cache_mb=cfg.cache_mb * 0.75)
         if cfg.registered:
             service.alignment, service.window_radius = cfg.alignment, cfg.window_radius
+            service.send = cfg.send
         return service
 
     def _open_key_model(self, stem) -> None:
@@ -289,7 +302,8 @@ class SwarmPerceptionEnv(ParallelEnv):
         scores = self.scores(jobs + local_jobs)  # (2N, 2): frame and region mIoU
         miou, miou_reg = scores[:n, 0], scores[:n, 1]
         miou_local, miou_reg_local = scores[n:, 0], scores[n:, 1]
-        nbytes = account(granted, delivered, self.message_bytes, self.key_message_bytes)
+        nbytes = account(granted, delivered, self.pair_bytes(req, t_send),
+                         self.key_message_bytes, self.request_bytes)
         received = nbytes.received
         reward = compute_reward(cfg, miou, miou_reg, miou_local, miou_reg_local, received)
         if cfg.team_reward:
@@ -328,12 +342,46 @@ class SwarmPerceptionEnv(ParallelEnv):
     def _plan(self, req: np.ndarray, link_rng) -> tuple:
         """What a step with requests ``req`` does on the link and which segmentations it
         needs: (granted, delivered, t_send, fused jobs, local-only jobs)."""
-        granted = grant(req, self.message_bytes, self.link,
+        t_send = self.t_send
+        granted = grant(req, self.pair_bytes(req, t_send), self.link,
                         key_message_bytes=self.key_message_bytes)
         delivered = drop(granted, self.link, link_rng)
-        t_send = self.t_send
         jobs, local_jobs = self.jobs_for(delivered, t_send)
         return granted, delivered, t_send, jobs, local_jobs
+
+    def pair_bytes(self, req: np.ndarray, t_send: int):
+        """Each message's bytes: ``message_bytes`` for every pair, or with
+        ``send="needed"`` int64 (N, N) per (receiver, sender) reply at this step, computed
+        for the requested pairs (the rest are never charged): the cells the sender's warp
+        fills among those the receiver asks for (from the outcome table where it holds
+        them)."""
+        if self.config.send != "needed":
+            return self.message_bytes
+        n = self.n
+        cells = self.outcomes.cells(self.world, self.world.t, t_send) \
+            if self.outcomes is not None else None
+        if cells is None:
+            cells = np.zeros((n, n), np.int64)
+            pairs = [(a, b) for a in range(n) for b in range(n) if a != b and req[a, b]]
+            if pairs:
+                own, sent = self.messages(t_send)
+                got = self.perception.sent_cells([(own[a], sent[b]) for a, b in pairs],
+                                                 self.sensor_of)
+                for (a, b), c in zip(pairs, got, strict=True):
+                    cells[a, b] = c
+        k = self.model.net.feature_channels
+        size = np.vectorize(lambda c: needed_reply_bytes(int(c), k, self.config.codec,
+                                                         self._switch_bits))(cells)
+        return np.where(np.eye(n, dtype=bool), 0, size).astype(np.int64)
+
+    def messages(self, t_send: int) -> tuple[list, list]:
+        """(every drone's frame key now, every drone's Message from ``t_send``)."""
+        cfg, t, n = self.config, self.world.t, self.n
+        own = [self.world.frame_key(d, t) for d in range(n)]
+        sent = [Message(self.world.frame_key(b, t_send), cfg.codec,
+                        cfg.fault_kind if b in cfg.faulty_drones else None,
+                        self.world.pose_draw) for b in range(n)]
+        return own, sent
 
     @property
     def t_send(self) -> int:
@@ -344,11 +392,8 @@ class SwarmPerceptionEnv(ParallelEnv):
     def jobs_for(self, delivered: np.ndarray, t_send: int) -> tuple[list, list]:
         """The segmentations a step with ``delivered`` bool (N, N) (row: receiver) and
         features from ``t_send`` needs: (fused jobs, local-only jobs), one per drone."""
-        cfg, t, n = self.config, self.world.t, self.n
-        own = [self.world.frame_key(d, t) for d in range(n)]
-        sent = [Message(self.world.frame_key(b, t_send), cfg.codec,
-                        cfg.fault_kind if b in cfg.faulty_drones else None,
-                        self.world.pose_draw) for b in range(n)]
+        n = self.n
+        own, sent = self.messages(t_send)
         jobs = [Job(own[a], tuple(sent[b] for b in range(n) if delivered[a, b]))
                 for a in range(n)]
         return jobs, [Job(own[a], ()) for a in range(n)]
@@ -368,8 +413,8 @@ class SwarmPerceptionEnv(ParallelEnv):
                 granted, delivered, _, fused, own = self._plan(req,
                                                                copy.deepcopy(self.link_rng))
                 jobs.append(fused[i])
-                rx.append(account(granted, delivered, self.message_bytes,
-                                  self.key_message_bytes).received[i])
+                rx.append(account(granted, delivered, self.pair_bytes(req, self.t_send),
+                                  self.key_message_bytes, self.request_bytes).received[i])
             local.append(own[i])
         scores = self.scores(jobs + local)
         fused = scores[:len(jobs)].reshape(len(agents), len(subsets), 2)

@@ -20,6 +20,7 @@ from main_env import metrics
 from main_env.data.degrade import DegradationConfig
 from main_env.data.schema import NUM_CLASSES
 from main_env.data.store import Dataset
+from main_env.errors import ConfigError
 from main_env.learn.train import make_pairs, model_inputs
 from main_env.models.checkpoint import load_checkpoint
 
@@ -34,11 +35,52 @@ def sample_indices(n: int, max_samples: int) -> np.ndarray:
     return np.unique(np.linspace(0, n - 1, max_samples).round().astype(np.int64))
 
 
+def registered_corr(model, pairs, idx: np.ndarray, primary: torch.Tensor, aux: torch.Tensor,
+                    alignment: str, pose_noise: tuple[float, float],
+                    radius: int = 8) -> torch.Tensor:
+    """int64 (B, 1, Hs, Ws): MAIN's registered correspondences for the pairs ``idx`` (their
+    images ``primary``, ``aux`` uint8 (B, 3, H, W)), as a registered swarm's receiver
+    computes them (``models.registration.register``): both views' poses drawn with
+    ``pose_noise`` (metres, degrees) from a generator per pair (the same for every
+    model), the auxiliary's depth as its reply carries it, NO_MATCH where the warp gives
+    none or the peer is refused."""
+    from main_env.config import derive_rng
+    from main_env.data.schema import SensorRecord
+    from main_env.data.sensors import SensorNoise, sensor_record
+    from main_env.models.registration import received_geometry, register
+
+    noise = SensorNoise(*pose_noise)
+    stride = primary.shape[-1] // model.grid[1]
+    fa = fb = None
+    if alignment == "pose+learned":
+        fa = model.encode(primary)[0].numpy()
+        fb = model.encode(aux)[0].numpy()
+    out = []
+    for j, i in enumerate(idx):
+        e, va, vb = pairs.views(int(i))
+        rng = derive_rng(EVAL_SEED, 11, int(i))
+        a, b = pairs.frame(e, *va), pairs.frame(e, *vb)
+        rgb = primary[j].permute(1, 2, 0).numpy()
+        rx = sensor_record(a, rgb, noise, rng)
+        rx = SensorRecord(rgb, rx.depth, rx.pose, rx.K, rx.t)
+        tx = received_geometry(sensor_record(b, b.rgb, noise, rng))
+        al = register(rx, tx, alignment, stride, None if fa is None else fa[j],
+                      None if fb is None else fb[j], radius).alignment
+        out.append(np.where(al.score > al.nomatch, al.index, model.no_match))
+    return torch.from_numpy(np.stack(out))[:, None]
+
+
 @torch.no_grad()
 def evaluate(model: torch.nn.Module, pairs, max_samples: int = 1000, batch_size: int = 16,
-             progress: bool = True, device: str | torch.device | None = None) -> dict:
+             progress: bool = True, device: str | torch.device | None = None,
+             alignment: str = "learned", pose_noise: tuple[float, float] = (0.0, 0.0)
+             ) -> dict:
     """Metrics of ``model`` (built by the registry) on a pair dataset, run on ``device``
-    (default: where the model is)."""
+    (default: where the model is). A MAIN may be evaluated registered: ``alignment``
+    "pose" or "pose+learned" with ``pose_noise`` (``registered_corr``)."""
+    if alignment != "learned" and getattr(model, "variant", None) != "main":
+        raise ConfigError(f"alignment={alignment!r} aligns a MAIN's features; "
+                          f"{getattr(model, 'variant', type(model).__name__)} has none")
     model.eval()
     if device is not None:
         model.to(device)
@@ -54,7 +96,12 @@ def evaluate(model: torch.nn.Module, pairs, max_samples: int = 1000, batch_size:
     for start in range(0, len(idx), batch_size):
         batch = default_collate([pairs[int(i)] for i in idx[start:start + batch_size]])
         primary, aux = model_inputs(model.variant, batch)
-        out = model(primary.to(dev), None if aux is None else aux.to(dev))
+        forced = None
+        if alignment != "learned":
+            forced = registered_corr(model, pairs, idx[start:start + batch_size], primary,
+                                     aux, alignment, pose_noise).to(dev)
+        extra = {} if forced is None else {"forced_corr": forced}
+        out = model(primary.to(dev), None if aux is None else aux.to(dev), **extra)
         out = {k: v.cpu() if isinstance(v, torch.Tensor) else v for k, v in out.items()}
         pred = out["logits"].argmax(1).numpy()
         label = batch["label"].numpy()
@@ -100,7 +147,8 @@ def degradation_of(meta: dict) -> DegradationConfig:
 def evaluate_checkpoint(ckpt: str | os.PathLike, data: str | os.PathLike | Dataset,
                         split: str = "cross", part: str = "test", max_samples: int = 1000,
                         progress: bool = True, min_overlap: float = 0.0,
-                        device: str | None = None) -> dict:
+                        device: str | None = None, alignment: str = "learned",
+                        pose_noise: tuple[float, float] = (0.0, 0.0)) -> dict:
     """Load a checkpoint and evaluate it on ``part`` of ``data`` with ``split`` pairs
     (Cross: only those whose views overlap by ``min_overlap``, if given), on ``device``
     ("auto": CUDA if available; default CPU)."""
@@ -111,7 +159,10 @@ def evaluate_checkpoint(ckpt: str | os.PathLike, data: str | os.PathLike | Datas
                        min_overlap=min_overlap)
     if device == "auto":
         device = "cuda" if torch.cuda.is_available() else "cpu"
-    result = evaluate(model, pairs, max_samples=max_samples, progress=progress, device=device)
+    result = evaluate(model, pairs, max_samples=max_samples, progress=progress, device=device,
+                      alignment=alignment, pose_noise=pose_noise)
+    if alignment != "learned":
+        result.update({"alignment": alignment, "pose_noise": list(pose_noise)})
     result.update({"checkpoint": str(Path(ckpt)), "variant": meta["variant"],
                    "size": meta["size"], "split": split, "part": part,
                    "min_overlap": min_overlap,

@@ -350,3 +350,49 @@ def agreement(fa: np.ndarray, fb: np.ndarray, al: Alignment, clean: np.ndarray,
     pred = al.index.ravel()[rc]
     off = np.maximum(np.abs(pred // ws - sc // ws), np.abs(pred % ws - sc % ws))
     return float(np.mean(off <= 1)), int(rc.size)
+
+
+class Registered(NamedTuple):
+    """What ``register`` did beside its alignment: whether it tried a refinement, kept
+    the re-estimated pose, and refused the peer as unconfirmed."""
+
+    alignment: Alignment
+    tried: bool = False
+    kept: bool = False
+    refused: bool = False
+
+
+def register(receiver: SensorRecord, geometry: SensorRecord, alignment: str,
+             stride: int, fa: np.ndarray | None = None, fb: np.ndarray | None = None,
+             radius: int = 8) -> Registered:
+    """The registered alignment of a reply's sender into a receiver's grid, the one the
+    environment and the drone processes compute: the pose warp of ``geometry`` (what the
+    reply carries, ``received_geometry``) with the receiver's own pose estimate, and for
+    ``alignment="pose+learned"`` the warp redone from the pose ``refine_pose`` re-estimates
+    from MAIN's features ``fa``, ``fb`` (float32 (K, Hs, Ws), the receiver's and the
+    sender's as received) where they confirm it better, the peer refused where they
+    confirm it on fewer than ``MIN_AGREEMENT`` of the windowed matches. The receiver's
+    clean cells are those outside its own dirt estimate (``data/sensors.py``)."""
+    from main_env.data.sensors import dirt_estimate
+
+    shape = receiver.rgb.shape[:2]
+    sstride = stride * geometry.depth.shape[0] // shape[0]
+    al = warp(geometry, receiver.pose, receiver.K, shape, stride, sender_stride=sstride)
+    if alignment != "pose+learned" or fb is None or not np.isfinite(fb).all():
+        return Registered(al)
+    clean = ~dirt_estimate(receiver.rgb, stride)
+    ref = refine_pose(fa, fb, al, clean, receiver.pose, receiver.K, geometry, stride, radius)
+    agree, kept = agreement(fa, fb, al, clean)[0], False
+    if ref.pose is not None:
+        again = warp(geometry, ref.pose, receiver.K, shape, stride, sender_stride=sstride)
+        better = agreement(fa, fb, again, clean)[0]
+        # the re-estimated pose only where MAIN's features confirm it more (with a small
+        # error the estimate may already be the better one)
+        if better > agree:
+            al, agree, kept = again, better, True
+    # a peer whose alignment MAIN's features do not confirm is refused: a wrong warp does
+    # harm (at 5 m / 5 degrees, -7 points where it stood)
+    if agree < MIN_AGREEMENT:
+        return Registered(Alignment(al.index, np.zeros_like(al.score),
+                                    np.ones_like(al.nomatch)), True, kept, True)
+    return Registered(al, True, kept)
