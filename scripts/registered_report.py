@@ -2,7 +2,7 @@
 ``scripts/registered_sweep.sh`` wrote (``OUT/ALIGN-NOISE/results.json``, each a
 ``main-env policy eval``).
 
-Usage: python scripts/registered_report.py [OUT] [--figure PNG] [--learned DIR]
+Usage: python scripts/registered_report.py [OUT ...] [--figure PNG] [--learned DIR]
 
 Prints one Markdown table: per alignment and pose noise, NoComm's degraded-region mIoU and
 the gains of the coverage Oracle's peer, every peer (AllComm), one random peer and the
@@ -22,9 +22,9 @@ POLICIES = ("oracle", "allcomm", "random1", "bestsubset1")
 NAMES = {"pose": "pose", "pose-learned": "pose+learned", "learned": "learned"}
 
 
-def _rows(out: Path) -> list[tuple[str, float, dict]]:
+def _rows(outs: list[Path]) -> list[tuple[str, float, dict]]:
     rows = []
-    for f in sorted(out.glob("*/results.json")):
+    for f in sorted(f for out in outs for f in out.glob("*/results.json")):
         align, noise = f.parent.name.rsplit("-", 1)
         metres = float(noise.split("_")[0])
         doc = json.loads(f.read_text())
@@ -36,19 +36,20 @@ def _rows(out: Path) -> list[tuple[str, float, dict]]:
 def _cell(row: dict | None) -> str:
     if row is None or row.get("gain_degraded") is None:
         return ""
-    return f"{100 * row['gain_degraded']:+.2f} ± {100 * row['gain_degraded_se']:.2f}"
+    return f"{row['gain_degraded']:+.2f} ± {row['gain_degraded_se']:.2f}"
 
 
 def table(rows, learned: dict | None) -> str:
-    head = ("| alignment | pose noise (m, deg) | NoComm mIoU | oracle's peer | every peer | "
-            "one random peer | best single peer | MB/agent-step, every peer |")
-    lines = [head, "|---|---|---|---|---|---|---|---|"]
+    head = ("| alignment | pose noise (m, deg) | episode runs | NoComm mIoU | oracle's peer | "
+            "every peer | one random peer | best single peer | MB/agent-step, every peer |")
+    lines = [head, "|---|---|---|---|---|---|---|---|---|"]
     everything = ([("learned", None, learned)] if learned else []) + list(rows)
     for align, metres, by in everything:
         base = by.get("nocomm")
         mb = by.get("allcomm", {}).get("mb_per_agent_step")
-        cells = [align, "-" if metres is None else f"{metres:g}, {metres:g}",
-                 f"{100 * base['miou_degraded']:.2f}" if base else "",
+        runs = next((r.get("episode_runs") for r in by.values()), None)
+        cells = [align, "-" if metres is None else f"{metres:g}, {metres:g}", str(runs or ""),
+                 f"{base['miou_degraded']:.2f}" if base else "",
                  *(_cell(by.get(p)) for p in POLICIES),
                  f"{mb:.3f}" if mb is not None else ""]
         lines.append("| " + " | ".join(cells) + " |")
@@ -62,20 +63,20 @@ def figure(rows, learned: dict | None, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=120)
-    for align, style in (("pose", "o-"), ("pose+learned", "s-")):
+    for align, marker, color in (("pose", "o", "tab:blue"), ("pose+learned", "s", "tab:orange")):
         pts = [(m, by) for a, m, by in rows if a == align and "oracle" in by]
         if not pts:
             continue
         xs = [m for m, _ in pts]
-        for policy, alpha in (("oracle", 1.0), ("bestsubset1", 0.45)):
-            ys = [100 * by[policy]["gain_degraded"] for _, by in pts if policy in by]
-            es = [100 * by[policy]["gain_degraded_se"] for _, by in pts if policy in by]
+        for policy, ls in (("oracle", "-"), ("bestsubset1", ":")):
+            ys = [by[policy]["gain_degraded"] for _, by in pts if policy in by]
+            es = [by[policy]["gain_degraded_se"] for _, by in pts if policy in by]
             if len(ys) == len(xs):
-                ax.errorbar(xs, ys, yerr=es, fmt=style, alpha=alpha, capsize=3,
+                ax.errorbar(xs, ys, yerr=es, marker=marker, ls=ls, color=color, capsize=3,
                             label=f"{align}: {'oracle' if policy == 'oracle' else 'best single'}"
                                   f" peer")
     if learned and "oracle" in learned:
-        ax.axhline(100 * learned["oracle"]["gain_degraded"], color="grey", ls="--",
+        ax.axhline(learned["oracle"]["gain_degraded"], color="grey", ls="--",
                    label="learned (unregistered): oracle peer")
     ax.axhline(0, color="black", lw=0.6)
     ax.set_xscale("symlog", linthresh=0.2)
@@ -94,12 +95,17 @@ def figure(rows, learned: dict | None, path: Path) -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("out", nargs="?", default="runs/registered-sweep")
+    ap.add_argument("out", nargs="*", default=["runs/registered-sweep"],
+                    help="sweep folders (rows of the same alignment and noise: the first)")
     ap.add_argument("--figure", default=None, help="write the figure here (PNG)")
     ap.add_argument("--learned", default=None,
                     help="a policy-eval folder of the unregistered MAIN, same protocol")
     args = ap.parse_args()
-    rows = _rows(Path(args.out))
+    rows, seen = [], set()
+    for row in _rows([Path(o) for o in args.out]):
+        if row[:2] not in seen:
+            seen.add(row[:2])
+            rows.append(row)
     learned = None
     if args.learned:
         doc = json.loads((Path(args.learned) / "results.json").read_text())

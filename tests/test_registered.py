@@ -458,3 +458,18 @@ def test_a_registered_evaluation_aligns_pairs_by_pose(tiny):
     with pytest.raises(ConfigError, match="aligns a MAIN"):
         evaluate(build_model("inpainting", "lite"), pairs, max_samples=2, progress=False,
                  alignment="pose")
+
+
+def test_the_sb3_adapter_steps_a_registered_swarm_as_the_parallel_env(tiny):
+    from main_env.policies.sb3 import SwarmVecEnv
+
+    cfg = {"data": tiny, **NEEDED, "max_cycles": 2}
+    venv = SwarmVecEnv(cfg, copies=1, seed=5)
+    venv.reset()
+    env = sp.parallel_env(**cfg)
+    env.reset(seed=5)
+    acts = np.ones((3, 2), np.int64)
+    venv.step_async(acts)
+    _, rew, _, infos = venv.step_wait()
+    _, want, *_ = env.step({ag: acts[i] for i, ag in enumerate(env.agents)})
+    assert np.allclose(rew, [want[ag] for ag in env.possible_agents])

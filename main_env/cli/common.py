@@ -98,13 +98,17 @@ def add_registration_args(q) -> None:
     q.add_argument("--pose-pool", dest="pose_noise_pool", type=int, default=None,
                    metavar="P", help="registered: pose draws per episode (default 8); must "
                                      "match a table's")
+    q.add_argument("--send", default=None, choices=["all", "needed"],
+                   help="registered: a reply is the whole feature map (all, default) or only "
+                        "the cells a request asks for (needed, with --alignment pose); must "
+                        "match a table's")
     q.add_argument("--window-radius", dest="window_radius", type=int, default=None,
                    metavar="R", help="pose+learned: cells searched around the warp's "
                                      "prediction (default 8); must match a table's")
 
 
 REGISTRATION_KEYS = ("alignment", "pose_noise", "depth_noise", "pose_noise_pool",
-                     "window_radius")
+                     "window_radius", "send")
 
 
 def _env_config(args: argparse.Namespace) -> dict:

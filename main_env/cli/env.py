@@ -35,7 +35,10 @@ def _cmd_env_render(args: argparse.Namespace) -> int:
     extra = {k: getattr(args, k) for k in REGISTRATION_KEYS if getattr(args, k) is not None}
     env = _env_from_args(args, split=args.split, render_mode="rgb_array",
                          max_cycles=args.max_cycles, **extra)
-    env.render_caption = args.policy
+    env.render_caption = args.policy + (
+        f", alignment {env.config.alignment} (pose noise "
+        f"{env.config.sensor_noise().position_m:g} m / "
+        f"{env.config.sensor_noise().rotation_deg:g} deg)" if env.config.registered else "")
     obs, infos = env.reset(seed=args.seed)
     reset_policy(policy, env, seed=args.seed)
     frames = []
