@@ -26,7 +26,8 @@ REGIONS = ("degraded", "frame")
 FAULT_KINDS = ("nan", "zero")
 KEY_SOURCES = ("pooled", "learned")
 #: How a receiver aligns a peer's features: MAIN's learned cross-drone matching (the
-#: paper's, unregistered) or the registered warp by pose and depth (``models/registration.py``).
+#: paper's, unregistered), the registered warp by pose and depth, or that warp refined by
+#: MAIN's features (``models/registration.py``).
 ALIGNMENTS = ("learned", "pose", "pose+learned")
 #: pose_noise of a registered swarm when none is given: 0.2 m / 0.2 degrees, the default
 #: of V2X-ViT's and CoAlign's pose-error benchmarks.
@@ -73,11 +74,11 @@ class EnvConfig:
     outcomes: str | os.PathLike | None = None  # an outcome table (`env precompute --outcomes`)
     render_mode: str | None = None
     # The registered swarm: how peers are aligned, and the drones' sensor errors.
-    alignment: str = "learned"  # learned (the paper's MAIN) or pose (registered warp)
+    alignment: str = "learned"  # learned (the paper's MAIN), pose or pose+learned
     pose_noise: tuple[float, float] | None = None  # (metres, degrees); None: 0.2, 0.2
     depth_noise: float = 0.0  # relative depth error (sigma) of the depth cameras
     pose_noise_pool: int = 8  # pose draws per episode (as degradation_pool); 0: fresh
-    window_radius: int = 8  # pose+learned: sender cells searched around the warp's
+    window_radius: int = 8  # pose+learned: cells searched around the warp's prediction
     send: str = "all"  # all (the whole feature map) or needed (alignment="pose" only)
 
     def degradation_config(self) -> DegradationConfig:

@@ -14,13 +14,13 @@ results can be cached and precomputed per key (``perception.py``, ``precompute.p
     world.labels(world.t)                      # uint8 (N, H, W) semantic ids
     world.coverage(world.t, world.t)           # float32 (N, N-1) ground-truth coverage
     world.sensor(key, world.pose_draw)         # SensorRecord: what drone d has on board
+    done = world.advance()
 
 In a registered swarm (``sensor_noise`` given) each episode also draws a *pose draw*
 (``pose_pool`` variants per episode, as the degradation pool; 0: a fresh one every
 episode): the drones' pose and depth errors are a pure function of (episode, draw,
 drone, timestep), so one draw is one independent error per drone and timestep, and a
 cached or tabulated result can name the errors it was computed with.
-    done = world.advance()
 """
 
 from __future__ import annotations

@@ -16,6 +16,11 @@ nothing landed), the winning cell's share of the cell's pixels as the match scor
 the share that received nothing as the no-match score. ``MAIN.fuse`` takes a peer's
 cell where its score beats its no-match score, as it does for the learned mode and for
 forced (true) correspondences.
+
+``refine_pose`` is ``"pose+learned"``'s correction of a noisy pose: MAIN's distance volume
+restricted to a window of the sender's cells around the warp's prediction (RAFT's local
+lookup), matched on the receiver's clean cells, and a robust perspective-n-point fit;
+``register`` is the one entry point both the environment and the drone processes call.
 """
 
 from __future__ import annotations
