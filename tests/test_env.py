@@ -54,6 +54,11 @@ def test_parallel_and_aec_api(make):
     dict(num_drones=3, codec="fp16", reward_region="frame", degraded_agents=[0, 2]),
     dict(bandwidth_budget=60_000, drop_prob=0.5, latency_steps=1, degraded_agents=0.5),
     dict(degradation="blur", degradation_drift=2.0, key_grid=2, max_cycles=3),
+    # registered swarms: noisy poses, needed cells under a budget, poses observed
+    dict(num_drones=3, alignment="pose", pose_noise=(1.0, 1.0), send="needed",
+         observe_poses=True, bandwidth_budget=60_000, max_cycles=3),
+    dict(num_drones=3, alignment="pose+learned", depth_noise=0.05, pose_noise_pool=0,
+         max_cycles=3),
 ])
 def test_parameter_grid(make, config):
     env = make(**config)

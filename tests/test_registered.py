@@ -473,3 +473,27 @@ def test_the_sb3_adapter_steps_a_registered_swarm_as_the_parallel_env(tiny):
     _, rew, _, infos = venv.step_wait()
     _, want, *_ = env.step({ag: acts[i] for i, ag in enumerate(env.agents)})
     assert np.allclose(rew, [want[ag] for ag in env.possible_agents])
+
+
+def test_observed_poses_are_the_broadcast_estimates_and_are_counted(tiny):
+    from main_env.env.comm import POSE_BYTES
+
+    cfg = {**REG, "observe_poses": True}
+    env = sp.parallel_env(data=tiny, **cfg)
+    plain = sp.parallel_env(data=tiny, **REG)
+    assert env.key_message_bytes == plain.key_message_bytes + POSE_BYTES
+    obs, _ = env.reset(seed=2)
+    w = env.world
+    for i, ag in enumerate(env.agents):
+        est = w.sensor(w.frame_key(i, w.t), w.pose_draw).pose
+        assert np.array_equal(obs[ag]["own_pose"],
+                              np.r_[est[:3, :3].ravel(), est[:3, 3]].astype(np.float32))
+        assert env.observation_space(ag).contains(obs[ag])
+        peers = env.peer_order(ag)
+        assert np.array_equal(obs[ag]["peer_poses"][0], obs[env.agents[peers[0]]]["own_pose"])
+    venv = BatchedSwarm(copies=2, seed=2, data=tiny, **cfg)
+    got = venv.reset()
+    assert np.array_equal(got["peer_poses"][0], np.stack([obs[a]["peer_poses"]
+                                                          for a in env.possible_agents]))
+    with pytest.raises(ConfigError, match="observe_poses"):
+        sp.parallel_env(data="/nonexistent", observe_poses=True)

@@ -445,6 +445,10 @@ def run_swarm(cfg: SwarmConfig, out: str | os.PathLike, drones: int | None = Non
 
     probe = swarm_perception_v0.parallel_env(**cfg.env_config())
     n = probe.n
+    if probe.config.observe_poses:
+        raise ConfigError("observe_poses: the swarm runtime's key messages do not carry "
+                          "poses yet; run the environment for it, or observe_poses=False "
+                          "here")
     if probe.config.send == "needed":
         raise ConfigError("send='needed': the swarm runtime does not carry cell requests "
                           "yet (a request would carry the receiver's pose and cell mask); "

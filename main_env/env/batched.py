@@ -97,8 +97,13 @@ class BatchedSwarm:
                 image[c, d] = e.world.image(key)
         budget = env0.link.bandwidth_budget
         level = 1.0 if budget is None else min(1.0, budget / env0.max_step_bytes)
-        return {"image": image, "peer_keys": heard[:, self._peers],
-                "own_key": queries, "budget": np.full((b, n, 1), level, np.float32)}
+        out = {"image": image, "peer_keys": heard[:, self._peers],
+               "own_key": queries, "budget": np.full((b, n, 1), level, np.float32)}
+        if self.config.observe_poses:
+            poses = np.stack([e.broadcast_poses(k) for e, k in zip(self.envs, keys,
+                                                                   strict=True)])
+            out["own_pose"], out["peer_poses"] = poses, poses[:, self._peers]
+        return out
 
     # ------------------------------------------------------------------ step
     def _requests(self, actions) -> np.ndarray:

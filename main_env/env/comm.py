@@ -25,6 +25,7 @@ from main_env.errors import ConfigError
 CODECS = ("fp32", "fp16", "int8")
 HEADER_BYTES = 32  # sender, receiver, timestep, shape, codec: a fixed message header
 POSE_BYTES = 48  # a pose estimate: rotation (3 x 3) and position (3), fp32
+POSE_DIM = 12  # the numbers of one pose estimate on the wire
 INTRINSICS_BYTES = 16  # fx, fy, cx, cy (fp32)
 
 
@@ -72,12 +73,17 @@ def registration_bytes(depth_shape: tuple[int, int]) -> int:
     return POSE_BYTES + INTRINSICS_BYTES + 2 * depth_shape[0] * depth_shape[1]
 
 
+def pose_vector(pose: np.ndarray) -> np.ndarray:
+    """float32 (12,): a pose (4, 4) as it travels, rotation row-major then position."""
+    return np.concatenate([pose[:3, :3].ravel(), pose[:3, 3]]).astype(np.float32)
+
+
 def encode_geometry(pose: np.ndarray, K: np.ndarray, depth: np.ndarray) -> list[bytes]:
     """A registered reply's geometry as frames: the pose (rotation row-major, then
     position; float32), the intrinsics (fx, fy, cx, cy; float32) and the depth map
     (float16, ``models.registration.received_geometry``'s); ``registration_bytes``
     counts them."""
-    return [np.concatenate([pose[:3, :3].ravel(), pose[:3, 3]]).astype("<f4").tobytes(),
+    return [pose_vector(pose).astype("<f4").tobytes(),
             np.array([K[0, 0], K[1, 1], K[0, 2], K[1, 2]], "<f4").tobytes(),
             np.asarray(depth, "<f2").tobytes()]
 

@@ -80,6 +80,7 @@ class EnvConfig:
     pose_noise_pool: int = 8  # pose draws per episode (as degradation_pool); 0: fresh
     window_radius: int = 8  # pose+learned: cells searched around the warp's prediction
     send: str = "all"  # all (the whole feature map) or needed (alignment="pose" only)
+    observe_poses: bool = False  # registered: observations hold the broadcast pose estimates
 
     def degradation_config(self) -> DegradationConfig:
         return DegradationConfig(kind=self.degradation, size=tuple(self.degradation_size))
@@ -156,6 +157,11 @@ def _check_registration(cfg: EnvConfig) -> None:
                "features around them, which a reply of the needed cells lacks")
         raise ConfigError(f"send='needed' needs alignment='pose', got "
                           f"alignment={cfg.alignment!r}: {why}")
+    if not isinstance(cfg.observe_poses, (bool, np.bool_)):
+        raise ConfigError(f"observe_poses must be True or False, got {cfg.observe_poses!r}")
+    if cfg.observe_poses and not cfg.registered:
+        raise ConfigError("observe_poses: the unregistered swarm knows no poses; set "
+                          "alignment='pose' or 'pose+learned'")
     if not cfg.registered:
         # the unregistered MAIN reads no pose or depth: noise there would silently do nothing
         if cfg.pose_noise is not None or cfg.depth_noise != 0:

@@ -19,6 +19,9 @@ procedure, and each agent is rewarded by the mIoU of its segmentation.
 - Reward: ``iou_gain`` (mIoU minus the local-only mIoU, default) or ``iou``, over the
   degraded region (the whole frame for agents that are not degraded) or the whole frame,
   minus ``lambda_bytes`` x megabytes received; per agent, or the team mean.
+- With ``observe_poses=True`` (a registered swarm) also ``own_pose float32 (12,)`` and
+  ``peer_poses float32 (N-1, 12)``: the pose estimates the drones broadcast with their keys
+  (rotation row-major, then position; 48 bytes more per key message).
 - State: uint8 (N, H, W, 4): every drone's degraded image and its degradation mask x 255.
 
 Config keys are the fields of ``EnvConfig`` (unknown keys raise ConfigError listing them);
@@ -64,6 +67,7 @@ depth_noise         0.0           relative depth error of the depth cameras (reg
 pose_noise_pool     8             pose draws per episode (registered); 0: fresh
 window_radius       8             pose+learned: search radius (cells) around the warp
 send                'all'         all (whole feature maps) or needed (pose: asked cells)
+observe_poses       False         registered: own_pose and peer_poses in the observation
 ==================  ============  ========================================================
 """
 
@@ -83,6 +87,8 @@ from main_env.config import build_config, derive_rng
 from main_env.env import memory
 from main_env.env.actions import parse_actions
 from main_env.env.comm import (
+    POSE_BYTES,
+    POSE_DIM,
     LinkConfig,
     account,
     apply_key_codec,
@@ -92,6 +98,7 @@ from main_env.env.comm import (
     key_bytes,
     needed_reply_bytes,
     needed_request_bytes,
+    pose_vector,
     registration_bytes,
     switch_bytes,
     switch_cell_bits,
@@ -170,6 +177,8 @@ class SwarmPerceptionEnv(ParallelEnv):
                                                   (hs, ws))
                                  if self.model.cfg.switches == "peer" else 0)
         self.key_message_bytes = key_bytes(self.key_dim, cfg.key_codec)
+        if cfg.observe_poses:  # every broadcast key carries its drone's pose estimate too
+            self.key_message_bytes += POSE_BYTES
         keys = (self.n - 1) * self.key_message_bytes
         if cfg.bandwidth_budget is not None and 0 < cfg.bandwidth_budget < keys:
             raise ConfigError(f"bandwidth_budget {cfg.bandwidth_budget} bytes is below the "
@@ -182,6 +191,10 @@ class SwarmPerceptionEnv(ParallelEnv):
                                               np.float32),
             "own_key": gymnasium.spaces.Box(-np.inf, np.inf, (self.key_dim,), np.float32),
             "budget": gymnasium.spaces.Box(0.0, 1.0, (1,), np.float32),
+            **({"own_pose": gymnasium.spaces.Box(-np.inf, np.inf, (POSE_DIM,), np.float32),
+                "peer_poses": gymnasium.spaces.Box(-np.inf, np.inf, (self.n - 1, POSE_DIM),
+                                                   np.float32)}
+               if cfg.observe_poses else {}),
         })
         self._act_space = (gymnasium.spaces.Discrete(self.n) if cfg.single_request
                            else gymnasium.spaces.MultiDiscrete([2] * (self.n - 1)))
@@ -266,6 +279,7 @@ class SwarmPerceptionEnv(ParallelEnv):
         budget = np.array([1.0 if self.link.bandwidth_budget is None else
                            min(1.0, self.link.bandwidth_budget / self.max_step_bytes)],
                           np.float32)
+        poses = self.broadcast_poses(keys) if self.config.observe_poses else None
         obs = {}
         for i, a in enumerate(self.agents):
             peers = list(self._peers[a])
@@ -273,7 +287,17 @@ class SwarmPerceptionEnv(ParallelEnv):
                       "peer_keys": heard[peers],
                       "own_key": queries[i].copy(),
                       "budget": budget.copy()}
+            if poses is not None:
+                obs[a]["own_pose"] = poses[i].copy()
+                obs[a]["peer_poses"] = poses[peers]
         return obs
+
+    def broadcast_poses(self, keys: list) -> np.ndarray:
+        """float32 (N, 12): each drone's pose estimate as it broadcasts it with its key
+        (rotation row-major, then position, world frame; fp32 on the wire), for the
+        current frames ``keys`` (one per drone)."""
+        return np.stack([pose_vector(self.world.sensor(k, self.world.pose_draw).pose)
+                         for k in keys])
 
     def descriptors(self, keys: list) -> tuple[np.ndarray, np.ndarray]:
         """(keys, queries) float32 (N, D) of the current frames ``keys`` (one per drone):
