@@ -80,6 +80,7 @@ def figure(rows, learned: dict | None, path: Path) -> None:
                    label="learned (unregistered): oracle peer")
     ax.axhline(0, color="black", lw=0.6)
     ax.set_xscale("symlog", linthresh=0.2)
+    ax.set_xlim(-0.03, 6.0)
     ax.set_xticks([0, 0.2, 1, 2, 5])
     ax.set_xticklabels(["0", "0.2", "1", "2", "5"])
     ax.set_xlabel("pose noise sigma (metres and degrees, every drone)")
