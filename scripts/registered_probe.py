@@ -4,12 +4,12 @@ the steps that delivered a peer (a few minutes, against the hour of a full
 ``scripts/registered_sweep.sh`` row).
 
 Usage: python scripts/registered_probe.py ALIGNMENT M,DEG [--seeds 2] [--send all]
-       [--radius 8]
+       [--radius 8] [--refine pnp|window|pnp+window] [--episodes 1]
 
 Prints one line: the alignment, the noise, the mean gain ± its standard error over the
 degraded steps (as if independent), their count, the mean bytes of a delivered message
 and the refinements (pose+learned). Episodes are drawn by ``reset(seed=s)``, s = 0..seeds-1,
-at degradation pool 1 with 32-step windows.
+then ``episodes - 1`` further resets each, at degradation pool 1 with 32-step windows.
 """
 
 from __future__ import annotations
@@ -28,16 +28,22 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=2)
     ap.add_argument("--send", default="all", choices=["all", "needed"])
     ap.add_argument("--radius", type=int, default=8)
+    ap.add_argument("--refine", default="pnp", choices=["pnp", "window", "pnp+window"])
+    ap.add_argument("--episodes", type=int, default=1, help="episodes per seed")
     args = ap.parse_args()
     noise = tuple(float(v) for v in args.noise.split(","))
     extra = {} if args.alignment == "learned" else {
         "alignment": args.alignment, "pose_noise": noise, "send": args.send,
-        "window_radius": args.radius}
+        "window_radius": args.radius,
+        **({"refine": args.refine} if args.alignment == "pose+learned" else {})}
     env = swarm_perception_v0.parallel_env(split="test", max_cycles=32, degradation_pool=1,
                                            **extra)
     gains, sizes = [], []
-    for seed in range(args.seeds):
-        env.reset(seed=seed)
+    for run in range(args.seeds * args.episodes):
+        if run % args.episodes == 0:
+            env.reset(seed=run // args.episodes)
+        else:
+            env.reset()
         while env.agents:
             cov = env.peer_coverage()
             acts = {}
@@ -52,7 +58,8 @@ def main() -> None:
                     gains.append(100 * rew[a])
                     sizes.append(infos[a]["feature_bytes_received"])
     g = np.array(gains)
-    print(f"{args.alignment} {noise} send={args.send}: oracle's peer {g.mean():+.2f} ± "
+    print(f"{args.alignment} {noise} send={args.send} refine={args.refine}: oracle's peer "
+          f"{g.mean():+.2f} ± "
           f"{g.std(ddof=1) / np.sqrt(len(g)):.2f} over {len(g)} degraded steps, "
           f"{np.mean(sizes):.0f} bytes per message, refinements {env.perception.refinements}")
 

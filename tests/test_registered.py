@@ -453,8 +453,10 @@ def test_a_registered_evaluation_aligns_pairs_by_pose(tiny):
     near = [within_one_cell(g, t, (32, 32)) for g, t in zip(got, truth, strict=True)]
     assert np.nanmean(near) > 0.95
     res = evaluate(model, pairs, max_samples=4, progress=False, alignment="pose",
-                   pose_noise=(0.2, 0.2))
-    assert res["correspondence"]["degraded_within_one_cell"] >= 0
+                   pose_noise=(0.0, 0.0))
+    # the correspondences reported are the registered ones fused (the random-weight
+    # MAIN's own would be right on almost no cell)
+    assert res["correspondence"]["degraded_within_one_cell"] > 90
     with pytest.raises(ConfigError, match="aligns a MAIN"):
         evaluate(build_model("inpainting", "lite"), pairs, max_samples=2, progress=False,
                  alignment="pose")

@@ -102,13 +102,17 @@ def add_registration_args(q) -> None:
                    help="registered: a reply is the whole feature map (all, default) or only "
                         "the cells a request asks for (needed, with --alignment pose); must "
                         "match a table's")
+    q.add_argument("--refine", default=None, choices=["pnp", "window", "pnp+window"],
+                   help="pose+learned: the warp's correction, the explicit pose refinement "
+                        "(pnp, default), MAIN's windowed volume with its learned smoothing "
+                        "(window) or both; must match a table's")
     q.add_argument("--window-radius", dest="window_radius", type=int, default=None,
                    metavar="R", help="pose+learned: cells searched around the warp's "
                                      "prediction (default 8); must match a table's")
 
 
 REGISTRATION_KEYS = ("alignment", "pose_noise", "depth_noise", "pose_noise_pool",
-                     "window_radius", "send")
+                     "window_radius", "send", "refine")
 
 
 def _env_config(args: argparse.Namespace) -> dict:

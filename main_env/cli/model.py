@@ -97,7 +97,7 @@ def _cmd_model_eval(args: argparse.Namespace) -> int:
     result = evaluate_checkpoint(args.ckpt, args.data, split=args.split, part=args.part,
                                  max_samples=args.samples, progress=not args.quiet,
                                  min_overlap=args.min_overlap, alignment=args.alignment,
-                                 pose_noise=args.pose_noise)
+                                 pose_noise=args.pose_noise, refine=args.refine)
     text = markdown(result)
     print(text)
     if args.out:
@@ -106,7 +106,9 @@ def _cmd_model_eval(args: argparse.Namespace) -> int:
         stem = f"{result['variant']}-{args.split}" + (
             f"-overlap{round(100 * args.min_overlap)}" if args.min_overlap else "") + (
             f"-{args.alignment.replace('+', '-')}-{args.pose_noise[0]:g}"
-            if args.alignment != "learned" else "")
+            if args.alignment != "learned" else "") + (
+            f"-{args.refine.replace('+', '-')}"
+            if args.alignment == "pose+learned" and args.refine != "pnp" else "")
         atomic_write_json(out / f"{stem}.json", result)
         atomic_write_bytes(out / f"{stem}.md", text.encode())
         print(f"wrote {out / stem}.json and .md")
@@ -280,6 +282,9 @@ def add(sub) -> None:
                         "registered swarm's, from the views' depth and noisy poses")
     e.add_argument("--pose-noise", type=_pose_noise, default=(0.0, 0.0), metavar="M,DEG",
                    help="with a registered --alignment: pose error sigma (default 0,0)")
+    e.add_argument("--refine", default="pnp", choices=["pnp", "window", "pnp+window"],
+                   help="with --alignment pose+learned: its correction of the warp (see "
+                        "`env` --refine; default pnp)")
     e.add_argument("--quiet", action="store_true")
     e.set_defaults(func=_cmd_model_eval)
     tb = msub.add_parser("table", help="train and evaluate every row of the paper's Table I")

@@ -387,7 +387,8 @@ def _drone(index: int, cfg: SwarmConfig, ports_in, port_out, out_dir: str,
                 msgs = []
                 for _, fb, peer_codes, geometry in received:
                     got = register(own, geometry, env.config.alignment, stride,
-                                   fa[0].numpy(), fb[0].numpy(), env.config.window_radius)
+                                   fa[0].numpy(), fb[0].numpy(), env.config.window_radius,
+                                   env.config.refine, env.perception.window())
                     al = got.alignment
                     idx = np.where(al.index < model.no_match, al.index, 0)
                     msgs.append(Received(fb, torch.from_numpy(idx)[None].long(),

@@ -17,6 +17,7 @@ from main_env.data.degrade import DegradationConfig
 from main_env.data.sensors import SensorNoise
 from main_env.data.store import Dataset
 from main_env.errors import ConfigError
+from main_env.models.registration import REFINES
 
 if TYPE_CHECKING:
     from main_env.models.main import MAIN
@@ -79,6 +80,9 @@ class EnvConfig:
     depth_noise: float = 0.0  # relative depth error (sigma) of the depth cameras
     pose_noise_pool: int = 8  # pose draws per episode (as degradation_pool); 0: fresh
     window_radius: int = 8  # pose+learned: cells searched around the warp's prediction
+    # pose+learned's correction: pnp (explicit refinement), window (MAIN's windowed volume
+    # and learned smoothing) or pnp+window (models/registration.py REFINES)
+    refine: str = "pnp"
     send: str = "all"  # all (the whole feature map) or needed (alignment="pose" only)
     observe_poses: bool = False  # registered: observations hold the broadcast pose estimates
 
@@ -148,6 +152,11 @@ def _check_registration(cfg: EnvConfig) -> None:
             int, np.integer)) or not 1 <= cfg.window_radius <= 16:
         raise ConfigError(f"window_radius must be an integer in 1..16 (cells), got "
                           f"{cfg.window_radius!r}")
+    if cfg.refine not in REFINES:
+        raise ConfigError(f"refine must be one of {REFINES}, got {cfg.refine!r}")
+    if cfg.refine != EnvConfig.refine and cfg.alignment != "pose+learned":
+        raise ConfigError(f"refine={cfg.refine!r} corrects alignment='pose+learned'; "
+                          f"alignment={cfg.alignment!r} has no correction to choose")
     if cfg.send not in SENDS:
         raise ConfigError(f"send must be one of {SENDS}, got {cfg.send!r}")
     if cfg.send == "needed" and cfg.alignment != "pose":

@@ -55,7 +55,7 @@ ARRAYS = ("rows", "scores", "coverage", "keys")
 # identity is the one tables had before learned keys existed); compared with them filled in.
 IDENTITY_DEFAULTS = {"key_source": "pooled", "key_model": None, "alignment": "learned",
                      "pose_noise": None, "depth_noise": 0.0, "pose_noise_pool": None,
-                     "window_radius": None, "send": "all"}
+                     "window_radius": None, "send": "all", "refine": "pnp"}
 
 
 def table_identity(env) -> dict:
@@ -91,6 +91,7 @@ def _registration_identity(env) -> dict:
             "pose_noise_pool": int(env.config.pose_noise_pool),
             **({"window_radius": int(env.config.window_radius)}
                if env.config.alignment == "pose+learned" else {}),
+            **({"refine": env.config.refine} if env.config.refine != "pnp" else {}),
             **({"send": "needed"} if env.config.send == "needed" else {})}
 
 

@@ -103,6 +103,8 @@ class PerceptionService:
         self.alignment = "pose"
         self.window_radius = 8
         self.send = "all"  # or "needed": a reply holds only the cells a request names
+        self.refine = "pnp"  # pose+learned's correction (models/registration.py REFINES)
+        self._window = None  # the windowed smoother's aligner, loaded when first needed
         # pose refinements fitted, kept, and peers refused as unconfirmed
         self.refinements = {"tried": 0, "kept": 0, "refused": 0}
 
@@ -367,11 +369,23 @@ class PerceptionService:
             fa = feats[receiver].numpy()
             fb = self.received(feats[message.sender], message.codec, message.fault).numpy()
         got = register(rx, received_geometry(sensor_of(message.sender, message.pose_draw)),
-                       self.alignment, stride, fa, fb, self.window_radius)
+                       self.alignment, stride, fa, fb, self.window_radius, self.refine,
+                       self.window())
         for k in ("tried", "kept", "refused"):
             self.refinements[k] += getattr(got, k)
         al = got.alignment
         return self._keep(al)
+
+    def window(self):
+        """The shipped windowed smoother bound to this MAIN (``models/window.py``), loaded
+        once, where ``refine`` uses it; else None."""
+        if "window" not in self.refine or self.alignment != "pose+learned":
+            return None
+        if self._window is None:
+            from main_env.models.window import WindowAligner, load_window
+
+            self._window = WindowAligner(load_window(), self.model.log_temperature)
+        return self._window
 
     def _keep(self, al: Alignment) -> tuple:
         self.counts["aligned"] += 1

@@ -66,6 +66,7 @@ pose_noise          None          (metres, degrees) pose error; None: (0.2, 0.2)
 depth_noise         0.0           relative depth error of the depth cameras (registered)
 pose_noise_pool     8             pose draws per episode (registered); 0: fresh
 window_radius       8             pose+learned: search radius (cells) around the warp
+refine              'pnp'         pose+learned: pnp, window (learned) or pnp+window
 send                'all'         all (whole feature maps) or needed (pose: asked cells)
 observe_poses       False         registered: own_pose and peer_poses in the observation
 ==================  ============  ========================================================
@@ -221,7 +222,7 @@ class SwarmPerceptionEnv(ParallelEnv):
         service = PerceptionService(self.model, cache_mb=cfg.cache_mb * 0.75)
         if cfg.registered:
             service.alignment, service.window_radius = cfg.alignment, cfg.window_radius
-            service.send = cfg.send
+            service.send, service.refine = cfg.send, cfg.refine
         return service
 
     def _open_key_model(self, stem) -> None:

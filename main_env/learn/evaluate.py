@@ -37,13 +37,14 @@ def sample_indices(n: int, max_samples: int) -> np.ndarray:
 
 def registered_corr(model, pairs, idx: np.ndarray, primary: torch.Tensor, aux: torch.Tensor,
                     alignment: str, pose_noise: tuple[float, float],
-                    radius: int = 8) -> torch.Tensor:
+                    radius: int = 8, refine: str = "pnp") -> torch.Tensor:
     """int64 (B, 1, Hs, Ws): MAIN's registered correspondences for the pairs ``idx`` (their
     images ``primary``, ``aux`` uint8 (B, 3, H, W)), as a registered swarm's receiver
     computes them (``models.registration.register``): both views' poses drawn with
     ``pose_noise`` (metres, degrees) from a generator per pair (the same for every
     model), the auxiliary's depth as its reply carries it, NO_MATCH where the warp gives
-    none or the peer is refused."""
+    none or the peer is refused; ``refine`` is pose+learned's correction (the shipped
+    windowed smoother where it takes part)."""
     from main_env.config import derive_rng
     from main_env.data.schema import SensorRecord
     from main_env.data.sensors import SensorNoise, sensor_record
@@ -51,10 +52,14 @@ def registered_corr(model, pairs, idx: np.ndarray, primary: torch.Tensor, aux: t
 
     noise = SensorNoise(*pose_noise)
     stride = primary.shape[-1] // model.grid[1]
-    fa = fb = None
+    fa = fb = window = None
     if alignment == "pose+learned":
         fa = model.encode(primary)[0].numpy()
         fb = model.encode(aux)[0].numpy()
+        if "window" in refine:
+            from main_env.models.window import WindowAligner, load_window
+
+            window = WindowAligner(load_window(), model.log_temperature)
     out = []
     for j, i in enumerate(idx):
         e, va, vb = pairs.views(int(i))
@@ -65,7 +70,7 @@ def registered_corr(model, pairs, idx: np.ndarray, primary: torch.Tensor, aux: t
         rx = SensorRecord(rgb, rx.depth, rx.pose, rx.K, rx.t)
         tx = received_geometry(sensor_record(b, b.rgb, noise, rng))
         al = register(rx, tx, alignment, stride, None if fa is None else fa[j],
-                      None if fb is None else fb[j], radius).alignment
+                      None if fb is None else fb[j], radius, refine, window).alignment
         out.append(np.where(al.score > al.nomatch, al.index, model.no_match))
     return torch.from_numpy(np.stack(out))[:, None]
 
@@ -73,8 +78,8 @@ def registered_corr(model, pairs, idx: np.ndarray, primary: torch.Tensor, aux: t
 @torch.no_grad()
 def evaluate(model: torch.nn.Module, pairs, max_samples: int = 1000, batch_size: int = 16,
              progress: bool = True, device: str | torch.device | None = None,
-             alignment: str = "learned", pose_noise: tuple[float, float] = (0.0, 0.0)
-             ) -> dict:
+             alignment: str = "learned", pose_noise: tuple[float, float] = (0.0, 0.0),
+             refine: str = "pnp") -> dict:
     """Metrics of ``model`` (built by the registry) on a pair dataset, run on ``device``
     (default: where the model is). A MAIN may be evaluated registered: ``alignment``
     "pose" or "pose+learned" with ``pose_noise`` (``registered_corr``)."""
@@ -99,7 +104,7 @@ def evaluate(model: torch.nn.Module, pairs, max_samples: int = 1000, batch_size:
         forced = None
         if alignment != "learned":
             forced = registered_corr(model, pairs, idx[start:start + batch_size], primary,
-                                     aux, alignment, pose_noise).to(dev)
+                                     aux, alignment, pose_noise, refine=refine).to(dev)
         extra = {} if forced is None else {"forced_corr": forced}
         out = model(primary.to(dev), None if aux is None else aux.to(dev), **extra)
         out = {k: v.cpu() if isinstance(v, torch.Tensor) else v for k, v in out.items()}
@@ -110,7 +115,8 @@ def evaluate(model: torch.nn.Module, pairs, max_samples: int = 1000, batch_size:
         conf_full += metrics.confusion(pred, label, None, c)
         if out.get("corr_logits") is not None:
             logits = out["corr_logits"][:, 0]
-            guess = logits.argmax(1).numpy()
+            # registered: the correspondences fused are the forced ones, not MAIN's own
+            guess = (logits.argmax(1) if forced is None else forced[:, 0]).cpu().numpy()
             gt = batch["corr"].numpy()
             nm = logits.shape[1] - 1
             corr_stats += [(guess == gt).sum(), gt.size, ((guess == gt) & (gt != nm)).sum(),
@@ -148,7 +154,8 @@ def evaluate_checkpoint(ckpt: str | os.PathLike, data: str | os.PathLike | Datas
                         split: str = "cross", part: str = "test", max_samples: int = 1000,
                         progress: bool = True, min_overlap: float = 0.0,
                         device: str | None = None, alignment: str = "learned",
-                        pose_noise: tuple[float, float] = (0.0, 0.0)) -> dict:
+                        pose_noise: tuple[float, float] = (0.0, 0.0),
+                        refine: str = "pnp") -> dict:
     """Load a checkpoint and evaluate it on ``part`` of ``data`` with ``split`` pairs
     (Cross: only those whose views overlap by ``min_overlap``, if given), on ``device``
     ("auto": CUDA if available; default CPU)."""
@@ -160,9 +167,11 @@ def evaluate_checkpoint(ckpt: str | os.PathLike, data: str | os.PathLike | Datas
     if device == "auto":
         device = "cuda" if torch.cuda.is_available() else "cpu"
     result = evaluate(model, pairs, max_samples=max_samples, progress=progress, device=device,
-                      alignment=alignment, pose_noise=pose_noise)
+                      alignment=alignment, pose_noise=pose_noise, refine=refine)
     if alignment != "learned":
         result.update({"alignment": alignment, "pose_noise": list(pose_noise)})
+    if alignment == "pose+learned":
+        result["refine"] = refine
     result.update({"checkpoint": str(Path(ckpt)), "variant": meta["variant"],
                    "size": meta["size"], "split": split, "part": part,
                    "min_overlap": min_overlap,

@@ -367,9 +367,17 @@ class Registered(NamedTuple):
     refused: bool = False
 
 
+#: How ``"pose+learned"`` corrects the warp of a noisy pose: ``"pnp"`` the explicit
+#: refinement (``refine_pose``, a peer refused below ``MIN_AGREEMENT``), ``"window"``
+#: MAIN's windowed volume and its learned smoothing around the warp's prediction
+#: (``models/window.py``), ``"pnp+window"`` the windowed smoothing around the refined
+#: pose's warp.
+REFINES = ("pnp", "window", "pnp+window")
+
+
 def register(receiver: SensorRecord, geometry: SensorRecord, alignment: str,
              stride: int, fa: np.ndarray | None = None, fb: np.ndarray | None = None,
-             radius: int = 8) -> Registered:
+             radius: int = 8, refine: str = "pnp", window=None) -> Registered:
     """The registered alignment of a reply's sender into a receiver's grid, the one the
     environment and the drone processes compute: the pose warp of ``geometry`` (what the
     reply carries, ``received_geometry``) with the receiver's own pose estimate, and for
@@ -377,7 +385,9 @@ def register(receiver: SensorRecord, geometry: SensorRecord, alignment: str,
     from MAIN's features ``fa``, ``fb`` (float32 (K, Hs, Ws), the receiver's and the
     sender's as received) where they confirm it better, the peer refused where they
     confirm it on fewer than ``MIN_AGREEMENT`` of the windowed matches. The receiver's
-    clean cells are those outside its own dirt estimate (``data/sensors.py``)."""
+    clean cells are those outside its own dirt estimate (``data/sensors.py``). ``refine``
+    (``REFINES``) chooses the correction; ``window`` is the windowed smoother's aligner
+    (``models.window.WindowAligner``) where it takes part."""
     from main_env.data.sensors import dirt_estimate
 
     shape = receiver.rgb.shape[:2]
@@ -385,7 +395,14 @@ def register(receiver: SensorRecord, geometry: SensorRecord, alignment: str,
     al = warp(geometry, receiver.pose, receiver.K, shape, stride, sender_stride=sstride)
     if alignment != "pose+learned" or fb is None or not np.isfinite(fb).all():
         return Registered(al)
-    clean = ~dirt_estimate(receiver.rgb, stride)
+    if refine not in REFINES:
+        raise ValueError(f"unknown refine {refine!r}; expected one of {REFINES}")
+    dirty = dirt_estimate(receiver.rgb, stride)
+    if "window" in refine and window is None:
+        raise ValueError(f"refine={refine!r} needs the windowed smoother (window=)")
+    if refine == "window":
+        return Registered(window(fa, fb, al, dirty), True)
+    clean = ~dirty
     ref = refine_pose(fa, fb, al, clean, receiver.pose, receiver.K, geometry, stride, radius)
     agree, kept = agreement(fa, fb, al, clean)[0], False
     if ref.pose is not None:
@@ -400,4 +417,6 @@ def register(receiver: SensorRecord, geometry: SensorRecord, alignment: str,
     if agree < MIN_AGREEMENT:
         return Registered(Alignment(al.index, np.zeros_like(al.score),
                                     np.ones_like(al.nomatch)), True, kept, True)
+    if refine == "pnp+window":
+        al = window(fa, fb, al, dirty)
     return Registered(al, True, kept)

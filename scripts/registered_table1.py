@@ -1,0 +1,93 @@
+"""Table I's registered rows: the shipped MAIN aligned by pose ("MAIN, pose") and by pose
+with its features' correction ("MAIN, pose+learned"), beside the shipped Inpainting and the
+shipped MAIN's own (learned) alignment, on the same test pairs.
+
+Usage: python scripts/registered_table1.py --data DATA [--runs runs/table1-registered]
+       [--samples 1000] [--noise 0 0.2] [--refine pnp window pnp+window]
+       [--md docs/results/table1-registered.md]
+
+Each row is one ``main-env model eval`` (``evaluate_checkpoint``) on the Sequence test
+pairs and on the Cross test pairs whose views overlap by at least half, saved as
+RUNS/ROW.json and skipped when present (resumable). Pose noise sigma is metres and
+degrees, drawn per pair for both views (``learn/evaluate.py``: ``registered_corr``).
+Prints, and writes to ``--md``, the degraded-region mIoU of each row, its gain over
+Inpainting on the same pairs, the full-frame mIoU, the share of degraded cells with a
+true match matched within one cell, and the command.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+SPLITS = (("sequence", 0.0), ("cross", 0.5))
+
+
+def rows(noises: list[float], refines: list[str]) -> list[tuple[str, str, str, float, str]]:
+    """(name, variant, alignment, sigma, refine) of every row."""
+    out = [("Inpainting", "inpainting", "learned", 0.0, "pnp"),
+           ("MAIN (its own alignment)", "main", "learned", 0.0, "pnp")]
+    for s in noises:
+        out.append((f"MAIN, pose, {s:g} m / {s:g} deg", "main", "pose", s, "pnp"))
+        for r in refines:
+            out.append((f"MAIN, pose+learned ({r}), {s:g} m / {s:g} deg", "main",
+                        "pose+learned", s, r))
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--data", required=True)
+    ap.add_argument("--runs", default="runs/table1-registered")
+    ap.add_argument("--samples", type=int, default=1000)
+    ap.add_argument("--noise", type=float, nargs="+", default=[0.0, 0.2])
+    ap.add_argument("--refine", nargs="+", default=["pnp"],
+                    choices=["pnp", "window", "pnp+window"])
+    ap.add_argument("--md", default=None, help="also write the table here")
+    args = ap.parse_args()
+
+    from main_env.files import atomic_write_json
+    from main_env.learn.evaluate import evaluate_checkpoint
+    from main_env.models.checkpoint import shipped_checkpoint
+
+    runs = Path(args.runs)
+    runs.mkdir(parents=True, exist_ok=True)
+    results: dict = {}
+    for split, overlap in SPLITS:
+        for name, variant, align, sigma, refine in rows(args.noise, args.refine):
+            stem = f"{split}-{variant}-{align.replace('+', '-')}-{sigma:g}" + (
+                f"-{refine.replace('+', '-')}" if align == "pose+learned" else "")
+            f = runs / f"{stem}.json"
+            if not f.is_file():
+                res = evaluate_checkpoint(shipped_checkpoint(variant), args.data, split=split,
+                                          max_samples=args.samples, min_overlap=overlap,
+                                          alignment=align, pose_noise=(sigma, sigma),
+                                          refine=refine, progress=False)
+                atomic_write_json(f, res)
+                print(f"wrote {f}", flush=True)
+            results[(split, name)] = json.loads(f.read_text())
+    lines = []
+    for split, overlap in SPLITS:
+        base = results[(split, "Inpainting")]["degraded_region"]["mean_iou"]
+        res0 = results[(split, "Inpainting")]
+        lines += ["", f"### {split.capitalize()} test pairs"
+                  + (f" overlapping by at least {overlap:g}" if overlap else "")
+                  + f" ({res0['samples']} pairs)", "",
+                  "| row | degraded-region mIoU | over Inpainting | full-frame mIoU | "
+                  "degraded cells matched within one cell |", "|---|---|---|---|---|"]
+        for name, *_ in rows(args.noise, args.refine):
+            r = results[(split, name)]
+            miou = r["degraded_region"]["mean_iou"]
+            near = r.get("correspondence", {}).get("degraded_within_one_cell")
+            lines.append(f"| {name} | {miou:.2f} | {miou - base:+.2f} | "
+                         f"{r['full_frame']['mean_iou']:.2f} | "
+                         f"{'' if near is None else f'{near:.1f} %'} |")
+    text = "\n".join(lines).lstrip() + "\n"
+    print(text)
+    if args.md:
+        Path(args.md).write_text(text)
+
+
+if __name__ == "__main__":
+    main()
