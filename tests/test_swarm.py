@@ -43,7 +43,9 @@ def _env_run(cfg: SwarmConfig, drop: set[int] = frozenset(), after: int = 0):
 @pytest.mark.parametrize(("codec", "curve", "extra"), [
     ("fp16", "off", {}), ("int8", "on", {}),
     # a registered swarm: replies carry the sender's geometry, drones warp and refine
-    ("fp16", "off", {"alignment": "pose+learned", "pose_noise": (1.0, 1.0)})])
+    ("fp16", "off", {"alignment": "pose+learned", "pose_noise": (1.0, 1.0)}),
+    # the broadcast keys carry the drones' pose estimates, as the observation holds them
+    ("fp16", "off", {"alignment": "pose", "observe_poses": True})])
 def test_drone_processes_segment_exactly_as_the_environment(tiny_root, tmp_path, codec,
                                                             curve, extra):
     cfg = SwarmConfig(data=str(tiny_root), steps=2, policy="allcomm", codec=codec,
@@ -62,6 +64,11 @@ def test_drone_processes_segment_exactly_as_the_environment(tiny_root, tmp_path,
     step = doc["per_drone"][0]["log"]["steps"][0]
     per_msg = (step["bytes_received"] - 5 * env.key_message_bytes) / 5
     assert env.message_bytes - 64 <= per_msg <= env.message_bytes
+    if extra.get("observe_poses"):
+        obs, _ = env.reset(seed=cfg.seed)
+        for i, a in enumerate(env.possible_agents):
+            heard = doc["per_drone"][i]["log"]["steps"][0]["peer_poses"]
+            assert np.array_equal(np.array(heard, np.float32), obs[a]["peer_poses"]), a
 
 
 def test_a_killed_drone_makes_peers_time_out_and_fuse_without_it(tiny_root, tmp_path):
@@ -130,6 +137,23 @@ def test_the_receive_path_refuses_malformed_frames_without_crashing(frames, code
         assert [c.shape for c in codes] == code_shapes
     request = parse_request(frames)
     assert request is None or (request[2] in (b"key", b"feat") and request[3] >= 0)
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.one_of(st.binary(max_size=80), st.binary(min_size=48, max_size=48)))
+def test_a_broadcast_pose_frame_is_checked(frame):
+    from main_env.env.comm import WireError, decode_pose, pose_vector
+
+    try:
+        v = decode_pose(frame)
+    except WireError:
+        assert len(frame) != 48 or not np.isfinite(np.frombuffer(frame, "<f4")).all()
+    else:
+        assert v.shape == (12,) and np.isfinite(v).all()
+    pose = np.eye(4)
+    pose[:3, 3] = [1.5, -2.0, 30.0]
+    assert np.array_equal(decode_pose(pose_vector(pose).astype("<f4").tobytes()),
+                          pose_vector(pose))
 
 
 def test_a_codec_message_is_its_frames_and_the_frames_are_checked():

@@ -82,8 +82,8 @@ def _pose_noise(text: str) -> tuple[float, float]:
 
 
 def add_registration_args(q) -> None:
-    """The registered swarm's options (``alignment``, ``pose_noise``, ``depth_noise``,
-    ``pose_noise_pool``); a table or store must have been made with the same ones."""
+    """The registered swarm's options (``REGISTRATION_KEYS``); a table must have been made
+    with the same ones, ``observe_poses`` apart (the environment adds them)."""
     q.add_argument("--alignment", default=None, choices=["learned", "pose", "pose+learned"],
                    help="how peers are aligned: learned (MAIN's matching, the paper's; "
                         "default), pose (registered: pose and depth) or pose+learned (the "
@@ -102,6 +102,9 @@ def add_registration_args(q) -> None:
                    help="registered: a reply is the whole feature map (all, default) or only "
                         "the cells a request asks for (needed, with --alignment pose); must "
                         "match a table's")
+    q.add_argument("--observe-poses", dest="observe_poses", action="store_const", const=True,
+                   default=None, help="registered: observations hold the pose estimates the "
+                                      "drones broadcast with their keys (48 bytes each)")
     q.add_argument("--refine", default=None, choices=["pnp", "window", "pnp+window"],
                    help="pose+learned: the warp's correction, the explicit pose refinement "
                         "(pnp, default), MAIN's windowed volume with its learned smoothing "
@@ -112,7 +115,7 @@ def add_registration_args(q) -> None:
 
 
 REGISTRATION_KEYS = ("alignment", "pose_noise", "depth_noise", "pose_noise_pool",
-                     "window_radius", "send", "refine")
+                     "window_radius", "send", "refine", "observe_poses")
 
 
 def _env_config(args: argparse.Namespace) -> dict:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from main_env.cli.common import CODEC_CHOICES
+from main_env.cli.common import CODEC_CHOICES, REGISTRATION_KEYS, add_registration_args
 
 
 def _cmd_swarm_run(args: argparse.Namespace) -> int:
@@ -21,7 +21,9 @@ def _cmd_swarm_run(args: argparse.Namespace) -> int:
         kill[int(d)] = int(t)
     cfg = SwarmConfig(data=args.data, split=args.split, seed=args.seed, steps=args.steps,
                       policy=args.policy, codec=args.codec, timeout_s=args.timeout,
-                      host=args.host, kill=kill, curve=args.curve, keys=args.keys)
+                      host=args.host, kill=kill, curve=args.curve, keys=args.keys,
+                      env={k: getattr(args, k) for k in REGISTRATION_KEYS
+                           if getattr(args, k) is not None})
     doc = run_swarm(cfg, args.out, drones=args.drones)
     tot = doc["totals"]
     for d in doc["per_drone"]:
@@ -77,4 +79,5 @@ def add(sub) -> None:
     sr.add_argument("--kill", action="append", metavar="DRONE@STEP",
                     help="fault injection: that drone's process dies at that step")
     sr.add_argument("--out", default="runs/swarm")
+    add_registration_args(sr)
     sr.set_defaults(func=_cmd_swarm_run)

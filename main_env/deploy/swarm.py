@@ -241,7 +241,7 @@ def _drone(index: int, cfg: SwarmConfig, ports_in, port_out, out_dir: str,
 
     from main_env import swarm_perception_v0
     from main_env.data.schema import SensorRecord
-    from main_env.env.comm import decode_geometry, encode_geometry
+    from main_env.env.comm import decode_geometry, decode_pose, encode_geometry, pose_vector
     from main_env.env.perception import Received, fuse
     from main_env.models import switches
     from main_env.models.registration import DEPTH_FACTOR, received_geometry, register
@@ -317,6 +317,7 @@ def _drone(index: int, cfg: SwarmConfig, ports_in, port_out, out_dir: str,
     log, preds = [], []
     world = env.world
     registered = env.config.registered
+    observe_poses = env.config.observe_poses
     stride = env.h // model.grid[0]
     depth_shape = (env.h // DEPTH_FACTOR, env.w // DEPTH_FACTOR)
     t0 = world.t0
@@ -341,21 +342,34 @@ def _drone(index: int, cfg: SwarmConfig, ports_in, port_out, out_dir: str,
                 geo = received_geometry(own)
                 features += encode_geometry(geo.pose, geo.K, geo.depth)
             key_shape = (1, 1, key.size)  # a key is one channel of D numbers
-            outbox.put(t, {"features": features,
-                           "key": key_codec.encode(torch.from_numpy(key).view(key_shape))})
+            key_frames = key_codec.encode(torch.from_numpy(key).view(key_shape))
+            if observe_poses:  # the broadcast key carries this drone's pose estimate
+                own_pose = pose_vector(world.sensor(world.frame_key(index, t),
+                                                    world.pose_draw).pose)
+                key_frames = key_frames + [own_pose.astype("<f4").tobytes()]
+            outbox.put(t, {"features": features, "key": key_frames})
             # Handshake: every peer's key, as the environment's observation holds them.
             keys = ask(peers, b"key", t)
             heard = np.zeros((len(peers), key.size), np.float32)
+            poses = np.zeros((len(peers), 12), np.float32)
             malformed = []
             for k, b in enumerate(peers):
                 if b in keys:
                     try:
-                        heard[k] = key_codec.decode(keys[b][0], key_shape).view(-1).numpy()
+                        frames = keys[b][0]
+                        if observe_poses:
+                            if not frames:
+                                raise WireError("key message has no frames")
+                            poses[k] = decode_pose(frames[-1])
+                            frames = frames[:-1]
+                        heard[k] = key_codec.decode(frames, key_shape).view(-1).numpy()
                     except WireError:
                         malformed.append(b)
                         del keys[b]
             obs = {"image": image.copy(), "peer_keys": heard, "own_key": query.copy(),
                    "budget": np.ones(1, np.float32)}
+            if observe_poses:
+                obs["own_pose"], obs["peer_poses"] = own_pose.copy(), poses
             bits = np.asarray(policy.act_all({agent: obs})[agent], np.int64)
             action = to_env_action(env, bits)
             want = [b for k, b in enumerate(peers) if bits[k]]
@@ -416,6 +430,7 @@ def _drone(index: int, cfg: SwarmConfig, ports_in, port_out, out_dir: str,
                                                   for x in fr)),
                 "feature_latency_ms": {str(b): 1000 * lat for b, (_, lat) in replies.items()},
                 "key_latency_ms": {str(b): 1000 * lat for b, (_, lat) in keys.items()},
+                **({"peer_poses": poses.tolist()} if observe_poses else {}),
             })
     # Keep answering late peers for a moment, then leave.
     time.sleep(min(cfg.timeout_s, 1.0))
@@ -446,10 +461,6 @@ def run_swarm(cfg: SwarmConfig, out: str | os.PathLike, drones: int | None = Non
 
     probe = swarm_perception_v0.parallel_env(**cfg.env_config())
     n = probe.n
-    if probe.config.observe_poses:
-        raise ConfigError("observe_poses: the swarm runtime's key messages do not carry "
-                          "poses yet; run the environment for it, or observe_poses=False "
-                          "here")
     if probe.config.send == "needed":
         raise ConfigError("send='needed': the swarm runtime does not carry cell requests "
                           "yet (a request would carry the receiver's pose and cell mask); "

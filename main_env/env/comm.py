@@ -78,6 +78,17 @@ def pose_vector(pose: np.ndarray) -> np.ndarray:
     return np.concatenate([pose[:3, :3].ravel(), pose[:3, 3]]).astype(np.float32)
 
 
+def decode_pose(frame: bytes) -> np.ndarray:
+    """float32 (12,) from a broadcast pose frame (``pose_vector``'s, little-endian fp32);
+    WireError names a frame of the wrong size or a non-finite value."""
+    if len(frame) != POSE_BYTES:
+        raise WireError(f"pose frame holds {len(frame)} bytes, expected {POSE_BYTES}")
+    v = np.frombuffer(frame, "<f4").astype(np.float32)
+    if not np.isfinite(v).all():
+        raise WireError("pose frame holds a non-finite value")
+    return v
+
+
 def encode_geometry(pose: np.ndarray, K: np.ndarray, depth: np.ndarray) -> list[bytes]:
     """A registered reply's geometry as frames: the pose (rotation row-major, then
     position; float32), the intrinsics (fx, fy, cx, cy; float32) and the depth map
