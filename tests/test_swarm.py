@@ -12,7 +12,13 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from main_env import swarm_perception_v0
-from main_env.deploy.swarm import SwarmConfig, decode_features, encode_features, run_swarm
+from main_env.deploy.swarm import (
+    SwarmConfig,
+    decode_features,
+    encode_features,
+    parse_request,
+    run_swarm,
+)
 from main_env.env.comm import apply_codec
 from main_env.errors import ConfigError
 from main_env.models import switches
@@ -28,9 +34,11 @@ def _env_run(cfg: SwarmConfig, drop: set[int] = frozenset(), after: int = 0):
     policy = make_policy(cfg.policy, env)
     reset_policy(policy, env, seed=cfg.seed)
     preds, step = [], 0
+    env.first_infos = None  # the first step's infos (what the environment counted)
     while env.agents:
         acts = policy_actions(policy, obs, infos)
         obs, _, _, _, infos = env.step({a: to_env_action(env, b) for a, b in acts.items()})
+        env.first_infos = env.first_infos or infos
         jobs = env.last_step.jobs
         if step >= after:
             jobs = [(a, tuple(m for m in msgs if m.sender.drone not in drop))
@@ -45,7 +53,10 @@ def _env_run(cfg: SwarmConfig, drop: set[int] = frozenset(), after: int = 0):
     # a registered swarm: replies carry the sender's geometry, drones warp and refine
     ("fp16", "off", {"alignment": "pose+learned", "pose_noise": (1.0, 1.0)}),
     # the broadcast keys carry the drones' pose estimates, as the observation holds them
-    ("fp16", "off", {"alignment": "pose", "observe_poses": True})])
+    ("fp16", "off", {"alignment": "pose", "observe_poses": True}),
+    # only the needed cells: requests carry pose, intrinsics and the dirt estimate's
+    # mask, replies the cells (int8: its ranges over the cells sent, as the env's)
+    ("int8", "off", {"alignment": "pose", "pose_noise": (0.5, 0.5), "send": "needed"})])
 def test_drone_processes_segment_exactly_as_the_environment(tiny_root, tmp_path, codec,
                                                             curve, extra):
     cfg = SwarmConfig(data=str(tiny_root), steps=2, policy="allcomm", codec=codec,
@@ -63,7 +74,15 @@ def test_drone_processes_segment_exactly_as_the_environment(tiny_root, tmp_path,
     # codes), at most the environment's count for one message (which adds a header).
     step = doc["per_drone"][0]["log"]["steps"][0]
     per_msg = (step["bytes_received"] - 5 * env.key_message_bytes) / 5
-    assert env.message_bytes - 64 <= per_msg <= env.message_bytes
+    if extra.get("send") == "needed":  # replies of the cells asked for, each its size
+        counted = env.first_infos[env.possible_agents[0]]["feature_bytes_received"]
+        assert counted - 5 * 64 <= step["feature_bytes_received"] <= counted
+        assert per_msg < env.message_bytes / 3
+        # a degraded drone was sent cells (the comparison above is not of empty replies)
+        assert max(d["log"]["steps"][0]["feature_bytes_received"] for d in doc["per_drone"]
+                   if d["log"]["degraded"]) > 5_000
+    else:
+        assert env.message_bytes - 64 <= per_msg <= env.message_bytes
     if extra.get("observe_poses"):
         obs, _ = env.reset(seed=cfg.seed)
         for i, a in enumerate(env.possible_agents):
@@ -124,7 +143,7 @@ def test_bad_swarm_configs_are_clear_errors(tiny_root, tmp_path):
 def test_the_receive_path_refuses_malformed_frames_without_crashing(frames, codec, peer):
     # Whatever arrives, a drone either decodes exactly what a codec sends or raises the
     # one error it counts and drops (never another exception, never a hang).
-    from main_env.deploy.swarm import decode_message, parse_request
+    from main_env.deploy.swarm import decode_message, decode_needed, parse_request
     from main_env.env.comm import WireError
 
     shape, code_shapes = (4, 3, 5), ([(2, 6, 10), (4, 3, 5)] if peer else [])
@@ -136,7 +155,41 @@ def test_the_receive_path_refuses_malformed_frames_without_crashing(frames, code
         assert f.shape == shape and f.dtype == torch.float32
         assert [c.shape for c in codes] == code_shapes
     request = parse_request(frames)
-    assert request is None or (request[2] in (b"key", b"feat") and request[3] >= 0)
+    assert request is None or (request[2] in (b"key", b"feat", b"cells")
+                               and request[3] >= 0)
+    # a send="needed" reply: the cell list, votes, features, switches per stage
+    try:
+        feats, index, score, nomatch, codes = decode_needed(
+            frames, codec, (4, 4, 4), [(2, 8, 8)] if peer else [], 16)
+    except WireError:
+        pass
+    else:
+        assert feats.shape == (1, 4, 4, 4) and index.shape == score.shape == (1, 4, 4)
+        assert ((score >= 0) & (score + nomatch <= 1 + 1e-6)).all()
+        assert [c.shape for c in codes] == ([(1, 2, 8, 8)] if peer else [])
+
+
+def test_a_cell_request_round_trips_and_a_bad_one_is_refused():
+    from main_env.env.comm import WireError, as_sent, decode_request, encode_request
+
+    pose = np.eye(4)
+    pose[:3, 3] = [3.0, -1.25, 40.1]
+    K = np.array([[64.0, 0, 64.3], [0, 64.0, 63.7], [0, 0, 1]])
+    wanted = np.random.default_rng(0).random((32, 32)) > 0.7
+    blob = encode_request(pose, K, wanted)
+    assert len(blob) == 48 + 16 + 128
+    p, k, w = decode_request(blob, (32, 32))
+    assert np.array_equal(w, wanted)
+    assert all(np.array_equal(x, y) for x, y in zip((p, k), as_sent(pose, K), strict=True))
+    with pytest.raises(WireError, match="expected 192"):
+        decode_request(blob[:-1], (32, 32))
+    bad = np.frombuffer(blob, np.uint8).copy()
+    bad[:4] = np.frombuffer(np.float32(2.0).tobytes(), np.uint8)  # not a rotation
+    with pytest.raises(WireError, match="orthonormal"):
+        decode_request(bad.tobytes(), (32, 32))
+    assert parse_request([b"id", b"7", b"cells", b"3", blob])[4] == blob
+    assert parse_request([b"id", b"7", b"feat", b"3", blob]) is None
+    assert parse_request([b"id", b"7", b"cells", b"3"]) is None
 
 
 @settings(max_examples=200, deadline=None)

@@ -14,7 +14,9 @@ for its own requests. Per timestep a drone
 4. aligns what arrived with MAIN (in a registered swarm, ``alignment="pose"`` or
    ``"pose+learned"``: each reply also carries the sender's pose estimate, intrinsics and
    sub-sampled depth, and the drone warps it with its own pose estimate, the
-   environment's ``registration.register``), fuses (``perception.fuse``, the
+   environment's ``registration.register``; with ``send="needed"`` the request carries
+   the drone's pose, intrinsics and dirt-estimate mask, and the peer answers with only
+   the cells its warp fills there, ``needed_reply``), fuses (``perception.fuse``, the
    environment's own code) and decodes locally.
 
 A peer that does not answer in time (killed, hung) is skipped: the drone fuses what did
@@ -31,6 +33,7 @@ import os
 import threading
 import time
 from dataclasses import asdict, dataclass, field
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -172,6 +175,83 @@ def decode_message(frames: list[bytes], codec: str, shape: tuple, code_shapes: l
     return decode_features(frames[:n], codec, shape), codes
 
 
+def _cell_blocks(code: torch.Tensor, grid: tuple[int, int]) -> torch.Tensor:
+    """A stage's codes (C, h, w) on a feature grid (Hs, Ws) -> per feature cell its
+    r x r stage cells (Hs*Ws, C, r, r), r = h / Hs (``MAIN.gather_codes``'s layout)."""
+    c, h, w = code.shape
+    hs, ws = grid
+    r = h // hs
+    return code.reshape(c, hs, r, ws, r).permute(1, 3, 0, 2, 4).reshape(hs * ws, c, r, r)
+
+
+def needed_reply(payload: bytes, sensor, f: torch.Tensor, codes: list[np.ndarray],
+                 stride: int, shape: tuple[int, int], codec: str) -> list[bytes]:
+    """A sender's ``send="needed"`` reply to a cell request (``comm.encode_request``): its
+    whole depth map warped with the request's pose into the receiver's grid, and for the
+    receiver cells the request names that the warp fills, the cell list, their votes and
+    the sender cells' features (``comm.CellReply``), then per local stage the switch codes
+    those cells sample (2 bits each, ``MAIN.gather_codes``), what the environment's
+    ``send="needed"`` fuses. ``sensor``: the sender's own ``SensorRecord``; f (K, Hs, Ws);
+    codes: its uint8 switch codes per stage (C, h, w). WireError: a malformed request."""
+    from main_env.env.comm import CellReply, decode_request
+    from main_env.models import switches
+    from main_env.models.main import MAIN
+    from main_env.models.registration import warp
+
+    k, hs, ws = f.shape
+    pose, K, wanted = decode_request(payload, (hs, ws))
+    al = warp(sensor, pose, K, shape, stride)
+    rc = np.flatnonzero((wanted & (al.score > al.nomatch)).ravel())
+    sc = al.index.ravel()[rc]
+    area = stride * stride
+    votes = np.rint(np.stack([al.score.ravel()[rc], al.nomatch.ravel()[rc]]) * area)
+    frames = CellReply(codec, k, hs * ws, area).encode(rc, votes, f.reshape(k, -1)[:, sc])
+    index = torch.from_numpy(np.where(al.index < hs * ws, al.index, 0))[None]
+    gathered = MAIN.gather_codes([torch.from_numpy(c).long()[None] for c in codes], index)
+    return frames + [switches.to_wire(_cell_blocks(g[0], (hs, ws))[rc].numpy())
+                     for g in gathered]
+
+
+def decode_needed(frames: list[bytes], codec: str, shape: tuple, code_shapes: list,
+                  area: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor,
+                                      torch.Tensor, list]:
+    """A ``send="needed"`` reply as the receiver fuses it, in its own grid: (features
+    (1, K, Hs, Ws), nan where no cell arrived; index (1, Hs, Ws), each cell its own;
+    match score and no-match share (1, Hs, Ws) from the votes, 0 and 1 where nothing
+    arrived; switch codes per stage int64 (1, C, h, w)). ``shape`` = (K, Hs, Ws),
+    ``code_shapes`` the stages' (C, h, w). Every frame is checked; WireError otherwise."""
+    from main_env.env.comm import CellReply
+    from main_env.models import switches
+
+    k, hs, ws = shape
+    n_st = len(code_shapes)
+    if len(frames) < 2 + n_st:
+        raise WireError(f"cell reply has {len(frames)} frames, expected at least {2 + n_st}")
+    cells, votes, values = CellReply(codec, k, hs * ws, area).decode(
+        frames[:len(frames) - n_st])
+    m = len(cells)
+    feats = torch.full((k, hs * ws), float("nan"))
+    feats[:, torch.from_numpy(cells)] = values
+    score = np.zeros(hs * ws, np.float32)
+    nomatch = np.ones(hs * ws, np.float32)
+    score[cells] = votes[0] / area
+    nomatch[cells] = votes[1] / area
+    codes = []
+    for i, (blob, (c, h, w)) in enumerate(zip(frames[len(frames) - n_st:], code_shapes,
+                                              strict=True)):
+        r = h // hs
+        want = -(-m * c * r * r // 4)
+        if len(blob) != want:
+            raise WireError(f"switch frame {i} holds {len(blob)} bytes, expected {want}")
+        blocks = np.zeros((hs * ws, c, r, r), np.uint8)
+        blocks[cells] = switches.from_wire(blob, (m, c, r, r))
+        grid = torch.from_numpy(blocks).reshape(hs, ws, c, r, r).permute(2, 0, 3, 1, 4)
+        codes.append(grid.reshape(1, c, h, w).long())
+    index = torch.arange(hs * ws).view(1, hs, ws)
+    return (feats.view(1, k, hs, ws), index, torch.from_numpy(score).view(1, hs, ws),
+            torch.from_numpy(nomatch).view(1, hs, ws), codes)
+
+
 # ---------------------------------------------------------------------- one drone
 class _Outbox:
     """What a drone has published per timestep, for its server thread to answer from."""
@@ -191,16 +271,20 @@ class _Outbox:
             return self.items.get(t)
 
 
-def parse_request(msg: list[bytes]) -> tuple[bytes, bytes, bytes, int] | None:
-    """A ROUTER's request [peer identity, request id, kind, timestep] checked field by
-    field, or None (wrong frame count, unknown kind, a timestep that is not a small
-    non-negative integer)."""
-    if len(msg) != 4 or msg[2] not in (b"key", b"feat") or len(msg[1]) > 32:
+def parse_request(msg: list[bytes]) -> tuple[bytes, bytes, bytes, int, bytes] | None:
+    """A ROUTER's request [peer identity, request id, kind, timestep] (kind key or feat),
+    or [..., timestep, payload] (kind cells: ``send="needed"``, the payload a
+    ``comm.encode_request``), checked field by field: (identity, request id, kind, t,
+    payload or b""), or None (wrong frame count, unknown kind, a timestep that is not a
+    small non-negative integer)."""
+    if len(msg) not in (4, 5) or len(msg[1]) > 32:
+        return None
+    if msg[2] not in ((b"key", b"feat") if len(msg) == 4 else (b"cells",)):
         return None
     t = msg[3]
     if not (0 < len(t) <= 9 and t.isdigit()):
         return None
-    return msg[0], msg[1], msg[2], int(t)
+    return msg[0], msg[1], msg[2], int(t), msg[4] if len(msg) == 5 else b""
 
 
 def _serve(sock, outbox: _Outbox, stop: threading.Event, stats: dict) -> None:
@@ -221,12 +305,22 @@ def _serve(sock, outbox: _Outbox, stop: threading.Event, stats: dict) -> None:
                 with stats["lock"]:
                     stats["malformed_requests"] += 1
                 continue
-            ident, rid, kind, t = request
+            ident, rid, kind, t, payload = request
             item = outbox.get(t)
             if item is None:
                 keep.append(msg)
                 continue
-            frames = item["key"] if kind == b"key" else item["features"]
+            if kind == b"cells":
+                if "cells" not in item:  # this swarm sends whole maps: not answered
+                    continue
+                try:
+                    frames = item["cells"](payload)
+                except WireError:
+                    with stats["lock"]:
+                        stats["malformed_requests"] += 1
+                    continue
+            else:
+                frames = item["key"] if kind == b"key" else item["features"]
             sock.send_multipart([ident, rid, *frames])
             with stats["lock"]:
                 stats["bytes_sent"] += sum(len(f) for f in frames)
@@ -241,7 +335,14 @@ def _drone(index: int, cfg: SwarmConfig, ports_in, port_out, out_dir: str,
 
     from main_env import swarm_perception_v0
     from main_env.data.schema import SensorRecord
-    from main_env.env.comm import decode_geometry, decode_pose, encode_geometry, pose_vector
+    from main_env.data.sensors import dirt_estimate
+    from main_env.env.comm import (
+        decode_geometry,
+        decode_pose,
+        encode_geometry,
+        encode_request,
+        pose_vector,
+    )
     from main_env.env.perception import Received, fuse
     from main_env.models import switches
     from main_env.models.registration import DEPTH_FACTOR, received_geometry, register
@@ -288,15 +389,17 @@ def _drone(index: int, cfg: SwarmConfig, ports_in, port_out, out_dir: str,
     thread.start()
     rid = 0
 
-    def ask(targets: list[int], kind: bytes, t: int) -> dict:
-        """Send one request to each target; collect replies until the deadline.
-        Returns {peer: (frames, latency s)}; a late or missing peer is absent."""
+    def ask(targets: list[int], kind: bytes, t: int, payload: bytes | None = None) -> dict:
+        """Send one request to each target (with ``payload``, a cell request); collect
+        replies until the deadline. Returns {peer: (frames, latency s)}; a late or
+        missing peer is absent."""
         nonlocal rid
         rid += 1
         tag = str(rid).encode()
         sent = {}
         for b in targets:
-            clients[b].send_multipart([tag, kind, str(t).encode()])
+            clients[b].send_multipart([tag, kind, str(t).encode()]
+                                      + ([payload] if payload is not None else []))
             sent[b] = time.perf_counter()
         got: dict = {}
         deadline = time.perf_counter() + cfg.timeout_s
@@ -318,6 +421,7 @@ def _drone(index: int, cfg: SwarmConfig, ports_in, port_out, out_dir: str,
     world = env.world
     registered = env.config.registered
     observe_poses = env.config.observe_poses
+    needed = env.config.send == "needed"
     stride = env.h // model.grid[0]
     depth_shape = (env.h // DEPTH_FACTOR, env.w // DEPTH_FACTOR)
     t0 = world.t0
@@ -337,17 +441,23 @@ def _drone(index: int, cfg: SwarmConfig, ports_in, port_out, out_dir: str,
             features = encode_features(f[0], cfg.codec)
             if model.cfg.switches == "peer":
                 features += [switches.to_wire(c) for c in codes]
+            item = {}
             if registered:  # its pose estimate, intrinsics and sub-sampled depth too
                 own = world.sensor(world.frame_key(index, t), world.pose_draw)
                 geo = received_geometry(own)
                 features += encode_geometry(geo.pose, geo.K, geo.depth)
+            if needed:  # a cell request is answered from this drone's own data for t
+                item["cells"] = partial(needed_reply, sensor=own, f=f[0],
+                                        codes=codes if model.cfg.switches == "peer"
+                                        else [], stride=stride,
+                                        shape=(env.h, env.w), codec=cfg.codec)
             key_shape = (1, 1, key.size)  # a key is one channel of D numbers
             key_frames = key_codec.encode(torch.from_numpy(key).view(key_shape))
             if observe_poses:  # the broadcast key carries this drone's pose estimate
                 own_pose = pose_vector(world.sensor(world.frame_key(index, t),
                                                     world.pose_draw).pose)
                 key_frames = key_frames + [own_pose.astype("<f4").tobytes()]
-            outbox.put(t, {"features": features, "key": key_frames})
+            outbox.put(t, {"features": features, "key": key_frames, **item})
             # Handshake: every peer's key, as the environment's observation holds them.
             keys = ask(peers, b"key", t)
             heard = np.zeros((len(peers), key.size), np.float32)
@@ -373,7 +483,12 @@ def _drone(index: int, cfg: SwarmConfig, ports_in, port_out, out_dir: str,
             bits = np.asarray(policy.act_all({agent: obs})[agent], np.int64)
             action = to_env_action(env, bits)
             want = [b for k, b in enumerate(peers) if bits[k]]
-            replies = ask(want, b"feat", t)
+            if needed:  # the request: this drone's pose, intrinsics and its dirt estimate
+                mine = world.sensor(world.frame_key(index, t), world.pose_draw)
+                replies = ask(want, b"cells", t, encode_request(
+                    mine.pose, mine.K, dirt_estimate(mine.rgb, stride)))
+            else:
+                replies = ask(want, b"feat", t)
             received = []
             fa = f
             peer = model.cfg.switches == "peer"
@@ -381,6 +496,12 @@ def _drone(index: int, cfg: SwarmConfig, ports_in, port_out, out_dir: str,
                 frames, _ = replies[b]
                 try:  # a malformed reply is dropped and counted, never fused
                     geometry = None
+                    if needed:
+                        got = decode_needed(frames, cfg.codec, (k_ch, hs, ws),
+                                            [c.shape for c in codes] if peer else [],
+                                            stride * stride)
+                        received.append((b, got[0], got[4] if peer else None, got[1:4]))
+                        continue
                     if registered:
                         pose, K, depth = decode_geometry(frames[-3:], depth_shape)
                         geometry = SensorRecord(np.zeros((0, 0, 3), np.uint8), depth, pose,
@@ -394,7 +515,9 @@ def _drone(index: int, cfg: SwarmConfig, ports_in, port_out, out_dir: str,
                 peer_codes = ([torch.from_numpy(c).long()[None] for c in blobs] if peer
                               else None)
                 received.append((b, fb[None], peer_codes, geometry))
-            if received and registered:
+            if received and needed:  # the alignment arrived with the cells
+                msgs = [Received(fb, *al, peer_codes) for _, fb, peer_codes, al in received]
+            elif received and registered:
                 # the one registered alignment the environment computes, from this
                 # drone's own sensors and what each reply carried
                 own = world.sensor(world.frame_key(index, t), world.pose_draw)
@@ -461,10 +584,6 @@ def run_swarm(cfg: SwarmConfig, out: str | os.PathLike, drones: int | None = Non
 
     probe = swarm_perception_v0.parallel_env(**cfg.env_config())
     n = probe.n
-    if probe.config.send == "needed":
-        raise ConfigError("send='needed': the swarm runtime does not carry cell requests "
-                          "yet (a request would carry the receiver's pose and cell mask); "
-                          "run the environment for it, or send='all' here")
     if make_policy(cfg.policy, probe).privileged:  # unknown names: ConfigError there
         raise ConfigError(f"policy {cfg.policy!r} reads ground truth (a bound, not a "
                           f"deployable policy); expected nocomm, allcomm, randomK, "

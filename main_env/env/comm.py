@@ -94,8 +94,7 @@ def encode_geometry(pose: np.ndarray, K: np.ndarray, depth: np.ndarray) -> list[
     position; float32), the intrinsics (fx, fy, cx, cy; float32) and the depth map
     (float16, ``models.registration.received_geometry``'s); ``registration_bytes``
     counts them."""
-    return [pose_vector(pose).astype("<f4").tobytes(),
-            np.array([K[0, 0], K[1, 1], K[0, 2], K[1, 2]], "<f4").tobytes(),
+    return [pose_vector(pose).astype("<f4").tobytes(), _intrinsics_frame(K),
             np.asarray(depth, "<f2").tobytes()]
 
 
@@ -110,18 +109,64 @@ def decode_geometry(frames: list[bytes], depth_shape: tuple[int, int]
     for name, f, n in zip(("pose", "intrinsics", "depth"), frames, want, strict=True):
         if len(f) != n:
             raise WireError(f"geometry {name} frame holds {len(f)} bytes, expected {n}")
-    v = np.frombuffer(frames[0], "<f4").astype(np.float64)
-    k = np.frombuffer(frames[1], "<f4").astype(np.float64)
+    pose, K = _pose_and_intrinsics(frames[0], frames[1], "geometry")
+    depth = np.frombuffer(frames[2], "<f2").astype(np.float32).reshape(depth_shape)
+    return pose, K, depth
+
+
+def _pose_and_intrinsics(pose_frame: bytes, k_frame: bytes, what: str
+                         ) -> tuple[np.ndarray, np.ndarray]:
+    """A pose (4, 4) and intrinsics (3, 3), float64, from their fp32 frames (48 and 16
+    bytes, sizes checked by the caller); WireError on a non-finite value, a non-positive
+    focal length or a rotation that is not one."""
+    v = np.frombuffer(pose_frame, "<f4").astype(np.float64)
+    k = np.frombuffer(k_frame, "<f4").astype(np.float64)
     if not (np.isfinite(v).all() and np.isfinite(k).all() and (k[:2] > 0).all()):
-        raise WireError("geometry with a non-finite pose or non-positive focal lengths")
+        raise WireError(f"{what} with a non-finite pose or non-positive focal lengths")
     pose = np.eye(4)
     pose[:3, :3] = v[:9].reshape(3, 3)
     pose[:3, 3] = v[9:]
     if np.abs(pose[:3, :3] @ pose[:3, :3].T - np.eye(3)).max() > 1e-3:
-        raise WireError("geometry pose's rotation is not orthonormal")
+        raise WireError(f"{what} pose's rotation is not orthonormal")
     K = np.array([[k[0], 0.0, k[2]], [0.0, k[1], k[3]], [0.0, 0.0, 1.0]])
-    depth = np.frombuffer(frames[2], "<f2").astype(np.float32).reshape(depth_shape)
-    return pose, K, depth
+    return pose, K
+
+
+def _intrinsics_frame(K: np.ndarray) -> bytes:
+    return np.array([K[0, 0], K[1, 1], K[0, 2], K[1, 2]], "<f4").tobytes()
+
+
+def encode_request(pose: np.ndarray, K: np.ndarray, wanted: np.ndarray) -> bytes:
+    """A ``send="needed"`` request's payload: the receiver's pose estimate and intrinsics
+    (fp32, as ``encode_geometry``) and the bitmask of the cells it wants (``wanted`` bool
+    (Hs, Ws), row-major, ``np.packbits``); ``needed_request_bytes`` counts it (with the
+    header)."""
+    return (pose_vector(pose).astype("<f4").tobytes() + _intrinsics_frame(K)
+            + np.packbits(np.asarray(wanted, bool).ravel()).tobytes())
+
+
+def decode_request(blob: bytes, grid: tuple[int, int]
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(pose float64 (4, 4), K float64 (3, 3), wanted bool ``grid``) from
+    ``encode_request``'s payload; WireError names a payload of the wrong size or a bad
+    pose (``decode_geometry``'s checks)."""
+    cells = grid[0] * grid[1]
+    want = POSE_BYTES + INTRINSICS_BYTES + mask_bytes(cells)
+    if len(blob) != want:
+        raise WireError(f"cell request holds {len(blob)} bytes, expected {want}")
+    pose, K = _pose_and_intrinsics(blob[:POSE_BYTES], blob[POSE_BYTES:POSE_BYTES + 16],
+                                   "cell request")
+    bits = np.unpackbits(np.frombuffer(blob[POSE_BYTES + 16:], np.uint8))[:cells]
+    return pose, K, bits.astype(bool).reshape(grid)
+
+
+def as_sent(pose: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A pose and intrinsics as a request or reply carries them (their fp32 round trip):
+    what the other drone computes with."""
+    p = np.array(pose, np.float64, copy=True)
+    p[:3, :4] = p[:3, :4].astype(np.float32)
+    k = np.frombuffer(_intrinsics_frame(K), "<f4").astype(np.float64)
+    return p, np.array([[k[0], 0.0, k[2]], [0.0, k[1], k[3]], [0.0, 0.0, 1.0]])
 
 
 def mask_bytes(cells: int) -> int:
@@ -221,8 +266,11 @@ def quantize_int8(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Te
     """The int8 codec's wire form of ``x`` (..., C, H, W): per channel, codes uint8
     (..., C, H*W) and the float32 offset and scale (..., C, 1) that map 0..255 back onto
     the channel's range (what the swarm runtime sends, and what ``apply_codec`` rounds
-    through)."""
+    through). An empty map (a ``send="needed"`` reply of no cell) has offset 0, scale 1."""
     flat = x.flatten(-2)
+    if flat.shape[-1] == 0:
+        return (flat.to(torch.uint8), flat.new_zeros(*flat.shape[:-1], 1),
+                flat.new_ones(*flat.shape[:-1], 1))
     lo = flat.amin(-1, keepdim=True)
     hi = flat.amax(-1, keepdim=True)
     scale = (hi - lo).clamp_min(1e-8) / 255.0

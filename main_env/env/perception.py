@@ -18,7 +18,7 @@ import torch
 
 from main_env.data.sensors import dirt_estimate
 from main_env.env.cache import ByteLRU
-from main_env.env.comm import apply_codec
+from main_env.env.comm import apply_codec, as_sent
 from main_env.env.world import FrameKey
 from main_env.models import switches
 from main_env.models.main import MAIN
@@ -356,9 +356,11 @@ class PerceptionService:
         rx = sensor_of(receiver, message.pose_draw)
         stride = rx.rgb.shape[0] // self.model.grid[0]
         if self.send == "needed":
-            # the sender warps with its own whole depth map and the request's pose, and
-            # answers only for the cells the request's mask (the dirt estimate) names
-            al = warp(sensor_of(message.sender, message.pose_draw), rx.pose, rx.K,
+            # the sender warps with its own whole depth map and the request's pose (as
+            # the request carries it), and answers only for the cells the request's mask
+            # (the dirt estimate) names
+            pose, K = as_sent(rx.pose, rx.K)
+            al = warp(sensor_of(message.sender, message.pose_draw), pose, K,
                       rx.rgb.shape[:2], stride)
             wanted = dirt_estimate(rx.rgb, stride)
             return self._keep(Alignment(al.index,
