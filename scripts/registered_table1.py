@@ -4,7 +4,7 @@ shipped MAIN's own (learned) alignment, on the same test pairs.
 
 Usage: python scripts/registered_table1.py --data DATA [--runs runs/table1-registered]
        [--samples 1000] [--noise 0 0.2] [--refine pnp window pnp+window]
-       [--md docs/results/table1-registered.md]
+       [--splits sequence cross] [--md docs/results/table1-registered.md]
 
 Each row is one ``main-env model eval`` (``evaluate_checkpoint``) on the Sequence test
 pairs and on the Cross test pairs whose views overlap by at least half, saved as
@@ -44,31 +44,50 @@ def main() -> None:
     ap.add_argument("--noise", type=float, nargs="+", default=[0.0, 0.2])
     ap.add_argument("--refine", nargs="+", default=["pnp"],
                     choices=["pnp", "window", "pnp+window"])
+    ap.add_argument("--splits", nargs="+", default=[s for s, _ in SPLITS],
+                    choices=[s for s, _ in SPLITS])
     ap.add_argument("--md", default=None, help="also write the table here")
     args = ap.parse_args()
 
+    from main_env.data.store import Dataset
     from main_env.files import atomic_write_json
-    from main_env.learn.evaluate import evaluate_checkpoint
-    from main_env.models.checkpoint import shipped_checkpoint
+    from main_env.learn.evaluate import EVAL_SEED, degradation_of, evaluate
+    from main_env.learn.train import make_pairs
+    from main_env.models.checkpoint import load_checkpoint, shipped_checkpoint
 
     runs = Path(args.runs)
     runs.mkdir(parents=True, exist_ok=True)
     results: dict = {}
-    for split, overlap in SPLITS:
+    splits = [(s, o) for s, o in SPLITS if s in args.splits]
+    ds = Dataset(args.data)
+    models = {v: load_checkpoint(shipped_checkpoint(v)) for v in ("inpainting", "main")}
+    pairs: dict = {}  # one pair set per split and degradation (the overlaps cost a minute)
+    for split, overlap in splits:
         for name, variant, align, sigma, refine in rows(args.noise, args.refine):
             stem = f"{split}-{variant}-{align.replace('+', '-')}-{sigma:g}" + (
                 f"-{refine.replace('+', '-')}" if align == "pose+learned" else "")
             f = runs / f"{stem}.json"
             if not f.is_file():
-                res = evaluate_checkpoint(shipped_checkpoint(variant), args.data, split=split,
-                                          max_samples=args.samples, min_overlap=overlap,
-                                          alignment=align, pose_noise=(sigma, sigma),
-                                          refine=refine, progress=False)
+                model, meta = models[variant]
+                deg = degradation_of(meta)
+                k = int(meta.get("train_config", {}).get("k", 1))
+                if (split, deg, k) not in pairs:
+                    pairs[(split, deg, k)] = make_pairs(ds, split, "test", EVAL_SEED, deg, k,
+                                                        min_overlap=overlap)
+                res = evaluate(model, pairs[(split, deg, k)], max_samples=args.samples,
+                               progress=False, alignment=align, pose_noise=(sigma, sigma),
+                               refine=refine)
+                res.update({"checkpoint": str(shipped_checkpoint(variant)),
+                            "variant": variant, "split": split, "part": "test",
+                            "min_overlap": overlap, "alignment": align,
+                            "pose_noise": [sigma, sigma], "refine": refine,
+                            "command": "python scripts/registered_table1.py "
+                                       f"--data {args.data} --samples {args.samples}"})
                 atomic_write_json(f, res)
                 print(f"wrote {f}", flush=True)
             results[(split, name)] = json.loads(f.read_text())
     lines = []
-    for split, overlap in SPLITS:
+    for split, overlap in splits:
         base = results[(split, "Inpainting")]["degraded_region"]["mean_iou"]
         res0 = results[(split, "Inpainting")]
         lines += ["", f"### {split.capitalize()} test pairs"
