@@ -1,6 +1,7 @@
 """Table I's registered rows: the shipped MAIN aligned by pose ("MAIN, pose") and by pose
-with its features' correction ("MAIN, pose+learned"), beside the shipped Inpainting and the
-shipped MAIN's own (learned) alignment, on the same test pairs.
+with its features' correction ("MAIN, pose+learned"), beside the shipped Inpainting, the
+shipped MAIN's own (learned) alignment and the same MAIN given the true correspondences
+(what its decoder makes of a perfect alignment), on the same test pairs.
 
 Usage: python scripts/registered_table1.py --data DATA [--runs runs/table1-registered]
        [--samples 1000] [--noise 0 0.2] [--refine pnp window pnp+window]
@@ -27,7 +28,8 @@ SPLITS = (("sequence", 0.0), ("cross", 0.5))
 def rows(noises: list[float], refines: list[str]) -> list[tuple[str, str, str, float, str]]:
     """(name, variant, alignment, sigma, refine) of every row."""
     out = [("Inpainting", "inpainting", "learned", 0.0, "pnp"),
-           ("MAIN (its own alignment)", "main", "learned", 0.0, "pnp")]
+           ("MAIN (its own alignment)", "main", "learned", 0.0, "pnp"),
+           ("MAIN, true correspondences (the ceiling)", "main", "truth", 0.0, "pnp")]
     for s in noises:
         out.append((f"MAIN, pose, {s:g} m / {s:g} deg", "main", "pose", s, "pnp"))
         for r in refines:
@@ -102,7 +104,16 @@ def main() -> None:
             lines.append(f"| {name} | {miou:.2f} | {miou - base:+.2f} | "
                          f"{r['full_frame']['mean_iou']:.2f} | "
                          f"{'' if near is None else f'{near:.1f} %'} |")
-    text = "\n".join(lines).lstrip() + "\n"
+    head = [f"# Table I's registered rows on {Path(args.data).name}", "",
+            "The shipped lite MAIN and Inpainting (no retraining), on the test episodes' "
+            f"pairs ({args.samples} evenly spread per split, the same pairs and pose draws "
+            "for every row), degraded-region mIoU (%). Pose noise: sigma metres and degrees "
+            "on both views, drawn per pair. Written by `python scripts/registered_table1.py "
+            f"--data DATA --samples {args.samples} --noise "
+            f"{' '.join(f'{v:g}' for v in args.noise)} --refine {' '.join(args.refine)} "
+            f"--splits {' '.join(args.splits)} --md FILE`; docs/results/registered.md "
+            "discusses it.", ""]
+    text = "\n".join(head + lines[1:]) + "\n"
     print(text)
     if args.md:
         Path(args.md).write_text(text)

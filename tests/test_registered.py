@@ -457,6 +457,8 @@ def test_a_registered_evaluation_aligns_pairs_by_pose(tiny):
     # the correspondences reported are the registered ones fused (the random-weight
     # MAIN's own would be right on almost no cell)
     assert res["correspondence"]["degraded_within_one_cell"] > 90
+    ceiling = evaluate(model, pairs, max_samples=4, progress=False, alignment="truth")
+    assert ceiling["correspondence"]["degraded_within_one_cell"] == 100
     with pytest.raises(ConfigError, match="aligns a MAIN"):
         evaluate(build_model("inpainting", "lite"), pairs, max_samples=2, progress=False,
                  alignment="pose")

@@ -24,6 +24,9 @@ def test_shipped_weights_are_small_and_load():
     for p in (paths(shipped_checkpoint("main"))[0].parents[2] / "policies" / "weights").glob(
             "*/*.safetensors"):
         total += p.stat().st_size
+    from main_env.models.window import WEIGHTS  # pose+learned's windowed smoother
+
+    total += WEIGHTS.with_suffix(".safetensors").stat().st_size
     assert total < 20 * 2**20  # every shipped weight file together
     assert isinstance(load_checkpoint(shipped_checkpoint("main"))[0], MAIN)
 

@@ -115,11 +115,26 @@ def test_register_refuses_an_unknown_refine_and_a_missing_smoother():
         register(rec, rec, "pose+learned", 4, f, f, 2, refine="window")
 
 
+def test_refine_is_part_of_an_outcome_tables_identity(make):
+    from main_env.env.outcomes import table_identity
+
+    assert "refine" not in table_identity(make(alignment="pose+learned"))  # pnp: as before
+    assert table_identity(make(alignment="pose+learned", refine="window"))["refine"] == "window"
+
+
 def test_refine_is_validated_by_the_environment(make):
     with pytest.raises(ConfigError, match="refine must be one of"):
         make(alignment="pose+learned", refine="nope")
     with pytest.raises(ConfigError, match="corrects alignment='pose\\+learned'"):
         make(alignment="pose", refine="window")
+
+
+def test_the_shipped_smoother_loads_and_is_small():
+    from main_env.models.window import WEIGHTS
+
+    net = load_window()
+    assert isinstance(net, WindowSmoother) and not net.training and net.radius == 8
+    assert WEIGHTS.with_suffix(".safetensors").stat().st_size < 20 * 2**20
 
 
 @pytest.mark.slow

@@ -82,7 +82,9 @@ def evaluate(model: torch.nn.Module, pairs, max_samples: int = 1000, batch_size:
              refine: str = "pnp") -> dict:
     """Metrics of ``model`` (built by the registry) on a pair dataset, run on ``device``
     (default: where the model is). A MAIN may be evaluated registered: ``alignment``
-    "pose" or "pose+learned" with ``pose_noise`` (``registered_corr``)."""
+    "pose" or "pose+learned" with ``pose_noise`` (``registered_corr``), or with the
+    ground-truth correspondences forced in ("truth": what its decoder makes of a perfect
+    alignment, the ceiling of every alignment)."""
     if alignment != "learned" and getattr(model, "variant", None) != "main":
         raise ConfigError(f"alignment={alignment!r} aligns a MAIN's features; "
                           f"{getattr(model, 'variant', type(model).__name__)} has none")
@@ -102,7 +104,10 @@ def evaluate(model: torch.nn.Module, pairs, max_samples: int = 1000, batch_size:
         batch = default_collate([pairs[int(i)] for i in idx[start:start + batch_size]])
         primary, aux = model_inputs(model.variant, batch)
         forced = None
-        if alignment != "learned":
+        if alignment == "truth":
+            forced = batch["corr"].long().reshape(len(primary), 1, *batch["corr"].shape[-2:])
+            forced = forced.to(dev)
+        elif alignment != "learned":
             forced = registered_corr(model, pairs, idx[start:start + batch_size], primary,
                                      aux, alignment, pose_noise, refine=refine).to(dev)
         extra = {} if forced is None else {"forced_corr": forced}
