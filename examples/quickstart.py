@@ -24,7 +24,11 @@ for step in range(args.steps):
     degraded = [a for a in infos if infos[a]["degraded"]]
     for a in degraded:
         i = infos[a]
-        print(f"step {step:2d} {a}: asked {i['requested']}, got {i['delivered']}, "
+        # requested/delivered index the agent's peers (env.peer_order): name them
+        peers = [env.possible_agents[d] for d in env.peer_order(a)]
+        asked = [peers[k] for k in i["requested"]]
+        got = [peers[k] for k in i["delivered"]]
+        print(f"step {step:2d} {a}: asked {asked}, got {got}, "
               f"mIoU in the degraded region {i['miou_degraded_region']:.3f} "
               f"(alone {i['miou_degraded_region_local']:.3f}), "
               f"received {i['bytes_received'] / 1e3:.0f} kB, reward {rewards[a]:+.3f}")

@@ -43,3 +43,11 @@ def make(tiny, model):
 def _isolated_cache(tmp_path, monkeypatch):
     # Nothing a test does may touch the user's real cache.
     monkeypatch.setenv("MAIN_ENV_CACHE", str(tmp_path / "cache"))
+
+
+def pytest_collection_finish(session):
+    # What the whole quick suite holds, for the README's stated count (test_readme.py).
+    session.config.stash[SELECTED] = len(session.items)
+
+
+SELECTED = pytest.StashKey[int]()

@@ -150,3 +150,21 @@ def test_batched_actions_are_checked(tiny, table):
         venv.step(np.full((2, 3, 2), 2))
     with pytest.raises(ActionError, match="integer"):
         venv.step(np.zeros((2, 3, 2)))
+
+
+def test_batched_copies_say_when_the_table_cannot_answer(tiny, table):
+    from main_env.env.outcomes import OutcomeMissWarning
+    from main_env.errors import ConfigError
+
+    cfg = dict(CFG, split="train")  # the table holds only the test episode
+    venv = BatchedSwarm(2, seed=0, data=tiny, **cfg, outcomes=str(table))
+    with pytest.warns(OutcomeMissWarning, match=r"not in it.*live MAIN") as said:
+        venv.reset()
+        venv.step(np.ones((2, 3, 2), int))
+        venv.step(np.ones((2, 3, 2), int))
+    assert len([w for w in said if w.category is OutcomeMissWarning]) == 1
+    strict = BatchedSwarm(2, seed=0, data=tiny, **cfg, outcomes=str(table),
+                          strict_outcomes=True)
+    with pytest.raises(ConfigError, match="strict_outcomes=True makes that an error"):
+        strict.reset()
+        strict.step(np.ones((2, 3, 2), int))

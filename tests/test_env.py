@@ -281,7 +281,7 @@ def test_precomputed_alignments_make_steps_warm_and_change_nothing(make, tmp_pat
     assert warm.perception.counts["aligned"] == 0 and warm.store.hits > 0
     clone = pickle.loads(pickle.dumps(warm))  # reopens its memory maps
     assert same(rollout(clone, seed=3, episodes=1), a[:len(rollout(cold, seed=3, episodes=1))])
-    with pytest.raises(ConfigError, match=r"other \['codec'\]"):
+    with pytest.raises(ConfigError, match=r"other codec \(stored '\w+', wanted '\w+'\)"):
         make(**cfg, codec="int8", precomputed=str(store))
     with pytest.raises(ConfigError, match="not an alignment store"):
         make(**cfg, precomputed=str(tmp_path))

@@ -66,6 +66,7 @@ def test_render_episode(tiny_root, tmp_path):
     assert "2 frames" in text and (tmp_path / "e.gif").stat().st_size > 1000
 
 
+@pytest.mark.slow  # (issue 32: the quick suite within 10 minutes)
 def test_single_file_ppo_trains_on_an_outcome_table(tiny_root, tmp_path):
     from main_env import swarm_perception_v0 as sp
     from main_env.env.outcomes import build_outcomes

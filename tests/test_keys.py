@@ -269,10 +269,10 @@ def test_the_fit_data_cache_returns_what_it_stored_and_refuses_another_env(tiny,
             np.testing.assert_array_equal(first[k], v)
     assert again["episodes"] == data["episodes"]
     before = cache.read_bytes()
-    with pytest.raises(ConfigError, match=r"other \['pool'\]"):
+    with pytest.raises(ConfigError, match=r"other pool \(stored \d+, wanted \d+\)"):
         cached_key_data(env, 2, cache, progress=False)
     clean = sp.parallel_env(data=tiny, split="train", **CFG)  # no table: no gains
-    with pytest.raises(ConfigError, match=r"other \['gains'\]"):
+    with pytest.raises(ConfigError, match=r"other gains \(stored"):
         cached_key_data(clean, 4, cache, progress=False)
     assert cache.read_bytes() == before  # a refused cache is left as it was
     cache.write_bytes(before[:-8])
@@ -316,7 +316,7 @@ def test_a_stopped_fit_data_run_resumes_by_episode(tiny, trained, tmp_path, monk
         cached_key_data(env, 4, cache, progress=False)
     parts = tmp_path / "fit.parts"
     assert not cache.exists() and (parts / f"{data['episodes'][0]}.npz").exists()
-    with pytest.raises(ConfigError, match=r"parts .* other \['pool'\]"):
+    with pytest.raises(ConfigError, match=r"parts .* other pool \(stored"):
         cached_key_data(env, 2, cache, progress=False)  # the parts are this pool's
     redone = []
 

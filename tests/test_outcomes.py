@@ -9,7 +9,7 @@ import pytest
 from test_env import rollout, same
 
 from main_env import swarm_perception_v0 as sp
-from main_env.env.outcomes import build_outcomes
+from main_env.env.outcomes import OutcomeMissWarning, build_outcomes
 from main_env.errors import ConfigError, DatasetError
 
 # Latency and a broken drone make the table hold two lags and faulty messages; the reward's
@@ -66,19 +66,45 @@ def test_table_steps_are_the_live_steps(tiny, table, extra):
     assert all(np.array_equal(want[k], got[k]) for k in want)
 
 
-def test_what_the_table_lacks_runs_live_and_is_counted(tiny, table):
+def test_what_the_table_lacks_runs_live_is_counted_and_said_once(tiny, table):
     root, _ = table
     cfg = dict(TABLE_CFG, split="train")  # the table holds only the test episode
     live = sp.parallel_env(data=tiny, **cfg)
     looked = sp.parallel_env(data=tiny, **cfg, outcomes=str(root))
-    assert same(rollout(live, seed=2, episodes=1), rollout(looked, seed=2, episodes=1))
+    with pytest.warns(OutcomeMissWarning, match=r"episode \S+ \(split 'train'\) is not in "
+                                                r"it.*live MAIN") as said:
+        assert same(rollout(live, seed=2, episodes=1), rollout(looked, seed=2, episodes=1))
+    assert len([w for w in said if w.category is OutcomeMissWarning]) == 1
     assert looked.outcomes.hits == 0 and looked.outcomes.misses > 0
+    # strict: the first step the table cannot answer (here the reset's keys) is an error
+    strict = sp.parallel_env(data=tiny, **cfg, outcomes=str(root), strict_outcomes=True)
+    with pytest.raises(ConfigError, match="is not in it.*strict_outcomes=True"):
+        strict.reset(seed=2)
+    with pytest.raises(ConfigError, match="give outcomes=TABLE"):
+        sp.parallel_env(data=tiny, strict_outcomes=True)
     clone = pickle.loads(pickle.dumps(sp.parallel_env(data=tiny, **TABLE_CFG,
                                                       outcomes=str(root))))
     assert same(rollout(clone, seed=5, episodes=1), rollout(
         sp.parallel_env(data=tiny, **TABLE_CFG), seed=5, episodes=1))
 
 
+def test_an_unknown_split_or_an_empty_table_is_refused_before_a_write(tiny, tmp_path):
+    from main_env.env.precompute import precompute
+
+    env = sp.parallel_env(data=tiny, **TABLE_CFG)
+    for build in (build_outcomes, precompute):
+        with pytest.raises(DatasetError, match=r"no split 'tset'.*\['test', 'train', "
+                                               r"'val'\] \(or 'all'\)"):
+            build(tmp_path / "t", env, splits=("tset",), progress=False)
+        assert not (tmp_path / "t").exists()
+    names = [e.name for e in tiny.episodes]
+    assert [e.name for e in tiny.splits(("all",))] == names
+    assert [e.name for e in tiny.splits(None)] == names
+    assert [e.name for e in tiny.splits(("test", "train", "test"))] == [
+        e.name for e in tiny.episodes if e.split in ("train", "test")]
+
+
+@pytest.mark.slow  # (issue 32: the quick suite within 10 minutes)
 def test_a_table_of_first_steps_answers_short_windows_and_training_refuses_more(
         tiny, tmp_path):
     from main_env.policies.train import check_covered
@@ -118,9 +144,11 @@ def test_a_table_of_first_steps_answers_short_windows_and_training_refuses_more(
 
 def test_a_table_for_another_config_or_a_damaged_one_is_refused(tiny, table, tmp_path):
     root, _ = table
-    with pytest.raises(ConfigError, match=r"other \['codec'\]"):
+    with pytest.raises(ConfigError,
+                       match=r"other codec \(stored 'fp32', wanted 'fp16'\)"):
         sp.parallel_env(data=tiny, **TABLE_CFG, codec="fp16", outcomes=str(root))
-    with pytest.raises(ConfigError, match=r"other \['latency_steps'\]"):
+    with pytest.raises(ConfigError,
+                       match=r"other latency_steps \(stored \d, wanted \d\)"):
         sp.parallel_env(data=tiny, **dict(TABLE_CFG, latency_steps=0), outcomes=str(root))
     with pytest.raises(ConfigError, match="not an outcome table"):
         sp.parallel_env(data=tiny, **TABLE_CFG, outcomes=str(tmp_path))

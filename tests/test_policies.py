@@ -161,6 +161,7 @@ def test_ppo_trains_saves_and_loads_safely(cfg, tmp_path, monkeypatch):
         load_policy(out, env)
 
 
+@pytest.mark.slow  # (issue 32: the quick suite within 10 minutes)
 def test_ppo_keeps_the_checkpoint_best_on_the_held_out_split(cfg, tmp_path):
     from main_env.policies.sb3 import load_policy
     from main_env.policies.train import PPOConfig, _score_checkpoint, train_ppo

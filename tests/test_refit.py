@@ -10,9 +10,12 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parent.parent
 
 
+@pytest.mark.slow  # (issue 32: the quick suite within 10 minutes)
 def test_refit_pipeline_runs_on_its_tables(tmp_path):
     env = {**os.environ, "TINY": "1", "OUT": str(tmp_path / "refit"), "SHIP": "1",
            "WEIGHTS": str(tmp_path / "weights"),

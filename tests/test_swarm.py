@@ -48,12 +48,16 @@ def _env_run(cfg: SwarmConfig, drop: set[int] = frozenset(), after: int = 0):
     return np.stack(preds, 1), env
 
 
+SLOW = pytest.mark.slow  # (issue 32: the quick suite within 10 minutes; CI runs both)
+
+
 @pytest.mark.parametrize(("codec", "curve", "extra"), [
-    ("fp16", "off", {}), ("int8", "on", {}),
+    ("fp16", "off", {}), pytest.param("int8", "on", {}, marks=SLOW),
     # a registered swarm: replies carry the sender's geometry, drones warp and refine
-    ("fp16", "off", {"alignment": "pose+learned", "pose_noise": (1.0, 1.0)}),
+    pytest.param("fp16", "off", {"alignment": "pose+learned", "pose_noise": (1.0, 1.0)},
+                 marks=SLOW),
     # the broadcast keys carry the drones' pose estimates, as the observation holds them
-    ("fp16", "off", {"alignment": "pose", "observe_poses": True}),
+    pytest.param("fp16", "off", {"alignment": "pose", "observe_poses": True}, marks=SLOW),
     # only the needed cells: requests carry pose, intrinsics and the dirt estimate's
     # mask, replies the cells (int8: its ranges over the cells sent, as the env's)
     ("int8", "off", {"alignment": "pose", "pose_noise": (0.5, 0.5), "send": "needed"})])
@@ -90,6 +94,7 @@ def test_drone_processes_segment_exactly_as_the_environment(tiny_root, tmp_path,
             assert np.array_equal(np.array(heard, np.float32), obs[a]["peer_poses"]), a
 
 
+@pytest.mark.slow  # (issue 32: the quick suite within 10 minutes)
 def test_a_killed_drone_makes_peers_time_out_and_fuse_without_it(tiny_root, tmp_path):
     # The timeout leaves live drones room to answer on loaded cores: at 1 s, with the two
     # cores shared by other jobs, a live peer's reply was late once in two sessions.

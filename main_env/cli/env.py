@@ -118,7 +118,8 @@ def add(sub) -> None:
     r.add_argument("--out", required=True, help="episode.mp4 or episode.gif")
     r.add_argument("--data", default=None, help="dataset (default: the cached demo preset)")
     r.add_argument("--model", default=None, help="MAIN checkpoint (default: the shipped one)")
-    r.add_argument("--split", default="test")
+    r.add_argument("--split", default="test",
+                   help="the episodes to draw from: train, val, test or all (default test)")
     r.add_argument("--policy", default="oracle",
                    help="any policy name `policy eval` takes: nocomm, allcomm, randomK, "
                         "oracle[K], handshake[:PATH], ppo[:PATH] (default: %(default)s)")
@@ -135,9 +136,12 @@ def add(sub) -> None:
     pc.add_argument("--data", default=None, help="dataset (default: the cached demo preset)")
     pc.add_argument("--model", default=None, help="MAIN checkpoint (default: the shipped one)")
     pc.add_argument("--split", default=None,
-                    help="comma-separated parts to cover (default: train,val,test)")
+                    help="comma-separated splits to cover: train, val, test or all "
+                         "(default all); an environment whose split it lacks runs live MAIN "
+                         "(it warns; strict_outcomes=True refuses)")
     pc.add_argument("--pool", type=int, default=8,
-                    help="degradation_pool of the environments that will use it")
+                    help="degradation_pool of the environments that will use it: theirs "
+                         "must equal it (default 8)")
     pc.add_argument("--codec", default="fp32", choices=CODEC_CHOICES, metavar="CODEC",
                     help="%(choices)s (default: fp32)")
     pc.add_argument("--num-drones", type=int, default=None)

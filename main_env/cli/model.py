@@ -324,9 +324,12 @@ def add(sub) -> None:
                          "ground-truth share of the degraded cells a peer sees")
     ky.add_argument("--data", default=None, help="dataset (default: the cached demo preset)")
     ky.add_argument("--model", default=None, help="MAIN checkpoint (default: the shipped one)")
-    ky.add_argument("--split", default="train")
+    ky.add_argument("--split", default="train",
+                    help="the episodes fitted on: train, val, test or all (default train); "
+                         "an --outcomes table must hold them")
     ky.add_argument("--pool", type=int, default=2,
-                    help="degradation variants per episode and drone (without --outcomes)")
+                    help="degradation variants per episode and drone (without --outcomes; "
+                         "with it, the table's pool)")
     ky.add_argument("--num-drones", type=int, default=None)
     ky.add_argument("--key-dim", type=int, default=16, help="numbers per key (default 16)")
     ky.add_argument("--hidden", type=int, default=64)

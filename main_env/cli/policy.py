@@ -100,7 +100,9 @@ def add(sub) -> None:
                        help="an alignment store from `main-env env precompute`")
         q.add_argument("--outcomes", default=None, metavar="DIR",
                        help="an outcome table from `main-env env precompute --outcomes`: "
-                            "steps are lookups (in eval what it lacks runs live, counted; "
+                            "steps are lookups; it must have been built for these options "
+                            "(--pool, codec, registration, drones) and hold the split "
+                            "(in eval what it lacks runs live, counted and warned once; "
                             "train refuses a table that cannot answer every step)")
         q.add_argument("--max-cycles", type=int, default=None)
         q.add_argument("--cache-mb", dest="cache_mb", type=float, default=None,
@@ -111,7 +113,8 @@ def add(sub) -> None:
                        help="every episode window starts at the recording's first step "
                             "(random_start=False; what a table of first steps needs)")
         q.add_argument("--pool", dest="degradation_pool", type=int, default=None,
-                       help="degradation_pool (must match a --precomputed store's)")
+                       help="degradation_pool (must equal the --outcomes table's or the "
+                            "--precomputed store's pool)")
         q.add_argument("--key-grid", dest="key_grid", type=int, default=None,
                        help="keys pooled to a GRID x GRID grid (default 1: one vector)")
         add_key_args(q)

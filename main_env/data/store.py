@@ -256,6 +256,17 @@ class Dataset:
     def num_drones(self) -> int:
         return min(e.num_drones for e in self.episodes) if self.episodes else 0
 
+    def splits(self, names) -> list[Episode]:
+        """Episodes of every split in ``names`` (a sequence of "train", "val", "test",
+        "all"; None: all of them), in the dataset's order, each once. An unknown name
+        raises ``DatasetError`` listing the valid ones, as ``split`` does."""
+        if names is None:
+            return list(self.episodes)
+        if isinstance(names, str):
+            names = (names,)
+        chosen = {id(e) for n in names for e in self.split(n)}
+        return [e for e in self.episodes if id(e) in chosen]
+
     def split(self, name: str) -> list[Episode]:
         """Episodes of split ``name`` ("train", "val", "test" or "all")."""
         names = sorted({e.split for e in self.episodes})

@@ -189,6 +189,12 @@ class BatchedSwarm:
     def _step_table(self, req: np.ndarray) -> tuple | None:
         arrays = self._table_arrays()
         if arrays is None:
+            lacking = [ep.name for ep in self.envs[0].episodes
+                       if self.table.episode(ep.name) is None]
+            more = ", ..." if len(lacking) > 3 else ""
+            self.table.report_miss(f"it lacks {len(lacking)} episodes of the copies' split "
+                                   f"({', '.join(lacking[:3])}{more}), so every batched "
+                                   f"step runs live")
             return None
         n = self.n
         index = self.table.config_index
@@ -196,11 +202,14 @@ class BatchedSwarm:
         for e in self.envs:
             w = e.world
             c = index.get(w.configuration)
-            if c is None:
+            why = self.table.step_reason(w, e.t_send)
+            if c is None or why is not None:
+                self.table.report_miss(why or "a configuration it was not built with")
                 return None
             spots.append((arrays["index"][w.episode.name], w.t, w.t - e.t_send, c))
         rows = np.stack([arrays["rows"][e][t, lag, c] for e, t, lag, c in spots])  # (B, N, M)
         if (rows[:, :, 0] < 0).any():
+            self.table.report_miss("a step whose rows were never filled")
             return None
         granted, delivered = self._links(req)
         bits = delivered[:, self._offdiag].reshape(self.copies, n, n - 1)

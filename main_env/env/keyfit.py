@@ -227,8 +227,9 @@ def cached_key_data(env, pool: int, cache: str | os.PathLike, progress: bool = T
         have = read_json(meta, DatasetError)
         diff = identity_diff(have.get("identity", {}), want)
         if diff:
-            raise ConfigError(f"key data cache {path} was made with other {diff}; choose "
-                              f"another file or delete {path} and {meta}")
+            raise ConfigError(f"key data cache {path} was made with other "
+                              f"{', '.join(diff)}; choose another file or delete {path} and "
+                              f"{meta}")
         if not path.exists() or sha256_file(path) != have["sha256"]:
             raise DatasetError(f"key data cache {path} is missing or does not match its "
                                f"recorded sha256 {have['sha256']}; delete {meta} to rebuild it")
@@ -243,8 +244,8 @@ def cached_key_data(env, pool: int, cache: str | os.PathLike, progress: bool = T
         diff = identity_diff(read_json(parts_meta, DatasetError).get("identity", {}), want)
         if diff:
             raise ConfigError(f"key data parts {parts} (a stopped fit's finished episodes) "
-                              f"were made with other {diff}; choose another cache file or "
-                              f"delete {parts}")
+                              f"were made with other {', '.join(diff)}; choose another cache "
+                              f"file or delete {parts}")
     else:
         parts.mkdir(parents=True, exist_ok=True)
         atomic_write_json(parts_meta, {"identity": want})

@@ -30,6 +30,7 @@ from __future__ import annotations
 import itertools
 import os
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -232,7 +233,9 @@ def build_outcomes(root: str | os.PathLike, env, splits: tuple[str, ...] | None 
                    scores_from: str | os.PathLike | None = None,
                    max_steps: int | None = None) -> dict:
     """Fill ``root`` with the outcome table of ``env``'s config over the episodes of
-    ``splits`` (default train, val, test); resumable per episode. Every score is computed
+    ``splits`` (names of ``Dataset.split``, "all" included; default: every split); an
+    unknown name or a table of no episode is refused before anything is written;
+    resumable per episode. Every score is computed
     by the environment's own scoring path (MAIN through the perception service, the
     alignment store if the env has one), so a lookup returns what a live step computes.
     Scores do not depend on the keys, so with ``scores_from`` (a table of the same config
@@ -256,12 +259,15 @@ def build_outcomes(root: str | os.PathLike, env, splits: tuple[str, ...] | None 
             raise ConfigError(f"scores_from={src} is not an outcome table (no {TABLE})")
         diff = identity_diff(_keyless(read_json(src / TABLE, ConfigError)), _keyless(ident))
         if diff:
-            raise ConfigError(f"scores_from={src} was made with other {diff} than this "
+            raise ConfigError(f"scores_from={src} was made with other {', '.join(diff)} than this "
                               f"environment uses; its scores are not this config's")
+    # every name checked, and a table that would hold nothing refused, before a write
+    episodes = env.dataset.splits(splits)
+    if not episodes:
+        raise ConfigError(f"an outcome table of splits {list(splits or ['all'])} would hold "
+                          f"no episode of {env.dataset.root}")
     claim_folder(root, TABLE, ident, "an outcome table", "an outcome table",
                  defaults=IDENTITY_DEFAULTS)
-    parts = splits or ("train", "val", "test")
-    episodes = [e for e in env.dataset.episodes if e.split in parts]
     configs = configurations(env)
     counts = {"episodes_written": 0, "episodes_skipped": 0, "outcomes": 0, "segmentations": 0}
     world = env.world
@@ -349,6 +355,10 @@ def table_cost(root: str | os.PathLike) -> dict:
     return {"segmentations": int(segs), "build_seconds": secs}
 
 
+class OutcomeMissWarning(UserWarning):
+    """An environment with an outcome table ran a step the table cannot answer."""
+
+
 class OutcomeTable:
     """Read side of an outcome table (memory-mapped; each episode's arrays are checked
     against their sha256 when first read). ``hits`` and ``misses`` count the jobs it
@@ -366,8 +376,9 @@ class OutcomeTable:
         want = table_identity(env)
         diff = identity_diff(have, want, IDENTITY_DEFAULTS)
         if diff:
-            raise ConfigError(f"outcome table {self.root} was made with other {diff} than this "
-                              f"environment uses; build one for this config")
+            raise ConfigError(f"outcome table {self.root} was made with other "
+                              f"{', '.join(diff)} than this environment uses; build one for "
+                              f"this config")
         self.n = env.n
         self.lags = env.config.latency_steps + 1
         self.codec = env.config.codec
@@ -377,6 +388,9 @@ class OutcomeTable:
         self._episodes: dict[str, dict | None] = {}
         self.hits = 0
         self.misses = 0
+        # A miss runs live MAIN (a lookup's thousand-fold cost): said once, or an error
+        self.strict = bool(env.config.strict_outcomes)
+        self.warned = False
 
     def episode(self, name: str) -> dict | None:
         """The arrays of episode ``name`` (None if the table does not hold it)."""
@@ -400,6 +414,54 @@ class OutcomeTable:
             if reach > held:
                 out.append(f"{ep.name} (holds {held} of the {reach} steps its windows reach)")
         return out
+
+    def step_reason(self, world, t_send: int) -> str | None:
+        """Why the table cannot answer the world's current step (sent at ``t_send``), or
+        None where it can: the episode, the timestep, the latency or the configuration
+        (degradation or pose draw) it lacks, with what it holds."""
+        name, t = world.episode.name, world.t
+        ep = self.episode(name)
+        if ep is None:
+            held = sorted(p.name.removesuffix(".outcomes.json")
+                          for p in self.root.glob("*.outcomes.json"))
+            more = ", ..." if len(held) > 4 else ""
+            return (f"episode {name} (split {world.episode.split!r}) is not in it; it holds "
+                    f"{len(held)} episodes ({', '.join(held[:4])}{more}): build it for this "
+                    f"split")
+        if t >= ep["rows"].shape[0]:
+            return (f"step t={t} of {name} is past the {ep['rows'].shape[0]} steps it holds "
+                    f"(built with a smaller max_steps)")
+        if not 0 <= t - t_send < self.lags:
+            return (f"a message {t - t_send} steps late at t={t} exceeds its latency_steps "
+                    f"{self.lags - 1}")
+        if world.configuration not in self.config_index:
+            return (f"configuration {world.configuration} at t={t} of {name} is not one of "
+                    f"its {len(self.config_index)} (another degradation_pool or "
+                    f"pose_noise_pool, or an unpooled degradation)")
+        return None
+
+    def _job_reason(self, job: Job, world) -> str:
+        """Why ``lookup`` gave nothing for ``job`` (``step_reason``, or the message)."""
+        recv = job.receiver
+        t_send = job.messages[0].sender.t if job.messages else recv.t
+        if recv.episode == world.episode.name:
+            why = self.step_reason(world, t_send)
+            if why is not None:
+                return why
+        return (f"the job of drone {recv.drone} at t={recv.t} of {recv.episode} (a variant, "
+                f"codec, fault or pose draw the table was not built with)")
+
+    def report_miss(self, reason: str) -> None:
+        """Say a miss out loud: a ``ConfigError`` under ``strict_outcomes``, else one
+        warning per table (``misses`` keeps counting)."""
+        msg = (f"outcome table {self.root} cannot answer a step: {reason}; it runs live MAIN "
+               f"instead (thousands of times slower than a lookup)")
+        if self.strict:
+            raise ConfigError(msg + "; strict_outcomes=True makes that an error")
+        if not self.warned:
+            self.warned = True
+            warnings.warn(msg + " (said once; strict_outcomes=True makes it an error)",
+                          OutcomeMissWarning, stacklevel=4)
 
     def index(self, world, t: int, t_send: int) -> tuple | None:
         """(episode arrays, t, lag, configuration) of the world's current step, or None."""
@@ -450,8 +512,9 @@ class OutcomeTable:
             else:
                 out[i] = hit
         self.hits += len(jobs) - len(missing)
-        self.misses += len(missing)
         if missing:
+            self.report_miss(self._job_reason(jobs[missing[0]], world))
+            self.misses += len(missing)
             out[missing] = live([jobs[i] for i in missing])
         return out
 

@@ -74,11 +74,18 @@ def _check_precomputable(env) -> None:
 
 
 def identity_diff(have: dict, want: dict, defaults: dict | None = None) -> list[str]:
-    """The fields of ``want`` that ``have`` (a store's recorded identity) disagrees on;
+    """The fields of ``want`` that ``have`` (a store's recorded identity) disagrees on,
+    each with both values ("degradation_pool (stored 2, wanted 1)"; long values cut);
     fields of ``defaults`` count as recorded with that value where either omits them."""
     if defaults:
         have, want = {**defaults, **have}, {**defaults, **want}
-    return sorted(k for k in want if have.get(k) != want[k])
+
+    def short(v) -> str:
+        text = repr(v)
+        return text if len(text) <= 40 else text[:37] + "..."
+
+    return [f"{k} (stored {short(have.get(k))}, wanted {short(want[k])})"
+            for k in sorted(want) if have.get(k) != want[k]]
 
 
 def claim_folder(root: Path, marker: str, ident: dict, held: str, kind: str,
@@ -90,7 +97,7 @@ def claim_folder(root: Path, marker: str, ident: dict, held: str, kind: str,
     if (root / marker).exists():
         diff = identity_diff(read_json(root / marker, ConfigError), ident, defaults)
         if diff:
-            raise ConfigError(f"{root} holds {held} made with other {diff}; choose "
+            raise ConfigError(f"{root} holds {held} made with other {', '.join(diff)}; choose "
                               f"another folder or delete it")
     elif root.exists() and any(root.iterdir()):
         raise ConfigError(f"{root} exists and is not {kind}; refusing to write into it")
@@ -111,14 +118,18 @@ def _tuple_key(item):
 
 def precompute(root: str | os.PathLike, env, splits: tuple[str, ...] | None = None,
                batch: int = 32, progress: bool = True) -> dict:
-    """Fill ``root`` with the alignments of ``env``'s episodes (resumable per episode).
+    """Fill ``root`` with the alignments of the episodes of ``splits`` (names of
+    ``Dataset.split``, "all" included; default: every split), resumable per episode; an
+    unknown name or a store of no episode is refused before anything is written.
 
     Returns counts: episodes written and skipped, pairs aligned."""
     _check_precomputable(env)
     root = Path(root)
+    episodes = env.dataset.splits(splits)
+    if not episodes:
+        raise ConfigError(f"an alignment store of splits {list(splits or ['all'])} would "
+                          f"hold no episode of {env.dataset.root}")
     claim_folder(root, STORE, store_identity(env), "alignments", "an alignment store")
-    parts = splits or ("train", "val", "test")
-    episodes = [e for e in env.dataset.episodes if e.split in parts]
     counts = {"episodes_written": 0, "episodes_skipped": 0, "pairs": 0}
     model = env.model
     bar = tqdm(total=len(episodes), desc="precompute", unit="episode", disable=not progress)
@@ -177,8 +188,9 @@ class AlignmentStore:
         want = store_identity(env)
         diff = identity_diff(have, want)
         if diff:
-            raise ConfigError(f"precomputed store {self.root} was made with other {diff} than "
-                              f"this environment uses; precompute again for this config")
+            raise ConfigError(f"precomputed store {self.root} was made with other "
+                              f"{', '.join(diff)} than this environment uses; precompute "
+                              f"again for this config")
         self._episodes: dict[str, tuple | None] = {}
         self.hits = 0
 

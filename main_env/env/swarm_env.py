@@ -60,6 +60,7 @@ fault_kind          'nan'         nan or zero: what a broken drone sends
 cache_mb            256.0         bound (MiB) on every cached MAIN result and frame
 precomputed         None          an alignment store (``main-env env precompute``)
 outcomes            None          an outcome table (``env precompute --outcomes``)
+strict_outcomes     False         a step the table cannot answer: True raises, False warns
 render_mode         None          'rgb_array' for ``render()``
 alignment           'learned'     learned (MAIN's, the paper's), pose or pose+learned
 pose_noise          None          (metres, degrees) pose error; None: (0.2, 0.2) if registered
@@ -309,7 +310,13 @@ class SwarmPerceptionEnv(ParallelEnv):
             hit = self.outcomes.keys(self.world, self.world.t)
             if hit is not None:
                 return hit
+            self._table_miss(self.world.t, "the keys")
         return self.perception.keys(keys, self.world.image, self.config.key_grid)
+
+    def _table_miss(self, t_send: int, what: str) -> None:
+        """Say that the outcome table lacks what this step needs (``OutcomeTable``)."""
+        self.outcomes.report_miss(self.outcomes.step_reason(self.world, t_send)
+                                  or f"{what} at t={self.world.t} are not in it")
 
     # ------------------------------------------------------------------ step
     def _parse_actions(self, actions: dict) -> np.ndarray:
@@ -386,6 +393,8 @@ class SwarmPerceptionEnv(ParallelEnv):
         cells = self.outcomes.cells(self.world, self.world.t, t_send) \
             if self.outcomes is not None else None
         if cells is None:
+            if self.outcomes is not None:
+                self._table_miss(t_send, "the cells of needed replies")
             cells = np.zeros((n, n), np.int64)
             pairs = [(a, b) for a in range(n) for b in range(n) if a != b and req[a, b]]
             if pairs:
@@ -461,6 +470,7 @@ class SwarmPerceptionEnv(ParallelEnv):
             hit = self.outcomes.coverage(self.world, t, t_send)
             if hit is not None:
                 return hit
+            self._table_miss(t_send, "the coverage")
         return self.world.coverage(t, t_send)
 
     def scores(self, jobs: list) -> np.ndarray:

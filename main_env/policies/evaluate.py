@@ -84,13 +84,15 @@ def evaluate_policies(names: list[str], env_config: dict, budgets: list[float | 
     rows = []
     model = None
     total = len(names) * len(budgets) * len(seeds)
-    bar = tqdm(total=total, desc="eval policies", unit="run", disable=not progress)
+    bar = None
     for budget in budgets:
         cfg = {"split": "test", **env_config, "bandwidth_budget": budget}
         if model is not None:
             cfg["model"] = model
         env = swarm_perception_v0.parallel_env(**cfg)
         model = env.model  # one model (and one load) for every budget
+        if bar is None:  # drawn once the first environment opened: a bad config errs first
+            bar = tqdm(total=total, desc="eval policies", unit="run", disable=not progress)
         for name in names:
             policy = make_policy(name, env)
             per_seed = []
@@ -122,7 +124,8 @@ def evaluate_policies(names: list[str], env_config: dict, budgets: list[float | 
             row["degraded_agent_steps"] = int(sum(len(r["gain_values"]) for r in per_seed))
             rows.append(row)
         env.close()
-    bar.close()
+    if bar is not None:
+        bar.close()
     doc = {"env_config": {k: str(v) for k, v in env_config.items()}, "budgets": budgets,
            "episodes_per_seed": episodes, "seeds": list(seeds), "rows": rows}
     if out is not None:
