@@ -46,8 +46,10 @@ def _isolated_cache(tmp_path, monkeypatch):
 
 
 def pytest_collection_finish(session):
-    # What the whole quick suite holds, for the README's stated count (test_readme.py).
-    session.config.stash[SELECTED] = len(session.items)
+    # What the whole quick suite holds, for the README's stated count (test_readme.py);
+    # the rllib extra's tests, which run only where ray is installed, apart.
+    session.config.stash[SELECTED] = sum(1 for item in session.items
+                                         if item.path.name != "test_rllib.py")
 
 
 SELECTED = pytest.StashKey[int]()
