@@ -88,7 +88,7 @@ class WindowSamples:
     def draw(self, i: int, sigma: float, rng: np.random.Generator) -> tuple:
         """(centres int64 (Hs, Ws), context float32 (Na, CONTEXT)) of pair i with both
         poses drawn at ``sigma`` from ``rng``."""
-        primary, _, corr, dirty, _ = self.pair(i)
+        dirty = self.pair(i)[3]
         e, va, vb = self.pairs.views(i)
         fa, fb = self.pairs.frame(e, *va), self.pairs.frame(e, *vb)
         noise = SensorNoise(sigma, sigma)
