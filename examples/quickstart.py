@@ -6,6 +6,8 @@
 
 import argparse
 
+import numpy as np
+
 from main_env import swarm_perception_v0
 
 parser = argparse.ArgumentParser(description=__doc__,
@@ -24,10 +26,9 @@ for step in range(args.steps):
     degraded = [a for a in infos if infos[a]["degraded"]]
     for a in degraded:
         i = infos[a]
-        # requested/delivered index the agent's peers (env.peer_order): name them
-        peers = [env.possible_agents[d] for d in env.peer_order(a)]
-        asked = [peers[k] for k in i["requested"]]
-        got = [peers[k] for k in i["delivered"]]
+        # requested/delivered are bool arrays over the agent's peers (env.peer_order)
+        peers = np.array([env.possible_agents[d] for d in env.peer_order(a)])
+        asked, got = list(peers[i["requested"]]), list(peers[i["delivered"]])
         print(f"step {step:2d} {a}: asked {asked}, got {got}, "
               f"mIoU in the degraded region {i['miou_degraded_region']:.3f} "
               f"(alone {i['miou_degraded_region_local']:.3f}), "

@@ -63,12 +63,15 @@ def table(tiny, tmp_path_factory):
 
 def parallel_copies(tiny, cfg, copies, seed, actions):
     """What ``copies`` ParallelEnvs give for the same actions: copy k reset with seed + k,
-    later episodes without a seed. Returns per step (obs, rewards, infos) as arrays."""
+    later episodes without a seed. Returns the first (obs, reset infos), then per step
+    (rewards, infos, obs, each copy's latest reset infos) as arrays."""
     envs = [sp.parallel_env(data=tiny, **cfg) for _ in range(copies)]
-    obs = [e.reset(seed=seed + k)[0] for k, e in enumerate(envs)]
-    log = [stack_obs(envs, obs)]
+    first = [e.reset(seed=seed + k) for k, e in enumerate(envs)]
+    started = [[i[a] for a in e.possible_agents] for e, (_, i) in zip(envs, first, strict=True)]
+    log = [(stack_obs(envs, [o for o, _ in first]), started)]
     for act in actions:
         rewards, infos, obs = [], [], []
+        started = list(started)
         for k, e in enumerate(envs):
             if e.config.single_request:
                 step = {a: int(act[k, i]) for i, a in enumerate(e.possible_agents)}
@@ -78,9 +81,10 @@ def parallel_copies(tiny, cfg, copies, seed, actions):
             rewards.append([r[a] for a in e.possible_agents])
             infos.append([info[a] for a in e.possible_agents])
             if not e.agents:
-                o, _ = e.reset()
+                o, fresh = e.reset()
+                started[k] = [fresh[a] for a in e.possible_agents]
             obs.append(o)
-        log.append((np.array(rewards), infos, stack_obs(envs, obs)))
+        log.append((np.array(rewards), infos, stack_obs(envs, obs), started))
     return log
 
 
@@ -93,22 +97,30 @@ def same_obs(a, b):
     return a.keys() == b.keys() and all(np.array_equal(a[k], b[k]) for k in a)
 
 
-def check_step(want, got, copies, n):
-    rewards, infos, obs = want
+def check_step(want, got, reset_infos, copies, n):
+    rewards, infos, obs, started = want
     got_obs, got_rew, _, _, got_info = got
     assert np.array_equal(got_rew, rewards)
     assert same_obs(got_obs, obs)
+    check_infos(infos, got_info, copies, n)
+    check_infos(started, reset_infos, copies, n)  # autoreset copies' fresh infos
+
+
+def check_infos(infos, got_info, copies, n):
+    """Per-agent ParallelEnv infos [copy][agent] against BatchedSwarm's arrays: the same
+    fields, values, dtypes and Python types."""
+    assert set(got_info) - {"done", "final_obs"} == set(infos[0][0])
     for k in range(copies):
         for i in range(n):
             info = infos[k][i]
             for key, value in info.items():
-                mine = got_info[key][k, i] if np.ndim(got_info[key]) > 1 else got_info[key][k]
-                if key in ("requested", "granted", "delivered", "oracle_peers"):
-                    assert list(np.flatnonzero(mine)) == value, key
-                elif key == "peer_coverage":
-                    assert np.array_equal(mine, value)
+                mine = got_info[key][k, i]
+                if isinstance(value, np.ndarray):
+                    assert mine.dtype == value.dtype, key
+                    assert np.array_equal(mine, value, equal_nan=True), key
                 else:
-                    assert mine == value, key
+                    assert type(mine.item()) is type(value), key
+                    assert mine == value or (np.isnan(mine) and np.isnan(value)), key
 
 
 @pytest.mark.parametrize("extra", [
@@ -127,10 +139,11 @@ def test_batched_steps_are_the_parallel_envs_steps(tiny, table, extra):
     want = parallel_copies(tiny, cfg, copies, 11, actions)
     for outcomes in (str(table), None):
         venv = BatchedSwarm(copies, seed=11, data=tiny, **cfg, outcomes=outcomes)
-        assert same_obs(venv.reset(), want[0])
+        assert same_obs(venv.reset(), want[0][0])
+        check_infos(want[0][1], venv.reset_infos, copies, n)
         for s, act in enumerate(actions):
             out = venv.step(act)
-            check_step(want[s + 1], out, copies, n)
+            check_step(want[s + 1], out, venv.reset_infos, copies, n)
             assert out[4]["done"].tolist() == [(s + 1) % 3 == 0] * copies
         if outcomes is None:
             assert venv.lookups == 0 and venv.live_steps == steps

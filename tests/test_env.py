@@ -142,10 +142,46 @@ def test_spaces_and_infos(make):
     for a in env.possible_agents:
         i = info[a]
         assert i["miou"] == i["miou_local"] and rew[a] == 0.0  # asked nobody: no gain
-        assert i["feature_bytes_received"] == 0 and i["granted"] == []
+        assert i["feature_bytes_received"] == 0 and not i["granted"].any()
     deg = next(a for a in env.possible_agents if info[a]["degraded"])
     assert info[deg]["peer_coverage"].shape == (5,)
     assert env.state().shape == env.state_space.shape
+
+
+def _structure(info: dict) -> dict:
+    """Each field's Python type, and for arrays their dtype and shape."""
+    return {k: (type(v), getattr(v, "dtype", None), np.shape(v)) for k, v in info.items()}
+
+
+@pytest.mark.parametrize("config", [
+    {},
+    dict(bandwidth_budget=200_000, drop_prob=0.5, degraded_agents=[0, 2], max_cycles=3),
+    dict(single_request=True, swarm_budget=400_000, team_reward=True, max_cycles=3),
+])
+def test_infos_have_one_structure(make, config):
+    """The same keys, types, dtypes and shapes at reset and at every step of several
+    episodes (drops and budgets included), as INFO_FIELDS names them."""
+    from main_env.env.infos import INFO_FIELDS
+
+    env = make(**config)
+    n = env.n
+    want = {}
+    for name, (dtype, kind, _) in INFO_FIELDS.items():
+        want[name] = ((np.ndarray, np.dtype(dtype), (n - 1,)) if kind == "peers" else
+                      ({np.float64: float, np.int64: int, np.bool_: bool}[dtype], None, ()))
+    seen = drops = 0
+    for entry in rollout(env, seed=5, episodes=3):
+        infos = entry[2] if entry[0] == "reset" else entry[4]
+        assert set(infos) == set(env.possible_agents)
+        for info in infos.values():
+            assert _structure(info) == want
+            seen += 1
+            drops += int((info["granted"] & ~info["delivered"]).sum())
+        if entry[0] == "reset":
+            assert all(np.isnan(i["miou"]) and i["t"] == -1 and not i["requested"].any()
+                       for i in infos.values())
+    assert seen > 3 * n  # resets and steps of three episodes
+    assert (drops > 0) == bool(config.get("drop_prob"))  # a drop: granted, not delivered
 
 
 def test_the_docstring_table_lists_every_config_key_with_its_default():
@@ -182,8 +218,9 @@ def test_budget_drops_and_accounting(make):
     env.reset(seed=0)
     _, _, _, _, info = env.step({a: np.ones(5, int) for a in env.agents})
     for a in env.possible_agents:
-        assert info[a]["requested"] == [0, 1, 2, 3, 4]
-        assert info[a]["granted"] == [0]  # ascending peer order, until the budget is spent
+        assert info[a]["requested"].all()
+        # ascending peer order, until the budget is spent
+        assert list(np.flatnonzero(info[a]["granted"])) == [0]
         assert info[a]["bytes_received"] == one + keys <= 1.5 * one
     # The keys an agent receives are charged first: a budget of exactly two messages
     # carries one once the keys are paid (and two swarm-wide messages only one).
@@ -191,14 +228,14 @@ def test_budget_drops_and_accounting(make):
         env = make(degraded_agents=[0], **cfg)
         env.reset(seed=0)
         _, _, _, _, info = env.step({a: np.ones(5, int) for a in env.agents})
-        assert sum(len(info[a]["granted"]) for a in info) == (6 if "bandwidth_budget" in cfg
+        assert sum(info[a]["granted"].sum() for a in info) == (6 if "bandwidth_budget" in cfg
                                                               else 1), cfg
     env = make(drop_prob=1.0)
     env.reset(seed=0)
     _, rew, _, _, info = env.step({a: np.ones(5, int) for a in env.agents})
     for a in env.possible_agents:
         i = info[a]
-        assert i["delivered"] == [] and len(i["granted"]) == 5
+        assert not i["delivered"].any() and i["granted"].all()
         assert i["bytes_lost"] == 5 * env.message_bytes
         assert i["miou"] == i["miou_local"]  # nothing arrived: the local output
     sent = sum(info[a]["bytes_sent"] for a in info)

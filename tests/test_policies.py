@@ -262,7 +262,7 @@ def test_handshake_learns_from_oracle_labels_and_checks_its_layout(cfg, tmp_path
             bits = policy.act_all(obs)
             obs, rewards, _, _, infos = train_env.step(bits)
             total += sum(rewards.values())
-            links += sum(len(i["requested"]) for i in infos.values())
+            links += sum(i["requested"].sum() for i in infos.values())
             steps += len(rewards)
         assert total / steps == pytest.approx(row["reward"], abs=1e-9)
         assert links / steps == pytest.approx(row["links_per_agent_step"])
@@ -381,10 +381,13 @@ def test_a_deployable_policy_sees_only_its_own_view(cfg):
                                               "perception", "step", "_truth"))
     assert all(v is not env for v in vars(view).values())
     first, *stepped = seen["infos"]
-    assert stepped and all(info == {} for info in first.values())  # not even "degraded"
+    assert stepped
+    for info in first.values():  # the reset's own records, nothing yet: not "degraded"
+        assert set(info) == set(OWN_INFO) and not info["requested"].any()
+        assert info["bytes_received"] == 0
     for infos in stepped:  # every later step: the last step's own records
         for info in infos.values():
-            assert set(info) <= set(OWN_INFO) and "requested" in info
+            assert set(info) == set(OWN_INFO) and info["requested"].all()
     oracle = make_policy("oracle")
     run_episodes(oracle, env, episodes=1, seed=0)
     assert isinstance(oracle.env, GroundTruth)

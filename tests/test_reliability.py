@@ -309,7 +309,7 @@ def test_faults_run_to_the_end_with_exact_accounting(make, faults):
             assert sent == got + lost
             for i in info.values():
                 assert np.isfinite(i["miou"])
-                if not i["delivered"]:  # nothing usable arrived: the local output
+                if not i["delivered"].any():  # nothing usable arrived: the local output
                     assert i["miou"] == i["miou_local"]
         assert steps == env.world.length  # ran to the end of its window
 

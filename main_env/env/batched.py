@@ -17,18 +17,18 @@ reset with ``seed + k`` and then without a seed (``tests/test_batched.py``).
 ``step`` resets a copy whose episode ended (same-step autoreset): its row of ``obs`` is the
 new episode's first observation and ``info["final_obs"]`` holds the last one of every
 copy (rows of copies that did not end are the current observation). ``info`` is a dict
-of arrays with the ParallelEnv infos' names (``requested`` etc. as bool (copies, N, N-1)
-in peer order) plus ``done`` bool (copies,).
+of arrays (copies, N, ...) with the ParallelEnv infos' fields, dtypes and peer order
+(``env/infos.py``) plus ``done`` bool (copies,); ``reset_infos`` holds the same fields
+as each copy's latest reset gave them (nothing measured yet).
 """
 
 from __future__ import annotations
-
-import math
 
 import numpy as np
 
 from main_env.env.comm import account, apply_key_codec, drop, grant
 from main_env.env.config import compute_reward
+from main_env.env.infos import batched_infos, reset_info_arrays, step_info_arrays
 from main_env.errors import ActionError, ConfigError
 
 
@@ -63,6 +63,7 @@ class BatchedSwarm:
         self.lookups = 0  # steps answered by the table
         self.live_steps = 0  # steps that ran MAIN (no table, or one it could not answer)
         self._obs: dict | None = None
+        self.reset_infos: dict[str, np.ndarray] = {}  # filled by reset()
 
     # ------------------------------------------------------------------ episodes
     def reset(self, seed: int | None = None, seeds: list | None = None,
@@ -78,6 +79,9 @@ class BatchedSwarm:
                               f"{len(seeds)}")
         for k, e in enumerate(self.envs):
             e.reset(seed=seeds[k], options=None if options is None else options[k])
+        # the infos at reset, with the fields and shapes of every step's (env/infos.py)
+        self.reset_infos = batched_infos(reset_info_arrays(
+            np.stack([e.degraded_mask() for e in self.envs])))
         self._obs = self._observe()
         return self._obs
 
@@ -147,6 +151,9 @@ class BatchedSwarm:
         final = self._observe()
         for k in np.flatnonzero(done):
             self.envs[k].reset()  # no seed: the copy's own stream goes on
+            fresh = reset_info_arrays(self.envs[k].degraded_mask())
+            for name, v in fresh.items():
+                self.reset_infos[name][k] = v
         obs = self._observe() if done.any() else final
         infos["done"] = done
         infos["final_obs"] = final
@@ -260,26 +267,10 @@ class BatchedSwarm:
                                 local[..., 1], received)
         if cfg.team_reward:
             reward = np.repeat(reward.mean(1, keepdims=True), n, 1)
-        off = self._offdiag
-        degraded = np.zeros((self.copies, n), bool)
-        for k, e in enumerate(self.envs):
-            degraded[k, list(e.world.degraded)] = True
-        top = coverage.max(-1, keepdims=True)
-        infos = {
-            "miou": fused[..., 0], "miou_local": local[..., 0],
-            "miou_degraded_region": fused[..., 1], "miou_degraded_region_local": local[..., 1],
-            "bytes_sent": nbytes.sent, "bytes_received": received,
-            "feature_bytes_received": nbytes.feature_received, "bytes_lost": nbytes.lost,
-            # math.log2, as the ParallelEnv's infos (numpy's may differ in the last bit)
-            "log2_bytes_received": np.array([math.log2(max(1, r)) for r in received.flat]
-                                            ).reshape(received.shape),
-            "requested": req[:, off].reshape(self.copies, n, n - 1),
-            "granted": granted[:, off].reshape(self.copies, n, n - 1),
-            "delivered": delivered[:, off].reshape(self.copies, n, n - 1),
-            "degraded": degraded, "peer_coverage": coverage,
-            "oracle_peers": (coverage > 0) & (coverage == top),
-            "step_bytes_total": nbytes.total,
-            "t": np.array([e.world.t for e in self.envs])}
+        degraded = np.stack([e.degraded_mask() for e in self.envs])
+        infos = batched_infos(step_info_arrays(fused, local, nbytes, req, granted, delivered,
+                                               degraded, coverage,
+                                               [e.world.t for e in self.envs]))
         return reward, infos
 
     # ------------------------------------------------------------------ extras

@@ -76,7 +76,6 @@ observe_poses       False         registered: own_pose and peer_poses in the obs
 from __future__ import annotations
 
 import copy
-import math
 from typing import Any
 
 import gymnasium
@@ -113,6 +112,7 @@ from main_env.env.config import (
     open_data,
     open_model,
 )
+from main_env.env.infos import agent_infos, reset_info_arrays, step_info_arrays
 from main_env.env.mosaic import LastStep
 from main_env.env.perception import Job, Message, PerceptionService
 from main_env.env.world import World
@@ -268,8 +268,13 @@ class SwarmPerceptionEnv(ParallelEnv):
         self.agents = list(self.possible_agents)
         self.last_step = None
         obs = self._observe()
-        infos = {a: {"degraded": i in self.world.degraded} for i, a in enumerate(self.agents)}
-        return obs, infos
+        return obs, agent_infos(reset_info_arrays(self.degraded_mask()), self.agents)
+
+    def degraded_mask(self) -> np.ndarray:
+        """bool (N,): which drones' cameras are degraded this episode."""
+        out = np.zeros(self.n, bool)
+        out[list(self.world.degraded)] = True
+        return out
 
     # ------------------------------------------------------------------ observation
     def _observe(self) -> dict:
@@ -341,26 +346,10 @@ class SwarmPerceptionEnv(ParallelEnv):
         if cfg.team_reward:
             reward = np.full(n, reward.mean())
         coverage = self.coverage(t, t_send)
-        rewards, infos = {}, {}
-        for i, a in enumerate(self.agents):
-            peers = self._peers[a]
-            cov = coverage[i]
-            best = [k for k in range(n - 1) if cov[k] > 0 and cov[k] == cov.max()]
-            rewards[a] = float(reward[i])
-            infos[a] = {
-                "miou": float(miou[i]), "miou_local": float(miou_local[i]),
-                "miou_degraded_region": float(miou_reg[i]),
-                "miou_degraded_region_local": float(miou_reg_local[i]),
-                "bytes_sent": int(nbytes.sent[i]), "bytes_received": int(received[i]),
-                "feature_bytes_received": int(nbytes.feature_received[i]),
-                "bytes_lost": int(nbytes.lost[i]),
-                "log2_bytes_received": float(math.log2(max(1, received[i]))),
-                "requested": [k for k, b in enumerate(peers) if req[i, b]],
-                "granted": [k for k, b in enumerate(peers) if granted[i, b]],
-                "delivered": [k for k, b in enumerate(peers) if delivered[i, b]],
-                "degraded": i in self.world.degraded, "peer_coverage": cov,
-                "oracle_peers": best, "step_bytes_total": nbytes.total, "t": t,
-            }
+        infos = agent_infos(step_info_arrays(scores[:n], scores[n:], nbytes, req, granted,
+                                             delivered, self.degraded_mask(), coverage, t),
+                            self.agents)
+        rewards = {a: float(reward[i]) for i, a in enumerate(self.agents)}
         self.last_step = LastStep(t, jobs, delivered, miou_reg, miou_reg_local, received,
                                   nbytes.total)
         done = self.world.advance()  # at the end, the cursor stays on the last frame

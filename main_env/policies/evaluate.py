@@ -46,16 +46,16 @@ def run_episodes(policy, env, episodes: int, seed: int) -> dict:
             for info in infos.values():
                 sums["all"].append(info["miou"])
                 sums["rx"].append(info["bytes_received"])
-                sums["links"].append(len(info["delivered"]))
+                sums["links"].append(int(info["delivered"].sum()))
                 if info["degraded"]:
                     sums["deg"].append(info["miou_degraded_region"])
                     sums["deg_local"].append(info["miou_degraded_region_local"])
                     sums["run"].append(e)
-                    if info["oracle_peers"]:
-                        sums["who"].append(bool(set(info["requested"])
-                                                & set(info["oracle_peers"])))
+                    if info["oracle_peers"].any():
+                        sums["who"].append(bool((info["requested"]
+                                                 & info["oracle_peers"]).any()))
                 else:
-                    sums["clean_ask"].append(bool(info["requested"]))
+                    sums["clean_ask"].append(bool(info["requested"].any()))
 
     def mean(v):
         return float(np.mean(v)) if len(v) else float("nan")

@@ -110,9 +110,10 @@ class SwarmVecEnv(VecEnv):
             seeds = [self.base_seed + k if s is None else s for k, s in enumerate(seeds)]
         obs = self.batched.reset(seeds=seeds, options=[self._options[k * n] or None
                                                        for k in range(self.copies)])
-        for k, e in enumerate(self.envs):
+        start = self.batched.reset_infos  # every step's fields, nothing measured yet
+        for k in range(self.copies):
             for i in range(n):
-                self.reset_infos[k * n + i] = {"degraded": i in e.world.degraded}
+                self.reset_infos[k * n + i] = {name: v[k, i] for name, v in start.items()}
         self._started = True
         self._reset_seeds()
         self._reset_options()

@@ -1,0 +1,113 @@
+"""The agents' infos: one structure at reset and at every step, built in one place for
+the ParallelEnv and ``BatchedSwarm``.
+
+Every agent's infos hold the keys of ``INFO_FIELDS``, each always of the same type and
+shape: scalars as Python ``float``/``int``/``bool``, per-peer entries as numpy arrays of
+length N-1 in the agent's peer order (``env.peer_order(agent)``: the other drones,
+ascending). At reset nothing has happened yet: the mIoU figures and the coverage are NaN,
+the byte counts 0, the link records all False and ``t`` is -1. ``BatchedSwarm`` gives the
+same fields as arrays with leading axes (copies, N).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+#: name -> (numpy dtype, per agent: "scalar" or "peers" (N-1,), what it is)
+INFO_FIELDS = {
+    "miou": (np.float64, "scalar", "mIoU of the agent's fused output over its frame"),
+    "miou_local": (np.float64, "scalar", "the same, of its own camera alone"),
+    "miou_degraded_region": (np.float64, "scalar",
+                             "fused mIoU in its degraded rectangle (a clean agent: the "
+                             "whole frame)"),
+    "miou_degraded_region_local": (np.float64, "scalar",
+                                   "the same, of its own camera alone"),
+    "bytes_sent": (np.int64, "scalar", "features granted to peers, keys, requests"),
+    "bytes_received": (np.int64, "scalar", "delivered features and the peers' keys"),
+    "feature_bytes_received": (np.int64, "scalar", "delivered features only"),
+    "bytes_lost": (np.int64, "scalar", "granted features the link dropped"),
+    "log2_bytes_received": (np.float64, "scalar", "log2(max(1, bytes_received))"),
+    "requested": (np.bool_, "peers", "the peers the agent asked"),
+    "granted": (np.bool_, "peers", "the requests the link admitted (budgets)"),
+    "delivered": (np.bool_, "peers", "the granted messages that arrived (drops)"),
+    "degraded": (np.bool_, "scalar", "whether its camera is degraded this episode"),
+    "peer_coverage": (np.float32, "peers",
+                      "share of its cells each peer's frame covers (ground truth)"),
+    "oracle_peers": (np.bool_, "peers", "the peers of largest positive coverage"),
+    "step_bytes_total": (np.int64, "scalar", "every byte on the link this step"),
+    "t": (np.int64, "scalar", "the frame index of the step described; -1 at reset"),
+}
+
+_PYTHON = {np.float64: float, np.int64: int, np.bool_: bool}
+
+
+def step_info_arrays(fused: np.ndarray, local: np.ndarray, nbytes, req: np.ndarray,
+                     granted: np.ndarray, delivered: np.ndarray, degraded: np.ndarray,
+                     coverage: np.ndarray, t) -> dict[str, np.ndarray]:
+    """Every field of ``INFO_FIELDS`` as arrays of leading shape ``(..., N)`` (``...``:
+    independent swarms, none for one): ``fused``/``local`` (..., N, 2) frame and region
+    mIoU, ``nbytes`` the step's ``StepBytes``, ``req``/``granted``/``delivered`` bool
+    (..., N, N) (row: receiver), ``degraded`` bool (..., N), ``coverage`` (..., N, N-1)
+    and ``t`` the step's frame index (one per swarm)."""
+    n = req.shape[-1]
+    lead = req.shape[:-2]
+    off = ~np.eye(n, dtype=bool)
+
+    def peers(m):  # (..., N, N) -> (..., N, N-1), each row in peer order
+        return np.asarray(m, bool)[..., off].reshape(*lead, n, n - 1)
+
+    coverage = np.asarray(coverage, np.float32)
+    top = coverage.max(-1, keepdims=True)
+    received = np.asarray(nbytes.received, np.int64)
+    every = np.ones(lead + (n,), np.int64)
+    return {
+        "miou": fused[..., 0], "miou_local": local[..., 0],
+        "miou_degraded_region": fused[..., 1], "miou_degraded_region_local": local[..., 1],
+        "bytes_sent": nbytes.sent, "bytes_received": received,
+        "feature_bytes_received": nbytes.feature_received, "bytes_lost": nbytes.lost,
+        # math.log2 per entry: numpy's may differ in the last bit
+        "log2_bytes_received": np.array([math.log2(max(1, int(r))) for r in received.flat]
+                                        ).reshape(received.shape),
+        "requested": peers(req), "granted": peers(granted), "delivered": peers(delivered),
+        "degraded": np.asarray(degraded, bool), "peer_coverage": coverage,
+        "oracle_peers": (coverage > 0) & (coverage == top),
+        "step_bytes_total": every * np.asarray(nbytes.total, np.int64)[..., None],
+        "t": every * np.asarray(t, np.int64)[..., None],
+    }
+
+
+def reset_info_arrays(degraded: np.ndarray) -> dict[str, np.ndarray]:
+    """The fields at reset, for ``degraded`` bool (..., N): nothing measured yet."""
+    degraded = np.asarray(degraded, bool)
+    n = degraded.shape[-1]
+    out = {}
+    for name, (dtype, kind, _) in INFO_FIELDS.items():
+        shape = degraded.shape + ((n - 1,) if kind == "peers" else ())
+        fill = {np.float64: np.nan, np.float32: np.nan, np.int64: 0, np.bool_: False}[dtype]
+        out[name] = np.full(shape, fill, dtype)
+    out["degraded"] = degraded.copy()
+    out["t"][...] = -1
+    return out
+
+
+def agent_infos(arrays: dict[str, np.ndarray], agents: list[str]) -> dict[str, dict]:
+    """One swarm's arrays (leading axis N) -> each agent's infos dict, with the types
+    ``INFO_FIELDS`` names (Python scalars, numpy arrays of the field's dtype)."""
+    out = {}
+    for i, a in enumerate(agents):
+        info = {}
+        for name, (dtype, kind, _) in INFO_FIELDS.items():
+            v = arrays[name][i]
+            info[name] = (_PYTHON[dtype](v) if kind == "scalar"
+                          else np.array(v, dtype=dtype))
+        out[a] = info
+    return out
+
+
+def batched_infos(arrays: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """The arrays (copies, N, ...) with each field's dtype, as ``BatchedSwarm`` gives
+    them."""
+    return {name: np.asarray(arrays[name], dtype) for name, (dtype, _, _)
+            in INFO_FIELDS.items()}
