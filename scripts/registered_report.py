@@ -2,7 +2,12 @@
 ``scripts/registered_sweep.sh`` wrote (``OUT/ALIGN-NOISE/results.json``, each a
 ``main-env policy eval``).
 
-Usage: python scripts/registered_report.py [OUT ...] [--figure PNG] [--learned DIR]
+Usage: python scripts/registered_report.py [OUT ...] [--figure PNG] [--learned DIR|JSON]
+
+The shipped rows are kept in docs/results/registered-rows (each a copy of a row's
+results.json, or for rows whose run folder was not kept the table's figures transcribed):
+``python scripts/registered_report.py docs/results/registered-rows --learned
+docs/results/registered-rows/learned.json --figure docs/results/registered-noise.png``.
 
 Prints one Markdown table: per alignment and pose noise, NoComm's degraded-region mIoU and
 the gains of the coverage Oracle's peer, every peer (AllComm), one random peer and the
@@ -100,7 +105,8 @@ def main() -> None:
                     help="sweep folders (rows of the same alignment and noise: the first)")
     ap.add_argument("--figure", default=None, help="write the figure here (PNG)")
     ap.add_argument("--learned", default=None,
-                    help="a policy-eval folder of the unregistered MAIN, same protocol")
+                    help="a policy-eval folder (or its results.json) of the unregistered "
+                         "MAIN, same protocol")
     args = ap.parse_args()
     rows, seen = [], set()
     for row in _rows([Path(o) for o in args.out]):
@@ -109,7 +115,10 @@ def main() -> None:
             rows.append(row)
     learned = None
     if args.learned:
-        doc = json.loads((Path(args.learned) / "results.json").read_text())
+        learned_path = Path(args.learned)
+        if learned_path.is_dir():
+            learned_path = learned_path / "results.json"
+        doc = json.loads(learned_path.read_text())
         learned = {r["policy"]: r for r in doc["rows"]}
     print(table(rows, learned))
     if args.figure:
