@@ -39,7 +39,9 @@ def same(a, b) -> bool:
     if isinstance(a, (list, tuple)):
         return len(a) == len(b) and all(same(x, y) for x, y in zip(a, b, strict=True))
     if isinstance(a, np.ndarray):
-        return np.array_equal(a, b)
+        return np.array_equal(a, b, equal_nan=a.dtype.kind == "f")
+    if isinstance(a, float) and np.isnan(a):  # at reset nothing is measured: NaN
+        return isinstance(b, float) and np.isnan(b)
     return a == b
 
 
