@@ -77,7 +77,7 @@ def collect(env, seeds: list[int]) -> list[dict]:
     rows = []
     for seed in seeds:
         _, infos = env.reset(seed=seed)
-        degraded = [a for a in env.agents if infos[a]["degraded"]]
+        degraded = [a for a in env.agents if env.privileged(a)["degraded"]]
         while env.agents:
             gains = env.subset_rewards(degraded, subsets)
             coverage = env.peer_coverage()

@@ -29,7 +29,7 @@ for codec in args.codecs.split(","):
             data=args.data, split="test", max_cycles=args.max_cycles, codec=codec,
             bandwidth_budget=None if budget == "none" else float(budget))
         for name in ("allcomm", "oracle"):
-            r = run_episodes(make_policy(name), env, args.episodes, seed=0)
+            r = run_episodes(make_policy(name, env), env, args.episodes, seed=0)
             print(f"| {codec} | {budget} | {name} | {r['miou_degraded']:.2f} | "
                   f"{r['gain_degraded']:+.2f} | {r['mb_per_agent_step']:.4f} | "
                   f"{r['links_per_agent_step']:.2f} |")

@@ -43,7 +43,7 @@ env = swarm_perception_v0.parallel_env(data=args.data, split="test",
 print("| policy | mIoU degraded | gain | MB/agent/step | who acc. | clean ask |")
 print("|---|---|---|---|---|---|")
 for policy in (NearestKey(), make_policy("nocomm"), make_policy("random1"),
-               make_policy("oracle")):
+               make_policy("oracle", env)):  # the privileged bound: built with its env
     r = run_episodes(policy, env, args.episodes, seed=0)
     print(f"| {policy.name} | {r['miou_degraded']:.2f} | {r['gain_degraded']:+.2f} | "
           f"{r['mb_per_agent_step']:.4f} | {r['who_accuracy']:.0f} | "

@@ -23,7 +23,8 @@ for step in range(args.steps):
         obs, infos = env.reset()
     actions = {agent: env.action_space(agent).sample() for agent in env.agents}
     obs, rewards, terminations, truncations, infos = env.step(actions)
-    degraded = [a for a in infos if infos[a]["degraded"]]
+    # which drones are truly degraded is ground truth: the simulator's, not an agent's
+    degraded = [a for a in infos if env.privileged(a)["degraded"]]
     for a in degraded:
         i = infos[a]
         # requested/delivered are bool arrays over the agent's peers (env.peer_order)

@@ -54,7 +54,7 @@ def main() -> None:
                 acts[a] = act
             _, rew, _, _, infos = env.step(acts)
             for a in env.possible_agents:
-                if infos[a]["degraded"] and infos[a]["delivered"].any():
+                if env.privileged(a)["degraded"] and infos[a]["delivered"].any():
                     gains.append(100 * rew[a])
                     sizes.append(infos[a]["feature_bytes_received"])
     g = np.array(gains)

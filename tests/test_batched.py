@@ -64,13 +64,14 @@ def table(tiny, tmp_path_factory):
 def parallel_copies(tiny, cfg, copies, seed, actions):
     """What ``copies`` ParallelEnvs give for the same actions: copy k reset with seed + k,
     later episodes without a seed. Returns the first (obs, reset infos), then per step
-    (rewards, infos, obs, each copy's latest reset infos) as arrays."""
+    (rewards, infos, obs, each copy's latest reset infos, privileged records) as
+    arrays."""
     envs = [sp.parallel_env(data=tiny, **cfg) for _ in range(copies)]
     first = [e.reset(seed=seed + k) for k, e in enumerate(envs)]
     started = [[i[a] for a in e.possible_agents] for e, (_, i) in zip(envs, first, strict=True)]
     log = [(stack_obs(envs, [o for o, _ in first]), started)]
     for act in actions:
-        rewards, infos, obs = [], [], []
+        rewards, infos, obs, truths = [], [], [], []
         started = list(started)
         for k, e in enumerate(envs):
             if e.config.single_request:
@@ -80,11 +81,12 @@ def parallel_copies(tiny, cfg, copies, seed, actions):
             o, r, _, trunc, info = e.step(step)
             rewards.append([r[a] for a in e.possible_agents])
             infos.append([info[a] for a in e.possible_agents])
+            truths.append([e.privileged(a) for a in e.possible_agents])
             if not e.agents:
                 o, fresh = e.reset()
                 started[k] = [fresh[a] for a in e.possible_agents]
             obs.append(o)
-        log.append((np.array(rewards), infos, stack_obs(envs, obs), started))
+        log.append((np.array(rewards), infos, stack_obs(envs, obs), started, truths))
     return log
 
 
@@ -97,19 +99,20 @@ def same_obs(a, b):
     return a.keys() == b.keys() and all(np.array_equal(a[k], b[k]) for k in a)
 
 
-def check_step(want, got, reset_infos, copies, n):
-    rewards, infos, obs, started = want
+def check_step(want, got, venv, copies, n):
+    rewards, infos, obs, started, truths = want
     got_obs, got_rew, _, _, got_info = got
     assert np.array_equal(got_rew, rewards)
     assert same_obs(got_obs, obs)
     check_infos(infos, got_info, copies, n)
-    check_infos(started, reset_infos, copies, n)  # autoreset copies' fresh infos
+    check_infos(started, venv.reset_infos, copies, n)  # autoreset copies' fresh infos
+    check_infos(truths, venv.privileged, copies, n, extra=())
 
 
-def check_infos(infos, got_info, copies, n):
+def check_infos(infos, got_info, copies, n, extra=("done", "final_obs")):
     """Per-agent ParallelEnv infos [copy][agent] against BatchedSwarm's arrays: the same
     fields, values, dtypes and Python types."""
-    assert set(got_info) - {"done", "final_obs"} == set(infos[0][0])
+    assert set(got_info) - set(extra) == set(infos[0][0])
     for k in range(copies):
         for i in range(n):
             info = infos[k][i]
@@ -143,7 +146,7 @@ def test_batched_steps_are_the_parallel_envs_steps(tiny, table, extra):
         check_infos(want[0][1], venv.reset_infos, copies, n)
         for s, act in enumerate(actions):
             out = venv.step(act)
-            check_step(want[s + 1], out, venv.reset_infos, copies, n)
+            check_step(want[s + 1], out, venv, copies, n)
             assert out[4]["done"].tolist() == [(s + 1) % 3 == 0] * copies
         if outcomes is None:
             assert venv.lookups == 0 and venv.live_steps == steps

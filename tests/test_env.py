@@ -137,14 +137,14 @@ def test_spaces_and_infos(make):
     assert env.observation_space("drone_3").contains(o)
     assert o["image"].shape == (128, 128, 3) and o["peer_keys"].shape == (5, 32)
     assert env.peer_order("drone_3") == [0, 1, 2, 4, 5]
-    assert sum(i["degraded"] for i in infos.values()) == 1
+    assert sum(env.privileged(a)["degraded"] for a in infos) == 1
     _, rew, term, trunc, info = env.step({a: np.zeros(5, int) for a in env.agents})
     for a in env.possible_agents:
         i = info[a]
         assert i["miou"] == i["miou_local"] and rew[a] == 0.0  # asked nobody: no gain
         assert i["feature_bytes_received"] == 0 and not i["granted"].any()
-    deg = next(a for a in env.possible_agents if info[a]["degraded"])
-    assert info[deg]["peer_coverage"].shape == (5,)
+    deg = next(a for a in env.possible_agents if env.privileged(a)["degraded"])
+    assert env.privileged(deg)["peer_coverage"].shape == (5,)
     assert env.state().shape == env.state_space.shape
 
 
@@ -160,26 +160,38 @@ def _structure(info: dict) -> dict:
 ])
 def test_infos_have_one_structure(make, config):
     """The same keys, types, dtypes and shapes at reset and at every step of several
-    episodes (drops and budgets included), as INFO_FIELDS names them."""
-    from main_env.env.infos import INFO_FIELDS
+    episodes (drops and budgets included), as INFO_FIELDS names them; the same for the
+    privileged record (PRIVILEGED_FIELDS)."""
+    from main_env.env.infos import INFO_FIELDS, PRIVILEGED_FIELDS
 
     env = make(**config)
     n = env.n
-    want = {}
-    for name, (dtype, kind, _) in INFO_FIELDS.items():
-        want[name] = ((np.ndarray, np.dtype(dtype), (n - 1,)) if kind == "peers" else
-                      ({np.float64: float, np.int64: int, np.bool_: bool}[dtype], None, ()))
+
+    def spec(fields):
+        return {name: ((np.ndarray, np.dtype(dtype), (n - 1,)) if kind == "peers" else
+                       ({np.float64: float, np.int64: int, np.bool_: bool}[dtype], None, ()))
+                for name, (dtype, kind, _) in fields.items()}
+
+    want, want_truth = spec(INFO_FIELDS), spec(PRIVILEGED_FIELDS)
     seen = drops = 0
-    for entry in rollout(env, seed=5, episodes=3):
-        infos = entry[2] if entry[0] == "reset" else entry[4]
-        assert set(infos) == set(env.possible_agents)
-        for info in infos.values():
-            assert _structure(info) == want
-            seen += 1
-            drops += int((info["granted"] & ~info["delivered"]).sum())
-        if entry[0] == "reset":
-            assert all(np.isnan(i["miou"]) and i["t"] == -1 and not i["requested"].any()
-                       for i in infos.values())
+    rng = np.random.default_rng(0)
+    for e in range(3):
+        _, infos = env.reset(seed=5 if e == 0 else None)
+        assert all(np.isnan(i["miou"]) and i["t"] == -1 and not i["requested"].any()
+                   for i in infos.values())
+        while True:
+            assert set(infos) == set(env.possible_agents)
+            for a, info in infos.items():
+                assert _structure(info) == want
+                assert _structure(env.privileged(a)) == want_truth
+                seen += 1
+                drops += int((info["granted"] & ~info["delivered"]).sum())
+            if not env.agents:
+                break
+            acts = ({a: int(rng.integers(0, n)) for a in env.agents}
+                    if env.config.single_request else
+                    {a: rng.integers(0, 2, n - 1) for a in env.agents})
+            infos = env.step(acts)[4]
     assert seen > 3 * n  # resets and steps of three episodes
     assert (drops > 0) == bool(config.get("drop_prob"))  # a drop: granted, not delivered
 

@@ -152,6 +152,24 @@ def test_trained_keys_drive_the_environment(tiny, trained):
     assert not np.allclose(obs[a]["own_key"], obs[other]["peer_keys"][0], atol=1e-3)
 
 
+def test_a_pickled_learned_key_env_keeps_its_key_model(tiny, trained):
+    """Pickling used to drop the key model: the copy fell back to pooled keys."""
+    import pickle
+
+    d, _, _ = trained
+    env = sp.parallel_env(data=tiny, split="test", key_source="learned",
+                          key_model=str(d / "keys"), **CFG)
+    env.reset(seed=0)
+    clone = pickle.loads(pickle.dumps(env))
+    assert clone.perception.key_net is not None
+    acts = {a: np.ones(env.n - 1, np.int64) for a in env.agents}
+    mine, theirs = env.step(acts)[0], clone.step(acts)[0]
+    for a in mine:
+        assert theirs[a]["peer_keys"].shape == (1, 16)
+        assert np.array_equal(mine[a]["peer_keys"], theirs[a]["peer_keys"])
+        assert np.array_equal(mine[a]["own_key"], theirs[a]["own_key"])
+
+
 def test_learned_key_tables_are_the_live_steps_and_stay_apart(tiny, tiny_root, trained,
                                                              tmp_path):
     d, _, _ = trained

@@ -10,7 +10,7 @@ import pytest
 
 from main_env import swarm_perception_v0 as sp
 from main_env.errors import CheckpointError, ConfigError
-from main_env.policies.base import policy_actions, reset_policy, to_env_action
+from main_env.policies.base import AgentView, policy_actions, reset_policy, to_env_action
 from main_env.policies.evaluate import evaluate_policies, run_episodes
 from main_env.policies.registry import make_policy
 
@@ -22,7 +22,7 @@ def cfg(tiny, model):
 
 def test_baselines_do_what_they_say(cfg):
     env = sp.parallel_env(**cfg)
-    res = {n: run_episodes(make_policy(n), env, episodes=1, seed=0)
+    res = {n: run_episodes(make_policy(n, env), env, episodes=1, seed=0)
            for n in ("nocomm", "allcomm", "random1", "oracle")}
     assert res["nocomm"]["links_per_agent_step"] == 0 and res["nocomm"]["gain_degraded"] == 0
     assert res["allcomm"]["links_per_agent_step"] == 2
@@ -38,7 +38,7 @@ def test_baselines_do_what_they_say(cfg):
 def test_best_subset_is_the_per_step_upper_bound(cfg):
     env = sp.parallel_env(**cfg, degraded_agents=1, lambda_bytes=0.5)
     obs, _ = env.reset(seed=1)
-    best = make_policy("bestsubset")
+    best = make_policy("bestsubset", env)
     reset_policy(best, env)
     chosen = policy_actions(best, obs)
     subsets = [(), (0,), (1,), (0, 1)]
@@ -358,7 +358,7 @@ def test_ppo_over_a_frozen_handshake_prior(cfg, tmp_path):
 def test_a_deployable_policy_sees_only_its_own_view(cfg):
     """What evaluation hands a deployable policy: an AgentView (no environment, no ground
     truth) and, per agent, its own link record; a privileged one gets the truth handle."""
-    from main_env.policies.base import OWN_INFO, AgentView, GroundTruth, Policy
+    from main_env.policies.base import OWN_INFO, GroundTruth, Policy
 
     seen = {"views": [], "infos": []}
 
@@ -388,9 +388,58 @@ def test_a_deployable_policy_sees_only_its_own_view(cfg):
     for infos in stepped:  # every later step: the last step's own records
         for info in infos.values():
             assert set(info) == set(OWN_INFO) and info["requested"].all()
-    oracle = make_policy("oracle")
+    oracle = make_policy("oracle", env)
     run_episodes(oracle, env, episodes=1, seed=0)
-    assert isinstance(oracle.env, GroundTruth)
+    assert type(oracle.env) is AgentView and isinstance(oracle.truth, GroundTruth)
+    assert not any(v is env for v in vars(oracle.truth).values())  # not the whole env
+
+
+def test_privileged_fields_stay_out_of_what_agents_and_adapters_see(cfg):
+    """The ground truth (true degraded drones, coverage, the oracle's peers) is in no
+    default infos (ParallelEnv, BatchedSwarm, SB3), no observation, and reaches a policy
+    only as a GroundTruth handle given to its constructor."""
+    from main_env.env.batched import BatchedSwarm
+    from main_env.env.infos import INFO_FIELDS, PRIVILEGED_FIELDS
+    from main_env.env.swarm_env import PrivilegedInfoWarning
+    from main_env.policies.base import GroundTruth, Oracle
+    from main_env.policies.sb3 import SwarmVecEnv
+
+    leaks = set(PRIVILEGED_FIELDS) | {"privileged"}
+    env = sp.parallel_env(**{**cfg, "max_cycles": 2})
+    obs, infos = env.reset(seed=0)
+    for _ in range(2):
+        assert all(set(i) == set(INFO_FIELDS) for i in infos.values())
+        assert all(not leaks & set(o) for o in obs.values())
+        truth = {a: env.privileged(a) for a in env.possible_agents}
+        assert all(set(r) == set(PRIVILEGED_FIELDS) for r in truth.values())
+        assert sum(r["degraded"] for r in truth.values()) == 1
+        obs, _, _, _, infos = env.step({a: np.ones(env.n - 1, int) for a in env.agents})
+    venv = BatchedSwarm(2, seed=0, **{**cfg, "max_cycles": 2})
+    venv.reset()
+    assert not leaks & set(venv.reset_infos)
+    info = venv.step(np.ones((2, env.n, env.n - 1), int))[4]
+    assert not leaks & set(info) and set(venv.privileged) == set(PRIVILEGED_FIELDS)
+    sb3 = SwarmVecEnv({**cfg, "max_cycles": 2}, copies=1)
+    flat = sb3.reset()
+    assert not leaks & set(flat) and not leaks & set(sb3.reset_infos[0])
+    sb3.step_async(np.ones((env.n, env.n - 1), int))
+    assert all(not leaks & set(i) for i in sb3.step_wait()[3])
+    # The one switch: a warning, then the same record in the infos.
+    with pytest.warns(PrivilegedInfoWarning, match="trains on the answer"):
+        loud = sp.parallel_env(**{**cfg, "max_cycles": 2, "privileged_infos": True})
+    _, infos = loud.reset(seed=0)
+    _, _, _, _, infos = loud.step({a: np.ones(loud.n - 1, int) for a in loud.agents})
+    for a, i in infos.items():
+        assert i["privileged"].keys() == loud.privileged(a).keys()
+        assert np.array_equal(i["privileged"]["peer_coverage"],
+                              loud.privileged(a)["peer_coverage"])
+    # Privileged policies are built with their environment's truth, or not at all.
+    with pytest.raises(ConfigError, match="not a deployable policy"):
+        make_policy("oracle")
+    with pytest.raises(ConfigError, match="needs a GroundTruth"):
+        Oracle(AgentView(env))
+    with pytest.raises(ConfigError, match="another environment's ground truth"):
+        reset_policy(Oracle(GroundTruth(env)), loud)
 
 
 def test_cluster_standard_error():

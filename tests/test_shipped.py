@@ -68,7 +68,7 @@ def test_shipped_main_beats_inpainting_with_the_oracles_peer(tiny):
     from main_env.policies.registry import make_policy
 
     env = swarm_perception_v0.parallel_env(data=tiny, split="test", degradation_pool=0)
-    r = run_episodes(make_policy("oracle"), env, episodes=8, seed=0)
+    r = run_episodes(make_policy("oracle", env), env, episodes=8, seed=0)
     assert r["agent_steps"] == 8 * 6 * 6
     assert r["gain_degraded"] > 0.5, r
 

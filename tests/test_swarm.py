@@ -238,17 +238,22 @@ def test_a_codec_message_is_its_frames_and_the_frames_are_checked():
         Codec("int8").decode(bad, tuple(f.shape))
 
 
-def test_with_curve_a_process_without_the_swarms_keys_is_refused():
+def test_with_curve_each_drone_speaks_with_its_own_key_and_others_are_refused():
+    """A key pair per drone and an allowlist of their public keys: a server admits each
+    drone under its own name (so it knows who asks), and refuses a process with no CURVE,
+    or with a key pair the allowlist does not name (another swarm's drone). The shared
+    client key it replaces proved membership of the swarm, not which drone spoke."""
     import zmq
 
     from main_env.deploy.swarm import (
         SwarmKeys,
+        peer_of,
         secure_client,
         secure_server,
         start_authenticator,
     )
 
-    keys = SwarmKeys.generate(2)
+    keys = SwarmKeys.generate(3)
     ctx = zmq.Context()
     auth = start_authenticator(ctx, keys)
     server = ctx.socket(zmq.ROUTER)
@@ -256,27 +261,31 @@ def test_with_curve_a_process_without_the_swarms_keys_is_refused():
     secure_server(server, keys, 0)
     port = server.bind_to_random_port("tcp://127.0.0.1")
 
-    def ask(configure) -> bool:
+    def ask(configure) -> str | None:
+        """Who the server saw ask (None: it was refused)."""
         s = ctx.socket(zmq.DEALER)
         s.setsockopt(zmq.LINGER, 0)
         configure(s)
         s.connect(f"tcp://127.0.0.1:{port}")
         s.send_multipart([b"1", b"key", b"0"])
-        got = False
+        who = None
         if server.poll(1500):
-            ident, *msg = server.recv_multipart()
-            assert msg == [b"1", b"key", b"0"]
-            server.send_multipart([ident, b"reply"])
-            got = s.poll(1500) and s.recv_multipart() == [b"reply"]
+            frames = server.recv_multipart(copy=False)
+            assert [f.bytes for f in frames[1:]] == [b"1", b"key", b"0"]
+            who = peer_of(frames[0])
+            server.send_multipart([frames[0].bytes, b"reply"])
+            assert s.poll(1500) and s.recv_multipart() == [b"reply"]
         s.close()
-        return bool(got)
+        return who
 
-    foreign = SwarmKeys.generate(2)
+    foreign = SwarmKeys.generate(3)
     try:
-        assert ask(lambda s: secure_client(s, keys, 0))  # the swarm's own client
-        assert not ask(lambda s: None)  # no CURVE at all
-        # CURVE with the server's public key but a client key of another swarm
-        assert not ask(lambda s: secure_client(s, SwarmKeys(keys.servers, foreign.client), 0))
+        assert ask(lambda s: secure_client(s, keys, 1, 0)) == "drone1"
+        assert ask(lambda s: secure_client(s, keys, 2, 0)) == "drone2"
+        assert ask(lambda s: None) is None  # no CURVE at all
+        # CURVE with the server's public key but a drone key the allowlist lacks
+        mixed = SwarmKeys((keys.drones[0], foreign.drones[1], keys.drones[2]))
+        assert ask(lambda s: secure_client(s, mixed, 1, 0)) is None
     finally:
         server.close()
         auth.stop()
@@ -291,3 +300,61 @@ def test_swarm_keys_are_made_once_per_folder_and_checked(tmp_path):
     assert SwarmKeys.in_folder(tmp_path, 3) == a
     with pytest.raises(ConfigError, match="keys for 3 drones; this swarm has 6"):
         SwarmKeys.in_folder(tmp_path, 6)
+    old = tmp_path / "old"  # the shared-client format is refused, not misread
+    old.mkdir()
+    (old / "swarm-keys.json").write_text('{"servers": [], "client": ["a", "b"]}')
+    with pytest.raises(ConfigError, match="a key pair per drone"):
+        SwarmKeys.in_folder(old, 3)
+    assert (old / "swarm-keys.json").read_text().startswith('{"servers"')  # kept
+
+
+def test_the_request_list_is_bounded_and_its_drops_counted():
+    """A request for a timestep gone from the outbox is dropped at once, and requests
+    for timesteps not yet published are held up to MAX_PENDING (the oldest dropped):
+    the server's list used to keep both forever."""
+    import threading
+    import time
+
+    import zmq
+
+    from main_env.deploy.swarm import MAX_PENDING, _Outbox, _serve, serve_stats
+
+    ctx = zmq.Context()
+    server = ctx.socket(zmq.ROUTER)
+    server.setsockopt(zmq.LINGER, 0)
+    server.bind("inproc://serve")
+    client = ctx.socket(zmq.DEALER)
+    client.setsockopt(zmq.LINGER, 0)
+    client.connect("inproc://serve")
+    outbox, stop, stats = _Outbox(), threading.Event(), serve_stats()
+    for t in range(10):  # published 0..9: 0..4 evicted since
+        outbox.put(t, {"key": [b"k%d" % t], "features": [b"f"]})
+    thread = threading.Thread(target=_serve, args=(server, outbox, stop, stats), daemon=True)
+    thread.start()
+    try:
+        client.send_multipart([b"1", b"key", b"2"])  # gone
+        client.send_multipart([b"2", b"key", b"9"])  # answered
+        assert client.poll(2000) and client.recv_multipart() == [b"2", b"k9"]
+        for r in range(MAX_PENDING + 44):  # not published yet
+            client.send_multipart([b"%d" % (r + 3), b"key", b"50"])
+        deadline = time.monotonic() + 5
+        while time.monotonic() < deadline:
+            with stats["lock"]:
+                if stats["dropped_requests"] + stats["pending"] == MAX_PENDING + 44:
+                    break
+            time.sleep(0.02)
+        with stats["lock"]:
+            assert stats["stale_requests"] == 1 and stats["answered"] == 1
+            assert stats["pending"] == MAX_PENDING and stats["dropped_requests"] == 44
+        outbox.put(50, {"key": [b"late"], "features": [b"f"]})  # the held ones answered
+        got = 0
+        while client.poll(2000) and got < MAX_PENDING:
+            assert client.recv_multipart()[1] == b"late"
+            got += 1
+        assert got == MAX_PENDING
+    finally:
+        stop.set()
+        thread.join()
+        client.close()
+        server.close()
+        ctx.term()

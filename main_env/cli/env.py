@@ -29,12 +29,13 @@ def _cmd_env_render(args: argparse.Namespace) -> int:
     if args.step is not None and out.suffix.lower() != ".png":
         raise ConfigError("--step: the step of a .png mosaic (give --out FILE.png)")
     from main_env.policies.base import policy_actions, reset_policy, to_env_action
-    from main_env.policies.registry import make_policy
+    from main_env.policies.registry import check_policy, make_policy
 
-    policy = make_policy(args.policy)
+    check_policy(args.policy)  # an unknown name fails before the environment opens
     extra = {k: getattr(args, k) for k in REGISTRATION_KEYS if getattr(args, k) is not None}
     env = _env_from_args(args, split=args.split, render_mode="rgb_array",
                          max_cycles=args.max_cycles, **extra)
+    policy = make_policy(args.policy, env)
     env.render_caption = args.policy + (
         f", alignment {env.config.alignment} (pose noise "
         f"{env.config.sensor_noise().position_m:g} m / "

@@ -69,10 +69,10 @@ def _cmd_policy_train(args: argparse.Namespace) -> int:
 
 def _cmd_policy_eval(args: argparse.Namespace) -> int:
     from main_env.policies.evaluate import evaluate_policies, markdown
-    from main_env.policies.registry import make_policy
+    from main_env.policies.registry import check_policy
 
     for name in args.policies.split(","):  # an unknown name fails before any other work
-        make_policy(name)
+        check_policy(name)
     budgets = [None if b in ("none", "inf") else float(b) for b in args.budgets.split(",")]
     n_seeds = args.seeds if args.seeds is not None else (64 if args.outcomes else 3)
     seeds = tuple(range(args.seed, args.seed + n_seeds))

@@ -77,19 +77,20 @@ class SwarmConfig:
 # ---------------------------------------------------------------------- link security
 @dataclass(frozen=True)
 class SwarmKeys:
-    """The CURVE keys of one swarm: a (public, secret) pair per drone's server socket and
-    one client pair every drone's requests use (z85 text). A drone's server answers only
-    clients presenting the swarm's client key, and every frame is encrypted, so a process
-    without these keys can neither inject nor read features."""
+    """The CURVE keys of one swarm: one (public, secret) pair per drone (z85 text), which
+    its server binds with and its requests present. The allowlist is every drone's public
+    key, each naming its drone: a server admits only those, and knows from the key which
+    drone is asking (the ZAP user id ``drone{i}``); every frame is encrypted. A process
+    without one of these secret keys can neither inject nor read features, and one drone
+    cannot speak as another."""
 
-    servers: tuple[tuple[bytes, bytes], ...]
-    client: tuple[bytes, bytes]
+    drones: tuple[tuple[bytes, bytes], ...]
 
     @classmethod
     def generate(cls, n: int) -> SwarmKeys:
         import zmq
 
-        return cls(tuple(zmq.curve_keypair() for _ in range(n)), zmq.curve_keypair())
+        return cls(tuple(zmq.curve_keypair() for _ in range(n)))
 
     @classmethod
     def in_folder(cls, folder: str | os.PathLike, n: int) -> SwarmKeys:
@@ -100,48 +101,75 @@ class SwarmKeys:
             path.parent.mkdir(parents=True, exist_ok=True)
             fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
             with os.fdopen(fd, "w") as f:
-                json.dump({"servers": [[p.decode(), s.decode()] for p, s in keys.servers],
-                           "client": [k.decode() for k in keys.client]}, f)
+                json.dump({"drones": [[p.decode(), s.decode()] for p, s in keys.drones]}, f)
             return keys
         doc = json.loads(path.read_text())
-        keys = cls(tuple((p.encode(), s.encode()) for p, s in doc["servers"]),
-                   tuple(k.encode() for k in doc["client"]))
-        if len(keys.servers) != n:
-            raise ConfigError(f"{path} holds keys for {len(keys.servers)} drones; this swarm "
+        if "drones" not in doc:
+            raise ConfigError(f"{path} holds the old shared client key (one key for every "
+                              f"drone, which proves membership, not identity); expected a "
+                              f"key pair per drone: give a new folder to --keys")
+        keys = cls(tuple((p.encode(), s.encode()) for p, s in doc["drones"]))
+        if len(keys.drones) != n:
+            raise ConfigError(f"{path} holds keys for {len(keys.drones)} drones; this swarm "
                               f"has {n} (make a new folder)")
         return keys
 
+    def allowlist(self) -> dict[bytes, str]:
+        """Each drone's public key (z85) -> its name, ``drone{i}``."""
+        return {pub: f"drone{i}" for i, (pub, _) in enumerate(self.drones)}
+
 
 def secure_server(sock, keys: SwarmKeys, index: int) -> None:
-    """Make drone ``index``'s ROUTER a CURVE server (before it binds)."""
-    sock.curve_publickey, sock.curve_secretkey = keys.servers[index]
+    """Make drone ``index``'s ROUTER a CURVE server with its own key (before it binds)."""
+    sock.curve_publickey, sock.curve_secretkey = keys.drones[index]
     sock.curve_server = True
 
 
-def secure_client(sock, keys: SwarmKeys, peer: int) -> None:
-    """Make a DEALER a CURVE client of drone ``peer``'s server (before it connects)."""
-    sock.curve_publickey, sock.curve_secretkey = keys.client
-    sock.curve_serverkey = keys.servers[peer][0]
+def secure_client(sock, keys: SwarmKeys, me: int, peer: int) -> None:
+    """Make drone ``me``'s DEALER a CURVE client of drone ``peer``'s server, presenting
+    ``me``'s own key (before it connects)."""
+    sock.curve_publickey, sock.curve_secretkey = keys.drones[me]
+    sock.curve_serverkey = keys.drones[peer][0]
 
 
-class _SwarmClients:
-    """ZAP credentials: only the swarm's client key is let in."""
+class _SwarmDrones:
+    """ZAP credentials: only the allowlist's keys are let in."""
 
     def __init__(self, keys: SwarmKeys) -> None:
-        self.allowed = keys.client[0]
+        self.allowed = keys.allowlist()
 
     def callback(self, domain: str, key: bytes) -> bool:
-        return key == self.allowed
+        return key in self.allowed
 
 
 def start_authenticator(ctx, keys: SwarmKeys):
-    """A ZAP handler on ``ctx`` refusing every CURVE client but the swarm's; stop() it."""
+    """A ZAP handler on ``ctx`` admitting only the swarm's drones' keys, each under its
+    drone's name as the connection's user id (``peer_of``); stop() it."""
     from zmq.auth.thread import ThreadAuthenticator
+    from zmq.utils import z85
 
-    auth = ThreadAuthenticator(ctx)
+    names = keys.allowlist()
+
+    class _Named(ThreadAuthenticator):
+        def curve_user_id(self, client_public_key: bytes) -> str:
+            return names[z85.encode(client_public_key)]
+
+    auth = _Named(ctx)
     auth.start()
-    auth.configure_curve_callback(domain="*", credentials_provider=_SwarmClients(keys))
+    auth.configure_curve_callback(domain="*", credentials_provider=_SwarmDrones(keys))
     return auth
+
+
+def peer_of(frame) -> str | None:
+    """The authenticated drone (``drone{i}``) a received ZeroMQ frame came from, or None
+    on a link without CURVE."""
+    import zmq
+
+    try:
+        user = frame.get("User-Id")
+    except zmq.ZMQError:  # no ZAP on this link: no such property
+        return None
+    return user or None
 
 
 # ---------------------------------------------------------------------- wire format
@@ -253,22 +281,35 @@ def decode_needed(frames: list[bytes], codec: str, shape: tuple, code_shapes: li
 
 
 # ---------------------------------------------------------------------- one drone
+#: Timesteps a drone keeps published for late askers, and the most requests its server
+#: holds for timesteps it has not published yet (beyond it the oldest are dropped, counted).
+KEEP_STEPS = 4
+MAX_PENDING = 256
+
+
 class _Outbox:
     """What a drone has published per timestep, for its server thread to answer from."""
 
     def __init__(self) -> None:
         self.items: dict[int, dict] = {}
+        self.latest = -1  # the last timestep published
         self.lock = threading.Lock()
 
     def put(self, t: int, item: dict) -> None:
         with self.lock:
             self.items[t] = item
-            for old in [s for s in self.items if s < t - 4]:  # late askers: a few steps
+            self.latest = max(self.latest, t)
+            for old in [s for s in self.items if s < t - KEEP_STEPS]:  # late askers
                 del self.items[old]
 
     def get(self, t: int) -> dict | None:
         with self.lock:
             return self.items.get(t)
+
+    def gone(self, t: int) -> bool:
+        """Whether timestep ``t`` was published and evicted (or skipped): never answerable."""
+        with self.lock:
+            return t not in self.items and t <= self.latest
 
 
 def parse_request(msg: list[bytes]) -> tuple[bytes, bytes, bytes, int, bytes] | None:
@@ -287,17 +328,31 @@ def parse_request(msg: list[bytes]) -> tuple[bytes, bytes, bytes, int, bytes] | 
     return msg[0], msg[1], msg[2], int(t), msg[4] if len(msg) == 5 else b""
 
 
+def serve_stats() -> dict:
+    """A server thread's counters (guarded by their "lock")."""
+    return {"lock": threading.Lock(), "bytes_sent": 0, "answered": 0,
+            "malformed_requests": 0, "stale_requests": 0, "dropped_requests": 0,
+            "pending": 0, "asked_by": {}}
+
+
 def _serve(sock, outbox: _Outbox, stop: threading.Event, stats: dict) -> None:
-    """Answer [request id, kind, t] with what the outbox holds for t (waits for it)."""
+    """Answer [request id, kind, t] with what the outbox holds for t (waits for it, up to
+    ``MAX_PENDING`` requests; one for a timestep already gone is dropped at once). Drops
+    are counted in ``stats``: ``stale_requests`` and ``dropped_requests``."""
     import zmq
     pending: list = []
     while not stop.is_set():
         if sock.poll(10, zmq.POLLIN):
             while True:
                 try:
-                    pending.append(sock.recv_multipart(zmq.NOBLOCK))
+                    frames = sock.recv_multipart(zmq.NOBLOCK, copy=False)
                 except zmq.Again:
                     break
+                who = peer_of(frames[0])  # the authenticated drone (CURVE), or None
+                if who is not None:
+                    with stats["lock"]:
+                        stats["asked_by"][who] = stats["asked_by"].get(who, 0) + 1
+                pending.append([f.bytes for f in frames])
         keep = []
         for msg in pending:
             request = parse_request(msg)
@@ -308,7 +363,11 @@ def _serve(sock, outbox: _Outbox, stop: threading.Event, stats: dict) -> None:
             ident, rid, kind, t, payload = request
             item = outbox.get(t)
             if item is None:
-                keep.append(msg)
+                if outbox.gone(t):  # evicted or never published: it cannot be answered
+                    with stats["lock"]:
+                        stats["stale_requests"] += 1
+                else:
+                    keep.append(msg)
                 continue
             if kind == b"cells":
                 if "cells" not in item:  # this swarm sends whole maps: not answered
@@ -325,7 +384,13 @@ def _serve(sock, outbox: _Outbox, stop: threading.Event, stats: dict) -> None:
             with stats["lock"]:
                 stats["bytes_sent"] += sum(len(f) for f in frames)
                 stats["answered"] += 1
+        if len(keep) > MAX_PENDING:  # a peer far ahead, or flooding: the oldest go
+            with stats["lock"]:
+                stats["dropped_requests"] += len(keep) - MAX_PENDING
+            keep = keep[-MAX_PENDING:]
         pending = keep
+        with stats["lock"]:
+            stats["pending"] = len(pending)
 
 
 def _drone(index: int, cfg: SwarmConfig, ports_in, port_out, out_dir: str,
@@ -368,10 +433,7 @@ def _drone(index: int, cfg: SwarmConfig, ports_in, port_out, out_dir: str,
     agent = env.possible_agents[index]
     model = env.perception.model
     grid = env.config.key_grid
-    policy = make_policy(cfg.policy, env)
-    if policy.privileged:
-        raise ConfigError(f"policy {cfg.policy!r} reads ground truth; a deployed drone "
-                          f"can only run a deployable policy")
+    policy = make_policy(cfg.policy)  # no environment: a privileged policy is refused
     reset_policy(policy, env, seed=cfg.seed)  # an AgentView: nothing privileged
     peers = env.peer_order(agent)
     clients = {}
@@ -379,12 +441,11 @@ def _drone(index: int, cfg: SwarmConfig, ports_in, port_out, out_dir: str,
         s = ctx.socket(zmq.DEALER)
         s.setsockopt(zmq.LINGER, 0)
         if keys is not None:
-            secure_client(s, keys, b)
+            secure_client(s, keys, index, b)
         s.connect(f"tcp://{cfg.host}:{ports[b]}")
         clients[b] = s
     outbox, stop = _Outbox(), threading.Event()
-    stats = {"lock": threading.Lock(), "bytes_sent": 0, "answered": 0,
-             "malformed_requests": 0}
+    stats = serve_stats()
     thread = threading.Thread(target=_serve, args=(server, outbox, stop, stats), daemon=True)
     thread.start()
     rid = 0
@@ -562,10 +623,11 @@ def _drone(index: int, cfg: SwarmConfig, ports_in, port_out, out_dir: str,
     out = Path(out_dir)
     np.save(out / f"drone{index}.npy", np.stack(preds))
     with stats["lock"]:
-        sent, bad_requests = stats["bytes_sent"], stats["malformed_requests"]
+        counts = {k: v for k, v in stats.items() if k != "lock"}
+        counts["asked_by"] = dict(stats["asked_by"])
     (out / f"drone{index}.json").write_text(json.dumps(
         {"drone": index, "degraded": index in world.degraded, "steps": log,
-         "bytes_sent": sent, "malformed_requests": bad_requests,
+         **counts,
          "episode": world.episode.name, "t0": int(t0)}))
     for s in clients.values():
         s.close()
@@ -584,10 +646,7 @@ def run_swarm(cfg: SwarmConfig, out: str | os.PathLike, drones: int | None = Non
 
     probe = swarm_perception_v0.parallel_env(**cfg.env_config())
     n = probe.n
-    if make_policy(cfg.policy, probe).privileged:  # unknown names: ConfigError there
-        raise ConfigError(f"policy {cfg.policy!r} reads ground truth (a bound, not a "
-                          f"deployable policy); expected nocomm, allcomm, randomK, "
-                          f"handshake:DIR or ppo:DIR")
+    make_policy(cfg.policy)  # unknown names and privileged ones (no env): ConfigError
     probe.close()
     if drones is not None and drones != n:
         raise ConfigError(f"--drones {drones}: the dataset records {n} drones; expected "

@@ -19,7 +19,9 @@ new episode's first observation and ``info["final_obs"]`` holds the last one of 
 copy (rows of copies that did not end are the current observation). ``info`` is a dict
 of arrays (copies, N, ...) with the ParallelEnv infos' fields, dtypes and peer order
 (``env/infos.py``) plus ``done`` bool (copies,); ``reset_infos`` holds the same fields
-as each copy's latest reset gave them (nothing measured yet).
+as each copy's latest reset gave them (nothing measured yet). What only the simulator
+knows of the last step (the true degraded drones, coverage, the oracle's peers) is
+``venv.privileged``, and in ``info["privileged"]`` only with ``privileged_infos=True``.
 """
 
 from __future__ import annotations
@@ -28,7 +30,12 @@ import numpy as np
 
 from main_env.env.comm import account, apply_key_codec, drop, grant
 from main_env.env.config import compute_reward
-from main_env.env.infos import batched_infos, reset_info_arrays, step_info_arrays
+from main_env.env.infos import (
+    PRIVILEGED_FIELDS,
+    batched_infos,
+    reset_info_arrays,
+    step_info_arrays,
+)
 from main_env.errors import ActionError, ConfigError
 
 
@@ -64,6 +71,9 @@ class BatchedSwarm:
         self.live_steps = 0  # steps that ran MAIN (no table, or one it could not answer)
         self._obs: dict | None = None
         self.reset_infos: dict[str, np.ndarray] = {}  # filled by reset()
+        # what only the simulator knows of the last step (or reset), arrays (copies, N,
+        # ...): env/infos.py's PRIVILEGED_FIELDS; for evaluation, never for a policy
+        self.privileged: dict[str, np.ndarray] = {}
 
     # ------------------------------------------------------------------ episodes
     def reset(self, seed: int | None = None, seeds: list | None = None,
@@ -80,8 +90,8 @@ class BatchedSwarm:
         for k, e in enumerate(self.envs):
             e.reset(seed=seeds[k], options=None if options is None else options[k])
         # the infos at reset, with the fields and shapes of every step's (env/infos.py)
-        self.reset_infos = batched_infos(reset_info_arrays(
-            np.stack([e.degraded_mask() for e in self.envs])))
+        fresh = reset_info_arrays(np.stack([e.degraded_mask() for e in self.envs]))
+        self.reset_infos = self._split(fresh)
         self._obs = self._observe()
         return self._obs
 
@@ -152,8 +162,11 @@ class BatchedSwarm:
         for k in np.flatnonzero(done):
             self.envs[k].reset()  # no seed: the copy's own stream goes on
             fresh = reset_info_arrays(self.envs[k].degraded_mask())
-            for name, v in fresh.items():
+            for name, v in batched_infos(fresh).items():
                 self.reset_infos[name][k] = v
+            if self.config.privileged_infos:
+                for name, v in batched_infos(fresh, PRIVILEGED_FIELDS).items():
+                    self.reset_infos["privileged"][name][k] = v
         obs = self._observe() if done.any() else final
         infos["done"] = done
         infos["final_obs"] = final
@@ -268,10 +281,19 @@ class BatchedSwarm:
         if cfg.team_reward:
             reward = np.repeat(reward.mean(1, keepdims=True), n, 1)
         degraded = np.stack([e.degraded_mask() for e in self.envs])
-        infos = batched_infos(step_info_arrays(fused, local, nbytes, req, granted, delivered,
-                                               degraded, coverage,
-                                               [e.world.t for e in self.envs]))
+        infos = self._split(step_info_arrays(fused, local, nbytes, req, granted, delivered,
+                                             degraded, coverage,
+                                             [e.world.t for e in self.envs]))
         return reward, infos
+
+    def _split(self, arrays: dict) -> dict:
+        """The agents' infos of ``arrays``; the privileged fields kept as
+        ``self.privileged`` (and, with ``privileged_infos``, in ``infos["privileged"]``)."""
+        self.privileged = batched_infos(arrays, PRIVILEGED_FIELDS)
+        infos = batched_infos(arrays)
+        if self.config.privileged_infos:
+            infos["privileged"] = self.privileged
+        return infos
 
     # ------------------------------------------------------------------ extras
     def close(self) -> None:

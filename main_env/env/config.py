@@ -75,6 +75,9 @@ class EnvConfig:
     outcomes: str | os.PathLike | None = None  # an outcome table (`env precompute --outcomes`)
     # a step the table cannot answer: False warns once and runs live MAIN, True raises
     strict_outcomes: bool = False
+    # ground truth copied into every agent's infos["privileged"], for analysis only: a
+    # policy that reads it learns the answer (docs/environment.md, "What a drone knows")
+    privileged_infos: bool = False
     render_mode: str | None = None
     # The registered swarm: how peers are aligned, and the drones' sensor errors.
     alignment: str = "learned"  # learned (the paper's MAIN), pose or pose+learned
@@ -135,9 +138,10 @@ def check(cfg: EnvConfig) -> None:
     if cfg.cache_mb <= 0:
         raise ConfigError(f"cache_mb must be positive, got {cfg.cache_mb}")
     cfg.degradation_config()  # raises on an unknown kind or a bad size range
-    if not isinstance(cfg.strict_outcomes, (bool, np.bool_)):
-        raise ConfigError(f"strict_outcomes must be True or False, got "
-                          f"{cfg.strict_outcomes!r}")
+    for flag in ("strict_outcomes", "privileged_infos"):
+        if not isinstance(getattr(cfg, flag), (bool, np.bool_)):
+            raise ConfigError(f"{flag} must be True or False, got "
+                              f"{getattr(cfg, flag)!r}")
     if cfg.strict_outcomes and cfg.outcomes is None:
         raise ConfigError("strict_outcomes=True makes an outcome table's misses errors; "
                           "give outcomes=TABLE too")

@@ -1,12 +1,18 @@
 """The agents' infos: one structure at reset and at every step, built in one place for
-the ParallelEnv and ``BatchedSwarm``.
+the ParallelEnv and ``BatchedSwarm``, and the privileged record kept apart from them.
 
-Every agent's infos hold the keys of ``INFO_FIELDS``, each always of the same type and
-shape: scalars as Python ``float``/``int``/``bool``, per-peer entries as numpy arrays of
-length N-1 in the agent's peer order (``env.peer_order(agent)``: the other drones,
-ascending). At reset nothing has happened yet: the mIoU figures and the coverage are NaN,
-the byte counts 0, the link records all False and ``t`` is -1. ``BatchedSwarm`` gives the
-same fields as arrays with leading axes (copies, N).
+Every agent's infos hold the keys of ``INFO_FIELDS``: what that drone knows of its own
+step (its mIoU figures, bytes and links), each always of the same type and shape: scalars
+as Python ``float``/``int``/``bool``, per-peer entries as numpy arrays of length N-1 in
+the agent's peer order (``env.peer_order(agent)``: the other drones, ascending). At reset
+nothing has happened yet: the mIoU figures are NaN, the byte counts 0, the link records
+all False and ``t`` is -1. ``BatchedSwarm`` gives the same fields as arrays with leading
+axes (copies, N).
+
+``PRIVILEGED_FIELDS`` are what only the simulator knows (the true degraded drones, the
+ground-truth coverage and the oracle's answer, the whole link's bytes): never in an
+agent's infos by default, they come from ``env.privileged(agent)``, or with the env's
+``privileged_infos=True`` also as ``infos[agent]["privileged"]``.
 """
 
 from __future__ import annotations
@@ -32,13 +38,19 @@ INFO_FIELDS = {
     "requested": (np.bool_, "peers", "the peers the agent asked"),
     "granted": (np.bool_, "peers", "the requests the link admitted (budgets)"),
     "delivered": (np.bool_, "peers", "the granted messages that arrived (drops)"),
-    "degraded": (np.bool_, "scalar", "whether its camera is degraded this episode"),
-    "peer_coverage": (np.float32, "peers",
-                      "share of its cells each peer's frame covers (ground truth)"),
-    "oracle_peers": (np.bool_, "peers", "the peers of largest positive coverage"),
-    "step_bytes_total": (np.int64, "scalar", "every byte on the link this step"),
     "t": (np.int64, "scalar", "the frame index of the step described; -1 at reset"),
 }
+
+#: What only the simulator knows, per agent (same conventions; NaN/False/0 at reset).
+PRIVILEGED_FIELDS = {
+    "degraded": (np.bool_, "scalar", "whether its camera is truly degraded this episode"),
+    "peer_coverage": (np.float32, "peers",
+                      "share of its degraded cells each peer's frame covers (ground "
+                      "truth; 0 for a clean agent)"),
+    "oracle_peers": (np.bool_, "peers", "the peers of largest positive coverage"),
+    "step_bytes_total": (np.int64, "scalar", "every byte on the whole link this step"),
+}
+ALL_FIELDS = {**INFO_FIELDS, **PRIVILEGED_FIELDS}
 
 _PYTHON = {np.float64: float, np.int64: int, np.bool_: bool}
 
@@ -46,7 +58,7 @@ _PYTHON = {np.float64: float, np.int64: int, np.bool_: bool}
 def step_info_arrays(fused: np.ndarray, local: np.ndarray, nbytes, req: np.ndarray,
                      granted: np.ndarray, delivered: np.ndarray, degraded: np.ndarray,
                      coverage: np.ndarray, t) -> dict[str, np.ndarray]:
-    """Every field of ``INFO_FIELDS`` as arrays of leading shape ``(..., N)`` (``...``:
+    """Every field of ``ALL_FIELDS`` as arrays of leading shape ``(..., N)`` (``...``:
     independent swarms, none for one): ``fused``/``local`` (..., N, 2) frame and region
     mIoU, ``nbytes`` the step's ``StepBytes``, ``req``/``granted``/``delivered`` bool
     (..., N, N) (row: receiver), ``degraded`` bool (..., N), ``coverage`` (..., N, N-1)
@@ -79,11 +91,11 @@ def step_info_arrays(fused: np.ndarray, local: np.ndarray, nbytes, req: np.ndarr
 
 
 def reset_info_arrays(degraded: np.ndarray) -> dict[str, np.ndarray]:
-    """The fields at reset, for ``degraded`` bool (..., N): nothing measured yet."""
+    """Every field at reset, for ``degraded`` bool (..., N): nothing measured yet."""
     degraded = np.asarray(degraded, bool)
     n = degraded.shape[-1]
     out = {}
-    for name, (dtype, kind, _) in INFO_FIELDS.items():
+    for name, (dtype, kind, _) in ALL_FIELDS.items():
         shape = degraded.shape + ((n - 1,) if kind == "peers" else ())
         fill = {np.float64: np.nan, np.float32: np.nan, np.int64: 0, np.bool_: False}[dtype]
         out[name] = np.full(shape, fill, dtype)
@@ -92,13 +104,14 @@ def reset_info_arrays(degraded: np.ndarray) -> dict[str, np.ndarray]:
     return out
 
 
-def agent_infos(arrays: dict[str, np.ndarray], agents: list[str]) -> dict[str, dict]:
-    """One swarm's arrays (leading axis N) -> each agent's infos dict, with the types
-    ``INFO_FIELDS`` names (Python scalars, numpy arrays of the field's dtype)."""
+def agent_infos(arrays: dict[str, np.ndarray], agents: list[str],
+                fields: dict = INFO_FIELDS) -> dict[str, dict]:
+    """One swarm's arrays (leading axis N) -> each agent's dict of ``fields``, with the
+    types they name (Python scalars, numpy arrays of the field's dtype)."""
     out = {}
     for i, a in enumerate(agents):
         info = {}
-        for name, (dtype, kind, _) in INFO_FIELDS.items():
+        for name, (dtype, kind, _) in fields.items():
             v = arrays[name][i]
             info[name] = (_PYTHON[dtype](v) if kind == "scalar"
                           else np.array(v, dtype=dtype))
@@ -106,8 +119,10 @@ def agent_infos(arrays: dict[str, np.ndarray], agents: list[str]) -> dict[str, d
     return out
 
 
-def batched_infos(arrays: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-    """The arrays (copies, N, ...) with each field's dtype, as ``BatchedSwarm`` gives
-    them."""
+def batched_infos(arrays: dict[str, np.ndarray],
+                  fields: dict = INFO_FIELDS) -> dict[str, np.ndarray]:
+    """The arrays (copies, N, ...) of ``fields`` with each one's dtype, as
+    ``BatchedSwarm`` gives them."""
     return {name: np.asarray(arrays[name], dtype) for name, (dtype, _, _)
-            in INFO_FIELDS.items()}
+            in fields.items()}
+

@@ -61,6 +61,7 @@ cache_mb            256.0         bound (MiB) on every cached MAIN result and fr
 precomputed         None          an alignment store (``main-env env precompute``)
 outcomes            None          an outcome table (``env precompute --outcomes``)
 strict_outcomes     False         a step the table cannot answer: True raises, False warns
+privileged_infos    False         ground truth in infos["privileged"] (analysis only)
 render_mode         None          'rgb_array' for ``render()``
 alignment           'learned'     learned (MAIN's, the paper's), pose or pose+learned
 pose_noise          None          (metres, degrees) pose error; None: (0.2, 0.2) if registered
@@ -76,6 +77,7 @@ observe_poses       False         registered: own_pose and peer_poses in the obs
 from __future__ import annotations
 
 import copy
+import warnings
 from typing import Any
 
 import gymnasium
@@ -112,14 +114,23 @@ from main_env.env.config import (
     open_data,
     open_model,
 )
-from main_env.env.infos import agent_infos, reset_info_arrays, step_info_arrays
+from main_env.env.infos import (
+    PRIVILEGED_FIELDS,
+    agent_infos,
+    reset_info_arrays,
+    step_info_arrays,
+)
 from main_env.env.mosaic import LastStep
 from main_env.env.perception import Job, Message, PerceptionService
 from main_env.env.world import World
 from main_env.errors import ActionError, ConfigError
 from main_env.models.registration import DEPTH_FACTOR
 
-__all__ = ["SwarmPerceptionEnv", "EnvConfig", "config_keys"]
+__all__ = ["SwarmPerceptionEnv", "EnvConfig", "PrivilegedInfoWarning", "config_keys"]
+
+
+class PrivilegedInfoWarning(UserWarning):
+    """An environment was made with ``privileged_infos=True``: ground truth in infos."""
 
 
 class SwarmPerceptionEnv(ParallelEnv):
@@ -130,6 +141,12 @@ class SwarmPerceptionEnv(ParallelEnv):
         super().__init__()
         self.config = cfg = build_config(EnvConfig, kwargs)
         check(cfg)
+        if cfg.privileged_infos:
+            warnings.warn("privileged_infos=True puts ground truth (the true degraded "
+                          "drones, the peers' coverage, the oracle's answer) into every "
+                          "agent's infos['privileged']: for analysis only; a policy or "
+                          "wrapper that reads it trains on the answer",
+                          PrivilegedInfoWarning, stacklevel=2)
         self.dataset = open_data(cfg.data)
         self.model = open_model(cfg.model)
         self.perception = self._perception()
@@ -205,6 +222,7 @@ class SwarmPerceptionEnv(ParallelEnv):
         self.state_space = gymnasium.spaces.Box(0, 255, (self.n, self.h, self.w, 4), np.uint8)
         self.np_random, self._seed = seeding.np_random(None)
         self.last_step: LastStep | None = None  # what render() draws
+        self._privileged: dict[str, dict] = {}  # the last step's, for privileged()
         self.store = None
         if cfg.precomputed is not None:
             from main_env.env.precompute import AlignmentStore
@@ -268,7 +286,28 @@ class SwarmPerceptionEnv(ParallelEnv):
         self.agents = list(self.possible_agents)
         self.last_step = None
         obs = self._observe()
-        return obs, agent_infos(reset_info_arrays(self.degraded_mask()), self.agents)
+        return obs, self._infos(reset_info_arrays(self.degraded_mask()))
+
+    def _infos(self, arrays: dict) -> dict:
+        """Each agent's infos from the fields' arrays (``env/infos.py``), the privileged
+        record kept for ``privileged()`` (and copied in with ``privileged_infos``)."""
+        infos = agent_infos(arrays, self.agents)
+        self._privileged = agent_infos(arrays, self.agents, PRIVILEGED_FIELDS)
+        if self.config.privileged_infos:
+            for a in self.agents:
+                infos[a]["privileged"] = self.privileged(a)
+        return infos
+
+    def privileged(self, agent: str) -> dict:
+        """What only the simulator knows of ``agent``'s last step (or reset):
+        ``PRIVILEGED_FIELDS`` (whether its camera is truly degraded, the ground-truth
+        peer coverage, the oracle's peers, the whole link's bytes). For analysis and
+        evaluation, never for a deployable policy; the agents' infos hold it only with
+        ``privileged_infos=True``."""
+        if agent not in self._privileged:
+            raise ConfigError(f"no privileged record for {agent!r}: call reset() first, "
+                              f"agents are {self.possible_agents}")
+        return copy.deepcopy(self._privileged[agent])
 
     def degraded_mask(self) -> np.ndarray:
         """bool (N,): which drones' cameras are degraded this episode."""
@@ -346,9 +385,8 @@ class SwarmPerceptionEnv(ParallelEnv):
         if cfg.team_reward:
             reward = np.full(n, reward.mean())
         coverage = self.coverage(t, t_send)
-        infos = agent_infos(step_info_arrays(scores[:n], scores[n:], nbytes, req, granted,
-                                             delivered, self.degraded_mask(), coverage, t),
-                            self.agents)
+        infos = self._infos(step_info_arrays(scores[:n], scores[n:], nbytes, req, granted,
+                                             delivered, self.degraded_mask(), coverage, t))
         rewards = {a: float(reward[i]) for i, a in enumerate(self.agents)}
         self.last_step = LastStep(t, jobs, delivered, miou_reg, miou_reg_local, received,
                                   nbytes.total)
@@ -508,13 +546,16 @@ class SwarmPerceptionEnv(ParallelEnv):
         # Caches are pure functions of their keys: a restored env recomputes them.
         state = self.__dict__.copy()
         state["perception"] = None
+        state["_key_net"] = self.perception.key_net  # the learned key model travels too
         state["world"] = copy.copy(self.world)
         state["world"].frames = None
         return state
 
     def __setstate__(self, state: dict) -> None:
+        key_net = state.pop("_key_net", None)
         self.__dict__.update(state)
         self.perception = self._perception()
         self.perception.store = self.store
+        self.perception.key_net = key_net
         self.world.fresh_cache()
 

@@ -5,14 +5,16 @@ Every policy emits request bits int64 (N-1,) in the environment's peer order
 environment (the first requested peer, 0 for nobody).
 
 The privileged boundary is enforced by what a policy is handed, not by a flag it keeps:
-``reset_policy`` gives a deployable policy an ``AgentView`` (the swarm's size, peer
-order, spaces and link sizes: what a drone knows before it flies) and ``policy_actions``
-gives it each agent's observation and that agent's own link record only (``OWN_INFO``:
+``reset_policy`` gives every policy an ``AgentView`` (the swarm's size, peer order,
+spaces and link sizes: what a drone knows before it flies) and ``policy_actions`` gives
+a policy each agent's observation and that agent's own link record only (``OWN_INFO``:
 what it asked, was granted and received, its bytes; never coverage, the oracle's peers
 or whether it is degraded). Privileged policies (Oracle, BestSubset: bounds, not
-deployable) get a ``GroundTruth`` handle instead, with the environment's coverage and
-subset rewards for the current step. Evaluation, the demo, ``env render`` and the swarm
-runtime all call through these two functions.
+deployable) are ``PrivilegedPolicy`` subclasses, which cannot be built without a
+``GroundTruth`` handle of one environment (the coverage and subset rewards of its current
+step): ``make_policy(name, env)`` builds it, and nothing that runs a drone has one.
+Evaluation, the demo, ``env render`` and the swarm runtime all call through these two
+functions.
 """
 
 from __future__ import annotations
@@ -58,36 +60,43 @@ class AgentView:
         return self._spaces[1]
 
 
-class GroundTruth(AgentView):
-    """The privileged handle (Oracle, BestSubset): an ``AgentView`` plus the
-    environment's ground truth for the current step."""
+class GroundTruth:
+    """The privileged handle of one environment (Oracle, BestSubset): its ground-truth
+    coverage and subset rewards for the current step, and nothing else of it."""
 
     def __init__(self, env) -> None:
-        super().__init__(env)
-        self._truth = env
+        self.possible_agents = list(env.possible_agents)
+        self._coverage = env.peer_coverage
+        self._subset_rewards = env.subset_rewards
+
+    def of(self, env) -> bool:
+        """Whether this handle reads ``env``'s ground truth."""
+        return getattr(self._coverage, "__self__", None) is env
 
     def peer_coverage(self) -> np.ndarray:
         """float32 (N, N-1): share of each degraded agent's cells each peer covers."""
-        return self._truth.peer_coverage()
+        return self._coverage()
 
     def subset_rewards(self, agents: list[str], subsets: list[tuple[int, ...]]) -> dict:
         """Per agent, the reward each request subset would give this step."""
-        return self._truth.subset_rewards(agents, subsets)
+        return self._subset_rewards(agents, subsets)
 
 
 def reset_policy(policy: Policy, env, seed: int | None = None) -> None:
-    """``policy.reset`` with what it may know: a ``GroundTruth`` handle for a privileged
-    policy, an ``AgentView`` otherwise."""
-    policy.reset(GroundTruth(env) if policy.privileged else AgentView(env), seed)
+    """``policy.reset`` with what a drone may know: an ``AgentView``, for every policy (a
+    privileged one holds its ``GroundTruth`` from its constructor, which must be this
+    environment's)."""
+    if isinstance(policy, PrivilegedPolicy) and not policy.truth.of(env):
+        raise ConfigError(f"policy {policy.name!r} was built with another environment's "
+                          f"ground truth; build it with make_policy(name, env) for this one")
+    policy.reset(AgentView(env), seed)
 
 
 def policy_actions(policy: Policy, obs: dict, infos: dict | None = None) -> dict:
-    """``policy.act_all`` with what it may see: each agent's observation and, for a
-    deployable policy, that agent's own ``OWN_INFO`` entries of the last step's infos
-    (a privileged policy gets the infos whole)."""
+    """``policy.act_all`` with what it may see: each agent's observation and that
+    agent's own ``OWN_INFO`` entries of the last step's infos."""
     infos = infos or {}
-    if not policy.privileged:
-        infos = {a: {k: i[k] for k in OWN_INFO if k in i} for a, i in infos.items()}
+    infos = {a: {k: i[k] for k in OWN_INFO if k in i} for a, i in infos.items()}
     return policy.act_all(obs, infos)
 
 
@@ -96,11 +105,15 @@ class Policy:
     override ``act_all`` (every live agent at once)."""
 
     name = "policy"
-    privileged = False
+
+    @property
+    def privileged(self) -> bool:
+        """Whether it reads ground truth (a ``PrivilegedPolicy``, built with a handle)."""
+        return isinstance(self, PrivilegedPolicy)
 
     def reset(self, env, seed: int | None = None) -> None:
         """Called after each ``env.reset`` (through ``reset_policy``): ``env`` is an
-        ``AgentView``, or for a privileged policy a ``GroundTruth`` handle."""
+        ``AgentView``."""
         self.env = env
         self.n = env.n
 
@@ -158,21 +171,33 @@ class RandomK(Policy):
         return bits
 
 
-class Oracle(Policy):
+class PrivilegedPolicy(Policy):
+    """A bound, not a deployable policy: it cannot be built without ``truth``, a
+    ``GroundTruth`` handle of the environment it will run on."""
+
+    def __init__(self, truth: GroundTruth) -> None:
+        if not isinstance(truth, GroundTruth):
+            raise ConfigError(f"{type(self).__name__} reads ground truth: it needs a "
+                              f"GroundTruth handle of its environment (make_policy(name, "
+                              f"env)), got {type(truth).__name__}")
+        self.truth = truth
+
+
+class Oracle(PrivilegedPolicy):
     """A degraded agent asks the peer(s) whose views cover most of its degraded cells
-    (ground-truth correspondences, ``env.peer_coverage()``); clean agents ask nobody."""
+    (ground-truth correspondences, ``truth.peer_coverage()``); clean agents ask
+    nobody."""
 
-    privileged = True
-
-    def __init__(self, k: int = 1) -> None:
+    def __init__(self, truth: GroundTruth, k: int = 1) -> None:
+        super().__init__(truth)
         self.k = k
         self.name = "oracle" if k == 1 else f"oracle{k}"
 
     def act_all(self, obs, infos=None):
-        cov = self.env.peer_coverage()
+        cov = self.truth.peer_coverage()
         out = {}
         for a in obs:
-            c = cov[self.env.possible_agents.index(a)]
+            c = cov[self.truth.possible_agents.index(a)]
             bits = np.zeros(self.n - 1, np.int64)
             if c.max() > 0:
                 top = np.argsort(-c, kind="stable")[:self.k]
@@ -184,23 +209,21 @@ class Oracle(Policy):
         return self.act_all({agent: obs})[agent]
 
 
-class BestSubset(Policy):
+class BestSubset(PrivilegedPolicy):
     """Exhaustive search: per agent, the subset of at most ``max_links`` peers whose
     delivered features give the highest reward this step (each agent's reward depends
     only on what it receives, so agents are searched independently). The upper bound."""
 
-    privileged = True
-
-    def __init__(self, max_links: int | None = None) -> None:
+    def __init__(self, truth: GroundTruth, max_links: int | None = None) -> None:
+        super().__init__(truth)
         self.max_links = max_links
         self.name = "bestsubset" if max_links is None else f"bestsubset{max_links}"
 
     def act_all(self, obs, infos=None):
-        env = self.env
-        m = env.n - 1
+        m = self.n - 1
         kmax = m if self.max_links is None else self.max_links
         subsets = [s for k in range(kmax + 1) for s in itertools.combinations(range(m), k)]
-        rewards = env.subset_rewards(list(obs), subsets)
+        rewards = self.truth.subset_rewards(list(obs), subsets)
         out = {}
         for a in obs:
             best = subsets[int(np.argmax(rewards[a]))]  # ties: the smallest subset first

@@ -43,17 +43,18 @@ def run_episodes(policy, env, episodes: int, seed: int) -> dict:
             obs, rewards, _, _, infos = env.step({a: to_env_action(env, b)
                                                   for a, b in bits.items()})
             sums["reward"].extend(rewards.values())
-            for info in infos.values():
+            for a, info in infos.items():
+                truth = env.privileged(a)  # the evaluator's, never the policy's
                 sums["all"].append(info["miou"])
                 sums["rx"].append(info["bytes_received"])
                 sums["links"].append(int(info["delivered"].sum()))
-                if info["degraded"]:
+                if truth["degraded"]:
                     sums["deg"].append(info["miou_degraded_region"])
                     sums["deg_local"].append(info["miou_degraded_region_local"])
                     sums["run"].append(e)
-                    if info["oracle_peers"].any():
+                    if truth["oracle_peers"].any():
                         sums["who"].append(bool((info["requested"]
-                                                 & info["oracle_peers"]).any()))
+                                                 & truth["oracle_peers"]).any()))
                 else:
                     sums["clean_ask"].append(bool(info["requested"].any()))
 

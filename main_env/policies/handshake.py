@@ -108,10 +108,10 @@ def collect(env, episodes: int, seed: int, progress: bool = True, labels_from: s
             paid = (env.subset_rewards(list(env.agents), singles)
                     if labels_from == "reward" else None)
             obs, _, _, _, infos = env.step(acts)
-            for a, info in infos.items():
+            for a in infos:
                 lab = np.zeros(env.n - 1, np.float32)
                 if paid is None:
-                    lab[info["oracle_peers"]] = 1.0
+                    lab[env.privileged(a)["oracle_peers"]] = 1.0
                 elif paid[a].max() > 0:
                     lab[int(paid[a].argmax())] = 1.0
                 own.append(before[a]["own_key"])

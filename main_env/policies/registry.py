@@ -11,7 +11,15 @@ from pathlib import Path
 from typing import Any
 
 from main_env.errors import ConfigError
-from main_env.policies.base import AllComm, BestSubset, NoComm, Oracle, Policy, RandomK
+from main_env.policies.base import (
+    AllComm,
+    BestSubset,
+    GroundTruth,
+    NoComm,
+    Oracle,
+    Policy,
+    RandomK,
+)
 
 _RANDOM = re.compile(r"^random(\d+)$")
 _ORACLE = re.compile(r"^oracle(\d*)$")
@@ -34,7 +42,8 @@ def shipped(kind: str) -> Path | None:
 def make_policy(name: str, env: Any = None) -> Policy:
     """A policy by name: ``nocomm``, ``allcomm``, ``random1`` (any k), ``oracle``,
     ``bestsubset``, ``handshake:PATH``, ``ppo:PATH``; bare ``handshake`` and ``ppo`` are
-    the shipped ones."""
+    the shipped ones. The privileged ``oracle[K]`` and ``bestsubset[K]`` need ``env``,
+    whose ground truth they read (a ``GroundTruth`` handle of it)."""
     if name in SHIPPED:
         d = shipped(name)
         if d is None:
@@ -48,10 +57,15 @@ def make_policy(name: str, env: Any = None) -> Policy:
         return AllComm()
     if m := _RANDOM.match(name):
         return RandomK(int(m.group(1)))
-    if m := _ORACLE.match(name):
-        return Oracle(int(m.group(1) or 1))
-    if m := _BEST.match(name):
-        return BestSubset(int(m.group(1)) if m.group(1) else None)
+    if m := _ORACLE.match(name) or _BEST.match(name):
+        if env is None:
+            raise ConfigError(f"policy {name!r} reads ground truth (a bound, not a "
+                              f"deployable policy): it is built only with its environment, "
+                              f"make_policy({name!r}, env)")
+        truth = GroundTruth(env)
+        if m.re is _ORACLE:
+            return Oracle(truth, int(m.group(1) or 1))
+        return BestSubset(truth, int(m.group(1)) if m.group(1) else None)
     if name.startswith("ppo:"):
         from main_env.policies.sb3 import PPOPolicy
 
@@ -61,3 +75,10 @@ def make_policy(name: str, env: Any = None) -> Policy:
 
         return HandshakePolicy(name[len("handshake:"):])
     raise ConfigError(f"unknown policy {name!r}; known: {', '.join(POLICIES)}")
+
+
+def check_policy(name: str) -> None:
+    """Raise the ConfigError ``make_policy`` would for ``name``, without an environment
+    (a privileged name is only parsed: it is built with its environment later)."""
+    if not (_ORACLE.match(name) or _BEST.match(name)):
+        make_policy(name)

@@ -72,6 +72,13 @@ def pooled_space(space: gymnasium.spaces.Dict, k: int) -> gymnasium.spaces.Dict:
         0, 255, (*_pooled_side(h, w, k), c), np.uint8)})
 
 
+def _slot(info: dict, k: int, i: int) -> dict:
+    """Copy k's agent i of BatchedSwarm's info arrays (copies, N, ...), nested dicts (the
+    warned ``privileged_infos``) likewise."""
+    return {name: _slot(v, k, i) if isinstance(v, dict) else v[k, i]
+            for name, v in info.items()}
+
+
 class SwarmVecEnv(VecEnv):
     """``copies`` environments x N drones as one VecEnv (see the module docstring), over
     a ``BatchedSwarm`` (arrays in and out; with ``outcomes=`` in the config, steps are
@@ -113,7 +120,7 @@ class SwarmVecEnv(VecEnv):
         start = self.batched.reset_infos  # every step's fields, nothing measured yet
         for k in range(self.copies):
             for i in range(n):
-                self.reset_infos[k * n + i] = {name: v[k, i] for name, v in start.items()}
+                self.reset_infos[k * n + i] = _slot(start, k, i)
         self._started = True
         self._reset_seeds()
         self._reset_options()
@@ -130,10 +137,7 @@ class SwarmVecEnv(VecEnv):
         final = info.pop("final_obs")
         done = info.pop("done")
         # One dict per slot, as SB3 expects (array rows and numbers; bits as bool rows).
-        flat = {k: (v.reshape(self.num_envs, *v.shape[2:]) if v.ndim >= 2
-                    else np.repeat(v, n)) for k, v in info.items()}
-        infos: list[dict[str, Any]] = [{k: v[s] for k, v in flat.items()}
-                                       for s in range(self.num_envs)]
+        infos: list[dict[str, Any]] = [_slot(info, k, i) for k in range(b) for i in range(n)]
         if done.any():
             final = {**final, "image": pool_image(final["image"], self.image_pool)}
         for k in np.flatnonzero(done):
