@@ -25,34 +25,32 @@ Two smoother layouts (``MainConfig.smoother``; a checkpoint stores its own):
   (``CompactSmoother``) reads the raw volume's maxima over 8 x 8 blocks of B's cells and
   its best cell, and predicts per A cell a coordinate prior, a weight of the cell's own
   appearance evidence and a no-match offset, four more inner channels of the same
-  product. A six-drone lite timestep (30 alignments) takes 142 ms on 2 cores against
-  516 ms with the dense layout in the same run, align 0.21 GFLOP per pair against 0.69
-  (benchmarks/README.md). The environment's path (``match(..., with_logits=False)``)
+  product (its speed against the dense layout: benchmarks/README.md, "MAIN"). The
+  environment's path (``match(..., with_logits=False)``)
   never keeps a whole volume: two pairs at a time, one product and pass for the block
   maxima, one product and two passes for the argmax and the match mass.
 - ``"dense"`` (the default; every checkpoint of sessions 1-5): L2 distances,
   and ``SmoothingNet`` reduces the Hs_B*Ws_B + 1 = 1025 channels with a 1x1 convolution
   to ``smooth_channels`` (64 lite, 128 full), runs a three-level U-Net, expands back and
-  adds the result to the log of its input volume (0.69 GFLOP per pair for lite).
+  adds the result to the log of its input volume.
 
 Two choices the paper leaves open, each a flag, both measured (docs/results/README.md):
 
 - ``selection``: the paper compares the best single match's score with the no-match
   score. Where a cell's own feature is noise, the smoothed distribution spreads its match
   mass over a few neighbouring cells while no-match is one class, so that rule almost
-  never takes a peer (0.6 % of degraded cells on the Cross split, where 38.6 % have a
-  true match). ``"mass"`` (the default) compares the total match mass 1 - p(no match)
-  with p(no match) and samples at the argmax; ``"best"`` is the literal rule.
+  never takes a peer (docs/results/README.md, "What limits it, measured"). ``"mass"``
+  (the default) compares the total match mass 1 - p(no match) with p(no match) and
+  samples at the argmax; ``"best"`` is the literal rule.
 - ``switches``: SegNet's decoder unpools with the encoder's max-pooling indices (its
   "switches"). Those of the two local stages come from the degraded image, and inside
-  the noise they are noise: with ground-truth alignment and the degraded image's switches
-  a trained model gets 33.3 degraded-region mIoU (Sequence test pairs), with the clean
-  image's 44.9. ``"peer"`` (the default): a cell fed from a peer unpools with the
-  peer's switches, sampled at the same matched cell as its feature (so a message carries
-  the features plus 2 bits per channel and pooling window of the two local stages;
-  env/comm.py counts them); the same model gets 38.8 with them before any retraining.
-  ``"reset"``: a fixed position of each window (36.9 after training with it);
-  ``"own"``: the paper's literal SegNet (the receiver's own, noisy switches).
+  the noise they are noise, which costs a trained model a quarter of its degraded-region
+  mIoU even with ground-truth alignment (docs/results/README.md, "What limits it,
+  measured"). ``"peer"`` (the default): a cell fed from a peer unpools with the peer's
+  switches, sampled at the same matched cell as its feature (so a message carries the
+  features plus 2 bits per channel and pooling window of the two local stages;
+  env/comm.py counts them). ``"reset"``: a fixed position of each window; ``"own"``: the paper's
+  literal SegNet (the receiver's own, noisy switches).
 
 Ablations are flags: ``sim_loss=False`` (NoSimLoss: no correspondence loss; the smoothing
 network then receives no gradient, since argmax sampling is not differentiable),
@@ -461,14 +459,13 @@ class MAIN(nn.Module):
 
     # ---- inference at fixed batch sizes (the environment, its tables, the runtime) -----
     # CPU kernels choose their algorithm and blocking by batch size, so an image's result
-    # would depend on how many others it was batched with (measured: the same job's
-    # degraded-region mIoU 0.3956 alone and 0.4090 in a batch of 8, the alignment's
-    # argmax having moved). Inference therefore runs in chunks of a fixed size, the last
-    # padded with copies of its final item; at a fixed size the results were the same
-    # whatever the companions and positions. What a frame, pair or job gives is then a
-    # function of it alone (on a given machine and thread count), which caches, stores
-    # and outcome tables rely on. Sizes: the fastest per item on 2 cores (ms/item at
-    # batch 1/4/8: encode 3.1/2.5/2.8, match 11.5/14.2/16.5, decode 10.5/7.2/8.0).
+    # would depend on how many others it was batched with (docs/environment.md gives the
+    # measured case). Inference therefore runs in chunks of a fixed size, the last padded
+    # with copies of its final item; at a fixed size the results are the same whatever
+    # the companions and positions (tests/test_outcomes.py). What a frame, pair or job
+    # gives is then a function of it alone (on a given machine and thread count), which
+    # caches, stores and outcome tables rely on. Sizes: the fastest per item on 2 cores
+    # (benchmarks/README.md, "MAIN").
     CHUNK = {"encode": 4, "match": 1, "decode": 4}
 
     @staticmethod
