@@ -1,5 +1,7 @@
 """Parsing a step's actions: every live agent's request bits (or single request) checked
-and turned into the request matrix the link works on."""
+and turned into the request matrix the link works on. The one parser: the ParallelEnv's
+dict of per-agent actions (``parse_actions``) and ``BatchedSwarm``'s arrays
+(``array_requests``) end in the same conversion."""
 
 from __future__ import annotations
 
@@ -57,6 +59,37 @@ def parse_actions(actions: dict, agents: list[str], possible_agents: list[str],
     return req
 
 
+def array_requests(act: np.ndarray, n: int, single_request: bool) -> np.ndarray:
+    """bool (..., N, N) requests (row: asker, column: asked) of every drone's actions as
+    one integer array: (..., N) choices in 0..N-1 (``single_request``: 0 asks nobody, k
+    asks peer k-1) or (..., N, N-1) request bits in peer order (the other drones,
+    ascending). ActionError names a wrong dtype, shape or value."""
+    act = np.asarray(act)
+    if act.dtype.kind not in "biu":
+        raise ActionError(f"actions must be an integer array, got dtype {act.dtype}")
+    want = (n,) if single_request else (n, n - 1)
+    if act.shape[act.ndim - len(want):] != want:
+        raise ActionError(f"actions must end in shape {want} ("
+                          + ("drones, of Discrete({n}) choices" if single_request
+                             else "drones, peers: 0/1 request bits") + f"), got {act.shape}")
+    lead = act.shape[:act.ndim - len(want)]
+    off = ~np.eye(n, dtype=bool)
+    req = np.zeros((int(np.prod(lead, dtype=int)), n, n), bool)
+    if single_request:
+        flat = act.reshape(-1, n)
+        if flat.size and (flat.min() < 0 or flat.max() >= n):
+            raise ActionError(f"actions must lie in 0..{n - 1}, got {flat.min()}.."
+                              f"{flat.max()}")
+        peers = np.array([[b for b in range(n) if b != a] for a in range(n)])
+        c, a = np.nonzero(flat > 0)
+        req[c, a, peers[a, flat[c, a] - 1]] = True
+    else:
+        if not ((act == 0) | (act == 1)).all():
+            raise ActionError("request bits must be 0 or 1")
+        req[:, off] = act.reshape(-1, n * (n - 1)).astype(bool)
+    return req.reshape(*lead, n, n)
+
+
 def _parse_fast(actions: dict, agents: list[str], possible_agents: list[str],
                 single_request: bool) -> np.ndarray | None:
     """The request matrix in one vectorised check when every action is an integer
@@ -75,9 +108,6 @@ def _parse_fast(actions: dict, agents: list[str], possible_agents: list[str],
     bits = np.stack(rows)
     if bits.dtype.kind != "b" and not ((bits == 0) | (bits == 1)).all():
         return None
-    live = [possible_agents.index(a) for a in agents]
-    rows_full = np.zeros((len(live), n), bool)  # bits in peer order skip the diagonal
-    rows_full[~np.eye(n, dtype=bool)[live]] = bits.astype(bool).reshape(-1)
-    req = np.zeros((n, n), bool)
-    req[live] = rows_full
-    return req
+    full = np.zeros((n, n - 1), np.int64)  # finished agents ask nobody
+    full[[possible_agents.index(a) for a in agents]] = bits
+    return array_requests(full, n, False)

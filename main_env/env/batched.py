@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from main_env.env.actions import array_requests
 from main_env.env.comm import account, apply_key_codec, drop, grant
 from main_env.env.config import compute_reward
 from main_env.env.infos import (
@@ -124,26 +125,12 @@ class BatchedSwarm:
         """bool (copies, N, N) requests of an action array, checked."""
         b, n = self.copies, self.n
         act = np.asarray(actions)
-        if act.dtype.kind not in "biu":
-            raise ActionError(f"actions must be an integer array, got dtype {act.dtype}")
-        req = np.zeros((b, n, n), bool)
-        if self.config.single_request:
-            if act.shape != (b, n):
-                raise ActionError(f"actions must have shape ({b}, {n}) (copies, drones) of "
-                                  f"Discrete({n}) choices, got {act.shape}")
-            if act.min() < 0 or act.max() >= n:
-                raise ActionError(f"actions must lie in 0..{n - 1}, got {act.min()}.."
-                                  f"{act.max()}")
-            c, a = np.nonzero(act > 0)
-            req[c, a, self._peers[a, act[c, a] - 1]] = True
-            return req
-        if act.shape != (b, n, n - 1):
-            raise ActionError(f"actions must have shape ({b}, {n}, {n - 1}) (copies, drones, "
-                              f"peers) of 0/1 request bits, got {act.shape}")
-        if not ((act == 0) | (act == 1)).all():
-            raise ActionError("request bits must be 0 or 1")
-        req[:, self._offdiag] = act.reshape(b, -1).astype(bool)
-        return req
+        want = (b, n) if self.config.single_request else (b, n, n - 1)
+        if act.dtype.kind in "biu" and act.shape != want:
+            raise ActionError(f"actions must have shape {want} (copies, drones"
+                              + ("" if self.config.single_request else ", peers")
+                              + f"), got {act.shape}")
+        return array_requests(act, n, self.config.single_request)
 
     def step(self, actions) -> tuple:
         """Step every copy; see the module docstring for what comes back."""
