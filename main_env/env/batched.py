@@ -259,14 +259,12 @@ class BatchedSwarm:
 
     def _finish(self, req, granted, delivered, fused, local, coverage) -> tuple:
         """Rewards and infos from the scores, as ParallelEnv.step computes them."""
-        env0, cfg, n = self.envs[0], self.config, self.n
+        env0, cfg = self.envs[0], self.config
         nbytes = account(granted, delivered, self._sizes, env0.key_message_bytes,
                          env0.request_bytes)
         received = nbytes.received
         reward = compute_reward(cfg, fused[..., 0], fused[..., 1], local[..., 0],
                                 local[..., 1], received)
-        if cfg.team_reward:
-            reward = np.repeat(reward.mean(1, keepdims=True), n, 1)
         degraded = np.stack([e.degraded_mask() for e in self.envs])
         infos = self._split(step_info_arrays(fused, local, nbytes, req, granted, delivered,
                                              degraded, coverage,

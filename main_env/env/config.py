@@ -234,13 +234,19 @@ def open_model(model: str | os.PathLike | MAIN | None) -> MAIN:
 
 
 def compute_reward(cfg: EnvConfig, frame, region, frame_local, region_local,
-                   received) -> np.ndarray:
-    """The reward formula (``step`` and ``subset_rewards`` both use it): the fused output's
-    mIoU over ``reward_region``, less the local-only output's for ``iou_gain``, less
-    ``lambda_bytes`` per megabyte (10^6 bytes) received. Arrays broadcast together."""
+                   received, team: bool = True) -> np.ndarray:
+    """The reward formula, the one place it is written (the ParallelEnv's step,
+    ``BatchedSwarm`` and ``subset_rewards`` use it): the fused output's mIoU over
+    ``reward_region``, less the local-only output's for ``iou_gain``, less
+    ``lambda_bytes`` per megabyte (10^6 bytes) received; with ``team_reward`` every agent
+    (the last axis) gets the mean. Arrays broadcast together. ``team=False`` gives each
+    agent's own term (``subset_rewards``, which ranks one agent's requests)."""
     if cfg.reward_region == "degraded":
         value, base = region, region_local
     else:
         value, base = frame, frame_local
     score = value - base if cfg.reward == "iou_gain" else value
-    return score - cfg.lambda_bytes * received / 1e6
+    reward = score - cfg.lambda_bytes * received / 1e6
+    if team and cfg.team_reward:
+        reward = np.broadcast_to(reward.mean(-1, keepdims=True), reward.shape).copy()
+    return reward

@@ -382,8 +382,6 @@ class SwarmPerceptionEnv(ParallelEnv):
                          self.key_message_bytes, self.request_bytes)
         received = nbytes.received
         reward = compute_reward(cfg, miou, miou_reg, miou_local, miou_reg_local, received)
-        if cfg.team_reward:
-            reward = np.full(n, reward.mean())
         coverage = self.coverage(t, t_send)
         infos = self._infos(step_info_arrays(scores[:n], scores[n:], nbytes, req, granted,
                                              delivered, self.degraded_mask(), coverage, t))
@@ -481,7 +479,7 @@ class SwarmPerceptionEnv(ParallelEnv):
         fused = scores[:len(jobs)].reshape(len(agents), len(subsets), 2)
         base = scores[len(jobs):, None, :]  # (agents, 1, 2)
         reward = compute_reward(self.config, fused[..., 0], fused[..., 1], base[..., 0],
-                                base[..., 1], np.reshape(rx, fused.shape[:2]))
+                                base[..., 1], np.reshape(rx, fused.shape[:2]), team=False)
         return {a: reward[k] for k, a in enumerate(agents)}
 
     def peer_coverage(self) -> np.ndarray:
