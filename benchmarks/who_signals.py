@@ -48,16 +48,17 @@ def main_shares(env, agent: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     keys = [own] + [m.sender for m in msgs]
     feats = dict(zip(keys, env.perception.features(keys, w.image), strict=True))
     match = env.perception.matches([(own, m) for m in msgs], feats)
-    aligned = [MAIN.gather(feats[m.sender][None], match[(own, m)][0][None]) for m in msgs]
-    _, src = MAIN.select(feats[own][None], aligned, [match[(own, m)][1][None] for m in msgs],
-                         [match[(own, m)][2][None] for m in msgs])
+    aligned = [MAIN.gather(feats[m.sender][None], match[(own, m)].index[None]) for m in msgs]
+    _, src = MAIN.select(feats[own][None], aligned,
+                         [match[(own, m)].score[None] for m in msgs],
+                         [match[(own, m)].nomatch[None] for m in msgs])
     stride = env.h // env.model.grid[0]
     mask = torch.from_numpy(w.mask(i, t)[stride // 2::stride, stride // 2::stride])
     frame = np.array([(src[0] == k + 1).float().mean().item() for k in range(len(msgs))])
     region = np.array([(src[0][mask] == k + 1).float().mean().item()
                        for k in range(len(msgs))])
-    margin = np.array([float((match[(own, m)][1] - match[(own, m)][2])[mask].clamp(min=0)
-                             .mean()) for m in msgs])
+    margin = np.array([float((match[(own, m)].score - match[(own, m)].nomatch)[mask]
+                             .clamp(min=0).mean()) for m in msgs])
     return frame, region, margin
 
 

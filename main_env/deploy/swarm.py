@@ -593,10 +593,10 @@ def _drone(index: int, cfg: SwarmConfig, ports_in, port_out, out_dir: str,
                                          torch.from_numpy(al.score)[None],
                                          torch.from_numpy(al.nomatch)[None], peer_codes))
             elif received:
-                index_, best, nomatch = model.infer_match(
+                got = model.infer_match(
                     fa.expand(len(received), -1, -1, -1), torch.cat([r[1] for r in received]))
-                msgs = [Received(fb, index_[j:j + 1], best[j:j + 1], nomatch[j:j + 1],
-                                 peer_codes)
+                msgs = [Received(fb, got.index[j:j + 1], got.score[j:j + 1],
+                                 got.nomatch[j:j + 1], peer_codes)
                         for j, (_, fb, peer_codes, _) in enumerate(received)]
             else:
                 msgs = []

@@ -21,7 +21,7 @@ from main_env.env.cache import ByteLRU
 from main_env.env.comm import apply_codec, as_sent
 from main_env.env.world import FrameKey
 from main_env.models import switches
-from main_env.models.main import MAIN
+from main_env.models.main import MAIN, Match
 from main_env.models.registration import Alignment, received_geometry, register, warp
 from main_env.models.segnet import class_ids
 
@@ -285,8 +285,8 @@ class PerceptionService:
         received = []
         for j in range(len(group[0].messages)):
             slot = [(a, msgs[j]) for a, msgs in group]
-            index, best, nomatch = (torch.stack([matches[p][i] for p in slot])
-                                    for i in range(3))
+            index, best, nomatch = (torch.stack([getattr(matches[p], f) for p in slot])
+                                    for f in ("index", "score", "nomatch"))
             codes = None
             if peer:
                 per = [self._codes(m.sender, image_of) for _, m in slot]
@@ -307,9 +307,9 @@ class PerceptionService:
 
     def matches(self, pairs: list, feats: dict, sensor_of: Callable | None = None) -> dict:
         """Per (receiver key, Message) pair, MAIN's match of the receiver's cells into the
-        sender's features as received: (index int64 (Hs, Ws), match score, no-match
-        probability); ``feats`` holds both frames' features. Cached, then read from the
-        alignment store, then computed in one batch."""
+        sender's features as received: a ``Match`` (index int64 (Hs, Ws), match score,
+        no-match probability); ``feats`` holds both frames' features. Cached, then read
+        from the alignment store, then computed in one batch."""
         out, todo = {}, []
         for p in pairs:
             hit = self.cache.get(("m",) + p)
@@ -320,7 +320,7 @@ class PerceptionService:
             if hit is None and self.store is not None and message.fault is None:
                 stored = self.store.get(receiver, message.sender)
                 if stored is not None:
-                    hit = (stored[0].to(torch.int16), stored[1], stored[2])
+                    hit = stored._replace(index=stored.index.to(torch.int16))
                     self.cache.put(("m",) + p, hit)
             if hit is None:
                 todo.append(p)
@@ -330,13 +330,14 @@ class PerceptionService:
             fa = torch.stack([feats[a] for a, _ in todo])
             fb = torch.stack([self.received(feats[m.sender], m.codec, m.fault)
                               for _, m in todo])
-            index, best, nomatch = self.model.infer_match(fa, fb)
+            got = self.model.infer_match(fa, fb)
             self.counts["aligned"] += len(todo)
             for i, p in enumerate(todo):
-                entry = (index[i].to(torch.int16), best[i].clone(), nomatch[i].clone())
+                entry = Match(got.index[i].to(torch.int16), got.score[i].clone(),
+                              got.nomatch[i].clone())
                 self.cache.put(("m",) + p, entry)
                 out[p] = entry
-        return {p: (v[0].long(), v[1], v[2]) for p, v in out.items()}
+        return {p: v._replace(index=v.index.long()) for p, v in out.items()}
 
     def registered(self, receiver: FrameKey, message: Message, sensor_of,
                    feats: dict) -> tuple:
@@ -389,11 +390,11 @@ class PerceptionService:
             self._window = WindowAligner(load_window(), self.model.log_temperature)
         return self._window
 
-    def _keep(self, al: Alignment) -> tuple:
+    def _keep(self, al: Alignment) -> Match:
         self.counts["aligned"] += 1
         index = np.where(al.index < self.model.no_match, al.index, 0)
-        return (torch.from_numpy(index.astype(np.int16)), torch.from_numpy(al.score),
-                torch.from_numpy(al.nomatch))
+        return Match(torch.from_numpy(index.astype(np.int16)), torch.from_numpy(al.score),
+                     torch.from_numpy(al.nomatch))
 
     def sent_cells(self, pairs: list, sensor_of) -> list[int]:
         """Per (receiver key, registered Message) pair, how many cells a ``send="needed"``
@@ -405,5 +406,5 @@ class PerceptionService:
             if hit is None:
                 hit = self.registered(p[0], p[1], sensor_of, {})
                 self.cache.put(("m",) + p, hit)
-            out.append(int((hit[1] > hit[2]).sum()))
+            out.append(int((hit.score > hit.nomatch).sum()))
         return out

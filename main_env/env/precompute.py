@@ -28,6 +28,7 @@ from tqdm.auto import tqdm
 
 from main_env.errors import ConfigError
 from main_env.files import atomic_write_json, read_json
+from main_env.models.main import Match
 
 STORE = "store.json"
 FORMAT = "main-env-alignments"
@@ -158,10 +159,10 @@ def precompute(root: str | os.PathLike, env, splits: tuple[str, ...] | None = No
                 fa = torch.stack(feats[0::2])
                 fb = torch.stack([env.perception.received(f, env.config.codec, None)
                                   for f in feats[1::2]])
-                idx, best, nomatch = model.infer_match(fa, fb)
-                index[s:s + len(chunk)] = idx.numpy()
-                scores[s:s + len(chunk), 0] = best.numpy()
-                scores[s:s + len(chunk), 1] = nomatch.numpy()
+                got = model.infer_match(fa, fb)
+                index[s:s + len(chunk)] = got.index.numpy()
+                scores[s:s + len(chunk), 0] = got.score.numpy()
+                scores[s:s + len(chunk), 1] = got.nomatch.numpy()
         for name, arr in (("index", index), ("scores", scores)):
             tmp = root / f".{ep.name}.{name}.tmp.npy"
             np.save(tmp, arr)
@@ -215,7 +216,7 @@ class AlignmentStore:
             return None
         self.hits += 1
         s = torch.from_numpy(np.array(ep[2][row]))
-        return torch.from_numpy(ep[1][row].astype(np.int64)), s[0], s[1]
+        return Match(torch.from_numpy(ep[1][row].astype(np.int64)), s[0], s[1])
 
     def __getstate__(self) -> dict:
         state = self.__dict__.copy()

@@ -63,6 +63,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import torch
 from torch import nn
@@ -71,6 +72,27 @@ from torch.nn import functional as F
 from main_env.errors import ConfigError
 from main_env.models.segnet import BackboneConfig, SegNet, check_images, check_inputs, normalize
 from main_env.models.switches import peer_switches, reset_switches, switch_codes
+
+
+class Match(NamedTuple):
+    """One alignment per A cell (each (B, Hs, Ws)): B's best cell (int64 into B's
+    cells), the match score, the no-match probability; the correspondence logits (B, M+1,
+    Hs, Ws) where asked for, else None. The record ``match``, ``infer_match``, the
+    alignment stores, the caches and the registered warps all hand on."""
+
+    index: torch.Tensor
+    score: torch.Tensor
+    nomatch: torch.Tensor
+    logits: torch.Tensor | None = None
+
+
+class Fused(NamedTuple):
+    """``MAIN.fuse``'s result: the fused features (B, K, Hs, Ws), the skips ``decode``
+    unpools with, and each cell's source (B, Hs, Ws): 0 its own, j+1 auxiliary j."""
+
+    features: torch.Tensor
+    skips: list
+    source: torch.Tensor
 
 
 @dataclass(frozen=True)
@@ -487,14 +509,14 @@ class MAIN(nn.Module):
 
     @torch.no_grad()
     def infer_match(self, fa: torch.Tensor, fb: torch.Tensor):
-        """``match(fa, fb, with_logits=False)`` at the fixed batch size: (index, match
-        score, no-match probability)."""
+        """``match(fa, fb, with_logits=False)`` at the fixed batch size: a ``Match``
+        without logits."""
         k = self.CHUNK["match"]
         a, b = self._chunks(fa, k)
         c, _ = self._chunks(fb, k)
-        outs = [self.match(a[i:i + k], c[i:i + k], with_logits=False)[:3]
+        outs = [self.match(a[i:i + k], c[i:i + k], with_logits=False)
                 for i in range(0, len(a), k)]
-        return tuple(torch.cat([o[j] for o in outs])[:b] for j in range(3))
+        return Match(*(torch.cat([o[j] for o in outs])[:b] for j in range(3)))
 
     @torch.no_grad()
     def infer_decode(self, f: torch.Tensor, skips) -> torch.Tensor:
@@ -507,7 +529,7 @@ class MAIN(nn.Module):
         return torch.cat(outs)[:b]
 
     def match(self, fa: torch.Tensor, fb: torch.Tensor, with_logits: bool = True):
-        """Per A cell, B's best cell. Returns (index (B, Hs, Ws) int64 into B's cells,
+        """Per A cell, B's best cell: a ``Match`` (index (B, Hs, Ws) int64 into B's cells,
         match score (B, Hs, Ws), no-match probability (B, Hs, Ws), corr logits
         (B, M+1, Hs, Ws), or None when ``with_logits`` is False). The match score is the
         best cell's probability (``selection="best"``) or the total match mass
@@ -524,9 +546,9 @@ class MAIN(nn.Module):
         top, index = logits[..., :m].max(-1)
         nomatch = (logits[..., m] - lse).exp()
         best = 1.0 - nomatch if self.cfg.selection == "mass" else (top - lse).exp()
-        return (index.unflatten(1, grid), best.unflatten(1, grid),
-                nomatch.unflatten(1, grid),
-                self.grid_logits(logits, grid) if with_logits else None)
+        return Match(index.unflatten(1, grid), best.unflatten(1, grid),
+                     nomatch.unflatten(1, grid),
+                     self.grid_logits(logits, grid) if with_logits else None)
 
     #: Pairs per chunk of ``_match_streaming``: a few volumes (4 MB each at 128 px) stay
     #: in cache between the product and the two reductions.
@@ -553,7 +575,8 @@ class MAIN(nn.Module):
                 torch.exp(top - shift) / total
             out.append((index, best, nomatch))
         index, best, nomatch = (torch.cat(t) for t in zip(*out, strict=True))
-        return index.unflatten(1, grid), best.unflatten(1, grid), nomatch.unflatten(1, grid), None
+        return Match(index.unflatten(1, grid), best.unflatten(1, grid),
+                     nomatch.unflatten(1, grid))
 
     @staticmethod
     def gather(fb: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
@@ -600,7 +623,7 @@ class MAIN(nn.Module):
 
     def fuse(self, fa: torch.Tensor, skips, aligned: list[torch.Tensor],
              best: list[torch.Tensor], nomatch: list[torch.Tensor],
-             peer_codes=None) -> tuple:
+             peer_codes=None) -> Fused:
         """MAIN's fusion after alignment, the one path training (``forward``), the
         environment and the swarm runtime (``env.perception.fuse``) all take: the hard
         per-cell selection among A's own feature and the ``aligned`` auxiliaries, then,
@@ -610,8 +633,8 @@ class MAIN(nn.Module):
         ``peer_codes`` may be a zero-argument function returning them: it is called only
         if some cell is peer-fed, so a step that fuses nothing gathers no switches.
 
-        Returns (fused features (B, K, Hs, Ws), skips for ``decode``, source (B, Hs, Ws):
-        0 = own, j+1 = auxiliary j)."""
+        Returns a ``Fused``: the fused features (B, K, Hs, Ws), the skips for ``decode``,
+        and the source (B, Hs, Ws): 0 = own, j+1 = auxiliary j."""
         fused, source = self.select(fa, aligned, best, nomatch)
         if (source > 0).any():
             if self.cfg.switches == "reset":
@@ -619,7 +642,7 @@ class MAIN(nn.Module):
             elif self.cfg.switches == "peer" and peer_codes is not None:
                 codes = peer_codes() if callable(peer_codes) else peer_codes
                 skips = peer_switches(skips, source, codes)
-        return fused, skips, source
+        return Fused(fused, skips, source)
 
     @staticmethod
     def align_codes(skips, index: torch.Tensor) -> list[torch.Tensor]:
