@@ -408,6 +408,7 @@ def _drone(index: int, cfg: SwarmConfig, ports_in, port_out, out_dir: str,
         encode_request,
         pose_vector,
     )
+    from main_env.env.observation import build_observation
     from main_env.env.perception import Received, fuse
     from main_env.models import switches
     from main_env.models.registration import DEPTH_FACTOR, received_geometry, register
@@ -537,10 +538,9 @@ def _drone(index: int, cfg: SwarmConfig, ports_in, port_out, out_dir: str,
                     except WireError:
                         malformed.append(b)
                         del keys[b]
-            obs = {"image": image.copy(), "peer_keys": heard, "own_key": query.copy(),
-                   "budget": np.ones(1, np.float32)}
-            if observe_poses:
-                obs["own_pose"], obs["peer_poses"] = own_pose.copy(), poses
+            obs = build_observation(image, heard, query, 1.0,  # no budget in the runtime
+                                    own_pose if observe_poses else None,
+                                    poses if observe_poses else None)
             bits = np.asarray(policy.act_all({agent: obs})[agent], np.int64)
             action = to_env_action(env, bits)
             want = [b for k, b in enumerate(peers) if bits[k]]

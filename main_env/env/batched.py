@@ -37,6 +37,7 @@ from main_env.env.infos import (
     reset_info_arrays,
     step_info_arrays,
 )
+from main_env.env.observation import budget_level, build_observation
 from main_env.errors import ActionError, ConfigError
 
 
@@ -110,15 +111,14 @@ class BatchedSwarm:
         for c, (e, ks) in enumerate(zip(self.envs, keys, strict=True)):
             for d, key in enumerate(ks):
                 image[c, d] = e.world.image(key)
-        budget = env0.link.bandwidth_budget
-        level = 1.0 if budget is None else min(1.0, budget / env0.max_step_bytes)
-        out = {"image": image, "peer_keys": heard[:, self._peers],
-               "own_key": queries, "budget": np.full((b, n, 1), level, np.float32)}
+        poses = None
         if self.config.observe_poses:
             poses = np.stack([e.broadcast_poses(k) for e, k in zip(self.envs, keys,
                                                                    strict=True)])
-            out["own_pose"], out["peer_poses"] = poses, poses[:, self._peers]
-        return out
+        return build_observation(
+            image, heard[:, self._peers], queries,
+            budget_level(env0.link.bandwidth_budget, env0.max_step_bytes),
+            poses, None if poses is None else poses[:, self._peers], copy=False)
 
     # ------------------------------------------------------------------ step
     def _requests(self, actions) -> np.ndarray:

@@ -121,6 +121,7 @@ from main_env.env.infos import (
     step_info_arrays,
 )
 from main_env.env.mosaic import LastStep
+from main_env.env.observation import budget_level, build_observation
 from main_env.env.perception import Job, Message, PerceptionService
 from main_env.env.world import World
 from main_env.errors import ActionError, ConfigError
@@ -322,20 +323,14 @@ class SwarmPerceptionEnv(ParallelEnv):
         sent, queries = self.descriptors(keys)
         # A peer's key arrives through the key codec (the bytes counted are that codec's).
         heard = apply_key_codec(sent, self.config.key_codec)
-        budget = np.array([1.0 if self.link.bandwidth_budget is None else
-                           min(1.0, self.link.bandwidth_budget / self.max_step_bytes)],
-                          np.float32)
         poses = self.broadcast_poses(keys) if self.config.observe_poses else None
         obs = {}
         for i, a in enumerate(self.agents):
             peers = list(self._peers[a])
-            obs[a] = {"image": self.world.image(keys[i]).copy(),
-                      "peer_keys": heard[peers],
-                      "own_key": queries[i].copy(),
-                      "budget": budget.copy()}
-            if poses is not None:
-                obs[a]["own_pose"] = poses[i].copy()
-                obs[a]["peer_poses"] = poses[peers]
+            obs[a] = build_observation(
+                self.world.image(keys[i]), heard[peers], queries[i],
+                budget_level(self.link.bandwidth_budget, self.max_step_bytes),
+                None if poses is None else poses[i], None if poses is None else poses[peers])
         return obs
 
     def broadcast_poses(self, keys: list) -> np.ndarray:
