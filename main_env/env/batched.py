@@ -19,16 +19,25 @@ new episode's first observation and ``info["final_obs"]`` holds the last one of 
 copy (rows of copies that did not end are the current observation). ``info`` is a dict
 of arrays (copies, N, ...) with the ParallelEnv infos' fields, dtypes and peer order
 (``env/infos.py``) plus ``done`` bool (copies,); ``reset_infos`` holds the same fields
-as each copy's latest reset gave them (nothing measured yet).
+as each copy's latest reset gave them (nothing measured yet). What only the simulator
+knows of the last step (the true degraded drones, coverage, the oracle's peers) is
+``venv.privileged``, and in ``info["privileged"]`` only with ``privileged_infos=True``.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from main_env.env.actions import array_requests
 from main_env.env.comm import account, apply_key_codec, drop, grant
 from main_env.env.config import compute_reward
-from main_env.env.infos import batched_infos, reset_info_arrays, step_info_arrays
+from main_env.env.infos import (
+    PRIVILEGED_FIELDS,
+    batched_infos,
+    reset_info_arrays,
+    step_info_arrays,
+)
+from main_env.env.observation import budget_level, build_observation
 from main_env.errors import ActionError, ConfigError
 
 
@@ -64,6 +73,9 @@ class BatchedSwarm:
         self.live_steps = 0  # steps that ran MAIN (no table, or one it could not answer)
         self._obs: dict | None = None
         self.reset_infos: dict[str, np.ndarray] = {}  # filled by reset()
+        # what only the simulator knows of the last step (or reset), arrays (copies, N,
+        # ...): env/infos.py's PRIVILEGED_FIELDS; for evaluation, never for a policy
+        self.privileged: dict[str, np.ndarray] = {}
 
     # ------------------------------------------------------------------ episodes
     def reset(self, seed: int | None = None, seeds: list | None = None,
@@ -80,8 +92,8 @@ class BatchedSwarm:
         for k, e in enumerate(self.envs):
             e.reset(seed=seeds[k], options=None if options is None else options[k])
         # the infos at reset, with the fields and shapes of every step's (env/infos.py)
-        self.reset_infos = batched_infos(reset_info_arrays(
-            np.stack([e.degraded_mask() for e in self.envs])))
+        fresh = reset_info_arrays(np.stack([e.degraded_mask() for e in self.envs]))
+        self.reset_infos = self._split(fresh)
         self._obs = self._observe()
         return self._obs
 
@@ -99,41 +111,26 @@ class BatchedSwarm:
         for c, (e, ks) in enumerate(zip(self.envs, keys, strict=True)):
             for d, key in enumerate(ks):
                 image[c, d] = e.world.image(key)
-        budget = env0.link.bandwidth_budget
-        level = 1.0 if budget is None else min(1.0, budget / env0.max_step_bytes)
-        out = {"image": image, "peer_keys": heard[:, self._peers],
-               "own_key": queries, "budget": np.full((b, n, 1), level, np.float32)}
+        poses = None
         if self.config.observe_poses:
             poses = np.stack([e.broadcast_poses(k) for e, k in zip(self.envs, keys,
                                                                    strict=True)])
-            out["own_pose"], out["peer_poses"] = poses, poses[:, self._peers]
-        return out
+        return build_observation(
+            image, heard[:, self._peers], queries,
+            budget_level(env0.link.bandwidth_budget, env0.max_step_bytes),
+            poses, None if poses is None else poses[:, self._peers], copy=False)
 
     # ------------------------------------------------------------------ step
     def _requests(self, actions) -> np.ndarray:
         """bool (copies, N, N) requests of an action array, checked."""
         b, n = self.copies, self.n
         act = np.asarray(actions)
-        if act.dtype.kind not in "biu":
-            raise ActionError(f"actions must be an integer array, got dtype {act.dtype}")
-        req = np.zeros((b, n, n), bool)
-        if self.config.single_request:
-            if act.shape != (b, n):
-                raise ActionError(f"actions must have shape ({b}, {n}) (copies, drones) of "
-                                  f"Discrete({n}) choices, got {act.shape}")
-            if act.min() < 0 or act.max() >= n:
-                raise ActionError(f"actions must lie in 0..{n - 1}, got {act.min()}.."
-                                  f"{act.max()}")
-            c, a = np.nonzero(act > 0)
-            req[c, a, self._peers[a, act[c, a] - 1]] = True
-            return req
-        if act.shape != (b, n, n - 1):
-            raise ActionError(f"actions must have shape ({b}, {n}, {n - 1}) (copies, drones, "
-                              f"peers) of 0/1 request bits, got {act.shape}")
-        if not ((act == 0) | (act == 1)).all():
-            raise ActionError("request bits must be 0 or 1")
-        req[:, self._offdiag] = act.reshape(b, -1).astype(bool)
-        return req
+        want = (b, n) if self.config.single_request else (b, n, n - 1)
+        if act.dtype.kind in "biu" and act.shape != want:
+            raise ActionError(f"actions must have shape {want} (copies, drones"
+                              + ("" if self.config.single_request else ", peers")
+                              + f"), got {act.shape}")
+        return array_requests(act, n, self.config.single_request)
 
     def step(self, actions) -> tuple:
         """Step every copy; see the module docstring for what comes back."""
@@ -152,8 +149,11 @@ class BatchedSwarm:
         for k in np.flatnonzero(done):
             self.envs[k].reset()  # no seed: the copy's own stream goes on
             fresh = reset_info_arrays(self.envs[k].degraded_mask())
-            for name, v in fresh.items():
+            for name, v in batched_infos(fresh).items():
                 self.reset_infos[name][k] = v
+            if self.config.privileged_infos:
+                for name, v in batched_infos(fresh, PRIVILEGED_FIELDS).items():
+                    self.reset_infos["privileged"][name][k] = v
         obs = self._observe() if done.any() else final
         infos["done"] = done
         infos["final_obs"] = final
@@ -259,19 +259,26 @@ class BatchedSwarm:
 
     def _finish(self, req, granted, delivered, fused, local, coverage) -> tuple:
         """Rewards and infos from the scores, as ParallelEnv.step computes them."""
-        env0, cfg, n = self.envs[0], self.config, self.n
+        env0, cfg = self.envs[0], self.config
         nbytes = account(granted, delivered, self._sizes, env0.key_message_bytes,
                          env0.request_bytes)
         received = nbytes.received
         reward = compute_reward(cfg, fused[..., 0], fused[..., 1], local[..., 0],
                                 local[..., 1], received)
-        if cfg.team_reward:
-            reward = np.repeat(reward.mean(1, keepdims=True), n, 1)
         degraded = np.stack([e.degraded_mask() for e in self.envs])
-        infos = batched_infos(step_info_arrays(fused, local, nbytes, req, granted, delivered,
-                                               degraded, coverage,
-                                               [e.world.t for e in self.envs]))
+        infos = self._split(step_info_arrays(fused, local, nbytes, req, granted, delivered,
+                                             degraded, coverage,
+                                             [e.world.t for e in self.envs]))
         return reward, infos
+
+    def _split(self, arrays: dict) -> dict:
+        """The agents' infos of ``arrays``; the privileged fields kept as
+        ``self.privileged`` (and, with ``privileged_infos``, in ``infos["privileged"]``)."""
+        self.privileged = batched_infos(arrays, PRIVILEGED_FIELDS)
+        infos = batched_infos(arrays)
+        if self.config.privileged_infos:
+            infos["privileged"] = self.privileged
+        return infos
 
     # ------------------------------------------------------------------ extras
     def close(self) -> None:

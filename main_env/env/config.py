@@ -75,6 +75,9 @@ class EnvConfig:
     outcomes: str | os.PathLike | None = None  # an outcome table (`env precompute --outcomes`)
     # a step the table cannot answer: False warns once and runs live MAIN, True raises
     strict_outcomes: bool = False
+    # ground truth copied into every agent's infos["privileged"], for analysis only: a
+    # policy that reads it learns the answer (docs/environment.md, "What a drone knows")
+    privileged_infos: bool = False
     render_mode: str | None = None
     # The registered swarm: how peers are aligned, and the drones' sensor errors.
     alignment: str = "learned"  # learned (the paper's MAIN), pose or pose+learned
@@ -135,9 +138,10 @@ def check(cfg: EnvConfig) -> None:
     if cfg.cache_mb <= 0:
         raise ConfigError(f"cache_mb must be positive, got {cfg.cache_mb}")
     cfg.degradation_config()  # raises on an unknown kind or a bad size range
-    if not isinstance(cfg.strict_outcomes, (bool, np.bool_)):
-        raise ConfigError(f"strict_outcomes must be True or False, got "
-                          f"{cfg.strict_outcomes!r}")
+    for flag in ("strict_outcomes", "privileged_infos"):
+        if not isinstance(getattr(cfg, flag), (bool, np.bool_)):
+            raise ConfigError(f"{flag} must be True or False, got "
+                              f"{getattr(cfg, flag)!r}")
     if cfg.strict_outcomes and cfg.outcomes is None:
         raise ConfigError("strict_outcomes=True makes an outcome table's misses errors; "
                           "give outcomes=TABLE too")
@@ -230,13 +234,19 @@ def open_model(model: str | os.PathLike | MAIN | None) -> MAIN:
 
 
 def compute_reward(cfg: EnvConfig, frame, region, frame_local, region_local,
-                   received) -> np.ndarray:
-    """The reward formula (``step`` and ``subset_rewards`` both use it): the fused output's
-    mIoU over ``reward_region``, less the local-only output's for ``iou_gain``, less
-    ``lambda_bytes`` per megabyte (10^6 bytes) received. Arrays broadcast together."""
+                   received, team: bool = True) -> np.ndarray:
+    """The reward formula, the one place it is written (the ParallelEnv's step,
+    ``BatchedSwarm`` and ``subset_rewards`` use it): the fused output's mIoU over
+    ``reward_region``, less the local-only output's for ``iou_gain``, less
+    ``lambda_bytes`` per megabyte (10^6 bytes) received; with ``team_reward`` every agent
+    (the last axis) gets the mean. Arrays broadcast together. ``team=False`` gives each
+    agent's own term (``subset_rewards``, which ranks one agent's requests)."""
     if cfg.reward_region == "degraded":
         value, base = region, region_local
     else:
         value, base = frame, frame_local
     score = value - base if cfg.reward == "iou_gain" else value
-    return score - cfg.lambda_bytes * received / 1e6
+    reward = score - cfg.lambda_bytes * received / 1e6
+    if team and cfg.team_reward:
+        reward = np.broadcast_to(reward.mean(-1, keepdims=True), reward.shape).copy()
+    return reward

@@ -25,34 +25,32 @@ Two smoother layouts (``MainConfig.smoother``; a checkpoint stores its own):
   (``CompactSmoother``) reads the raw volume's maxima over 8 x 8 blocks of B's cells and
   its best cell, and predicts per A cell a coordinate prior, a weight of the cell's own
   appearance evidence and a no-match offset, four more inner channels of the same
-  product. A six-drone lite timestep (30 alignments) takes 142 ms on 2 cores against
-  516 ms with the dense layout in the same run, align 0.21 GFLOP per pair against 0.69
-  (benchmarks/README.md). The environment's path (``match(..., with_logits=False)``)
+  product (its speed against the dense layout: benchmarks/README.md, "MAIN"). The
+  environment's path (``match(..., with_logits=False)``)
   never keeps a whole volume: two pairs at a time, one product and pass for the block
   maxima, one product and two passes for the argmax and the match mass.
 - ``"dense"`` (the default; every checkpoint of sessions 1-5): L2 distances,
   and ``SmoothingNet`` reduces the Hs_B*Ws_B + 1 = 1025 channels with a 1x1 convolution
   to ``smooth_channels`` (64 lite, 128 full), runs a three-level U-Net, expands back and
-  adds the result to the log of its input volume (0.69 GFLOP per pair for lite).
+  adds the result to the log of its input volume.
 
 Two choices the paper leaves open, each a flag, both measured (docs/results/README.md):
 
 - ``selection``: the paper compares the best single match's score with the no-match
   score. Where a cell's own feature is noise, the smoothed distribution spreads its match
   mass over a few neighbouring cells while no-match is one class, so that rule almost
-  never takes a peer (0.6 % of degraded cells on the Cross split, where 38.6 % have a
-  true match). ``"mass"`` (the default) compares the total match mass 1 - p(no match)
-  with p(no match) and samples at the argmax; ``"best"`` is the literal rule.
+  never takes a peer (docs/results/README.md, "What limits it, measured"). ``"mass"``
+  (the default) compares the total match mass 1 - p(no match) with p(no match) and
+  samples at the argmax; ``"best"`` is the literal rule.
 - ``switches``: SegNet's decoder unpools with the encoder's max-pooling indices (its
   "switches"). Those of the two local stages come from the degraded image, and inside
-  the noise they are noise: with ground-truth alignment and the degraded image's switches
-  a trained model gets 33.3 degraded-region mIoU (Sequence test pairs), with the clean
-  image's 44.9. ``"peer"`` (the default): a cell fed from a peer unpools with the
-  peer's switches, sampled at the same matched cell as its feature (so a message carries
-  the features plus 2 bits per channel and pooling window of the two local stages;
-  env/comm.py counts them); the same model gets 38.8 with them before any retraining.
-  ``"reset"``: a fixed position of each window (36.9 after training with it);
-  ``"own"``: the paper's literal SegNet (the receiver's own, noisy switches).
+  the noise they are noise, which costs a trained model a quarter of its degraded-region
+  mIoU even with ground-truth alignment (docs/results/README.md, "What limits it,
+  measured"). ``"peer"`` (the default): a cell fed from a peer unpools with the peer's
+  switches, sampled at the same matched cell as its feature (so a message carries the
+  features plus 2 bits per channel and pooling window of the two local stages;
+  env/comm.py counts them). ``"reset"``: a fixed position of each window; ``"own"``: the paper's
+  literal SegNet (the receiver's own, noisy switches).
 
 Ablations are flags: ``sim_loss=False`` (NoSimLoss: no correspondence loss; the smoothing
 network then receives no gradient, since argmax sampling is not differentiable),
@@ -65,6 +63,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import torch
 from torch import nn
@@ -73,6 +72,27 @@ from torch.nn import functional as F
 from main_env.errors import ConfigError
 from main_env.models.segnet import BackboneConfig, SegNet, check_images, check_inputs, normalize
 from main_env.models.switches import peer_switches, reset_switches, switch_codes
+
+
+class Match(NamedTuple):
+    """One alignment per A cell (each (B, Hs, Ws)): B's best cell (int64 into B's
+    cells), the match score, the no-match probability; the correspondence logits (B, M+1,
+    Hs, Ws) where asked for, else None. The record ``match``, ``infer_match``, the
+    alignment stores, the caches and the registered warps all hand on."""
+
+    index: torch.Tensor
+    score: torch.Tensor
+    nomatch: torch.Tensor
+    logits: torch.Tensor | None = None
+
+
+class Fused(NamedTuple):
+    """``MAIN.fuse``'s result: the fused features (B, K, Hs, Ws), the skips ``decode``
+    unpools with, and each cell's source (B, Hs, Ws): 0 its own, j+1 auxiliary j."""
+
+    features: torch.Tensor
+    skips: list
+    source: torch.Tensor
 
 
 @dataclass(frozen=True)
@@ -461,14 +481,13 @@ class MAIN(nn.Module):
 
     # ---- inference at fixed batch sizes (the environment, its tables, the runtime) -----
     # CPU kernels choose their algorithm and blocking by batch size, so an image's result
-    # would depend on how many others it was batched with (measured: the same job's
-    # degraded-region mIoU 0.3956 alone and 0.4090 in a batch of 8, the alignment's
-    # argmax having moved). Inference therefore runs in chunks of a fixed size, the last
-    # padded with copies of its final item; at a fixed size the results were the same
-    # whatever the companions and positions. What a frame, pair or job gives is then a
-    # function of it alone (on a given machine and thread count), which caches, stores
-    # and outcome tables rely on. Sizes: the fastest per item on 2 cores (ms/item at
-    # batch 1/4/8: encode 3.1/2.5/2.8, match 11.5/14.2/16.5, decode 10.5/7.2/8.0).
+    # would depend on how many others it was batched with (docs/environment.md gives the
+    # measured case). Inference therefore runs in chunks of a fixed size, the last padded
+    # with copies of its final item; at a fixed size the results are the same whatever
+    # the companions and positions (tests/test_outcomes.py). What a frame, pair or job
+    # gives is then a function of it alone (on a given machine and thread count), which
+    # caches, stores and outcome tables rely on. Sizes: the fastest per item on 2 cores
+    # (benchmarks/README.md, "MAIN").
     CHUNK = {"encode": 4, "match": 1, "decode": 4}
 
     @staticmethod
@@ -490,14 +509,14 @@ class MAIN(nn.Module):
 
     @torch.no_grad()
     def infer_match(self, fa: torch.Tensor, fb: torch.Tensor):
-        """``match(fa, fb, with_logits=False)`` at the fixed batch size: (index, match
-        score, no-match probability)."""
+        """``match(fa, fb, with_logits=False)`` at the fixed batch size: a ``Match``
+        without logits."""
         k = self.CHUNK["match"]
         a, b = self._chunks(fa, k)
         c, _ = self._chunks(fb, k)
-        outs = [self.match(a[i:i + k], c[i:i + k], with_logits=False)[:3]
+        outs = [self.match(a[i:i + k], c[i:i + k], with_logits=False)
                 for i in range(0, len(a), k)]
-        return tuple(torch.cat([o[j] for o in outs])[:b] for j in range(3))
+        return Match(*(torch.cat([o[j] for o in outs])[:b] for j in range(3)))
 
     @torch.no_grad()
     def infer_decode(self, f: torch.Tensor, skips) -> torch.Tensor:
@@ -510,7 +529,7 @@ class MAIN(nn.Module):
         return torch.cat(outs)[:b]
 
     def match(self, fa: torch.Tensor, fb: torch.Tensor, with_logits: bool = True):
-        """Per A cell, B's best cell. Returns (index (B, Hs, Ws) int64 into B's cells,
+        """Per A cell, B's best cell: a ``Match`` (index (B, Hs, Ws) int64 into B's cells,
         match score (B, Hs, Ws), no-match probability (B, Hs, Ws), corr logits
         (B, M+1, Hs, Ws), or None when ``with_logits`` is False). The match score is the
         best cell's probability (``selection="best"``) or the total match mass
@@ -527,9 +546,9 @@ class MAIN(nn.Module):
         top, index = logits[..., :m].max(-1)
         nomatch = (logits[..., m] - lse).exp()
         best = 1.0 - nomatch if self.cfg.selection == "mass" else (top - lse).exp()
-        return (index.unflatten(1, grid), best.unflatten(1, grid),
-                nomatch.unflatten(1, grid),
-                self.grid_logits(logits, grid) if with_logits else None)
+        return Match(index.unflatten(1, grid), best.unflatten(1, grid),
+                     nomatch.unflatten(1, grid),
+                     self.grid_logits(logits, grid) if with_logits else None)
 
     #: Pairs per chunk of ``_match_streaming``: a few volumes (4 MB each at 128 px) stay
     #: in cache between the product and the two reductions.
@@ -556,7 +575,8 @@ class MAIN(nn.Module):
                 torch.exp(top - shift) / total
             out.append((index, best, nomatch))
         index, best, nomatch = (torch.cat(t) for t in zip(*out, strict=True))
-        return index.unflatten(1, grid), best.unflatten(1, grid), nomatch.unflatten(1, grid), None
+        return Match(index.unflatten(1, grid), best.unflatten(1, grid),
+                     nomatch.unflatten(1, grid))
 
     @staticmethod
     def gather(fb: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
@@ -603,7 +623,7 @@ class MAIN(nn.Module):
 
     def fuse(self, fa: torch.Tensor, skips, aligned: list[torch.Tensor],
              best: list[torch.Tensor], nomatch: list[torch.Tensor],
-             peer_codes=None) -> tuple:
+             peer_codes=None) -> Fused:
         """MAIN's fusion after alignment, the one path training (``forward``), the
         environment and the swarm runtime (``env.perception.fuse``) all take: the hard
         per-cell selection among A's own feature and the ``aligned`` auxiliaries, then,
@@ -613,8 +633,8 @@ class MAIN(nn.Module):
         ``peer_codes`` may be a zero-argument function returning them: it is called only
         if some cell is peer-fed, so a step that fuses nothing gathers no switches.
 
-        Returns (fused features (B, K, Hs, Ws), skips for ``decode``, source (B, Hs, Ws):
-        0 = own, j+1 = auxiliary j)."""
+        Returns a ``Fused``: the fused features (B, K, Hs, Ws), the skips for ``decode``,
+        and the source (B, Hs, Ws): 0 = own, j+1 = auxiliary j."""
         fused, source = self.select(fa, aligned, best, nomatch)
         if (source > 0).any():
             if self.cfg.switches == "reset":
@@ -622,7 +642,7 @@ class MAIN(nn.Module):
             elif self.cfg.switches == "peer" and peer_codes is not None:
                 codes = peer_codes() if callable(peer_codes) else peer_codes
                 skips = peer_switches(skips, source, codes)
-        return fused, skips, source
+        return Fused(fused, skips, source)
 
     @staticmethod
     def align_codes(skips, index: torch.Tensor) -> list[torch.Tensor]:
