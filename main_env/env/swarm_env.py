@@ -369,12 +369,12 @@ class SwarmPerceptionEnv(ParallelEnv):
         cfg = self.config
         t = self.world.t
         n = self.n
-        granted, delivered, t_send, jobs, local_jobs = self._plan(req, self.link_rng)
+        granted, delivered, t_send, jobs, local_jobs, sizes = self._plan(req, self.link_rng)
         scores = self.scores(jobs + local_jobs)  # (2N, 2): frame and region mIoU
         miou, miou_reg = scores[:n, 0], scores[:n, 1]
         miou_local, miou_reg_local = scores[n:, 0], scores[n:, 1]
-        nbytes = account(granted, delivered, self.pair_bytes(req, t_send),
-                         self.key_message_bytes, self.request_bytes)
+        nbytes = account(granted, delivered, sizes, self.key_message_bytes,
+                         self.request_bytes)
         received = nbytes.received
         reward = compute_reward(cfg, miou, miou_reg, miou_local, miou_reg_local, received)
         coverage = self.coverage(t, t_send)
@@ -393,13 +393,14 @@ class SwarmPerceptionEnv(ParallelEnv):
 
     def _plan(self, req: np.ndarray, link_rng) -> tuple:
         """What a step with requests ``req`` does on the link and which segmentations it
-        needs: (granted, delivered, t_send, fused jobs, local-only jobs)."""
+        needs: (granted, delivered, t_send, fused jobs, local-only jobs, the messages'
+        sizes ``pair_bytes`` gave, computed once for the grant and the accounting)."""
         t_send = self.t_send
-        granted = grant(req, self.pair_bytes(req, t_send), self.link,
-                        key_message_bytes=self.key_message_bytes)
+        sizes = self.pair_bytes(req, t_send)
+        granted = grant(req, sizes, self.link, key_message_bytes=self.key_message_bytes)
         delivered = drop(granted, self.link, link_rng)
         jobs, local_jobs = self.jobs_for(delivered, t_send)
-        return granted, delivered, t_send, jobs, local_jobs
+        return granted, delivered, t_send, jobs, local_jobs, sizes
 
     def pair_bytes(self, req: np.ndarray, t_send: int):
         """Each message's bytes: ``message_bytes`` for every pair, or with
@@ -464,11 +465,11 @@ class SwarmPerceptionEnv(ParallelEnv):
             for sub in subsets:
                 req = np.zeros((n, n), bool)
                 req[i, [peers[k] for k in sub]] = True
-                granted, delivered, _, fused, own = self._plan(req,
-                                                               copy.deepcopy(self.link_rng))
+                granted, delivered, _, fused, own, sizes = self._plan(
+                    req, copy.deepcopy(self.link_rng))
                 jobs.append(fused[i])
-                rx.append(account(granted, delivered, self.pair_bytes(req, self.t_send),
-                                  self.key_message_bytes, self.request_bytes).received[i])
+                rx.append(account(granted, delivered, sizes, self.key_message_bytes,
+                                  self.request_bytes).received[i])
             local.append(own[i])
         scores = self.scores(jobs + local)
         fused = scores[:len(jobs)].reshape(len(agents), len(subsets), 2)
