@@ -135,8 +135,8 @@ def secure_client(sock, keys: SwarmKeys, me: int, peer: int) -> None:
 class _SwarmDrones:
     """ZAP credentials: only the allowlist's keys are let in."""
 
-    def __init__(self, keys: SwarmKeys) -> None:
-        self.allowed = keys.allowlist()
+    def __init__(self, allowed: dict[bytes, str]) -> None:
+        self.allowed = allowed
 
     def callback(self, domain: str, key: bytes) -> bool:
         return key in self.allowed
@@ -156,7 +156,7 @@ def start_authenticator(ctx, keys: SwarmKeys):
 
     auth = _Named(ctx)
     auth.start()
-    auth.configure_curve_callback(domain="*", credentials_provider=_SwarmDrones(keys))
+    auth.configure_curve_callback(domain="*", credentials_provider=_SwarmDrones(names))
     return auth
 
 

@@ -59,20 +59,22 @@ def parse_actions(actions: dict, agents: list[str], possible_agents: list[str],
     return req
 
 
-def array_requests(act: np.ndarray, n: int, single_request: bool) -> np.ndarray:
-    """bool (..., N, N) requests (row: asker, column: asked) of every drone's actions as
-    one integer array: (..., N) choices in 0..N-1 (``single_request``: 0 asks nobody, k
-    asks peer k-1) or (..., N, N-1) request bits in peer order (the other drones,
-    ascending). ActionError names a wrong dtype, shape or value."""
+def array_requests(act: np.ndarray, n: int, single_request: bool,
+                   lead: tuple[int, ...] = ()) -> np.ndarray:
+    """bool (*lead, N, N) requests (row: asker, column: asked) of every drone's actions
+    as one integer array: (*lead, N) choices in 0..N-1 (``single_request``: 0 asks
+    nobody, k asks peer k-1) or (*lead, N, N-1) request bits in peer order (the other
+    drones, ascending); ``lead`` are independent swarms (``BatchedSwarm``'s copies).
+    ActionError names a wrong dtype, shape or value."""
     act = np.asarray(act)
     if act.dtype.kind not in "biu":
         raise ActionError(f"actions must be an integer array, got dtype {act.dtype}")
-    want = (n,) if single_request else (n, n - 1)
-    if act.shape[act.ndim - len(want):] != want:
-        raise ActionError(f"actions must end in shape {want} ("
-                          + ("drones, of Discrete({n}) choices" if single_request
+    want = tuple(lead) + ((n,) if single_request else (n, n - 1))
+    if act.shape != want:
+        raise ActionError(f"actions must have shape {want} ("
+                          + ("copies, " if lead else "")
+                          + (f"drones: Discrete({n}) choices" if single_request
                              else "drones, peers: 0/1 request bits") + f"), got {act.shape}")
-    lead = act.shape[:act.ndim - len(want)]
     off = ~np.eye(n, dtype=bool)
     req = np.zeros((int(np.prod(lead, dtype=int)), n, n), bool)
     if single_request:

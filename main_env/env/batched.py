@@ -123,14 +123,7 @@ class BatchedSwarm:
     # ------------------------------------------------------------------ step
     def _requests(self, actions) -> np.ndarray:
         """bool (copies, N, N) requests of an action array, checked."""
-        b, n = self.copies, self.n
-        act = np.asarray(actions)
-        want = (b, n) if self.config.single_request else (b, n, n - 1)
-        if act.dtype.kind in "biu" and act.shape != want:
-            raise ActionError(f"actions must have shape {want} (copies, drones"
-                              + ("" if self.config.single_request else ", peers")
-                              + f"), got {act.shape}")
-        return array_requests(act, n, self.config.single_request)
+        return array_requests(actions, self.n, self.config.single_request, (self.copies,))
 
     def step(self, actions) -> tuple:
         """Step every copy; see the module docstring for what comes back."""

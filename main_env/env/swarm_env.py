@@ -324,12 +324,12 @@ class SwarmPerceptionEnv(ParallelEnv):
         # A peer's key arrives through the key codec (the bytes counted are that codec's).
         heard = apply_key_codec(sent, self.config.key_codec)
         poses = self.broadcast_poses(keys) if self.config.observe_poses else None
+        budget = budget_level(self.link.bandwidth_budget, self.max_step_bytes)
         obs = {}
         for i, a in enumerate(self.agents):
             peers = list(self._peers[a])
             obs[a] = build_observation(
-                self.world.image(keys[i]), heard[peers], queries[i],
-                budget_level(self.link.bandwidth_budget, self.max_step_bytes),
+                self.world.image(keys[i]), heard[peers], queries[i], budget,
                 None if poses is None else poses[i], None if poses is None else poses[peers])
         return obs
 
