@@ -159,7 +159,7 @@ def test_the_readme_states_how_many_tests_the_quick_suite_runs(request):
              and cfg.option.markexpr == "not slow")
     if not whole:
         pytest.skip("not the whole quick suite: the README's count is for `python -m pytest`")
-    stated = re.search(r"quick tests: (\d+) selected", README)
+    stated = re.search(r"runs the (\d+)\s+quick\s+tests", README)
     assert stated, "the README no longer states the quick suite's test count"
     assert int(stated.group(1)) == cfg.stash[SELECTED], (
         f"README says {stated.group(1)} quick tests; `python -m pytest` runs "
