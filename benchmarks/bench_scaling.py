@@ -96,14 +96,21 @@ def _ratio_table(title: str, unit: str, rows: list[tuple[str, float]], speedup: 
 def markdown(doc: dict) -> str:
     lines = ["# Scaling benchmarks", "", f"`{doc['command']}`, {doc['when']}", "",
              f"Machine: {doc['machine']}", ""]
+    def carried(part: str) -> list[str]:  # a part not rerun: its own date and machine
+        d = doc[part]
+        return ([f"Not rerun: measured {d['measured']} on {d.get('machine')}.", ""]
+                if "measured" in d else [])
+
     if "ddp" in doc:
         d = doc["ddp"]
+        lines += carried("ddp")
         lines += _ratio_table("DDP (MAIN lite, batch 8)", "processes x threads | it/s",
                               [("1 x 2", d["1_process"]["iterations_per_s"]),
                                ("2 x 1", d["2_process"]["iterations_per_s"])],
                               d["speedup"], 2)
     if "rllib" in doc:
         r = doc["rllib"]
+        lines += carried("rllib")
         lines += _ratio_table("RLlib PPO sampling + training", "env runners | agent-steps/s",
                               [("1", r["1_runner"]["agent_steps_per_s"]),
                                ("2", r["2_runner"]["agent_steps_per_s"])],
@@ -112,7 +119,9 @@ def markdown(doc: dict) -> str:
         lines += ["## Swarm runtime (6 processes, AllComm)", "",
                   "| codec | feature requests | bytes per reply | MB on the wire | median ms | "
                   "p90 ms | wall s |", "|---|---|---|---|---|---|---|"]
-        for codec, s in doc["swarm"].items():
+        lines[-4:-4] = carried("swarm")
+        for codec in ("fp16", "int8"):
+            s = doc["swarm"][codec]
             lines.append(f"| {codec} | {s['feature_requests']} | "
                          f"{s['bytes_per_feature_reply']:,.0f} | {s['bytes_received'] / 1e6:.2f}"
                          f" | {s['feature_latency_ms_median']:.1f} | "
@@ -152,7 +161,8 @@ def main() -> None:
         prev = json.loads(old.read_text())
         for part in ("ddp", "rllib", "swarm"):
             if part not in doc and part in prev:
-                doc[part] = {**prev[part], "measured": prev.get("when")}
+                doc[part] = {"measured": prev.get("when"), "machine": prev.get("machine"),
+                             **prev[part]}  # (a part carried twice keeps its first date)
     (out / "results-scaling.json").write_text(json.dumps(doc, indent=1))
     (out / "results-scaling.md").write_text(markdown(doc))
     print(markdown(doc))

@@ -255,7 +255,9 @@ def test_budget_drops_and_accounting(make):
     sent = sum(info[a]["bytes_sent"] for a in info)
     received = sum(info[a]["bytes_received"] for a in info)
     lost = sum(info[a]["bytes_lost"] for a in info)
-    assert sent == received + lost
+    asks = sum(int(info[a]["granted"].sum()) for a in info) * env.request_bytes
+    assert env.request_bytes == 32  # a feature request is a message header
+    assert sent == received + lost + asks
 
 
 @pytest.mark.parametrize("fault", ["nan", "zero"])

@@ -306,7 +306,8 @@ def test_faults_run_to_the_end_with_exact_accounting(make, faults):
             sent = sum(i["bytes_sent"] for i in info.values())
             got = sum(i["bytes_received"] for i in info.values())
             lost = sum(i["bytes_lost"] for i in info.values())
-            assert sent == got + lost
+            asks = sum(int(i["granted"].sum()) for i in info.values()) * env.request_bytes
+            assert sent == got + lost + asks  # requests are sent, never received
             for i in info.values():
                 assert np.isfinite(i["miou"])
                 if not i["delivered"].any():  # nothing usable arrived: the local output

@@ -14,12 +14,14 @@ from hypothesis import strategies as st
 from main_env import swarm_perception_v0
 from main_env.deploy.swarm import (
     SwarmConfig,
-    decode_features,
-    encode_features,
-    parse_request,
+    fly_swarm,
+    prepare_swarm,
+    read_message,
     run_swarm,
+    score_swarm,
 )
-from main_env.env.comm import apply_codec
+from main_env.deploy.wire import decode_features, encode_features
+from main_env.env.comm import Header, WireError, apply_codec
 from main_env.errors import ConfigError
 from main_env.models import switches
 from main_env.policies.base import policy_actions, reset_policy, to_env_action
@@ -28,17 +30,19 @@ from main_env.policies.registry import make_policy
 
 def _env_run(cfg: SwarmConfig, drop: set[int] = frozenset(), after: int = 0):
     """The environment's per-drone segmentations (N, T, H, W) for the same episode and
-    policy; messages from ``drop`` are removed from step ``after`` on."""
+    policy; messages from ``drop`` are removed from step ``after`` on. ``env.steps``: each
+    step's (rewards, infos), what the environment counted and scored."""
     env = swarm_perception_v0.parallel_env(**cfg.env_config())
     obs, infos = env.reset(seed=cfg.seed)
     policy = make_policy(cfg.policy, env)
     reset_policy(policy, env, seed=cfg.seed)
     preds, step = [], 0
-    env.first_infos = None  # the first step's infos (what the environment counted)
+    env.steps = []
     while env.agents:
         acts = policy_actions(policy, obs, infos)
-        obs, _, _, _, infos = env.step({a: to_env_action(env, b) for a, b in acts.items()})
-        env.first_infos = env.first_infos or infos
+        obs, rewards, _, _, infos = env.step({a: to_env_action(env, b)
+                                              for a, b in acts.items()})
+        env.steps.append((rewards, infos))
         jobs = env.last_step.jobs
         if step >= after:
             jobs = [(a, tuple(m for m in msgs if m.sender.drone not in drop))
@@ -46,6 +50,17 @@ def _env_run(cfg: SwarmConfig, drop: set[int] = frozenset(), after: int = 0):
         preds.append(np.stack(env.perception.segment(jobs, env.world.image, env.sensor_of)))
         step += 1
     return np.stack(preds, 1), env
+
+
+def _same_infos(got: dict, want: dict) -> None:
+    """A scored swarm step's infos (JSON) equal the environment's, field by field."""
+    assert set(got) == set(want)
+    for k, v in want.items():
+        g = got[k]
+        if isinstance(v, np.ndarray):
+            assert np.array_equal(np.asarray(g, v.dtype), v), k
+        else:
+            assert g == v or (v != v and g != g), (k, g, v)  # NaN equals NaN here
 
 
 SLOW = pytest.mark.slow  # (issue 32: the quick suite within 10 minutes; CI runs both)
@@ -74,24 +89,68 @@ def test_drone_processes_segment_exactly_as_the_environment(tiny_root, tmp_path,
         assert np.array_equal(got, want[i]), f"drone {i}"
     tot = doc["totals"]
     assert tot["feature_requests"] == 6 * 5 * 2 and tot["timeouts"] == 0
-    # Bytes on the wire: each feature reply is the codec's payload (and the 2-bit switch
-    # codes), at most the environment's count for one message (which adds a header).
+    # The world scored what the drones published and logged: every step's rewards and
+    # each drone's infos are the environment's, its bytes included. Every message is a
+    # header and its payload, as counted: the bytes sent are the bytes counted.
+    assert len(doc["steps"]) == len(env.steps)
+    for scored, (rewards, infos) in zip(doc["steps"], env.steps, strict=True):
+        assert scored["rewards"] == rewards
+        for a in env.possible_agents:
+            _same_infos(scored["infos"][a], infos[a])
     step = doc["per_drone"][0]["log"]["steps"][0]
-    per_msg = (step["bytes_received"] - 5 * env.key_message_bytes) / 5
+    assert step["key_bytes_received"] == 5 * env.key_message_bytes
     if extra.get("send") == "needed":  # replies of the cells asked for, each its size
-        counted = env.first_infos[env.possible_agents[0]]["feature_bytes_received"]
-        assert counted - 5 * 64 <= step["feature_bytes_received"] <= counted
-        assert per_msg < env.message_bytes / 3
+        assert step["feature_bytes_received"] < 5 * env.message_bytes / 3
         # a degraded drone was sent cells (the comparison above is not of empty replies)
         assert max(d["log"]["steps"][0]["feature_bytes_received"] for d in doc["per_drone"]
-                   if d["log"]["degraded"]) > 5_000
+                   if d["degraded"]) > 5_000
     else:
-        assert env.message_bytes - 64 <= per_msg <= env.message_bytes
+        assert step["feature_bytes_received"] == 5 * env.message_bytes
     if extra.get("observe_poses"):
         obs, _ = env.reset(seed=cfg.seed)
         for i, a in enumerate(env.possible_agents):
             heard = doc["per_drone"][i]["log"]["steps"][0]["peer_poses"]
             assert np.array_equal(np.array(heard, np.float32), obs[a]["peer_poses"]), a
+
+
+@pytest.mark.parametrize("extra", [{}, pytest.param({"alignment": "pose"}, marks=SLOW)])
+def test_a_drone_holds_only_its_own_sensors(tiny_root, tmp_path, extra):
+    """Each drone process is given its own sensor stream and nothing of the recording:
+    with the dataset moved away while the drones fly, they segment exactly as the
+    environment does; the world, given the dataset back, scores them."""
+    import shutil
+
+    from main_env.deploy.onboard import GEOMETRY_FIELDS, IMAGE_FIELDS
+
+    data = tmp_path / "data"
+    shutil.copytree(tiny_root, data)
+    cfg = SwarmConfig(data=str(data), steps=2, policy="allcomm", timeout_s=60, env=extra)
+    scorer, boards = prepare_swarm(cfg, tmp_path / "swarm")
+    for i, board in enumerate(boards):  # only its own frames, only on-board fields
+        assert board.config.data is None and board.index == i
+        with np.load(board.sensors) as z:
+            assert set(z.files) == set(IMAGE_FIELDS) | (set(GEOMETRY_FIELDS) if extra
+                                                         else set())
+            t0 = scorer.world.t0
+            assert z["rgb"].shape[0] == 2 and list(z["t"]) == [t0, t0 + 1]
+            assert np.array_equal(z["rgb"][1],
+                                  scorer.world.image(scorer.world.frame_key(i, t0 + 1)))
+    data.rename(tmp_path / "away")
+    flight = fly_swarm(cfg, boards, tmp_path / "swarm")
+    (tmp_path / "away").rename(data)
+    assert [d["exitcode"] for d in flight["per_drone"]] == [0] * 6
+    doc = score_swarm(cfg, scorer, flight, tmp_path / "swarm")
+    want, env = _env_run(cfg)
+    for i in range(6):
+        assert np.array_equal(np.load(tmp_path / "swarm" / f"drone{i}.npy"), want[i])
+    assert [s["rewards"] for s in doc["steps"]] == [r for r, _ in env.steps]
+
+
+def test_the_runtime_refuses_the_environments_simulated_link(tiny_root, tmp_path):
+    for extra in ({"drop_prob": 0.1}, {"bandwidth_budget": 10**6}, {"latency_steps": 1}):
+        with pytest.raises(ConfigError, match="link is real"):
+            run_swarm(SwarmConfig(data=str(tiny_root), env=extra), tmp_path / "x")
+    assert not (tmp_path / "x").exists()
 
 
 @pytest.mark.slow  # (issue 32: the quick suite within 10 minutes)
@@ -148,8 +207,7 @@ def test_bad_swarm_configs_are_clear_errors(tiny_root, tmp_path):
 def test_the_receive_path_refuses_malformed_frames_without_crashing(frames, codec, peer):
     # Whatever arrives, a drone either decodes exactly what a codec sends or raises the
     # one error it counts and drops (never another exception, never a hang).
-    from main_env.deploy.swarm import decode_message, decode_needed, parse_request
-    from main_env.env.comm import WireError
+    from main_env.deploy.wire import decode_message, decode_needed
 
     shape, code_shapes = (4, 3, 5), ([(2, 6, 10), (4, 3, 5)] if peer else [])
     try:
@@ -159,9 +217,13 @@ def test_the_receive_path_refuses_malformed_frames_without_crashing(frames, code
     else:
         assert f.shape == shape and f.dtype == torch.float32
         assert [c.shape for c in codes] == code_shapes
-    request = parse_request(frames)
-    assert request is None or (request[2] in (b"key", b"feat", b"cells")
-                               and request[3] >= 0)
+    try:  # a message's header: to drone 1 of 6 from a peer, its payload as announced
+        head, payload = read_message(frames, 1, 6)
+    except WireError:
+        pass
+    else:
+        assert head.receiver == 1 and head.sender in (0, 2, 3, 4, 5)
+        assert head.encode(payload) == frames
     # a send="needed" reply: the cell list, votes, features, switches per stage
     try:
         feats, index, score, nomatch, codes = decode_needed(
@@ -192,9 +254,11 @@ def test_a_cell_request_round_trips_and_a_bad_one_is_refused():
     bad[:4] = np.frombuffer(np.float32(2.0).tobytes(), np.uint8)  # not a rotation
     with pytest.raises(WireError, match="orthonormal"):
         decode_request(bad.tobytes(), (32, 32))
-    assert parse_request([b"id", b"7", b"cells", b"3", blob])[4] == blob
-    assert parse_request([b"id", b"7", b"feat", b"3", blob]) is None
-    assert parse_request([b"id", b"7", b"cells", b"3"]) is None
+    message = Header("cell_request", "int8", 2, 0, 3, 7).encode([blob])
+    assert len(b"".join(message)) == 32 + len(blob)  # needed_request_bytes, as counted
+    head, payload = read_message(message, 0, 6)
+    assert payload == [blob] and (head.kind, head.sender, head.t, head.request) == (
+        "cell_request", 2, 3, 7)
 
 
 @settings(max_examples=200, deadline=None)
@@ -245,7 +309,7 @@ def test_with_curve_each_drone_speaks_with_its_own_key_and_others_are_refused():
     client key it replaces proved membership of the swarm, not which drone spoke."""
     import zmq
 
-    from main_env.deploy.swarm import (
+    from main_env.deploy.links import (
         SwarmKeys,
         peer_of,
         secure_client,
@@ -293,7 +357,7 @@ def test_with_curve_each_drone_speaks_with_its_own_key_and_others_are_refused():
 
 
 def test_swarm_keys_are_made_once_per_folder_and_checked(tmp_path):
-    from main_env.deploy.swarm import SwarmKeys
+    from main_env.deploy.links import SwarmKeys
 
     a = SwarmKeys.in_folder(tmp_path, 3)
     assert (tmp_path / "swarm-keys.json").stat().st_mode & 0o077 == 0  # secret: owner only
@@ -311,13 +375,15 @@ def test_swarm_keys_are_made_once_per_folder_and_checked(tmp_path):
 def test_the_request_list_is_bounded_and_its_drops_counted():
     """A request for a timestep gone from the outbox is dropped at once, and requests
     for timesteps not yet published are held up to MAX_PENDING (the oldest dropped):
-    the server's list used to keep both forever."""
+    the server's list used to keep both forever. A message not addressed to this drone,
+    or with a broken header, is refused and counted; a pushed key is kept for the main
+    thread, and one for a timestep it already took is late."""
     import threading
     import time
 
     import zmq
 
-    from main_env.deploy.swarm import MAX_PENDING, _Outbox, _serve, serve_stats
+    from main_env.deploy.swarm import MAX_PENDING, _Inbox, _Outbox, _serve, serve_stats
 
     ctx = zmq.Context()
     server = ctx.socket(zmq.ROUTER)
@@ -326,17 +392,32 @@ def test_the_request_list_is_bounded_and_its_drops_counted():
     client = ctx.socket(zmq.DEALER)
     client.setsockopt(zmq.LINGER, 0)
     client.connect("inproc://serve")
-    outbox, stop, stats = _Outbox(), threading.Event(), serve_stats()
+    outbox, inbox, stop, stats = _Outbox(), _Inbox(), threading.Event(), serve_stats()
+
+    def item(tag: bytes) -> dict:
+        return {"features": [tag], "codec": "fp16", "shape": (1, 1, 1)}
+
     for t in range(10):  # published 0..9: 0..4 evicted since
-        outbox.put(t, {"key": [b"k%d" % t], "features": [b"f"]})
-    thread = threading.Thread(target=_serve, args=(server, outbox, stop, stats), daemon=True)
+        outbox.put(t, item(b"f%d" % t))
+    thread = threading.Thread(target=_serve, args=(server, 0, 6, outbox, inbox, stop, stats),
+                              daemon=True)
     thread.start()
+
+    def request(t: int, rid: int, receiver: int = 0) -> None:
+        client.send_multipart(Header("feature_request", "fp16", 3, receiver, t, rid).encode([]))
+
     try:
-        client.send_multipart([b"1", b"key", b"2"])  # gone
-        client.send_multipart([b"2", b"key", b"9"])  # answered
-        assert client.poll(2000) and client.recv_multipart() == [b"2", b"k9"]
+        request(2, 1)  # gone
+        request(9, 2)  # answered
+        assert client.poll(2000)
+        head, payload = Header.decode(client.recv_multipart())
+        assert payload == [b"f9"] and (head.kind, head.sender, head.receiver, head.request) == (
+            "feature_reply", 0, 3, 2)
+        request(9, 3, receiver=4)  # not addressed to this drone
+        client.send_multipart([b"\0" * 32])  # no header
+        client.send_multipart(Header("key", "fp16", 3, 0, 0).encode([b"k"]))
         for r in range(MAX_PENDING + 44):  # not published yet
-            client.send_multipart([b"%d" % (r + 3), b"key", b"50"])
+            request(50, r + 4)
         deadline = time.monotonic() + 5
         while time.monotonic() < deadline:
             with stats["lock"]:
@@ -346,15 +427,42 @@ def test_the_request_list_is_bounded_and_its_drops_counted():
         with stats["lock"]:
             assert stats["stale_requests"] == 1 and stats["answered"] == 1
             assert stats["pending"] == MAX_PENDING and stats["dropped_requests"] == 44
-        outbox.put(50, {"key": [b"late"], "features": [b"f"]})  # the held ones answered
+            assert stats["malformed"] == 2 and stats["key_bytes"] == {0: 33}
+        assert inbox.take(0, [3], 1.0) == {3: ([b"k"], 33)}
+        client.send_multipart(Header("key", "fp16", 3, 0, 0).encode([b"k"]))  # too late
+        outbox.put(50, item(b"late"))  # the held ones answered
         got = 0
         while client.poll(2000) and got < MAX_PENDING:
-            assert client.recv_multipart()[1] == b"late"
+            assert Header.decode(client.recv_multipart())[1] == [b"late"]
             got += 1
         assert got == MAX_PENDING
+        with stats["lock"]:
+            assert stats["late_keys"] == 1
     finally:
         stop.set()
         thread.join()
         client.close()
         server.close()
         ctx.term()
+
+
+def test_a_message_header_is_32_bytes_and_checked():
+    from main_env.env.comm import HEADER_BYTES, KINDS
+
+    for kind in KINDS:
+        msg = Header(kind, "int8", 5, 0, 2**32 - 1, 7, (64, 32, 32)).encode([b"ab", b""])
+        assert len(msg[0]) == HEADER_BYTES == 32
+        assert Header.decode(msg) == (Header(kind, "int8", 5, 0, 2**32 - 1, 7, (64, 32, 32)),
+                                      [b"ab", b""])
+    msg = Header("key", "fp16", 1, 0, 3).encode([b"abc"])
+    for bad, match in ([[msg[0][:-1], *msg[1:]], "of 31 bytes"],
+                       [[b"XAIN" + msg[0][4:], *msg[1:]], "magic"],
+                       [[msg[0], b"abcd"], "announces 1 frames of 3 bytes"],
+                       [[msg[0]], "announces 1 frames"],
+                       [[msg[0][:5] + b"\x09" + msg[0][6:], *msg[1:]], "kind 9"]):
+        with pytest.raises(WireError, match=match):
+            Header.decode(bad)
+    with pytest.raises(WireError, match="takes only messages to itself"):
+        read_message(msg, 1, 6)  # to drone 0, read by drone 1
+    with pytest.raises(WireError, match="drone2 sent a message naming drone 1"):
+        read_message(msg, 0, 6, who="drone2")  # CURVE says drone 2 signed it

@@ -36,7 +36,7 @@ def _cmd_swarm_run(args: argparse.Namespace) -> int:
         lat = [v for s in log["steps"] for v in s["feature_latency_ms"].values()]
         rx = sum(s["bytes_received"] for s in log["steps"])
         to = sum(len(s["timed_out"]) for s in log["steps"])
-        print(f"drone {d['drone']}{' (degraded)' if log['degraded'] else ''}: "
+        print(f"drone {d['drone']}{' (degraded)' if d['degraded'] else ''}: "
               f"{len(log['steps'])} steps, {rx / 1e6:.2f} MB received, "
               f"{log['bytes_sent'] / 1e6:.2f} MB sent, {to} timeouts, feature request "
               f"median {np.median(lat) if lat else float('nan'):.1f} ms")
@@ -45,7 +45,8 @@ def _cmd_swarm_run(args: argparse.Namespace) -> int:
           f"feature requests, {tot['timeouts']} timed out, "
           f"{tot['bytes_received'] / 1e6:.2f} MB on the wire, median latency "
           f"{med if med is not None else float('nan'):.1f} ms"
-          f"{', CURVE-encrypted' if doc['curve'] else ''}; wrote {args.out}/swarm.json")
+          f"{', CURVE-encrypted' if doc['curve'] else ''}; mean reward "
+          f"{tot['mean_reward']:.4f} (scored by the world); wrote {args.out}/swarm.json")
     failed = [d for d in doc["per_drone"] if d["exitcode"] != 0 and d["killed_at"] is None]
     return 1 if failed else 0
 

@@ -1,28 +1,40 @@
 """The distributed swarm runtime: one process per drone, real messages between them.
 
-Each drone process owns its camera (the recorded episode's frames, degraded as the
-environment degrades them for the same seed), its own MAIN, and two ZeroMQ sockets on
-TCP (loopback by default): a ROUTER that answers peers' requests, and a DEALER per peer
-for its own requests. Per timestep a drone
+Three roles (``run_swarm`` = ``prepare_swarm``, ``fly_swarm``, ``score_swarm``):
 
-1. encodes its image and publishes its features, pooling-switch codes and key;
-2. asks every peer for its key (the handshake), builds the observation the environment
-   would give it, and lets its policy choose whom to ask;
+- The world (``deploy/scorer.py``) alone holds the recording and its ground truth. It
+  writes each drone's own sensor stream (``deploy/onboard.py``: its camera as the lens
+  shows it, and in a registered swarm its depth, pose estimate and intrinsics) and, after
+  the flight, scores what the drones published.
+- Each drone process holds its ``Onboard`` only: that stream, the configuration, its MAIN
+  and its policy's ``AgentView``. It never opens the dataset; peers' data reaches it as
+  messages. It has two ZeroMQ sockets on TCP (loopback by default): a ROUTER that takes
+  peers' keys and answers their requests, and a DEALER per peer.
+
+Per timestep a drone
+
+1. encodes its image, publishes its features and pooling-switch codes for its server,
+   and pushes its key (with ``observe_poses``, its pose estimate too) to every peer,
+   unasked, as the environment broadcasts keys;
+2. waits for the peers' keys (at most ``timeout_s``), builds the observation the
+   environment would give it, and lets its policy choose whom to ask;
 3. requests those peers' features, serialized with the environment's codec (fp32, fp16
-   or int8, as bytes on the wire; switch codes packed 2 bits each), waiting at most
-   ``timeout_s`` for each;
+   or int8; switch codes packed 2 bits each), waiting at most ``timeout_s``;
 4. aligns what arrived with MAIN (in a registered swarm, ``alignment="pose"`` or
    ``"pose+learned"``: each reply also carries the sender's pose estimate, intrinsics and
    sub-sampled depth, and the drone warps it with its own pose estimate, the
    environment's ``registration.register``; with ``send="needed"`` the request carries
    the drone's pose, intrinsics and dirt-estimate mask, and the peer answers with only
-   the cells its warp fills there, ``needed_reply``), fuses (``perception.fuse``, the
-   environment's own code) and decodes locally.
+   the cells its warp fills there, ``wire.needed_reply``), fuses (``perception.fuse``,
+   the environment's own code), decodes locally and publishes its segmentation.
 
-A peer that does not answer in time (killed, hung) is skipped: the drone fuses what did
-arrive, or keeps its local output. Every drone logs the bytes it put on and took off the
-wire and each request's latency; its segmentations are written per timestep, and equal
-the environment's for the same episode, policy and codec (tests/test_swarm.py).
+Every message is a 32-byte ``comm.Header`` (kind, codec, sender, receiver, timestep,
+request id, shape, payload size) and its payload, the header the environment charges: the
+bytes each drone logs as sent and received are the environment's counts for the same
+step, exactly (tests/test_swarm.py). A server refuses and counts a message whose header
+is malformed, not addressed to it, or (CURVE) names another sender than the drone whose
+key signed it. A peer that does not answer in time (killed, hung) is skipped: the drone
+fuses what did arrive, or keeps its local output.
 """
 
 from __future__ import annotations
@@ -39,6 +51,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from main_env.deploy.links import (
+    SwarmKeys,
+    peer_of,
+    secure_client,
+    secure_server,
+    start_authenticator,
+)
+from main_env.deploy.wire import decode_message, decode_needed, encode_features, needed_reply
 from main_env.env.comm import Codec, WireError
 from main_env.errors import ConfigError
 
@@ -74,217 +94,13 @@ class SwarmConfig:
         return self.curve == "on" or (self.curve == "auto" and not loopback)
 
 
-# ---------------------------------------------------------------------- link security
-@dataclass(frozen=True)
-class SwarmKeys:
-    """The CURVE keys of one swarm: one (public, secret) pair per drone (z85 text), which
-    its server binds with and its requests present. The allowlist is every drone's public
-    key, each naming its drone: a server admits only those, and knows from the key which
-    drone is asking (the ZAP user id ``drone{i}``); every frame is encrypted. A process
-    without one of these secret keys can neither inject nor read features, and one drone
-    cannot speak as another."""
-
-    drones: tuple[tuple[bytes, bytes], ...]
-
-    @classmethod
-    def generate(cls, n: int) -> SwarmKeys:
-        import zmq
-
-        return cls(tuple(zmq.curve_keypair() for _ in range(n)))
-
-    @classmethod
-    def in_folder(cls, folder: str | os.PathLike, n: int) -> SwarmKeys:
-        """The keys of ``folder``/swarm-keys.json, made (mode 0600) if it has none yet."""
-        path = Path(folder) / "swarm-keys.json"
-        if not path.exists():
-            keys = cls.generate(n)
-            path.parent.mkdir(parents=True, exist_ok=True)
-            fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
-            with os.fdopen(fd, "w") as f:
-                json.dump({"drones": [[p.decode(), s.decode()] for p, s in keys.drones]}, f)
-            return keys
-        doc = json.loads(path.read_text())
-        if "drones" not in doc:
-            raise ConfigError(f"{path} holds the old shared client key (one key for every "
-                              f"drone, which proves membership, not identity); expected a "
-                              f"key pair per drone: give a new folder to --keys")
-        keys = cls(tuple((p.encode(), s.encode()) for p, s in doc["drones"]))
-        if len(keys.drones) != n:
-            raise ConfigError(f"{path} holds keys for {len(keys.drones)} drones; this swarm "
-                              f"has {n} (make a new folder)")
-        return keys
-
-    def allowlist(self) -> dict[bytes, str]:
-        """Each drone's public key (z85) -> its name, ``drone{i}``."""
-        return {pub: f"drone{i}" for i, (pub, _) in enumerate(self.drones)}
-
-
-def secure_server(sock, keys: SwarmKeys, index: int) -> None:
-    """Make drone ``index``'s ROUTER a CURVE server with its own key (before it binds)."""
-    sock.curve_publickey, sock.curve_secretkey = keys.drones[index]
-    sock.curve_server = True
-
-
-def secure_client(sock, keys: SwarmKeys, me: int, peer: int) -> None:
-    """Make drone ``me``'s DEALER a CURVE client of drone ``peer``'s server, presenting
-    ``me``'s own key (before it connects)."""
-    sock.curve_publickey, sock.curve_secretkey = keys.drones[me]
-    sock.curve_serverkey = keys.drones[peer][0]
-
-
-class _SwarmDrones:
-    """ZAP credentials: only the allowlist's keys are let in."""
-
-    def __init__(self, allowed: dict[bytes, str]) -> None:
-        self.allowed = allowed
-
-    def callback(self, domain: str, key: bytes) -> bool:
-        return key in self.allowed
-
-
-def start_authenticator(ctx, keys: SwarmKeys):
-    """A ZAP handler on ``ctx`` admitting only the swarm's drones' keys, each under its
-    drone's name as the connection's user id (``peer_of``); stop() it."""
-    from zmq.auth.thread import ThreadAuthenticator
-    from zmq.utils import z85
-
-    names = keys.allowlist()
-
-    class _Named(ThreadAuthenticator):
-        def curve_user_id(self, client_public_key: bytes) -> str:
-            return names[z85.encode(client_public_key)]
-
-    auth = _Named(ctx)
-    auth.start()
-    auth.configure_curve_callback(domain="*", credentials_provider=_SwarmDrones(names))
-    return auth
-
-
-def peer_of(frame) -> str | None:
-    """The authenticated drone (``drone{i}``) a received ZeroMQ frame came from, or None
-    on a link without CURVE."""
-    import zmq
-
-    try:
-        user = frame.get("User-Id")
-    except zmq.ZMQError:  # no ZAP on this link: no such property
-        return None
-    return user or None
-
-
-# ---------------------------------------------------------------------- wire format
-def encode_features(f: torch.Tensor, codec: str) -> list[bytes]:
-    """Features (K, Hs, Ws) float32 as the codec sends them: frames of bytes."""
-    return Codec(codec).encode(f)
-
-
-def decode_features(frames: list[bytes], codec: str, shape: tuple) -> torch.Tensor:
-    """The receiver's float32 features; equal to ``comm.apply_codec`` of the sent ones.
-    A malformed message raises ``WireError``."""
-    return Codec(codec).decode(frames, shape)
-
-
-def decode_message(frames: list[bytes], codec: str, shape: tuple, code_shapes: list
-                   ) -> tuple[torch.Tensor, list[np.ndarray]]:
-    """A feature reply: the features, then (``code_shapes`` given) one 2-bit frame of
-    switch codes per local stage. Every frame is checked; WireError otherwise."""
-    from main_env.models import switches
-
-    n = len(Codec(codec).frame_lengths(shape))
-    if len(frames) != n + len(code_shapes):
-        raise WireError(f"feature reply has {len(frames)} frames, expected "
-                        f"{n + len(code_shapes)}")
-    for i, (blob, s) in enumerate(zip(frames[n:], code_shapes, strict=True)):
-        if len(blob) != -(-int(np.prod(s)) // 4):  # 2 bits per switch
-            raise WireError(f"switch frame {i} holds {len(blob)} bytes, expected "
-                            f"{-(-int(np.prod(s)) // 4)}")
-    codes = [switches.from_wire(blob, s) for blob, s in zip(frames[n:], code_shapes,
-                                                           strict=True)]
-    return decode_features(frames[:n], codec, shape), codes
-
-
-def _cell_blocks(code: torch.Tensor, grid: tuple[int, int]) -> torch.Tensor:
-    """A stage's codes (C, h, w) on a feature grid (Hs, Ws) -> per feature cell its
-    r x r stage cells (Hs*Ws, C, r, r), r = h / Hs (``MAIN.gather_codes``'s layout)."""
-    c, h, w = code.shape
-    hs, ws = grid
-    r = h // hs
-    return code.reshape(c, hs, r, ws, r).permute(1, 3, 0, 2, 4).reshape(hs * ws, c, r, r)
-
-
-def needed_reply(payload: bytes, sensor, f: torch.Tensor, codes: list[np.ndarray],
-                 stride: int, shape: tuple[int, int], codec: str) -> list[bytes]:
-    """A sender's ``send="needed"`` reply to a cell request (``comm.encode_request``): its
-    whole depth map warped with the request's pose into the receiver's grid, and for the
-    receiver cells the request names that the warp fills, the cell list, their votes and
-    the sender cells' features (``comm.CellReply``), then per local stage the switch codes
-    those cells sample (2 bits each, ``MAIN.gather_codes``), what the environment's
-    ``send="needed"`` fuses. ``sensor``: the sender's own ``SensorRecord``; f (K, Hs, Ws);
-    codes: its uint8 switch codes per stage (C, h, w). WireError: a malformed request."""
-    from main_env.env.comm import CellReply, decode_request
-    from main_env.models import switches
-    from main_env.models.main import MAIN
-    from main_env.models.registration import warp
-
-    k, hs, ws = f.shape
-    pose, K, wanted = decode_request(payload, (hs, ws))
-    al = warp(sensor, pose, K, shape, stride)
-    rc = np.flatnonzero((wanted & (al.score > al.nomatch)).ravel())
-    sc = al.index.ravel()[rc]
-    area = stride * stride
-    votes = np.rint(np.stack([al.score.ravel()[rc], al.nomatch.ravel()[rc]]) * area)
-    frames = CellReply(codec, k, hs * ws, area).encode(rc, votes, f.reshape(k, -1)[:, sc])
-    index = torch.from_numpy(np.where(al.index < hs * ws, al.index, 0))[None]
-    gathered = MAIN.gather_codes([torch.from_numpy(c).long()[None] for c in codes], index)
-    return frames + [switches.to_wire(_cell_blocks(g[0], (hs, ws))[rc].numpy())
-                     for g in gathered]
-
-
-def decode_needed(frames: list[bytes], codec: str, shape: tuple, code_shapes: list,
-                  area: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor,
-                                      torch.Tensor, list]:
-    """A ``send="needed"`` reply as the receiver fuses it, in its own grid: (features
-    (1, K, Hs, Ws), nan where no cell arrived; index (1, Hs, Ws), each cell its own;
-    match score and no-match share (1, Hs, Ws) from the votes, 0 and 1 where nothing
-    arrived; switch codes per stage int64 (1, C, h, w)). ``shape`` = (K, Hs, Ws),
-    ``code_shapes`` the stages' (C, h, w). Every frame is checked; WireError otherwise."""
-    from main_env.env.comm import CellReply
-    from main_env.models import switches
-
-    k, hs, ws = shape
-    n_st = len(code_shapes)
-    if len(frames) < 2 + n_st:
-        raise WireError(f"cell reply has {len(frames)} frames, expected at least {2 + n_st}")
-    cells, votes, values = CellReply(codec, k, hs * ws, area).decode(
-        frames[:len(frames) - n_st])
-    m = len(cells)
-    feats = torch.full((k, hs * ws), float("nan"))
-    feats[:, torch.from_numpy(cells)] = values
-    score = np.zeros(hs * ws, np.float32)
-    nomatch = np.ones(hs * ws, np.float32)
-    score[cells] = votes[0] / area
-    nomatch[cells] = votes[1] / area
-    codes = []
-    for i, (blob, (c, h, w)) in enumerate(zip(frames[len(frames) - n_st:], code_shapes,
-                                              strict=True)):
-        r = h // hs
-        want = -(-m * c * r * r // 4)
-        if len(blob) != want:
-            raise WireError(f"switch frame {i} holds {len(blob)} bytes, expected {want}")
-        blocks = np.zeros((hs * ws, c, r, r), np.uint8)
-        blocks[cells] = switches.from_wire(blob, (m, c, r, r))
-        grid = torch.from_numpy(blocks).reshape(hs, ws, c, r, r).permute(2, 0, 3, 1, 4)
-        codes.append(grid.reshape(1, c, h, w).long())
-    index = torch.arange(hs * ws).view(1, hs, ws)
-    return (feats.view(1, k, hs, ws), index, torch.from_numpy(score).view(1, hs, ws),
-            torch.from_numpy(nomatch).view(1, hs, ws), codes)
-
-
 # ---------------------------------------------------------------------- one drone
-#: Timesteps a drone keeps published for late askers, and the most requests its server
-#: holds for timesteps it has not published yet (beyond it the oldest are dropped, counted).
+#: Timesteps a drone keeps published for late askers, and the most requests (or pushed
+#: keys) its server holds for timesteps not reached yet (beyond it the oldest are
+#: dropped, counted).
 KEEP_STEPS = 4
 MAX_PENDING = 256
+_REPLY = {"feature_request": "feature_reply", "cell_request": "cell_reply"}
 
 
 class _Outbox:
@@ -312,34 +128,76 @@ class _Outbox:
             return t not in self.items and t <= self.latest
 
 
-def parse_request(msg: list[bytes]) -> tuple[bytes, bytes, bytes, int, bytes] | None:
-    """A ROUTER's request [peer identity, request id, kind, timestep] (kind key or feat),
-    or [..., timestep, payload] (kind cells: ``send="needed"``, the payload a
-    ``comm.encode_request``), checked field by field: (identity, request id, kind, t,
-    payload or b""), or None (wrong frame count, unknown kind, a timestep that is not a
-    small non-negative integer)."""
-    if len(msg) not in (4, 5) or len(msg[1]) > 32:
-        return None
-    if msg[2] not in ((b"key", b"feat") if len(msg) == 4 else (b"cells",)):
-        return None
-    t = msg[3]
-    if not (0 < len(t) <= 9 and t.isdigit()):
-        return None
-    return msg[0], msg[1], msg[2], int(t), msg[4] if len(msg) == 5 else b""
+class _Inbox:
+    """The keys peers have pushed, per timestep, until the drone's main thread takes a
+    timestep's (``take``); a key for a timestep already taken is late (refused)."""
+
+    def __init__(self) -> None:
+        self.keys: dict[int, dict[int, tuple[list[bytes], int]]] = {}
+        self.floor = 0  # timesteps below it are taken
+        self.cond = threading.Condition()
+
+    def put(self, t: int, sender: int, payload: list[bytes], nbytes: int) -> bool:
+        """Keep a key message (``nbytes`` on the wire); False if it came too late."""
+        with self.cond:
+            if t < self.floor:
+                return False
+            self.keys.setdefault(t, {})[sender] = (payload, nbytes)
+            for old in sorted(self.keys)[:-MAX_PENDING]:  # a peer far ahead: oldest go
+                del self.keys[old]
+            self.cond.notify_all()
+            return True
+
+    def take(self, t: int, senders: list[int], timeout: float) -> dict:
+        """{sender: (payload, bytes)} of the keys for ``t`` that arrive from ``senders``
+        within ``timeout`` seconds; later ones for ``t`` are refused."""
+        with self.cond:
+            self.cond.wait_for(lambda: set(senders) <= set(self.keys.get(t, {})), timeout)
+            got = self.keys.pop(t, {})
+            self.floor = max(self.floor, t + 1)
+            for old in [s for s in self.keys if s < self.floor]:
+                del self.keys[old]
+            return {b: got[b] for b in senders if b in got}
+
+
+def read_message(frames: list[bytes], me: int, n: int, who: str | None = None):
+    """(header, payload) of a message a drone ``me`` of ``n`` received (``frames``
+    without the ROUTER's identity frame), checked: a header (``comm.Header.decode``)
+    addressed to ``me`` from another drone of the swarm, and on a CURVE link (``who``,
+    the authenticated drone) from the drone it names. WireError otherwise."""
+    from main_env.env.comm import Header
+
+    head, payload = Header.decode(frames)
+    if head.receiver != me or not 0 <= head.sender < n or head.sender == me:
+        raise WireError(f"message from drone {head.sender} to drone {head.receiver}; "
+                        f"drone {me} of {n} takes only messages to itself from its peers")
+    if who is not None and who != f"drone{head.sender}":
+        raise WireError(f"{who} sent a message naming drone {head.sender} as its sender")
+    return head, payload
 
 
 def serve_stats() -> dict:
-    """A server thread's counters (guarded by their "lock")."""
-    return {"lock": threading.Lock(), "bytes_sent": 0, "answered": 0,
-            "malformed_requests": 0, "stale_requests": 0, "dropped_requests": 0,
-            "pending": 0, "asked_by": {}}
+    """A server thread's counters (guarded by their "lock"): per timestep the bytes of
+    its replies per receiver and of the keys it took in."""
+    return {"lock": threading.Lock(), "answered": 0, "malformed": 0, "stale_requests": 0,
+            "dropped_requests": 0, "late_keys": 0, "pending": 0, "asked_by": {},
+            "replies_sent": {}, "key_bytes": {}}
 
 
-def _serve(sock, outbox: _Outbox, stop: threading.Event, stats: dict) -> None:
-    """Answer [request id, kind, t] with what the outbox holds for t (waits for it, up to
-    ``MAX_PENDING`` requests; one for a timestep already gone is dropped at once). Drops
-    are counted in ``stats``: ``stale_requests`` and ``dropped_requests``."""
+def _serve(sock, me: int, n: int, outbox: _Outbox, inbox: _Inbox, stop: threading.Event,
+           stats: dict) -> None:
+    """Drone ``me``'s server: keeps the keys peers push (``inbox``) and answers their
+    feature and cell requests with what the outbox holds for the timestep (waiting for
+    it, up to ``MAX_PENDING`` requests; one for a timestep already gone is dropped at
+    once). Everything refused is counted in ``stats``."""
     import zmq
+
+    from main_env.env.comm import Header
+
+    def count(name: str, k: int = 1) -> None:
+        with stats["lock"]:
+            stats[name] += k
+
     pending: list = []
     while not stop.is_set():
         if sock.poll(10, zmq.POLLIN):
@@ -349,66 +207,84 @@ def _serve(sock, outbox: _Outbox, stop: threading.Event, stats: dict) -> None:
                 except zmq.Again:
                     break
                 who = peer_of(frames[0])  # the authenticated drone (CURVE), or None
-                if who is not None:
-                    with stats["lock"]:
-                        stats["asked_by"][who] = stats["asked_by"].get(who, 0) + 1
-                pending.append([f.bytes for f in frames])
-        keep = []
-        for msg in pending:
-            request = parse_request(msg)
-            if request is None:  # not [id, request id, b"key"|b"feat", t]: dropped
-                with stats["lock"]:
-                    stats["malformed_requests"] += 1
-                continue
-            ident, rid, kind, t, payload = request
-            item = outbox.get(t)
-            if item is None:
-                if outbox.gone(t):  # evicted or never published: it cannot be answered
-                    with stats["lock"]:
-                        stats["stale_requests"] += 1
-                else:
-                    keep.append(msg)
-                continue
-            if kind == b"cells":
-                if "cells" not in item:  # this swarm sends whole maps: not answered
-                    continue
                 try:
-                    frames = item["cells"](payload)
+                    head, payload = read_message([f.bytes for f in frames[1:]], me, n, who)
                 except WireError:
-                    with stats["lock"]:
-                        stats["malformed_requests"] += 1
+                    count("malformed")
                     continue
-            else:
-                frames = item["key"] if kind == b"key" else item["features"]
-            sock.send_multipart([ident, rid, *frames])
+                with stats["lock"]:
+                    name = who or f"drone{head.sender}"
+                    stats["asked_by"][name] = stats["asked_by"].get(name, 0) + 1
+                if head.kind == "key":
+                    size = sum(len(f) for f in frames[1:])
+                    if inbox.put(head.t, head.sender, payload, size):
+                        with stats["lock"]:
+                            got = stats["key_bytes"]
+                            got[head.t] = got.get(head.t, 0) + size
+                    else:
+                        count("late_keys")
+                elif head.kind in _REPLY:
+                    pending.append((frames[0].bytes, head, payload))
+                else:
+                    count("malformed")
+        keep = []
+        for ident, head, payload in pending:
+            item = outbox.get(head.t)
+            if item is None:
+                if outbox.gone(head.t):  # evicted or never published: never answerable
+                    count("stale_requests")
+                else:
+                    keep.append((ident, head, payload))
+                continue
+            try:
+                if head.kind == "cell_request":
+                    if "cells" not in item or len(payload) != 1:
+                        raise WireError("a cell request in a swarm that sends whole maps, "
+                                        "or not one payload frame")
+                    body = item["cells"](payload[0])
+                else:
+                    if payload:
+                        raise WireError("a feature request carries no payload")
+                    body = item["features"]
+            except WireError:
+                count("malformed")
+                continue
+            reply = Header(_REPLY[head.kind], item["codec"], me, head.sender, head.t,
+                           head.request, item["shape"]).encode(body)
+            sock.send_multipart([ident, *reply])
             with stats["lock"]:
-                stats["bytes_sent"] += sum(len(f) for f in frames)
+                per = stats["replies_sent"].setdefault(head.t, {})
+                per[head.sender] = per.get(head.sender, 0) + sum(len(f) for f in reply)
                 stats["answered"] += 1
         if len(keep) > MAX_PENDING:  # a peer far ahead, or flooding: the oldest go
-            with stats["lock"]:
-                stats["dropped_requests"] += len(keep) - MAX_PENDING
+            count("dropped_requests", len(keep) - MAX_PENDING)
             keep = keep[-MAX_PENDING:]
         pending = keep
         with stats["lock"]:
             stats["pending"] = len(pending)
 
 
-def _drone(index: int, cfg: SwarmConfig, ports_in, port_out, out_dir: str,
+def _drone(cfg: SwarmConfig, ports_in, port_out, out_dir: str,
            keys: SwarmKeys | None = None) -> None:
-    """One drone's process (see the module docstring)."""
+    """One drone's process (see the module docstring): the ``Onboard`` it reads first
+    from ``ports_in`` is all it holds of the swarm; peers' data reaches it only as
+    messages."""
     import zmq
 
-    from main_env import swarm_perception_v0
     from main_env.data.schema import SensorRecord
     from main_env.data.sensors import dirt_estimate
+    from main_env.deploy.onboard import SensorStream
     from main_env.env.comm import (
+        Header,
         decode_geometry,
         decode_pose,
         encode_geometry,
         encode_request,
         pose_vector,
     )
+    from main_env.env.config import open_model
     from main_env.env.observation import build_observation
+    from main_env.env.onboard import open_key_model, perception_for
     from main_env.env.perception import Received, fuse
     from main_env.models import switches
     from main_env.models.registration import DEPTH_FACTOR, received_geometry, register
@@ -417,6 +293,11 @@ def _drone(index: int, cfg: SwarmConfig, ports_in, port_out, out_dir: str,
     from main_env.policies.registry import make_policy
 
     torch.set_num_threads(1)
+    # (through the queue, not the process's arguments: the parent's write of those
+    # blocks while the child imports, and the drones would start one after another)
+    board = ports_in.get()
+    index, view, ecfg = board.index, board.view, board.config
+    n = view.n
     ctx = zmq.Context()
     auth = start_authenticator(ctx, keys) if keys is not None else None
     server = ctx.socket(zmq.ROUTER)
@@ -427,16 +308,16 @@ def _drone(index: int, cfg: SwarmConfig, ports_in, port_out, out_dir: str,
     port_out.put((index, port))
     ports = ports_in.get()  # every drone's port, once all have bound
 
-    # The drone's camera and configuration: the recorded episode, degraded as the
-    # environment degrades it for this seed. Perception below is the drone's own.
-    env = swarm_perception_v0.parallel_env(**cfg.env_config())
-    env.reset(seed=cfg.seed)
-    agent = env.possible_agents[index]
-    model = env.perception.model
-    grid = env.config.key_grid
+    # What the drone has: its own sensors, its MAIN, its policy (``board``).
+    stream = SensorStream(board.sensors)
+    model = open_model(ecfg.model)
+    perception = perception_for(ecfg, model, open_key_model(ecfg.key_model, model)[0]
+                                if ecfg.key_source == "learned" else None)
+    agent = view.possible_agents[index]
+    grid = ecfg.key_grid
     policy = make_policy(cfg.policy)  # no environment: a privileged policy is refused
-    reset_policy(policy, env, seed=cfg.seed)  # an AgentView: nothing privileged
-    peers = env.peer_order(agent)
+    reset_policy(policy, view, seed=cfg.seed)
+    peers = view.peer_order(agent)
     clients = {}
     for b in peers:
         s = ctx.socket(zmq.DEALER)
@@ -445,90 +326,107 @@ def _drone(index: int, cfg: SwarmConfig, ports_in, port_out, out_dir: str,
             secure_client(s, keys, index, b)
         s.connect(f"tcp://{cfg.host}:{ports[b]}")
         clients[b] = s
-    outbox, stop = _Outbox(), threading.Event()
+    outbox, inbox, stop = _Outbox(), _Inbox(), threading.Event()
     stats = serve_stats()
-    thread = threading.Thread(target=_serve, args=(server, outbox, stop, stats), daemon=True)
+    thread = threading.Thread(target=_serve, args=(server, index, n, outbox, inbox, stop,
+                                                   stats), daemon=True)
     thread.start()
     rid = 0
+    sent: dict[int, int] = {}  # per timestep: the bytes of this drone's keys and requests
 
-    def ask(targets: list[int], kind: bytes, t: int, payload: bytes | None = None) -> dict:
-        """Send one request to each target (with ``payload``, a cell request); collect
-        replies until the deadline. Returns {peer: (frames, latency s)}; a late or
-        missing peer is absent."""
+    def send(b: int, message: list[bytes], t: int) -> None:
+        clients[b].send_multipart(message)
+        sent[t] = sent.get(t, 0) + sum(len(f) for f in message)
+
+    def ask(targets: list[int], kind: str, t: int, payload: list[bytes]) -> tuple:
+        """Send one request to each target; collect replies until the deadline. Returns
+        ({peer: (payload frames, latency s)}, {peer: bytes received}, malformed peers);
+        a late or missing peer is absent, a late reply to an earlier request dropped."""
         nonlocal rid
         rid += 1
-        tag = str(rid).encode()
-        sent = {}
+        started = {}
         for b in targets:
-            clients[b].send_multipart([tag, kind, str(t).encode()]
-                                      + ([payload] if payload is not None else []))
-            sent[b] = time.perf_counter()
-        got: dict = {}
+            send(b, Header(kind, ecfg.codec, index, b, t, rid).encode(payload), t)
+            started[b] = time.perf_counter()
+        got, size, bad = {}, {}, []
         deadline = time.perf_counter() + cfg.timeout_s
         poller = zmq.Poller()
         for b in targets:
             poller.register(clients[b], zmq.POLLIN)
-        while len(got) < len(targets):
+        while len(got) + len(bad) < len(targets):
             left = deadline - time.perf_counter()
             if left <= 0:
                 break
             for sock, _ in poller.poll(int(left * 1000) + 1):
                 b = next(p for p, s in clients.items() if s is sock)
                 frames = sock.recv_multipart()
-                if frames[0] == tag and b in sent:
-                    got[b] = (frames[1:], time.perf_counter() - sent[b])
-        return got
+                try:
+                    head, body = Header.decode(frames)
+                except WireError:
+                    head = None
+                if head is None or head.request != rid or head.t != t:
+                    if head is None and b in started and b not in got:
+                        bad.append(b)  # unreadable: it crossed the wire, never fused
+                        size[b] = sum(len(f) for f in frames)
+                    continue  # else a late reply to an earlier request
+                if (b in started and b not in got and head.sender == b
+                        and head.receiver == index and head.kind == _REPLY[kind]):
+                    got[b] = (body, time.perf_counter() - started[b])
+                    size[b] = sum(len(f) for f in frames)
+        return got, size, bad
 
     log, preds = [], []
-    world = env.world
-    registered = env.config.registered
-    observe_poses = env.config.observe_poses
-    needed = env.config.send == "needed"
-    stride = env.h // model.grid[0]
-    depth_shape = (env.h // DEPTH_FACTOR, env.w // DEPTH_FACTOR)
-    t0 = world.t0
-    key_codec = Codec(env.config.key_codec)
+    registered, observe_poses = ecfg.registered, ecfg.observe_poses
+    needed = ecfg.send == "needed"
+    h, w = stream.shape
+    stride = h // model.grid[0]
+    depth_shape = (h // DEPTH_FACTOR, w // DEPTH_FACTOR)
+    key_codec = Codec(ecfg.key_codec)
+    peer = model.cfg.switches == "peer"
     with torch.no_grad():
-        for step in range(world.length):  # steps, or fewer where the episode is shorter
-            t = t0 + step
+        for step in range(len(stream)):  # steps, or fewer where the episode is shorter
+            t = int(stream.t[step])
             if cfg.kill.get(index) == step:
                 os._exit(17)  # a crash: no goodbye, sockets vanish
-            image = world.image(world.frame_key(index, t))
+            image = stream.image(step)
+            mine = stream.record(step) if stream.geometry else None
             img = torch.from_numpy(image[None]).permute(0, 3, 1, 2).contiguous()
             f, skips = model.infer_encode(img)
-            keys_, queries = env.perception.describe([f[0]], grid)
+            keys_, queries = perception.describe([f[0]], grid)
             key, query = keys_[0], queries[0]  # what it broadcasts; what it compares with
             codes = [switches.pack(idx[0]) for idx, _ in skips]
             k_ch, hs, ws = f.shape[1:]
-            features = encode_features(f[0], cfg.codec)
-            if model.cfg.switches == "peer":
+            features = encode_features(f[0], ecfg.codec)
+            if peer:
                 features += [switches.to_wire(c) for c in codes]
-            item = {}
+            item = {"codec": ecfg.codec, "shape": (k_ch, hs, ws)}
             if registered:  # its pose estimate, intrinsics and sub-sampled depth too
-                own = world.sensor(world.frame_key(index, t), world.pose_draw)
-                geo = received_geometry(own)
+                geo = received_geometry(mine)
                 features += encode_geometry(geo.pose, geo.K, geo.depth)
             if needed:  # a cell request is answered from this drone's own data for t
-                item["cells"] = partial(needed_reply, sensor=own, f=f[0],
-                                        codes=codes if model.cfg.switches == "peer"
-                                        else [], stride=stride,
-                                        shape=(env.h, env.w), codec=cfg.codec)
+                item["cells"] = partial(needed_reply, sensor=mine, f=f[0],
+                                        codes=codes if peer else [], stride=stride,
+                                        shape=(h, w), codec=ecfg.codec)
             key_shape = (1, 1, key.size)  # a key is one channel of D numbers
             key_frames = key_codec.encode(torch.from_numpy(key).view(key_shape))
+            own_pose = pose_vector(mine.pose) if observe_poses else None
             if observe_poses:  # the broadcast key carries this drone's pose estimate
-                own_pose = pose_vector(world.sensor(world.frame_key(index, t),
-                                                    world.pose_draw).pose)
                 key_frames = key_frames + [own_pose.astype("<f4").tobytes()]
-            outbox.put(t, {"features": features, "key": key_frames, **item})
-            # Handshake: every peer's key, as the environment's observation holds them.
-            keys = ask(peers, b"key", t)
+            outbox.put(t, {"features": features, **item})
+            # Handshake: the key goes to every peer unasked, as the environment
+            # broadcasts it; the peers' keys are what the observation holds.
+            waited = time.perf_counter()
+            for b in peers:
+                send(b, Header("key", ecfg.key_codec, index, b, t).encode(key_frames), t)
+            heard_keys = inbox.take(t, peers, cfg.timeout_s)
+            waited = time.perf_counter() - waited
             heard = np.zeros((len(peers), key.size), np.float32)
             poses = np.zeros((len(peers), 12), np.float32)
             malformed = []
             for k, b in enumerate(peers):
-                if b in keys:
+                if b in heard_keys:
                     try:
-                        frames = keys[b][0]
+                        frames = heard_keys[b][0]
                         if observe_poses:
                             if not frames:
                                 raise WireError("key message has no frames")
@@ -537,28 +435,25 @@ def _drone(index: int, cfg: SwarmConfig, ports_in, port_out, out_dir: str,
                         heard[k] = key_codec.decode(frames, key_shape).view(-1).numpy()
                     except WireError:
                         malformed.append(b)
-                        del keys[b]
+                        del heard_keys[b]
             obs = build_observation(image, heard, query, 1.0,  # no budget in the runtime
-                                    own_pose if observe_poses else None,
-                                    poses if observe_poses else None)
+                                    own_pose, poses if observe_poses else None)
             bits = np.asarray(policy.act_all({agent: obs})[agent], np.int64)
-            action = to_env_action(env, bits)
+            action = to_env_action(view, bits)
             want = [b for k, b in enumerate(peers) if bits[k]]
             if needed:  # the request: this drone's pose, intrinsics and its dirt estimate
-                mine = world.sensor(world.frame_key(index, t), world.pose_draw)
-                replies = ask(want, b"cells", t, encode_request(
-                    mine.pose, mine.K, dirt_estimate(mine.rgb, stride)))
+                replies, sizes, bad = ask(want, "cell_request", t, [encode_request(
+                    mine.pose, mine.K, dirt_estimate(mine.rgb, stride))])
             else:
-                replies = ask(want, b"feat", t)
+                replies, sizes, bad = ask(want, "feature_request", t, [])
+            malformed += bad
             received = []
-            fa = f
-            peer = model.cfg.switches == "peer"
             for b in sorted(replies):  # the environment's message order
                 frames, _ = replies[b]
                 try:  # a malformed reply is dropped and counted, never fused
                     geometry = None
                     if needed:
-                        got = decode_needed(frames, cfg.codec, (k_ch, hs, ws),
+                        got = decode_needed(frames, ecfg.codec, (k_ch, hs, ws),
                                             [c.shape for c in codes] if peer else [],
                                             stride * stride)
                         received.append((b, got[0], got[4] if peer else None, got[1:4]))
@@ -568,7 +463,7 @@ def _drone(index: int, cfg: SwarmConfig, ports_in, port_out, out_dir: str,
                         geometry = SensorRecord(np.zeros((0, 0, 3), np.uint8), depth, pose,
                                                 K, 0.0)
                         frames = frames[:-3]
-                    fb, blobs = decode_message(frames, cfg.codec, (k_ch, hs, ws),
+                    fb, blobs = decode_message(frames, ecfg.codec, (k_ch, hs, ws),
                                                [c.shape for c in codes] if peer else [])
                 except WireError:
                     malformed.append(b)
@@ -581,12 +476,11 @@ def _drone(index: int, cfg: SwarmConfig, ports_in, port_out, out_dir: str,
             elif received and registered:
                 # the one registered alignment the environment computes, from this
                 # drone's own sensors and what each reply carried
-                own = world.sensor(world.frame_key(index, t), world.pose_draw)
                 msgs = []
                 for _, fb, peer_codes, geometry in received:
-                    got = register(own, geometry, env.config.alignment, stride,
-                                   fa[0].numpy(), fb[0].numpy(), env.config.window_radius,
-                                   env.config.refine, env.perception.window())
+                    got = register(mine, geometry, ecfg.alignment, stride, f[0].numpy(),
+                                   fb[0].numpy(), ecfg.window_radius, ecfg.refine,
+                                   perception.window())
                     al = got.alignment
                     idx = np.where(al.index < model.no_match, al.index, 0)
                     msgs.append(Received(fb, torch.from_numpy(idx)[None].long(),
@@ -594,41 +488,45 @@ def _drone(index: int, cfg: SwarmConfig, ports_in, port_out, out_dir: str,
                                          torch.from_numpy(al.nomatch)[None], peer_codes))
             elif received:
                 got = model.infer_match(
-                    fa.expand(len(received), -1, -1, -1), torch.cat([r[1] for r in received]))
+                    f.expand(len(received), -1, -1, -1), torch.cat([r[1] for r in received]))
                 msgs = [Received(fb, got.index[j:j + 1], got.score[j:j + 1],
                                  got.nomatch[j:j + 1], peer_codes)
                         for j, (_, fb, peer_codes, _) in enumerate(received)]
             else:
                 msgs = []
-            fused, dec_skips = fuse(model, fa, skips, msgs)
-            pred = class_ids(model.infer_decode(fused, dec_skips))[0].numpy()
-            preds.append(pred)
+            fused, dec_skips = fuse(model, f, skips, msgs)
+            preds.append(class_ids(model.infer_decode(fused, dec_skips))[0].numpy())
+            replies_rx = int(sum(sizes.values()))
             log.append({
-                "t": int(t), "action": np.asarray(action).tolist(), "asked": want,
-                "received": sorted(replies), "timed_out": sorted(set(want) - set(replies)),
-                "keys_missing": sorted(set(peers) - set(keys)),
+                "t": t, "action": np.asarray(action).tolist(), "asked": want,
+                "received": sorted(replies), "timed_out": sorted(set(want) - set(sizes)),
+                "keys_missing": sorted(set(peers) - set(heard_keys)),
                 "malformed": sorted(malformed),
-                "bytes_received": int(sum(len(x) for fr, _ in keys.values() for x in fr)
-                                      + sum(len(x) for fr, _ in replies.values() for x in fr)),
-                "feature_bytes_received": int(sum(len(x) for fr, _ in replies.values()
-                                                  for x in fr)),
+                "key_bytes_received": 0,  # filled from the server's count below
+                "feature_bytes_received": replies_rx,
                 "feature_latency_ms": {str(b): 1000 * lat for b, (_, lat) in replies.items()},
-                "key_latency_ms": {str(b): 1000 * lat for b, (_, lat) in keys.items()},
+                "key_wait_ms": 1000 * waited,
                 **({"peer_poses": poses.tolist()} if observe_poses else {}),
             })
     # Keep answering late peers for a moment, then leave.
     time.sleep(min(cfg.timeout_s, 1.0))
     stop.set()
     thread.join()
+    with stats["lock"]:
+        counts = {k: v for k, v in stats.items()
+                  if k not in ("lock", "replies_sent", "key_bytes")}
+        counts["asked_by"] = dict(stats["asked_by"])
+        for s in log:  # every byte it put on and took off the wire for the step
+            replied = stats["replies_sent"].get(s["t"], {})
+            s["replies_sent"] = {str(a): v for a, v in sorted(replied.items())}
+            s["key_bytes_received"] = stats["key_bytes"].get(s["t"], 0)
+            s["bytes_received"] = s["key_bytes_received"] + s["feature_bytes_received"]
+            s["bytes_sent"] = sent.get(s["t"], 0) + sum(replied.values())
     out = Path(out_dir)
     np.save(out / f"drone{index}.npy", np.stack(preds))
-    with stats["lock"]:
-        counts = {k: v for k, v in stats.items() if k != "lock"}
-        counts["asked_by"] = dict(stats["asked_by"])
     (out / f"drone{index}.json").write_text(json.dumps(
-        {"drone": index, "degraded": index in world.degraded, "steps": log,
-         **counts,
-         "episode": world.episode.name, "t0": int(t0)}))
+        {"drone": index, "steps": log, **counts,
+         "bytes_sent": int(sum(s["bytes_sent"] for s in log))}))
     for s in clients.values():
         s.close()
     server.close()
@@ -638,16 +536,15 @@ def _drone(index: int, cfg: SwarmConfig, ports_in, port_out, out_dir: str,
 
 
 # ---------------------------------------------------------------------- the swarm
-def run_swarm(cfg: SwarmConfig, out: str | os.PathLike, drones: int | None = None) -> dict:
-    """Start one process per drone, wait for them, and summarise what they logged into
-    ``out``/swarm.json (per-drone segmentations in ``out``/droneI.npy)."""
-    from main_env import swarm_perception_v0
+def prepare_swarm(cfg: SwarmConfig, out: str | os.PathLike, drones: int | None = None):
+    """The world's part before a flight: checks the config, writes each drone's sensor
+    stream into ``out``/sensors and returns (the ``Scorer``, each drone's ``Onboard``)."""
+    from main_env.deploy.scorer import Scorer
     from main_env.policies.registry import make_policy
 
-    probe = swarm_perception_v0.parallel_env(**cfg.env_config())
-    n = probe.n
     make_policy(cfg.policy)  # unknown names and privileged ones (no env): ConfigError
-    probe.close()
+    scorer = Scorer(cfg.env_config(), cfg.seed)
+    n = scorer.env.n
     if drones is not None and drones != n:
         raise ConfigError(f"--drones {drones}: the dataset records {n} drones; expected "
                           f"{n} (one process per recorded drone)")
@@ -656,14 +553,25 @@ def run_swarm(cfg: SwarmConfig, out: str | os.PathLike, drones: int | None = Non
         raise ConfigError(f"kill names drones {bad}; expected indices in 0..{n - 1}")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    return scorer, scorer.write_streams(out / "sensors")
+
+
+def fly_swarm(cfg: SwarmConfig, boards: list, out: str | os.PathLike) -> dict:
+    """Start one process per drone, each given only its ``Onboard``; wait for them.
+    Returns {"curve", "wall_seconds", "per_drone": [{drone, exitcode, killed_at, log}]}
+    (the segmentations each published: ``out``/droneI.npy)."""
+    n = len(boards)
+    out = Path(out)
     keys = None
     if cfg.uses_curve():
         keys = SwarmKeys.in_folder(cfg.keys, n) if cfg.keys else SwarmKeys.generate(n)
     ctx = mp.get_context("spawn")
     port_q, ports_qs = ctx.Queue(), [ctx.Queue() for _ in range(n)]
-    procs = [ctx.Process(target=_drone, args=(i, cfg, ports_qs[i], port_q, str(out), keys),
+    procs = [ctx.Process(target=_drone, args=(cfg, ports_qs[i], port_q, str(out), keys),
                          name=f"drone{i}") for i in range(n)]
     t_start = time.perf_counter()
+    for q, board in zip(ports_qs, boards, strict=True):
+        q.put(board)
     for p in procs:
         p.start()
     ports = {}
@@ -675,23 +583,42 @@ def run_swarm(cfg: SwarmConfig, out: str | os.PathLike, drones: int | None = Non
     for p in procs:
         p.join()
     wall = time.perf_counter() - t_start
-    drones_doc = []
+    per_drone = []
     for i, p in enumerate(procs):
         path = out / f"drone{i}.json"
-        doc = json.loads(path.read_text()) if path.exists() else None
-        drones_doc.append({"drone": i, "exitcode": p.exitcode,
-                           "killed_at": cfg.kill.get(i), "log": doc})
+        per_drone.append({"drone": i, "exitcode": p.exitcode, "killed_at": cfg.kill.get(i),
+                          "log": json.loads(path.read_text()) if path.exists() else None})
+    return {"curve": keys is not None, "wall_seconds": wall, "per_drone": per_drone}
+
+
+def score_swarm(cfg: SwarmConfig, scorer, flight: dict, out: str | os.PathLike) -> dict:
+    """The world's part after a flight: each step scored from what the drones published
+    (``Scorer.score``), the summary written to ``out``/swarm.json and returned."""
+    out = Path(out)
+    logs = [d["log"] for d in flight["per_drone"]]
+    preds = [np.load(out / f"drone{d['drone']}.npy") if d["log"] is not None else None
+             for d in flight["per_drone"]]
+    env, world = scorer.env, scorer.world
+    for d in flight["per_drone"]:  # what only the world knows, beside each drone's log
+        d["degraded"] = d["drone"] in world.degraded
     summary = {"config": {**asdict(cfg), "kill": {str(k): v for k, v in cfg.kill.items()}},
-               "curve": keys is not None, "drones": n, "wall_seconds": wall,
-               "per_drone": drones_doc}
-    summary["totals"] = _totals(drones_doc)
+               "drones": env.n, "episode": world.episode.name, "t0": int(world.t0),
+               **flight, "steps": scorer.score(logs, preds)}
+    summary["totals"] = _totals(summary)
     (out / "swarm.json").write_text(json.dumps(summary, indent=1))
     return summary
 
 
-def _totals(drones_doc: list) -> dict:
+def run_swarm(cfg: SwarmConfig, out: str | os.PathLike, drones: int | None = None) -> dict:
+    """One recorded episode flown by one process per drone (``prepare_swarm``,
+    ``fly_swarm``, ``score_swarm``): the summary, also in ``out``/swarm.json."""
+    scorer, boards = prepare_swarm(cfg, out, drones)
+    return score_swarm(cfg, scorer, fly_swarm(cfg, boards, out), out)
+
+
+def _totals(summary: dict) -> dict:
     lat, rx, requests, timeouts = [], 0, 0, 0
-    for d in drones_doc:
+    for d in summary["per_drone"]:
         if not d["log"]:
             continue
         for s in d["log"]["steps"]:
@@ -699,6 +626,8 @@ def _totals(drones_doc: list) -> dict:
             rx += s["bytes_received"]
             requests += len(s["asked"])
             timeouts += len(s["timed_out"])
+    rewards = [r for s in summary["steps"] for r in s["rewards"].values()]
     return {"feature_requests": requests, "timeouts": timeouts, "bytes_received": rx,
+            "mean_reward": float(np.nanmean(rewards)) if rewards else None,
             "feature_latency_ms_median": float(np.median(lat)) if lat else None,
             "feature_latency_ms_p90": float(np.percentile(lat, 90)) if lat else None}

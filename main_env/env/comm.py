@@ -11,11 +11,18 @@ handshake: N-1 key messages, charged against its ``bandwidth_budget`` and the sw
 requested peers in ascending peer order, each granted while its bytes fit in what is left
 of the agent's budget for the step and of the swarm-wide budget; agents are served in
 ascending agent order. A refused request costs nothing.
+
+Every message, on the wire as in the count, is one ``Header`` (``HEADER_BYTES``) and its
+payload: a key is broadcast without being asked for; a feature request is a header alone
+(``send="all"``) or a header and the receiver's pose, intrinsics and cell mask
+(``send="needed"``), counted as sent by the agent that asks.
 """
 
 from __future__ import annotations
 
+import struct
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -23,7 +30,7 @@ import torch
 from main_env.errors import ConfigError
 
 CODECS = ("fp32", "fp16", "int8")
-HEADER_BYTES = 32  # sender, receiver, timestep, shape, codec: a fixed message header
+HEADER_BYTES = 32  # every message's fixed header (``Header``)
 POSE_BYTES = 48  # a pose estimate: rotation (3 x 3) and position (3), fp32
 POSE_DIM = 12  # the numbers of one pose estimate on the wire
 INTRINSICS_BYTES = 16  # fx, fy, cx, cy (fp32)
@@ -288,6 +295,63 @@ class WireError(ValueError):
     int8 range): the receiver drops the message and counts it, never crashes."""
 
 
+#: ``Header.kind`` values: what the message is.
+KINDS = ("key", "feature_request", "cell_request", "feature_reply", "cell_reply")
+_HEADER = struct.Struct("<4sBBBBHHIIHHHHI")
+_MAGIC, _VERSION = b"MAIN", 1
+assert _HEADER.size == HEADER_BYTES
+
+
+class Header(NamedTuple):
+    """The fixed 32 bytes that open every message: what it is (``KINDS``), the codec of
+    its features (``CODECS``; a message without features names the link's), the sender
+    and receiver drones, the timestep it describes, the request it answers (0 for a key),
+    the (channels, rows, cols) of the feature map it carries (0s for none), and how many
+    payload frames of how many bytes in all follow it. Little-endian: magic ``MAIN``,
+    version, kind, codec, 1 spare byte, sender, receiver (uint16), timestep, request id
+    (uint32), channels, rows, cols, frames (uint16), payload bytes (uint32)."""
+
+    kind: str
+    codec: str
+    sender: int
+    receiver: int
+    t: int
+    request: int = 0
+    shape: tuple[int, int, int] = (0, 0, 0)
+
+    def encode(self, payload: list[bytes]) -> list[bytes]:
+        """The message: this header (its frame and byte counts from ``payload``), then
+        ``payload``."""
+        return [_HEADER.pack(_MAGIC, _VERSION, KINDS.index(self.kind),
+                             CODECS.index(self.codec), 0, self.sender, self.receiver,
+                             self.t, self.request, *self.shape, len(payload),
+                             sum(len(f) for f in payload))] + list(payload)
+
+    @staticmethod
+    def decode(frames: list[bytes]) -> tuple[Header, list[bytes]]:
+        """(header, payload frames) of a received message; WireError names a header that
+        is not one (length, magic, version, kind, codec) or a payload that is not the
+        frames and bytes it announces."""
+        if not frames or len(frames[0]) != HEADER_BYTES:
+            raise WireError(f"message header of {len(frames[0]) if frames else 0} bytes, "
+                            f"expected {HEADER_BYTES}")
+        (magic, version, kind, codec, _, sender, receiver, t, request, c, h, w, count,
+         size) = _HEADER.unpack(frames[0])
+        if magic != _MAGIC or version != _VERSION:
+            raise WireError(f"not a main-env message header (magic {magic!r}, version "
+                            f"{version}; expected {_MAGIC!r}, {_VERSION})")
+        if kind >= len(KINDS) or codec >= len(CODECS):
+            raise WireError(f"header names kind {kind} and codec {codec}; expected below "
+                            f"{len(KINDS)} and {len(CODECS)}")
+        payload = list(frames[1:])
+        if len(payload) != count or sum(len(f) for f in payload) != size:
+            raise WireError(f"header announces {count} frames of {size} bytes; "
+                            f"{len(payload)} frames of {sum(len(f) for f in payload)} "
+                            f"bytes followed")
+        return Header(KINDS[kind], CODECS[codec], sender, receiver, t, request,
+                      (c, h, w)), payload
+
+
 _DTYPES = {"fp32": np.float32, "fp16": np.float16}
 
 
@@ -421,25 +485,18 @@ def account(granted: np.ndarray, delivered: np.ndarray, message_bytes: int,
     is then an array), ``message_bytes`` one size or per pair (..., N, N) (a pair's
     message counts at its sender as sent); sent = received + lost (+ requests) over the
     swarm.
-    ``request_bytes`` (``send="needed"``: a request carries the receiver's pose and cell
+    ``request_bytes`` (a header; with ``send="needed"`` also the receiver's pose and cell
     mask) is counted as sent by the receiver of each granted message and in the total;
     requests are never charged as received (the reward's penalty is on what arrives)."""
     n = granted.shape[-1]
     keys = (n - 1) * key_message_bytes
-    if np.ndim(message_bytes) > 0:  # per pair (send="needed")
-        size = np.asarray(message_bytes, np.int64)
-        feat = (delivered * size).sum(-1)
-        asks = granted.sum(-1) * request_bytes
-        total = (granted * size).sum((-2, -1)) + asks.sum(-1) + n * keys
-        return StepBytes(received=feat + keys, feature_received=feat,
-                         sent=(granted * size).sum(-2) + asks + keys,
-                         lost=((granted & ~delivered) * size).sum(-1),
-                         total=int(total) if np.ndim(total) == 0 else total)
-    feat = delivered.sum(-1) * message_bytes
-    total = granted.sum((-2, -1)) * message_bytes + n * keys
+    size = np.asarray(message_bytes, np.int64)  # one size, or per pair (send="needed")
+    asks = granted.sum(-1) * request_bytes
+    feat = (delivered * size).sum(-1)
+    total = (granted * size).sum((-2, -1)) + asks.sum(-1) + n * keys
     return StepBytes(received=feat + keys, feature_received=feat,
-                     sent=granted.sum(-2) * message_bytes + keys,
-                     lost=(granted & ~delivered).sum(-1) * message_bytes,
+                     sent=(granted * size).sum(-2) + asks + keys,
+                     lost=((granted & ~delivered) * size).sum(-1),
                      total=int(total) if np.ndim(total) == 0 else total)
 
 

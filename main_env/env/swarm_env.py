@@ -90,6 +90,7 @@ from main_env.config import build_config, derive_rng
 from main_env.env import memory
 from main_env.env.actions import parse_actions
 from main_env.env.comm import (
+    HEADER_BYTES,
     POSE_BYTES,
     POSE_DIM,
     LinkConfig,
@@ -122,6 +123,7 @@ from main_env.env.infos import (
 )
 from main_env.env.mosaic import LastStep
 from main_env.env.observation import budget_level, build_observation
+from main_env.env.onboard import open_key_model, perception_for
 from main_env.env.perception import Job, Message, PerceptionService
 from main_env.env.world import World
 from main_env.errors import ActionError, ConfigError
@@ -188,9 +190,9 @@ class SwarmPerceptionEnv(ParallelEnv):
         if cfg.registered:  # the sender's pose, intrinsics and depth travel too
             self.message_bytes += registration_bytes((self.h // DEPTH_FACTOR,
                                                       self.w // DEPTH_FACTOR))
-        # send="needed": a request carries the receiver's pose and cell mask, a reply only
-        # the cells it fills (its size per pair and step: ``pair_bytes``)
-        self.request_bytes = 0
+        # send="needed": a request also carries the receiver's pose and cell mask, a reply
+        # only the cells it fills (its size per pair and step: ``pair_bytes``)
+        self.request_bytes = HEADER_BYTES  # a feature request (send="all"): its header
         if cfg.send == "needed":
             self.request_bytes = needed_request_bytes(hs * ws)
             self._switch_bits = (switch_cell_bits([tuple(i.shape[1:]) for i, _ in skips],
@@ -237,31 +239,14 @@ class SwarmPerceptionEnv(ParallelEnv):
 
             self.outcomes = OutcomeTable(cfg.outcomes, self)
 
-    def _perception(self) -> PerceptionService:
-        cfg = self.config
-        service = PerceptionService(self.model, cache_mb=cfg.cache_mb * 0.75)
-        if cfg.registered:
-            service.alignment, service.window_radius = cfg.alignment, cfg.window_radius
-            service.send, service.refine = cfg.send, cfg.refine
-        return service
+    def _perception(self, key_net=None) -> PerceptionService:
+        return perception_for(self.config, self.model, key_net)
 
     def _open_key_model(self, stem) -> None:
         """Load the learned keys (refused if trained for another MAIN or feature width)."""
-        from main_env.env.precompute import model_fingerprint
-        from main_env.models.keys import load_keys, shipped_keys
-
-        if stem is None:
-            stem = shipped_keys()
-            if not stem.with_suffix(".json").exists():
-                raise ConfigError("key_source='learned' needs key_model=STEM: no key model "
-                                  "ships with this version (make one with `main-env model "
-                                  "keys`)")
-        net, _ = load_keys(stem,
-                           main_fingerprint=model_fingerprint(self.model),
-                           channels=self.model.net.feature_channels)
+        net, self.key_model_id = open_key_model(stem, self.model)
         self.perception.key_net = net
         self.key_dim = net.cfg.key_dim
-        self.key_model_id = model_fingerprint(net)  # config + weights, as MAIN's
 
     # ------------------------------------------------------------------ spaces
     def observation_space(self, agent: str) -> gymnasium.spaces.Space:
@@ -548,8 +533,7 @@ class SwarmPerceptionEnv(ParallelEnv):
     def __setstate__(self, state: dict) -> None:
         key_net = state.pop("_key_net", None)
         self.__dict__.update(state)
-        self.perception = self._perception()
+        self.perception = self._perception(key_net)
         self.perception.store = self.store
-        self.perception.key_net = key_net
         self.world.fresh_cache()
 

@@ -362,18 +362,23 @@ class World:
             else:
                 out[i] = hit
         if todo:
-            preds = np.stack(segment([jobs[i] for i in todo]))
-            receivers = [jobs[i].receiver for i in todo]
-            labels = np.stack([self.labels(k.t)[k.drone] for k in receivers])
-            region = np.stack([self.key_mask(k) for k in receivers])
-            region[~region.any(axis=(1, 2))] = True  # clean cameras: the whole frame
-            frame = np.nan_to_num(metrics.mean_iou(metrics.batch_confusion(preds, labels)))
-            reg = np.nan_to_num(metrics.mean_iou(metrics.batch_confusion(preds, labels,
-                                                                         region)))
+            got = self.score_predictions([jobs[i].receiver for i in todo],
+                                         np.stack(segment([jobs[i] for i in todo])))
             for k, i in enumerate(todo):
-                out[i] = (frame[k], reg[k])
+                out[i] = got[k]
                 self.frames.put(("score", jobs[i]), out[i].copy())
         return out
+
+    def score_predictions(self, receivers: list[FrameKey], preds: np.ndarray) -> np.ndarray:
+        """float64 (M, 2): frame and region mIoU (as ``scores``) of label predictions
+        ``preds`` (M, H, W) made for the frames ``receivers`` name: what the swarm
+        runtime's scorer applies to the segmentations its drones publish."""
+        labels = np.stack([self.labels(k.t)[k.drone] for k in receivers])
+        region = np.stack([self.key_mask(k) for k in receivers])
+        region[~region.any(axis=(1, 2))] = True  # clean cameras: the whole frame
+        frame = np.nan_to_num(metrics.mean_iou(metrics.batch_confusion(preds, labels)))
+        reg = np.nan_to_num(metrics.mean_iou(metrics.batch_confusion(preds, labels, region)))
+        return np.stack([frame, reg], 1)
 
     def scored(self, job) -> bool:
         """Whether ``job``'s scores are cached (a step needing it decodes nothing)."""

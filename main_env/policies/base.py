@@ -85,11 +85,15 @@ class GroundTruth:
 def reset_policy(policy: Policy, env, seed: int | None = None) -> None:
     """``policy.reset`` with what a drone may know: an ``AgentView``, for every policy (a
     privileged one holds its ``GroundTruth`` from its constructor, which must be this
-    environment's)."""
+    environment's). ``env``: the environment, or a drone's ``AgentView`` itself (the
+    per-drone runtime, where no environment exists: a privileged policy is refused)."""
+    if isinstance(policy, PrivilegedPolicy) and isinstance(env, AgentView):
+        raise ConfigError(f"policy {policy.name!r} reads ground truth, which a drone does "
+                          f"not hold: the per-drone runtime flies deployable policies only")
     if isinstance(policy, PrivilegedPolicy) and not policy.truth.of(env):
         raise ConfigError(f"policy {policy.name!r} was built with another environment's "
                           f"ground truth; build it with make_policy(name, env) for this one")
-    policy.reset(AgentView(env), seed)
+    policy.reset(env if isinstance(env, AgentView) else AgentView(env), seed)
 
 
 def policy_actions(policy: Policy, obs: dict, infos: dict | None = None) -> dict:
@@ -126,9 +130,9 @@ class Policy:
 
 
 def to_env_action(env, bits: np.ndarray):
-    """Request bits -> the environment's action format."""
+    """Request bits -> the action format of ``env`` (an environment or an ``AgentView``)."""
     bits = np.asarray(bits, np.int64)
-    if env.config.single_request:
+    if (env.single_request if isinstance(env, AgentView) else env.config.single_request):
         on = np.flatnonzero(bits)
         return int(on[0] + 1) if on.size else 0
     return bits

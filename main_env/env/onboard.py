@@ -1,0 +1,40 @@
+"""What a drone computes with on board, built from the configuration alone: its MAIN's
+perception service (the alignment mode of a registered swarm) and its learned key model.
+The environment and the per-drone runtime (``deploy/swarm.py``) build it here, so a drone
+process needs no dataset and no world to run the environment's perception.
+"""
+
+from __future__ import annotations
+
+from main_env.env.config import EnvConfig
+from main_env.env.perception import PerceptionService
+from main_env.errors import ConfigError
+from main_env.models.main import MAIN
+
+
+def perception_for(cfg: EnvConfig, model: MAIN, key_net=None) -> PerceptionService:
+    """MAIN served as ``cfg`` configures it (cache bound, registered alignment, reply
+    kind), with ``key_net`` (a learned key model, or None for pooled keys)."""
+    service = PerceptionService(model, cache_mb=cfg.cache_mb * 0.75)
+    if cfg.registered:
+        service.alignment, service.window_radius = cfg.alignment, cfg.window_radius
+        service.send, service.refine = cfg.send, cfg.refine
+    service.key_net = key_net
+    return service
+
+
+def open_key_model(stem, model: MAIN) -> tuple:
+    """(key model, its fingerprint) of ``stem`` (None: the shipped one), refused if it was
+    trained for another MAIN or feature width."""
+    from main_env.env.precompute import model_fingerprint
+    from main_env.models.keys import load_keys, shipped_keys
+
+    if stem is None:
+        stem = shipped_keys()
+        if not stem.with_suffix(".json").exists():
+            raise ConfigError("key_source='learned' needs key_model=STEM: no key model "
+                              "ships with this version (make one with `main-env model "
+                              "keys`)")
+    net, _ = load_keys(stem, main_fingerprint=model_fingerprint(model),
+                       channels=model.net.feature_channels)
+    return net, model_fingerprint(net)  # config + weights, as MAIN's
