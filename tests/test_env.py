@@ -198,19 +198,18 @@ def test_infos_have_one_structure(make, config):
     assert (drops > 0) == bool(config.get("drop_prob"))  # a drop: granted, not delivered
 
 
-def test_the_docstring_table_lists_every_config_key_with_its_default():
+def test_the_config_table_lists_every_config_key_with_its_default():
     import dataclasses
 
-    from main_env.env import swarm_env
+    from main_env.env.config import EnvConfig
 
+    fields = {f.name: f.default for f in dataclasses.fields(EnvConfig)}
     rows = {}
-    for line in swarm_env.__doc__.splitlines():
+    for line in EnvConfig.__doc__.splitlines():
         parts = line.split(None, 2)
-        if len(parts) >= 2 and parts[0] in {f.name for f in dataclasses.fields(
-                swarm_env.EnvConfig)}:
-            key, rest = parts[0], line[len(parts[0]):].strip()
-            rows[key] = rest[:12].strip()  # the default column
-    fields = {f.name: f.default for f in dataclasses.fields(swarm_env.EnvConfig)}
+        if len(parts) >= 2 and parts[0] in fields:
+            rest = line.strip()[len(parts[0]):].strip()
+            rows[parts[0]] = rest[:12].strip()  # the default column
     assert set(rows) == set(fields)
     for key, default in fields.items():
         assert rows[key] == repr(default), (key, rows[key], default)

@@ -255,6 +255,40 @@ def key_bytes(key_dim: int, codec: str) -> int:
     return Codec(codec).message_bytes((1, 1, key_dim))
 
 
+class MessageSizes(NamedTuple):
+    """The bytes of a swarm's messages (``message_sizes``): a whole feature reply (with
+    the sender's pooling switches and, registered, its pose, intrinsics and depth), a
+    feature request, one key message (with ``observe_poses``, the sender's pose too), and
+    with ``send="needed"`` the switch bits one reply cell carries (``needed_reply_bytes``
+    sizes a reply from them)."""
+
+    feature: int
+    request: int
+    key: int
+    switch_bits: int = 0
+
+
+def message_sizes(channels: int, grid: tuple[int, int], stages: list[tuple[int, int, int]],
+                  key_dim: int, codec: str, key_codec: str, *, peer_switches: bool,
+                  registered: bool = False, depth_shape: tuple[int, int] = (0, 0),
+                  send: str = "all", observe_poses: bool = False) -> MessageSizes:
+    """Every message size of a swarm whose MAIN has ``channels`` feature channels on
+    ``grid`` and local pooling stages ``stages`` ((channels, height, width) each), whose
+    features travel with ``codec`` and keys of ``key_dim`` with ``key_codec``."""
+    feature = feature_bytes(channels, *grid, codec)
+    if peer_switches:  # the sender's local pooling switches too
+        feature += switch_bytes(stages)
+    if registered:  # the sender's pose, intrinsics and sub-sampled depth too
+        feature += registration_bytes(depth_shape)
+    key = key_bytes(key_dim, key_codec) + (POSE_BYTES if observe_poses else 0)
+    if send != "needed":
+        return MessageSizes(feature, HEADER_BYTES, key)  # a request is its header alone
+    # a request also carries the receiver's pose and cell mask, a reply only the cells
+    # it fills (its size per pair and step)
+    return MessageSizes(feature, needed_request_bytes(grid[0] * grid[1]), key,
+                        switch_cell_bits(stages, grid) if peer_switches else 0)
+
+
 def apply_codec(x: torch.Tensor, codec: str) -> torch.Tensor:
     """What the receiver gets for ``x`` (..., C, H, W) sent with ``codec`` (float32 out).
 

@@ -1,8 +1,8 @@
 """The environment's configuration: every key with its type and default, the checks made
 before anything is opened, the dataset and MAIN a config names, and the reward formula.
 
-The table of keys with their meaning is the docstring of ``swarm_env.py`` (checked against
-``EnvConfig`` by a test); this module is what the table describes.
+The table of keys with their meaning is ``EnvConfig``'s docstring (checked against its
+fields by tests/test_env.py).
 """
 
 from __future__ import annotations
@@ -40,7 +40,55 @@ SENDS = ("all", "needed")
 
 @dataclass(frozen=True)
 class EnvConfig:
-    """Every configuration key of the environment (see docs/environment.md)."""
+    """Every configuration key of the environment (docs/environment.md tells more);
+    tests/test_env.py checks this table against the fields:
+
+    ==================  ============  ========================================================
+    key                 default       meaning
+    ==================  ============  ========================================================
+    data                None          dataset folder or ``Dataset``; None: the demo preset
+    model               None          MAIN checkpoint stem or module; None: the shipped MAIN
+    num_drones          None          2 .. the dataset's drones; None: all
+    split               'train'       episodes drawn from: train, val, test or all
+    max_cycles          None          steps per episode; None: the recorded length
+    random_start        True          a shorter window starts at a random offset
+    degraded_agents     1             a count, a probability in (0, 1) or a list of drones
+    degradation         'noise'       noise, blur, blackout or fog
+    degradation_size    (0.3, 0.6)    rectangle side range, fraction of the image side
+    degradation_drift   0.0           pixels per step of the rectangle's random walk
+    degradation_pool    8             rectangle variants per episode and drone; 0: fresh
+    reward              'iou_gain'    iou_gain (over the local-only output) or iou
+    reward_region       'degraded'    degraded (the rectangle; clean: whole frame) or frame
+    lambda_bytes        0.0           reward cost per megabyte (10^6 bytes) received
+    team_reward         False         every agent gets the mean reward
+    single_request      False         Discrete(N) actions: ask one peer or none
+    codec               'fp32'        feature codec: fp32, fp16 or int8
+    key_codec           'fp16'        key codec
+    key_grid            1             keys average-pooled to key_grid x key_grid
+    key_source          'pooled'      pooled (features averaged) or learned (a key model)
+    key_model           None          learned key model stem (needed with learned)
+    bandwidth_budget    None          bytes an agent may receive per step (keys first)
+    swarm_budget        None          bytes the swarm may move per step (keys first)
+    drop_prob           0.0           probability a granted feature message is lost
+    latency_steps       0             features arrive from this many steps earlier
+    faulty_drones       ()            drones whose messages are broken
+    fault_kind          'nan'         nan or zero: what a broken drone sends
+    cache_mb            256.0         bound (MiB) on every cached MAIN result and frame
+    precomputed         None          an alignment store (``main-env env precompute``)
+    outcomes            None          an outcome table (``env precompute --outcomes``)
+    strict_outcomes     False         a step the table cannot answer: True raises, False warns
+    privileged_infos    False         ground truth in infos["privileged"] (analysis only)
+    render_mode         None          'rgb_array' for ``render()``
+    alignment           'learned'     learned (MAIN's, the paper's), pose or pose+learned
+    pose_noise          None          (metres, degrees) pose error; None: (0.2, 0.2) if registered
+    depth_noise         0.0           relative depth error of the depth cameras (registered)
+    pose_noise_pool     8             pose draws per episode (registered); 0: fresh
+    window_radius       8             pose+learned: search radius (cells) around the warp
+    refine              'pnp'         pose+learned: pnp, window (learned) or pnp+window
+    send                'all'         all (whole feature maps) or needed (pose: asked cells)
+    observe_poses       False         registered: own_pose and peer_poses in the observation
+    ==================  ============  ========================================================
+    """
 
     data: str | os.PathLike | Dataset | None = None  # None: the cached `demo` preset
     model: str | os.PathLike | MAIN | None = None  # None: the shipped lite MAIN

@@ -3,7 +3,10 @@ the per-drone runtime (docs/environment.md, "Spaces")."""
 
 from __future__ import annotations
 
+import gymnasium
 import numpy as np
+
+from main_env.env.comm import POSE_DIM
 
 
 def build_observation(image: np.ndarray, peer_keys: np.ndarray, own_key: np.ndarray,
@@ -34,3 +37,27 @@ def budget_level(bandwidth_budget: float | None, max_step_bytes: int) -> float:
     """The observation's budget entry: the per-agent budget over the bytes of asking
     every peer, at most 1 (1 without a budget)."""
     return 1.0 if bandwidth_budget is None else min(1.0, bandwidth_budget / max_step_bytes)
+
+
+def observation_space(n: int, h: int, w: int, key_dim: int,
+                      observe_poses: bool = False) -> gymnasium.spaces.Dict:
+    """The space ``build_observation``'s entries lie in, for a swarm of ``n`` drones with
+    (h, w) images and keys of ``key_dim``."""
+    def box(shape):
+        return gymnasium.spaces.Box(-np.inf, np.inf, shape, np.float32)
+
+    return gymnasium.spaces.Dict({
+        "image": gymnasium.spaces.Box(0, 255, (h, w, 3), np.uint8),
+        "peer_keys": box((n - 1, key_dim)),
+        "own_key": box((key_dim,)),
+        "budget": gymnasium.spaces.Box(0.0, 1.0, (1,), np.float32),
+        **({"own_pose": box((POSE_DIM,)), "peer_poses": box((n - 1, POSE_DIM))}
+           if observe_poses else {}),
+    })
+
+
+def action_space(n: int, single_request: bool = False) -> gymnasium.spaces.Space:
+    """``MultiDiscrete([2] * (n-1))``: bit k asks the agent's k-th peer; with
+    ``single_request``, ``Discrete(n)``: 0 asks nobody, k asks peer k-1."""
+    return (gymnasium.spaces.Discrete(n) if single_request
+            else gymnasium.spaces.MultiDiscrete([2] * (n - 1)))

@@ -24,54 +24,8 @@ procedure, and each agent is rewarded by the mIoU of its segmentation.
   (rotation row-major, then position; 48 bytes more per key message).
 - State: uint8 (N, H, W, 4): every drone's degraded image and its degradation mask x 255.
 
-Config keys are the fields of ``EnvConfig`` (unknown keys raise ConfigError listing them);
-``tests/test_env.py`` checks this table against it:
-
-==================  ============  ========================================================
-key                 default       meaning
-==================  ============  ========================================================
-data                None          dataset folder or ``Dataset``; None: the demo preset
-model               None          MAIN checkpoint stem or module; None: the shipped MAIN
-num_drones          None          2 .. the dataset's drones; None: all
-split               'train'       episodes drawn from: train, val, test or all
-max_cycles          None          steps per episode; None: the recorded length
-random_start        True          a shorter window starts at a random offset
-degraded_agents     1             a count, a probability in (0, 1) or a list of drones
-degradation         'noise'       noise, blur, blackout or fog
-degradation_size    (0.3, 0.6)    rectangle side range, fraction of the image side
-degradation_drift   0.0           pixels per step of the rectangle's random walk
-degradation_pool    8             rectangle variants per episode and drone; 0: fresh
-reward              'iou_gain'    iou_gain (over the local-only output) or iou
-reward_region       'degraded'    degraded (the rectangle; clean: whole frame) or frame
-lambda_bytes        0.0           reward cost per megabyte (10^6 bytes) received
-team_reward         False         every agent gets the mean reward
-single_request      False         Discrete(N) actions: ask one peer or none
-codec               'fp32'        feature codec: fp32, fp16 or int8
-key_codec           'fp16'        key codec
-key_grid            1             keys average-pooled to key_grid x key_grid
-key_source          'pooled'      pooled (features averaged) or learned (a key model)
-key_model           None          learned key model stem (needed with learned)
-bandwidth_budget    None          bytes an agent may receive per step (keys first)
-swarm_budget        None          bytes the swarm may move per step (keys first)
-drop_prob           0.0           probability a granted feature message is lost
-latency_steps       0             features arrive from this many steps earlier
-faulty_drones       ()            drones whose messages are broken
-fault_kind          'nan'         nan or zero: what a broken drone sends
-cache_mb            256.0         bound (MiB) on every cached MAIN result and frame
-precomputed         None          an alignment store (``main-env env precompute``)
-outcomes            None          an outcome table (``env precompute --outcomes``)
-strict_outcomes     False         a step the table cannot answer: True raises, False warns
-privileged_infos    False         ground truth in infos["privileged"] (analysis only)
-render_mode         None          'rgb_array' for ``render()``
-alignment           'learned'     learned (MAIN's, the paper's), pose or pose+learned
-pose_noise          None          (metres, degrees) pose error; None: (0.2, 0.2) if registered
-depth_noise         0.0           relative depth error of the depth cameras (registered)
-pose_noise_pool     8             pose draws per episode (registered); 0: fresh
-window_radius       8             pose+learned: search radius (cells) around the warp
-refine              'pnp'         pose+learned: pnp, window (learned) or pnp+window
-send                'all'         all (whole feature maps) or needed (pose: asked cells)
-observe_poses       False         registered: own_pose and peer_poses in the observation
-==================  ============  ========================================================
+Config keys: the fields of ``EnvConfig`` (``env/config.py``), whose docstring tables
+them with their defaults and meaning (unknown keys raise ConfigError listing them).
 """
 
 from __future__ import annotations
@@ -90,22 +44,14 @@ from main_env.config import build_config, derive_rng
 from main_env.env import memory
 from main_env.env.actions import parse_actions
 from main_env.env.comm import (
-    HEADER_BYTES,
-    POSE_BYTES,
-    POSE_DIM,
     LinkConfig,
     account,
     apply_key_codec,
     drop,
-    feature_bytes,
     grant,
-    key_bytes,
+    message_sizes,
     needed_reply_bytes,
-    needed_request_bytes,
     pose_vector,
-    registration_bytes,
-    switch_bytes,
-    switch_cell_bits,
 )
 from main_env.env.config import (
     EnvConfig,
@@ -122,7 +68,12 @@ from main_env.env.infos import (
     step_info_arrays,
 )
 from main_env.env.mosaic import LastStep
-from main_env.env.observation import budget_level, build_observation
+from main_env.env.observation import (
+    action_space,
+    budget_level,
+    build_observation,
+    observation_space,
+)
 from main_env.env.onboard import open_key_model, perception_for
 from main_env.env.perception import Job, Message, PerceptionService
 from main_env.env.world import World
@@ -182,44 +133,25 @@ class SwarmPerceptionEnv(ParallelEnv):
         self.key_model_id = None  # the learned key model's fingerprint
         if cfg.key_source == "learned":
             self._open_key_model(cfg.key_model)
-        self.message_bytes = feature_bytes(k, hs, ws, cfg.codec)
         with torch.no_grad():
             _, skips = self.model.encode(torch.zeros(1, 3, self.h, self.w, dtype=torch.uint8))
-        if self.model.cfg.switches == "peer":  # the sender's local pooling switches too
-            self.message_bytes += switch_bytes([tuple(i.shape[1:]) for i, _ in skips])
-        if cfg.registered:  # the sender's pose, intrinsics and depth travel too
-            self.message_bytes += registration_bytes((self.h // DEPTH_FACTOR,
-                                                      self.w // DEPTH_FACTOR))
-        # send="needed": a request also carries the receiver's pose and cell mask, a reply
-        # only the cells it fills (its size per pair and step: ``pair_bytes``)
-        self.request_bytes = HEADER_BYTES  # a feature request (send="all"): its header
-        if cfg.send == "needed":
-            self.request_bytes = needed_request_bytes(hs * ws)
-            self._switch_bits = (switch_cell_bits([tuple(i.shape[1:]) for i, _ in skips],
-                                                  (hs, ws))
-                                 if self.model.cfg.switches == "peer" else 0)
-        self.key_message_bytes = key_bytes(self.key_dim, cfg.key_codec)
-        if cfg.observe_poses:  # every broadcast key carries its drone's pose estimate too
-            self.key_message_bytes += POSE_BYTES
+        self.sizes = sizes = message_sizes(
+            k, (hs, ws), [tuple(i.shape[1:]) for i, _ in skips], self.key_dim, cfg.codec,
+            cfg.key_codec, peer_switches=self.model.cfg.switches == "peer",
+            registered=cfg.registered, depth_shape=(self.h // DEPTH_FACTOR,
+                                                    self.w // DEPTH_FACTOR),
+            send=cfg.send, observe_poses=cfg.observe_poses)
+        self.message_bytes, self.request_bytes = sizes.feature, sizes.request
+        self.key_message_bytes = sizes.key
         keys = (self.n - 1) * self.key_message_bytes
         if cfg.bandwidth_budget is not None and 0 < cfg.bandwidth_budget < keys:
             raise ConfigError(f"bandwidth_budget {cfg.bandwidth_budget} bytes is below the "
                               f"{self.n - 1} keys every agent receives first ({keys} bytes); "
                               f"use 0 for keys only (no features) or at least {keys}")
         self.max_step_bytes = (self.n - 1) * self.message_bytes
-        self._obs_space = gymnasium.spaces.Dict({
-            "image": gymnasium.spaces.Box(0, 255, (self.h, self.w, 3), np.uint8),
-            "peer_keys": gymnasium.spaces.Box(-np.inf, np.inf, (self.n - 1, self.key_dim),
-                                              np.float32),
-            "own_key": gymnasium.spaces.Box(-np.inf, np.inf, (self.key_dim,), np.float32),
-            "budget": gymnasium.spaces.Box(0.0, 1.0, (1,), np.float32),
-            **({"own_pose": gymnasium.spaces.Box(-np.inf, np.inf, (POSE_DIM,), np.float32),
-                "peer_poses": gymnasium.spaces.Box(-np.inf, np.inf, (self.n - 1, POSE_DIM),
-                                                   np.float32)}
-               if cfg.observe_poses else {}),
-        })
-        self._act_space = (gymnasium.spaces.Discrete(self.n) if cfg.single_request
-                           else gymnasium.spaces.MultiDiscrete([2] * (self.n - 1)))
+        self._obs_space = observation_space(self.n, self.h, self.w, self.key_dim,
+                                            cfg.observe_poses)
+        self._act_space = action_space(self.n, cfg.single_request)
         self.observation_spaces = {a: self._obs_space for a in self.possible_agents}
         self.action_spaces = {a: self._act_space for a in self.possible_agents}
         self.state_space = gymnasium.spaces.Box(0, 255, (self.n, self.h, self.w, 4), np.uint8)
@@ -330,17 +262,19 @@ class SwarmPerceptionEnv(ParallelEnv):
         what each drone broadcasts and what it compares its peers' keys against (its own
         pooled key, or its learned query), from the outcome table where it holds them,
         else from the encoder (cached)."""
+        return self._looked_up("keys", (self.world.t,), "the keys", lambda: (
+            self.perception.keys(keys, self.world.image, self.config.key_grid)))
+
+    def _looked_up(self, name: str, at: tuple, what: str, live):
+        """``OutcomeTable.<name>(world, *at)`` where the table holds it, else ``live()``
+        (the miss reported: ``at``'s last timestep is the step's t_send)."""
         if self.outcomes is not None:
-            hit = self.outcomes.keys(self.world, self.world.t)
+            hit = getattr(self.outcomes, name)(self.world, *at)
             if hit is not None:
                 return hit
-            self._table_miss(self.world.t, "the keys")
-        return self.perception.keys(keys, self.world.image, self.config.key_grid)
-
-    def _table_miss(self, t_send: int, what: str) -> None:
-        """Say that the outcome table lacks what this step needs (``OutcomeTable``)."""
-        self.outcomes.report_miss(self.outcomes.step_reason(self.world, t_send)
-                                  or f"{what} at t={self.world.t} are not in it")
+            self.outcomes.report_miss(self.outcomes.step_reason(self.world, at[-1])
+                                      or f"{what} at t={self.world.t} are not in it")
+        return live()
 
     # ------------------------------------------------------------------ step
     def _parse_actions(self, actions: dict) -> np.ndarray:
@@ -396,11 +330,8 @@ class SwarmPerceptionEnv(ParallelEnv):
         if self.config.send != "needed":
             return self.message_bytes
         n = self.n
-        cells = self.outcomes.cells(self.world, self.world.t, t_send) \
-            if self.outcomes is not None else None
-        if cells is None:
-            if self.outcomes is not None:
-                self._table_miss(t_send, "the cells of needed replies")
+
+        def live() -> np.ndarray:
             cells = np.zeros((n, n), np.int64)
             pairs = [(a, b) for a in range(n) for b in range(n) if a != b and req[a, b]]
             if pairs:
@@ -409,9 +340,13 @@ class SwarmPerceptionEnv(ParallelEnv):
                                                  self.sensor_of)
                 for (a, b), c in zip(pairs, got, strict=True):
                     cells[a, b] = c
+            return cells
+
+        cells = self._looked_up("cells", (self.world.t, t_send),
+                                "the cells of needed replies", live)
         k = self.model.net.feature_channels
         size = np.vectorize(lambda c: needed_reply_bytes(int(c), k, self.config.codec,
-                                                         self._switch_bits))(cells)
+                                                         self.sizes.switch_bits))(cells)
         return np.where(np.eye(n, dtype=bool), 0, size).astype(np.int64)
 
     def messages(self, t_send: int) -> tuple[list, list]:
@@ -472,12 +407,8 @@ class SwarmPerceptionEnv(ParallelEnv):
     def coverage(self, t: int, t_send: int) -> np.ndarray:
         """float32 (N, N-1): ground-truth coverage of the degraded drones' cells at ``t``
         by each peer's view at ``t_send`` (from the outcome table where it holds it)."""
-        if self.outcomes is not None:
-            hit = self.outcomes.coverage(self.world, t, t_send)
-            if hit is not None:
-                return hit
-            self._table_miss(t_send, "the coverage")
-        return self.world.coverage(t, t_send)
+        return self._looked_up("coverage", (t, t_send), "the coverage",
+                               lambda: self.world.coverage(t, t_send))
 
     def scores(self, jobs: list) -> np.ndarray:
         """float64 (len(jobs), 2): frame and reward-region mIoU of each job's
