@@ -357,7 +357,7 @@ def test_a_needed_reply_carries_only_the_asked_cells_and_counts_them(tiny):
     for a, ag in enumerate(env.possible_agents):
         peers = env.peer_order(ag)
         cells = env.perception.sent_cells([(own[a], sent[b]) for b in peers], env.sensor_of)
-        want = sum(needed_reply_bytes(c, k, "fp32", env._switch_bits) for c in cells)
+        want = sum(needed_reply_bytes(c, k, "fp32", env.sizes.switch_bits) for c in cells)
         assert infos[ag]["feature_bytes_received"] == want
         if a == 0:  # the degraded drone: some cells, far fewer bytes than whole maps
             assert 0 < max(cells) < 1024
