@@ -71,15 +71,18 @@ SLOW = pytest.mark.slow  # (issue 32: the quick suite within 10 minutes; CI runs
     # a registered swarm: replies carry the sender's geometry, drones warp and refine
     pytest.param("fp16", "off", {"alignment": "pose+learned", "pose_noise": (1.0, 1.0)},
                  marks=SLOW),
-    # the broadcast keys carry the drones' pose estimates, as the observation holds them
-    pytest.param("fp16", "off", {"alignment": "pose", "observe_poses": True}, marks=SLOW),
+    # the broadcast keys carry the drones' pose estimates, as the observation holds them,
+    # and the geometric rule chooses from them on board
+    pytest.param("fp16", "off", {"alignment": "pose", "observe_poses": True,
+                                 "policy": "poseoverlap"}, marks=SLOW),
     # only the needed cells: requests carry pose, intrinsics and the dirt estimate's
     # mask, replies the cells (int8: its ranges over the cells sent, as the env's)
     ("int8", "off", {"alignment": "pose", "pose_noise": (0.5, 0.5), "send": "needed"})])
 def test_drone_processes_segment_exactly_as_the_environment(tiny_root, tmp_path, codec,
                                                             curve, extra):
-    cfg = SwarmConfig(data=str(tiny_root), steps=2, policy="allcomm", codec=codec,
-                      timeout_s=60, curve=curve, env=extra)
+    extra = dict(extra)
+    cfg = SwarmConfig(data=str(tiny_root), steps=2, policy=extra.pop("policy", "allcomm"),
+                      codec=codec, timeout_s=60, curve=curve, env=extra)
     doc = run_swarm(cfg, tmp_path / "swarm")
     assert doc["curve"] == (curve == "on")  # every link authenticated and encrypted
     assert [d["exitcode"] for d in doc["per_drone"]] == [0] * 6
@@ -88,7 +91,9 @@ def test_drone_processes_segment_exactly_as_the_environment(tiny_root, tmp_path,
         got = np.load(tmp_path / "swarm" / f"drone{i}.npy")
         assert np.array_equal(got, want[i]), f"drone {i}"
     tot = doc["totals"]
-    assert tot["feature_requests"] == 6 * 5 * 2 and tot["timeouts"] == 0
+    asked = sum(int(i[a]["requested"].sum()) for _, i in env.steps for a in i)
+    assert tot["feature_requests"] == asked and tot["timeouts"] == 0
+    assert asked == 6 * 5 * 2 or cfg.policy != "allcomm"
     # The world scored what the drones published and logged: every step's rewards and
     # each drone's infos are the environment's, its bytes included. Every message is a
     # header and its payload, as counted: the bytes sent are the bytes counted.
@@ -99,7 +104,9 @@ def test_drone_processes_segment_exactly_as_the_environment(tiny_root, tmp_path,
             _same_infos(scored["infos"][a], infos[a])
     step = doc["per_drone"][0]["log"]["steps"][0]
     assert step["key_bytes_received"] == 5 * env.key_message_bytes
-    if extra.get("send") == "needed":  # replies of the cells asked for, each its size
+    if cfg.policy != "allcomm":
+        assert 0 < asked < 6 * 5 * 2  # it chose: the degraded drones asked, not everyone
+    elif extra.get("send") == "needed":  # replies of the cells asked for, each its size
         assert step["feature_bytes_received"] < 5 * env.message_bytes / 3
         # a degraded drone was sent cells (the comparison above is not of empty replies)
         assert max(d["log"]["steps"][0]["feature_bytes_received"] for d in doc["per_drone"]

@@ -14,7 +14,8 @@ def _cmd_policy_train(args: argparse.Namespace) -> int:
 
     if args.algo == "handshake":
         ppo_only = [f"--{k.replace('_', '-')}" for k in ("gamma", "ent_coef", "prior")
-                    if getattr(args, k) is not None]
+                    if getattr(args, k) is not None] + (["--geometry"] if args.geometry
+                                                        else [])
         if ppo_only:
             raise ConfigError(f"{', '.join(ppo_only)}: PPO options, not used by --algo "
                               f"handshake")
@@ -49,6 +50,8 @@ def _cmd_policy_train(args: argparse.Namespace) -> int:
             raise ConfigError("--prior handshake: this installation ships no handshake "
                               "scorer; give its folder")
         tune["prior"] = str(Path(prior).resolve())  # one spelling, so resumes match
+    if args.geometry:
+        tune["geometry"] = True
     cfg = PPOConfig(timesteps=args.timesteps, copies=args.copies, seed=args.seed,
                     image_pool=args.image_pool,
                     save_every=args.save_every, env={**_env_config(args), "split": "train"},
@@ -150,6 +153,10 @@ def add(sub) -> None:
     pt.add_argument("--prior", default=None, metavar="DIR",
                     help="ppo: a handshake scorer (its folder, or 'handshake' for the shipped "
                          "one) whose frozen per-peer scores join the policy's features")
+    pt.add_argument("--geometry", action="store_true",
+                    help="ppo, registered swarm with --observe-poses: the geometric rule's "
+                         "per-peer shares (poseoverlap's) and the drone's dirt share join "
+                         "the policy's features")
     pt.add_argument("--select-split", default=None, choices=["val", "test"],
                     help="ppo: score every checkpoint on this held-out split and keep the "
                          "best (by mean reward per agent-step) in OUT/best")

@@ -34,7 +34,9 @@ class AgentView:
     """What a deployed drone knows of the swarm it flies in, and all a deployable policy's
     ``reset`` receives: N, the key size, each agent's peer order, the spaces, whether
     actions are single requests, the key source, the message sizes and the per-agent
-    budget."""
+    budget; the swarm's camera models (``intrinsics`` float64 (N, 3, 3), calibrated
+    before flight) and feature cell size (``cell_stride`` pixels); whether the keys carry
+    the drones' pose estimates (``observe_poses``)."""
 
     def __init__(self, env) -> None:
         self.n = env.n
@@ -46,6 +48,10 @@ class AgentView:
         self.message_bytes = env.message_bytes
         self.key_message_bytes = env.key_message_bytes
         self.bandwidth_budget = env.config.bandwidth_budget
+        self.observe_poses = bool(env.config.observe_poses)
+        ep = env.world.episode  # None before the first reset
+        self.intrinsics = None if ep is None else np.array(ep.intrinsics, np.float64)
+        self.cell_stride = env.h // env.model.grid[0]
         a = self.possible_agents[0]
         self._spaces = (env.observation_space(a), env.action_space(a))
         self._peers = {a: list(env.peer_order(a)) for a in self.possible_agents}

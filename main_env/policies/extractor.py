@@ -23,16 +23,22 @@ class SwarmExtractor(BaseFeaturesExtractor):
     ``prior_hidden`` > 0 adds a frozen handshake scorer (``HandshakeScorer`` of that
     width, its weights loaded by ``load_prior``): its logit for each peer joins that
     peer's input to the shared MLP, so PPO learns when and how many to ask on top of a
-    who-score fit to the oracle's labels. The scorer is part of the policy's weights."""
+    who-score fit to the oracle's labels. The scorer is part of the policy's weights.
+
+    ``geometry`` (a registered swarm with ``observe_poses``): the observation also holds
+    ``peer_overlap`` (N-1,), the geometric rule's share per peer, which joins that peer's
+    input, and ``dirt`` (1,), the share of its cells the drone judges dirty
+    (``geometric.geometry_features``)."""
 
     def __init__(self, observation_space: gymnasium.spaces.Dict, cnn: int = 16,
-                 key_hidden: int = 32, prior_hidden: int = 0) -> None:
+                 key_hidden: int = 32, prior_hidden: int = 0, geometry: bool = False) -> None:
         img = observation_space["image"].shape
         self.channels_last = img[-1] == 3
         side = img[0] if self.channels_last else img[1]
         peers, key_dim = observation_space["peer_keys"].shape
         c = 3
-        features = 2 * cnn + peers * key_hidden + key_hidden + 1
+        self.geometry = geometry
+        features = 2 * cnn + peers * key_hidden + key_hidden + 1 + geometry
         super().__init__(observation_space, features)
         # The first layer's stride: 4 on full 128 x 128 images (as the first policies had),
         # 2 on images the VecEnv pooled to 32 x 32 (16 x 16 after it); the same weights.
@@ -49,8 +55,8 @@ class SwarmExtractor(BaseFeaturesExtractor):
             from main_env.policies.handshake import HandshakeScorer
 
             self.prior = HandshakeScorer(key_dim, prior_hidden).requires_grad_(False)
-        self.peer = nn.Sequential(nn.Linear(2 * key_dim + (self.prior is not None),
-                                            key_hidden), nn.ReLU())
+        self.peer = nn.Sequential(nn.Linear(2 * key_dim + (self.prior is not None)
+                                            + geometry, key_hidden), nn.ReLU())
 
     def load_prior(self, directory: str | os.PathLike) -> None:
         """Load (and freeze) the handshake scorer of ``directory`` into ``prior``."""
@@ -73,6 +79,10 @@ class SwarmExtractor(BaseFeaturesExtractor):
         pair = [peers, peers * own[:, None]]
         if self.prior is not None:
             pair.append(self.prior(obs["own_key"], obs["peer_keys"])[..., None])
+        if self.geometry:
+            pair.append(obs["peer_overlap"][..., None])
         pair = torch.cat(pair, -1)
-        return torch.cat([self.cnn(img), self.peer(pair).flatten(1), self.own(own),
-                          obs["budget"]], 1)
+        out = [self.cnn(img), self.peer(pair).flatten(1), self.own(own), obs["budget"]]
+        if self.geometry:
+            out.append(obs["dirt"])
+        return torch.cat(out, 1)

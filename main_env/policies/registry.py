@@ -24,8 +24,9 @@ from main_env.policies.base import (
 _RANDOM = re.compile(r"^random(\d+)$")
 _ORACLE = re.compile(r"^oracle(\d*)$")
 _BEST = re.compile(r"^bestsubset(\d*)$")
-POLICIES = ("nocomm", "allcomm", "randomK", "oracle[K]", "bestsubset[K]", "handshake[:PATH]",
-            "ppo[:PATH]")
+_POSE = re.compile(r"^poseoverlap(\d*)$")
+POLICIES = ("nocomm", "allcomm", "randomK", "poseoverlap[K]", "oracle[K]", "bestsubset[K]",
+            "handshake[:PATH]", "ppo[:PATH]")
 WEIGHTS_DIR = Path(__file__).parent / "weights"
 SHIPPED = {"ppo": ("ppo-lite", "policy.safetensors"),
            "handshake": ("handshake-lite", "handshake.safetensors")}
@@ -40,7 +41,8 @@ def shipped(kind: str) -> Path | None:
 
 
 def make_policy(name: str, env: Any = None) -> Policy:
-    """A policy by name: ``nocomm``, ``allcomm``, ``random1`` (any k), ``oracle``,
+    """A policy by name: ``nocomm``, ``allcomm``, ``random1`` (any k), ``poseoverlap``
+    (any k; a registered swarm's geometric rule, ``geometric.py``), ``oracle``,
     ``bestsubset``, ``handshake:PATH``, ``ppo:PATH``; bare ``handshake`` and ``ppo`` are
     the shipped ones. The privileged ``oracle[K]`` and ``bestsubset[K]`` need ``env``,
     whose ground truth they read (a ``GroundTruth`` handle of it)."""
@@ -57,6 +59,10 @@ def make_policy(name: str, env: Any = None) -> Policy:
         return AllComm()
     if m := _RANDOM.match(name):
         return RandomK(int(m.group(1)))
+    if m := _POSE.match(name):
+        from main_env.policies.geometric import PoseOverlap
+
+        return PoseOverlap(int(m.group(1) or 1))
     if m := _ORACLE.match(name) or _BEST.match(name):
         if env is None:
             raise ConfigError(f"policy {name!r} reads ground truth (a bound, not a "

@@ -72,6 +72,23 @@ def pooled_space(space: gymnasium.spaces.Dict, k: int) -> gymnasium.spaces.Dict:
         0, 255, (*_pooled_side(h, w, k), c), np.uint8)})
 
 
+def geometry_space(space: gymnasium.spaces.Dict) -> gymnasium.spaces.Dict:
+    """The observation space with the geometric rule's entries (``geometry``):
+    ``peer_overlap`` float32 (N-1,) and ``dirt`` float32 (1,), both in [0, 1]."""
+    peers = space["peer_keys"].shape[0]
+    return gymnasium.spaces.Dict({
+        **space.spaces, "peer_overlap": gymnasium.spaces.Box(0.0, 1.0, (peers,), np.float32),
+        "dirt": gymnasium.spaces.Box(0.0, 1.0, (1,), np.float32)})
+
+
+def policy_space(space: gymnasium.spaces.Dict, image_pool: int = 1,
+                 geometry: bool = False) -> gymnasium.spaces.Dict:
+    """What a learned policy observes: the environment's space, its image pooled, and
+    with ``geometry`` the geometric rule's entries."""
+    out = pooled_space(space, image_pool)
+    return geometry_space(out) if geometry else out
+
+
 def _slot(info: dict, k: int, i: int) -> dict:
     """Copy k's agent i of BatchedSwarm's info arrays (copies, N, ...), nested dicts (the
     warned ``privileged_infos``) likewise."""
@@ -85,7 +102,7 @@ class SwarmVecEnv(VecEnv):
     table lookups); images pooled ``image_pool`` x ``image_pool``."""
 
     def __init__(self, config: dict | None = None, copies: int = 2, seed: int = 0,
-                 image_pool: int = 1) -> None:
+                 image_pool: int = 1, geometry: bool = False) -> None:
         from main_env.env.batched import BatchedSwarm
 
         config = dict(config or {})
@@ -99,15 +116,45 @@ class SwarmVecEnv(VecEnv):
         self.copies = copies
         self.base_seed = seed
         self.image_pool = image_pool
+        self.geometry = geometry
+        if geometry:
+            from main_env.policies.base import AgentView
+            from main_env.policies.geometric import check_geometry
+
+            check_geometry(AgentView(self.envs[0]), "geometry")
+        self._views: list = [None] * copies  # each copy's AgentView (its episode's cameras)
         super().__init__(copies * self.n,
-                         pooled_space(self.batched.observation_space, image_pool),
+                         policy_space(self.batched.observation_space, image_pool, geometry),
                          self.batched.action_space)
         self._actions: np.ndarray | None = None
         self._started = False
 
     # -------------------------------------------------------------- stepping
+    def _views_of(self, copies) -> None:
+        """Each of ``copies``' view as its current episode gives it (``geometry``)."""
+        if self.geometry:
+            from main_env.policies.base import AgentView
+
+            for k in copies:
+                self._views[k] = AgentView(self.envs[k])
+
+    def _policy_obs(self, obs: dict[str, np.ndarray], copies) -> dict[str, np.ndarray]:
+        """Observations (len(copies), N, ...) of ``copies`` as the policy sees them: the
+        image pooled, and with ``geometry`` the geometric rule's entries (from the full
+        image, each copy's cameras)."""
+        out = {**obs, "image": pool_image(obs["image"], self.image_pool)}
+        if self.geometry:
+            from main_env.policies.geometric import geometry_features
+
+            rows = [geometry_features(self._views[k], np.arange(self.n),
+                                      {key: v[r] for key, v in obs.items()})
+                    for r, k in enumerate(copies)]
+            for key in ("peer_overlap", "dirt"):
+                out[key] = np.stack([f[key] for f in rows])
+        return out
+
     def _flat(self, obs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-        obs = {**obs, "image": pool_image(obs["image"], self.image_pool)}
+        obs = self._policy_obs(obs, range(self.copies))
         return {k: v.reshape(self.num_envs, *v.shape[2:]) for k, v in obs.items()}
 
     def reset(self):
@@ -117,6 +164,7 @@ class SwarmVecEnv(VecEnv):
             seeds = [self.base_seed + k if s is None else s for k, s in enumerate(seeds)]
         obs = self.batched.reset(seeds=seeds, options=[self._options[k * n] or None
                                                        for k in range(self.copies)])
+        self._views_of(range(self.copies))
         start = self.batched.reset_infos  # every step's fields, nothing measured yet
         for k in range(self.copies):
             for i in range(n):
@@ -138,8 +186,13 @@ class SwarmVecEnv(VecEnv):
         done = info.pop("done")
         # One dict per slot, as SB3 expects (array rows and numbers; bits as bool rows).
         infos: list[dict[str, Any]] = [_slot(info, k, i) for k in range(b) for i in range(n)]
-        if done.any():
-            final = {**final, "image": pool_image(final["image"], self.image_pool)}
+        if done.any():  # the ended episodes' last observations, with their own cameras
+            ended = np.flatnonzero(done)
+            last = self._policy_obs({key: v[ended] for key, v in final.items()}, ended)
+            final = {key: np.zeros((b, *v.shape[1:]), v.dtype) for key, v in last.items()}
+            for key, v in last.items():
+                final[key][ended] = v
+            self._views_of(ended)  # the new episodes' cameras, for the observations below
         for k in np.flatnonzero(done):
             for i in range(n):
                 s = k * n + i
@@ -193,19 +246,23 @@ class SwarmVecEnv(VecEnv):
             e.close()
 
 
-def policy_kwargs(cnn: int = 16, key_hidden: int = 32, prior_hidden: int = 0) -> dict:
+def policy_kwargs(cnn: int = 16, key_hidden: int = 32, prior_hidden: int = 0,
+                  geometry: bool = False) -> dict:
     kw = {"cnn": cnn, "key_hidden": key_hidden}
     if prior_hidden:  # absent otherwise, so older checkpoints' extractor entries match
         kw["prior_hidden"] = prior_hidden
+    if geometry:  # likewise
+        kw["geometry"] = True
     return {"features_extractor_class": SwarmExtractor, "features_extractor_kwargs": kw,
             "net_arch": {"pi": [64], "vf": [64]}}
 
 
-def layout(env, image_pool: int = 1) -> dict:
+def layout(env, image_pool: int = 1, geometry: bool = False) -> dict:
     """The observation/action layout a policy checkpoint must match (its image as the
-    policy sees it, pooled ``image_pool`` x ``image_pool``)."""
+    policy sees it, pooled ``image_pool`` x ``image_pool``; with ``geometry`` the
+    geometric rule's entries too)."""
     a = env.possible_agents[0]
-    obs = pooled_space(env.observation_space(a), image_pool)
+    obs = policy_space(env.observation_space(a), image_pool, geometry)
     act = env.action_space(a)
     out = {"num_drones": env.n,
            "observation": {k: list(v.shape) for k, v in obs.spaces.items()},
@@ -231,7 +288,8 @@ def save_policy(directory: str | os.PathLike, model, env, meta: dict | None = No
     os.replace(tmp, d / "policy.safetensors")
     kw = model.policy_kwargs.get("features_extractor_kwargs", {})
     doc = {"format": FORMAT, "version": VERSION, "algo": "ppo",
-           "layout": layout(env, image_pool), "extractor": dict(kw),
+           "layout": layout(env, image_pool, kw.get("geometry", False)),
+           "extractor": dict(kw),
            "weights_sha256": digest, **(meta or {})}
     if image_pool != 1:  # absent otherwise, so older checkpoints read as they were
         doc["image_pool"] = image_pool
@@ -255,8 +313,9 @@ def load_policy(directory: str | os.PathLike, env):
     pool = doc.get("image_pool", 1)
     if not isinstance(pool, int) or pool < 1:
         raise CheckpointError(f"{info}: image_pool must be a positive integer, got {pool!r}")
+    geometry = bool((doc.get("extractor") or {}).get("geometry", False))
     try:
-        want = layout(env, pool)
+        want = layout(env, pool, geometry)
     except ConfigError as e:
         raise CheckpointError(f"policy {d}: {e}") from None
     have = doc.get("layout") or {}
@@ -271,7 +330,8 @@ def load_policy(directory: str | os.PathLike, env):
     check_sha256(weights, doc.get("weights_sha256"), CheckpointError)
     a = env.possible_agents[0]
     kw = policy_kwargs(**doc.get("extractor", {}))
-    policy = MultiInputActorCriticPolicy(pooled_space(env.observation_space(a), pool),
+    policy = MultiInputActorCriticPolicy(policy_space(env.observation_space(a), pool,
+                                                      geometry),
                                          env.action_space(a), lambda _: 0.0, **kw)
     try:
         load_model(policy, str(weights))
@@ -295,11 +355,17 @@ class PPOPolicy(Policy):
         super().reset(env, seed)
         if self.policy is None:
             self.policy, self.meta = load_policy(self.directory, env)
+        self.geometry = bool(self.meta.get("extractor", {}).get("geometry", False))
 
     def act_all(self, obs, infos=None):
         agents = list(obs)
         keys = list(obs[agents[0]])
         batch = {k: np.stack([obs[a][k] for a in agents]) for k in keys}
+        if self.geometry:  # from the full image, before it is pooled
+            from main_env.policies.geometric import geometry_features
+
+            batch.update(geometry_features(self.env, np.array(
+                [self.env.possible_agents.index(a) for a in agents]), batch))
         batch["image"] = pool_image(batch["image"], self.meta.get("image_pool", 1))
         acts, _ = self.policy.predict(batch, deterministic=True)
         return {a: np.asarray(acts[i], np.int64) for i, a in enumerate(agents)}

@@ -39,6 +39,9 @@ class PPOConfig:
     save_every: int = 10_000
     prior: str | None = None  # a handshake scorer's folder: frozen who-scores as features
     image_pool: int = 4  # the policy sees images pooled 4 x 4 (32 x 32), pooled once
+    # A registered swarm with observe_poses: the geometric rule's per-peer shares and the
+    # drone's dirt share join the observation (``geometric.geometry_features``).
+    geometry: bool = False
     env: dict = field(default_factory=dict)  # swarm_perception_v0 config
     # Held-out checkpoint selection: after each checkpoint the policy is run on this split
     # (deterministic, seeds 0..select_seeds-1, select_episodes each; through
@@ -106,6 +109,8 @@ def _identity(cfg: PPOConfig) -> dict:
         doc.pop("prior", None)
     if doc.get("image_pool") == 1:  # likewise runs from before pooled images
         doc.pop("image_pool")
+    if not doc.get("geometry"):  # and runs from before geometric features
+        doc.pop("geometry", None)
     if doc.get("select_split") is None:  # and runs from before held-out selection
         for k in ("select_split", "select_outcomes", "select_seeds", "select_episodes"):
             doc.pop(k, None)
@@ -184,7 +189,8 @@ def train_ppo(cfg: PPOConfig, out: str | os.PathLike, progress: bool = True,
     selection_doc = out / "selection.json"
     selection = (json.loads(selection_doc.read_text()) if select_env is not None
                  and selection_doc.exists() else {"history": [], "best": None})
-    venv = SwarmVecEnv(cfg.env, copies=cfg.copies, seed=cfg.seed, image_pool=cfg.image_pool)
+    venv = SwarmVecEnv(cfg.env, copies=cfg.copies, seed=cfg.seed, image_pool=cfg.image_pool,
+                       geometry=cfg.geometry)
     try:
         check_covered(venv.envs[0], "the training split")
     except ConfigError:
@@ -209,7 +215,8 @@ def train_ppo(cfg: PPOConfig, out: str | os.PathLike, progress: bool = True,
         model = PPO("MultiInputPolicy", venv, learning_rate=cfg.lr, n_steps=cfg.n_steps,
                     batch_size=cfg.batch_size, n_epochs=cfg.n_epochs, gamma=cfg.gamma,
                     gae_lambda=cfg.gae_lambda, ent_coef=cfg.ent_coef, seed=cfg.seed,
-                    policy_kwargs=policy_kwargs(prior_hidden=prior_hidden), device="cpu",
+                    policy_kwargs=policy_kwargs(prior_hidden=prior_hidden,
+                                                geometry=cfg.geometry), device="cpu",
                     verbose=0, tensorboard_log=logdir)
         if cfg.prior is not None:
             model.policy.features_extractor.load_prior(cfg.prior)
