@@ -16,6 +16,9 @@ clean-ask rate) and writes them, the weights and the flags to ``--out``. With
 ``--select-split val`` the policy is scored on that held-out split every
 ``--select-every`` updates and the best-scoring update is the one evaluated and written
 (at table speed PPO can fit a small training split; the demo preset's has 3 episodes).
+``--alignment pose`` (or ``pose+learned``, with ``--pose-noise``, ``--send needed`` and
+``--observe-poses``) trains on a registered swarm; its outcome table must be built with
+the same flags.
 """
 
 from __future__ import annotations
@@ -62,6 +65,13 @@ class Args:
     degradation_pool: int = 8  # as the outcome table was built
     key_source: str = "pooled"  # pooled encoder features or learned keys (a key model)
     key_model: str | None = None  # with key_source learned (default: the shipped one)
+    # A registered swarm (docs/environment.md): pose or pose+learned alignment, its pose
+    # error "M,DEG" (default 0.2,0.2), whole maps or only the needed cells, and the
+    # broadcast poses in the observation (this network does not read them)
+    alignment: str = "learned"
+    pose_noise: str | None = None
+    send: str = "all"
+    observe_poses: bool = False
     hidden: int = 64
     eval_episodes: int = 8  # per copy, on the test split
     select_split: str | None = None  # e.g. val: keep the update that scores best there
@@ -175,7 +185,10 @@ def env_config(args: Args) -> dict:
     return {"data": args.data, "model": args.model, "outcomes": args.outcomes,
             "lambda_bytes": args.lambda_bytes, "num_drones": args.num_drones,
             "degradation_pool": args.degradation_pool, "key_source": args.key_source,
-            "key_model": args.key_model}
+            "key_model": args.key_model, "alignment": args.alignment, "send": args.send,
+            "observe_poses": args.observe_poses,
+            "pose_noise": None if args.pose_noise is None
+            else tuple(float(v) for v in args.pose_noise.split(","))}
 
 
 def main(args: Args) -> dict:
