@@ -13,6 +13,7 @@ this file and the messages its peers send computes what the environment computes
 from __future__ import annotations
 
 import dataclasses
+import io
 import os
 from pathlib import Path
 
@@ -21,6 +22,7 @@ import numpy as np
 from main_env.data.schema import SensorRecord
 from main_env.env.config import EnvConfig
 from main_env.errors import DatasetError
+from main_env.files import atomic_write_bytes
 from main_env.policies.base import AgentView
 
 #: A stream's arrays: always the images and timesteps; with geometry, a registered
@@ -56,10 +58,9 @@ def write_stream(path: str | os.PathLike, images: np.ndarray, t: np.ndarray,
                       pose=np.stack([r.pose for r in records]).astype(np.float64),
                       K=np.stack([r.K for r in records]).astype(np.float64),
                       seconds=np.array([r.t for r in records], np.float64))
-    path = Path(path)
-    tmp = path.with_suffix(".part.npz")
-    np.savez(tmp, **arrays)
-    os.replace(tmp, path)
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    atomic_write_bytes(Path(path), buf.getvalue())
 
 
 class SensorStream:

@@ -55,7 +55,7 @@ class Scorer:
         folder = Path(folder)
         folder.mkdir(parents=True, exist_ok=True)
         steps = [world.t0 + s for s in range(world.length)]
-        geometry = env.config.registered or env.config.observe_poses
+        geometry = env.config.registered  # (observe_poses needs a registered swarm)
         view = AgentView(env)
         boards = []
         for d in range(env.n):

@@ -85,6 +85,16 @@ def pose_vector(pose: np.ndarray) -> np.ndarray:
     return np.concatenate([pose[:3, :3].ravel(), pose[:3, 3]]).astype(np.float32)
 
 
+def pose_matrix(vector: np.ndarray) -> np.ndarray:
+    """float64 (4, 4) world-from-camera from a pose vector (12,): ``pose_vector``'s
+    inverse."""
+    v = np.asarray(vector, np.float64)
+    pose = np.eye(4)
+    pose[:3, :3] = v[:9].reshape(3, 3)
+    pose[:3, 3] = v[9:12]
+    return pose
+
+
 def decode_pose(frame: bytes) -> np.ndarray:
     """float32 (12,) from a broadcast pose frame (``pose_vector``'s, little-endian fp32);
     WireError names a frame of the wrong size or a non-finite value."""
@@ -130,9 +140,7 @@ def _pose_and_intrinsics(pose_frame: bytes, k_frame: bytes, what: str
     k = np.frombuffer(k_frame, "<f4").astype(np.float64)
     if not (np.isfinite(v).all() and np.isfinite(k).all() and (k[:2] > 0).all()):
         raise WireError(f"{what} with a non-finite pose or non-positive focal lengths")
-    pose = np.eye(4)
-    pose[:3, :3] = v[:9].reshape(3, 3)
-    pose[:3, 3] = v[9:]
+    pose = pose_matrix(v)
     if np.abs(pose[:3, :3] @ pose[:3, :3].T - np.eye(3)).max() > 1e-3:
         raise WireError(f"{what} pose's rotation is not orthonormal")
     K = np.array([[k[0], 0.0, k[2]], [0.0, k[1], k[3]], [0.0, 0.0, 1.0]])

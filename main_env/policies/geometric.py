@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from main_env.env.comm import pose_matrix
 from main_env.errors import ConfigError
 from main_env.policies.base import Policy
 
@@ -45,25 +46,14 @@ def seen_share(points: np.ndarray, pose: np.ndarray, K: np.ndarray,
                shape: tuple[int, int]) -> float:
     """The share of ``points`` (P, 3) that a camera at ``pose`` with ``K`` and an image
     of ``shape`` (H, W) sees in front of it (no occlusion)."""
+    from main_env.models.registration import project
+
     if not len(points):
         return 0.0
-    cam = (points - pose[:3, 3]) @ pose[:3, :3]  # R^T (p - c)
-    z = cam[:, 2]
-    with np.errstate(invalid="ignore", divide="ignore"):
-        u = K[0, 0] * cam[:, 0] / z + K[0, 2]
-        v = K[1, 1] * cam[:, 1] / z + K[1, 2]
+    u, v, z = project(points, pose, K)
+    with np.errstate(invalid="ignore"):
         inside = (z > 1e-3) & (u >= 0) & (u < shape[1]) & (v >= 0) & (v < shape[0])
     return float(inside.mean())
-
-
-def pose_matrix(vector: np.ndarray) -> np.ndarray:
-    """float64 (4, 4) world-from-camera from a broadcast pose vector (12,): rotation
-    row-major, then position (``comm.pose_vector``)."""
-    out = np.eye(4)
-    v = np.asarray(vector, np.float64)
-    out[:3, :3] = v[:9].reshape(3, 3)
-    out[:3, 3] = v[9:12]
-    return out
 
 
 def peer_shares(image: np.ndarray, own_pose: np.ndarray, peer_poses: np.ndarray,
