@@ -118,3 +118,58 @@ def test_ppo_with_geometry_sees_what_the_rule_computes_and_runs_deployed(tiny, m
     assert res["agent_steps"] == 6
     with pytest.raises(CheckpointError, match="trained for"):
         load_policy(out, sp.parallel_env(**{**reg, "observe_poses": False}, split="test"))
+
+
+def test_a_geometric_handshake_reads_the_shares_and_is_a_prior_only_with_geometry(
+        tiny, model, tmp_path):
+    """``HandshakeConfig(geometry=True)``: the scorer's inputs gain the rule's shares; fit
+    to the oracle's labels it asks the Oracle's peer far more often than chance (the
+    keys alone reach about 60 % on the demo); it is refused where poses are not
+    broadcast, and as a PPO prior it needs a PPO with ``geometry``, whose frozen copy
+    scores as the scorer does."""
+    import torch
+
+    from main_env.errors import CheckpointError
+    from main_env.policies.base import AgentView
+    from main_env.policies.extractor import SwarmExtractor
+    from main_env.policies.handshake import (
+        HandshakeConfig,
+        HandshakePolicy,
+        scorer_inputs,
+        train_handshake,
+    )
+    from main_env.policies.sb3 import load_policy
+    from main_env.policies.train import PPOConfig, train_ppo
+
+    reg = {"data": tiny, "model": model, "num_drones": 6, "alignment": "pose",
+           "observe_poses": True, "max_cycles": 4, "pose_noise": (0.2, 0.2),
+           "degraded_agents": 2}
+    env = sp.parallel_env(**reg, split="train")
+    fit = train_handshake(env, HandshakeConfig(episodes=6, epochs=300, geometry=True,
+                                               calibrate_episodes=0), tmp_path / "hs",
+                          progress=False)
+    assert fit["samples"] == 6 * 4 * 6
+    policy = HandshakePolicy(tmp_path / "hs")
+    assert policy.geometry and policy.model.geometry
+    res = run_episodes(policy, sp.parallel_env(**reg, split="test"), episodes=2, seed=0)
+    assert res["who_accuracy"] >= 50 and res["clean_ask_rate"] <= 20, res  # chance: 20 %
+    with pytest.raises(ConfigError, match="observe_poses"):
+        run_episodes(policy, sp.parallel_env(**{**reg, "observe_poses": False},
+                                             split="test"), episodes=1, seed=0)
+
+    base = {"timesteps": 24, "copies": 2, "n_steps": 4, "batch_size": 24, "n_epochs": 1,
+            "save_every": 24, "prior": str(tmp_path / "hs"), "env": {**reg, "split": "train"}}
+    with pytest.raises(ConfigError, match="--geometry"):
+        train_ppo(PPOConfig(**base), tmp_path / "plain", progress=False)
+    out = train_ppo(PPOConfig(**base, geometry=True), tmp_path / "ppo", progress=False)
+    ppo, meta = load_policy(out, env)
+    assert meta["extractor"]["prior_geometry"] is True
+    obs, _ = env.reset(seed=5)
+    x = scorer_inputs(AgentView(env), obs, list(obs), geometry=True)
+    t = {k: torch.from_numpy(v) for k, v in x.items()}
+    with torch.no_grad():
+        assert torch.equal(ppo.features_extractor.prior(t["own"], t["peers"], t["overlap"],
+                                                        t["dirt"]),
+                           policy.model(t["own"], t["peers"], t["overlap"], t["dirt"]))
+    with pytest.raises(CheckpointError, match="geometric"):
+        SwarmExtractor(ppo.observation_space, prior_hidden=64, prior_geometry=True)

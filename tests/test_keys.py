@@ -252,7 +252,7 @@ def test_reward_labels_are_the_best_single_peer_where_asking_pays(tiny):
 
     env = sp.parallel_env(data=tiny, split="train", num_drones=3, degradation_pool=1,
                           max_cycles=3, lambda_bytes=0.01)
-    _, _, labels = collect(env, 1, seed=2, progress=False, labels_from="reward")
+    _, labels = collect(env, 1, seed=2, progress=False, labels_from="reward")
     obs, _ = env.reset(seed=2 * 100_000)  # collect's first reset
     want = []
     while env.agents:

@@ -31,16 +31,16 @@ CLI = [sys.executable, "-c", "import sys; from main_env.cli import main; sys.exi
 # ----------------------------------------------------------------- bounded memory
 @pytest.mark.slow
 def test_soak_memory_and_caches_stay_bounded(tiny_root):
-    """10,000 agent-steps of random actions over 278 episodes in a fresh process, under a
-    128 MB cache limit that evicts: about 9 minutes on 2 cores, so in the slow group (the
-    documented 20,000-step soak takes 18, which would put CI near its 45-minute budget;
-    docs/reliability.md)."""
+    """5,000 agent-steps of random actions over some 140 episodes in a fresh process, under
+    a 128 MB cache limit that must evict (asserted): in the slow group. It was 10,000
+    steps until CI took 44 of its 45 minutes on a slow machine, 19 of them this soak; the
+    documented 20,000-step soak is the measurement beside (docs/reliability.md)."""
     out = subprocess.run([sys.executable, str(HERE / "soak.py"), str(tiny_root),
-                          "--agent-steps", "10000", "--cache-mb", "128", "--series", "1000"],
+                          "--agent-steps", "5000", "--cache-mb", "128", "--series", "1000"],
                          capture_output=True, text=True, timeout=3000)
     assert out.returncode == 0, out.stderr[-2000:]
     r = json.loads(out.stdout.strip().splitlines()[-1])
-    assert r["agent_steps"] >= 10000 and r["episodes"] > 250
+    assert r["agent_steps"] >= 5000 and r["episodes"] > 125
     assert r["peak_cache_bytes"] <= r["cache_limit_bytes"]
     assert r["evictions"] > 0  # the bound was reached and enforced
     assert r["open_shards"] <= r["max_open_shards"]

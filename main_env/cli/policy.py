@@ -14,8 +14,7 @@ def _cmd_policy_train(args: argparse.Namespace) -> int:
 
     if args.algo == "handshake":
         ppo_only = [f"--{k.replace('_', '-')}" for k in ("gamma", "ent_coef", "prior")
-                    if getattr(args, k) is not None] + (["--geometry"] if args.geometry
-                                                        else [])
+                    if getattr(args, k) is not None]
         if ppo_only:
             raise ConfigError(f"{', '.join(ppo_only)}: PPO options, not used by --algo "
                               f"handshake")
@@ -24,7 +23,8 @@ def _cmd_policy_train(args: argparse.Namespace) -> int:
 
         env = swarm_perception_v0.parallel_env(**_env_config(args), split="train")
         fit = train_handshake(env, HandshakeConfig(episodes=args.episodes, seed=args.seed,
-                                                   labels=args.labels or "oracle"),
+                                                   labels=args.labels or "oracle",
+                                                   geometry=args.geometry),
                               args.out, progress=not args.quiet)
         rule = fit["rule"]
         print(f"wrote {Path(args.out) / 'handshake.safetensors'} (use it as "
@@ -154,9 +154,10 @@ def add(sub) -> None:
                     help="ppo: a handshake scorer (its folder, or 'handshake' for the shipped "
                          "one) whose frozen per-peer scores join the policy's features")
     pt.add_argument("--geometry", action="store_true",
-                    help="ppo, registered swarm with --observe-poses: the geometric rule's "
+                    help="registered swarm with --observe-poses: the geometric rule's "
                          "per-peer shares (poseoverlap's) and the drone's dirt share join "
-                         "the policy's features")
+                         "the policy's features (ppo) or the scorer's inputs (handshake; "
+                         "a PPO over such a --prior needs --geometry too)")
     pt.add_argument("--select-split", default=None, choices=["val", "test"],
                     help="ppo: score every checkpoint on this held-out split and keep the "
                          "best (by mean reward per agent-step) in OUT/best")

@@ -24,6 +24,8 @@ class SwarmExtractor(BaseFeaturesExtractor):
     width, its weights loaded by ``load_prior``): its logit for each peer joins that
     peer's input to the shared MLP, so PPO learns when and how many to ask on top of a
     who-score fit to the oracle's labels. The scorer is part of the policy's weights.
+    ``prior_geometry``: the scorer reads the geometric shares too (a handshake fit with
+    ``geometry``; the extractor must then have ``geometry``).
 
     ``geometry`` (a registered swarm with ``observe_poses``): the observation also holds
     ``peer_overlap`` (N-1,), the geometric rule's share per peer, which joins that peer's
@@ -31,7 +33,8 @@ class SwarmExtractor(BaseFeaturesExtractor):
     (``geometric.geometry_features``)."""
 
     def __init__(self, observation_space: gymnasium.spaces.Dict, cnn: int = 16,
-                 key_hidden: int = 32, prior_hidden: int = 0, geometry: bool = False) -> None:
+                 key_hidden: int = 32, prior_hidden: int = 0, geometry: bool = False,
+                 prior_geometry: bool = False) -> None:
         img = observation_space["image"].shape
         self.channels_last = img[-1] == 3
         side = img[0] if self.channels_last else img[1]
@@ -51,10 +54,14 @@ class SwarmExtractor(BaseFeaturesExtractor):
         self.norm = nn.LayerNorm(key_dim)
         self.own = nn.Sequential(nn.Linear(key_dim, key_hidden), nn.ReLU())
         self.prior = None
+        if prior_geometry and not (prior_hidden and geometry):
+            raise CheckpointError("a geometric handshake prior reads the geometric shares: "
+                                  "it needs prior_hidden > 0 and geometry=True")
         if prior_hidden:
             from main_env.policies.handshake import HandshakeScorer
 
-            self.prior = HandshakeScorer(key_dim, prior_hidden).requires_grad_(False)
+            self.prior = HandshakeScorer(key_dim, prior_hidden,
+                                         prior_geometry).requires_grad_(False)
         self.peer = nn.Sequential(nn.Linear(2 * key_dim + (self.prior is not None)
                                             + geometry, key_hidden), nn.ReLU())
 
@@ -63,11 +70,13 @@ class SwarmExtractor(BaseFeaturesExtractor):
         from main_env.policies.handshake import HandshakePolicy
 
         scorer = HandshakePolicy(directory).model
-        mine = (self.prior.hidden, self.prior.norm.normalized_shape) if self.prior else None
-        if (scorer.hidden, scorer.norm.normalized_shape) != mine:
+        mine = ((self.prior.hidden, self.prior.norm.normalized_shape, self.prior.geometry)
+                if self.prior else None)
+        if (scorer.hidden, scorer.norm.normalized_shape, scorer.geometry) != mine:
             raise CheckpointError(f"{directory}: a scorer of width {scorer.hidden} on keys of "
-                                  f"{scorer.norm.normalized_shape[0]} numbers does not fit "
-                                  f"this extractor (prior width, key shape: {mine})")
+                                  f"{scorer.norm.normalized_shape[0]} numbers (geometric: "
+                                  f"{scorer.geometry}) does not fit this extractor (prior "
+                                  f"width, key shape, geometric: {mine})")
         self.prior.load_state_dict(scorer.state_dict())
 
     def forward(self, obs: dict) -> torch.Tensor:
@@ -78,7 +87,9 @@ class SwarmExtractor(BaseFeaturesExtractor):
         peers = self.norm(obs["peer_keys"])
         pair = [peers, peers * own[:, None]]
         if self.prior is not None:
-            pair.append(self.prior(obs["own_key"], obs["peer_keys"])[..., None])
+            geo = ((obs["peer_overlap"], obs["dirt"]) if self.prior.geometry
+                   else (None, None))
+            pair.append(self.prior(obs["own_key"], obs["peer_keys"], *geo)[..., None])
         if self.geometry:
             pair.append(obs["peer_overlap"][..., None])
         pair = torch.cat(pair, -1)

@@ -96,9 +96,10 @@ def geometry_features(view, agent_index: np.ndarray, obs: dict[str, np.ndarray]
 
 
 def check_geometry(view, who: str) -> None:
-    """Refuse a swarm whose keys do not carry poses, for ``who`` (a policy or trainer
-    that reads them)."""
-    if not view.observe_poses:
+    """Refuse a swarm (an environment or its ``AgentView``) whose keys do not carry
+    poses, for ``who`` (a policy or trainer that reads them)."""
+    poses = view.observe_poses if hasattr(view, "observe_poses") else view.config.observe_poses
+    if not poses:
         raise ConfigError(f"{who} reads the peers' broadcast poses: it needs a registered "
                           f"swarm with observe_poses=True (the CLI's --observe-poses)")
 

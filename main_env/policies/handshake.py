@@ -34,13 +34,18 @@ from tqdm.auto import tqdm
 
 from main_env.errors import CheckpointError, ConfigError
 from main_env.files import atomic_write_json, check_sha256, sha256_file
-from main_env.policies.base import NoComm, Policy, policy_actions, reset_policy
+from main_env.policies.base import AgentView, NoComm, Policy, policy_actions, reset_policy
 
 FORMAT = "main-env-handshake"
 
 
 class HandshakeScorer(nn.Module):
-    def __init__(self, key_dim: int, hidden: int = 64) -> None:
+    """score_j = <q, k_j> / sqrt(hidden) + b; with ``geometry`` (a registered swarm whose
+    keys carry poses) plus g(overlap_j, overlap_j - max_k overlap_k, dirt), a small MLP
+    on the geometric rule's share of this drone's dirty ground that peer j's camera sees
+    (``geometric.geometry_features``) and the drone's own dirt share."""
+
+    def __init__(self, key_dim: int, hidden: int = 64, geometry: bool = False) -> None:
         super().__init__()
         self.norm = nn.LayerNorm(key_dim)
         self.query = nn.Sequential(nn.Linear(key_dim, hidden), nn.ReLU(),
@@ -49,12 +54,26 @@ class HandshakeScorer(nn.Module):
                                  nn.Linear(hidden, hidden))
         self.bias = nn.Parameter(torch.tensor(-2.0))
         self.hidden = hidden
+        self.geometry = geometry
+        if geometry:
+            self.shares = nn.Sequential(nn.Linear(3, 16), nn.ReLU(), nn.Linear(16, 1))
 
-    def forward(self, own: torch.Tensor, peers: torch.Tensor) -> torch.Tensor:
-        """own (B, D), peers (B, P, D) -> logits (B, P) that each peer should be asked."""
+    def forward(self, own: torch.Tensor, peers: torch.Tensor,
+                overlap: torch.Tensor | None = None,
+                dirt: torch.Tensor | None = None) -> torch.Tensor:
+        """own (B, D), peers (B, P, D), with ``geometry`` overlap (B, P) and dirt (B, 1)
+        -> logits (B, P) that each peer should be asked."""
         q = self.query(self.norm(own))
         k = self.key(self.norm(peers))
-        return torch.einsum("bd,bpd->bp", q, k) / self.hidden ** 0.5 + self.bias
+        logits = torch.einsum("bd,bpd->bp", q, k) / self.hidden ** 0.5 + self.bias
+        if self.geometry:
+            if overlap is None or dirt is None:
+                raise ConfigError("a geometric handshake scorer needs the peers' overlap "
+                                  "shares and the drone's dirt share")
+            g = torch.stack([overlap, overlap - overlap.max(1, keepdim=True).values,
+                             dirt.expand_as(overlap)], -1)
+            logits = logits + self.shares(g)[..., 0]
+        return logits
 
 
 @dataclass(frozen=True)
@@ -68,6 +87,7 @@ class HandshakeConfig:
     labels: str = "oracle"  # oracle: the coverage oracle's peers; reward: the best single
     # peer by this step's reward, where asking it pays (env.subset_rewards; a table makes
     # that a lookup)
+    geometry: bool = False  # the geometric rule's shares as inputs (observe_poses swarms)
 
 
 LABELS = ("oracle", "reward")
@@ -89,46 +109,76 @@ def choose(p: np.ndarray, threshold: float, relative: float) -> np.ndarray:
     return ((p > threshold) & (p >= relative * top)).astype(np.int64)
 
 
-def collect(env, episodes: int, seed: int, progress: bool = True, labels_from: str = "oracle"):
-    """(own keys (S, D), peer keys (S, P, D), labels (S, P)) from NoComm rollouts: the
-    oracle's peers, or (``labels_from="reward"``) the single peer whose request this step
-    would reward most, if that reward is positive."""
+def scorer_inputs(view, obs: dict, agents: list[str], geometry: bool = False
+                  ) -> dict[str, np.ndarray]:
+    """The scorer's inputs for ``agents`` from their observations: {"own" (B, D), "peers"
+    (B, P, D)}, with ``geometry`` also {"overlap" (B, P), "dirt" (B, 1)}, the geometric
+    rule's shares computed from the full images and ``view``'s cameras."""
+    out = {"own": np.stack([obs[a]["own_key"] for a in agents]),
+           "peers": np.stack([obs[a]["peer_keys"] for a in agents])}
+    if geometry:
+        from main_env.policies.geometric import geometry_features
+
+        batch = {k: np.stack([obs[a][k] for a in agents])
+                 for k in ("image", "own_pose", "peer_poses")}
+        g = geometry_features(view, np.array([view.possible_agents.index(a)
+                                              for a in agents]), batch)
+        out.update(overlap=g["peer_overlap"], dirt=g["dirt"])
+    return out
+
+
+def _logits(model: HandshakeScorer, x: dict[str, np.ndarray]) -> torch.Tensor:
+    t = {k: torch.from_numpy(v) for k, v in x.items()}
+    return model(t["own"], t["peers"], t.get("overlap"), t.get("dirt"))
+
+
+def collect(env, episodes: int, seed: int, progress: bool = True, labels_from: str = "oracle",
+            geometry: bool = False) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """(the scorer's inputs, ``scorer_inputs``, stacked over every agent-step (S, ...);
+    labels (S, P)) from NoComm rollouts: the oracle's peers, or (``labels_from="reward"``)
+    the single peer whose request this step would reward most, if that reward is
+    positive."""
     if labels_from not in LABELS:
         raise ConfigError(f"labels must be one of {LABELS}, got {labels_from!r}")
-    own, peers, labels = [], [], []
+    if geometry:
+        from main_env.policies.geometric import check_geometry
+
+        check_geometry(env, "a geometric handshake")
+    inputs, labels = [], []
     singles = [(k,) for k in range(env.n - 1)]
     policy = NoComm()
     bar = tqdm(total=episodes, desc="handshake data", unit="episode", disable=not progress)
     for e in range(episodes):
         obs, infos = env.reset(seed=seed * 100_000 + e)
+        view = AgentView(env)
         reset_policy(policy, env)
         while env.agents:
             acts = policy_actions(policy, obs)
-            before = obs
-            paid = (env.subset_rewards(list(env.agents), singles)
+            agents = list(env.agents)
+            inputs.append(scorer_inputs(view, obs, agents, geometry))
+            paid = (env.subset_rewards(agents, singles)
                     if labels_from == "reward" else None)
             obs, _, _, _, infos = env.step(acts)
-            for a in infos:
+            for a in agents:
                 lab = np.zeros(env.n - 1, np.float32)
                 if paid is None:
                     lab[env.privileged(a)["oracle_peers"]] = 1.0
                 elif paid[a].max() > 0:
                     lab[int(paid[a].argmax())] = 1.0
-                own.append(before[a]["own_key"])
-                peers.append(before[a]["peer_keys"])
                 labels.append(lab)
         bar.update(1)
     bar.close()
-    return np.stack(own), np.stack(peers), np.stack(labels)
+    return ({k: np.concatenate([x[k] for x in inputs]) for k in inputs[0]},
+            np.stack(labels))
 
 
-def probabilities(model: HandshakeScorer, obs: dict, agents: list[str]) -> np.ndarray:
+def probabilities(model: HandshakeScorer, obs: dict, agents: list[str], view=None
+                  ) -> np.ndarray:
     """float32 (len(agents), P): the scorer's probability that each agent should ask each
-    peer, from their observations."""
-    own = torch.from_numpy(np.stack([obs[a]["own_key"] for a in agents]))
-    peers = torch.from_numpy(np.stack([obs[a]["peer_keys"] for a in agents]))
+    peer, from their observations (and, for a geometric scorer, the swarm ``view``)."""
     with torch.no_grad():
-        return torch.sigmoid(model(own, peers)).numpy()
+        return torch.sigmoid(_logits(model, scorer_inputs(view, obs, agents,
+                                                          model.geometry))).numpy()
 
 
 def calibrate(env, model: HandshakeScorer, episodes: int, seed: int,
@@ -148,9 +198,10 @@ def calibrate(env, model: HandshakeScorer, episodes: int, seed: int,
     bar = tqdm(total=episodes, desc="handshake rule", unit="episode", disable=not progress)
     for e in range(episodes):
         obs, _ = env.reset(seed=seed * 100_000 + CALIBRATION_SEED + e)
+        view = AgentView(env)
         while env.agents:
             agents = list(env.agents)
-            p = probabilities(model, obs, agents)
+            p = probabilities(model, obs, agents, view)
             bits = np.stack([choose(p, t, r) for t, r in rules], 1)  # (A, rules, P)
             for i, a in enumerate(agents):
                 subsets = list(dict.fromkeys(tuple(np.flatnonzero(b)) for b in bits[i]))
@@ -176,22 +227,22 @@ def train_handshake(env, cfg: HandshakeConfig, out: str | os.PathLike,
     ``calibrate_episodes`` is 0); write ``out``/handshake.{safetensors,json}."""
     from safetensors.torch import save_model
 
-    own, peers, labels = collect(env, cfg.episodes, cfg.seed, progress, cfg.labels)
+    x, labels = collect(env, cfg.episodes, cfg.seed, progress, cfg.labels, cfg.geometry)
     torch.manual_seed(cfg.seed)
-    model = HandshakeScorer(own.shape[1], cfg.hidden)
+    key_dim = x["own"].shape[1]
+    model = HandshakeScorer(key_dim, cfg.hidden, cfg.geometry)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
-    x_own, x_peers = torch.from_numpy(own), torch.from_numpy(peers)
     y = torch.from_numpy(labels)
     pos = max(1.0, float((1 - y).sum() / y.sum().clamp_min(1)))
     loss_fn = nn.BCEWithLogitsLoss(pos_weight=torch.tensor(pos))
     for _ in tqdm(range(cfg.epochs), desc="handshake fit", disable=not progress):
         opt.zero_grad()
-        loss = loss_fn(model(x_own, x_peers), y)
+        loss = loss_fn(_logits(model, x), y)
         loss.backward()
         opt.step()
     model.eval()
     with torch.no_grad():
-        pred = model(x_own, x_peers) > 0
+        pred = _logits(model, x) > 0
     d = Path(out)
     d.mkdir(parents=True, exist_ok=True)
     tmp = d / ".handshake.tmp.safetensors"
@@ -204,7 +255,7 @@ def train_handshake(env, cfg: HandshakeConfig, out: str | os.PathLike,
            if cfg.calibrate_episodes > 0 else {"rule": DEFAULT_RULE, "table": []})
     fit["rule"] = cal["rule"]
     atomic_write_json(d / "handshake.json", {
-        "format": FORMAT, "version": 2, "key_dim": int(own.shape[1]),
+        "format": FORMAT, "version": 2, "key_dim": int(key_dim),
         "key_source": env.key_source, "key_model": env.key_model_id,
         "num_drones": env.n, "config": asdict(cfg), "fit": fit, "rule": cal["rule"],
         "calibration": cal, "weights_sha256": digest})
@@ -231,7 +282,9 @@ class HandshakePolicy(Policy):
             raise CheckpointError(f"{info} is not a handshake checkpoint")
         weights = self.directory / "handshake.safetensors"
         check_sha256(weights, self.meta.get("weights_sha256"), CheckpointError)
-        self.model = HandshakeScorer(self.meta["key_dim"], self.meta["config"]["hidden"])
+        self.geometry = bool(self.meta["config"].get("geometry", False))
+        self.model = HandshakeScorer(self.meta["key_dim"], self.meta["config"]["hidden"],
+                                     self.geometry)
         try:
             load_model(self.model, str(weights))
         except Exception as e:
@@ -255,8 +308,13 @@ class HandshakePolicy(Policy):
                 f"handshake scorer {self.directory} was trained for "
                 + ", ".join(f"{k}={have[k]}" for k in diff) + "; this environment has "
                 + ", ".join(f"{k}={want[k]}" for k in diff))
+        if self.geometry:
+            from main_env.policies.geometric import check_geometry
+
+            check_geometry(env, f"the geometric handshake scorer {self.directory}")
 
     def act_all(self, obs, infos=None):
         agents = list(obs)
-        bits = choose(probabilities(self.model, obs, agents), self.threshold, self.relative)
+        bits = choose(probabilities(self.model, obs, agents, self.env), self.threshold,
+                      self.relative)
         return {a: bits[i] for i, a in enumerate(agents)}

@@ -247,12 +247,14 @@ class SwarmVecEnv(VecEnv):
 
 
 def policy_kwargs(cnn: int = 16, key_hidden: int = 32, prior_hidden: int = 0,
-                  geometry: bool = False) -> dict:
+                  geometry: bool = False, prior_geometry: bool = False) -> dict:
     kw = {"cnn": cnn, "key_hidden": key_hidden}
     if prior_hidden:  # absent otherwise, so older checkpoints' extractor entries match
         kw["prior_hidden"] = prior_hidden
     if geometry:  # likewise
         kw["geometry"] = True
+    if prior_geometry:  # likewise
+        kw["prior_geometry"] = True
     return {"features_extractor_class": SwarmExtractor, "features_extractor_kwargs": kw,
             "net_arch": {"pi": [64], "vf": [64]}}
 

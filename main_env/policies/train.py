@@ -196,17 +196,21 @@ def train_ppo(cfg: PPOConfig, out: str | os.PathLike, progress: bool = True,
     except ConfigError:
         venv.close()
         raise
-    prior_hidden = 0
+    prior_hidden, prior_geometry = 0, False
     if cfg.prior is not None:
         from main_env.policies.handshake import HandshakePolicy
 
         try:  # the scorer's N and key size against the environment's, before any work
             scorer = HandshakePolicy(cfg.prior)
             scorer.reset(venv.envs[0])
-        except CheckpointError:
+            if scorer.geometry and not cfg.geometry:
+                raise ConfigError(f"the prior {cfg.prior} is a geometric handshake scorer: "
+                                  f"it reads the geometric shares, so train with geometry "
+                                  f"(--geometry)")
+        except (CheckpointError, ConfigError):
             venv.close()
             raise
-        prior_hidden = scorer.model.hidden
+        prior_hidden, prior_geometry = scorer.model.hidden, scorer.geometry
     zip_path = out / "ppo.zip"
     logdir = str(out / "tb") if tensorboard else None
     if zip_path.exists():
@@ -216,7 +220,8 @@ def train_ppo(cfg: PPOConfig, out: str | os.PathLike, progress: bool = True,
                     batch_size=cfg.batch_size, n_epochs=cfg.n_epochs, gamma=cfg.gamma,
                     gae_lambda=cfg.gae_lambda, ent_coef=cfg.ent_coef, seed=cfg.seed,
                     policy_kwargs=policy_kwargs(prior_hidden=prior_hidden,
-                                                geometry=cfg.geometry), device="cpu",
+                                                geometry=cfg.geometry,
+                                                prior_geometry=prior_geometry), device="cpu",
                     verbose=0, tensorboard_log=logdir)
         if cfg.prior is not None:
             model.policy.features_extractor.load_prior(cfg.prior)
