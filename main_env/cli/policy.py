@@ -45,10 +45,11 @@ def _cmd_policy_train(args: argparse.Namespace) -> int:
     if args.prior is not None:
         from main_env.policies.registry import shipped
 
-        prior = shipped("handshake") if args.prior == "handshake" else args.prior
+        named = args.prior in ("handshake", "handshake-pose")
+        prior = shipped(args.prior) if named else args.prior
         if prior is None:
-            raise ConfigError("--prior handshake: this installation ships no handshake "
-                              "scorer; give its folder")
+            raise ConfigError(f"--prior {args.prior}: this installation ships no such "
+                              f"scorer; give its folder")
         tune["prior"] = str(Path(prior).resolve())  # one spelling, so resumes match
     if args.geometry:
         tune["geometry"] = True
@@ -151,8 +152,9 @@ def add(sub) -> None:
     pt.add_argument("--ent-coef", type=float, default=None,
                     help="ppo: entropy bonus (default 0.01)")
     pt.add_argument("--prior", default=None, metavar="DIR",
-                    help="ppo: a handshake scorer (its folder, or 'handshake' for the shipped "
-                         "one) whose frozen per-peer scores join the policy's features")
+                    help="ppo: a handshake scorer (its folder, or 'handshake' / "
+                         "'handshake-pose' for a shipped one) whose frozen per-peer scores "
+                         "join the policy's features")
     pt.add_argument("--geometry", action="store_true",
                     help="registered swarm with --observe-poses: the geometric rule's "
                          "per-peer shares (poseoverlap's) and the drone's dirt share join "

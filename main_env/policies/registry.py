@@ -26,15 +26,19 @@ _ORACLE = re.compile(r"^oracle(\d*)$")
 _BEST = re.compile(r"^bestsubset(\d*)$")
 _POSE = re.compile(r"^poseoverlap(\d*)$")
 POLICIES = ("nocomm", "allcomm", "randomK", "poseoverlap[K]", "oracle[K]", "bestsubset[K]",
-            "handshake[:PATH]", "ppo[:PATH]")
+            "handshake[:PATH]", "ppo[:PATH]", "handshake-pose", "ppo-pose")
 WEIGHTS_DIR = Path(__file__).parent / "weights"
+# The shipped weights by name: the unregistered swarm's (the paper's learned alignment)
+# and the registered swarm's (alignment "pose", broadcast poses, the geometric shares).
 SHIPPED = {"ppo": ("ppo-lite", "policy.safetensors"),
-           "handshake": ("handshake-lite", "handshake.safetensors")}
+           "handshake": ("handshake-lite", "handshake.safetensors"),
+           "ppo-pose": ("ppo-pose", "policy.safetensors"),
+           "handshake-pose": ("handshake-pose", "handshake.safetensors")}
 
 
 def shipped(kind: str) -> Path | None:
-    """The folder of the ``kind`` ("ppo" or "handshake") policy shipped with the package,
-    or None if the installed package has none."""
+    """The folder of the ``kind`` (a name of ``SHIPPED``) policy shipped with the
+    package, or None if the installed package has none."""
     folder, weights = SHIPPED[kind]
     d = WEIGHTS_DIR / folder
     return d if (d / weights).exists() else None
@@ -44,15 +48,16 @@ def make_policy(name: str, env: Any = None) -> Policy:
     """A policy by name: ``nocomm``, ``allcomm``, ``random1`` (any k), ``poseoverlap``
     (any k; a registered swarm's geometric rule, ``geometric.py``), ``oracle``,
     ``bestsubset``, ``handshake:PATH``, ``ppo:PATH``; bare ``handshake`` and ``ppo`` are
-    the shipped ones. The privileged ``oracle[K]`` and ``bestsubset[K]`` need ``env``,
-    whose ground truth they read (a ``GroundTruth`` handle of it)."""
+    the shipped ones, ``handshake-pose`` and ``ppo-pose`` the shipped registered ones.
+    The privileged ``oracle[K]`` and ``bestsubset[K]`` need ``env``, whose ground truth
+    they read (a ``GroundTruth`` handle of it)."""
     if name in SHIPPED:
         d = shipped(name)
         if d is None:
             raise ConfigError(f"policy {name!r}: this installation ships no {name} weights "
                               f"(expected {WEIGHTS_DIR / SHIPPED[name][0]}); give "
                               f"{name}:PATH")
-        name = f"{name}:{d}"
+        name = f"{name.split('-')[0]}:{d}"
     if name == "nocomm":
         return NoComm()
     if name == "allcomm":

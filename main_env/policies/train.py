@@ -93,12 +93,15 @@ def _doc(cfg: PPOConfig) -> dict:
 
 
 def _portable_prior(path: str) -> str:
-    """The shipped scorer by its name (``--prior handshake``), not by the absolute path of
-    the machine that trained the policy; any other folder as given."""
+    """A shipped scorer by its name (``--prior handshake`` or ``handshake-pose``), not by
+    the absolute path of the machine that trained the policy; any other folder as given."""
     from main_env.policies.registry import shipped
 
-    mine = shipped("handshake")
-    return "handshake" if mine is not None and Path(path).resolve() == mine.resolve() else path
+    for name in ("handshake", "handshake-pose"):
+        mine = shipped(name)
+        if mine is not None and Path(path).resolve() == mine.resolve():
+            return name
+    return path
 
 
 def _identity(cfg: PPOConfig) -> dict:
