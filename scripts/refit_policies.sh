@@ -42,6 +42,7 @@ EVAL_EPISODES=${EVAL_EPISODES:-4}
 HS_LABELS=${HS_LABELS:-oracle}
 SELECT=${SELECT-val}
 SELECT_SEEDS=${SELECT_SEEDS:-16}
+SELECT_EPISODES=${SELECT_EPISODES:-2}
 COMMON=()
 if [[ "${TINY:-0}" == 1 ]]; then
   DATA=${DATA:-$OUT/tiny}
@@ -77,7 +78,8 @@ SEL=()
 PPO_DIR="$OUT/ppo"
 if [[ -n "$SELECT" ]]; then
   SPLITS=${SPLITS/train/train,$SELECT}
-  SEL=(--select-split "$SELECT" --select-seeds "$SELECT_SEEDS")
+  SEL=(--select-split "$SELECT" --select-seeds "$SELECT_SEEDS"
+       --select-episodes "$SELECT_EPISODES")
   PPO_DIR="$OUT/ppo/best"
 fi
 log "outcome tables ($SPLITS) in $TABLE"
