@@ -65,6 +65,25 @@ def test_it_asks_the_peers_the_oracle_asks_from_poses_alone(make):
     assert oracle["who_accuracy"] == 100
 
 
+def test_the_features_cache_returns_what_it_would_compute(make):
+    from main_env.policies.base import AgentView
+    from main_env.policies.geometric import geometry_features
+
+    env = make(num_drones=6, split="test", max_cycles=2, alignment="pose",
+               observe_poses=True, pose_noise=(0.2, 0.2), degraded_agents=2)
+    obs, _ = env.reset(seed=1)
+    view, idx = AgentView(env), np.arange(env.n)
+    batch = {k: np.stack([obs[a][k] for a in env.possible_agents]) for k in obs[env.agents[0]]}
+    plain = geometry_features(view, idx, batch)
+    cache: dict = {}
+    first = geometry_features(view, idx, batch, cache)
+    assert len(cache) == env.n and plain["dirt"].max() > 0
+    again = geometry_features(view, idx[::-1], {k: v[::-1] for k, v in batch.items()}, cache)
+    assert len(cache) == env.n  # every row a hit
+    for k in plain:
+        assert np.array_equal(first[k], plain[k]) and np.array_equal(again[k][::-1], plain[k])
+
+
 def test_ppo_with_geometry_sees_what_the_rule_computes_and_runs_deployed(tiny, model,
                                                                          tmp_path):
     """Trained with ``geometry``, PPO observes the rule's per-peer shares and the dirt

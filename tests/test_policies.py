@@ -307,6 +307,11 @@ def test_bare_names_are_the_shipped_policies_and_unknown_names_list_the_known(cf
         assert str(shipped(kind)) in policy.name
         with pytest.raises(CheckpointError, match="N=6|num_drones 6 there"):  # six drones
             policy.reset(sp.parallel_env(**cfg))
+    for kind in ("handshake-pose", "ppo-pose"):  # the registered swarm's (issue 30)
+        policy = make_policy(kind)
+        assert str(shipped(kind)) in policy.name and policy.name.startswith(kind[:-5] + ":")
+        with pytest.raises((CheckpointError, ConfigError)):  # unregistered, three drones
+            policy.reset(sp.parallel_env(**cfg))
     with pytest.raises(ConfigError, match="known: " + ", ".join(POLICIES).replace("[", r"\[")
                        .replace("]", r"\]")):
         make_policy("handshak")

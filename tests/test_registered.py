@@ -490,6 +490,8 @@ def test_observed_poses_are_the_broadcast_estimates_and_are_counted(tiny):
     w = env.world
     for i, ag in enumerate(env.agents):
         est = w.sensor(w.frame_key(i, w.t), w.pose_draw).pose
+        # the broadcast reads the episode's poses alone, with the sensor record's draws
+        assert np.array_equal(w.pose_estimate(w.frame_key(i, w.t), w.pose_draw), est)
         assert np.array_equal(obs[ag]["own_pose"],
                               np.r_[est[:3, :3].ravel(), est[:3, 3]].astype(np.float32))
         assert env.observation_space(ag).contains(obs[ag])

@@ -254,7 +254,7 @@ class SwarmPerceptionEnv(ParallelEnv):
         """float32 (N, 12): each drone's pose estimate as it broadcasts it with its key
         (rotation row-major, then position, world frame; fp32 on the wire), for the
         current frames ``keys`` (one per drone)."""
-        return np.stack([pose_vector(self.world.sensor(k, self.world.pose_draw).pose)
+        return np.stack([pose_vector(self.world.pose_estimate(k, self.world.pose_draw))
                          for k in keys])
 
     def descriptors(self, keys: list) -> tuple[np.ndarray, np.ndarray]:

@@ -35,7 +35,7 @@ from main_env.config import derive_rng, stable_hash
 from main_env.data.correspond import cell_correspondence, episode_motion, pixel_correspondence
 from main_env.data.degrade import DegradationConfig, Rect, apply, sample_rect
 from main_env.data.schema import Frame, SensorRecord
-from main_env.data.sensors import SensorNoise, sensor_record
+from main_env.data.sensors import SensorNoise, perturb_pose, sensor_record
 from main_env.data.store import Dataset, Episode
 from main_env.env.cache import ByteLRU
 from main_env.errors import ConfigError
@@ -288,12 +288,24 @@ class World:
         hit = self.frames.get(cache)
         if hit is None:
             frame = self.gt_frame(key.t, key.drone)
-            rng = derive_rng(stable_hash((self.episode.name, "sensor", int(draw))), key.drone,
-                             key.t)
             dirty = self.key_mask(key) if key.degraded else None
-            hit = sensor_record(frame, self.image(key), self.sensor_noise, rng, dirty)
+            hit = sensor_record(frame, self.image(key), self.sensor_noise,
+                                self._sensor_rng(key, draw), dirty)
             self.frames.put(cache, hit)
         return hit
+
+    def _sensor_rng(self, key: FrameKey, draw: int) -> np.random.Generator:
+        return derive_rng(stable_hash((self.episode.name, "sensor", int(draw))), key.drone,
+                          key.t)
+
+    def pose_estimate(self, key: FrameKey, draw: int) -> np.ndarray:
+        """float64 (4, 4): ``sensor(key, draw).pose``, the same draws (a sensor record's
+        first six), from the episode's poses alone: what a pose broadcast needs, without
+        reading the frame's images and depth."""
+        if not self.registered:
+            raise ConfigError("pose estimates need a registered swarm (sensor_noise)")
+        return perturb_pose(self.episode.poses[key.t, key.drone], self.sensor_noise,
+                            self._sensor_rng(key, draw))
 
     def image(self, key: FrameKey) -> np.ndarray:
         """The camera image a frame key names: uint8 (H, W, 3), degraded if the key says.

@@ -21,6 +21,8 @@ Those are what a learned policy may improve on.
 
 from __future__ import annotations
 
+import hashlib
+
 import numpy as np
 
 from main_env.env.comm import pose_matrix
@@ -76,23 +78,41 @@ def peer_shares(image: np.ndarray, own_pose: np.ndarray, peer_poses: np.ndarray,
     return out, float(dirty.mean())
 
 
-def geometry_features(view, agent_index: np.ndarray, obs: dict[str, np.ndarray]
-                      ) -> dict[str, np.ndarray]:
+def geometry_features(view, agent_index: np.ndarray, obs: dict[str, np.ndarray],
+                      cache: dict | None = None) -> dict[str, np.ndarray]:
     """The geometric rule's per-peer shares and dirt share as observation entries, for a
     batch: ``obs`` arrays with a leading axis (B, ...) of the agents ``agent_index`` (B,)
     of the swarm ``view`` (an ``AgentView``) describes. {"peer_overlap" float32
     (B, N-1), "dirt" float32 (B, 1)}: what a learned policy gets beside its keys when it
-    is trained with ``geometry`` (``sb3.py``)."""
+    is trained with ``geometry`` (``sb3.py``). ``cache``, a dict the caller keeps, holds
+    each result by a digest of everything it is computed from (image, poses, cameras),
+    so the frames an outcome table repeats are computed once (cleared at CACHE_ENTRIES)."""
     b = len(agent_index)
     share = np.zeros((b, view.n - 1), np.float32)
     dirt = np.zeros((b, 1), np.float32)
     K = view.intrinsics
     for r, i in enumerate(np.asarray(agent_index)):
         peers = view.peer_order(view.possible_agents[i])
-        share[r], dirt[r, 0] = peer_shares(obs["image"][r], obs["own_pose"][r],
-                                           obs["peer_poses"][r], K[i], K[peers],
-                                           view.cell_stride)
+        args = (obs["image"][r], obs["own_pose"][r], obs["peer_poses"][r], K[i], K[peers])
+        key = None
+        if cache is not None:
+            h = hashlib.blake2b(digest_size=16)
+            for a in args:
+                h.update(np.ascontiguousarray(a).tobytes())
+            key = h.digest()
+            hit = cache.get(key)
+            if hit is not None:
+                share[r], dirt[r, 0] = hit
+                continue
+        share[r], dirt[r, 0] = got = peer_shares(*args, view.cell_stride)
+        if cache is not None:
+            if len(cache) >= CACHE_ENTRIES:
+                cache.clear()
+            cache[key] = got
     return {"peer_overlap": share, "dirt": dirt}
+
+
+CACHE_ENTRIES = 200_000  # a few hundred bytes each
 
 
 def check_geometry(view, who: str) -> None:

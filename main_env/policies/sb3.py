@@ -123,6 +123,7 @@ class SwarmVecEnv(VecEnv):
 
             check_geometry(AgentView(self.envs[0]), "geometry")
         self._views: list = [None] * copies  # each copy's AgentView (its episode's cameras)
+        self._geometry: dict = {}  # geometry_features' cache: a table repeats its frames
         super().__init__(copies * self.n,
                          policy_space(self.batched.observation_space, image_pool, geometry),
                          self.batched.action_space)
@@ -147,7 +148,7 @@ class SwarmVecEnv(VecEnv):
             from main_env.policies.geometric import geometry_features
 
             rows = [geometry_features(self._views[k], np.arange(self.n),
-                                      {key: v[r] for key, v in obs.items()})
+                                      {key: v[r] for key, v in obs.items()}, self._geometry)
                     for r, k in enumerate(copies)]
             for key in ("peer_overlap", "dirt"):
                 out[key] = np.stack([f[key] for f in rows])
