@@ -51,7 +51,7 @@ def test_errors_are_one_line(tmp_path, capsys):
                                   ["dataset", "verify"], ["dataset", "info"],
                                   ["dataset", "view"], ["model", "train"], ["model", "eval"],
                                   ["model", "table"], ["env", "render"],
-                                  ["env", "precompute"]])
+                                  ["env", "precompute"], ["policy", "plot"]])
 def test_help_of_every_command(argv):
     text = subprocess.run([sys.executable, "-m", "main_env.cli", *argv, "--help"],
                           capture_output=True, text=True, check=True).stdout

@@ -234,6 +234,40 @@ def test_evaluation_writes_results_and_pareto(cfg, tmp_path):
     assert f"{row['gain_degraded']:.2f} ± {row['gain_degraded_se']:.2f}" in text
 
 
+def test_policy_plot_puts_several_evaluations_on_one_figure(cfg, tmp_path, capsys):
+    from main_env.cli import main
+    from main_env.policies.evaluate import run_labels
+
+    doc = evaluate_policies(["nocomm", "oracle"], cfg, budgets=[None], episodes=1, seeds=(0,),
+                            out=tmp_path / "all", progress=False)
+    # The same rows as if measured with send="needed": the label names what differs.
+    needed = json.loads(json.dumps(doc))
+    needed["env_config"]["send"] = "needed"
+    (tmp_path / "needed").mkdir()
+    (tmp_path / "needed" / "results.json").write_text(json.dumps(needed))
+    assert run_labels([doc, needed]) == ["send=all", "send=needed"]
+    assert run_labels([doc]) == [""]
+    fig = tmp_path / "figs" / "pareto.png"
+    runs = [str(tmp_path / "all"), str(tmp_path / "needed" / "results.json")]
+    assert main(["policy", "plot", *runs, "--out", str(fig)]) == 0
+    text = capsys.readouterr().out
+    assert "## send=all" in text and "## send=needed" in text and "| oracle |" in text
+    assert fig.read_bytes()[:4] == b"\x89PNG"
+    # Bad input: named, and the figure already written is kept.
+    before = fig.read_bytes()
+    (tmp_path / "bad.json").write_text("{not json")
+    (tmp_path / "other.json").write_text('{"seeds": [0]}')
+    for extra, words in ((["--labels", "a"], "1 labels for 2 results"),
+                         ([str(tmp_path / "none")], "no such results file"),
+                         ([str(tmp_path / "bad.json")], "not JSON"),
+                         ([str(tmp_path / "other.json")], "no 'rows' list")):
+        assert main(["policy", "plot", *runs, *extra, "--out", str(fig)]) == 2
+        assert words in capsys.readouterr().err
+    assert main(["policy", "plot", *runs, "--out", str(tmp_path / "p.svg")]) == 2
+    assert "expected a .png" in capsys.readouterr().err
+    assert fig.read_bytes() == before
+
+
 def test_handshake_learns_from_oracle_labels_and_checks_its_layout(cfg, tmp_path):
     from main_env.policies.handshake import HandshakeConfig, train_handshake
 

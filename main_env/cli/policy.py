@@ -88,6 +88,43 @@ def _cmd_policy_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_policy_plot(args: argparse.Namespace) -> int:
+    from main_env.errors import ConfigError
+    from main_env.files import atomic_write_bytes
+    from main_env.policies.evaluate import markdown, pareto_png, run_labels
+
+    docs = []
+    for given in args.results:
+        path = Path(given)
+        path = path / "results.json" if path.is_dir() else path
+        if not path.is_file():
+            raise ConfigError(f"{given}: no such results file (expected a results.json "
+                              f"written by `main-env policy eval`, or its folder)")
+        try:
+            import json
+
+            doc = json.loads(path.read_text())
+        except (UnicodeDecodeError, ValueError) as e:
+            raise ConfigError(f"{path}: not JSON ({e}); expected a results.json written by "
+                              f"`main-env policy eval`") from None
+        if not isinstance(doc, dict) or not isinstance(doc.get("rows"), list):
+            raise ConfigError(f"{path}: no 'rows' list; expected a results.json written by "
+                              f"`main-env policy eval`")
+        docs.append(doc)
+    labels = args.labels.split(",") if args.labels else run_labels(docs)
+    if len(labels) != len(docs):
+        raise ConfigError(f"--labels: {len(labels)} labels for {len(docs)} results files")
+    out = Path(args.out)
+    if out.suffix != ".png":
+        raise ConfigError(f"--out {args.out}: expected a .png file name")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_bytes(out, pareto_png(docs, labels))
+    for doc, label in zip(docs, labels, strict=True):
+        print(f"## {label or 'results'}\n\n{markdown(doc)}")
+    print(f"wrote {out}")
+    return 0
+
+
 def add(sub) -> None:
     """This group's subcommands, on the top-level parser's ``sub``."""
     po = sub.add_parser("policy", help="train and evaluate communication policies")
@@ -189,3 +226,14 @@ def add(sub) -> None:
                     help="folder for results.json/.csv, pareto.png (default: %(default)s)")
     env_args(pe)
     pe.set_defaults(func=_cmd_policy_eval)
+
+    pp = psub.add_parser("plot", help="one IoU-vs-bandwidth figure over several "
+                                      "evaluations (send=all beside send=needed, say)")
+    pp.add_argument("results", nargs="+", metavar="RESULTS",
+                    help="results.json files of `main-env policy eval` (or their folders)")
+    pp.add_argument("--labels", default=None,
+                    help="comma-separated, one per RESULTS (default: the environment "
+                         "options in which the evaluations differ)")
+    pp.add_argument("--out", default="runs/pareto.png", help="the figure (default: "
+                                                             "%(default)s)")
+    pp.set_defaults(func=_cmd_policy_plot)

@@ -183,9 +183,35 @@ def write_results(doc: dict, out: Path) -> None:
     atomic_write_bytes(out / "pareto.png", pareto_png(doc))
 
 
-def pareto_png(doc: dict) -> bytes:
+def run_labels(docs: list[dict]) -> list[str]:
+    """A short label per evaluation, naming the environment options in which they differ
+    (``send=needed``, ``pose_noise=(2.0, 2.0)``; an option a run left at its default is
+    shown with the default). Empty labels for a single run or for runs that do not differ."""
+    from dataclasses import fields
+
+    from main_env.env.config import EnvConfig
+
+    defaults = {f.name: str(getattr(EnvConfig(), f.name)) for f in fields(EnvConfig)}
+    configs = [{k: str(v) for k, v in d.get("env_config", {}).items()} for d in docs]
+    keys = sorted({k for c in configs for k in c} - {"cache_mb"})
+    differ = [k for k in keys
+              if len({c.get(k, defaults.get(k, "-")) for c in configs}) > 1]
+    return [", ".join(f"{k}={c.get(k, defaults.get(k, '-'))}" for k in differ)
+            for c in configs]
+
+
+def _short(policy: str) -> str:
+    """A policy's name for a legend: a weights path shortened to its last two parts."""
+    kind, _, path = policy.partition(":")
+    return f"{kind}:{'/'.join(Path(path).parts[-2:])}" if path else policy
+
+
+def pareto_png(doc: dict | list[dict], labels: list[str] | None = None) -> bytes:
     """IoU in the degraded region against MB received per agent per step (log x), one
-    curve per policy across budgets, error bars over seeds."""
+    curve per policy across budgets, error bars over seeds. Several evaluations (a list,
+    as ``main-env policy plot`` gives) share the axes: a policy keeps its colour and each
+    evaluation gets its own marker, labelled by ``labels`` (default: the options in
+    which the runs differ, ``run_labels``)."""
     import io
 
     import matplotlib
@@ -193,24 +219,41 @@ def pareto_png(doc: dict) -> bytes:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6.4, 4.2), dpi=120)
-    by_policy: dict[str, list] = {}
-    for r in doc["rows"]:
-        by_policy.setdefault(r["policy"], []).append(r)
-    for name, rows in by_policy.items():
-        rows = sorted(rows, key=lambda r: r["mb_per_agent_step"] or 0)
-        x = [max(r["mb_per_agent_step"] or 0, 1e-4) for r in rows]
-        y = [r["miou_degraded"] for r in rows]
-        e = [r.get("miou_degraded_se") or 0.0 for r in rows]
-        label = name.split("/")[-1] + (" (privileged)" if rows[0]["privileged"] else "")
-        ax.errorbar(x, y, yerr=e, marker="o", capsize=3, label=label)
+    docs = [doc] if isinstance(doc, dict) else list(doc)
+    if labels is None:
+        labels = run_labels(docs)
+    if len(labels) != len(docs):
+        raise ValueError(f"{len(labels)} labels for {len(docs)} evaluations")
+    fig, ax = plt.subplots(figsize=(6.4, 4.2) if len(docs) == 1 else (9.6, 4.6), dpi=120)
+    colours: dict[str, str] = {}
+    markers = "osD^vP*X"
+    for i, (d, run) in enumerate(zip(docs, labels, strict=True)):
+        by_policy: dict[str, list] = {}
+        for r in d["rows"]:
+            by_policy.setdefault(r["policy"], []).append(r)
+        for name, rows in by_policy.items():
+            rows = sorted(rows, key=lambda r: r["mb_per_agent_step"] or 0)
+            x = [max(r["mb_per_agent_step"] or 0, 1e-4) for r in rows]
+            y = [r["miou_degraded"] for r in rows]
+            e = [r.get("miou_degraded_se") or 0.0 for r in rows]
+            label = _short(name) + (" (privileged)" if rows[0]["privileged"] else "")
+            if run:
+                label += f" [{run}]"
+            line = ax.errorbar(x, y, yerr=e, marker=markers[i % len(markers)], capsize=3,
+                               label=label, color=colours.get(name),
+                               linestyle="-" if i == 0 else "--")
+            colours.setdefault(name, line[0].get_color())
     ax.set_xscale("log")
     ax.set_xlabel("MB received per agent per step (log)")
     ax.set_ylabel("mIoU in the degraded region (%)")
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
+    if len(docs) == 1:
+        ax.legend(fontsize=8)
+    else:  # the runs' labels are long: beside the axes
+        ax.legend(fontsize=6.5, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     ax.set_title("IoU against bandwidth, per policy", fontsize=10)
-    fig.text(0.01, 0.01, settings(doc).replace("±", "error bars:"), fontsize=6.5,
+    notes = list(dict.fromkeys(settings(d) for d in docs))
+    fig.text(0.01, 0.01, "; ".join(notes).replace("±", "error bars:"), fontsize=6.5,
              color="0.3", wrap=True)
     fig.tight_layout(rect=(0, 0.04, 1, 1))
     buf = io.BytesIO()
