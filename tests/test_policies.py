@@ -253,6 +253,11 @@ def test_policy_plot_puts_several_evaluations_on_one_figure(cfg, tmp_path, capsy
     text = capsys.readouterr().out
     assert "## send=all" in text and "## send=needed" in text and "| oracle |" in text
     assert fig.read_bytes()[:4] == b"\x89PNG"
+    # Runs sharing a label are one series: the same figure as the runs merged.
+    from main_env.policies.evaluate import pareto_png
+
+    half = [{**doc, "rows": doc["rows"][:1]}, {**doc, "rows": doc["rows"][1:]}]
+    assert pareto_png(half, ["a", "a"]) == pareto_png([doc], ["a"])
     # Bad input: named, and the figure already written is kept.
     before = fig.read_bytes()
     (tmp_path / "bad.json").write_text("{not json")

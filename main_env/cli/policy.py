@@ -233,7 +233,8 @@ def add(sub) -> None:
                     help="results.json files of `main-env policy eval` (or their folders)")
     pp.add_argument("--labels", default=None,
                     help="comma-separated, one per RESULTS (default: the environment "
-                         "options in which the evaluations differ)")
+                         "options in which the evaluations differ); results given the "
+                         "same label are drawn as one series")
     pp.add_argument("--out", default="runs/pareto.png", help="the figure (default: "
                                                              "%(default)s)")
     pp.set_defaults(func=_cmd_policy_plot)

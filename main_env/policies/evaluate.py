@@ -211,7 +211,7 @@ def pareto_png(doc: dict | list[dict], labels: list[str] | None = None) -> bytes
     curve per policy across budgets, error bars over seeds. Several evaluations (a list,
     as ``main-env policy plot`` gives) share the axes: a policy keeps its colour and each
     evaluation gets its own marker, labelled by ``labels`` (default: the options in
-    which the runs differ, ``run_labels``)."""
+    which the runs differ, ``run_labels``); runs with the same label are one series."""
     import io
 
     import matplotlib
@@ -224,12 +224,19 @@ def pareto_png(doc: dict | list[dict], labels: list[str] | None = None) -> bytes
         labels = run_labels(docs)
     if len(labels) != len(docs):
         raise ValueError(f"{len(labels)} labels for {len(docs)} evaluations")
-    fig, ax = plt.subplots(figsize=(6.4, 4.2) if len(docs) == 1 else (9.6, 4.6), dpi=120)
+    # Runs given the same label are one series (a policy and budget measured in two of
+    # them is drawn once, from the first).
+    series: dict[str, dict[tuple, dict]] = {}
+    for d, run in zip(docs, labels, strict=True):
+        rows = series.setdefault(run, {})
+        for r in d["rows"]:
+            rows.setdefault((r["policy"], r["budget_bytes"]), r)
+    fig, ax = plt.subplots(figsize=(6.4, 4.2) if len(series) == 1 else (9.6, 4.6), dpi=120)
     colours: dict[str, str] = {}
     markers = "osD^vP*X"
-    for i, (d, run) in enumerate(zip(docs, labels, strict=True)):
+    for i, (run, rows_of) in enumerate(series.items()):
         by_policy: dict[str, list] = {}
-        for r in d["rows"]:
+        for r in rows_of.values():
             by_policy.setdefault(r["policy"], []).append(r)
         for name, rows in by_policy.items():
             rows = sorted(rows, key=lambda r: r["mb_per_agent_step"] or 0)
@@ -247,7 +254,7 @@ def pareto_png(doc: dict | list[dict], labels: list[str] | None = None) -> bytes
     ax.set_xlabel("MB received per agent per step (log)")
     ax.set_ylabel("mIoU in the degraded region (%)")
     ax.grid(alpha=0.3)
-    if len(docs) == 1:
+    if len(series) == 1:
         ax.legend(fontsize=8)
     else:  # the runs' labels are long: beside the axes
         ax.legend(fontsize=6.5, loc="upper left", bbox_to_anchor=(1.01, 1.0))
