@@ -126,6 +126,21 @@ def test_policy_commands_pass_environment_options_through():
         ["policy", "eval", "--policies", "nocomm", "--out", "x"]))
 
 
+def test_policy_eval_takes_the_split(tiny, tiny_root, tmp_path, capsys):
+    import json
+
+    argv = ["policy", "eval", "--policies", "nocomm", "--data", str(tiny_root), "--seeds", "1",
+            "--episodes", "1", "--max-cycles", "1", "--quiet"]
+    for split in ("val", "test"):
+        assert main([*argv, "--split", split, "--out", str(tmp_path / split)]) == 0
+        doc = json.loads((tmp_path / split / "results.json").read_text())
+        assert doc["env_config"]["split"] == split
+    assert {id(e) for e in tiny.split("val")}.isdisjoint(id(e) for e in tiny.split("test"))
+    with pytest.raises(SystemExit):
+        main([*argv, "--split", "dev", "--out", str(tmp_path / "dev")])
+    assert "invalid choice: 'dev'" in capsys.readouterr().err
+
+
 def test_policy_train_refuses_ppo_options_for_handshake(tmp_path, capsys):
     argv = ["policy", "train", "--algo", "handshake", "--out", str(tmp_path / "hs"),
             "--gamma", "0", "--prior", "handshake"]

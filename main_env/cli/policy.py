@@ -80,7 +80,8 @@ def _cmd_policy_eval(args: argparse.Namespace) -> int:
     budgets = [None if b in ("none", "inf") else float(b) for b in args.budgets.split(",")]
     n_seeds = args.seeds if args.seeds is not None else (64 if args.outcomes else 3)
     seeds = tuple(range(args.seed, args.seed + n_seeds))
-    doc = evaluate_policies(args.policies.split(","), _env_config(args), budgets,
+    doc = evaluate_policies(args.policies.split(","), {**_env_config(args), "split": args.split},
+                            budgets,
                             episodes=args.episodes, seeds=seeds, out=args.out,
                             progress=not args.quiet)
     print(markdown(doc), end="")
@@ -216,6 +217,9 @@ def add(sub) -> None:
                          "handshake[:PATH], ppo[:PATH] (bare: the shipped weights)")
     pe.add_argument("--budgets", default="none",
                     help="comma-separated bytes per agent per step ('none': unlimited)")
+    pe.add_argument("--split", default="test", choices=["train", "val", "test"],
+                    help="the dataset split evaluated (default %(default)s; val to choose "
+                         "between trained policies without looking at test)")
     pe.add_argument("--episodes", type=int, default=4, help="episodes per seed")
     pe.add_argument("--seed", type=int, default=0, help="first seed")
     pe.add_argument("--seeds", type=int, default=None,
