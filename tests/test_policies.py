@@ -154,6 +154,12 @@ def test_ppo_trains_saves_and_loads_safely(cfg, tmp_path, monkeypatch):
         load_policy(out, sp.parallel_env(**{**cfg, "num_drones": 2}))
     with pytest.raises(CheckpointError, match="holds no policy"):
         load_policy(tmp_path, env)
+    # A time limit stops within the chunk (here at its first step), and what was learnt is
+    # checkpointed and resumable.
+    long = PPOConfig(**{**pc.__dict__, "timesteps": 960, "save_every": 960})
+    short = train_ppo(long, tmp_path / "short", progress=False, max_seconds=0)
+    assert 0 < json.loads((short / "run.json").read_text())["timesteps"] < 48
+    assert load_policy(short, env)[1]["timesteps"] < 48
     # A torn weights file is named as such, by the checksum its JSON records.
     weights = out / "policy.safetensors"
     weights.write_bytes(weights.read_bytes()[:1000])

@@ -182,7 +182,8 @@ def add(sub) -> None:
     pt.add_argument("--seed", type=int, default=0)
     pt.add_argument("--save-every", type=int, default=10_000)
     pt.add_argument("--max-minutes", type=float, default=None,
-                    help="stop after the checkpoint that passes this (resume later)")
+                    help="stop when this passes, checkpointing (and scoring) what was "
+                         "learnt (resume later)")
     pt.add_argument("--tensorboard", action="store_true", help="write logs to OUT/tb")
     pt.add_argument("--gamma", type=float, default=None,
                     help="ppo: discount (default 0.9; 0 treats each step as a bandit, since "

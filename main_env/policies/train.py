@@ -172,8 +172,9 @@ def _score_checkpoint(cfg: PPOConfig, out: Path, env) -> dict:
 
 def train_ppo(cfg: PPOConfig, out: str | os.PathLike, progress: bool = True,
               tensorboard: bool = False, max_seconds: float | None = None) -> Path:
-    """Train (or resume) into ``out``; returns the folder. ``max_seconds`` stops after the
-    checkpoint that passes it (resumable later)."""
+    """Train (or resume) into ``out``; returns the folder. ``max_seconds`` stops the
+    rollout that passes it, checkpoints (and scores, with selection) what was learnt, and
+    returns (resumable later)."""
     from stable_baselines3 import PPO
 
     from main_env.policies.sb3 import SwarmVecEnv, policy_kwargs, save_policy
@@ -236,7 +237,8 @@ def train_ppo(cfg: PPOConfig, out: str | os.PathLike, progress: bool = True,
         model.set_logger(Logger(folder=None, output_formats=[]))
     t0 = time.perf_counter()
     resumed_from = int(model.num_timesteps)
-    bar = _progress(cfg.timesteps, model.num_timesteps, progress)
+    bar = _progress(cfg.timesteps, model.num_timesteps, progress,
+                    deadline=None if max_seconds is None else t0 + max_seconds)
     while model.num_timesteps < cfg.timesteps:
         chunk = min(cfg.save_every, cfg.timesteps - model.num_timesteps)
         model.learn(chunk, reset_num_timesteps=False, callback=bar)
@@ -272,8 +274,9 @@ def train_ppo(cfg: PPOConfig, out: str | os.PathLike, progress: bool = True,
     return out
 
 
-def _progress(total: int, start: int, enabled: bool):
-    """A tqdm bar over agent-steps with the recent mean reward (SB3's own bar needs rich)."""
+def _progress(total: int, start: int, enabled: bool, deadline: float | None = None):
+    """A tqdm bar over agent-steps with the recent mean reward (SB3's own bar needs rich);
+    past ``deadline`` (``time.perf_counter``) it stops ``learn`` at the next step."""
     from stable_baselines3.common.callbacks import BaseCallback
     from tqdm.auto import tqdm
 
@@ -289,6 +292,6 @@ def _progress(total: int, start: int, enabled: bool):
             if rewards is not None:
                 self.bar.set_postfix(reward=f"{float(rewards.mean()):+.4f}", refresh=False)
             self.bar.refresh()
-            return True
+            return deadline is None or time.perf_counter() < deadline
 
     return Progress()
