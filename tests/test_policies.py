@@ -259,6 +259,10 @@ def test_policy_plot_puts_several_evaluations_on_one_figure(cfg, tmp_path, capsy
     text = capsys.readouterr().out
     assert "## send=all" in text and "## send=needed" in text and "| oracle |" in text
     assert fig.read_bytes()[:4] == b"\x89PNG"
+    assert main(["policy", "plot", *runs, "--alias", "oracle=the oracle", "--out",
+                 str(tmp_path / "alias.png")]) == 0
+    text = capsys.readouterr().out
+    assert "| the oracle |" in text and "| oracle |" not in text
     # Runs sharing a label are one series: the same figure as the runs merged.
     from main_env.policies.evaluate import pareto_png
 
@@ -269,6 +273,7 @@ def test_policy_plot_puts_several_evaluations_on_one_figure(cfg, tmp_path, capsy
     (tmp_path / "bad.json").write_text("{not json")
     (tmp_path / "other.json").write_text('{"seeds": [0]}')
     for extra, words in ((["--labels", "a"], "1 labels for 2 results"),
+                         (["--alias", "oracle"], "expected NAME=SHOWN"),
                          ([str(tmp_path / "none")], "no such results file"),
                          ([str(tmp_path / "bad.json")], "not JSON"),
                          ([str(tmp_path / "other.json")], "no 'rows' list")):

@@ -112,6 +112,16 @@ def _cmd_policy_plot(args: argparse.Namespace) -> int:
             raise ConfigError(f"{path}: no 'rows' list; expected a results.json written by "
                               f"`main-env policy eval`")
         docs.append(doc)
+    aliases = {}
+    for given in args.alias or ():
+        old, sep, new = given.partition("=")
+        if not sep or not old or not new:
+            raise ConfigError(f"--alias {given!r}: expected NAME=SHOWN (a policy as a results "
+                              f"file names it, and the name to draw it under)")
+        aliases[old] = new
+    for doc in docs:
+        doc["rows"] = [{**r, "policy": aliases.get(r["policy"], r["policy"])}
+                       for r in doc["rows"]]
     labels = args.labels.split(",") if args.labels else run_labels(docs)
     if len(labels) != len(docs):
         raise ConfigError(f"--labels: {len(labels)} labels for {len(docs)} results files")
@@ -240,6 +250,9 @@ def add(sub) -> None:
                     help="comma-separated, one per RESULTS (default: the environment "
                          "options in which the evaluations differ); results given the "
                          "same label are drawn as one series")
+    pp.add_argument("--alias", action="append", metavar="NAME=SHOWN",
+                    help="draw policy NAME as SHOWN (the same weights evaluated under two "
+                         "names, ppo:runs/x/best and ppo-pose, say); repeatable")
     pp.add_argument("--out", default="runs/pareto.png", help="the figure (default: "
                                                              "%(default)s)")
     pp.set_defaults(func=_cmd_policy_plot)
