@@ -272,11 +272,16 @@ def test_policy_plot_puts_several_evaluations_on_one_figure(cfg, tmp_path, capsy
     before = fig.read_bytes()
     (tmp_path / "bad.json").write_text("{not json")
     (tmp_path / "other.json").write_text('{"seeds": [0]}')
+    (tmp_path / "table.json").write_text(json.dumps(
+        {**doc, "rows": [{"policy": "oracle", "gain_degraded": 1.0}]}))
+    (tmp_path / "bare.json").write_text(json.dumps({"rows": doc["rows"]}))
     for extra, words in ((["--labels", "a"], "1 labels for 2 results"),
                          (["--alias", "oracle"], "expected NAME=SHOWN"),
                          ([str(tmp_path / "none")], "no such results file"),
                          ([str(tmp_path / "bad.json")], "not JSON"),
-                         ([str(tmp_path / "other.json")], "no 'rows' list")):
+                         ([str(tmp_path / "other.json")], "no 'rows' list"),
+                         ([str(tmp_path / "table.json")], "lacks miou_degraded"),
+                         ([str(tmp_path / "bare.json")], "no seeds, episodes_per_seed")):
         assert main(["policy", "plot", *runs, *extra, "--out", str(fig)]) == 2
         assert words in capsys.readouterr().err
     assert main(["policy", "plot", *runs, "--out", str(tmp_path / "p.svg")]) == 2

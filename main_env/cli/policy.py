@@ -111,6 +111,17 @@ def _cmd_policy_plot(args: argparse.Namespace) -> int:
         if not isinstance(doc, dict) or not isinstance(doc.get("rows"), list):
             raise ConfigError(f"{path}: no 'rows' list; expected a results.json written by "
                               f"`main-env policy eval`")
+        lacks = [k for k in ("seeds", "episodes_per_seed") if k not in doc]
+        if lacks:
+            raise ConfigError(f"{path}: no {', '.join(lacks)}; expected a results.json "
+                              f"written by `main-env policy eval`")
+        need = ("policy", "miou_degraded", "mb_per_agent_step")
+        for r in doc["rows"]:
+            lacks = [k for k in need if not isinstance(r, dict) or k not in r]
+            if lacks:
+                raise ConfigError(f"{path}: a row lacks {', '.join(lacks)}; expected rows of "
+                                  f"`main-env policy eval` (a table's transcribed figures "
+                                  f"cannot be drawn)")
         docs.append(doc)
     aliases = {}
     for given in args.alias or ():

@@ -230,7 +230,7 @@ def pareto_png(doc: dict | list[dict], labels: list[str] | None = None) -> bytes
     for d, run in zip(docs, labels, strict=True):
         rows = series.setdefault(run, {})
         for r in d["rows"]:
-            rows.setdefault((r["policy"], r["budget_bytes"]), r)
+            rows.setdefault((r["policy"], r.get("budget_bytes")), r)
     fig, ax = plt.subplots(figsize=(6.4, 4.2) if len(series) == 1 else (9.6, 4.6), dpi=120)
     colours: dict[str, str] = {}
     markers = "osD^vP*X"
@@ -243,7 +243,7 @@ def pareto_png(doc: dict | list[dict], labels: list[str] | None = None) -> bytes
             x = [max(r["mb_per_agent_step"] or 0, 1e-4) for r in rows]
             y = [r["miou_degraded"] for r in rows]
             e = [r.get("miou_degraded_se") or 0.0 for r in rows]
-            label = _short(name) + (" (privileged)" if rows[0]["privileged"] else "")
+            label = _short(name) + (" (privileged)" if rows[0].get("privileged") else "")
             if run:
                 label += f" [{run}]"
             line = ax.errorbar(x, y, yerr=e, marker=markers[i % len(markers)], capsize=3,
@@ -278,12 +278,13 @@ def markdown(doc: dict) -> str:
         return "-" if v is None or v != v else f"{v:.{p}f}"
 
     for r in doc["rows"]:
-        lines.append(f"| {r['policy']} | {r['budget_bytes'] or 'none'} | "
-                     f"{f(r['miou_degraded'])} ± {f(r.get('miou_degraded_se'))} | "
-                     f"{f(r['gain_degraded'])} ± {f(r.get('gain_degraded_se'))} | "
-                     f"{f(r['miou_all'])} | "
-                     f"{f(r['mb_per_agent_step'], 4)} | {f(r['links_per_agent_step'])} | "
-                     f"{f(r['who_accuracy'], 1)} | {f(r['clean_ask_rate'], 1)} |")
+        g = r.get
+        lines.append(f"| {r['policy']} | {g('budget_bytes') or 'none'} | "
+                     f"{f(g('miou_degraded'))} ± {f(g('miou_degraded_se'))} | "
+                     f"{f(g('gain_degraded'))} ± {f(g('gain_degraded_se'))} | "
+                     f"{f(g('miou_all'))} | "
+                     f"{f(g('mb_per_agent_step'), 4)} | {f(g('links_per_agent_step'))} | "
+                     f"{f(g('who_accuracy'), 1)} | {f(g('clean_ask_rate'), 1)} |")
     return "\n".join(lines) + "\n"
 
 
