@@ -90,6 +90,8 @@ def _cmd_policy_eval(args: argparse.Namespace) -> int:
 
 
 def _cmd_policy_plot(args: argparse.Namespace) -> int:
+    import json
+
     from main_env.errors import ConfigError
     from main_env.files import atomic_write_bytes
     from main_env.policies.evaluate import markdown, pareto_png, run_labels
@@ -102,8 +104,6 @@ def _cmd_policy_plot(args: argparse.Namespace) -> int:
             raise ConfigError(f"{given}: no such results file (expected a results.json "
                               f"written by `main-env policy eval`, or its folder)")
         try:
-            import json
-
             doc = json.loads(path.read_text())
         except (UnicodeDecodeError, ValueError) as e:
             raise ConfigError(f"{path}: not JSON ({e}); expected a results.json written by "
