@@ -473,6 +473,15 @@ def test_privileged_fields_stay_out_of_what_agents_and_adapters_see(cfg):
         truth = {a: env.privileged(a) for a in env.possible_agents}
         assert all(set(r) == set(PRIVILEGED_FIELDS) for r in truth.values())
         assert sum(r["degraded"] for r in truth.values()) == 1
+        # Each call is a copy: what a caller changes, the environment's record keeps.
+        first = env.possible_agents[0]
+        kept, r0 = env.privileged(first), truth[first]
+        r0["peer_coverage"][:] = -1.0
+        r0["oracle_peers"][:] = ~r0["oracle_peers"]
+        again = env.privileged(first)
+        assert np.array_equal(again["peer_coverage"], kept["peer_coverage"], equal_nan=True)
+        assert np.array_equal(again["oracle_peers"], kept["oracle_peers"])
+        assert not np.array_equal(again["oracle_peers"], r0["oracle_peers"])
         obs, _, _, _, infos = env.step({a: np.ones(env.n - 1, int) for a in env.agents})
     venv = BatchedSwarm(2, seed=0, **{**cfg, "max_cycles": 2})
     venv.reset()

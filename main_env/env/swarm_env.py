@@ -225,7 +225,10 @@ class SwarmPerceptionEnv(ParallelEnv):
         if agent not in self._privileged:
             raise ConfigError(f"no privileged record for {agent!r}: call reset() first, "
                               f"agents are {self.possible_agents}")
-        return copy.deepcopy(self._privileged[agent])
+        # A copy the caller may change (its arrays copied; the rest are Python scalars):
+        # a quarter of a deepcopy's time, for a call evaluations make every agent-step.
+        return {k: v.copy() if isinstance(v, np.ndarray) else v
+                for k, v in self._privileged[agent].items()}
 
     def degraded_mask(self) -> np.ndarray:
         """bool (N,): which drones' cameras are degraded this episode."""
