@@ -368,6 +368,38 @@ def test_a_needed_reply_carries_only_the_asked_cells_and_counts_them(tiny):
             assert infos[ag]["miou"] == infos[ag]["miou_local"]
 
 
+def test_needed_masks_size_a_request_by_the_cells_it_asks(tiny):
+    from main_env.env.comm import after_keys
+    from main_env.policies.sb3 import SwarmVecEnv
+
+    probe = sp.parallel_env(data=tiny, **NEEDED, degraded_agents=[0])
+    probe.reset(seed=2)
+    bound = [probe.largest_reply_bytes(d) for d in range(probe.n)]
+    # the degraded drone asks for its dirty cells, a clean one for (almost) none
+    assert bound[1] < bound[0] < probe.message_bytes
+    keys = (probe.n - 1) * probe.key_message_bytes
+    budget = keys + bound[0]  # carries the dirty drone's largest reply, no whole map
+    cfg = {**NEEDED, "degraded_agents": [0], "bandwidth_budget": float(budget)}
+    for send, allowed in (("needed", True), ("all", False)):
+        venv = SwarmVecEnv({"data": tiny, **cfg, "send": send}, copies=1, seed=2)
+        venv.reset()
+        masks = np.stack([venv.action_masks_of(s) for s in range(venv.n)])
+        assert (masks[:, 1::2] == allowed).all(), send
+        e = venv.envs[0]
+        assert after_keys(e.link.bandwidth_budget, e.n, e.key_message_bytes) == bound[0]
+    # What the mask allows, the budget rule grants: one request each, every reply within
+    # its bound.
+    env = sp.parallel_env(data=tiny, **cfg)
+    env.reset(seed=2)
+    for peer in range(env.n - 1):
+        env.reset(seed=2)
+        acts = {ag: np.eye(env.n - 1, dtype=np.int64)[peer] for ag in env.agents}
+        _, _, _, _, infos = env.step(acts)
+        for d, ag in enumerate(env.possible_agents):
+            assert infos[ag]["granted"][peer]
+            assert infos[ag]["feature_bytes_received"] <= bound[d]
+
+
 @pytest.fixture(scope="module")
 def needed_table(tiny, tmp_path_factory):
     root = tmp_path_factory.mktemp("outcomes") / "needed"

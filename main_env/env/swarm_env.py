@@ -352,6 +352,20 @@ class SwarmPerceptionEnv(ParallelEnv):
                                                          self.sizes.switch_bits))(cells)
         return np.where(np.eye(n, dtype=bool), 0, size).astype(np.int64)
 
+    def largest_reply_bytes(self, drone: int) -> int:
+        """The most bytes one granted request of ``drone`` can bring back this step, as
+        the drone itself can know it: with ``send="all"`` a whole feature message; with
+        ``send="needed"`` a reply filling every cell its request asks for (its own dirt
+        estimate), whatever the sender's warp then fills (never more)."""
+        if self.config.send != "needed":
+            return int(self.message_bytes)
+        from main_env.data.sensors import dirt_estimate
+
+        image = self.world.image(self.world.frame_key(drone, self.world.t))
+        asked = int(dirt_estimate(image, self.h // self.model.grid[0]).sum())
+        return needed_reply_bytes(asked, self.model.net.feature_channels, self.config.codec,
+                                  self.sizes.switch_bits)
+
     def messages(self, t_send: int) -> tuple[list, list]:
         """(every drone's frame key now, every drone's Message from ``t_send``)."""
         cfg, t, n = self.config, self.world.t, self.n

@@ -205,12 +205,13 @@ class SwarmVecEnv(VecEnv):
     # -------------------------------------------------------------- masks
     def action_masks_of(self, slot: int) -> np.ndarray:
         """Per-choice masks (MaskablePPO's format): a request choice is masked where the
-        agent's per-step budget, once its keys are paid, cannot carry one feature message
-        (a per-choice mask cannot express 'at most k peers'; the budget rule then refuses
-        the rest, in peer order)."""
+        agent's per-step budget, once its keys are paid, cannot carry the largest reply
+        its request can bring (a whole feature message; with ``send="needed"`` the cells
+        its own dirt estimate asks for, ``largest_reply_bytes``). A per-choice mask cannot
+        express 'at most k peers'; the budget rule then refuses the rest, in peer order."""
         e = self.envs[slot // self.n]
-        can = bool(after_keys(e.link.bandwidth_budget, e.n, e.key_message_bytes)
-                   >= e.message_bytes)
+        left = after_keys(e.link.bandwidth_budget, e.n, e.key_message_bytes)
+        can = bool(np.isinf(left) or left >= e.largest_reply_bytes(slot % self.n))
         if e.config.single_request:
             return np.array([True] + [can] * (self.n - 1))
         return np.array([True, can] * (self.n - 1))
