@@ -283,7 +283,7 @@ def _drone(cfg: SwarmConfig, ports_in, port_out, out_dir: str,
         pose_vector,
     )
     from main_env.env.config import open_model
-    from main_env.env.observation import build_observation
+    from main_env.env.observation import budget_level, build_observation
     from main_env.env.onboard import open_key_model, perception_for
     from main_env.env.perception import Received, fuse
     from main_env.models import switches
@@ -436,7 +436,9 @@ def _drone(cfg: SwarmConfig, ports_in, port_out, out_dir: str,
                     except WireError:
                         malformed.append(b)
                         del heard_keys[b]
-            obs = build_observation(image, heard, query, 1.0,  # no budget in the runtime
+            # The runtime runs no budget (Scorer refuses a budgeted config): the entry is
+            # what the environment's observation holds without one.
+            obs = build_observation(image, heard, query, budget_level(None, 1),
                                     own_pose, poses if observe_poses else None)
             bits = np.asarray(policy.act_all({agent: obs})[agent], np.int64)
             action = to_env_action(view, bits)
