@@ -90,39 +90,11 @@ def _cmd_policy_eval(args: argparse.Namespace) -> int:
 
 
 def _cmd_policy_plot(args: argparse.Namespace) -> int:
-    import json
-
     from main_env.errors import ConfigError
     from main_env.files import atomic_write_bytes
-    from main_env.policies.evaluate import markdown, pareto_png, run_labels
+    from main_env.policies.evaluate import load_results, markdown, pareto_png, run_labels
 
-    docs = []
-    for given in args.results:
-        path = Path(given)
-        path = path / "results.json" if path.is_dir() else path
-        if not path.is_file():
-            raise ConfigError(f"{given}: no such results file (expected a results.json "
-                              f"written by `main-env policy eval`, or its folder)")
-        try:
-            doc = json.loads(path.read_text())
-        except (UnicodeDecodeError, ValueError) as e:
-            raise ConfigError(f"{path}: not JSON ({e}); expected a results.json written by "
-                              f"`main-env policy eval`") from None
-        if not isinstance(doc, dict) or not isinstance(doc.get("rows"), list):
-            raise ConfigError(f"{path}: no 'rows' list; expected a results.json written by "
-                              f"`main-env policy eval`")
-        lacks = [k for k in ("seeds", "episodes_per_seed") if k not in doc]
-        if lacks:
-            raise ConfigError(f"{path}: no {', '.join(lacks)}; expected a results.json "
-                              f"written by `main-env policy eval`")
-        need = ("policy", "miou_degraded", "mb_per_agent_step")
-        for r in doc["rows"]:
-            lacks = [k for k in need if not isinstance(r, dict) or k not in r]
-            if lacks:
-                raise ConfigError(f"{path}: a row lacks {', '.join(lacks)}; expected rows of "
-                                  f"`main-env policy eval` (a table's transcribed figures "
-                                  f"cannot be drawn)")
-        docs.append(doc)
+    docs = [load_results(given) for given in args.results]
     aliases = {}
     for given in args.alias or ():
         old, sep, new = given.partition("=")

@@ -347,10 +347,13 @@ class SwarmPerceptionEnv(ParallelEnv):
 
         cells = self._looked_up("cells", (self.world.t, t_send),
                                 "the cells of needed replies", live)
-        k = self.model.net.feature_channels
-        size = np.vectorize(lambda c: needed_reply_bytes(int(c), k, self.config.codec,
-                                                         self.sizes.switch_bits))(cells)
+        size = np.vectorize(self._reply_bytes)(cells)
         return np.where(np.eye(n, dtype=bool), 0, size).astype(np.int64)
+
+    def _reply_bytes(self, cells) -> int:
+        """A ``send="needed"`` reply of ``cells`` cells in this swarm's codec."""
+        return needed_reply_bytes(int(cells), self.model.net.feature_channels,
+                                  self.config.codec, self.sizes.switch_bits)
 
     def largest_reply_bytes(self, drone: int) -> int:
         """The most bytes one granted request of ``drone`` can bring back this step, as
@@ -362,9 +365,7 @@ class SwarmPerceptionEnv(ParallelEnv):
         from main_env.data.sensors import dirt_estimate
 
         image = self.world.image(self.world.frame_key(drone, self.world.t))
-        asked = int(dirt_estimate(image, self.h // self.model.grid[0]).sum())
-        return needed_reply_bytes(asked, self.model.net.feature_channels, self.config.codec,
-                                  self.sizes.switch_bits)
+        return self._reply_bytes(dirt_estimate(image, self.h // self.model.grid[0]).sum())
 
     def messages(self, t_send: int) -> tuple[list, list]:
         """(every drone's frame key now, every drone's Message from ``t_send``)."""

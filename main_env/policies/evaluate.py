@@ -289,4 +289,29 @@ def markdown(doc: dict) -> str:
 
 
 def load_results(path: str | os.PathLike) -> dict:
-    return json.loads(Path(path).read_text())
+    """A ``results.json`` of ``evaluate_policies`` (or its folder), checked for what a
+    table or figure reads; anything else raises ``ConfigError`` naming what it lacks."""
+    from main_env.errors import ConfigError
+
+    given, path = path, Path(path)
+    path = path / "results.json" if path.is_dir() else path
+    want = "expected a results.json written by `main-env policy eval`"
+    if not path.is_file():
+        raise ConfigError(f"{given}: no such results file ({want}, or its folder)")
+    try:
+        doc = json.loads(path.read_text())
+    except (UnicodeDecodeError, ValueError) as e:
+        raise ConfigError(f"{path}: not JSON ({e}); {want}") from None
+    if not isinstance(doc, dict) or not isinstance(doc.get("rows"), list):
+        raise ConfigError(f"{path}: no 'rows' list; {want}")
+    lacks = [k for k in ("seeds", "episodes_per_seed") if k not in doc]
+    if lacks:
+        raise ConfigError(f"{path}: no {', '.join(lacks)}; {want}")
+    for r in doc["rows"]:
+        lacks = [k for k in ("policy", "miou_degraded", "mb_per_agent_step")
+                 if not isinstance(r, dict) or k not in r]
+        if lacks:
+            raise ConfigError(f"{path}: a row lacks {', '.join(lacks)}; expected rows of "
+                              f"`main-env policy eval` (a table's transcribed figures "
+                              f"cannot be drawn)")
+    return doc
