@@ -8,6 +8,11 @@ baselines, ``learn`` trains and evaluates them, ``env`` is the PettingZoo enviro
 
 __version__ = "0.1.0"
 
+from main_env.threads import apply_default as _apply_thread_default  # noqa: E402
+
+# Before anything imports torch: OpenMP reads its variables when torch loads it.
+_apply_thread_default()
+
 
 def _register() -> None:
     """Make ``pettingzoo.make("parallel", "main_env/SwarmPerception-v0")`` work, where the

@@ -1,7 +1,10 @@
 """Shared fixtures: the `tiny` dataset (recorded once per session), a random-weight lite
 MAIN and an environment factory over both."""
 
+# ruff: noqa: I001  (main_env first: its thread default must be set before torch loads)
 from __future__ import annotations
+
+import main_env  # noqa: F401
 
 from functools import partial
 

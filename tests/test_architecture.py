@@ -10,7 +10,7 @@ ROOT = Path(__file__).resolve().parents[1]
 #: main_env's layers, from the world to the user; a layer imports only those before it.
 LAYERS = ["sim", "data", "models", "learn", "env", "policies", "deploy", "cli"]
 #: Modules every layer may use (constants, errors, file helpers, metrics, the shim).
-SHARED = {"config", "errors", "files", "metrics", "swarm_perception_v0", "__init__",
+SHARED = {"config", "errors", "files", "metrics", "swarm_perception_v0", "threads", "__init__",
           "__main__"}
 #: The one documented upward import (docs/architecture.md): the simulator labels pixels
 #: with the class table of data/schema.py.

@@ -21,7 +21,7 @@ def _torchrun(tiny_root, out, iterations: int, *extra: str) -> None:
            "--split", "cross", "--data", str(tiny_root), "--out", str(out),
            "--iterations", str(iterations), "--batch-size", "4", "--checkpoint-every", "2",
            "--device", "cpu", "--quiet", *extra]
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    env = {**os.environ, "MAIN_ENV_THREADS": "1"}
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=600, env=env)
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
 

@@ -106,7 +106,7 @@ def test_every_readme_command_runs(tiny_root, tmp_path, monkeypatch, capsys):
             r = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone",
                                 *argv[1:argv.index("-m")], "-m", "main_env", *args],
                                capture_output=True, text=True, timeout=600,
-                               env={**os.environ, "OMP_NUM_THREADS": "1"})
+                               env={**os.environ, "MAIN_ENV_THREADS": "1"})
             assert r.returncode == 0, f"README command failed: {cmd}\n{r.stderr[-2000:]}"
         elif argv[:2] == ["python", "examples/train_rllib.py"]:
             if importlib.util.find_spec("ray") is None:
