@@ -18,9 +18,9 @@ from pathlib import Path
 import numpy as np
 
 from main_env.env.comm import StepBytes
-from main_env.env.config import compute_reward
-from main_env.env.infos import INFO_FIELDS, PRIVILEGED_FIELDS, agent_infos, step_info_arrays
+from main_env.env.infos import INFO_FIELDS, PRIVILEGED_FIELDS, agent_infos
 from main_env.env.perception import Job
+from main_env.env.step import Plan, Scores, settle
 from main_env.errors import ConfigError
 
 #: Link features of the environment that the runtime's real link does not simulate.
@@ -97,15 +97,17 @@ class Scorer:
                 for a, nbytes in st["replies_sent"].items():
                     if not delivered[int(a), b]:
                         lost[int(a)] += nbytes
-            nbytes = StepBytes(received=rx, feature_received=frx, sent=tx, lost=lost,
-                               total=int(tx.sum()))
-            reward = compute_reward(env.config, fused[:, 0], fused[:, 1], local[:, 0],
-                                    local[:, 1], rx)
-            arrays = step_info_arrays(fused, local, nbytes, req, req, delivered,
-                                      env.degraded_mask(), world.coverage(t, t), t)
+            # what the wire carried, as the step core's one copy (leading axis 1)
+            nbytes = StepBytes(received=rx[None], feature_received=frx[None],
+                               sent=tx[None], lost=lost[None], total=tx.sum()[None])
+            res = settle(Plan.observed(req[None], delivered[None]), Scores.of(fused[None]),
+                         Scores.of(local[None]), env.rule, nbytes=nbytes)
+            arrays = res.info_arrays(env.degraded_mask()[None],
+                                     world.coverage(t, t)[None], [t])
+            arrays = {k: v[0] for k, v in arrays.items()}
             agents = env.possible_agents
             out.append({"t": int(t),
-                        "rewards": {a: float(reward[i]) for i, a in enumerate(agents)},
+                        "rewards": {a: float(res.reward[0, i]) for i, a in enumerate(agents)},
                         "infos": _plain(agent_infos(arrays, agents, INFO_FIELDS)),
                         "privileged": _plain(agent_infos(arrays, agents, PRIVILEGED_FIELDS))})
         return out

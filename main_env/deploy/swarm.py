@@ -287,7 +287,12 @@ def _drone(cfg: SwarmConfig, ports_in, port_out, out_dir: str,
     from main_env.env.onboard import open_key_model, perception_for
     from main_env.env.perception import Received, fuse
     from main_env.models import switches
-    from main_env.models.registration import DEPTH_FACTOR, received_geometry, register
+    from main_env.models.registration import (
+        DEPTH_FACTOR,
+        cell_stride,
+        received_geometry,
+        register,
+    )
     from main_env.models.segnet import class_ids
     from main_env.policies.base import reset_policy, to_env_action
     from main_env.policies.registry import make_policy
@@ -379,7 +384,7 @@ def _drone(cfg: SwarmConfig, ports_in, port_out, out_dir: str,
     registered, observe_poses = ecfg.registered, ecfg.observe_poses
     needed = ecfg.send == "needed"
     h, w = stream.shape
-    stride = h // model.grid[0]
+    stride = cell_stride(h, model.grid)
     depth_shape = (h // DEPTH_FACTOR, w // DEPTH_FACTOR)
     key_codec = Codec(ecfg.key_codec)
     peer = model.cfg.switches == "peer"

@@ -10,6 +10,17 @@ import numpy as np
 from main_env.errors import ActionError
 
 
+def peer_order(n: int, drone: int) -> tuple[int, ...]:
+    """The drones that ``drone``'s per-peer entries (action bits, keys, infos) refer to,
+    in order: the other drones of N, ascending (drone_2 of 6 -> (0, 1, 3, 4, 5))."""
+    return tuple(b for b in range(n) if b != drone)
+
+
+def peer_table(n: int) -> np.ndarray:
+    """int (N, N-1): row a is ``peer_order(n, a)``."""
+    return np.array([peer_order(n, a) for a in range(n)])
+
+
 def parse_actions(actions: dict, agents: list[str], possible_agents: list[str],
                   peers: dict[str, tuple[int, ...]], single_request: bool) -> np.ndarray:
     """The request matrix bool (N, N) (row: asker, column: asked) of a step's ``actions``
@@ -82,7 +93,7 @@ def array_requests(act: np.ndarray, n: int, single_request: bool,
         if flat.size and (flat.min() < 0 or flat.max() >= n):
             raise ActionError(f"actions must lie in 0..{n - 1}, got {flat.min()}.."
                               f"{flat.max()}")
-        peers = np.array([[b for b in range(n) if b != a] for a in range(n)])
+        peers = peer_table(n)
         c, a = np.nonzero(flat > 0)
         req[c, a, peers[a, flat[c, a] - 1]] = True
     else:

@@ -28,16 +28,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from main_env.env.actions import array_requests
-from main_env.env.comm import account, apply_key_codec, drop, grant
-from main_env.env.config import compute_reward
-from main_env.env.infos import (
-    PRIVILEGED_FIELDS,
-    batched_infos,
-    reset_info_arrays,
-    step_info_arrays,
-)
+from main_env.env.actions import array_requests, peer_table
+from main_env.env.comm import apply_key_codec
+from main_env.env.infos import PRIVILEGED_FIELDS, batched_infos, reset_info_arrays
 from main_env.env.observation import budget_level, build_observation
+from main_env.env.step import Plan, Scores, plan, settle
 from main_env.errors import ActionError, ConfigError
 
 
@@ -64,7 +59,7 @@ class BatchedSwarm:
         self.observation_space = first.observation_space(self.possible_agents[0])
         self.action_space = first.action_space(self.possible_agents[0])
         n = self.n
-        self._peers = np.array([[b for b in range(n) if b != a] for a in range(n)])
+        self._peers = peer_table(n)
         self._offdiag = ~np.eye(n, dtype=bool)
         self._bit = 1 << np.arange(n - 1)
         self.table = first.outcomes
@@ -155,18 +150,13 @@ class BatchedSwarm:
         trunc = np.repeat(done[:, None], self.n, 1)
         return obs, rewards, term, trunc, infos
 
-    def _links(self, req: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _plan(self, req: np.ndarray) -> Plan:
+        """The step core's plan for every copy (``env/step.py``)."""
         env0 = self.envs[0]
         # one size for every message, or (send="needed") each copy's per pair
-        self._sizes = env0.message_bytes if env0.config.send != "needed" else np.stack(
+        sizes = env0.message_bytes if env0.config.send != "needed" else np.stack(
             [e.pair_bytes(r, e.t_send) for e, r in zip(self.envs, req, strict=True)])
-        granted = grant(req, self._sizes, env0.link,
-                        key_message_bytes=env0.key_message_bytes)
-        delivered = granted
-        if env0.link.drop_prob > 0:  # (with none, the draws cannot change anything)
-            delivered = np.stack([drop(g, e.link, e.link_rng)
-                                  for g, e in zip(granted, self.envs, strict=True)])
-        return granted, delivered
+        return plan(req, sizes, env0.rule, [e.link_state for e in self.envs])
 
     def _table_arrays(self) -> dict | None:
         """The table's episodes as dense arrays over every episode of the copies' split
@@ -211,22 +201,22 @@ class BatchedSwarm:
         if (rows[:, :, 0] < 0).any():
             self.table.report_miss("a step whose rows were never filled")
             return None
-        granted, delivered = self._links(req)
-        bits = delivered[:, self._offdiag].reshape(self.copies, n, n - 1)
+        p = self._plan(req)
+        bits = p.delivered[:, self._offdiag].reshape(self.copies, n, n - 1)
         mask = (bits * self._bit).sum(-1)
         fused = arrays["scores"][np.take_along_axis(rows, mask[..., None], 2)[..., 0]]
         local = arrays["scores"][rows[:, :, 0]]
         coverage = np.stack([arrays["coverage"][e][t, lag, c] for e, t, lag, c in spots])
         for e in self.envs:
             e.outcomes.hits += 2 * n
-        return self._finish(req, granted, delivered, fused, local, coverage)
+        return self._finish(p, fused, local, coverage)
 
     def _step_live(self, req: np.ndarray) -> tuple:
         """Every copy's segmentations in one batch, then each copy's own scoring."""
-        granted, delivered = self._links(req)
+        p = self._plan(req)
         fused, local, coverage, jobs = [], [], [], []
         plans = []
-        for e, d in zip(self.envs, delivered, strict=True):
+        for e, d in zip(self.envs, p.delivered, strict=True):
             mine = sum(e.jobs_for(d, e.t_send), [])
             plans.append((e, mine))
             jobs += [(e, j) for j in mine if not e.world.scored(j)]
@@ -247,22 +237,15 @@ class BatchedSwarm:
             fused.append(s[:self.n])
             local.append(s[self.n:])
             coverage.append(e.coverage(e.world.t, e.t_send))
-        return self._finish(req, granted, delivered, np.stack(fused), np.stack(local),
-                            np.stack(coverage))
+        return self._finish(p, np.stack(fused), np.stack(local), np.stack(coverage))
 
-    def _finish(self, req, granted, delivered, fused, local, coverage) -> tuple:
-        """Rewards and infos from the scores, as ParallelEnv.step computes them."""
-        env0, cfg = self.envs[0], self.config
-        nbytes = account(granted, delivered, self._sizes, env0.key_message_bytes,
-                         env0.request_bytes)
-        received = nbytes.received
-        reward = compute_reward(cfg, fused[..., 0], fused[..., 1], local[..., 0],
-                                local[..., 1], received)
+    def _finish(self, p: Plan, fused, local, coverage) -> tuple:
+        """Rewards and infos from the scores (copies, N, 2), by the step core."""
+        res = settle(p, Scores.of(fused), Scores.of(local), self.envs[0].rule)
         degraded = np.stack([e.degraded_mask() for e in self.envs])
-        infos = self._split(step_info_arrays(fused, local, nbytes, req, granted, delivered,
-                                             degraded, coverage,
-                                             [e.world.t for e in self.envs]))
-        return reward, infos
+        infos = self._split(res.info_arrays(degraded, coverage,
+                                            [e.world.t for e in self.envs]))
+        return res.reward, infos
 
     def _split(self, arrays: dict) -> dict:
         """The agents' infos of ``arrays``; the privileged fields kept as

@@ -540,12 +540,3 @@ def account(granted: np.ndarray, delivered: np.ndarray, message_bytes: int,
                      sent=(granted * size).sum(-2) + asks + keys,
                      lost=((granted & ~delivered) * size).sum(-1),
                      total=int(total) if np.ndim(total) == 0 else total)
-
-
-def drop(granted: np.ndarray, link: LinkConfig, rng: np.random.Generator) -> np.ndarray:
-    """delivered bool (N, N): each granted message is lost with probability drop_prob.
-
-    One uniform draw per ordered pair every step, so the random stream does not depend on
-    which requests were made."""
-    u = rng.random(granted.shape)
-    return granted & (u >= link.drop_prob)

@@ -31,8 +31,9 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
+from main_env.env.actions import peer_order, peer_table
 from main_env.env.outcomes import configurations, table_identity
-from main_env.env.perception import Job, Message
+from main_env.env.perception import Job, sent_messages
 from main_env.env.precompute import identity_diff, model_fingerprint
 from main_env.errors import ConfigError, DatasetError
 from main_env.files import atomic_write_bytes, atomic_write_json, read_json, sha256_file
@@ -85,9 +86,8 @@ def _live_gains(env, t: int, configs: list) -> np.ndarray:
         world.set_configuration(assignment)
         for a in sorted(world.degraded):
             own = world.frame_key(a, t)
-            jobs = [Job(own)] + [Job(own, (Message(world.frame_key(b, t), cfg.codec, None,
-                                                   world.pose_draw),))
-                                 for b in range(n) if b != a]
+            sent = sent_messages(world, cfg, t, faults=False)
+            jobs = [Job(own)] + [Job(own, (sent[b],)) for b in peer_order(n, a)]
             region = env.score_jobs(jobs)[:, 1]
             gains[c, a] = (region[1:] - region[0]) * 100
     return gains
@@ -145,7 +145,7 @@ def key_data(env, pool: int, progress: bool = True, live_gains: bool = False,
     for c, assignment in enumerate(configs):
         for d, v in assignment:
             variant[c, d] = 1 + v
-    peers = np.array([[b for b in range(n) if b != a] for a in range(n)])
+    peers = peer_table(n)
     episodes = [e for e in world.episodes if table is None or table.episode(e.name) is not None]
     if not episodes:
         raise ConfigError(f"outcome table {table.root} holds none of the {env.config.split} "

@@ -37,7 +37,8 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from main_env.env.perception import Job, Message
+from main_env.env.actions import peer_order
+from main_env.env.perception import Job, sent_messages
 from main_env.env.precompute import (
     claim_folder,
     dataset_fingerprint,
@@ -159,12 +160,9 @@ def _episode_jobs(env, t: int, configs: list) -> tuple:
         for c, assignment in enumerate(configs):
             world.set_configuration(assignment)
             own = [world.frame_key(d, t) for d in range(n)]
-            sent = [Message(world.frame_key(b, ts), cfg.codec,
-                            cfg.fault_kind if b in cfg.faulty_drones else None,
-                            world.pose_draw)
-                    for b in range(n)]
+            sent = sent_messages(world, cfg, ts)
             for a in range(n):
-                peers = [b for b in range(n) if b != a]
+                peers = peer_order(n, a)
                 for mask in range(2 ** (n - 1)):
                     job = Job(own[a], tuple(sent[b] for k, b in enumerate(peers)
                                             if mask >> k & 1))

@@ -22,7 +22,13 @@ from main_env.env.comm import apply_codec, as_sent
 from main_env.env.world import FrameKey
 from main_env.models import switches
 from main_env.models.main import MAIN, Match
-from main_env.models.registration import Alignment, received_geometry, register, warp
+from main_env.models.registration import (
+    Alignment,
+    cell_stride,
+    received_geometry,
+    register,
+    warp,
+)
 from main_env.models.segnet import class_ids
 
 
@@ -36,6 +42,15 @@ class Message(NamedTuple):
     codec: str
     fault: str | None = None
     pose_draw: int | None = None
+
+
+def sent_messages(world, config, t_send: int, faults: bool = True) -> list[Message]:
+    """Every drone's Message from ``t_send``, as the link carries it in a swarm of
+    ``config`` (an ``EnvConfig``) over ``world``: the feature codec, a faulty drone's fault
+    (``faults=False``: none) and the episode's pose draw."""
+    return [Message(world.frame_key(b, t_send), config.codec,
+                    config.fault_kind if faults and b in config.faulty_drones else None,
+                    world.pose_draw) for b in range(world.n)]
 
 
 class Job(NamedTuple):
@@ -355,7 +370,7 @@ class PerceptionService:
         if sensor_of is None:
             raise RuntimeError("a registered message needs sensor_of (the drones' sensors)")
         rx = sensor_of(receiver, message.pose_draw)
-        stride = rx.rgb.shape[0] // self.model.grid[0]
+        stride = cell_stride(rx.rgb.shape[0], self.model.grid)
         if self.send == "needed":
             # the sender warps with its own whole depth map and the request's pose (as
             # the request carries it), and answers only for the cells the request's mask

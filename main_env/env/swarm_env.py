@@ -42,31 +42,16 @@ from pettingzoo import ParallelEnv
 
 from main_env.config import build_config, derive_rng
 from main_env.env import memory
-from main_env.env.actions import parse_actions
+from main_env.env.actions import parse_actions, peer_order
 from main_env.env.comm import (
     LinkConfig,
-    account,
     apply_key_codec,
-    drop,
-    grant,
     message_sizes,
     needed_reply_bytes,
     pose_vector,
 )
-from main_env.env.config import (
-    EnvConfig,
-    check,
-    compute_reward,
-    config_keys,
-    open_data,
-    open_model,
-)
-from main_env.env.infos import (
-    PRIVILEGED_FIELDS,
-    agent_infos,
-    reset_info_arrays,
-    step_info_arrays,
-)
+from main_env.env.config import EnvConfig, check, config_keys, open_data, open_model
+from main_env.env.infos import PRIVILEGED_FIELDS, agent_infos, reset_info_arrays
 from main_env.env.mosaic import LastStep
 from main_env.env.observation import (
     action_space,
@@ -75,10 +60,11 @@ from main_env.env.observation import (
     observation_space,
 )
 from main_env.env.onboard import open_key_model, perception_for
-from main_env.env.perception import Job, Message, PerceptionService
-from main_env.env.world import World
+from main_env.env.perception import Job, PerceptionService, sent_messages
+from main_env.env.step import LinkState, Scores, StepRule, plan, settle
+from main_env.env.world import World, WorldConfig
 from main_env.errors import ActionError, ConfigError
-from main_env.models.registration import DEPTH_FACTOR
+from main_env.models.registration import DEPTH_FACTOR, cell_stride
 
 __all__ = ["SwarmPerceptionEnv", "EnvConfig", "PrivilegedInfoWarning", "config_keys"]
 
@@ -106,11 +92,11 @@ class SwarmPerceptionEnv(ParallelEnv):
         self.perception = self._perception()
         # The recorded world (episodes, cameras, labels, degradations, ground truth); this
         # class is the task on top: spaces, actions, the link, fusion and rewards.
-        self.world = World(self.dataset, cfg.split, cfg.num_drones, cfg.degradation_config(),
-                           cfg.degraded_agents, cfg.degradation_pool, cfg.degradation_drift,
-                           self.model.grid, self.model.no_match,
-                           int(cfg.cache_mb * 0.25 * 2**20), cfg.sensor_noise(),
-                           cfg.pose_noise_pool)
+        self.world = World(self.dataset, WorldConfig(
+            cfg.split, cfg.num_drones, cfg.degradation_config(), cfg.degraded_agents,
+            cfg.degradation_pool, cfg.degradation_drift, self.model.grid,
+            self.model.no_match, int(cfg.cache_mb * 0.25 * 2**20), cfg.sensor_noise(),
+            cfg.pose_noise_pool))
         self.link = LinkConfig(codec=cfg.codec, key_codec=cfg.key_codec,
                                bandwidth_budget=cfg.bandwidth_budget,
                                swarm_budget=cfg.swarm_budget, drop_prob=cfg.drop_prob,
@@ -118,8 +104,7 @@ class SwarmPerceptionEnv(ParallelEnv):
         self.episodes = self.world.episodes
         self.n = self.world.n
         self.possible_agents = [f"drone_{i}" for i in range(self.n)]
-        self._peers = {a: tuple(j for j in range(self.n) if j != i)
-                       for i, a in enumerate(self.possible_agents)}
+        self._peers = {a: peer_order(self.n, i) for i, a in enumerate(self.possible_agents)}
         self._index = {a: i for i, a in enumerate(self.possible_agents)}
         self.agents: list[str] = []
         self.render_mode = cfg.render_mode
@@ -149,6 +134,7 @@ class SwarmPerceptionEnv(ParallelEnv):
                               f"{self.n - 1} keys every agent receives first ({keys} bytes); "
                               f"use 0 for keys only (no features) or at least {keys}")
         self.max_step_bytes = (self.n - 1) * self.message_bytes
+        self.rule = StepRule(self.link, self.key_message_bytes, self.request_bytes, cfg)
         self._obs_space = observation_space(self.n, self.h, self.w, self.key_dim,
                                             cfg.observe_poses)
         self._act_space = action_space(self.n, cfg.single_request)
@@ -198,8 +184,9 @@ class SwarmPerceptionEnv(ParallelEnv):
             self.np_random, self._seed = seeding.np_random(seed)
         rng = self.np_random
         self.world.start(rng, self.config.max_cycles, self.config.random_start)
-        # the link's own stream (drops): public so a batched step draws what step() would
-        self.link_rng = derive_rng(int(rng.integers(2**31)), 8)
+        # the link's own state (its drop stream): public so a batched step draws what
+        # step() would
+        self.link_state = LinkState(derive_rng(int(rng.integers(2**31)), 8))
         self.world.draw_pose(rng)  # registered swarms: the episode's pose draw, drawn last
         self.agents = list(self.possible_agents)
         self.last_step = None
@@ -288,23 +275,19 @@ class SwarmPerceptionEnv(ParallelEnv):
         if not self.agents:
             raise ActionError("the episode is over: call reset() before step()")
         req = self._parse_actions(actions)  # validated before any state changes
-        cfg = self.config
-        t = self.world.t
-        n = self.n
-        granted, delivered, t_send, jobs, local_jobs, sizes = self._plan(req, self.link_rng)
-        scores = self.scores(jobs + local_jobs)  # (2N, 2): frame and region mIoU
-        miou, miou_reg = scores[:n, 0], scores[:n, 1]
-        miou_local, miou_reg_local = scores[n:, 0], scores[n:, 1]
-        nbytes = account(granted, delivered, sizes, self.key_message_bytes,
-                         self.request_bytes)
-        received = nbytes.received
-        reward = compute_reward(cfg, miou, miou_reg, miou_local, miou_reg_local, received)
-        coverage = self.coverage(t, t_send)
-        infos = self._infos(step_info_arrays(scores[:n], scores[n:], nbytes, req, granted,
-                                             delivered, self.degraded_mask(), coverage, t))
-        rewards = {a: float(reward[i]) for i, a in enumerate(self.agents)}
-        self.last_step = LastStep(t, jobs, delivered, miou_reg, miou_reg_local, received,
-                                  nbytes.total)
+        t, t_send, n = self.world.t, self.t_send, self.n
+        p = plan(req[None], self._copies(self.pair_bytes(req, t_send), 1), self.rule,
+                 [self.link_state])
+        jobs, local_jobs = self.jobs_for(p.delivered[0], t_send)
+        scores = self.scores(jobs + local_jobs)[None]  # (1, 2N, 2): frame, region mIoU
+        res = settle(p, Scores.of(scores[:, :n]), Scores.of(scores[:, n:]), self.rule)
+        arrays = res.info_arrays(self.degraded_mask()[None],
+                                 self.coverage(t, t_send)[None], [t])
+        infos = self._infos({k: v[0] for k, v in arrays.items()})
+        rewards = {a: float(res.reward[0, i]) for i, a in enumerate(self.agents)}
+        self.last_step = LastStep(t, jobs, p.delivered[0], res.fused.region[0],
+                                  res.local.region[0], res.nbytes.received[0],
+                                  int(res.nbytes.total[0]))
         done = self.world.advance()  # at the end, the cursor stays on the last frame
         terminations = {a: False for a in self.agents}
         truncations = {a: done for a in self.agents}
@@ -313,16 +296,11 @@ class SwarmPerceptionEnv(ParallelEnv):
             self.agents = []
         return obs, rewards, terminations, truncations, infos
 
-    def _plan(self, req: np.ndarray, link_rng) -> tuple:
-        """What a step with requests ``req`` does on the link and which segmentations it
-        needs: (granted, delivered, t_send, fused jobs, local-only jobs, the messages'
-        sizes ``pair_bytes`` gave, computed once for the grant and the accounting)."""
-        t_send = self.t_send
-        sizes = self.pair_bytes(req, t_send)
-        granted = grant(req, sizes, self.link, key_message_bytes=self.key_message_bytes)
-        delivered = drop(granted, self.link, link_rng)
-        jobs, local_jobs = self.jobs_for(delivered, t_send)
-        return granted, delivered, t_send, jobs, local_jobs, sizes
+    @staticmethod
+    def _copies(sizes, copies: int):
+        """``pair_bytes``'s sizes for ``copies`` copies of one swarm's step."""
+        return sizes if np.ndim(sizes) == 0 else np.broadcast_to(sizes, (copies,) +
+                                                                 np.shape(sizes))
 
     def pair_bytes(self, req: np.ndarray, t_send: int):
         """Each message's bytes: ``message_bytes`` for every pair, or with
@@ -365,16 +343,13 @@ class SwarmPerceptionEnv(ParallelEnv):
         from main_env.data.sensors import dirt_estimate
 
         image = self.world.image(self.world.frame_key(drone, self.world.t))
-        return self._reply_bytes(dirt_estimate(image, self.h // self.model.grid[0]).sum())
+        return self._reply_bytes(dirt_estimate(image, cell_stride(self.h, self.model.grid))
+                                 .sum())
 
     def messages(self, t_send: int) -> tuple[list, list]:
         """(every drone's frame key now, every drone's Message from ``t_send``)."""
-        cfg, t, n = self.config, self.world.t, self.n
-        own = [self.world.frame_key(d, t) for d in range(n)]
-        sent = [Message(self.world.frame_key(b, t_send), cfg.codec,
-                        cfg.fault_kind if b in cfg.faulty_drones else None,
-                        self.world.pose_draw) for b in range(n)]
-        return own, sent
+        own = [self.world.frame_key(d, self.world.t) for d in range(self.n)]
+        return own, sent_messages(self.world, self.config, t_send)
 
     @property
     def t_send(self) -> int:
@@ -396,25 +371,30 @@ class SwarmPerceptionEnv(ParallelEnv):
         it requested exactly each subset of peer positions (in its peer order), with the
         budget and this step's link draws; nothing changes. BestSubset's search: every
         subset's segmentation is decoded, in one batch."""
-        n = self.n
-        jobs, rx, local = [], [], []
+        n, t_send, m = self.n, self.t_send, len(subsets)
+        jobs, local, plans = [], [], []
         for a in agents:
             i, peers = self._index[a], self._peers[a]
-            for sub in subsets:
-                req = np.zeros((n, n), bool)
-                req[i, [peers[k] for k in sub]] = True
-                granted, delivered, _, fused, own, sizes = self._plan(
-                    req, copy.deepcopy(self.link_rng))
+            req = np.zeros((m, n, n), bool)
+            for s, sub in enumerate(subsets):
+                req[s, i, [peers[k] for k in sub]] = True
+            # every subset against the same link draws (forks of the link's state)
+            p = plan(req, self._copies(self.pair_bytes(req.any(0), t_send), m), self.rule,
+                     [self.link_state.fork() for _ in range(m)])
+            for s in range(m):
+                fused, own = self.jobs_for(p.delivered[s], t_send)
                 jobs.append(fused[i])
-                rx.append(account(granted, delivered, sizes, self.key_message_bytes,
-                                  self.request_bytes).received[i])
             local.append(own[i])
+            plans.append((i, p))
         scores = self.scores(jobs + local)
-        fused = scores[:len(jobs)].reshape(len(agents), len(subsets), 2)
-        base = scores[len(jobs):, None, :]  # (agents, 1, 2)
-        reward = compute_reward(self.config, fused[..., 0], fused[..., 1], base[..., 0],
-                                base[..., 1], np.reshape(rx, fused.shape[:2]), team=False)
-        return {a: reward[k] for k, a in enumerate(agents)}
+        out = {}
+        for k, (a, (i, p)) in enumerate(zip(agents, plans, strict=True)):
+            fused, base = np.full((m, n, 2), np.nan), np.full((m, n, 2), np.nan)
+            fused[:, i] = scores[k * m:(k + 1) * m]
+            base[:, i] = scores[len(jobs) + k]
+            res = settle(p, Scores.of(fused), Scores.of(base), self.rule, team=False)
+            out[a] = res.reward[:, i]
+        return out
 
     def peer_coverage(self) -> np.ndarray:
         """float32 (N, N-1): for the current timestep, the share of each degraded agent's

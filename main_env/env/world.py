@@ -7,7 +7,7 @@ nothing of MAIN beyond the size of its feature grid. Every camera frame the envi
 can show has a ``FrameKey``; the image a key names is a pure function of it, so MAIN's
 results can be cached and precomputed per key (``perception.py``, ``precompute.py``).
 
-    world = World(dataset, split="test", num_drones=6, ...)
+    world = World(dataset, WorldConfig(split="test", num_drones=6, ...))
     world.start(rng, max_cycles=16, random_start=True)
     key = world.frame_key(d, world.t)          # what drone d's camera shows now
     img = world.image(key)                     # uint8 (H, W, 3), degraded if the key says
@@ -26,6 +26,7 @@ cached or tabulated result can name the errors it was computed with.
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
@@ -39,6 +40,7 @@ from main_env.data.sensors import SensorNoise, perturb_pose, sensor_record
 from main_env.data.store import Dataset, Episode
 from main_env.env.cache import ByteLRU
 from main_env.errors import ConfigError
+from main_env.models.registration import cell_stride
 
 
 class FrameKey(NamedTuple):
@@ -66,35 +68,53 @@ def window(num_steps: int, max_cycles: int | None, random_start: bool) -> tuple[
     return length, bool(random_start and length < num_steps)
 
 
+@dataclass(frozen=True)
+class WorldConfig:
+    """What a ``World`` plays back: the ``split``'s episodes with ``num_drones`` drones
+    (None: the dataset's), the ``degradation`` of the ``degraded_agents`` (a count,
+    probability or list), ``pool`` rectangle variants per episode and drone (0: fresh)
+    drifting ``drift`` pixels a step; MAIN's feature ``grid`` (rows, cols) and no-match
+    class ``no_match``, on whose cells ground-truth coverage is counted; ``cache_bytes``
+    for recorded and degraded frames; a registered swarm's ``sensor_noise`` (None:
+    unregistered) and ``pose_pool`` pose draws per episode (0: fresh)."""
+
+    split: str
+    num_drones: int | None
+    degradation: DegradationConfig
+    degraded_agents: object
+    pool: int
+    drift: float
+    grid: tuple[int, int]
+    no_match: int
+    cache_bytes: int
+    sensor_noise: SensorNoise | None = None
+    pose_pool: int = 8
+
+
 class World:
-    """The recorded swarm, one episode at a time (see the module docstring).
+    """The recorded swarm, one episode at a time (see the module docstring)."""
 
-    ``grid`` is the (rows, cols) of MAIN's feature cells and ``no_match`` its no-match
-    class: ground-truth coverage is counted on those cells."""
-
-    def __init__(self, dataset: Dataset, split: str, num_drones: int | None,
-                 degradation: DegradationConfig, degraded_agents, pool: int, drift: float,
-                 grid: tuple[int, int], no_match: int, cache_bytes: int,
-                 sensor_noise: SensorNoise | None = None, pose_pool: int = 8) -> None:
+    def __init__(self, dataset: Dataset, config: WorldConfig) -> None:
         self.dataset = dataset
-        self.episodes = dataset.split(split)
+        self.config = cfg = config
+        self.episodes = dataset.split(cfg.split)
         have = min(e.num_drones for e in self.episodes)
-        n = have if num_drones is None else num_drones
+        n = have if cfg.num_drones is None else cfg.num_drones
         if not isinstance(n, (int, np.integer)) or not 2 <= n <= have:
             raise ConfigError(f"num_drones must be an integer in 2..{have} (the dataset's "
                               f"drones), got {n!r}")
         self.n = int(n)
         self.h, self.w = dataset.height, dataset.width
-        self.degradation = degradation
-        self.degraded_agents = degraded_agents
-        self.pool = pool
-        self.drift = drift
-        self.grid = grid
-        self.no_match = no_match
-        self.cache_bytes = cache_bytes
+        self.degradation = cfg.degradation
+        self.degraded_agents = cfg.degraded_agents
+        self.pool = cfg.pool
+        self.drift = cfg.drift
+        self.grid = cfg.grid
+        self.no_match = cfg.no_match
+        self.cache_bytes = cfg.cache_bytes
         # Recorded timesteps, degraded images and ground-truth correspondences (and the
         # environment's per-job scores) share one bound.
-        self.frames = ByteLRU(cache_bytes)
+        self.frames = ByteLRU(cfg.cache_bytes)
         self.episode: Episode | None = None
         self.episode_index = -1
         self.t0 = self.t = self.length = self.cycle = 0
@@ -102,8 +122,8 @@ class World:
         self.variant: dict[int, int] = {}
         self.rects: dict[int, Rect] = {}
         # A registered swarm's sensor errors (None: unregistered, poses play no part).
-        self.sensor_noise = sensor_noise
-        self.pose_pool = pose_pool
+        self.sensor_noise = cfg.sensor_noise
+        self.pose_pool = cfg.pose_pool
         self.pose_draw: int | None = None
 
     # ------------------------------------------------------------------ episodes
@@ -343,7 +363,7 @@ class World:
         n = self.n
         out = np.zeros((n, n - 1), np.float32)
         ep = self.episode
-        stride = self.h // self.grid[0]
+        stride = cell_stride(self.h, self.grid)
         for a in self.degraded:
             mask = self.mask(a, t)[stride // 2::stride, stride // 2::stride]
             if not mask.any():

@@ -48,6 +48,12 @@ class Alignment(NamedTuple):
 DEPTH_FACTOR = 2
 
 
+def cell_stride(image_height: int, grid: tuple[int, int]) -> int:
+    """Pixels per feature cell along each axis: an image of ``image_height`` rows over a
+    feature grid (Hs, Ws) (square cells; the SegNet's stride at MAIN's insertion point)."""
+    return image_height // grid[0]
+
+
 def received_geometry(sender: SensorRecord, factor: int = DEPTH_FACTOR) -> SensorRecord:
     """What a receiver gets of a sender's geometry in a registered reply: its pose
     estimate as float32, and its depth map sub-sampled by ``factor`` (the pixel at the

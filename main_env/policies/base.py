@@ -24,6 +24,7 @@ import itertools
 import numpy as np
 
 from main_env.errors import ConfigError
+from main_env.models.registration import cell_stride
 
 #: The infos entries a deployable policy sees, each agent its own: its link record.
 OWN_INFO = ("requested", "granted", "delivered", "bytes_received", "feature_bytes_received",
@@ -51,7 +52,7 @@ class AgentView:
         self.observe_poses = bool(env.config.observe_poses)
         ep = env.world.episode  # None before the first reset
         self.intrinsics = None if ep is None else np.array(ep.intrinsics, np.float64)
-        self.cell_stride = env.h // env.model.grid[0]
+        self.cell_stride = cell_stride(env.h, env.model.grid)
         a = self.possible_agents[0]
         self._spaces = (env.observation_space(a), env.action_space(a))
         self._peers = {a: list(env.peer_order(a)) for a in self.possible_agents}
