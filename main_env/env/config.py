@@ -16,6 +16,8 @@ import numpy as np
 from main_env.data.degrade import DegradationConfig
 from main_env.data.sensors import SensorNoise
 from main_env.data.store import Dataset
+from main_env.env.comm import LinkConfig
+from main_env.env.world import WorldConfig
 from main_env.errors import ConfigError
 from main_env.models.registration import REFINES
 
@@ -146,6 +148,22 @@ class EnvConfig:
     def registered(self) -> bool:
         return self.alignment != "learned"
 
+    def link_config(self) -> LinkConfig:
+        """The simulated link's part of this config (``env/comm.py``)."""
+        return LinkConfig(codec=self.codec, key_codec=self.key_codec,
+                          bandwidth_budget=self.bandwidth_budget,
+                          swarm_budget=self.swarm_budget, drop_prob=self.drop_prob,
+                          latency_steps=self.latency_steps)
+
+    def world_config(self, model: MAIN) -> WorldConfig:
+        """The recorded world's part of this config, on ``model``'s feature grid (a
+        quarter of ``cache_mb`` bounds its frames; MAIN's results take the rest)."""
+        return WorldConfig(self.split, self.num_drones, self.degradation_config(),
+                           self.degraded_agents, self.degradation_pool,
+                           self.degradation_drift, model.grid, model.no_match,
+                           int(self.cache_mb * 0.25 * 2**20), self.sensor_noise(),
+                           self.pose_noise_pool)
+
     def sensor_noise(self) -> SensorNoise | None:
         """The drones' sensor errors of a registered swarm (None when unregistered)."""
         if not self.registered:
@@ -194,6 +212,15 @@ def check(cfg: EnvConfig) -> None:
         raise ConfigError("strict_outcomes=True makes an outcome table's misses errors; "
                           "give outcomes=TABLE too")
     _check_registration(cfg)
+
+
+def check_budget(cfg: EnvConfig, n: int, key_message_bytes: int) -> None:
+    """Refuse a per-agent budget below the N-1 keys every agent receives first."""
+    keys = (n - 1) * key_message_bytes
+    if cfg.bandwidth_budget is not None and 0 < cfg.bandwidth_budget < keys:
+        raise ConfigError(f"bandwidth_budget {cfg.bandwidth_budget} bytes is below the "
+                          f"{n - 1} keys every agent receives first ({keys} bytes); "
+                          f"use 0 for keys only (no features) or at least {keys}")
 
 
 def _check_registration(cfg: EnvConfig) -> None:

@@ -6,10 +6,14 @@ process needs no dataset and no world to run the environment's perception.
 
 from __future__ import annotations
 
+import torch
+
+from main_env.env.comm import MessageSizes, message_sizes
 from main_env.env.config import EnvConfig
 from main_env.env.perception import PerceptionService
 from main_env.errors import ConfigError
 from main_env.models.main import MAIN
+from main_env.models.registration import DEPTH_FACTOR
 
 
 def perception_for(cfg: EnvConfig, model: MAIN, key_net=None) -> PerceptionService:
@@ -21,6 +25,19 @@ def perception_for(cfg: EnvConfig, model: MAIN, key_net=None) -> PerceptionServi
         service.send, service.refine = cfg.send, cfg.refine
     service.key_net = key_net
     return service
+
+
+def swarm_sizes(cfg: EnvConfig, model: MAIN, h: int, w: int, key_dim: int) -> MessageSizes:
+    """Every message size of a swarm of ``cfg`` whose drones run ``model`` on (h, w)
+    images with keys of ``key_dim``: the local pooling stages' shapes come from one
+    encoder pass on a blank image."""
+    with torch.no_grad():
+        _, skips = model.encode(torch.zeros(1, 3, h, w, dtype=torch.uint8))
+    return message_sizes(
+        model.net.feature_channels, model.grid, [tuple(i.shape[1:]) for i, _ in skips],
+        key_dim, cfg.codec, cfg.key_codec, peer_switches=model.cfg.switches == "peer",
+        registered=cfg.registered, depth_shape=(h // DEPTH_FACTOR, w // DEPTH_FACTOR),
+        send=cfg.send, observe_poses=cfg.observe_poses)
 
 
 def open_key_model(stem, model: MAIN) -> tuple:

@@ -36,21 +36,21 @@ from typing import Any
 
 import gymnasium
 import numpy as np
-import torch
 from gymnasium.utils import seeding
 from pettingzoo import ParallelEnv
 
 from main_env.config import build_config, derive_rng
 from main_env.env import memory
 from main_env.env.actions import parse_actions, peer_order
-from main_env.env.comm import (
-    LinkConfig,
-    apply_key_codec,
-    message_sizes,
-    needed_reply_bytes,
-    pose_vector,
+from main_env.env.comm import apply_key_codec
+from main_env.env.config import (
+    EnvConfig,
+    check,
+    check_budget,
+    config_keys,
+    open_data,
+    open_model,
 )
-from main_env.env.config import EnvConfig, check, config_keys, open_data, open_model
 from main_env.env.infos import PRIVILEGED_FIELDS, agent_infos, reset_info_arrays
 from main_env.env.mosaic import LastStep
 from main_env.env.observation import (
@@ -59,12 +59,12 @@ from main_env.env.observation import (
     build_observation,
     observation_space,
 )
-from main_env.env.onboard import open_key_model, perception_for
-from main_env.env.perception import Job, PerceptionService, sent_messages
+from main_env.env.onboard import open_key_model, perception_for, swarm_sizes
+from main_env.env.perception import PerceptionService
+from main_env.env.readings import SwarmReadings
 from main_env.env.step import LinkState, Scores, StepRule, plan, settle
-from main_env.env.world import World, WorldConfig
+from main_env.env.world import World
 from main_env.errors import ActionError, ConfigError
-from main_env.models.registration import DEPTH_FACTOR, cell_stride
 
 __all__ = ["SwarmPerceptionEnv", "EnvConfig", "PrivilegedInfoWarning", "config_keys"]
 
@@ -73,7 +73,13 @@ class PrivilegedInfoWarning(UserWarning):
     """An environment was made with ``privileged_infos=True``: ground truth in infos."""
 
 
-class SwarmPerceptionEnv(ParallelEnv):
+PRIVILEGED_WARNING = ("privileged_infos=True puts ground truth (the true degraded drones, "
+                      "the peers' coverage, the oracle's answer) into every agent's "
+                      "infos['privileged']: for analysis only; a policy or wrapper that "
+                      "reads it trains on the answer")
+
+
+class SwarmPerceptionEnv(SwarmReadings, ParallelEnv):
     metadata = {"name": "swarm_perception_v0", "render_modes": ["rgb_array"],
                 "render_fps": 2, "is_parallelizable": True}
 
@@ -82,27 +88,15 @@ class SwarmPerceptionEnv(ParallelEnv):
         self.config = cfg = build_config(EnvConfig, kwargs)
         check(cfg)
         if cfg.privileged_infos:
-            warnings.warn("privileged_infos=True puts ground truth (the true degraded "
-                          "drones, the peers' coverage, the oracle's answer) into every "
-                          "agent's infos['privileged']: for analysis only; a policy or "
-                          "wrapper that reads it trains on the answer",
-                          PrivilegedInfoWarning, stacklevel=2)
+            warnings.warn(PRIVILEGED_WARNING, PrivilegedInfoWarning, stacklevel=2)
         self.dataset = open_data(cfg.data)
         self.model = open_model(cfg.model)
         self.perception = self._perception()
         # The recorded world (episodes, cameras, labels, degradations, ground truth); this
         # class is the task on top: spaces, actions, the link, fusion and rewards.
-        self.world = World(self.dataset, WorldConfig(
-            cfg.split, cfg.num_drones, cfg.degradation_config(), cfg.degraded_agents,
-            cfg.degradation_pool, cfg.degradation_drift, self.model.grid,
-            self.model.no_match, int(cfg.cache_mb * 0.25 * 2**20), cfg.sensor_noise(),
-            cfg.pose_noise_pool))
-        self.link = LinkConfig(codec=cfg.codec, key_codec=cfg.key_codec,
-                               bandwidth_budget=cfg.bandwidth_budget,
-                               swarm_budget=cfg.swarm_budget, drop_prob=cfg.drop_prob,
-                               latency_steps=cfg.latency_steps)
-        self.episodes = self.world.episodes
-        self.n = self.world.n
+        self.world = World(self.dataset, cfg.world_config(self.model))
+        self.link = cfg.link_config()
+        self.episodes, self.n = self.world.episodes, self.world.n
         self.possible_agents = [f"drone_{i}" for i in range(self.n)]
         self._peers = {a: peer_order(self.n, i) for i, a in enumerate(self.possible_agents)}
         self._index = {a: i for i, a in enumerate(self.possible_agents)}
@@ -111,47 +105,41 @@ class SwarmPerceptionEnv(ParallelEnv):
         # Named in render()'s title when set (the environment cannot know who acts on it).
         self.render_caption: str | None = None
         self.h, self.w = self.dataset.height, self.dataset.width
-        k = self.model.net.feature_channels
-        hs, ws = self.model.grid
-        self.key_dim = k * cfg.key_grid * cfg.key_grid
-        self.key_source = cfg.key_source
-        self.key_model_id = None  # the learned key model's fingerprint
+        self.key_dim = self.model.net.feature_channels * cfg.key_grid * cfg.key_grid
+        self.key_source, self.key_model_id = cfg.key_source, None  # (learned: its digest)
         if cfg.key_source == "learned":
             self._open_key_model(cfg.key_model)
-        with torch.no_grad():
-            _, skips = self.model.encode(torch.zeros(1, 3, self.h, self.w, dtype=torch.uint8))
-        self.sizes = sizes = message_sizes(
-            k, (hs, ws), [tuple(i.shape[1:]) for i, _ in skips], self.key_dim, cfg.codec,
-            cfg.key_codec, peer_switches=self.model.cfg.switches == "peer",
-            registered=cfg.registered, depth_shape=(self.h // DEPTH_FACTOR,
-                                                    self.w // DEPTH_FACTOR),
-            send=cfg.send, observe_poses=cfg.observe_poses)
-        self.message_bytes, self.request_bytes = sizes.feature, sizes.request
-        self.key_message_bytes = sizes.key
-        keys = (self.n - 1) * self.key_message_bytes
-        if cfg.bandwidth_budget is not None and 0 < cfg.bandwidth_budget < keys:
-            raise ConfigError(f"bandwidth_budget {cfg.bandwidth_budget} bytes is below the "
-                              f"{self.n - 1} keys every agent receives first ({keys} bytes); "
-                              f"use 0 for keys only (no features) or at least {keys}")
+        self.sizes = swarm_sizes(cfg, self.model, self.h, self.w, self.key_dim)
+        self.message_bytes, self.request_bytes = self.sizes.feature, self.sizes.request
+        self.key_message_bytes = self.sizes.key
+        check_budget(cfg, self.n, self.key_message_bytes)
         self.max_step_bytes = (self.n - 1) * self.message_bytes
         self.rule = StepRule(self.link, self.key_message_bytes, self.request_bytes, cfg)
+        self._make_spaces()
+        self.np_random, self._seed = seeding.np_random(None)
+        self.last_step: LastStep | None = None  # what render() draws
+        self._privileged: dict[str, dict] = {}  # the last step's, for privileged()
+        self._open_tables()
+
+    def _make_spaces(self) -> None:
+        cfg = self.config
         self._obs_space = observation_space(self.n, self.h, self.w, self.key_dim,
                                             cfg.observe_poses)
         self._act_space = action_space(self.n, cfg.single_request)
         self.observation_spaces = {a: self._obs_space for a in self.possible_agents}
         self.action_spaces = {a: self._act_space for a in self.possible_agents}
         self.state_space = gymnasium.spaces.Box(0, 255, (self.n, self.h, self.w, 4), np.uint8)
-        self.np_random, self._seed = seeding.np_random(None)
-        self.last_step: LastStep | None = None  # what render() draws
-        self._privileged: dict[str, dict] = {}  # the last step's, for privileged()
-        self.store = None
+
+    def _open_tables(self) -> None:
+        """The config's alignment store and outcome table (every score a step can need,
+        looked up: env/outcomes.py; misses run live), where it names them."""
+        cfg = self.config
+        self.store = self.outcomes = None
         if cfg.precomputed is not None:
             from main_env.env.precompute import AlignmentStore
 
             self.store = AlignmentStore(cfg.precomputed, self)
             self.perception.store = self.store
-        # Every score a step can need, looked up (env/outcomes.py); misses run live.
-        self.outcomes = None
         if cfg.outcomes is not None:
             from main_env.env.outcomes import OutcomeTable
 
@@ -240,32 +228,6 @@ class SwarmPerceptionEnv(ParallelEnv):
                 None if poses is None else poses[i], None if poses is None else poses[peers])
         return obs
 
-    def broadcast_poses(self, keys: list) -> np.ndarray:
-        """float32 (N, 12): each drone's pose estimate as it broadcasts it with its key
-        (rotation row-major, then position, world frame; fp32 on the wire), for the
-        current frames ``keys`` (one per drone)."""
-        return np.stack([pose_vector(self.world.pose_estimate(k, self.world.pose_draw))
-                         for k in keys])
-
-    def descriptors(self, keys: list) -> tuple[np.ndarray, np.ndarray]:
-        """(keys, queries) float32 (N, D) of the current frames ``keys`` (one per drone):
-        what each drone broadcasts and what it compares its peers' keys against (its own
-        pooled key, or its learned query), from the outcome table where it holds them,
-        else from the encoder (cached)."""
-        return self._looked_up("keys", (self.world.t,), "the keys", lambda: (
-            self.perception.keys(keys, self.world.image, self.config.key_grid)))
-
-    def _looked_up(self, name: str, at: tuple, what: str, live):
-        """``OutcomeTable.<name>(world, *at)`` where the table holds it, else ``live()``
-        (the miss reported: ``at``'s last timestep is the step's t_send)."""
-        if self.outcomes is not None:
-            hit = getattr(self.outcomes, name)(self.world, *at)
-            if hit is not None:
-                return hit
-            self.outcomes.report_miss(self.outcomes.step_reason(self.world, at[-1])
-                                      or f"{what} at t={self.world.t} are not in it")
-        return live()
-
     # ------------------------------------------------------------------ step
     def _parse_actions(self, actions: dict) -> np.ndarray:
         return parse_actions(actions, self.agents, self.possible_agents, self._peers,
@@ -295,137 +257,6 @@ class SwarmPerceptionEnv(ParallelEnv):
         if done:
             self.agents = []
         return obs, rewards, terminations, truncations, infos
-
-    @staticmethod
-    def _copies(sizes, copies: int):
-        """``pair_bytes``'s sizes for ``copies`` copies of one swarm's step."""
-        return sizes if np.ndim(sizes) == 0 else np.broadcast_to(sizes, (copies,) +
-                                                                 np.shape(sizes))
-
-    def pair_bytes(self, req: np.ndarray, t_send: int):
-        """Each message's bytes: ``message_bytes`` for every pair, or with
-        ``send="needed"`` int64 (N, N) per (receiver, sender) reply at this step, computed
-        for the requested pairs (the rest are never charged): the cells the sender's warp
-        fills among those the receiver asks for (from the outcome table where it holds
-        them)."""
-        if self.config.send != "needed":
-            return self.message_bytes
-        n = self.n
-
-        def live() -> np.ndarray:
-            cells = np.zeros((n, n), np.int64)
-            pairs = [(a, b) for a in range(n) for b in range(n) if a != b and req[a, b]]
-            if pairs:
-                own, sent = self.messages(t_send)
-                got = self.perception.sent_cells([(own[a], sent[b]) for a, b in pairs],
-                                                 self.sensor_of)
-                for (a, b), c in zip(pairs, got, strict=True):
-                    cells[a, b] = c
-            return cells
-
-        cells = self._looked_up("cells", (self.world.t, t_send),
-                                "the cells of needed replies", live)
-        size = np.vectorize(self._reply_bytes)(cells)
-        return np.where(np.eye(n, dtype=bool), 0, size).astype(np.int64)
-
-    def _reply_bytes(self, cells) -> int:
-        """A ``send="needed"`` reply of ``cells`` cells in this swarm's codec."""
-        return needed_reply_bytes(int(cells), self.model.net.feature_channels,
-                                  self.config.codec, self.sizes.switch_bits)
-
-    def largest_reply_bytes(self, drone: int) -> int:
-        """The most bytes one granted request of ``drone`` can bring back this step, as
-        the drone itself can know it: with ``send="all"`` a whole feature message; with
-        ``send="needed"`` a reply filling every cell its request asks for (its own dirt
-        estimate), whatever the sender's warp then fills (never more)."""
-        if self.config.send != "needed":
-            return int(self.message_bytes)
-        from main_env.data.sensors import dirt_estimate
-
-        image = self.world.image(self.world.frame_key(drone, self.world.t))
-        return self._reply_bytes(dirt_estimate(image, cell_stride(self.h, self.model.grid))
-                                 .sum())
-
-    def messages(self, t_send: int) -> tuple[list, list]:
-        """(every drone's frame key now, every drone's Message from ``t_send``)."""
-        own = [self.world.frame_key(d, self.world.t) for d in range(self.n)]
-        return own, sent_messages(self.world, self.config, t_send)
-
-    @property
-    def t_send(self) -> int:
-        """The timestep whose features arrive this step (``latency_steps`` back, never
-        before the window's start)."""
-        return max(self.world.t0, self.world.t - self.config.latency_steps)
-
-    def jobs_for(self, delivered: np.ndarray, t_send: int) -> tuple[list, list]:
-        """The segmentations a step with ``delivered`` bool (N, N) (row: receiver) and
-        features from ``t_send`` needs: (fused jobs, local-only jobs), one per drone."""
-        n = self.n
-        own, sent = self.messages(t_send)
-        jobs = [Job(own[a], tuple(sent[b] for b in range(n) if delivered[a, b]))
-                for a in range(n)]
-        return jobs, [Job(own[a], ()) for a in range(n)]
-
-    def subset_rewards(self, agents: list[str], subsets: list[tuple[int, ...]]) -> dict:
-        """Per agent, float64 (len(subsets),): the reward this step would give the agent if
-        it requested exactly each subset of peer positions (in its peer order), with the
-        budget and this step's link draws; nothing changes. BestSubset's search: every
-        subset's segmentation is decoded, in one batch."""
-        n, t_send, m = self.n, self.t_send, len(subsets)
-        jobs, local, plans = [], [], []
-        for a in agents:
-            i, peers = self._index[a], self._peers[a]
-            req = np.zeros((m, n, n), bool)
-            for s, sub in enumerate(subsets):
-                req[s, i, [peers[k] for k in sub]] = True
-            # every subset against the same link draws (forks of the link's state)
-            p = plan(req, self._copies(self.pair_bytes(req.any(0), t_send), m), self.rule,
-                     [self.link_state.fork() for _ in range(m)])
-            for s in range(m):
-                fused, own = self.jobs_for(p.delivered[s], t_send)
-                jobs.append(fused[i])
-            local.append(own[i])
-            plans.append((i, p))
-        scores = self.scores(jobs + local)
-        out = {}
-        for k, (a, (i, p)) in enumerate(zip(agents, plans, strict=True)):
-            fused, base = np.full((m, n, 2), np.nan), np.full((m, n, 2), np.nan)
-            fused[:, i] = scores[k * m:(k + 1) * m]
-            base[:, i] = scores[len(jobs) + k]
-            res = settle(p, Scores.of(fused), Scores.of(base), self.rule, team=False)
-            out[a] = res.reward[:, i]
-        return out
-
-    def peer_coverage(self) -> np.ndarray:
-        """float32 (N, N-1): for the current timestep, the share of each degraded agent's
-        degraded cells each peer's view covers (ground truth; zeros for clean agents). The
-        privileged signal the Oracle policy uses; the agents' observations never hold it."""
-        return self.coverage(self.world.t, self.t_send)
-
-    def coverage(self, t: int, t_send: int) -> np.ndarray:
-        """float32 (N, N-1): ground-truth coverage of the degraded drones' cells at ``t``
-        by each peer's view at ``t_send`` (from the outcome table where it holds it)."""
-        return self._looked_up("coverage", (t, t_send), "the coverage",
-                               lambda: self.world.coverage(t, t_send))
-
-    def scores(self, jobs: list) -> np.ndarray:
-        """float64 (len(jobs), 2): frame and reward-region mIoU of each job's
-        segmentation, from the outcome table where it holds the job, else from MAIN."""
-        if self.outcomes is not None:
-            return self.outcomes.scores(jobs, self.world, self.score_jobs)
-        return self.score_jobs(jobs)
-
-    def score_jobs(self, jobs: list) -> np.ndarray:
-        """float64 (len(jobs), 2): mIoU over the frame and over the reward region of each
-        job's segmentation, computed by MAIN (never from an outcome table); cached per
-        job, so a warm step decodes nothing."""
-        return self.world.scores(jobs, lambda todo: self.perception.segment(
-            todo, self.world.image, self.sensor_of))
-
-    @property
-    def sensor_of(self):
-        """``World.sensor`` in a registered swarm (what aligns its messages), else None."""
-        return self.world.sensor if self.world.registered else None
 
     # ------------------------------------------------------------------ extras
     def state(self) -> np.ndarray:
