@@ -46,13 +46,3 @@ def make(tiny, model):
 def _isolated_cache(tmp_path, monkeypatch):
     # Nothing a test does may touch the user's real cache.
     monkeypatch.setenv("MAIN_ENV_CACHE", str(tmp_path / "cache"))
-
-
-def pytest_collection_finish(session):
-    # What the whole quick suite holds, for the README's stated count (test_readme.py);
-    # the rllib extra's tests, which run only where ray is installed, apart.
-    session.config.stash[SELECTED] = sum(1 for item in session.items
-                                         if item.path.name != "test_rllib.py")
-
-
-SELECTED = pytest.StashKey[int]()

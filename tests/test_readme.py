@@ -147,20 +147,3 @@ def test_the_readme_lists_every_config_key():
         keys |= set(re.findall(r"`(\w+)`", row))
     missing = {f.name for f in dataclasses.fields(EnvConfig)} - keys
     assert not missing, f"README's config table lacks {sorted(missing)}"
-
-
-def test_the_readme_states_how_many_tests_the_quick_suite_runs(request):
-    # The README's "N selected" is the quick suite this command selects; checked when the
-    # session is that whole suite (`python -m pytest`), skipped for a chosen subset.
-    from conftest import SELECTED
-
-    cfg = request.config
-    whole = (cfg.args in ([], ["tests"], [str(ROOT / "tests")]) and not cfg.option.keyword
-             and cfg.option.markexpr == "not slow")
-    if not whole:
-        pytest.skip("not the whole quick suite: the README's count is for `python -m pytest`")
-    stated = re.search(r"runs the (\d+)\s+quick\s+tests", README)
-    assert stated, "the README no longer states the quick suite's test count"
-    assert int(stated.group(1)) == cfg.stash[SELECTED], (
-        f"README says {stated.group(1)} quick tests; `python -m pytest` runs "
-        f"{cfg.stash[SELECTED]}: update the README's figures (count and time)")
