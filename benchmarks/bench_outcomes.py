@@ -28,7 +28,7 @@ def _table(data, pool: int) -> tuple[Path, dict]:
     """The benchmark's table in the user cache (built once per MAIN and dataset)."""
     from main_env import swarm_perception_v0 as sp
     from main_env.data.generate import cache_dir
-    from main_env.env.outcomes import build_outcomes, table_cost
+    from main_env.env.outcomes import build_outcomes
     from main_env.env.precompute import model_fingerprint
 
     env = sp.parallel_env(data=data, degradation_pool=pool, split="test")
@@ -36,7 +36,21 @@ def _table(data, pool: int) -> tuple[Path, dict]:
     counts = build_outcomes(root, env, splits=("test",), progress=False)
     size = sum(f.stat().st_size for f in root.iterdir())
     # the build's own record (a table built by an earlier run is reused)
-    return root, {"bytes": size, **counts, **table_cost(root)}
+    return root, {"bytes": size, **counts, **_table_cost(root)}
+
+
+def _table_cost(root: Path) -> dict:
+    """What building the table at ``root`` took: distinct segmentations and seconds,
+    summed over the finished episodes' records (a table built by an earlier run says
+    what that run spent)."""
+    from main_env.files import read_json
+
+    segs = secs = 0.0
+    for meta in root.glob("*.outcomes.json"):
+        info = read_json(meta)
+        segs += info.get("segmentations", 0)
+        secs += info.get("build_seconds", 0.0)
+    return {"segmentations": int(segs), "build_seconds": secs}
 
 
 def _batched(config: dict, copies: int, steps: int) -> float:

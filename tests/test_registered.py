@@ -50,16 +50,50 @@ def test_bad_sensor_noise_is_refused(bad):
         SensorNoise(**bad)
 
 
-def test_a_sensor_record_has_no_depth_under_the_dirt_and_noisy_depth_elsewhere():
+def test_a_sensor_record_has_noisy_depth_everywhere():
     depth = np.full((16, 16), 10.0)
-    dirty = np.zeros((16, 16), bool)
-    dirty[2:6, 3:9] = True
     rec = sensor_record(_frame(depth, np.eye(4)), np.zeros((16, 16, 3), np.uint8),
-                        SensorNoise(depth_rel=0.05), np.random.default_rng(1), dirty)
+                        SensorNoise(depth_rel=0.05), np.random.default_rng(1))
     assert isinstance(rec, SensorRecord) and not hasattr(rec, "semantic")
-    assert np.isnan(rec.depth[dirty]).all()
-    clean = rec.depth[~dirty]
-    assert np.isfinite(clean).all() and np.std(clean) == pytest.approx(0.5, rel=0.2)
+    assert np.isfinite(rec.depth).all() and np.std(rec.depth) == pytest.approx(0.5, rel=0.2)
+
+
+def test_the_true_rectangle_reaches_only_the_drones_camera(tiny):
+    # the same degraded frame with its rectangle moved: the depth camera and the pose
+    # estimate read the same, only the image differs (ground truth stays in the world)
+    env = sp.parallel_env(data=tiny, split="all", alignment="pose", degraded_agents=[1],
+                          degradation_pool=1)
+    env.reset(seed=0)
+    w = env.world
+    key = w.frame_key(1, w.t)
+    y0, x0, y1, x1 = key.rect
+    moved = key._replace(rect=(0, 0, y1 - y0, x1 - x0) if y0 or x0 else (4, 4, y1 + 4,
+                                                                         x1 + 4))
+    a, b = w.sensor(key, w.pose_draw), w.sensor(moved, w.pose_draw)
+    assert np.array_equal(a.depth, b.depth) and np.isfinite(a.depth).all()
+    assert np.array_equal(a.pose, b.pose) and np.array_equal(a.K, b.K)
+    assert not np.array_equal(a.rgb, b.rgb)
+    assert np.array_equal(w.pose_estimate(key, w.pose_draw), w.pose_estimate(moved,
+                                                                             w.pose_draw))
+
+
+def test_a_sender_vouches_only_for_what_its_own_dirt_estimate_calls_clean(tiny):
+    from main_env.data.sensors import dirt_estimate, vouched
+
+    env = sp.parallel_env(data=tiny, split="all", alignment="pose", degraded_agents=[1],
+                          degradation_pool=1)
+    env.reset(seed=0)
+    w = env.world
+    rec = w.sensor(w.frame_key(1, w.t), w.pose_draw)
+    dirt = dirt_estimate(rec.rgb, 4)
+    assert dirt.any()  # a noise rectangle is seen
+    out = vouched(rec, 4)
+    unread = np.isnan(out.depth).reshape(dirt.shape[0], 4, dirt.shape[1], 4).all((1, 3))
+    assert np.array_equal(unread, dirt)
+    assert np.array_equal(out.depth[~np.isnan(out.depth)], rec.depth[~np.isnan(out.depth)])
+    clean = w.sensor(w.frame_key(0, w.t), w.pose_draw)
+    if not dirt_estimate(clean.rgb, 4).any():
+        assert vouched(clean, 4) is clean
 
 
 def test_the_warp_finds_the_true_correspondences_with_exact_poses(tiny):

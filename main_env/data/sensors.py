@@ -4,8 +4,11 @@ A registered swarm's drones know their pose (GPS/IMU or VIO) and carry a depth c
 neither exactly. ``sensor_record`` turns a recorded ``Frame`` (ground truth) into the
 ``SensorRecord`` the drone itself has: its pose perturbed by Gaussian noise on position
 (metres, per world axis) and on yaw, pitch and roll (degrees, about the world's z, y and
-x axes through the camera centre), its depth scaled by ``1 + depth_rel * N(0, 1)`` per
-pixel, and its depth unreadable (``nan``) where its lens is dirty. The draws come from the
+x axes through the camera centre), and its depth scaled by ``1 + depth_rel * N(0, 1)``
+per pixel. The depth camera is a sensor of its own: dirt on the colour camera's lens does
+not reach it, so nothing in a sensor record but the image traces the true dirty
+rectangle. What a drone sends of its geometry is what it vouches for (``vouched``): no
+depth under the cells its own dirt estimate judges dirty. The draws come from the
 generator the caller passes, one per drone and timestep: OpenCOOD's pose noise re-seeds
 its generator on every call, so every agent gets the same draw; here the caller derives a
 generator per (episode draw, drone, timestep) (``env/world.py``).
@@ -13,6 +16,7 @@ generator per (episode draw, drone, timestep) (``env/world.py``).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -69,12 +73,11 @@ def perturb_pose(pose: np.ndarray, noise: SensorNoise, rng: np.random.Generator
 
 
 def sensor_record(frame: Frame, rgb: np.ndarray, noise: SensorNoise,
-                  rng: np.random.Generator, dirty: np.ndarray | None = None) -> SensorRecord:
+                  rng: np.random.Generator) -> SensorRecord:
     """What a drone has on board for the recorded ``frame``: its camera image ``rgb``
-    uint8 (H, W, 3) (degraded or not), its pose estimate (``perturb_pose``), its depth
-    with relative noise, and ``nan`` depth where ``dirty`` bool (H, W) (a dirty lens is
-    dirty for the depth camera too). Draws: the pose's six, then (``depth_rel > 0``) one
-    normal per pixel."""
+    uint8 (H, W, 3) (degraded or not), its pose estimate (``perturb_pose``) and its depth
+    with relative noise (``nan`` where a reading falls past zero). Draws: the pose's six,
+    then (``depth_rel > 0``) one normal per pixel."""
     pose = perturb_pose(frame.pose, noise, rng)
     depth = frame.depth.astype(np.float32, copy=True)
     if noise.depth_rel > 0:
@@ -82,8 +85,6 @@ def sensor_record(frame: Frame, rgb: np.ndarray, noise: SensorNoise,
         # a reading is never negative: a metre-scale error past zero reads as no return
         depth *= np.maximum(1.0 + noise.depth_rel * scale, 0.0)
         depth[depth <= 0] = np.nan
-    if dirty is not None and dirty.any():
-        depth[dirty] = np.nan
     return SensorRecord(rgb, depth, pose, np.asarray(frame.K, np.float64), float(frame.t))
 
 
@@ -106,12 +107,26 @@ def cell_energy(rgb: np.ndarray, stride: int) -> np.ndarray:
     return hf.reshape(h // stride, stride, w // stride, stride).mean((1, 3))
 
 
+def vouched(record: SensorRecord, stride: int) -> SensorRecord:
+    """``record`` as its drone vouches for it in a registered reply: its depth unread
+    (``nan``) under the cells of ``stride`` pixels its own dirt estimate judges dirty, so
+    a sender keeps what it cannot trust out of a receiver's warp (by what it knows, never
+    the true rectangle); ``record`` itself where it judges no cell dirty."""
+    dirt = dirt_estimate(record.rgb, stride)
+    if not dirt.any():
+        return record
+    depth = record.depth.copy()
+    depth[np.repeat(np.repeat(dirt, stride, 0), stride, 1)] = np.nan
+    return dataclasses.replace(record, depth=depth)
+
+
 def dirt_estimate(rgb: np.ndarray, stride: int) -> np.ndarray:
     """bool (H/stride, W/stride): the cells a drone judges dirty from its own image
     uint8 (H, W, 3) alone (a noise-type dirty lens: colour noise is far richer in high
     frequencies than a scene; a blur, blackout or fog patch is not detected). What a
-    registered request asks for (``send="needed"``) and what the pose refinement leaves
-    out; the true rectangle is ground truth and never used on board."""
+    registered request asks for (``send="needed"``), what the pose refinement leaves out
+    and what a sender does not vouch for (``vouched``); the true rectangle is ground truth
+    and never used on board."""
     import cv2
 
     raw = cell_energy(rgb, stride)

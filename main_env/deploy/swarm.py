@@ -272,7 +272,7 @@ def _drone(cfg: SwarmConfig, ports_in, port_out, out_dir: str,
     import zmq
 
     from main_env.data.schema import SensorRecord
-    from main_env.data.sensors import dirt_estimate
+    from main_env.data.sensors import dirt_estimate, vouched
     from main_env.deploy.onboard import SensorStream
     from main_env.env.comm import (
         Header,
@@ -395,6 +395,8 @@ def _drone(cfg: SwarmConfig, ports_in, port_out, out_dir: str,
                 os._exit(17)  # a crash: no goodbye, sockets vanish
             image = stream.image(step)
             mine = stream.record(step) if stream.geometry else None
+            # what it sends of its geometry: what its own dirt estimate vouches for
+            told = vouched(mine, stride) if stream.geometry else None
             img = torch.from_numpy(image[None]).permute(0, 3, 1, 2).contiguous()
             f, skips = model.infer_encode(img)
             keys_, queries = perception.describe([f[0]], grid)
@@ -406,10 +408,10 @@ def _drone(cfg: SwarmConfig, ports_in, port_out, out_dir: str,
                 features += [switches.to_wire(c) for c in codes]
             item = {"codec": ecfg.codec, "shape": (k_ch, hs, ws)}
             if registered:  # its pose estimate, intrinsics and sub-sampled depth too
-                geo = received_geometry(mine)
+                geo = received_geometry(told)
                 features += encode_geometry(geo.pose, geo.K, geo.depth)
             if needed:  # a cell request is answered from this drone's own data for t
-                item["cells"] = partial(needed_reply, sensor=mine, f=f[0],
+                item["cells"] = partial(needed_reply, sensor=told, f=f[0],
                                         codes=codes if peer else [], stride=stride,
                                         shape=(h, w), codec=ecfg.codec)
             key_shape = (1, 1, key.size)  # a key is one channel of D numbers

@@ -251,11 +251,6 @@ class CellReply:
         features = self.codec.decode(list(frames[2:]), (self.channels, 1, m))
         return cells, votes, features.reshape(self.channels, m)
 
-    def frame_bytes(self, cells: int) -> int:
-        """Bytes of ``encode``'s frames for ``cells`` cells (the header and switches are
-        counted by ``needed_reply_bytes``)."""
-        return 4 * cells + sum(self.codec.frame_lengths((self.channels, 1, cells)))
-
 
 def key_bytes(key_dim: int, codec: str) -> int:
     """Bytes of one key (handshake) message: int8 adds its key's scale and offset (fp32),

@@ -57,7 +57,7 @@ ARRAYS = ("rows", "scores", "coverage", "keys")
 # identity is the one tables had before learned keys existed); compared with them filled in.
 IDENTITY_DEFAULTS = {"key_source": "pooled", "key_model": None, "alignment": "learned",
                      "pose_noise": None, "depth_noise": 0.0, "pose_noise_pool": None,
-                     "window_radius": None, "send": "all", "refine": "pnp"}
+                     "window_radius": None, "send": "all", "refine": "pnp", "depth": None}
 
 
 def table_identity(env) -> dict:
@@ -85,9 +85,12 @@ def table_identity(env) -> dict:
 
 
 def _registration_identity(env) -> dict:
-    """A registered swarm's identity fields: the alignment and the sensor errors drawn."""
+    """A registered swarm's identity fields: the alignment, the sensor errors drawn and
+    what a sender's depth holds ("vouched": the depth camera everywhere but under the
+    sender's own dirt estimate; a table without the field had no depth under the true
+    rectangle, and is refused)."""
     noise = env.config.sensor_noise()
-    return {"alignment": env.config.alignment,
+    return {"alignment": env.config.alignment, "depth": "vouched",
             "pose_noise": [float(noise.position_m), float(noise.rotation_deg)],
             "depth_noise": float(noise.depth_rel),
             "pose_noise_pool": int(env.config.pose_noise_pool),
@@ -340,17 +343,6 @@ def build_outcomes(root: str | os.PathLike, env, splits: tuple[str, ...] | None 
         counts["segmentations"] += offset
     bar.close()
     return counts
-
-
-def table_cost(root: str | os.PathLike) -> dict:
-    """What building the table at ``root`` took: distinct segmentations and seconds,
-    summed over its finished episodes (those that recorded them)."""
-    segs = secs = 0.0
-    for meta in Path(root).glob("*.outcomes.json"):
-        info = read_json(meta, DatasetError)
-        segs += info.get("segmentations", 0)
-        secs += info.get("build_seconds", 0.0)
-    return {"segmentations": int(segs), "build_seconds": secs}
 
 
 class OutcomeMissWarning(UserWarning):

@@ -16,7 +16,7 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
-from main_env.data.sensors import dirt_estimate
+from main_env.data.sensors import dirt_estimate, vouched
 from main_env.env.cache import ByteLRU
 from main_env.env.comm import apply_codec, as_sent
 from main_env.env.world import FrameKey
@@ -376,8 +376,8 @@ class PerceptionService:
             # the request carries it), and answers only for the cells the request's mask
             # (the dirt estimate) names
             pose, K = as_sent(rx.pose, rx.K)
-            al = warp(sensor_of(message.sender, message.pose_draw), pose, K,
-                      rx.rgb.shape[:2], stride)
+            al = warp(vouched(sensor_of(message.sender, message.pose_draw), stride), pose,
+                      K, rx.rgb.shape[:2], stride)
             wanted = dirt_estimate(rx.rgb, stride)
             return self._keep(Alignment(al.index,
                                         np.where(wanted, al.score, 0).astype(np.float32),
@@ -386,9 +386,9 @@ class PerceptionService:
         if self.alignment == "pose+learned":
             fa = feats[receiver].numpy()
             fb = self.received(feats[message.sender], message.codec, message.fault).numpy()
-        got = register(rx, received_geometry(sensor_of(message.sender, message.pose_draw)),
-                       self.alignment, stride, fa, fb, self.window_radius, self.refine,
-                       self.window())
+        sender = vouched(sensor_of(message.sender, message.pose_draw), stride)
+        got = register(rx, received_geometry(sender), self.alignment, stride, fa, fb,
+                       self.window_radius, self.refine, self.window())
         for k in ("tried", "kept", "refused"):
             self.refinements[k] += getattr(got, k)
         al = got.alignment

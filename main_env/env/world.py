@@ -300,17 +300,15 @@ class World:
     def sensor(self, key: FrameKey, draw: int) -> SensorRecord:
         """What the drone of ``key`` has on board at its timestep under pose draw ``draw``:
         its camera image (degraded if the key says), its depth and pose estimate with
-        this world's ``sensor_noise`` and no depth reading inside its dirty rectangle
-        (``data/sensors.py``); a pure function of (key, draw), cached."""
+        this world's ``sensor_noise`` (``data/sensors.py``; the dirty rectangle reaches
+        the image alone); a pure function of (key, draw), cached."""
         if not self.registered:
             raise ConfigError("sensor records need a registered swarm (sensor_noise)")
         cache = ("sensor", key, draw)
         hit = self.frames.get(cache)
         if hit is None:
-            frame = self.gt_frame(key.t, key.drone)
-            dirty = self.key_mask(key) if key.degraded else None
-            hit = sensor_record(frame, self.image(key), self.sensor_noise,
-                                self._sensor_rng(key, draw), dirty)
+            hit = sensor_record(self.gt_frame(key.t, key.drone), self.image(key),
+                                self.sensor_noise, self._sensor_rng(key, draw))
             self.frames.put(cache, hit)
         return hit
 
