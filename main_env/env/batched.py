@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from main_env.env import memory
 from main_env.env.actions import array_requests, peer_table
 from main_env.env.comm import apply_key_codec
 from main_env.env.infos import PRIVILEGED_FIELDS, batched_infos, reset_info_arrays
@@ -84,31 +85,39 @@ class BatchedSwarm:
         if len(seeds) != self.copies:
             raise ConfigError(f"seeds must hold one entry per copy ({self.copies}), got "
                               f"{len(seeds)}")
+        memory.trim()  # (each copy's start is its ParallelEnv's reset without the dicts)
         for k, e in enumerate(self.envs):
-            e.reset(seed=seeds[k], options=None if options is None else options[k])
+            e.start(seeds[k])
         # the infos at reset, with the fields and shapes of every step's (env/infos.py)
         fresh = reset_info_arrays(np.stack([e.degraded_mask() for e in self.envs]))
         self.reset_infos = self._split(fresh)
         self._obs = self._observe()
         return self._obs
 
-    def _observe(self) -> dict[str, np.ndarray]:
-        """Every copy's observations, as each ParallelEnv's ``_observe`` makes them."""
-        b, n = self.copies, self.n
+    def _observe(self, which: np.ndarray | None = None) -> dict[str, np.ndarray]:
+        """The observations of the copies ``which`` (default all), as each ParallelEnv's
+        ``_observe`` makes them: the keys looked up for all of them at once where the
+        table holds every one's step."""
+        envs = self.envs if which is None else [self.envs[k] for k in which]
+        b, n = len(envs), self.n
         env0 = self.envs[0]
-        codec = self.config.key_codec
-        keys = [[e.world.frame_key(d, e.world.t) for d in range(n)] for e in self.envs]
-        both = [e.descriptors(k) for e, k in zip(self.envs, keys, strict=True)]
-        sent = np.stack([k for k, _ in both])
-        queries = np.stack([q for _, q in both])
-        heard = apply_key_codec(sent, codec)
         image = np.empty((b, n, env0.h, env0.w, 3), np.uint8)
-        for c, (e, ks) in enumerate(zip(self.envs, keys, strict=True)):
-            for d, key in enumerate(ks):
-                image[c, d] = e.world.image(key)
+        for c, e in enumerate(envs):
+            w = e.world
+            image[c] = w.rgb(w.t)[:n]  # the clean cameras, then the dirty ones over them
+            for d in w.degraded:
+                image[c, d] = w.image(w.frame_key(d, w.t))
+        keys = None
+        if self.config.observe_poses or (both := self._table_keys(envs)) is None:
+            keys = [[e.world.frame_key(d, e.world.t) for d in range(n)] for e in envs]
+            both = [np.stack(x) for x in zip(*[e.descriptors(k) for e, k
+                                               in zip(envs, keys, strict=True)],
+                                             strict=True)]
+        sent, queries = both
+        heard = apply_key_codec(sent, self.config.key_codec)
         poses = None
         if self.config.observe_poses:
-            poses = np.stack([e.broadcast_poses(k) for e, k in zip(self.envs, keys,
+            poses = np.stack([e.broadcast_poses(k) for e, k in zip(envs, keys,
                                                                    strict=True)])
         return build_observation(
             image, heard[:, self._peers], queries,
@@ -134,15 +143,22 @@ class BatchedSwarm:
         rewards, infos = out
         done = np.array([e.world.advance() for e in self.envs])
         final = self._observe()
-        for k in np.flatnonzero(done):
-            self.envs[k].reset()  # no seed: the copy's own stream goes on
-            fresh = reset_info_arrays(self.envs[k].degraded_mask())
+        obs = final
+        ended = np.flatnonzero(done)
+        if len(ended):
+            for k in ended:
+                self.envs[k].start()  # no seed: the copy's own stream goes on
+            fresh = reset_info_arrays(np.stack([self.envs[k].degraded_mask()
+                                                for k in ended]))
             for name, v in batched_infos(fresh).items():
-                self.reset_infos[name][k] = v
+                self.reset_infos[name][ended] = v
             if self.config.privileged_infos:
                 for name, v in batched_infos(fresh, PRIVILEGED_FIELDS).items():
-                    self.reset_infos["privileged"][name][k] = v
-        obs = self._observe() if done.any() else final
+                    self.reset_infos["privileged"][name][ended] = v
+            # the ended copies' first observations over a copy of the final ones
+            obs = {k: v.copy() for k, v in final.items()}
+            for k, v in self._observe(ended).items():
+                obs[k][ended] = v
         infos["done"] = done
         infos["final_obs"] = final
         self._obs = obs
@@ -168,13 +184,46 @@ class BatchedSwarm:
                 self._arrays = {}
             else:
                 offsets = np.cumsum([0] + [len(p["scores"]) for p in parts[:-1]])
+                rows = [np.asarray(p["rows"]).astype(np.int64) for p in parts]
                 self._arrays = {
                     "index": {ep.name: i for i, ep in enumerate(eps)},
-                    "rows": [np.asarray(p["rows"]).astype(np.int64) + o
-                             for p, o in zip(parts, offsets, strict=True)],
+                    # every episode's rows (into the scores of all) and coverage on one
+                    # timestep axis, from row_start[episode]
+                    "row_start": np.cumsum([0] + [len(r) for r in rows[:-1]]),
+                    "rows": np.concatenate([np.where(r >= 0, r + o, r)
+                                            for r, o in zip(rows, offsets, strict=True)]),
                     "scores": np.concatenate([np.asarray(p["scores"]) for p in parts]),
-                    "coverage": [np.asarray(p["coverage"]) for p in parts]}
+                    "coverage": np.concatenate([np.asarray(p["coverage"]) for p in parts]),
+                    # every episode's keys (and queries) on one timestep axis
+                    "start": np.cumsum([0] + [len(p["keys"]) for p in parts[:-1]]),
+                    "held": np.array([len(p["keys"]) for p in parts]),
+                    "keys": np.concatenate([np.asarray(p["keys"]) for p in parts])}
+                self._arrays["queries"] = (self._arrays["keys"] if "queries" not in parts[0]
+                                           else np.concatenate([np.asarray(p["queries"])
+                                                                for p in parts]))
         return self._arrays or None
+
+    def _table_keys(self, envs: list) -> tuple[np.ndarray, np.ndarray] | None:
+        """(keys, queries) float32 (copies, N, D) of the copies ``envs``' current frames,
+        looked up at once (``OutcomeTable.keys`` for each); None unless the table holds
+        every one's configuration and step."""
+        arrays = self._table_arrays() if self.table is not None else None
+        if arrays is None:
+            return None
+        n, index = self.n, self.table.config_index
+        at = np.empty((len(envs), n), np.int64)
+        variant = np.zeros((len(envs), n), np.int64)
+        for c, e in enumerate(envs):
+            w = e.world
+            ep = arrays["index"][w.episode.name]
+            if w.t >= arrays["held"][ep] or w.configuration not in index:
+                return None
+            at[c] = arrays["start"][ep] + w.t
+            for d, v in w.variant.items():
+                variant[c, d] = 1 + v
+        drones = np.arange(n)
+        return (arrays["keys"][at, drones, variant],
+                arrays["queries"][at, drones, variant])
 
     def _step_table(self, req: np.ndarray) -> tuple | None:
         arrays = self._table_arrays()
@@ -196,8 +245,10 @@ class BatchedSwarm:
             if c is None or why is not None:
                 self.table.report_miss(why or "a configuration it was not built with")
                 return None
-            spots.append((arrays["index"][w.episode.name], w.t, w.t - e.t_send, c))
-        rows = np.stack([arrays["rows"][e][t, lag, c] for e, t, lag, c in spots])  # (B, N, M)
+            spots.append((arrays["row_start"][arrays["index"][w.episode.name]] + w.t,
+                          w.t - e.t_send, c))
+        at, lag, c = np.array(spots).T
+        rows = arrays["rows"][at, lag, c]  # (B, N, M)
         if (rows[:, :, 0] < 0).any():
             self.table.report_miss("a step whose rows were never filled")
             return None
@@ -206,7 +257,7 @@ class BatchedSwarm:
         mask = (bits * self._bit).sum(-1)
         fused = arrays["scores"][np.take_along_axis(rows, mask[..., None], 2)[..., 0]]
         local = arrays["scores"][rows[:, :, 0]]
-        coverage = np.stack([arrays["coverage"][e][t, lag, c] for e, t, lag, c in spots])
+        coverage = arrays["coverage"][at, lag, c]
         for e in self.envs:
             e.outcomes.hits += 2 * n
         return self._finish(p, fused, local, coverage)

@@ -168,6 +168,13 @@ class SwarmPerceptionEnv(SwarmReadings, ParallelEnv):
     # ------------------------------------------------------------------ episode
     def reset(self, seed: int | None = None, options: dict | None = None):
         memory.trim()  # hand the last episode's freed tensors back (bounded RSS)
+        self.start(seed)
+        return self._observe(), self._infos(reset_info_arrays(self.degraded_mask()))
+
+    def start(self, seed: int | None = None) -> None:
+        """``reset``'s new episode without its observation and infos (``BatchedSwarm``
+        builds those for every copy at once): the episode, its window, degradations,
+        link state and pose draw, drawn from the seed's stream (None: it goes on)."""
         if seed is not None:
             self.np_random, self._seed = seeding.np_random(seed)
         rng = self.np_random
@@ -178,8 +185,6 @@ class SwarmPerceptionEnv(SwarmReadings, ParallelEnv):
         self.world.draw_pose(rng)  # registered swarms: the episode's pose draw, drawn last
         self.agents = list(self.possible_agents)
         self.last_step = None
-        obs = self._observe()
-        return obs, self._infos(reset_info_arrays(self.degraded_mask()))
 
     def _infos(self, arrays: dict) -> dict:
         """Each agent's infos from the fields' arrays (``env/infos.py``), the privileged
