@@ -16,7 +16,7 @@ SHARED = {"config", "errors", "files", "metrics", "swarm_perception_v0", "thread
 #: with the class table of data/schema.py.
 ALLOWED_UP = {("sim", "main_env.data.schema")}
 #: Private names read outside their own object, each within its own package or stdlib.
-ALLOWED_PRIVATE = {("main_env/deploy/swarm.py", "os._exit"),
+ALLOWED_PRIVATE = {("main_env/deploy/drone.py", "os._exit"),
                    ("main_env/sim/render.py", "city._static_intersector"),
                    ("main_env/sim/render.py", "scene._inv"),
                    ("main_env/sim/render.py", "scene._dyn_index"),

@@ -390,7 +390,7 @@ def test_the_request_list_is_bounded_and_its_drops_counted():
 
     import zmq
 
-    from main_env.deploy.swarm import MAX_PENDING, _Inbox, _Outbox, _serve, serve_stats
+    from main_env.deploy.server import MAX_PENDING, Inbox, Outbox, serve, serve_stats
 
     ctx = zmq.Context()
     server = ctx.socket(zmq.ROUTER)
@@ -399,14 +399,14 @@ def test_the_request_list_is_bounded_and_its_drops_counted():
     client = ctx.socket(zmq.DEALER)
     client.setsockopt(zmq.LINGER, 0)
     client.connect("inproc://serve")
-    outbox, inbox, stop, stats = _Outbox(), _Inbox(), threading.Event(), serve_stats()
+    outbox, inbox, stop, stats = Outbox(), Inbox(), threading.Event(), serve_stats()
 
     def item(tag: bytes) -> dict:
         return {"features": [tag], "codec": "fp16", "shape": (1, 1, 1)}
 
     for t in range(10):  # published 0..9: 0..4 evicted since
         outbox.put(t, item(b"f%d" % t))
-    thread = threading.Thread(target=_serve, args=(server, 0, 6, outbox, inbox, stop, stats),
+    thread = threading.Thread(target=serve, args=(server, 0, 6, outbox, inbox, stop, stats),
                               daemon=True)
     thread.start()
 

@@ -8,6 +8,8 @@ never fused.
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 import torch
 
@@ -65,7 +67,7 @@ def needed_reply(payload: bytes, sensor, f: torch.Tensor, codes: list[np.ndarray
     from main_env.env.comm import CellReply, decode_request
     from main_env.models import switches
     from main_env.models.main import MAIN
-    from main_env.models.registration import warp
+    from main_env.models.registration import matched_index, warp
 
     k, hs, ws = f.shape
     pose, K, wanted = decode_request(payload, (hs, ws))
@@ -75,20 +77,30 @@ def needed_reply(payload: bytes, sensor, f: torch.Tensor, codes: list[np.ndarray
     area = stride * stride
     votes = np.rint(np.stack([al.score.ravel()[rc], al.nomatch.ravel()[rc]]) * area)
     frames = CellReply(codec, k, hs * ws, area).encode(rc, votes, f.reshape(k, -1)[:, sc])
-    index = torch.from_numpy(np.where(al.index < hs * ws, al.index, 0))[None]
+    index = torch.from_numpy(matched_index(al.index, hs * ws))[None]
     gathered = MAIN.gather_codes([torch.from_numpy(c).long()[None] for c in codes], index)
     return frames + [switches.to_wire(_cell_blocks(g[0], (hs, ws))[rc].numpy())
                      for g in gathered]
 
 
+class NeededReply(NamedTuple):
+    """A ``send="needed"`` reply as the receiver fuses it, in its own grid: ``features``
+    (1, K, Hs, Ws), nan where no cell arrived; ``index`` (1, Hs, Ws), each cell its own;
+    ``score`` and ``nomatch`` (1, Hs, Ws) from the votes, 0 and 1 where nothing arrived;
+    ``codes``, the switch codes per local stage int64 (1, C, h, w)."""
+
+    features: torch.Tensor
+    index: torch.Tensor
+    score: torch.Tensor
+    nomatch: torch.Tensor
+    codes: list
+
+
 def decode_needed(frames: list[bytes], codec: str, shape: tuple, code_shapes: list,
-                  area: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor,
-                                      torch.Tensor, list]:
-    """A ``send="needed"`` reply as the receiver fuses it, in its own grid: (features
-    (1, K, Hs, Ws), nan where no cell arrived; index (1, Hs, Ws), each cell its own;
-    match score and no-match share (1, Hs, Ws) from the votes, 0 and 1 where nothing
-    arrived; switch codes per stage int64 (1, C, h, w)). ``shape`` = (K, Hs, Ws),
-    ``code_shapes`` the stages' (C, h, w). Every frame is checked; WireError otherwise."""
+                  area: int) -> NeededReply:
+    """A ``send="needed"`` reply's frames decoded (``NeededReply``). ``shape`` = (K, Hs,
+    Ws), ``code_shapes`` the stages' (C, h, w). Every frame is checked; WireError
+    otherwise."""
     from main_env.env.comm import CellReply
     from main_env.models import switches
 
@@ -117,5 +129,6 @@ def decode_needed(frames: list[bytes], codec: str, shape: tuple, code_shapes: li
         grid = torch.from_numpy(blocks).reshape(hs, ws, c, r, r).permute(2, 0, 3, 1, 4)
         codes.append(grid.reshape(1, c, h, w).long())
     index = torch.arange(hs * ws).view(1, hs, ws)
-    return (feats.view(1, k, hs, ws), index, torch.from_numpy(score).view(1, hs, ws),
-            torch.from_numpy(nomatch).view(1, hs, ws), codes)
+    return NeededReply(feats.view(1, k, hs, ws), index,
+                       torch.from_numpy(score).view(1, hs, ws),
+                       torch.from_numpy(nomatch).view(1, hs, ws), codes)

@@ -25,6 +25,7 @@ from main_env.models.main import MAIN, Match
 from main_env.models.registration import (
     Alignment,
     cell_stride,
+    matched_index,
     received_geometry,
     register,
     warp,
@@ -387,12 +388,21 @@ class PerceptionService:
             fa = feats[receiver].numpy()
             fb = self.received(feats[message.sender], message.codec, message.fault).numpy()
         sender = vouched(sensor_of(message.sender, message.pose_draw), stride)
-        got = register(rx, received_geometry(sender), self.alignment, stride, fa, fb,
-                       self.window_radius, self.refine, self.window())
+        return self.align_reply(rx, received_geometry(sender), fa, fb)
+
+    def align_reply(self, rx, geometry, fa: np.ndarray | None = None,
+                    fb: np.ndarray | None = None) -> Match:
+        """The one registered alignment of a whole-map reply, in the environment and in
+        a drone process alike: the receiver's own ``SensorRecord`` ``rx`` and what the
+        reply carried of the sender's geometry (``received_geometry``), with
+        ``pose+learned`` MAIN's features of both (``fa``, ``fb``: (K, Hs, Ws)); the
+        refinement's outcome counted in ``refinements``. As ``_keep`` gives it."""
+        stride = cell_stride(rx.rgb.shape[0], self.model.grid)
+        got = register(rx, geometry, self.alignment, stride, fa, fb, self.window_radius,
+                       self.refine, self.window())
         for k in ("tried", "kept", "refused"):
             self.refinements[k] += getattr(got, k)
-        al = got.alignment
-        return self._keep(al)
+        return self._keep(got.alignment)
 
     def window(self):
         """The shipped windowed smoother bound to this MAIN (``models/window.py``), loaded
@@ -407,7 +417,7 @@ class PerceptionService:
 
     def _keep(self, al: Alignment) -> Match:
         self.counts["aligned"] += 1
-        index = np.where(al.index < self.model.no_match, al.index, 0)
+        index = matched_index(al.index, self.model.no_match)
         return Match(torch.from_numpy(index.astype(np.int16)), torch.from_numpy(al.score),
                      torch.from_numpy(al.nomatch))
 

@@ -48,6 +48,13 @@ class Alignment(NamedTuple):
 DEPTH_FACTOR = 2
 
 
+def matched_index(index: np.ndarray, no_match: int) -> np.ndarray:
+    """``index`` with its no-match entries (``no_match``, one past the sender's cells)
+    set to cell 0: a cell that matched nothing keeps a valid index for gathers, and its
+    score (0) and no-match share keep selection from taking it."""
+    return np.where(index < no_match, index, 0)
+
+
 def cell_stride(image_height: int, grid: tuple[int, int]) -> int:
     """Pixels per feature cell along each axis: an image of ``image_height`` rows over a
     feature grid (Hs, Ws) (square cells; the SegNet's stride at MAIN's insertion point)."""
