@@ -68,3 +68,13 @@ def test_no_private_attribute_is_read_across_objects():
                         continue
                     found.append(f"{rel}:{node.lineno} reads {owner}.{node.attr}")
     assert not found, "private attributes read from outside:\n" + "\n".join(found)
+
+
+def test_no_function_runs_past_80_lines():
+    # a function a reader can hold in one screen; longer ones become named helpers
+    long = [f"{path.relative_to(ROOT)}:{node.lineno} {node.name} "
+            f"({node.end_lineno - node.lineno + 1} lines)"
+            for path, tree in _modules("main_env") for node in ast.walk(tree)
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef))
+            and node.end_lineno - node.lineno + 1 > 80]
+    assert not long, "functions over 80 lines:\n" + "\n".join(long)

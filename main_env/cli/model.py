@@ -180,11 +180,8 @@ def _cmd_model_figure(args: argparse.Namespace) -> int:
     return 0
 
 
-def add(sub) -> None:
-    """This group's subcommands, on the top-level parser's ``sub``."""
-    mo = sub.add_parser("model", help="train, evaluate and tabulate the perception models")
-    msub = mo.add_subparsers(dest="model_command", metavar="ACTION")
-    msub.required = True
+def _add_train(msub) -> None:
+    """The ``model train`` subcommand and its arguments."""
     t = msub.add_parser("train", help="train a variant (resumable from its checkpoint)")
     t.add_argument("--variant", default="main", choices=VARIANT_CHOICES, metavar="VARIANT",
                    help="%(choices)s (default: main)")
@@ -240,6 +237,9 @@ def add(sub) -> None:
                         "batches are the same as with 0)")
     t.add_argument("--quiet", action="store_true")
     t.set_defaults(func=_cmd_model_train)
+
+def _add_pretrain(msub) -> None:
+    """The ``model pretrain`` subcommand and its arguments."""
     pr = msub.add_parser("pretrain", help="pretrain the swarm-city backbone (SegNet on every "
                          "training frame, clean and degraded; resumable); every row starts "
                          "from it")
@@ -267,6 +267,9 @@ def add(sub) -> None:
     pr.add_argument("--device", default="auto", help="auto (CUDA if available), cpu or cuda[:i]")
     pr.add_argument("--quiet", action="store_true")
     pr.set_defaults(func=_cmd_model_pretrain)
+
+def _add_eval(msub) -> None:
+    """The ``model eval`` subcommand and its arguments."""
     e = msub.add_parser("eval", help="evaluate a checkpoint within the degraded region")
     e.add_argument("ckpt", help="checkpoint stem or .safetensors path")
     e.add_argument("--data", required=True)
@@ -287,6 +290,9 @@ def add(sub) -> None:
                         "`env` --refine; default pnp)")
     e.add_argument("--quiet", action="store_true")
     e.set_defaults(func=_cmd_model_eval)
+
+def _add_table(msub) -> None:
+    """The ``model table`` subcommand and its arguments."""
     tb = msub.add_parser("table", help="train and evaluate every row of the paper's Table I")
     tb.add_argument("--data", required=True)
     tb.add_argument("--quick", action="store_true", help="a smaller budget (a smoke run)")
@@ -312,6 +318,8 @@ def add(sub) -> None:
                          "batches are the same as with 0)")
     tb.set_defaults(func=_cmd_model_table)
 
+def _add_keys(msub) -> None:
+    """The ``model keys`` subcommand and its arguments."""
     ky = msub.add_parser("keys", help="train learned keys and queries for MAIN (what a drone "
                          "broadcasts and what a receiver compares them against)")
     ky.add_argument("--out", required=True, help="the key model's stem (STEM.safetensors)")
@@ -351,6 +359,8 @@ def add(sub) -> None:
     ky.add_argument("--quiet", action="store_true")
     ky.set_defaults(func=_cmd_model_keys)
 
+def _add_figure(msub) -> None:
+    """The ``model figure`` subcommand and its arguments."""
     fg = msub.add_parser("figure", help="degraded primary, auxiliary, truth and each "
                          "model's output for a few test pairs (the paper's Figure 1)")
     fg.add_argument("--data", required=True)
@@ -362,3 +372,16 @@ def add(sub) -> None:
                     help="Cross split: only pairs whose views overlap by this fraction")
     fg.add_argument("--out", default="docs/results/qualitative.png")
     fg.set_defaults(func=_cmd_model_figure)
+
+
+def add(sub) -> None:
+    """This group's subcommands, on the top-level parser's ``sub``."""
+    mo = sub.add_parser("model", help="train, evaluate and tabulate the perception models")
+    msub = mo.add_subparsers(dest="model_command", metavar="ACTION")
+    msub.required = True
+    _add_train(msub)
+    _add_pretrain(msub)
+    _add_eval(msub)
+    _add_table(msub)
+    _add_keys(msub)
+    _add_figure(msub)

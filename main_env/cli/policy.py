@@ -119,43 +119,41 @@ def _cmd_policy_plot(args: argparse.Namespace) -> int:
     return 0
 
 
-def add(sub) -> None:
-    """This group's subcommands, on the top-level parser's ``sub``."""
-    po = sub.add_parser("policy", help="train and evaluate communication policies")
-    psub = po.add_subparsers(dest="policy_command", metavar="ACTION")
-    psub.required = True
+def _env_args(q) -> None:
+    """The environment options ``policy train`` and ``policy eval`` share."""
+    q.add_argument("--data", default=None, help="dataset (default: the cached demo preset)")
+    q.add_argument("--model", default=None, help="MAIN checkpoint (default: the shipped one)")
+    q.add_argument("--num-drones", type=int, default=None)
+    q.add_argument("--lambda-bytes", type=float, default=None,
+                   help="reward penalty per megabyte received")
+    q.add_argument("--precomputed", default=None,
+                   help="an alignment store from `main-env env precompute`")
+    q.add_argument("--outcomes", default=None, metavar="DIR",
+                   help="an outcome table from `main-env env precompute --outcomes`: "
+                        "steps are lookups; it must have been built for these options "
+                        "(--pool, codec, registration, drones) and hold the split "
+                        "(in eval what it lacks runs live, counted and warned once; "
+                        "train refuses a table that cannot answer every step)")
+    q.add_argument("--max-cycles", type=int, default=None)
+    q.add_argument("--cache-mb", dest="cache_mb", type=float, default=None,
+                   help="bound (MiB) on the cached MAIN results and frames (default "
+                        "256); a live evaluation that revisits more frames than fit "
+                        "recomputes them")
+    q.add_argument("--fixed-start", action="store_true",
+                   help="every episode window starts at the recording's first step "
+                        "(random_start=False; what a table of first steps needs)")
+    q.add_argument("--pool", dest="degradation_pool", type=int, default=None,
+                   help="degradation_pool (must equal the --outcomes table's or the "
+                        "--precomputed store's pool)")
+    q.add_argument("--key-grid", dest="key_grid", type=int, default=None,
+                   help="keys pooled to a GRID x GRID grid (default 1: one vector)")
+    add_key_args(q)
+    add_registration_args(q)
+    q.add_argument("--quiet", action="store_true")
 
-    def env_args(q):
-        q.add_argument("--data", default=None, help="dataset (default: the cached demo preset)")
-        q.add_argument("--model", default=None, help="MAIN checkpoint (default: the shipped one)")
-        q.add_argument("--num-drones", type=int, default=None)
-        q.add_argument("--lambda-bytes", type=float, default=None,
-                       help="reward penalty per megabyte received")
-        q.add_argument("--precomputed", default=None,
-                       help="an alignment store from `main-env env precompute`")
-        q.add_argument("--outcomes", default=None, metavar="DIR",
-                       help="an outcome table from `main-env env precompute --outcomes`: "
-                            "steps are lookups; it must have been built for these options "
-                            "(--pool, codec, registration, drones) and hold the split "
-                            "(in eval what it lacks runs live, counted and warned once; "
-                            "train refuses a table that cannot answer every step)")
-        q.add_argument("--max-cycles", type=int, default=None)
-        q.add_argument("--cache-mb", dest="cache_mb", type=float, default=None,
-                       help="bound (MiB) on the cached MAIN results and frames (default "
-                            "256); a live evaluation that revisits more frames than fit "
-                            "recomputes them")
-        q.add_argument("--fixed-start", action="store_true",
-                       help="every episode window starts at the recording's first step "
-                            "(random_start=False; what a table of first steps needs)")
-        q.add_argument("--pool", dest="degradation_pool", type=int, default=None,
-                       help="degradation_pool (must equal the --outcomes table's or the "
-                            "--precomputed store's pool)")
-        q.add_argument("--key-grid", dest="key_grid", type=int, default=None,
-                       help="keys pooled to a GRID x GRID grid (default 1: one vector)")
-        add_key_args(q)
-        add_registration_args(q)
-        q.add_argument("--quiet", action="store_true")
 
+def _add_train(psub) -> None:
+    """The ``policy train`` subcommand and its arguments."""
     pt = psub.add_parser("train", help="train a shared policy with stable-baselines3 "
                                        "(resumable from --out)")
     pt.add_argument("--algo", default="ppo", choices=["ppo", "handshake"],
@@ -202,9 +200,11 @@ def add(sub) -> None:
                     help="ppo: seeds per checkpoint score (default %(default)s)")
     pt.add_argument("--select-episodes", type=int, default=2,
                     help="ppo: episodes per seed (default %(default)s)")
-    env_args(pt)
+    _env_args(pt)
     pt.set_defaults(func=_cmd_policy_train)
 
+def _add_eval(psub) -> None:
+    """The ``policy eval`` subcommand and its arguments."""
     pe = psub.add_parser("eval", help="IoU against bandwidth for several policies")
     pe.add_argument("--policies", default="nocomm,allcomm,random1,oracle",
                     help="comma-separated: nocomm, allcomm, randomK, oracle, bestsubset, "
@@ -222,9 +222,11 @@ def add(sub) -> None:
                          "under 0.3 points; 3 with live MAIN)")
     pe.add_argument("--out", default="runs/policy-eval",
                     help="folder for results.json/.csv, pareto.png (default: %(default)s)")
-    env_args(pe)
+    _env_args(pe)
     pe.set_defaults(func=_cmd_policy_eval)
 
+def _add_plot(psub) -> None:
+    """The ``policy plot`` subcommand and its arguments."""
     pp = psub.add_parser("plot", help="one IoU-vs-bandwidth figure over several "
                                       "evaluations (send=all beside send=needed, say)")
     pp.add_argument("results", nargs="+", metavar="RESULTS",
@@ -239,3 +241,14 @@ def add(sub) -> None:
     pp.add_argument("--out", default="runs/pareto.png", help="the figure (default: "
                                                              "%(default)s)")
     pp.set_defaults(func=_cmd_policy_plot)
+
+
+def add(sub) -> None:
+    """This group's subcommands, on the top-level parser's ``sub``."""
+    po = sub.add_parser("policy", help="train and evaluate communication policies")
+    psub = po.add_subparsers(dest="policy_command", metavar="ACTION")
+    psub.required = True
+
+    _add_train(psub)
+    _add_eval(psub)
+    _add_plot(psub)

@@ -253,15 +253,7 @@ def build_outcomes(root: str | os.PathLike, env, splits: tuple[str, ...] | None 
         raise ConfigError(f"max_steps must be a positive integer or None, got {max_steps!r}")
     root = Path(root)
     ident = table_identity(env)
-    src = None
-    if scores_from is not None:
-        src = Path(scores_from)
-        if not (src / TABLE).exists():
-            raise ConfigError(f"scores_from={src} is not an outcome table (no {TABLE})")
-        diff = identity_diff(_keyless(read_json(src / TABLE, ConfigError)), _keyless(ident))
-        if diff:
-            raise ConfigError(f"scores_from={src} was made with other {', '.join(diff)} than this "
-                              f"environment uses; its scores are not this config's")
+    src = None if scores_from is None else _checked_source(Path(scores_from), ident)
     # every name checked, and a table that would hold nothing refused, before a write
     episodes = env.dataset.splits(splits)
     if not episodes:
@@ -271,7 +263,6 @@ def build_outcomes(root: str | os.PathLike, env, splits: tuple[str, ...] | None 
                  defaults=IDENTITY_DEFAULTS)
     configs = configurations(env)
     counts = {"episodes_written": 0, "episodes_skipped": 0, "outcomes": 0, "segmentations": 0}
-    world = env.world
 
     def length(ep) -> int:
         return ep.num_steps if max_steps is None else min(max_steps, ep.num_steps)
@@ -284,65 +275,90 @@ def build_outcomes(root: str | os.PathLike, env, splits: tuple[str, ...] | None 
             counts["episodes_skipped"] += 1
             bar.update(length(ep))
             continue
-        world.use_episode(ep)
         started = time.perf_counter()
-        all_rows, all_cover, all_scores, all_keys, all_queries = [], [], [], [], []
-        all_cells = []
-        offset = 0
-        copied = _source_scores(src, ep.name) if src is not None else None
-        if copied is not None and copied["rows"].shape[0] < length(ep):
-            raise ConfigError(f"scores_from={src} holds {copied['rows'].shape[0]} steps of "
-                              f"{ep.name}, fewer than the {length(ep)} asked for")
-        for t in range(length(ep)):
-            keys, queries = _step_keys(env, t)
-            all_keys.append(keys)
-            all_queries.append(queries)
-            if copied is not None:
-                bar.update(1)
-                continue
-            jobs, rows, cover, cells = _episode_jobs(env, t, configs)
-            all_cells.append(cells)
-            order = list(jobs)
-            for s in range(0, len(order), batch):
-                all_scores.append(env.score_jobs(order[s:s + batch]))
-            all_rows.append(np.where(rows >= 0, rows + offset, -1).astype(np.int32))
-            all_cover.append(cover)
-            offset += len(order)
-            bar.update(1)
-        if copied is not None:
-            copied = {k: v[:length(ep)] if k != "scores" else v for k, v in copied.items()}
-        arrays = ({**copied, "keys": np.stack(all_keys)} if copied is not None else
-                  {"rows": np.stack(all_rows), "scores": np.concatenate(all_scores),
-                   "coverage": np.stack(all_cover), "keys": np.stack(all_keys)})
-        if "queries" in _arrays(ident):
-            arrays["queries"] = np.stack(all_queries)
-        if "cells" in _arrays(ident):
-            if copied is not None:
-                raise ConfigError("scores_from copies scores between key sources; a "
-                                  "send='needed' table is built whole")
-            arrays["cells"] = np.stack(all_cells)
-        digests = {}
-        # An episode rebuilt for more steps stops counting as built while its arrays are
-        # replaced (its old digests would name the new arrays damaged if this stopped).
-        meta.unlink(missing_ok=True)
-        for name, arr in arrays.items():
-            tmp = root / f".{ep.name}.{name}.tmp.npy"
-            np.save(tmp, arr)
-            os.replace(tmp, root / f"{ep.name}.{name}.npy")
-            digests[name] = sha256_file(root / f"{ep.name}.{name}.npy")
-        atomic_write_json(root / f"{ep.name}.outcomes.json",
-                          {"episode": ep.name, "steps": length(ep),
-                           "episode_steps": ep.num_steps, "sha256": digests,
-                           "segmentations": offset,
-                           "build_seconds": round(time.perf_counter() - started, 1),
-                           "torch_threads": torch.get_num_threads(),
-                           "configurations": [list(map(list, c)) for c in configs],
-                           **({"scores_from": str(src)} if src is not None else {})})
+        arrays, segs = _episode_arrays(env, ep, length(ep), configs, src, ident, batch, bar)
+        _write_episode(root, ep, arrays, {
+            "steps": length(ep), "segmentations": segs,
+            "build_seconds": round(time.perf_counter() - started, 1),
+            "torch_threads": torch.get_num_threads(),
+            "configurations": [list(map(list, c)) for c in configs],
+            **({"scores_from": str(src)} if src is not None else {})})
         counts["episodes_written"] += 1
         counts["outcomes"] += int((arrays["rows"] >= 0).sum())
-        counts["segmentations"] += offset
+        counts["segmentations"] += segs
     bar.close()
     return counts
+
+
+def _checked_source(src: Path, ident: dict) -> Path:
+    """``scores_from``: a table whose scores are this config's (its identity but keys)."""
+    if not (src / TABLE).exists():
+        raise ConfigError(f"scores_from={src} is not an outcome table (no {TABLE})")
+    diff = identity_diff(_keyless(read_json(src / TABLE, ConfigError)), _keyless(ident))
+    if diff:
+        raise ConfigError(f"scores_from={src} was made with other {', '.join(diff)} than this "
+                          f"environment uses; its scores are not this config's")
+    return src
+
+
+def _episode_arrays(env, ep, steps: int, configs: list, src: Path | None, ident: dict,
+                    batch: int, bar) -> tuple[dict, int]:
+    """The table's arrays of episode ``ep``'s first ``steps`` timesteps and the distinct
+    segmentations computed for them (scores copied from ``src`` where given)."""
+    env.world.use_episode(ep)
+    all_rows, all_cover, all_scores, all_keys, all_queries, all_cells = [], [], [], [], [], []
+    offset = 0
+    copied = _source_scores(src, ep.name) if src is not None else None
+    if copied is not None and copied["rows"].shape[0] < steps:
+        raise ConfigError(f"scores_from={src} holds {copied['rows'].shape[0]} steps of "
+                          f"{ep.name}, fewer than the {steps} asked for")
+    for t in range(steps):
+        keys, queries = _step_keys(env, t)
+        all_keys.append(keys)
+        all_queries.append(queries)
+        if copied is not None:
+            bar.update(1)
+            continue
+        jobs, rows, cover, cells = _episode_jobs(env, t, configs)
+        all_cells.append(cells)
+        order = list(jobs)
+        for s in range(0, len(order), batch):
+            all_scores.append(env.score_jobs(order[s:s + batch]))
+        all_rows.append(np.where(rows >= 0, rows + offset, -1).astype(np.int32))
+        all_cover.append(cover)
+        offset += len(order)
+        bar.update(1)
+    if copied is not None:
+        copied = {k: v[:steps] if k != "scores" else v for k, v in copied.items()}
+    arrays = ({**copied, "keys": np.stack(all_keys)} if copied is not None else
+              {"rows": np.stack(all_rows), "scores": np.concatenate(all_scores),
+               "coverage": np.stack(all_cover), "keys": np.stack(all_keys)})
+    if "queries" in _arrays(ident):
+        arrays["queries"] = np.stack(all_queries)
+    if "cells" in _arrays(ident):
+        if copied is not None:
+            raise ConfigError("scores_from copies scores between key sources; a "
+                              "send='needed' table is built whole")
+        arrays["cells"] = np.stack(all_cells)
+    return arrays, offset
+
+
+def _write_episode(root: Path, ep, arrays: dict, record: dict) -> None:
+    """Episode ``ep``'s arrays, each written atomically, then its record with their
+    digests (the record last: an episode counts as built only once it exists)."""
+    # An episode rebuilt for more steps stops counting as built while its arrays are
+    # replaced (its old digests would name the new arrays damaged if this stopped).
+    meta = root / f"{ep.name}.outcomes.json"
+    meta.unlink(missing_ok=True)
+    digests = {}
+    for name, arr in arrays.items():
+        tmp = root / f".{ep.name}.{name}.tmp.npy"
+        np.save(tmp, arr)
+        os.replace(tmp, root / f"{ep.name}.{name}.npy")
+        digests[name] = sha256_file(root / f"{ep.name}.{name}.npy")
+    atomic_write_json(meta, {"episode": ep.name, "steps": record["steps"],
+                             "episode_steps": ep.num_steps, "sha256": digests,
+                             **{k: v for k, v in record.items() if k != "steps"}})
 
 
 class OutcomeMissWarning(UserWarning):

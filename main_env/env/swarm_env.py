@@ -6,8 +6,7 @@ The environment composes the layers above it: a recorded dataset (``data``), MAI
 for their feature maps, the granted and delivered maps are fused with MAIN's multi-robot
 procedure, and each agent is rewarded by the mIoU of its segmentation.
 
-- Agents: ``drone_0 .. drone_{N-1}`` (N = ``num_drones``: 2..the dataset's drones,
-  default all).
+- Agents: ``drone_0 .. drone_{N-1}`` (N = ``num_drones``, default the dataset's).
 - Observation: ``Dict(image uint8 (H, W, 3), peer_keys float32 (N-1, key_dim),
   own_key float32 (key_dim,), budget float32 (1,))``; the image is the agent's own camera
   after degradation; the agent is not told whether it is degraded. ``own_key`` is what the
@@ -24,8 +23,7 @@ procedure, and each agent is rewarded by the mIoU of its segmentation.
   (rotation row-major, then position; 48 bytes more per key message).
 - State: uint8 (N, H, W, 4): every drone's degraded image and its degradation mask x 255.
 
-Config keys: the fields of ``EnvConfig`` (``env/config.py``), whose docstring tables
-them with their defaults and meaning (unknown keys raise ConfigError listing them).
+Config keys: ``EnvConfig``'s fields (``env/config.py``; unknown keys raise ConfigError).
 """
 
 from __future__ import annotations
@@ -205,8 +203,7 @@ class SwarmPerceptionEnv(SwarmReadings, ParallelEnv):
         if agent not in self._privileged:
             raise ConfigError(f"no privileged record for {agent!r}: call reset() first, "
                               f"agents are {self.possible_agents}")
-        # A copy the caller may change (its arrays copied; the rest are Python scalars):
-        # a quarter of a deepcopy's time, for a call evaluations make every agent-step.
+        # a copy the caller may change: its arrays copied (the rest are Python scalars)
         return {k: v.copy() if isinstance(v, np.ndarray) else v
                 for k, v in self._privileged[agent].items()}
 
@@ -234,14 +231,12 @@ class SwarmPerceptionEnv(SwarmReadings, ParallelEnv):
         return obs
 
     # ------------------------------------------------------------------ step
-    def _parse_actions(self, actions: dict) -> np.ndarray:
-        return parse_actions(actions, self.agents, self.possible_agents, self._peers,
-                             self.config.single_request)
-
     def step(self, actions: dict):
         if not self.agents:
             raise ActionError("the episode is over: call reset() before step()")
-        req = self._parse_actions(actions)  # validated before any state changes
+        # validated before any state changes
+        req = parse_actions(actions, self.agents, self.possible_agents, self._peers,
+                            self.config.single_request)
         t, t_send, n = self.world.t, self.t_send, self.n
         p = plan(req[None], self._copies(self.pair_bytes(req, t_send), 1), self.rule,
                  [self.link_state])

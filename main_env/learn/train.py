@@ -188,12 +188,9 @@ def train(cfg: TrainConfig, data: str | os.PathLike | Dataset, out: str | os.Pat
 
     ``workers`` > 0 builds batches in that many DataLoader processes (for a GPU, whose
     steps outrun one core's sample building); the batches, and so the weights, are the
-    same as with 0.
-
-    ``max_iterations_this_run`` stops early (resumable later), for time-boxed sessions.
-    Launched by torchrun, trains data-parallel (module docstring). ``device``: "auto"
-    (CUDA if available, the default), "cpu" or "cuda[:i]".
-    """
+    same as with 0. ``max_iterations_this_run`` stops early (resumable later). Launched by
+    torchrun, trains data-parallel (module docstring). ``device``: "auto" (CUDA if
+    available, the default), "cpu" or "cuda[:i]"."""
     rank, world = distributed()
     if cfg.batch_size % world:
         raise ConfigError(f"batch_size {cfg.batch_size} does not split over {world} "
@@ -205,48 +202,25 @@ def train(cfg: TrainConfig, data: str | os.PathLike | Dataset, out: str | os.Pat
                         main_config=_main_config(cfg))
     if vgg_weights:
         model.net.load_vgg16_bn(vgg_weights)
-    seg_class_weight, frequency = None, None
-    if cfg.init:
-        loaded, init_meta = load_checkpoint(cfg.init, cfg.variant, cfg.size)
-        if getattr(loaded, "cfg", None) != getattr(model, "cfg", None):
-            raise CheckpointError(f"--init {cfg.init} has MAIN config {loaded.cfg}, this "
-                                  f"variant {model.cfg}; expected the same layout")
-        model.load_state_dict(loaded.state_dict())
-        frequency = init_class_frequency(init_meta)
-    if cfg.backbone:
-        frequency = init_from_backbone(model, cfg.backbone).get("class_frequency")
-    if cfg.class_weighting != "none":
-        if not frequency:
-            raise ConfigError(f"class_weighting {cfg.class_weighting!r}: {cfg.backbone or cfg.init}"
-                              f" records no class frequencies (not a backbone, nor trained "
-                              f"from one); use class_weighting 'none' or start from a "
-                              f"backbone")
-        seg_class_weight = class_weights([frequency.get(n, 0.0) for n in CLASS_NAMES],
-                                         cfg.class_weighting).to(dev)
+    frequency, seg_class_weight = _initial_weights(cfg, model, dev)
     model.to(dev)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     weights, _ = paths(out)
     state_path = weights.with_suffix(".train.pt")
     cfg_doc = config_to_dict(cfg)
-    if rank == 0:  # may finish a torn checkpoint: one writer
-        start = _resume(cfg, cfg_doc, out, model, opt, state_path)
-    _barrier(world)
-    if rank != 0:
-        start = _resume(cfg, cfg_doc, out, model, opt, state_path, repair=False)
+    start = _resume_ranks(cfg, cfg_doc, out, model, opt, state_path, rank, world)
     if start >= cfg.iterations:
         return weights
-    net = model
-    if world > 1:
-        net = torch.nn.parallel.DistributedDataParallel(
-            model, device_ids=[dev.index] if dev.type == "cuda" else None,
-            find_unused_parameters=False)
+    net = model if world == 1 else torch.nn.parallel.DistributedDataParallel(
+        model, device_ids=[dev.index] if dev.type == "cuda" else None,
+        find_unused_parameters=False)
     pairs = make_pairs(ds, cfg.split, "train", cfg.seed, cfg.degradation, cfg.k,
                        cfg.min_overlap, progress, cfg.views, cfg.aux_rotation)
     pairs.preload(progress=progress and rank == 0)
     meta = {"train_config": cfg_doc, "dataset": _dataset_id(ds), "split": cfg.split,
-            "processes": world, "device": dev.type}
-    if frequency:  # so a run continuing this one (--init) weights its loss alike
-        meta["class_frequency"] = frequency
+            "processes": world, "device": dev.type,
+            # so a run continuing this one (--init) weights its loss alike
+            **({"class_frequency": frequency} if frequency else {})}
     stop = cfg.iterations if max_iterations_this_run is None else min(
         cfg.iterations, start + max_iterations_this_run)
     bar = tqdm(total=cfg.iterations, initial=start, desc=f"train {cfg.variant}/{cfg.split}",
@@ -254,13 +228,8 @@ def train(cfg: TrainConfig, data: str | os.PathLike | Dataset, out: str | os.Pat
     model.train()
     t_last, losses = time.perf_counter(), deque(maxlen=50)
     try:
-        batches = IterationBatches(pairs, cfg, getattr(model, "cfg", None), rank, world)
-        if workers > 0:  # whole batches built in parallel processes, in iteration order
-            stream = iter(torch.utils.data.DataLoader(
-                batches, batch_size=None, sampler=range(start, stop), num_workers=workers,
-                prefetch_factor=4, persistent_workers=False))
-        else:
-            stream = (batches[it] for it in range(start, stop))
+        stream = _batch_stream(IterationBatches(pairs, cfg, getattr(model, "cfg", None),
+                                                rank, world), start, stop, workers)
         for it in range(start, stop):
             batch, forced = next(stream)
             batch = {k: v.to(dev) for k, v in batch.items()}
@@ -290,6 +259,52 @@ def train(cfg: TrainConfig, data: str | os.PathLike | Dataset, out: str | os.Pat
     finally:
         bar.close()
     return weights
+
+
+def _resume_ranks(cfg: TrainConfig, cfg_doc: dict, out, model, opt, state_path: Path,
+                  rank: int, world: int) -> int:
+    """The iteration to start at, every process resumed from the checkpoint: rank 0
+    first, alone, since it may finish a torn checkpoint (one writer)."""
+    start = _resume(cfg, cfg_doc, out, model, opt, state_path) if rank == 0 else 0
+    _barrier(world)
+    if rank != 0:
+        start = _resume(cfg, cfg_doc, out, model, opt, state_path, repair=False)
+    return start
+
+
+def _initial_weights(cfg: TrainConfig, model, dev) -> tuple[dict | None,
+                                                             torch.Tensor | None]:
+    """Load ``--init``'s or ``--backbone``'s weights into ``model``; (the class
+    frequencies they record, the loss's class weights from them on ``dev``, or None)."""
+    frequency = None
+    if cfg.init:
+        loaded, init_meta = load_checkpoint(cfg.init, cfg.variant, cfg.size)
+        if getattr(loaded, "cfg", None) != getattr(model, "cfg", None):
+            raise CheckpointError(f"--init {cfg.init} has MAIN config {loaded.cfg}, this "
+                                  f"variant {model.cfg}; expected the same layout")
+        model.load_state_dict(loaded.state_dict())
+        frequency = init_class_frequency(init_meta)
+    if cfg.backbone:
+        frequency = init_from_backbone(model, cfg.backbone).get("class_frequency")
+    if cfg.class_weighting == "none":
+        return frequency, None
+    if not frequency:
+        raise ConfigError(f"class_weighting {cfg.class_weighting!r}: {cfg.backbone or cfg.init}"
+                          f" records no class frequencies (not a backbone, nor trained "
+                          f"from one); use class_weighting 'none' or start from a "
+                          f"backbone")
+    return frequency, class_weights([frequency.get(n, 0.0) for n in CLASS_NAMES],
+                                    cfg.class_weighting).to(dev)
+
+
+def _batch_stream(batches, start: int, stop: int, workers: int):
+    """The batches of iterations ``start``..``stop``, in order: built here, or (``workers``
+    > 0) by that many DataLoader processes."""
+    if workers > 0:
+        return iter(torch.utils.data.DataLoader(
+            batches, batch_size=None, sampler=range(start, stop), num_workers=workers,
+            prefetch_factor=4, persistent_workers=False))
+    return (batches[it] for it in range(start, stop))
 
 
 def _main_config(cfg: TrainConfig) -> MainConfig | None:

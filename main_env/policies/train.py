@@ -182,13 +182,7 @@ def train_ppo(cfg: PPOConfig, out: str | os.PathLike, progress: bool = True,
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     run_doc = out / "run.json"
-    if run_doc.exists():
-        old = json.loads(run_doc.read_text())
-        have, want = old.get("identity") or {}, _identity(cfg)
-        if have != want:
-            diff = sorted(k for k in set(have) | set(want) if have.get(k) != want.get(k))
-            raise CheckpointError(f"{out} holds a run with another config (differs in "
-                                  f"{', '.join(diff)}); choose another --out or delete it")
+    _check_same_run(run_doc, cfg)
     select_env = _selection_env(cfg) if cfg.select_split is not None else None
     selection_doc = out / "selection.json"
     selection = (json.loads(selection_doc.read_text()) if select_env is not None
@@ -197,24 +191,10 @@ def train_ppo(cfg: PPOConfig, out: str | os.PathLike, progress: bool = True,
                        geometry=cfg.geometry)
     try:
         check_covered(venv.envs[0], "the training split")
-    except ConfigError:
+        prior_hidden, prior_geometry = _prior_shape(cfg, venv.envs[0])
+    except (CheckpointError, ConfigError):
         venv.close()
         raise
-    prior_hidden, prior_geometry = 0, False
-    if cfg.prior is not None:
-        from main_env.policies.handshake import HandshakePolicy
-
-        try:  # the scorer's N and key size against the environment's, before any work
-            scorer = HandshakePolicy(cfg.prior)
-            scorer.reset(venv.envs[0])
-            if scorer.geometry and not cfg.geometry:
-                raise ConfigError(f"the prior {cfg.prior} is a geometric handshake scorer: "
-                                  f"it reads the geometric shares, so train with geometry "
-                                  f"(--geometry)")
-        except (CheckpointError, ConfigError):
-            venv.close()
-            raise
-        prior_hidden, prior_geometry = scorer.model.hidden, scorer.geometry
     zip_path = out / "ppo.zip"
     logdir = str(out / "tb") if tensorboard else None
     if zip_path.exists():
@@ -249,18 +229,7 @@ def train_ppo(cfg: PPOConfig, out: str | os.PathLike, progress: bool = True,
                                                "train_config": _doc(cfg)},
                     image_pool=cfg.image_pool)
         if select_env is not None:
-            score = {"timesteps": int(model.num_timesteps),
-                     **_score_checkpoint(cfg, out, select_env)}
-            selection["history"].append(score)
-            if selection["best"] is None or score["reward"] > selection["best"]["reward"]:
-                selection["best"] = score
-                save_policy(out / "best", model, venv.envs[0],
-                            {"timesteps": int(model.num_timesteps), "train_config": _doc(cfg),
-                             "selected_on": dict(score)},
-                            image_pool=cfg.image_pool)
-            atomic_write_json(selection_doc, {"split": cfg.select_split,
-                                              "seeds": cfg.select_seeds,
-                                              "episodes": cfg.select_episodes, **selection})
+            _select(cfg, out, model, venv.envs[0], select_env, selection)
         atomic_write_json(run_doc, {"identity": _identity(cfg),
                                     "timesteps": int(model.num_timesteps),
                                     "resumed_from": resumed_from,
@@ -272,6 +241,50 @@ def train_ppo(cfg: PPOConfig, out: str | os.PathLike, progress: bool = True,
     if select_env is not None:
         select_env.close()
     return out
+
+
+def _check_same_run(run_doc: Path, cfg: PPOConfig) -> None:
+    """Refuse to resume a run folder that holds a run of another config."""
+    if not run_doc.exists():
+        return
+    have, want = json.loads(run_doc.read_text()).get("identity") or {}, _identity(cfg)
+    if have != want:
+        diff = sorted(k for k in set(have) | set(want) if have.get(k) != want.get(k))
+        raise CheckpointError(f"{run_doc.parent} holds a run with another config (differs "
+                              f"in {', '.join(diff)}); choose another --out or delete it")
+
+
+def _prior_shape(cfg: PPOConfig, env) -> tuple[int, bool]:
+    """(hidden width, geometry) of the handshake prior, checked against ``env`` (its N
+    and key size) before any work; (0, False) without one."""
+    if cfg.prior is None:
+        return 0, False
+    from main_env.policies.handshake import HandshakePolicy
+
+    scorer = HandshakePolicy(cfg.prior)
+    scorer.reset(env)
+    if scorer.geometry and not cfg.geometry:
+        raise ConfigError(f"the prior {cfg.prior} is a geometric handshake scorer: it reads "
+                          f"the geometric shares, so train with geometry (--geometry)")
+    return scorer.model.hidden, scorer.geometry
+
+
+def _select(cfg: PPOConfig, out: Path, model, env, select_env, selection: dict) -> None:
+    """Score the checkpoint on the selection split; keep it in ``out``/best when it is
+    the best so far, and record the history in ``out``/selection.json."""
+    from main_env.policies.sb3 import save_policy
+
+    score = {"timesteps": int(model.num_timesteps), **_score_checkpoint(cfg, out, select_env)}
+    selection["history"].append(score)
+    if selection["best"] is None or score["reward"] > selection["best"]["reward"]:
+        selection["best"] = score
+        save_policy(out / "best", model, env, {"timesteps": int(model.num_timesteps),
+                                               "train_config": _doc(cfg),
+                                               "selected_on": dict(score)},
+                    image_pool=cfg.image_pool)
+    atomic_write_json(out / "selection.json", {"split": cfg.select_split,
+                                               "seeds": cfg.select_seeds,
+                                               "episodes": cfg.select_episodes, **selection})
 
 
 def _progress(total: int, start: int, enabled: bool, deadline: float | None = None):

@@ -62,6 +62,31 @@ def camera_pose(position: np.ndarray, yaw: float, pitch: float) -> np.ndarray:
     return m
 
 
+def _next_node(cur: tuple[int, int], before, grid, rng: np.random.Generator
+               ) -> tuple[int, int]:
+    """A neighbouring intersection of ``cur`` inside ``grid``, not back to ``before``
+    where there is another choice (one draw from ``rng``)."""
+    (i_lo, j_lo), (i_hi, j_hi) = grid
+    options = [(cur[0] + di, cur[1] + dj) for di, dj in ((1, 0), (-1, 0), (0, 1), (0, -1))]
+    options = [o for o in options if i_lo <= o[0] <= i_hi and j_lo <= o[1] <= j_hi]
+    if before is not None and len(options) > 1:
+        options = [o for o in options if o != before]
+    return options[int(rng.integers(len(options)))]
+
+
+def _focus(look: np.ndarray, z: np.ndarray, focused: np.ndarray, yaw: np.ndarray,
+           p: np.ndarray, wobble: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(yaw, pitch) aiming each focused drone's optical axis at its own point (``look``:
+    from the drone to it, (N, 2)): yaw towards it, pitch down to it, kept between 35 and
+    85 degrees below the horizon; a drone right above its point keeps its heading."""
+    dist = np.linalg.norm(look, axis=1)
+    aim = focused & (dist > 2.0)
+    yaw = np.where(aim, np.arctan2(look[:, 1], look[:, 0]) + wobble, yaw)
+    down = np.clip(np.arctan2(z, np.maximum(dist, 1e-6)), np.radians(35.0),
+                   np.radians(85.0))
+    return yaw, np.where(focused, down, p)
+
+
 def fly(pitch: float, grid: tuple[tuple[int, int], tuple[int, int]], steps: int,
         cfg: SwarmConfig, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
     """Plan one episode.
@@ -77,13 +102,6 @@ def fly(pitch: float, grid: tuple[tuple[int, int], tuple[int, int]], steps: int,
 
     def xy(ij):
         return np.array(ij, dtype=np.float64) * pitch
-
-    def next_node(cur, before):
-        options = [(cur[0] + di, cur[1] + dj) for di, dj in ((1, 0), (-1, 0), (0, 1), (0, -1))]
-        options = [o for o in options if i_lo <= o[0] <= i_hi and j_lo <= o[1] <= j_hi]
-        if before is not None and len(options) > 1:
-            options = [o for o in options if o != before]
-        return options[int(rng.integers(len(options)))]
 
     centre = xy(node).astype(float).copy()
     # Each drone: its formation slot, altitude, pitch and yaw rate are its own.
@@ -115,7 +133,7 @@ def fly(pitch: float, grid: tuple[tuple[int, int], tuple[int, int]], steps: int,
             goal = explore_goal
             yaw = yaw + rng.normal(0.0, np.radians(12.0), n)
             if explore_left == 0:
-                prev, target = node, next_node(node, prev)
+                prev, target = node, _next_node(node, prev, grid, rng)
         else:
             delta = xy(target) - centre
             dist = float(np.linalg.norm(delta))
@@ -135,16 +153,8 @@ def fly(pitch: float, grid: tuple[tuple[int, int], tuple[int, int]], steps: int,
         z = alt + 1.5 * np.sin(0.3 * t + drift_phase[:, 0])
         p = tilt + np.radians(4.0) * np.sin(0.4 * t + drift_phase[:, 1])
         if cfg.heading == "focus":
-            # Aim the optical axis at the drone's own point near the centre: yaw towards
-            # it, pitch down to it (kept between 35 and 85 degrees below the horizon).
-            look = centre + focus_offset - pos
-            dist = np.linalg.norm(look, axis=1)
-            wobble = np.radians(10.0) * np.sin(0.5 * t + drift_phase[:, 1])
-            aim = focused & (dist > 2.0)  # right above its point: keep the last heading
-            yaw = np.where(aim, np.arctan2(look[:, 1], look[:, 0]) + wobble, yaw)
-            down = np.clip(np.arctan2(z, np.maximum(dist, 1e-6)), np.radians(35.0),
-                           np.radians(85.0))
-            p = np.where(focused, down, p)
+            yaw, p = _focus(centre + focus_offset - pos, z, focused, yaw, p,
+                            np.radians(10.0) * np.sin(0.5 * t + drift_phase[:, 1]))
         for d in range(n):
             poses[k, d] = camera_pose(np.array([pos[d, 0], pos[d, 1], z[d]]), yaw[d], p[d])
     return times, poses
