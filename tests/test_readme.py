@@ -130,6 +130,10 @@ def test_every_readme_python_block_runs(tiny_root, tmp_path, monkeypatch, capsys
         code = code.replace("parallel_env()", f"parallel_env(data={str(tiny_root)!r}, "
                                               f"max_cycles=2)")
         code = code.replace('"data/tiny"', repr(str(tiny_root)))
+        small = f"data={str(tiny_root)!r}, max_cycles=2"
+        code = code.replace("BatchedSwarm(copies=4, seed=0)",
+                            f"BatchedSwarm(copies=4, seed=0, {small})")
+        code = code.replace("SwarmVecEnv({}", f"SwarmVecEnv(dict({small})")
         exec(compile(code, "README.md", "exec"), {"__name__": "readme"})
     # every printed line says something (the environment snippet once printed the
     # infos of env.agents, empty after the last step: "{}")
@@ -137,13 +141,15 @@ def test_every_readme_python_block_runs(tiny_root, tmp_path, monkeypatch, capsys
     assert printed and "{}" not in printed, printed
 
 
-def test_the_readme_lists_every_config_key():
+def test_the_environment_page_lists_every_config_key():
+    # the README shows the environment at a glance; docs/environment.md tables every key
     import dataclasses
 
     from main_env.env.swarm_env import EnvConfig
 
+    page = (ROOT / "docs" / "environment.md").read_text()
     keys = set()
-    for row in re.findall(r"^\| (`[^|]+`) \|", README, flags=re.M):
+    for row in re.findall(r"^\| (`[^|]+`) \|", page, flags=re.M):
         keys |= set(re.findall(r"`(\w+)`", row))
     missing = {f.name for f in dataclasses.fields(EnvConfig)} - keys
-    assert not missing, f"README's config table lacks {sorted(missing)}"
+    assert not missing, f"docs/environment.md's config table lacks {sorted(missing)}"
