@@ -453,6 +453,8 @@ def apply_key_codec(keys: np.ndarray, codec: str) -> np.ndarray:
     """What a receiver gets for keys float32 (..., D) sent with ``codec`` (int8: one range
     per key)."""
     keys = np.asarray(keys, np.float32)
+    if codec in ("fp32", "fp16"):  # numpy rounds to half exactly as torch does
+        return keys.copy() if codec == "fp32" else keys.astype(np.float16).astype(np.float32)
     x = torch.from_numpy(np.ascontiguousarray(keys)).reshape(-1, 1, 1, keys.shape[-1])
     return apply_codec(x, codec).reshape(keys.shape).numpy()
 

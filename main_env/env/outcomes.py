@@ -506,6 +506,25 @@ class OutcomeTable:
         r = int(ep["rows"][t, lag, c, a, mask])
         return None if r < 0 else ep["scores"][r]
 
+    def step_scores(self, world, t_send: int, delivered: np.ndarray) -> np.ndarray | None:
+        """float64 (2N, 2): the scores of a step's own jobs (``jobs_for``: each drone's
+        fused output from the ``delivered`` bool (N, N) subset, then its camera alone)
+        in one lookup of the world's current step, or None where the table cannot
+        answer it (then ``scores`` looks the jobs up one by one, or runs them live)."""
+        at = self.index(world, world.t, t_send)
+        if at is None:
+            return None
+        ep, t, lag, c = at
+        n = self.n
+        bits = delivered[~np.eye(n, dtype=bool)].reshape(n, n - 1)
+        mask = (bits * (1 << np.arange(n - 1))).sum(-1)
+        rows = np.asarray(ep["rows"][t, lag, c])  # (N, 2^(N-1))
+        got = np.concatenate([rows[np.arange(n), mask], rows[:, 0]])
+        if (got < 0).any():
+            return None
+        self.hits += 2 * n
+        return np.asarray(ep["scores"][got], np.float64)
+
     def scores(self, jobs: list, world, live) -> np.ndarray:
         """float64 (len(jobs), 2) as ``World.scores`` gives them: looked up where the table
         holds the job, from ``live(missing jobs)`` where it does not."""

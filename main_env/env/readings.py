@@ -157,6 +157,15 @@ class SwarmReadings:
         return self._looked_up("coverage", (t, t_send), "the coverage",
                                lambda: self.world.coverage(t, t_send))
 
+    def step_scores(self, delivered: np.ndarray, t_send: int, jobs: list) -> np.ndarray:
+        """float64 (2N, 2): ``scores(jobs)`` for a step's own ``jobs_for(delivered,
+        t_send)``, in one table lookup where the table holds the step."""
+        if self.outcomes is not None:
+            hit = self.outcomes.step_scores(self.world, t_send, delivered)
+            if hit is not None:
+                return hit
+        return self.scores(jobs)
+
     def scores(self, jobs: list) -> np.ndarray:
         """float64 (len(jobs), 2): frame and reward-region mIoU of each job's
         segmentation, from the outcome table where it holds the job, else from MAIN."""

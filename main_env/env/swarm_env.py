@@ -222,13 +222,14 @@ class SwarmPerceptionEnv(SwarmReadings, ParallelEnv):
         heard = apply_key_codec(sent, self.config.key_codec)
         poses = self.broadcast_poses(keys) if self.config.observe_poses else None
         budget = budget_level(self.link.bandwidth_budget, self.max_step_bytes)
-        obs = {}
-        for i, a in enumerate(self.agents):
-            peers = list(self._peers[a])
-            obs[a] = build_observation(
-                self.world.image(keys[i]), heard[peers], queries[i], budget,
-                None if poses is None else poses[i], None if poses is None else poses[peers])
-        return obs
+        own = [self._index[a] for a in self.agents]  # each agent's rows of fresh arrays
+        peers = np.array([self._peers[a] for a in self.agents], np.int64).reshape(len(own), -1)
+        batch = build_observation(
+            np.stack([self.world.image(keys[i]) for i in own]), heard[peers],
+            np.array(queries[own], np.float32), budget,
+            None if poses is None else poses[own], None if poses is None else poses[peers],
+            copy=False)
+        return {a: {k: v[j] for k, v in batch.items()} for j, a in enumerate(self.agents)}
 
     # ------------------------------------------------------------------ step
     def step(self, actions: dict):
@@ -241,7 +242,7 @@ class SwarmPerceptionEnv(SwarmReadings, ParallelEnv):
         p = plan(req[None], self._copies(self.pair_bytes(req, t_send), 1), self.rule,
                  [self.link_state])
         jobs, local_jobs = self.jobs_for(p.delivered[0], t_send)
-        scores = self.scores(jobs + local_jobs)[None]  # (1, 2N, 2): frame, region mIoU
+        scores = self.step_scores(p.delivered[0], t_send, jobs + local_jobs)[None]
         res = settle(p, Scores.of(scores[:, :n]), Scores.of(scores[:, n:]), self.rule)
         arrays = res.info_arrays(self.degraded_mask()[None],
                                  self.coverage(t, t_send)[None], [t])
