@@ -260,12 +260,21 @@ def test_budget_drops_and_accounting(make):
 
 
 @pytest.mark.parametrize("fault", ["nan", "zero"])
-def test_broken_peers_never_crash(make, fault):
+def test_broken_peers_give_valid_outputs_and_nan_features_are_never_selected(make, fault):
     env = make(faulty_drones=(1, 2), fault_kind=fault, degraded_agents=[0])
     env.reset(seed=0)
+    only_broken = np.array([1, 1, 0, 0, 0])  # drone_0 asks drones 1 and 2 alone
     while env.agents:
-        _, rew, _, _, info = env.step({a: np.ones(5, int) for a in env.agents})
-        assert all(np.isfinite(r) for r in rew.values())
+        _, _, _, _, info = env.step({a: only_broken if a == "drone_0" else np.ones(5, int)
+                                     for a in env.agents})
+        for i in info.values():
+            for k in ("miou", "miou_local", "miou_degraded_region"):
+                assert 0.0 <= i[k] <= 1.0, (k, i[k])
+        mine = info["drone_0"]
+        assert mine["delivered"][:2].all()
+        if fault == "nan":  # MAIN never selects a non-finite feature: its own output
+            assert mine["miou"] == mine["miou_local"]
+            assert mine["miou_degraded_region"] == mine["miou_degraded_region_local"]
 
 
 def test_bad_actions_are_rejected_without_changing_state(make):

@@ -196,6 +196,7 @@ def test_ppo_keeps_the_checkpoint_best_on_the_held_out_split(cfg, tmp_path):
 
 def test_supersuit_route_works_with_sb3(cfg):
     import supersuit as ss
+    import torch
     from stable_baselines3 import PPO
 
     env = sp.parallel_env(**{**cfg, "max_cycles": 4})
@@ -205,8 +206,13 @@ def test_supersuit_route_works_with_sb3(cfg):
     # (docs/policies.md); its copies also share one RNG, which SwarmVecEnv fixes.
     model = PPO("MultiInputPolicy", venv, n_steps=8, batch_size=24, n_epochs=1,
                 device="cpu")
+    before = [p.detach().clone() for p in model.policy.parameters()]
     model.learn(24)
-    assert model.num_timesteps >= 24
+    # the route trains: rollouts were collected from the environment and PPO updated on them
+    assert model.num_timesteps >= 24 and model.rollout_buffer.full
+    assert np.isfinite(model.rollout_buffer.rewards).all()
+    assert any(not torch.equal(a, b) for a, b in zip(before, model.policy.parameters(),
+                                                     strict=True))
 
 
 def test_evaluation_writes_results_and_pareto(cfg, tmp_path):
@@ -526,3 +532,70 @@ def test_cluster_standard_error():
     assert _cluster_se(shifted, runs) == pytest.approx(means.std(ddof=1) / np.sqrt(5))
     assert _cluster_se(shifted, runs) > 2 * _se(shifted)
     assert _cluster_se(v, np.zeros(50, int)) is None
+
+
+def test_results_and_figures_say_which_swarm_they_measured():
+    from main_env.policies.evaluate import swarm_setting
+
+    assert swarm_setting({}) == "alignment learned (the paper's MAIN)"
+    assert swarm_setting({"alignment": "pose", "send": "needed"}) == (
+        "alignment pose, pose noise 0.2 m / 0.2 deg, send needed")
+    assert swarm_setting({"alignment": "pose+learned", "pose_noise": [2.0, 2.0]}) == (
+        "alignment pose+learned, pose noise 2 m / 2 deg")
+
+
+@pytest.mark.parametrize("bits, warned", [(0, "asks no peer"), (1, "asks every peer"),
+                                          (None, None)])
+def test_training_warns_when_the_policy_learnt_a_constant(bits, warned):
+    import warnings
+    from types import SimpleNamespace
+
+    from main_env.policies.train import DegenerateTrainingWarning, _warn_if_constant
+
+    obs = {"image": np.zeros((4, 2, 8, 8, 3), np.uint8)}  # (n_steps, copies, ...)
+    mixed = np.array([[0, 1, 0, 0, 1]] * 8)
+
+    def predict(o, deterministic):
+        n = len(o["image"])
+        return (mixed if bits is None else np.full((n, 5), bits)), None
+
+    model = SimpleNamespace(rollout_buffer=SimpleNamespace(full=True, observations=obs),
+                            predict=predict)
+    with warnings.catch_warnings(record=True) as got:
+        warnings.simplefilter("always")
+        _warn_if_constant(model)
+    said = [str(w.message) for w in got if w.category is DegenerateTrainingWarning]
+    assert (said == []) if warned is None else (len(said) == 1 and warned in said[0])
+
+
+def test_the_hand_written_policies_of_the_docs_run(make):
+    import re
+    from pathlib import Path
+
+    from main_env.policies.base import Policy, need_map, policy_actions, reset_policy
+
+    page = (Path(__file__).resolve().parents[1] / "docs" / "policies.md").read_text()
+    space: dict = {}
+    for block in re.findall(r"```python\n(.*?)```", page, flags=re.S)[:2]:
+        exec(compile("import numpy as np\n" + block, "docs/policies.md", "exec"), space)
+    classes = [v for v in space.values() if isinstance(v, type) and issubclass(v, Policy)
+               and v is not Policy]
+    assert len(classes) == 2
+    env = make(degraded_agents=[2], max_cycles=2)
+    obs, infos = env.reset(seed=0)
+    for cls in classes:
+        policy = cls()
+        reset_policy(policy, env, seed=0)
+        acts = policy_actions(policy, obs, infos)
+        assert set(acts) == set(env.agents)
+    # the dirty drone asks the next drone; the clean ones ask nobody
+    policy = space["AskTheNextDroneWhenDirty"]()
+    reset_policy(policy, env, seed=0)
+    acts = policy_actions(policy, obs, infos)
+    for a in env.agents:
+        dirty = need_map(obs[a], 4).any()
+        want = np.zeros(5, np.int64)
+        if dirty:
+            want[env.peer_order(a).index((int(a[-1]) + 1) % 6)] = 1
+        assert np.array_equal(np.asarray(acts[a]), want), a
+    assert need_map(obs["drone_2"], 4).any()  # the noise rectangle is seen

@@ -90,3 +90,16 @@ def test_shipped_policies_are_checksummed_and_name_no_machine_paths(tmp_path):
     weights.write_bytes(weights.read_bytes()[:-7])
     with pytest.raises(CheckpointError, match="fails its checksum"):
         make_policy(f"handshake:{torn}")
+
+
+def test_a_registered_policy_outside_its_swarm_names_the_flags_it_needs(tiny):
+    from main_env import swarm_perception_v0 as sp
+    from main_env.errors import CheckpointError
+    from main_env.policies.base import reset_policy
+    from main_env.policies.registry import make_policy
+
+    env = sp.parallel_env(data=tiny, max_cycles=2)  # the paper's MAIN, no poses observed
+    env.reset(seed=0)
+    with pytest.raises(CheckpointError, match=r"trained with --alignment pose \(here "
+                       r"alignment='learned'\), --observe-poses \(here observe_poses=False\)"):
+        reset_policy(make_policy("ppo-pose"), env)

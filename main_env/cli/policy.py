@@ -6,6 +6,7 @@ import argparse
 from pathlib import Path
 
 from main_env.cli.common import _env_config, add_key_args, add_registration_args
+from main_env.policies.registry import POLICIES
 
 
 def _cmd_policy_train(args: argparse.Namespace) -> int:
@@ -207,8 +208,10 @@ def _add_eval(psub) -> None:
     """The ``policy eval`` subcommand and its arguments."""
     pe = psub.add_parser("eval", help="IoU against bandwidth for several policies")
     pe.add_argument("--policies", default="nocomm,allcomm,random1,oracle",
-                    help="comma-separated: nocomm, allcomm, randomK, oracle, bestsubset, "
-                         "handshake[:PATH], ppo[:PATH] (bare: the shipped weights)")
+                    help=f"comma-separated, of {', '.join(POLICIES)} (bare handshake, ppo "
+                         f"and the -pose ones: the shipped weights; the -pose ones and "
+                         f"poseoverlap for a registered swarm, --alignment pose "
+                         f"--observe-poses)")
     pe.add_argument("--budgets", default="none",
                     help="comma-separated bytes per agent per step ('none': unlimited)")
     pe.add_argument("--split", default="test", choices=["train", "val", "test"],

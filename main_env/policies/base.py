@@ -37,7 +37,8 @@ class AgentView:
     actions are single requests, the key source, the message sizes and the per-agent
     budget; the swarm's camera models (``intrinsics`` float64 (N, 3, 3), calibrated
     before flight) and feature cell size (``cell_stride`` pixels); whether the keys carry
-    the drones' pose estimates (``observe_poses``)."""
+    the drones' pose estimates (``observe_poses``), and how replies are aligned
+    (``alignment``)."""
 
     def __init__(self, env) -> None:
         self.n = env.n
@@ -50,6 +51,7 @@ class AgentView:
         self.key_message_bytes = env.key_message_bytes
         self.bandwidth_budget = env.config.bandwidth_budget
         self.observe_poses = bool(env.config.observe_poses)
+        self.alignment = env.config.alignment  # how its replies are aligned
         ep = env.world.episode  # None before the first reset
         self.intrinsics = None if ep is None else np.array(ep.intrinsics, np.float64)
         self.cell_stride = cell_stride(env.h, env.model.grid)
@@ -134,6 +136,21 @@ class Policy:
     def act_all(self, obs: dict, infos: dict | None = None) -> dict[str, np.ndarray]:
         infos = infos or {}
         return {a: self.act(a, o, infos.get(a)) for a, o in obs.items()}
+
+
+def need_map(obs: dict, stride: int = 4) -> np.ndarray:
+    """bool (H/stride, W/stride): the feature cells a drone judges dirty from its own
+    camera alone (``obs["image"]`` uint8 (H, W, 3); ``stride``: the view's
+    ``cell_stride``): what a ``send="needed"`` request asks for. Today the dirt estimate
+    of ``data/sensors.py``, which sees colour noise and misses blur, fog and blackout."""
+    from main_env.data.sensors import dirt_estimate
+
+    return dirt_estimate(np.asarray(obs["image"]), stride)
+
+
+def looks_degraded(obs: dict, stride: int = 4) -> bool:
+    """Whether the drone's own camera looks dirty to it (any cell of ``need_map``)."""
+    return bool(need_map(obs, stride).any())
 
 
 def to_env_action(env, bits: np.ndarray):

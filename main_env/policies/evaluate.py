@@ -164,7 +164,21 @@ def settings(doc: dict) -> str:
             f"{steps}; {', '.join(map(str, deg)) or '?'} degraded agent-steps per policy; "
             + ("± is the standard error over episode runs" if any(
                 "episode_runs" in r for r in doc["rows"])
-               else "± is the standard error over those steps"))
+               else "± is the standard error over those steps")
+            + f"; {swarm_setting(cfg)}")
+
+
+def swarm_setting(cfg: dict) -> str:
+    """How an evaluation's swarm aligns what it receives, from its ``env_config``: the
+    paper's learned alignment, or a registered one with its pose noise and send mode."""
+    align = cfg.get("alignment") or "learned"
+    if align == "learned":
+        return "alignment learned (the paper's MAIN)"
+    from main_env.env.config import DEFAULT_POSE_NOISE
+
+    metres, degrees = cfg.get("pose_noise") or DEFAULT_POSE_NOISE
+    return (f"alignment {align}, pose noise {metres:g} m / {degrees:g} deg"
+            + (", send needed" if cfg.get("send") == "needed" else ""))
 
 
 def write_results(doc: dict, out: Path) -> None:
@@ -258,7 +272,9 @@ def pareto_png(doc: dict | list[dict], labels: list[str] | None = None) -> bytes
         ax.legend(fontsize=8)
     else:  # the runs' labels are long: beside the axes
         ax.legend(fontsize=6.5, loc="upper left", bbox_to_anchor=(1.01, 1.0))
-    ax.set_title("IoU against bandwidth, per policy", fontsize=10)
+    swarms = sorted({swarm_setting(d.get("env_config", {})) for d in docs})
+    ax.set_title("IoU against bandwidth, per policy"
+                 + (f" ({swarms[0]})" if len(swarms) == 1 else ""), fontsize=9)
     notes = list(dict.fromkeys(settings(d) for d in docs))
     fig.text(0.01, 0.01, "; ".join(notes).replace("±", "error bars:"), fontsize=6.5,
              color="0.3", wrap=True)

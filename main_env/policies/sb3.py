@@ -301,6 +301,30 @@ def save_policy(directory: str | os.PathLike, model, env, meta: dict | None = No
     return d
 
 
+#: Options of a swarm (``AgentView``'s) that shape what a policy sees, with their flags.
+LAYOUT_OPTIONS = {"alignment": "--alignment", "observe_poses": "--observe-poses",
+                  "key_source": "--key-source"}
+
+
+def _trained_with(doc: dict, env) -> str:
+    """Where the checkpoint records its training environment: the options of
+    ``LAYOUT_OPTIONS`` in which it differs from ``env`` (an environment or an
+    ``AgentView``), as the flags that set them."""
+    trained = ((doc.get("train_config") or {}).get("env") or {})
+    if not trained:
+        return ""
+    parts = []
+    for key, flag in LAYOUT_OPTIONS.items():
+        if key not in trained:
+            continue
+        theirs = trained[key]
+        ours = getattr(env, key) if hasattr(env, key) else getattr(env.config, key)
+        if theirs != ours:
+            given = flag if theirs is True else f"{flag} {theirs}"
+            parts.append(f"{given} (here {key}={ours!r})")
+    return ("; it was trained with " + ", ".join(parts)) if parts else ""
+
+
 def load_policy(directory: str | os.PathLike, env):
     """The SB3 ActorCriticPolicy of a saved policy, checked against ``env``'s layout."""
     from safetensors.torch import load_model
@@ -329,7 +353,7 @@ def load_policy(directory: str | os.PathLike, env):
             f"policy {d} was trained for another environment: "
             + "; ".join(f"{k} {have.get(k, 'pooled' if k == 'keys' else None)} there, "
                         f"{want.get(k, 'pooled' if k == 'keys' else None)} here"
-                        for k in diff))
+                        for k in diff) + _trained_with(doc, env))
     weights = d / "policy.safetensors"
     check_sha256(weights, doc.get("weights_sha256"), CheckpointError)
     a = env.possible_agents[0]

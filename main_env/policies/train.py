@@ -240,7 +240,33 @@ def train_ppo(cfg: PPOConfig, out: str | os.PathLike, progress: bool = True,
     venv.close()
     if select_env is not None:
         select_env.close()
+    _warn_if_constant(model)
     return out
+
+
+class DegenerateTrainingWarning(UserWarning):
+    """A trained policy asks no peer, or every peer, on the observations it last saw."""
+
+
+def _warn_if_constant(model) -> None:
+    """Warn where the deterministic policy asks no peer (it learnt what NoComm does) or
+    every peer (AllComm) on its last rollout's observations."""
+    import warnings
+
+    buf = model.rollout_buffer
+    if not buf.full:  # nothing collected in this run (already trained)
+        return
+    obs = {k: v.reshape(-1, *v.shape[2:]) for k, v in buf.observations.items()}
+    actions, _ = model.predict(obs, deterministic=True)
+    actions = np.asarray(actions)
+    asks = actions > 0 if actions.ndim == 1 else actions.astype(bool)
+    rate = float(asks.mean())
+    if rate in (0.0, 1.0):
+        what = ("asks no peer (what nocomm does: a gain of 0)" if rate == 0.0
+                else "asks every peer (what allcomm does, at its bytes)")
+        warnings.warn(f"the trained policy {what} on all {len(actions)} observations of its "
+                      f"last rollout: train longer, change --lambda-bytes, or start from a "
+                      f"--prior", DegenerateTrainingWarning, stacklevel=3)
 
 
 def _check_same_run(run_doc: Path, cfg: PPOConfig) -> None:
