@@ -559,8 +559,9 @@ def test_training_warns_when_the_policy_learnt_a_constant(bits, warned):
         n = len(o["image"])
         return (mixed if bits is None else np.full((n, 5), bits)), None
 
+    space = SimpleNamespace(spaces={"image": SimpleNamespace(shape=(8, 8, 3))})
     model = SimpleNamespace(rollout_buffer=SimpleNamespace(full=True, observations=obs),
-                            predict=predict)
+                            predict=predict, observation_space=space)
     with warnings.catch_warnings(record=True) as got:
         warnings.simplefilter("always")
         _warn_if_constant(model)

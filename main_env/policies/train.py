@@ -256,7 +256,9 @@ def _warn_if_constant(model) -> None:
     buf = model.rollout_buffer
     if not buf.full:  # nothing collected in this run (already trained)
         return
-    obs = {k: v.reshape(-1, *v.shape[2:]) for k, v in buf.observations.items()}
+    # (steps, copies, ...) while collected, (steps * copies, ...) once trained on
+    spaces = model.observation_space.spaces
+    obs = {k: v.reshape(-1, *spaces[k].shape) for k, v in buf.observations.items()}
     actions, _ = model.predict(obs, deterministic=True)
     actions = np.asarray(actions)
     asks = actions > 0 if actions.ndim == 1 else actions.astype(bool)
