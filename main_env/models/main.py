@@ -17,7 +17,7 @@ Between ``encode`` and ``decode`` of a SegNet, for a primary A and each auxiliar
 
 Two smoother layouts (``MainConfig.smoother``; a checkpoint stores its own):
 
-- ``"compact"`` (session 6; not yet the default: it has matched worse, see MainConfig):
+- ``"compact"`` (not yet the default: it has matched worse, see MainConfig):
   the volume holds *squared* L2 distances,
   so that -|a - b|^2 / T = (2 a.b - |b|^2 - |a|^2) / T and the whole volume is one matrix
   product with K + 1 inner channels (the common |a|^2 of a row, which is also the squared
@@ -29,7 +29,7 @@ Two smoother layouts (``MainConfig.smoother``; a checkpoint stores its own):
   environment's path (``match(..., with_logits=False)``)
   never keeps a whole volume: two pairs at a time, one product and pass for the block
   maxima, one product and two passes for the argmax and the match mass.
-- ``"dense"`` (the default; every checkpoint of sessions 1-5): L2 distances,
+- ``"dense"`` (the default; every checkpoint written before the option existed): L2 distances,
   and ``SmoothingNet`` reduces the Hs_B*Ws_B + 1 = 1025 channels with a 1x1 convolution
   to ``smooth_channels`` (64 lite, 128 full), runs a three-level U-Net, expands back and
   adds the result to the log of its input volume.
