@@ -84,8 +84,8 @@ def bench_timestep(size: str, drones: int = 6, repeats: int = 5,
 
 
 def run(quick: bool = False) -> dict:
-    """The compact smoother (the default) at both sizes, and the dense layout of sessions
-    1-5 at lite size in the same run, for the ratio."""
+    """The compact smoother (the default) at both sizes, and the dense layout at lite
+    size in the same run, for the ratio."""
     res = {"lite": bench_timestep("lite", repeats=2 if quick else 5)}
     res["lite-dense"] = bench_timestep("lite", repeats=2 if quick else 5, smoother="dense")
     if not quick:

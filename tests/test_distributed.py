@@ -26,7 +26,7 @@ def _torchrun(tiny_root, out, iterations: int, *extra: str) -> None:
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
 
 
-@pytest.mark.slow  # (issue 32: the quick suite within 10 minutes)
+@pytest.mark.slow  # (kept out of the quick suite)
 def test_two_processes_hold_identical_weights_and_resume(tiny_root, tmp_path):
     out = tmp_path / "ddp"
     _torchrun(tiny_root, out, 4)

@@ -66,7 +66,7 @@ def test_render_episode(tiny_root, tmp_path):
     assert "2 frames" in text and (tmp_path / "e.gif").stat().st_size > 1000
 
 
-@pytest.mark.slow  # (issue 32: the quick suite within 10 minutes)
+@pytest.mark.slow  # (kept out of the quick suite)
 def test_single_file_ppo_runs_on_a_registered_swarm(tiny_root, tmp_path):
     text = _run("ppo_who2ask.py", "--data", tiny_root, "--num-drones", 3, "--copies", 2,
                 "--num-steps", 4, "--total-steps", 24, "--eval-episodes", 1,
@@ -77,7 +77,7 @@ def test_single_file_ppo_runs_on_a_registered_swarm(tiny_root, tmp_path):
     assert metrics["agent_steps"] > 0 and np.isfinite(metrics["gain_degraded"])
 
 
-@pytest.mark.slow  # (issue 32: the quick suite within 10 minutes)
+@pytest.mark.slow  # (kept out of the quick suite)
 def test_single_file_ppo_trains_on_an_outcome_table(tiny_root, tmp_path):
     from main_env import swarm_perception_v0 as sp
     from main_env.env.outcomes import build_outcomes

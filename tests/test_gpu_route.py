@@ -14,7 +14,7 @@ import pytest
 ROOT = Path(__file__).resolve().parent.parent
 
 
-@pytest.mark.slow  # (issue 32: the quick suite within 10 minutes)
+@pytest.mark.slow  # (kept out of the quick suite)
 def test_gpu_route_runs_end_to_end_at_a_tiny_size(tmp_path):
     env = {**os.environ, "TINY": "1", "DEVICE": "cpu", "OUT": str(tmp_path / "out"),
            "WORK": str(tmp_path / "work"), "PATH": f"{Path(sys.executable).parent}:"

@@ -104,7 +104,7 @@ def test_an_unknown_split_or_an_empty_table_is_refused_before_a_write(tiny, tmp_
         e.name for e in tiny.episodes if e.split in ("train", "test")]
 
 
-@pytest.mark.slow  # (issue 32: the quick suite within 10 minutes)
+@pytest.mark.slow  # (kept out of the quick suite)
 def test_a_table_of_first_steps_answers_short_windows_and_training_refuses_more(
         tiny, tmp_path):
     from main_env.policies.train import check_covered

@@ -167,7 +167,7 @@ def test_ppo_trains_saves_and_loads_safely(cfg, tmp_path, monkeypatch):
         load_policy(out, env)
 
 
-@pytest.mark.slow  # (issue 32: the quick suite within 10 minutes)
+@pytest.mark.slow  # (kept out of the quick suite)
 def test_ppo_keeps_the_checkpoint_best_on_the_held_out_split(cfg, tmp_path):
     from main_env.policies.sb3 import load_policy
     from main_env.policies.train import PPOConfig, _score_checkpoint, train_ppo
@@ -368,7 +368,7 @@ def test_bare_names_are_the_shipped_policies_and_unknown_names_list_the_known(cf
         assert str(shipped(kind)) in policy.name
         with pytest.raises(CheckpointError, match="N=6|num_drones 6 there"):  # six drones
             policy.reset(sp.parallel_env(**cfg))
-    for kind in ("handshake-pose", "ppo-pose"):  # the registered swarm's (issue 30)
+    for kind in ("handshake-pose", "ppo-pose"):  # the registered swarm's
         policy = make_policy(kind)
         assert str(shipped(kind)) in policy.name and policy.name.startswith(kind[:-5] + ":")
         with pytest.raises((CheckpointError, ConfigError)):  # unregistered, three drones

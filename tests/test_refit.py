@@ -15,7 +15,7 @@ import pytest
 ROOT = Path(__file__).resolve().parent.parent
 
 
-@pytest.mark.slow  # (issue 32: the quick suite within 10 minutes)
+@pytest.mark.slow  # (kept out of the quick suite)
 def test_refit_pipeline_runs_on_its_tables(tmp_path):
     env = {**os.environ, "TINY": "1", "OUT": str(tmp_path / "refit"), "SHIP": "1",
            "WEIGHTS": str(tmp_path / "weights"),
@@ -54,7 +54,7 @@ def test_refit_pipeline_runs_on_its_tables(tmp_path):
 
 @pytest.mark.slow
 def test_refit_pipeline_on_a_registered_swarm(tmp_path):
-    """The same pipeline with the registered flags (issue 30): tables of each episode's
+    """The same pipeline with the registered flags: tables of each episode's
     first steps, a geometric handshake and PPO over it, the evaluation run live on
     another split's data, and the weights shipped under other names."""
     out = tmp_path / "refit"

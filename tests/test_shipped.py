@@ -1,5 +1,5 @@
 """The shipped lite checkpoints: small, loadable, and they segment freshly generated test
-episodes (the session's `tiny` test split: a city none of them was trained on).
+episodes (the test run's `tiny` test split: a city none of them was trained on).
 
 MAIN's Table I margin over Inpainting is not met (see docs/results/README.md); this
 file guards what the shipped weights do today, so a broken export fails here."""

@@ -63,7 +63,7 @@ def _same_infos(got: dict, want: dict) -> None:
             assert g == v or (v != v and g != g), (k, g, v)  # NaN equals NaN here
 
 
-SLOW = pytest.mark.slow  # (issue 32: the quick suite within 10 minutes; CI runs both)
+SLOW = pytest.mark.slow  # (kept out of the quick suite; CI runs both)
 
 
 @pytest.mark.parametrize(("codec", "curve", "extra"), [
@@ -160,10 +160,10 @@ def test_the_runtime_refuses_the_environments_simulated_link(tiny_root, tmp_path
     assert not (tmp_path / "x").exists()
 
 
-@pytest.mark.slow  # (issue 32: the quick suite within 10 minutes)
+@pytest.mark.slow  # (kept out of the quick suite)
 def test_a_killed_drone_makes_peers_time_out_and_fuse_without_it(tiny_root, tmp_path):
     # The timeout leaves live drones room to answer on loaded cores: at 1 s, with the two
-    # cores shared by other jobs, a live peer's reply was late once in two sessions.
+    # cores shared by other jobs, a live peer's reply can be late.
     cfg = SwarmConfig(data=str(tiny_root), steps=3, policy="allcomm", timeout_s=4.0,
                       kill={3: 1})
     doc = run_swarm(cfg, tmp_path / "swarm")
