@@ -14,7 +14,7 @@
 #   KEYS=runs/keys SCORES_FROM=runs/refit/outcomes OUT=runs/refit-learned \
 #     HS_LABELS=reward scripts/refit_policies.sh   # on learned keys, scores copied
 #
-# A registered swarm (issue 30): REGISTER= the registration flags every phase shares,
+# A registered swarm: REGISTER= the registration flags every phase shares,
 # GEOMETRY=1 the geometric shares for the handshake and PPO, MAX_STEPS=M tables of each
 # episode's first M steps (trained with --max-cycles M --fixed-start), EVAL_LIVE=1 the
 # evaluation on the cached demo preset's test split run live (pool EVAL_POOL, default 1;

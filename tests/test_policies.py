@@ -542,6 +542,12 @@ def test_results_and_figures_say_which_swarm_they_measured():
         "alignment pose, pose noise 0.2 m / 0.2 deg, send needed")
     assert swarm_setting({"alignment": "pose+learned", "pose_noise": [2.0, 2.0]}) == (
         "alignment pose+learned, pose noise 2 m / 2 deg")
+    # as a results file holds them (every value a string)
+    assert swarm_setting({"alignment": "pose", "pose_noise": "(1.0, 2.0)",
+                          "send": "needed"}) == (
+        "alignment pose, pose noise 1 m / 2 deg, send needed")
+    assert swarm_setting({"alignment": "None", "pose_noise": "None"}).startswith(
+        "alignment learned")
 
 
 @pytest.mark.parametrize("bits, warned", [(0, "asks no peer"), (1, "asks every peer"),

@@ -169,16 +169,28 @@ def settings(doc: dict) -> str:
 
 
 def swarm_setting(cfg: dict) -> str:
-    """How an evaluation's swarm aligns what it receives, from its ``env_config``: the
-    paper's learned alignment, or a registered one with its pose noise and send mode."""
-    align = cfg.get("alignment") or "learned"
-    if align == "learned":
-        return "alignment learned (the paper's MAIN)"
+    """How an evaluation's swarm aligns what it receives, from its ``env_config`` (values
+    as given, or as a results file holds them, as strings): the paper's learned
+    alignment, or a registered one with its pose noise and send mode."""
+    import ast
+
     from main_env.env.config import DEFAULT_POSE_NOISE
 
-    metres, degrees = cfg.get("pose_noise") or DEFAULT_POSE_NOISE
+    def value(key):
+        v = cfg.get(key)
+        if isinstance(v, str):
+            try:
+                v = ast.literal_eval(v)
+            except (ValueError, SyntaxError):  # a bare word: "pose", "needed"
+                pass
+        return v
+
+    align = value("alignment") or "learned"
+    if align == "learned":
+        return "alignment learned (the paper's MAIN)"
+    metres, degrees = value("pose_noise") or DEFAULT_POSE_NOISE
     return (f"alignment {align}, pose noise {metres:g} m / {degrees:g} deg"
-            + (", send needed" if cfg.get("send") == "needed" else ""))
+            + (", send needed" if value("send") == "needed" else ""))
 
 
 def write_results(doc: dict, out: Path) -> None:
