@@ -17,7 +17,8 @@ CFG = {"num_drones": 3, "degradation_pool": 2, "split": "test", "max_cycles": 3,
        "latency_steps": 1}
 
 
-def grant_one_at_a_time(requests, message_bytes, link, budgets=None, key_message_bytes=0):
+def grant_one_at_a_time(requests, message_bytes, link, budgets=None, key_message_bytes=0,
+                        order=None):
     """The budget rule as documented in env/comm.py, one message at a time."""
     n = requests.shape[0]
     granted = np.zeros_like(requests, dtype=bool)
@@ -26,32 +27,38 @@ def grant_one_at_a_time(requests, message_bytes, link, budgets=None, key_message
                                 np.asarray(budget, float) - (n - 1) * key_message_bytes, (n,))
     swarm_left = (np.inf if link.swarm_budget is None
                   else float(link.swarm_budget) - n * (n - 1) * key_message_bytes)
-    for a in range(n):
+    replies_left = np.inf if link.swarm_replies is None else link.swarm_replies
+    for a in (range(n) if order is None else order):
         left = per_agent[a]
         for b in range(n):
-            if b != a and requests[a, b] and message_bytes <= left \
-                    and message_bytes <= swarm_left:
-                granted[a, b] = True
-                left -= message_bytes
-                swarm_left -= message_bytes
+            if b != a and requests[a, b] and message_bytes <= left:
+                if message_bytes <= swarm_left and replies_left >= 1:
+                    granted[a, b] = True
+                    swarm_left -= message_bytes
+                    replies_left -= 1
+                left -= message_bytes  # within the agent's own budget, granted or not
     return granted
 
 
 @settings(max_examples=300, deadline=None)
 @given(n=st.integers(2, 6), seed=st.integers(0, 2**31), mb=st.integers(1, 5000),
        kb=st.integers(0, 100), budget=st.one_of(st.none(), st.floats(0, 40000)),
-       swarm=st.one_of(st.none(), st.floats(0, 120000)), per_agent=st.booleans())
-def test_grant_is_the_rule_one_message_at_a_time(n, seed, mb, kb, budget, swarm, per_agent):
+       swarm=st.one_of(st.none(), st.floats(0, 120000)), per_agent=st.booleans(),
+       replies=st.one_of(st.none(), st.integers(0, 8)), shuffled=st.booleans())
+def test_grant_is_the_rule_one_message_at_a_time(n, seed, mb, kb, budget, swarm, per_agent,
+                                                 replies, shuffled):
     rng = np.random.default_rng(seed)
     req = rng.random((4, n, n)) < 0.6
-    link = LinkConfig(bandwidth_budget=budget, swarm_budget=swarm)
+    link = LinkConfig(bandwidth_budget=budget, swarm_budget=swarm, swarm_replies=replies)
     budgets = rng.uniform(0, 30000, n) if per_agent else None
-    got = grant(req, mb, link, budgets=budgets, key_message_bytes=kb)
+    order = np.stack([rng.permutation(n) for _ in range(4)]) if shuffled else None
+    got = grant(req, mb, link, budgets=budgets, key_message_bytes=kb, order=order)
     for k in range(4):
-        want = grant_one_at_a_time(req[k], mb, link, budgets, kb)
+        o = None if order is None else order[k]
+        want = grant_one_at_a_time(req[k], mb, link, budgets, kb, o)
         assert np.array_equal(got[k], want)
         assert np.array_equal(grant(req[k], mb, link, budgets=budgets,
-                                    key_message_bytes=kb), want)
+                                    key_message_bytes=kb, order=o), want)
 
 
 @pytest.fixture(scope="module")

@@ -104,3 +104,56 @@ def test_malformed_requests_are_refused(bad, match):
 def test_one_link_state_per_copy():
     with pytest.raises(ActionError, match="one link state per copy"):
         plan(np.zeros((2, N, N), bool), 100, _rule(), [LinkState(np.random.default_rng(0))])
+
+
+def _all_asked(copies: int = 1) -> np.ndarray:
+    req = np.ones((copies, N, N), bool)
+    req[:, np.arange(N), np.arange(N)] = False
+    return req
+
+
+def test_bursty_links_keep_their_state_and_move_whether_or_not_anyone_asks():
+    # loss 0 when good and 1 when bad: a message is lost exactly when its link is bad
+    rule = _rule(gilbert_elliott=(0.1, 0.3, 0.0, 1.0))
+    state = LinkState(np.random.default_rng(3))
+    lost = np.stack([~plan(_all_asked(), 100, rule, [state]).delivered[0]
+                     for _ in range(4000)])
+    off = ~np.eye(N, dtype=bool)
+    lost = lost[:, off]  # (steps, ordered pairs)
+    assert abs(lost.mean() - 0.1 / 0.4) < 0.03  # the chain's stationary share of bad
+    # a loss is followed by another with the chance of staying bad, 0.7, not 0.25
+    again = (lost[1:] & lost[:-1]).sum() / lost[:-1].sum()
+    assert abs(again - 0.7) < 0.04
+    # the chain moves on steps without requests: the same draws follow either way
+    a, b = LinkState(np.random.default_rng(4)), LinkState(np.random.default_rng(4))
+    plan(_all_asked(), 100, rule, [a])
+    plan(np.zeros((1, N, N), bool), 100, rule, [b])
+    assert (a.bad == b.bad).all()
+    assert (plan(_all_asked(), 100, rule, [a]).delivered
+            == plan(_all_asked(), 100, rule, [b]).delivered).all()
+
+
+def test_bursty_and_independent_losses_are_one_model_each():
+    with pytest.raises(Exception, match="two loss models"):
+        LinkConfig(drop_prob=0.1, gilbert_elliott=(0.1, 0.3, 0.0, 1.0))
+    with pytest.raises(Exception, match="four probabilities"):
+        LinkConfig(gilbert_elliott=(0.1, 0.3, 2.0, 1.0))
+    with pytest.raises(Exception, match="change state"):
+        LinkConfig(gilbert_elliott=(0.0, 0.0, 0.0, 1.0))
+
+
+def test_a_random_grant_order_shares_a_swarm_budget_fairly():
+    # two replies a step for three askers of two peers each
+    req = np.zeros((1, N, N), bool)
+    req[0, :3, 3] = True
+    req[0, 0, 1] = req[0, 1, 2] = req[0, 2, 0] = True
+    wins = {}
+    for order in ("index", "random"):
+        rule = _rule(swarm_replies=2, grant_order=order)
+        state = LinkState(np.random.default_rng(5))
+        got = np.stack([plan(req, 100, rule, [state]).granted[0] for _ in range(3000)])
+        assert (got.sum((1, 2)) == 2).all()  # the budget, always used, never exceeded
+        wins[order] = got.any(2).mean(0)[:3]  # how often each asker got anything
+    # the first asker served takes both replies
+    assert wins["index"].tolist() == [1.0, 0.0, 0.0]  # drone 0 first every step
+    assert np.allclose(wins["random"], 1 / 3, atol=0.03)

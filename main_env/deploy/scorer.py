@@ -24,8 +24,8 @@ from main_env.env.step import Plan, Scores, settle
 from main_env.errors import ConfigError
 
 #: Link features of the environment that the runtime's real link does not simulate.
-SIMULATED_LINK = ("bandwidth_budget", "swarm_budget", "drop_prob", "latency_steps",
-                  "faulty_drones")
+SIMULATED_LINK = ("bandwidth_budget", "swarm_budget", "swarm_replies", "drop_prob",
+                  "gilbert_elliott", "latency_steps", "faulty_drones")
 
 
 class Scorer:

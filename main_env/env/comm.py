@@ -9,8 +9,16 @@ Budget rule (documented order): every agent receives every peer's key first (the
 handshake: N-1 key messages, charged against its ``bandwidth_budget`` and the swarm's
 ``swarm_budget`` before any feature); then each agent's granted requests are its
 requested peers in ascending peer order, each granted while its bytes fit in what is left
-of the agent's budget for the step and of the swarm-wide budget; agents are served in
-ascending agent order. A refused request costs nothing.
+of the agent's budget for the step and of the swarm-wide budgets (``swarm_budget`` bytes,
+``swarm_replies`` messages); agents are served in ascending agent order, or with
+``grant_order="random"`` in an order drawn afresh each step from the link's stream (so no
+drone is always first). A refused request costs nothing.
+
+A granted message is lost with probability ``drop_prob``, or with ``gilbert_elliott`` by
+a two-state (good, bad) Markov chain per ordered pair of drones: it starts in its
+stationary state at the episode's first step, moves every step whether or not anyone
+asks, and loses a message with its state's probability, so losses come in bursts that
+last over steps (``step.LinkState``).
 
 Every message, on the wire as in the count, is one ``Header`` (``HEADER_BYTES``) and its
 payload: a key is broadcast without being asked for; a feature request is a header alone
@@ -30,6 +38,9 @@ import torch
 from main_env.errors import ConfigError
 
 CODECS = ("fp32", "fp16", "int8")
+#: Whom a swarm-wide budget serves first: receivers in ascending index (every step the
+#: same drones first), or in an order drawn afresh each step (fair on average).
+GRANT_ORDERS = ("index", "random")
 HEADER_BYTES = 32  # every message's fixed header (``Header``)
 POSE_BYTES = 48  # a pose estimate: rotation (3 x 3) and position (3), fp32
 POSE_DIM = 12  # the numbers of one pose estimate on the wire
@@ -44,6 +55,10 @@ class LinkConfig:
     swarm_budget: float | None = None  # bytes received by all agents per step
     drop_prob: float = 0.0
     latency_steps: int = 0
+    swarm_replies: int | None = None  # feature messages granted in the swarm per step
+    grant_order: str = "index"  # receivers served in index order, or "random" each step
+    # a bursty link per ordered pair: (p good->bad, p bad->good, loss good, loss bad)
+    gilbert_elliott: tuple[float, float, float, float] | None = None
 
     def __post_init__(self) -> None:
         for name in ("codec", "key_codec"):
@@ -58,6 +73,33 @@ class LinkConfig:
             v = getattr(self, name)
             if v is not None and v < 0:
                 raise ConfigError(f"{name} must be >= 0 bytes or None, got {v}")
+        r = self.swarm_replies
+        if r is not None and (isinstance(r, bool) or not isinstance(r, (int, np.integer))
+                              or r < 0):
+            raise ConfigError(f"swarm_replies must be an integer >= 0 (feature messages "
+                              f"the swarm may move per step) or None, got {r!r}")
+        if self.grant_order not in GRANT_ORDERS:
+            raise ConfigError(f"grant_order must be one of {GRANT_ORDERS}, got "
+                              f"{self.grant_order!r}")
+        ge = self.gilbert_elliott
+        if ge is not None:
+            if isinstance(ge, (str, bytes)) or not hasattr(ge, "__len__") or len(ge) != 4 \
+                    or not all(isinstance(v, (int, float, np.integer, np.floating))
+                               and not isinstance(v, bool) and 0.0 <= v <= 1.0 for v in ge):
+                raise ConfigError(f"gilbert_elliott must be four probabilities (p good to "
+                                  f"bad, p bad to good, loss when good, loss when bad), "
+                                  f"got {ge!r}")
+            if ge[0] + ge[1] <= 0:
+                raise ConfigError(f"gilbert_elliott {tuple(ge)}: a link must be able to "
+                                  f"change state (p good to bad + p bad to good > 0)")
+            if self.drop_prob > 0:
+                raise ConfigError(f"drop_prob {self.drop_prob} and gilbert_elliott are two "
+                                  f"loss models; give one of them")
+
+    @property
+    def lossy(self) -> bool:
+        """Whether a granted message can be lost (a random draw each step)."""
+        return self.drop_prob > 0 or self.gilbert_elliott is not None
 
 
 def feature_bytes(channels: int, height: int, width: int, codec: str) -> int:
@@ -469,19 +511,22 @@ def after_keys(budget, n: int, key_message_bytes: int):
 
 
 def grant(requests: np.ndarray, message_bytes: int, link: LinkConfig,
-          budgets: np.ndarray | None = None, key_message_bytes: int = 0) -> np.ndarray:
+          budgets: np.ndarray | None = None, key_message_bytes: int = 0,
+          order: np.ndarray | None = None) -> np.ndarray:
     """Apply the budget rule. requests: bool (..., N, N) with requests[a, b] = a asks b
     (the diagonal is ignored; leading axes are independent swarms). message_bytes: one
     size for every message, or (``send="needed"``) per pair (..., N, N). budgets: per-agent
     budgets (N,) or (..., N) overriding the config's. ``key_message_bytes``: one key's
-    bytes; the N-1 keys each agent receives are charged first. Returns granted bool
-    (..., N, N).
+    bytes; the N-1 keys each agent receives are charged first. ``order`` int (..., N): the
+    receivers in the order the swarm's budgets serve them (None: ascending index).
+    Returns granted bool (..., N, N).
 
     Every feature message has the same size, so the rule is counting: an agent's k-th
     request (in peer order) fits its budget iff k messages do, and a request within its
-    agent's budget is granted iff the swarm's budget holds every such request up to it
-    (agents in order). Comparing k * message_bytes with what is left is exact (whole
-    numbers of bytes), so this equals granting one message at a time."""
+    agent's budget is granted iff the swarm's budgets (``swarm_budget`` bytes,
+    ``swarm_replies`` messages) hold every such request up to it (receivers in ``order``).
+    Comparing k * message_bytes with what is left is exact (whole numbers of bytes), so
+    this equals granting one message at a time."""
     requests = np.asarray(requests, bool)
     n = requests.shape[-1]
     req = requests & ~np.eye(n, dtype=bool)
@@ -489,21 +534,29 @@ def grant(requests: np.ndarray, message_bytes: int, link: LinkConfig,
                       key_message_bytes)
     left = np.broadcast_to(left, req.shape[:-1])[..., None]
     per_pair = np.ndim(message_bytes) > 0
+    size = np.broadcast_to(np.asarray(message_bytes, float), req.shape)
     if per_pair:  # send="needed": each message its own size, in the same order
-        size = np.asarray(message_bytes, float)
         fits = req & (np.cumsum(req * size, -1) <= left)
     else:
         fits = req & (np.cumsum(req, -1) * float(message_bytes) <= left)
-    if link.swarm_budget is None:
+    if link.swarm_budget is None and link.swarm_replies is None:
         return fits
-    # the swarm pays every agent's keys first
-    swarm_left = float(link.swarm_budget) - n * (n - 1) * key_message_bytes
+    if order is not None:  # the swarm's budgets serve the receivers in this order
+        rows = np.broadcast_to(np.asarray(order)[..., None], fits.shape)
+        fits, size = np.take_along_axis(fits, rows, -2), np.take_along_axis(size, rows, -2)
     flat = fits.reshape(*fits.shape[:-2], n * n)
-    if per_pair:
-        order = np.cumsum(flat * np.broadcast_to(size, fits.shape).reshape(flat.shape), -1)
-    else:
-        order = np.cumsum(flat, -1) * float(message_bytes)
-    return (flat & (order <= swarm_left)).reshape(fits.shape)
+    ok = flat
+    if link.swarm_budget is not None:
+        # the swarm pays every agent's keys first
+        swarm_left = float(link.swarm_budget) - n * (n - 1) * key_message_bytes
+        ok = ok & (np.cumsum(flat * size.reshape(flat.shape), -1) <= swarm_left)
+    if link.swarm_replies is not None:
+        ok = ok & (np.cumsum(flat, -1) <= link.swarm_replies)
+    out = ok.reshape(fits.shape)
+    if order is not None:
+        back = np.broadcast_to(np.argsort(order, -1)[..., None], fits.shape)
+        out = np.take_along_axis(out, back, -2)
+    return out
 
 
 @dataclass(frozen=True)

@@ -71,7 +71,10 @@ class EnvConfig:
     key_model           None          learned key model stem (needed with learned)
     bandwidth_budget    None          bytes an agent may receive per step (keys first)
     swarm_budget        None          bytes the swarm may move per step (keys first)
+    swarm_replies       None          feature messages the swarm may move per step
+    grant_order         'index'       receivers the swarm budgets serve first: index, random
     drop_prob           0.0           probability a granted feature message is lost
+    gilbert_elliott     None          bursty losses: (p good>bad, p bad>good, loss g, loss b)
     latency_steps       0             features arrive from this many steps earlier
     faulty_drones       ()            drones whose messages are broken
     fault_kind          'nan'         nan or zero: what a broken drone sends
@@ -116,7 +119,11 @@ class EnvConfig:
     key_model: str | os.PathLike | None = None  # the KeyNet for learned (none ships yet)
     bandwidth_budget: float | None = None
     swarm_budget: float | None = None
+    swarm_replies: int | None = None  # feature replies granted in the swarm per step
+    grant_order: str = "index"  # or "random": the swarm budgets' order, drawn each step
     drop_prob: float = 0.0
+    # bursty losses per ordered pair (comm.py): (p good->bad, p bad->good, loss good, bad)
+    gilbert_elliott: tuple[float, float, float, float] | None = None
     latency_steps: int = 0
     faulty_drones: tuple[int, ...] = ()
     fault_kind: str = "nan"
@@ -153,7 +160,10 @@ class EnvConfig:
         return LinkConfig(codec=self.codec, key_codec=self.key_codec,
                           bandwidth_budget=self.bandwidth_budget,
                           swarm_budget=self.swarm_budget, drop_prob=self.drop_prob,
-                          latency_steps=self.latency_steps)
+                          latency_steps=self.latency_steps,
+                          swarm_replies=self.swarm_replies, grant_order=self.grant_order,
+                          gilbert_elliott=None if self.gilbert_elliott is None
+                          else tuple(self.gilbert_elliott))
 
     def world_config(self, model: MAIN) -> WorldConfig:
         """The recorded world's part of this config, on ``model``'s feature grid (a

@@ -4,7 +4,8 @@ A step is two halves around the segmentation scores, each vectorised over a lead
 copies axis C (independent swarms; one environment is C = 1):
 
 - ``plan(requests, sizes, rule, links) -> Plan``: the budget rule grants requests
-  (``comm.grant``), the link drops some of the granted messages (``LinkState.drop``) and
+  (``comm.grant``, in the order ``LinkState.order`` draws), the link drops some of the
+  granted messages (``LinkState.drop``: independent or bursty losses) and
   what arrives is ``Plan.delivered``, from which the caller builds MAIN's jobs;
 - ``settle(plan, fused, local, rule) -> StepResult``: the byte accounting
   (``comm.account``) and the reward (``config.compute_reward``) from the scores of the
@@ -42,25 +43,50 @@ class StepRule:
 
 @dataclass
 class LinkState:
-    """What one swarm's link carries from step to step: its random stream (one uniform
-    draw per ordered pair each step a message can be lost), and room for a per-link
-    process a scenario adds."""
+    """What one swarm's link carries from step to step: its random stream and, with a
+    bursty link (``gilbert_elliott``), each ordered pair's state (True: bad).
+
+    Each step it draws, in this order and only what its link needs: the grant order
+    (``grant_order="random"``: one permutation of the receivers), then the losses (one
+    uniform per ordered pair with ``drop_prob``; with ``gilbert_elliott`` one uniform per
+    pair for the state's move, none at the first step, where the states are drawn from
+    the chain's stationary law, and one per pair for the loss). The draws never depend on
+    the requests, so every request meets the same link."""
 
     rng: np.random.Generator
+    bad: np.ndarray | None = None
 
     def fork(self) -> LinkState:
         """An independent copy whose draws are the ones this state would make next (a
         hindsight search evaluates many requests against the same link)."""
-        return LinkState(copy.deepcopy(self.rng))
+        return LinkState(copy.deepcopy(self.rng), None if self.bad is None else
+                         self.bad.copy())
+
+    def order(self, n: int, link: LinkConfig) -> np.ndarray | None:
+        """int (N,): the receivers in the order the swarm's budgets serve them this step
+        (None: ascending index, nothing drawn)."""
+        if link.grant_order != "random":
+            return None
+        return self.rng.permutation(n)
 
     def drop(self, granted: np.ndarray, link: LinkConfig) -> np.ndarray:
-        """delivered bool (N, N): each granted message is lost with probability
-        ``drop_prob``, by a uniform draw per ordered pair, so the stream does not depend
-        on which requests were made (with no drops, nothing is drawn: nothing could
-        change)."""
+        """delivered bool (N, N): the granted messages that are not lost this step (with
+        no loss model, nothing is drawn: nothing could change)."""
+        if link.gilbert_elliott is not None:
+            return granted & ~self._bursts(granted.shape, link.gilbert_elliott)
         if link.drop_prob <= 0:
             return granted
         return granted & (self.rng.random(granted.shape) >= link.drop_prob)
+
+    def _bursts(self, shape: tuple[int, int], ge) -> np.ndarray:
+        """bool (N, N): which pairs lose a message this step, after their states move."""
+        to_bad, to_good, loss_good, loss_bad = (float(v) for v in ge)
+        if self.bad is None:
+            self.bad = self.rng.random(shape) < to_bad / (to_bad + to_good)
+        else:
+            u = self.rng.random(shape)
+            self.bad = np.where(self.bad, u >= to_good, u < to_bad)
+        return self.rng.random(shape) < np.where(self.bad, loss_bad, loss_good)
 
 
 class Scores(NamedTuple):
@@ -146,9 +172,14 @@ def plan(requests: np.ndarray, sizes: int | np.ndarray, rule: StepRule,
     if len(links) != len(req):
         raise ActionError(f"plan needs one link state per copy ({len(req)}), got "
                           f"{len(links)}")
-    granted = grant(req, sizes, rule.link, key_message_bytes=rule.key_message_bytes)
+    n = req.shape[-1]
+    order = None
+    if rule.link.grant_order == "random":
+        order = np.stack([s.order(n, rule.link) for s in links])
+    granted = grant(req, sizes, rule.link, key_message_bytes=rule.key_message_bytes,
+                    order=order)
     delivered = granted
-    if rule.link.drop_prob > 0:
+    if rule.link.lossy:
         delivered = np.stack([s.drop(g, rule.link) for g, s in zip(granted, links,
                                                                     strict=True)])
     return Plan(req, sizes, granted, delivered)
