@@ -66,3 +66,34 @@ def test_bad_configs_and_inputs():
         degrade(np.zeros((8, 8), np.uint8), np.random.default_rng(0))
     r = Rect(10, 10, 20, 20).shifted(200, -50, 64, 64)
     assert (r.y1, r.x0) == (64, 0)
+
+
+def test_a_smudge_is_a_translucent_film_of_bounded_opacity():
+    from main_env.data.degrade import SMUDGE_COLOUR, SMUDGE_OPACITY
+
+    rng = np.random.default_rng(0)
+    img = rng.integers(0, 256, (64, 64, 3), dtype=np.uint8)
+    cfg = DegradationConfig(kind="smudge")
+    out, mask = apply(img, Rect(10, 10, 50, 40), cfg, np.random.default_rng(1))
+    assert (out[~mask] == img[~mask]).all()
+    # inside, each pixel lies between the softened scene and the film colour: its share
+    # of the colour stays within the opacity range (the scene still shows through)
+    diff = np.abs(out[mask].astype(float) - img[mask].astype(float)).mean()
+    flat = np.full_like(img, 200)
+    got, _ = apply(flat, Rect(10, 10, 50, 40), cfg, np.random.default_rng(1))
+    share = (200.0 - got[mask].astype(float)) / (200.0 - np.array(SMUDGE_COLOUR))
+    lo, hi = SMUDGE_OPACITY
+    assert share.min() >= 0.7 * lo - 0.02 and share.max() <= hi + 0.02
+    assert 5 < diff < 120  # changed, not erased
+
+
+def test_a_tuple_of_kinds_draws_one_per_rectangle():
+    cfg = DegradationConfig(kind=("blur", "smudge"))
+    assert cfg.kinds == ("blur", "smudge") and cfg.of_kind("blur").kind == "blur"
+    img = np.random.default_rng(0).integers(0, 256, (32, 32, 3), dtype=np.uint8)
+    with pytest.raises(ConfigError, match="one degradation kind"):
+        apply(img, Rect(0, 0, 8, 8), cfg, np.random.default_rng(0))
+    degrade(img, np.random.default_rng(0), cfg)  # draws a kind, then applies it
+    for bad in (("noise", "noise"), ("noise", "rain"), ()):
+        with pytest.raises(ConfigError, match="unknown degradation kind"):
+            DegradationConfig(kind=bad)

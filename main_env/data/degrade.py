@@ -1,7 +1,8 @@
 """Camera degradations, seeded and reproducible.
 
 The paper's degradation is a rectangle of uniformly distributed noise over the primary
-image (dirt or rain on the lens). Blur, black-out and fog are offered beside it. Each
+image (dirt or rain on the lens). Blur, black-out, fog and a semi-transparent smudge are
+offered beside it, and a config may name several kinds to draw among. Each
 kind acts inside a rectangle and returns the degraded image and a boolean mask of the
 degraded region, inside which the paper's metrics are computed. Sampling the rectangle
 (``sample_rect``) is separate from applying it (``apply``), so an environment can keep
@@ -10,36 +11,56 @@ the same rectangle over an episode, like dirt that stays on a lens.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
 
 from main_env.errors import ConfigError
 
-KINDS = ("noise", "blur", "blackout", "fog")
+KINDS = ("noise", "blur", "blackout", "fog", "smudge")
+#: A smudge's opacity (the share of the dirt's colour at the smear's densest), drawn
+#: uniformly per frame key from this range: a semi-transparent film the scene shows
+#: through, the subtlest kind.
+SMUDGE_OPACITY = (0.3, 0.6)
+SMUDGE_COLOUR = (118.0, 104.0, 84.0)  # RGB of the film: brownish grey road dirt
 
 
 @dataclass(frozen=True)
 class DegradationConfig:
-    """kind: one of KINDS; size: (min, max) side of the rectangle as a fraction of the
-    image side, sampled independently for height and width; blur_sigma in pixels;
-    fog_density in [0, 1] (the share of the fog colour)."""
+    """kind: one of KINDS, or a tuple of them (each rectangle's kind is then drawn among
+    them); size: (min, max) side of the rectangle as a fraction of the image side,
+    sampled independently for height and width; blur_sigma in pixels; fog_density in
+    [0, 1] (the share of the fog colour)."""
 
-    kind: str = "noise"
+    kind: str | tuple[str, ...] = "noise"
     size: tuple[float, float] = (0.3, 0.6)
     blur_sigma: float = 6.0
     fog_density: float = 0.8
 
     def __post_init__(self) -> None:
-        if self.kind not in KINDS:
-            raise ConfigError(f"unknown degradation kind {self.kind!r}; expected one of {KINDS}")
+        kinds = (self.kind,) if isinstance(self.kind, str) else self.kind
+        if not isinstance(kinds, (tuple, list)) or not kinds or any(
+                k not in KINDS for k in kinds) or len(set(kinds)) != len(kinds):
+            raise ConfigError(f"unknown degradation kind {self.kind!r}; expected one of "
+                              f"{KINDS}, or a tuple of distinct ones (drawn among)")
+        if not isinstance(self.kind, str):
+            object.__setattr__(self, "kind", tuple(self.kind))
         lo, hi = self.size
         if not 0.0 < lo <= hi <= 1.0:
             raise ConfigError(f"degradation size must satisfy 0 < min <= max <= 1, got "
                               f"{self.size}")
         if not 0.0 <= self.fog_density <= 1.0:
             raise ConfigError(f"fog_density must be in [0, 1], got {self.fog_density}")
+
+    @property
+    def kinds(self) -> tuple[str, ...]:
+        """The kinds a rectangle can have (one, or those drawn among)."""
+        return (self.kind,) if isinstance(self.kind, str) else self.kind
+
+    def of_kind(self, kind: str) -> DegradationConfig:
+        """This config with the one kind ``kind`` (a drawn rectangle's)."""
+        return replace(self, kind=kind)
 
 
 @dataclass(frozen=True)
@@ -99,12 +120,35 @@ def apply(image: np.ndarray, rect: Rect, cfg: DegradationConfig,
         patch = image[region].astype(np.float64)
         out[region] = np.clip((1 - cfg.fog_density) * patch + cfg.fog_density * fog, 0,
                               255).astype(np.uint8)
+    elif cfg.kind == "smudge":
+        out[region] = _smudge(image[region], rng)
+    else:
+        raise ConfigError(f"apply needs one degradation kind, got {cfg.kind!r} (draw one "
+                          f"with degrade(), or use cfg.of_kind)")
     return out, mask
+
+
+def _smudge(patch: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """A semi-transparent film over ``patch`` uint8 (h, w, 3): the scene slightly
+    softened, under the dirt's colour at an opacity drawn from ``SMUDGE_OPACITY`` that
+    varies smoothly across the smear (a blurred random field, between 70 % and 100 % of
+    the drawn opacity)."""
+    h, w = patch.shape[:2]
+    opacity = rng.uniform(*SMUDGE_OPACITY)
+    field = cv2.GaussianBlur(rng.random((h, w)).astype(np.float32), (0, 0),
+                             sigmaX=max(2.0, max(h, w) / 8), borderType=cv2.BORDER_REFLECT)
+    field = (field - field.min()) / max(float(np.ptp(field)), 1e-6)
+    alpha = (opacity * (0.7 + 0.3 * field))[..., None]
+    soft = cv2.GaussianBlur(patch, (0, 0), sigmaX=1.5, borderType=cv2.BORDER_REFLECT)
+    mixed = (1 - alpha) * soft.astype(np.float32) + alpha * np.float32(SMUDGE_COLOUR)
+    return np.clip(mixed + 0.5, 0, 255).astype(np.uint8)
 
 
 def degrade(image: np.ndarray, rng: np.random.Generator,
             cfg: DegradationConfig | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Sample a rectangle and apply the degradation: (degraded image, mask)."""
     cfg = cfg or DegradationConfig()
+    if len(cfg.kinds) > 1:  # a kind drawn among the config's
+        cfg = cfg.of_kind(cfg.kinds[int(rng.integers(len(cfg.kinds)))])
     rect = sample_rect(rng, image.shape[0], image.shape[1], cfg)
     return apply(image, rect, cfg, rng)

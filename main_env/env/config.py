@@ -55,7 +55,7 @@ class EnvConfig:
     max_cycles          None          steps per episode; None: the recorded length
     random_start        True          a shorter window starts at a random offset
     degraded_agents     1             a count, a probability in (0, 1) or a list of drones
-    degradation         'noise'       noise, blur, blackout or fog
+    degradation         'noise'       noise, blur, blackout, fog, smudge; a tuple: drawn among
     degradation_size    (0.3, 0.6)    rectangle side range, fraction of the image side
     degradation_drift   0.0           pixels per step of the rectangle's random walk
     degradation_pool    8             rectangle variants per episode and drone; 0: fresh
@@ -103,7 +103,7 @@ class EnvConfig:
     random_start: bool = True
     # A count, a probability in (0, 1), or a list of drone indices.
     degraded_agents: int | float | tuple[int, ...] | list[int] = 1
-    degradation: str = "noise"
+    degradation: str | tuple[str, ...] = "noise"  # a tuple: each rectangle's kind drawn
     degradation_size: tuple[float, float] = (0.3, 0.6)
     degradation_drift: float = 0.0  # pixels per step (random walk of the rectangle)
     degradation_pool: int = 8  # variants per (episode, drone), so caches warm up; 0: fresh
@@ -149,7 +149,9 @@ class EnvConfig:
     observe_poses: bool = False  # registered: observations hold the broadcast pose estimates
 
     def degradation_config(self) -> DegradationConfig:
-        return DegradationConfig(kind=self.degradation, size=tuple(self.degradation_size))
+        kind = self.degradation
+        return DegradationConfig(kind=kind if isinstance(kind, str) else tuple(kind),
+                                 size=tuple(self.degradation_size))
 
     @property
     def registered(self) -> bool:

@@ -43,6 +43,7 @@ from main_env.env.precompute import (
     claim_folder,
     dataset_fingerprint,
     identity_diff,
+    kind_identity,
     model_fingerprint,
 )
 from main_env.env.world import window
@@ -71,7 +72,7 @@ def table_identity(env) -> dict:
     return {"format": FORMAT, "version": VERSION,
             "model": model_fingerprint(env.model), "dataset": dataset_fingerprint(env.dataset),
             "num_drones": env.n, "image": [env.h, env.w], "codec": cfg.codec,
-            "degradation": cfg.degradation,
+            "degradation": kind_identity(cfg.degradation),
             "degradation_size": [float(v) for v in cfg.degradation_size],
             "degradation_pool": cfg.degradation_pool,
             "degraded_agents": sorted(int(d) for d in spec) if isinstance(spec, (list, tuple))

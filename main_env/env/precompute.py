@@ -54,12 +54,18 @@ def dataset_fingerprint(ds) -> str:
     return h.hexdigest()
 
 
+def kind_identity(kind) -> str | list[str]:
+    """A config's degradation as stores and tables record it: one kind, or the list of
+    kinds drawn among (as JSON reads it back)."""
+    return kind if isinstance(kind, str) else [str(k) for k in kind]
+
+
 def store_identity(env) -> dict:
     """What a store must agree on with an environment to be used by it."""
     cfg = env.config
     return {"format": FORMAT, "version": VERSION,
             "model": model_fingerprint(env.model), "dataset": dataset_fingerprint(env.dataset),
-            "codec": cfg.codec, "degradation": cfg.degradation,
+            "codec": cfg.codec, "degradation": kind_identity(cfg.degradation),
             "degradation_size": [float(v) for v in cfg.degradation_size],
             "degradation_pool": cfg.degradation_pool, "image": [env.h, env.w]}
 

@@ -214,8 +214,18 @@ class World:
         r = derive_rng(stable_hash(self.episode.name), d, variant)
         return sample_rect(r, self.h, self.w, self.degradation)
 
+    def pool_kind(self, d: int, variant: int) -> str:
+        """The degradation kind of drone ``d``'s pool ``variant`` in this episode: the
+        config's one kind, or one drawn among its kinds (a stream of its own, so the
+        rectangles are those of a single kind)."""
+        kinds = self.degradation.kinds
+        if len(kinds) == 1:
+            return kinds[0]
+        r = derive_rng(stable_hash((self.episode.name, "kind")), d, variant)
+        return kinds[int(r.integers(len(kinds)))]
+
     def _degraded_key(self, d: int, t: int, variant: int, rect: Rect) -> FrameKey:
-        return FrameKey(self.episode.name, t, d, self.degradation.kind, variant,
+        return FrameKey(self.episode.name, t, d, self.pool_kind(d, variant), variant,
                         (int(rect.y0), int(rect.x0), int(rect.y1), int(rect.x1)))
 
     def frame_key(self, d: int, t: int) -> FrameKey:
@@ -336,7 +346,7 @@ class World:
         if hit is None:
             # seeded by the key's fields as a plain tuple (the seed of every recorded
             # figure; a NamedTuple's repr would name its fields)
-            hit, _ = apply(rgb, Rect(*key.rect), self.degradation,
+            hit, _ = apply(rgb, Rect(*key.rect), self.degradation.of_kind(key.degradation),
                            derive_rng(stable_hash(tuple(key)), 10))
             self.frames.put(("img", key), hit)
         return hit
