@@ -84,6 +84,9 @@ def _pose_noise(text: str) -> tuple[float, float]:
 def add_registration_args(q) -> None:
     """The registered swarm's options (``REGISTRATION_KEYS``); a table must have been made
     with the same ones, ``observe_poses`` apart (the environment adds them)."""
+    q.add_argument("--scenario", default=None, metavar="NAME",
+                   help="a named scenario (`main-env env scenarios`); the options given "
+                        "beside it replace its own, except the one it hides")
     q.add_argument("--alignment", default=None, choices=["learned", "pose", "pose+learned"],
                    help="how peers are aligned: learned (MAIN's matching, the paper's; "
                         "default), pose (registered: pose and depth) or pose+learned (the "
@@ -114,8 +117,8 @@ def add_registration_args(q) -> None:
                                      "prediction (default 8); must match a table's")
 
 
-REGISTRATION_KEYS = ("alignment", "pose_noise", "depth_noise", "pose_noise_pool",
-                     "window_radius", "send", "refine", "observe_poses")
+REGISTRATION_KEYS = ("scenario", "alignment", "pose_noise", "depth_noise",
+                     "pose_noise_pool", "window_radius", "send", "refine", "observe_poses")
 
 
 def _env_config(args: argparse.Namespace) -> dict:

@@ -74,16 +74,15 @@ def _cmd_env_precompute(args: argparse.Namespace) -> int:
     from main_env.env.precompute import precompute
     from main_env.errors import ConfigError
 
-    extra = {"degradation_pool": args.pool, "codec": args.codec}
-    if args.num_drones is not None:
-        extra["num_drones"] = args.num_drones
-    for key in ("key_source", "key_model", "key_grid", *REGISTRATION_KEYS):
-        if getattr(args, key) is not None:
-            extra[key] = getattr(args, key)
+    # only what was given: the environment's defaults, or a --scenario's, fill the rest
+    given = {"degradation_pool": args.pool, "codec": args.codec,
+             "num_drones": args.num_drones}
     if args.outcomes:
-        extra.update(latency_steps=args.latency_steps, degraded_agents=args.degraded_agents)
-        if args.precomputed:
-            extra["precomputed"] = args.precomputed
+        given.update(latency_steps=args.latency_steps, degraded_agents=args.degraded_agents,
+                     precomputed=args.precomputed)
+    for key in ("key_source", "key_model", "key_grid", *REGISTRATION_KEYS):
+        given[key] = getattr(args, key)
+    extra = {k: v for k, v in given.items() if v is not None}
     if args.max_steps is not None and not args.outcomes:
         raise ConfigError("--max-steps: an outcome-table option (give --outcomes)")
     env = _env_from_args(args, **extra)
@@ -93,20 +92,40 @@ def _cmd_env_precompute(args: argparse.Namespace) -> int:
 
         counts = build_outcomes(args.out, env, splits=splits, progress=not args.quiet,
                                 scores_from=args.scores_from, max_steps=args.max_steps)
+        cfg = env.config
+        named = (f"scenario={cfg.scenario!r}, " if cfg.scenario else "")
         print(f"{args.out}: {counts['episodes_written']} episodes written, "
               f"{counts['episodes_skipped']} already there, {counts['outcomes']} outcomes "
               f"from {counts['segmentations']} segmentations; use it with "
-              f"parallel_env(outcomes={str(args.out)!r}, degradation_pool={args.pool}, "
-              f"codec={args.codec!r}, degraded_agents={args.degraded_agents}, "
-              f"latency_steps={args.latency_steps}"
+              f"parallel_env({named}outcomes={str(args.out)!r}, "
+              f"degradation_pool={cfg.degradation_pool}, codec={cfg.codec!r}, "
+              f"degraded_agents={cfg.degraded_agents}, latency_steps={cfg.latency_steps}"
               + (f", max_cycles={args.max_steps}, random_start=False" if args.max_steps else "")
               + ", ...)")
         return 0
     counts = precompute(args.out, env, splits=splits, progress=not args.quiet)
     print(f"{args.out}: {counts['episodes_written']} episodes written, "
           f"{counts['episodes_skipped']} already there, {counts['pairs']} alignments; use it "
-          f"with parallel_env(precomputed={str(args.out)!r}, degradation_pool={args.pool}, "
-          f"codec={args.codec!r}, ...)")
+          f"with parallel_env(precomputed={str(args.out)!r}, "
+          f"degradation_pool={env.config.degradation_pool}, codec={env.config.codec!r}, ...)")
+    return 0
+
+
+def _cmd_env_scenarios(args: argparse.Namespace) -> int:
+    from main_env.env.scenarios import describe
+
+    rows = describe()
+    if args.long:
+        for r in rows:
+            print(f"{r['name']}: {r['summary']}\n  alignment {r['alignment']}, send "
+                  f"{r['send']}, the swarm runtime can fly it: {r['runtime']}\n  hides "
+                  f"{r['hides']}: {r['hidden']}")
+        return 0
+    cols = ("name", "alignment", "send", "hides", "runtime", "summary")
+    width = {c: max(len(c), *(len(r[c]) for r in rows)) for c in cols[:-1]}
+    print("  ".join(c.ljust(width[c]) for c in cols[:-1]) + "  summary")
+    for r in rows:
+        print("  ".join(r[c].ljust(width[c]) for c in cols[:-1]) + "  " + r["summary"])
     return 0
 
 
@@ -140,19 +159,20 @@ def add(sub) -> None:
                     help="comma-separated splits to cover: train, val, test or all "
                          "(default all); an environment whose split it lacks runs live MAIN "
                          "(it warns; strict_outcomes=True refuses)")
-    pc.add_argument("--pool", type=int, default=8,
+    pc.add_argument("--pool", type=int, default=None,
                     help="degradation_pool of the environments that will use it: theirs "
                          "must equal it (default 8)")
-    pc.add_argument("--codec", default="fp32", choices=CODEC_CHOICES, metavar="CODEC",
+    pc.add_argument("--codec", default=None, choices=CODEC_CHOICES, metavar="CODEC",
                     help="%(choices)s (default: fp32)")
     pc.add_argument("--num-drones", type=int, default=None)
     pc.add_argument("--outcomes", action="store_true",
                     help="write an outcome table instead: every score a step can produce, "
                          "so steps run without MAIN (parallel_env(outcomes=OUT))")
-    pc.add_argument("--degraded-agents", type=int, default=1,
-                    help="--outcomes: degraded drones per episode (default: %(default)s)")
-    pc.add_argument("--latency-steps", type=int, default=0,
-                    help="--outcomes: latency_steps of the environments that will use it")
+    pc.add_argument("--degraded-agents", type=int, default=None,
+                    help="--outcomes: degraded drones per episode (default 1)")
+    pc.add_argument("--latency-steps", type=int, default=None,
+                    help="--outcomes: latency_steps of the environments that will use it "
+                         "(default 0)")
     pc.add_argument("--precomputed", default=None,
                     help="--outcomes: an alignment store to read alignments from")
     add_key_args(pc)
@@ -170,3 +190,8 @@ def add(sub) -> None:
                          "windows of many cities for the cost of a few whole episodes)")
     pc.add_argument("--quiet", action="store_true")
     pc.set_defaults(func=_cmd_env_precompute)
+    sc = esub.add_parser("scenarios", help="list the named scenarios (parallel_env("
+                                           "scenario=NAME), --scenario NAME)")
+    sc.add_argument("--long", action="store_true",
+                    help="also what each hides and why a rule cannot see it")
+    sc.set_defaults(func=_cmd_env_scenarios)

@@ -39,6 +39,11 @@ class Scorer:
         cfg = env.config
         simulated = [k for k in SIMULATED_LINK
                      if getattr(cfg, k) not in (None, 0, 0.0, (), [])]
+        if simulated and cfg.scenario is not None:
+            raise ConfigError(f"scenario {cfg.scenario!r} simulates its link ({simulated}); "
+                              f"the swarm runtime's link is real and cannot fly it: run it "
+                              f"in the environment (parallel_env(scenario="
+                              f"{cfg.scenario!r}))")
         if simulated:
             raise ConfigError(f"the swarm runtime's link is real: {simulated} (the "
                               f"environment's simulated link) cannot apply to it; expected "

@@ -26,7 +26,9 @@ if TYPE_CHECKING:
 
 REWARDS = ("iou_gain", "iou")
 REGIONS = ("degraded", "frame")
-FAULT_KINDS = ("nan", "zero")
+#: What a broken drone sends: non-finite values, zeros, or (``"stale"``) its own real
+#: features from another timestep behind its current geometry (``World.carried``).
+FAULT_KINDS = ("nan", "zero", "stale")
 KEY_SOURCES = ("pooled", "learned")
 #: How a receiver aligns a peer's features: MAIN's learned cross-drone matching (the
 #: paper's, unregistered), the registered warp by pose and depth, or that warp refined by
@@ -48,6 +50,7 @@ class EnvConfig:
     ==================  ============  ========================================================
     key                 default       meaning
     ==================  ============  ========================================================
+    scenario            None          a named configuration (``env/scenarios.py``)
     data                None          dataset folder or ``Dataset``; None: the demo preset
     model               None          MAIN checkpoint stem or module; None: the shipped MAIN
     num_drones          None          2 .. the dataset's drones; None: all
@@ -76,8 +79,8 @@ class EnvConfig:
     drop_prob           0.0           probability a granted feature message is lost
     gilbert_elliott     None          bursty losses: (p good>bad, p bad>good, loss g, loss b)
     latency_steps       0             features arrive from this many steps earlier
-    faulty_drones       ()            drones whose messages are broken
-    fault_kind          'nan'         nan or zero: what a broken drone sends
+    faulty_drones       ()            drones whose messages are broken; a count: drawn
+    fault_kind          'nan'         nan, zero or stale: what a broken drone sends
     cache_mb            256.0         bound (MiB) on every cached MAIN result and frame
     precomputed         None          an alignment store (``main-env env precompute``)
     outcomes            None          an outcome table (``env precompute --outcomes``)
@@ -88,6 +91,8 @@ class EnvConfig:
     pose_noise          None          (metres, degrees) pose error; None: (0.2, 0.2) if registered
     depth_noise         0.0           relative depth error of the depth cameras (registered)
     pose_noise_pool     8             pose draws per episode (registered); 0: fresh
+    bad_pose_drones     0             drones per pose draw with a bad pose: count or range
+    bad_pose_noise      (3.0, 5.0)    a bad pose's error range (metres and degrees alike)
     window_radius       8             pose+learned: search radius (cells) around the warp
     refine              'pnp'         pose+learned: pnp, window (learned) or pnp+window
     send                'all'         all (whole feature maps) or needed (pose: asked cells)
@@ -95,6 +100,8 @@ class EnvConfig:
     ==================  ============  ========================================================
     """
 
+    # a named configuration whose options fill in what the keywords leave (scenarios.py)
+    scenario: str | None = None
     data: str | os.PathLike | Dataset | None = None  # None: the cached `demo` preset
     model: str | os.PathLike | MAIN | None = None  # None: the shipped lite MAIN
     num_drones: int | None = None
@@ -125,7 +132,8 @@ class EnvConfig:
     # bursty losses per ordered pair (comm.py): (p good->bad, p bad->good, loss good, bad)
     gilbert_elliott: tuple[float, float, float, float] | None = None
     latency_steps: int = 0
-    faulty_drones: tuple[int, ...] = ()
+    # a tuple of drones, or a count drawn per episode situation among the clean drones
+    faulty_drones: tuple[int, ...] | int = ()
     fault_kind: str = "nan"
     cache_mb: float = 256.0
     precomputed: str | os.PathLike | None = None  # an alignment store (`env precompute`)
@@ -141,6 +149,10 @@ class EnvConfig:
     pose_noise: tuple[float, float] | None = None  # (metres, degrees); None: 0.2, 0.2
     depth_noise: float = 0.0  # relative depth error (sigma) of the depth cameras
     pose_noise_pool: int = 8  # pose draws per episode (as degradation_pool); 0: fresh
+    # drones per pose draw whose pose estimate is bad (a count or a (min, max) range), and
+    # the range their error is drawn from (metres per axis and degrees per angle alike)
+    bad_pose_drones: int | tuple[int, int] = 0
+    bad_pose_noise: tuple[float, float] = (3.0, 5.0)
     window_radius: int = 8  # pose+learned: cells searched around the warp's prediction
     # pose+learned's correction: pnp (explicit refinement), window (MAIN's windowed volume
     # and learned smoothing) or pnp+window (models/registration.py REFINES)
@@ -174,7 +186,29 @@ class EnvConfig:
                            self.degraded_agents, self.degradation_pool,
                            self.degradation_drift, model.grid, model.no_match,
                            int(self.cache_mb * 0.25 * 2**20), self.sensor_noise(),
-                           self.pose_noise_pool)
+                           self.pose_noise_pool, self.bad_pose_range(),
+                           tuple(float(v) for v in self.bad_pose_noise),
+                           self.faulty_spec(), self.fault_kind)
+
+    def faulty_spec(self) -> tuple[int, ...] | int:
+        """``faulty_drones`` as the world takes it: a count, or a tuple of drones."""
+        spec = self.faulty_drones
+        if isinstance(spec, (int, np.integer)) and not isinstance(spec, bool):
+            return int(spec)
+        return tuple(int(d) for d in spec)
+
+    @property
+    def has_faults(self) -> bool:
+        """Whether any drone's messages can be broken."""
+        spec = self.faulty_spec()
+        return spec > 0 if isinstance(spec, int) else bool(spec)
+
+    def bad_pose_range(self) -> tuple[int, int]:
+        """(min, max) drones per pose draw with a bad pose estimate."""
+        spec = self.bad_pose_drones
+        if isinstance(spec, (int, np.integer)) and not isinstance(spec, bool):
+            return int(spec), int(spec)
+        return int(spec[0]), int(spec[1])
 
     def sensor_noise(self) -> SensorNoise | None:
         """The drones' sensor errors of a registered swarm (None when unregistered)."""
@@ -202,6 +236,13 @@ def check(cfg: EnvConfig) -> None:
         raise ConfigError(f"max_cycles must be a positive integer, got {cfg.max_cycles!r}")
     if cfg.fault_kind not in FAULT_KINDS:
         raise ConfigError(f"fault_kind must be one of {FAULT_KINDS}, got {cfg.fault_kind!r}")
+    spec = cfg.faulty_drones
+    if isinstance(spec, bool) or not (
+            (isinstance(spec, (int, np.integer)) and spec >= 0)
+            or (isinstance(spec, (tuple, list)) and all(
+                isinstance(d, (int, np.integer)) and not isinstance(d, bool) for d in spec))):
+        raise ConfigError(f"faulty_drones must be a tuple of drone indices or a count >= 0 "
+                          f"(drawn per episode among the clean drones), got {spec!r}")
     if cfg.key_grid < 1:
         raise ConfigError(f"key_grid must be >= 1, got {cfg.key_grid}")
     if cfg.key_source not in KEY_SOURCES:
@@ -270,8 +311,13 @@ def _check_registration(cfg: EnvConfig) -> None:
     if cfg.observe_poses and not cfg.registered:
         raise ConfigError("observe_poses: the unregistered swarm knows no poses; set "
                           "alignment='pose' or 'pose+learned'")
+    _check_bad_poses(cfg)
     if not cfg.registered:
         # the unregistered MAIN reads no pose or depth: noise there would silently do nothing
+        if cfg.bad_pose_range()[1] > 0:
+            raise ConfigError(f"bad_pose_drones applies to a registered swarm; "
+                              f"alignment={cfg.alignment!r} reads no pose (set "
+                              f"alignment='pose' or 'pose+learned' to use it)")
         if cfg.pose_noise is not None or cfg.depth_noise != 0:
             raise ConfigError(f"pose_noise and depth_noise apply to a registered swarm; "
                               f"alignment={cfg.alignment!r} reads no pose or depth (set "
@@ -287,6 +333,25 @@ def _check_registration(cfg: EnvConfig) -> None:
         if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) \
                 or not np.isfinite(v) or v < 0:
             raise ConfigError(f"{name} must be a finite number >= 0, got {v!r}")
+
+
+def _check_bad_poses(cfg: EnvConfig) -> None:
+    spec = cfg.bad_pose_drones
+    ints = (int, np.integer)
+    ok = (isinstance(spec, ints) and not isinstance(spec, bool) and spec >= 0) or (
+        isinstance(spec, (tuple, list)) and len(spec) == 2
+        and all(isinstance(v, ints) and not isinstance(v, bool) for v in spec)
+        and 0 <= spec[0] <= spec[1])
+    if not ok:
+        raise ConfigError(f"bad_pose_drones must be a count >= 0 or a range (min, max) of "
+                          f"counts, got {spec!r}")
+    lo_hi = cfg.bad_pose_noise
+    if isinstance(lo_hi, (str, bytes)) or not hasattr(lo_hi, "__len__") or len(lo_hi) != 2 \
+            or not all(isinstance(v, (int, float, np.integer, np.floating))
+                       and not isinstance(v, bool) and np.isfinite(v) for v in lo_hi) \
+            or not 0 <= lo_hi[0] <= lo_hi[1]:
+        raise ConfigError(f"bad_pose_noise must be a range (min, max) of errors, "
+                          f"0 <= min <= max (metres and degrees alike), got {lo_hi!r}")
 
 
 def open_data(data: str | os.PathLike | Dataset | None) -> Dataset:

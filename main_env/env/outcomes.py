@@ -58,7 +58,8 @@ ARRAYS = ("rows", "scores", "coverage", "keys")
 # identity is the one tables had before learned keys existed); compared with them filled in.
 IDENTITY_DEFAULTS = {"key_source": "pooled", "key_model": None, "alignment": "learned",
                      "pose_noise": None, "depth_noise": 0.0, "pose_noise_pool": None,
-                     "window_radius": None, "send": "all", "refine": "pnp", "depth": None}
+                     "window_radius": None, "send": "all", "refine": "pnp", "depth": None,
+                     "bad_pose_drones": None, "bad_pose_noise": None}
 
 
 def table_identity(env) -> dict:
@@ -78,8 +79,9 @@ def table_identity(env) -> dict:
             "degraded_agents": sorted(int(d) for d in spec) if isinstance(spec, (list, tuple))
             else int(spec),
             "latency_steps": int(cfg.latency_steps), "key_grid": int(cfg.key_grid),
-            "faulty_drones": sorted(int(d) for d in cfg.faulty_drones),
-            "fault_kind": cfg.fault_kind if cfg.faulty_drones else None,
+            "faulty_drones": cfg.faulty_spec() if isinstance(cfg.faulty_spec(), int)
+            else sorted(cfg.faulty_spec()),
+            "fault_kind": cfg.fault_kind if cfg.has_faults else None,
             **({"key_source": "learned", "key_model": env.key_model_id}
                if cfg.key_source == "learned" else {}),
             **(_registration_identity(env) if cfg.registered else {})}
@@ -98,7 +100,10 @@ def _registration_identity(env) -> dict:
             **({"window_radius": int(env.config.window_radius)}
                if env.config.alignment == "pose+learned" else {}),
             **({"refine": env.config.refine} if env.config.refine != "pnp" else {}),
-            **({"send": "needed"} if env.config.send == "needed" else {})}
+            **({"send": "needed"} if env.config.send == "needed" else {}),
+            **({"bad_pose_drones": list(env.config.bad_pose_range()),
+                "bad_pose_noise": [float(v) for v in env.config.bad_pose_noise]}
+               if env.config.bad_pose_range()[1] > 0 else {})}
 
 
 def _arrays(ident: dict) -> tuple[str, ...]:
@@ -389,7 +394,6 @@ class OutcomeTable:
         self.n = env.n
         self.lags = env.config.latency_steps + 1
         self.codec = env.config.codec
-        self.faults = {b: env.config.fault_kind for b in env.config.faulty_drones}
         self.config_index = {c: i for i, c in enumerate(configurations(env))}
         self.arrays = _arrays(want)
         self._episodes: dict[str, dict | None] = {}
@@ -501,7 +505,7 @@ class OutcomeTable:
             s = m.sender
             if (s.t != t_send or s.episode != recv.episode or s.drone == a
                     or s.variant != variant.get(s.drone) or m.codec != self.codec
-                    or m.fault != self.faults.get(s.drone) or m.pose_draw != world.pose_draw):
+                    or m.fault != world.fault(s.drone) or m.pose_draw != world.pose_draw):
                 return None
             mask |= 1 << (s.drone - (s.drone > a))
         r = int(ep["rows"][t, lag, c, a, mask])

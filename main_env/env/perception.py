@@ -35,23 +35,32 @@ from main_env.models.segnet import class_ids
 
 class Message(NamedTuple):
     """A feature message a receiver fuses: the sender's frame, the codec it travelled
-    through, an injected fault of a broken sender (None, "nan" or "zero"), and in a
+    through, an injected fault of a broken sender (None, "nan", "zero" or "stale"), in a
     registered swarm the episode's pose draw whose pose and depth estimates align it
-    (None: unregistered, MAIN's learned matching aligns it)."""
+    (None: unregistered, MAIN's learned matching aligns it), and the frame whose features
+    it carries where that is not the sender's (a stale sender's: its geometry is its
+    current frame's, its features another timestep's)."""
 
     sender: FrameKey
     codec: str
     fault: str | None = None
     pose_draw: int | None = None
+    source: FrameKey | None = None
+
+    @property
+    def carried(self) -> FrameKey:
+        """The frame whose encoder features the message holds."""
+        return self.sender if self.source is None else self.source
 
 
 def sent_messages(world, config, t_send: int, faults: bool = True) -> list[Message]:
     """Every drone's Message from ``t_send``, as the link carries it in a swarm of
-    ``config`` (an ``EnvConfig``) over ``world``: the feature codec, a faulty drone's fault
-    (``faults=False``: none) and the episode's pose draw."""
+    ``config`` (an ``EnvConfig``) over ``world``: the feature codec, a broken drone's
+    fault and stale source (``World.fault``, ``World.carried``; ``faults=False``: none)
+    and the episode's pose draw."""
     return [Message(world.frame_key(b, t_send), config.codec,
-                    config.fault_kind if faults and b in config.faulty_drones else None,
-                    world.pose_draw) for b in range(world.n)]
+                    world.fault(b) if faults else None, world.pose_draw,
+                    world.carried(b, t_send) if faults else None) for b in range(world.n)]
 
 
 class Job(NamedTuple):
@@ -265,7 +274,7 @@ class PerceptionService:
             else:
                 results[job] = hit
         if todo:
-            senders = [m.sender for _, msgs in todo for m in msgs]
+            senders = [m.carried for _, msgs in todo for m in msgs]
             receivers = [a for a, _ in todo]
             feats = dict(zip(receivers + senders,
                              self.features(receivers + senders, image_of), strict=True))
@@ -305,15 +314,15 @@ class PerceptionService:
                                     for f in ("index", "score", "nomatch"))
             codes = None
             if peer:
-                per = [self._codes(m.sender, image_of) for _, m in slot]
+                per = [self._codes(m.carried, image_of) for _, m in slot]
                 codes = [torch.cat([c[k] for c in per]) for k in range(len(per[0]))]
             if self.send == "needed":
                 sent = [(b > n) for b, n in zip(best, nomatch, strict=True)]
-                arrived = torch.stack([self.needed(feats[m.sender], m.codec, m.fault, i, c)
+                arrived = torch.stack([self.needed(feats[m.carried], m.codec, m.fault, i, c)
                                        for (_, m), i, c in zip(slot, index, sent,
                                                                strict=True)])
             else:
-                arrived = torch.stack([self.received(feats[m.sender], m.codec, m.fault)
+                arrived = torch.stack([self.received(feats[m.carried], m.codec, m.fault)
                                        for _, m in slot])
             received.append(Received(arrived, index, best, nomatch, codes))
         own = [self._skips(a, image_of) for a, _ in group]
@@ -344,7 +353,7 @@ class PerceptionService:
                 out[p] = hit
         if todo:
             fa = torch.stack([feats[a] for a, _ in todo])
-            fb = torch.stack([self.received(feats[m.sender], m.codec, m.fault)
+            fb = torch.stack([self.received(feats[m.carried], m.codec, m.fault)
                               for _, m in todo])
             got = self.model.infer_match(fa, fb)
             self.counts["aligned"] += len(todo)
@@ -386,7 +395,8 @@ class PerceptionService:
         fa = fb = None
         if self.alignment == "pose+learned":
             fa = feats[receiver].numpy()
-            fb = self.received(feats[message.sender], message.codec, message.fault).numpy()
+            fb = self.received(feats[message.carried], message.codec,
+                               message.fault).numpy()
         sender = vouched(sensor_of(message.sender, message.pose_draw), stride)
         return self.align_reply(rx, received_geometry(sender), fa, fb)
 

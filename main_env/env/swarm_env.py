@@ -60,6 +60,7 @@ from main_env.env.observation import (
 from main_env.env.onboard import open_key_model, perception_for, swarm_sizes
 from main_env.env.perception import PerceptionService
 from main_env.env.readings import SwarmReadings
+from main_env.env.scenarios import apply_scenario
 from main_env.env.step import LinkState, Scores, StepRule, plan, settle
 from main_env.env.world import World
 from main_env.errors import ActionError, ConfigError
@@ -83,7 +84,7 @@ class SwarmPerceptionEnv(SwarmReadings, ParallelEnv):
 
     def __init__(self, **kwargs: Any) -> None:
         super().__init__()
-        self.config = cfg = build_config(EnvConfig, kwargs)
+        self.config = cfg = build_config(EnvConfig, apply_scenario(kwargs))
         check(cfg)
         if cfg.privileged_infos:
             warnings.warn(PRIVILEGED_WARNING, PrivilegedInfoWarning, stacklevel=2)

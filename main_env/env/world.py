@@ -89,6 +89,20 @@ class WorldConfig:
     cache_bytes: int
     sensor_noise: SensorNoise | None = None
     pose_pool: int = 8
+    # how many drones of a pose draw have a bad pose estimate, (min, max), and the range
+    # of their error (metres and degrees alike, one level drawn per bad drone)
+    bad_pose_drones: tuple[int, int] = (0, 0)
+    bad_pose_noise: tuple[float, float] = (3.0, 5.0)
+    # drones whose messages are broken: a tuple of drones, or a count drawn per episode
+    # situation among the clean drones; and what they send (FAULT_KINDS)
+    faulty: tuple[int, ...] | int = ()
+    fault_kind: str = "nan"
+
+
+#: How far from the step a ``"stale"`` sender's features come from: a distance drawn per
+#: episode situation and faulty drone, in recorded steps, before the step where the
+#: recording has them, else after it.
+STALE_STEPS = (8, 16)
 
 
 class World:
@@ -104,6 +118,9 @@ class World:
             raise ConfigError(f"num_drones must be an integer in 2..{have} (the dataset's "
                               f"drones), got {n!r}")
         self.n = int(n)
+        if cfg.bad_pose_drones[1] > self.n:
+            raise ConfigError(f"bad_pose_drones {cfg.bad_pose_drones} exceeds the swarm's "
+                              f"{self.n} drones")
         self.h, self.w = dataset.height, dataset.width
         self.degradation = cfg.degradation
         self.degraded_agents = cfg.degraded_agents
@@ -173,6 +190,48 @@ class World:
         self.configure({d: v for d, v in config if d != "pose"})
         if self.registered:
             self.pose_draw = next(v for d, v in config if d == "pose")
+
+    # ------------------------------------------------------------------ broken senders
+    def _situation_rng(self, what: str) -> np.random.Generator:
+        """A stream that is a pure function of the episode and its current configuration
+        (the degraded drones, their variants and the pose draw): what a broken sender
+        does is fixed per episode situation, so an outcome table that walks the
+        configurations holds it."""
+        return derive_rng(stable_hash((self.episode.name, what, self.configuration)), 0)
+
+    @property
+    def faulty(self) -> frozenset[int]:
+        """The drones whose messages are broken in the current situation: the config's
+        drones, or a count drawn among the drones not degraded (``_situation_rng``)."""
+        spec = self.config.faulty
+        if not isinstance(spec, (int, np.integer)) or isinstance(spec, bool):
+            return frozenset(int(d) for d in spec)
+        memo = (self.episode.name, self.configuration)
+        if getattr(self, "_faulty_memo", (None,))[0] != memo:
+            clean = [d for d in range(self.n) if d not in self.degraded] or list(range(self.n))
+            pick = self._situation_rng("faulty").choice(clean, min(int(spec), len(clean)),
+                                                        replace=False)
+            self._faulty_memo = (memo, frozenset(int(d) for d in pick))
+        return self._faulty_memo[1]
+
+    def fault(self, drone: int) -> str | None:
+        """What ``drone``'s messages suffer in the current situation (None: nothing)."""
+        return self.config.fault_kind if drone in self.faulty else None
+
+    def carried(self, drone: int, t: int) -> FrameKey | None:
+        """The frame whose features ``drone``'s message from ``t`` carries when it differs
+        from its camera's at ``t``: a ``"stale"`` sender's own frame from ``STALE_STEPS``
+        away (before ``t`` where the recording has it, else after); None otherwise."""
+        if self.fault(drone) != "stale":
+            return None
+        lo, hi = STALE_STEPS
+        r = derive_rng(stable_hash((self.episode.name, "stale", self.configuration)), drone)
+        off = int(r.integers(lo, hi + 1))
+        last = self.episode.num_steps - 1
+        src = t - off if t - off >= 0 else min(t + off, last)
+        if src == t:  # a recording too short to reach: its farthest frame
+            src = 0 if t > last / 2 else last
+        return self.frame_key(drone, src)
 
     def use_episode(self, ep: Episode) -> None:
         """Make ``ep`` current without drawing anything (the precompute walks episodes)."""
@@ -318,7 +377,7 @@ class World:
         hit = self.frames.get(cache)
         if hit is None:
             hit = sensor_record(self.gt_frame(key.t, key.drone), self.image(key),
-                                self.sensor_noise, self._sensor_rng(key, draw))
+                                self.noise_of(key.drone, draw), self._sensor_rng(key, draw))
             self.frames.put(cache, hit)
         return hit
 
@@ -332,8 +391,30 @@ class World:
         reading the frame's images and depth."""
         if not self.registered:
             raise ConfigError("pose estimates need a registered swarm (sensor_noise)")
-        return perturb_pose(self.episode.poses[key.t, key.drone], self.sensor_noise,
-                            self._sensor_rng(key, draw))
+        return perturb_pose(self.episode.poses[key.t, key.drone],
+                            self.noise_of(key.drone, draw), self._sensor_rng(key, draw))
+
+    def bad_poses(self, draw: int) -> dict[int, float]:
+        """{drone: error level} of the drones whose pose estimate is bad under this
+        episode's pose draw ``draw`` (``bad_pose_drones``; none by default): how many and
+        which are drawn per draw, and each one's level (metres per axis and degrees per
+        angle) from ``bad_pose_noise``; a pure function of (episode, draw)."""
+        lo, hi = self.config.bad_pose_drones
+        if hi <= 0:
+            return {}
+        r = derive_rng(stable_hash((self.episode.name, "bad-pose", int(draw))), 0)
+        count = int(r.integers(lo, hi + 1))
+        drones = r.choice(self.n, count, replace=False)
+        levels = r.uniform(*self.config.bad_pose_noise, count)
+        return {int(d): float(v) for d, v in zip(drones, levels, strict=True)}
+
+    def noise_of(self, drone: int, draw: int) -> SensorNoise:
+        """Drone ``drone``'s sensor errors under pose draw ``draw``: the swarm's
+        ``sensor_noise``, or a bad pose estimate's level (``bad_poses``)."""
+        level = self.bad_poses(draw).get(drone)
+        if level is None:
+            return self.sensor_noise
+        return SensorNoise(level, level, self.sensor_noise.depth_rel)
 
     def image(self, key: FrameKey) -> np.ndarray:
         """The camera image a frame key names: uint8 (H, W, 3), degraded if the key says.

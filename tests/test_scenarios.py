@@ -1,0 +1,126 @@
+"""Scenarios (env/scenarios.py): named configurations that build, step, refuse a keyword
+that changes what they hide, and whose hidden variables behave as documented, from a
+table as live."""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+from test_env import rollout, same
+
+from main_env import swarm_perception_v0 as sp
+from main_env.cli import main as cli_main
+from main_env.env.outcomes import build_outcomes
+from main_env.env.scenarios import SCENARIOS, ScenarioOverrideWarning, apply_scenario
+from main_env.errors import ConfigError
+
+SMALL = {"split": "test", "max_cycles": 2}
+
+
+@pytest.mark.parametrize("name", sorted(SCENARIOS))
+def test_every_scenario_builds_and_steps(make, name):
+    env = make(scenario=name, **SMALL)
+    cfg = env.config
+    assert cfg.scenario == name and cfg.registered and cfg.observe_poses
+    for key, value in SCENARIOS[name].options.items():
+        got = getattr(cfg, key)
+        assert (tuple(got) if isinstance(got, list) else got) == value
+    log = rollout(env, seed=3, episodes=1)
+    rewards = [r for out in log[1:] for r in out[1].values()]
+    assert len(rewards) == 2 * env.n and np.isfinite(rewards).all()
+
+
+def test_the_default_environment_is_no_scenario(make):
+    cfg = make().config
+    assert cfg.scenario is None and cfg.alignment == "learned" and not cfg.observe_poses
+
+
+def test_unknown_scenario_and_a_hidden_option_are_refused(make):
+    with pytest.raises(ConfigError, match=r"unknown scenario 'dirt'.*unseen-dirt"):
+        make(scenario="dirt")
+    with pytest.raises(ConfigError, match="exists to hide degradation"):
+        make(scenario="unseen-dirt", degradation="noise")
+    with pytest.raises(ConfigError, match="exists to hide faulty_drones"):
+        apply_scenario({"scenario": "faulty-peer", "faulty_drones": (2,)})
+
+
+def test_a_keyword_replaces_another_option_and_says_so(make):
+    with pytest.warns(ScenarioOverrideWarning, match=r"lambda_bytes=0\.0 replaces.*keyword "
+                                                     r"wins"):
+        env = make(scenario="bad-gps", lambda_bytes=0.0, **SMALL)
+    assert env.config.lambda_bytes == 0.0 and env.config.bad_pose_drones == (1, 2)
+    # the scenario's own value, as a results file writes it, is no override
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        got = apply_scenario({"scenario": "bad-gps", "pose_noise": "(0.2, 0.2)",
+                              "bad_pose_noise": [3.0, 5.0]})
+    assert got["pose_noise"] == (0.2, 0.2)
+
+
+def test_unseen_dirt_draws_every_kind_and_its_keys_name_them(make):
+    env = make(scenario="unseen-dirt", **SMALL)
+    env.reset(seed=0)
+    world = env.world
+    kinds = {world.pool_kind(d, v) for d in range(env.n) for v in range(8)}
+    assert kinds == set(SCENARIOS["unseen-dirt"].options["degradation"])
+    (d,) = world.degraded
+    key = world.frame_key(d, world.t)
+    assert key.degradation == world.pool_kind(d, world.variant[d])
+
+
+def test_bad_gps_draws_its_bad_drones_per_pose_draw(make):
+    env = make(scenario="bad-gps", **SMALL)
+    env.reset(seed=0)
+    world = env.world
+    seen = [world.bad_poses(draw) for draw in range(8)]
+    assert all(1 <= len(b) <= 2 and all(3 <= v <= 5 for v in b.values()) for b in seen)
+    assert len({tuple(sorted(b)) for b in seen}) > 1  # not always the same drones
+    bad = seen[world.pose_draw]
+    errors = [np.linalg.norm(world.pose_estimate(world.frame_key(d, world.t),
+                                                 world.pose_draw)[:3, 3]
+                             - world.episode.poses[world.t, d][:3, 3]) for d in range(env.n)]
+    good = [e for d, e in enumerate(errors) if d not in bad]
+    assert max(good) < 1.5 and min(errors[d] for d in bad) > max(good)
+
+
+def test_a_stale_peer_sends_another_steps_features_behind_its_geometry(make):
+    env = make(scenario="faulty-peer", **SMALL)
+    env.reset(seed=1)
+    world = env.world
+    (b,) = world.faulty
+    assert b not in world.degraded
+    msgs = env.messages(world.t)[1]
+    assert msgs[b].fault == "stale" and msgs[b].sender.t == world.t
+    assert msgs[b].carried.t != world.t and msgs[b].carried.drone == b
+    assert all(m.source is None and m.fault is None for d, m in enumerate(msgs) if d != b)
+
+
+def test_scenario_tables_answer_as_the_live_steps(tiny, tmp_path):
+    # a stale peer, a bad pose estimate and drawn kinds, in a table as live
+    cfg = dict(scenario="faulty-peer", data=tiny, num_drones=3, split="test",
+               max_cycles=2, random_start=False, degradation_pool=2, pose_noise_pool=2,
+               bad_pose_drones=1, degradation=("blur", "smudge"))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ScenarioOverrideWarning)
+        build_outcomes(tmp_path / "t", sp.parallel_env(**cfg), splits=("test",),
+                       progress=False, max_steps=2)
+        live = sp.parallel_env(**cfg)
+        table = sp.parallel_env(**cfg, outcomes=tmp_path / "t", strict_outcomes=True)
+    assert same(rollout(live, seed=5, episodes=3), rollout(table, seed=5, episodes=3))
+
+
+def test_the_swarm_runtime_refuses_a_simulated_link(tiny_root):
+    from main_env.deploy.scorer import Scorer
+
+    with pytest.raises(ConfigError, match="scenario 'flaky-links' simulates its link"):
+        Scorer({"scenario": "flaky-links", "data": str(tiny_root), "split": "test"}, seed=0)
+
+
+def test_the_cli_lists_every_scenario(capsys):
+    assert cli_main(["env", "scenarios"]) == 0
+    out = capsys.readouterr().out
+    assert all(name in out for name in SCENARIOS)
+    assert cli_main(["env", "scenarios", "--long"]) == 0
+    assert "hides degradation" in capsys.readouterr().out
