@@ -101,7 +101,7 @@ def test_scenario_tables_answer_as_the_live_steps(tiny, tmp_path):
     # a stale peer, a bad pose estimate and drawn kinds, in a table as live
     cfg = dict(scenario="faulty-peer", data=tiny, num_drones=3, split="test",
                max_cycles=2, random_start=False, degradation_pool=2, pose_noise_pool=2,
-               bad_pose_drones=1, degradation=("blur", "smudge"))
+               bad_pose_drones=1, degradation=("blur", "smudge"), observe_feedback=True)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", ScenarioOverrideWarning)
         build_outcomes(tmp_path / "t", sp.parallel_env(**cfg), splits=("test",),
@@ -124,3 +124,70 @@ def test_the_cli_lists_every_scenario(capsys):
     assert all(name in out for name in SCENARIOS)
     assert cli_main(["env", "scenarios", "--long"]) == 0
     assert "hides degradation" in capsys.readouterr().out
+
+
+def test_feedback_is_what_the_drone_saw_of_its_replies(make):
+    from main_env.env.feedback import FEEDBACK_FIELDS
+
+    with pytest.raises(ConfigError, match="observe_feedback reports what a registered"):
+        make(observe_feedback=True)
+    env = make(scenario="faulty-peer", observe_feedback=True, **SMALL)
+    obs, _ = env.reset(seed=2)
+    assert env.observation_space("drone_0").contains(obs["drone_0"])
+    first = obs["drone_0"]["feedback"]
+    assert first.shape == (env.n - 1, len(FEEDBACK_FIELDS))
+    assert (first[:, 4] == -1).all() and (np.delete(first, 4, 1) == 0).all()
+    rng = np.random.default_rng(0)
+    acts = {a: rng.integers(0, 2, env.n - 1) for a in env.agents}
+    obs, _, _, _, infos = env.step(acts)
+    for a in env.possible_agents:
+        fb = obs[a]["feedback"]
+        assert env.observation_space(a).contains(obs[a])
+        assert (fb[:, 0] == acts[a]).all()
+        assert (fb[:, 1] == infos[a]["delivered"]).all()
+        got = fb[:, 1] == 1
+        assert (fb[got, 2] > 0).all() and (fb[~got, 2:4] == 0).all()
+        assert fb[:, 3].sum() <= 1 + 1e-6  # shares of the drone's own cells
+        assert ((fb[got, 4] >= 0) & (fb[got, 4] <= 1)).all() and (fb[~got, 4] == -1).all()
+
+
+def test_batched_feedback_is_the_parallel_envs(make):
+    from main_env.env.batched import BatchedSwarm
+
+    cfg = dict(make.keywords, scenario="bad-gps", observe_feedback=True, num_drones=3,
+               **SMALL)
+    venv = BatchedSwarm(2, 7, **cfg)
+    envs = [sp.parallel_env(**cfg) for _ in range(2)]
+    for k, e in enumerate(envs):
+        e.reset(seed=7 + k)
+    venv.reset()
+    act = np.ones((2, 3, 2), np.int64)
+    for _ in range(2):
+        final = venv.step(act)[4]["final_obs"]  # before a copy's autoreset
+        for k, e in enumerate(envs):
+            got = e.step({a: act[k, i] for i, a in enumerate(e.possible_agents)})[0]
+            want = np.stack([got[a]["feedback"] for a in e.possible_agents])
+            assert np.array_equal(final["feedback"][k], want)
+            assert (want[..., 0] == 1).all()
+
+
+def test_allocation_rewards_are_the_steps_and_bestjoint_keeps_the_budget(make):
+    from main_env.policies.base import policy_actions, reset_policy
+    from main_env.policies.registry import make_policy
+
+    env = make(scenario="contention", lambda_bytes=0.0, **SMALL)
+    env.reset(seed=6)
+    rng = np.random.default_rng(1)
+    req = rng.random((3, env.n, env.n)) < 0.4
+    req[:, np.arange(env.n), np.arange(env.n)] = False
+    got = env.allocation_rewards(req)  # nothing changes: the step below sees the same link
+    _, rewards, _, _, _ = env.step({a: np.delete(req[0, i], i).astype(np.int64)
+                                    for i, a in enumerate(env.possible_agents)})
+    assert np.allclose(got[0], [rewards[a] for a in env.possible_agents])
+    obs, infos = env.reset(seed=6)
+    best = make_policy("bestjoint", env)
+    reset_policy(best, env)
+    acts = policy_actions(best, obs, infos)
+    assert sum(int(a.sum()) for a in acts.values()) <= 2
+    with pytest.raises(ConfigError, match="swarm budget of replies"):
+        make_policy("bestjoint", make(**SMALL))

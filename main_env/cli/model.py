@@ -374,6 +374,45 @@ def _add_figure(msub) -> None:
     fg.set_defaults(func=_cmd_model_figure)
 
 
+def _cmd_model_need_map(args: argparse.Namespace) -> int:
+    import json
+
+    from main_env.learn import needmap
+
+    if not args.measure_only:
+        record = needmap.train(args.data, args.out, steps=args.steps, batch=args.batch,
+                               seed=args.seed, max_minutes=args.max_minutes,
+                               log=(lambda *_: None) if args.quiet else print)
+        print(f"wrote {args.out}.safetensors/.json (threshold {record['threshold']:.2f}, "
+              f"{record['trained']['steps']} steps)")
+    got = needmap.measure(args.data, args.out, split=args.split)
+    print(json.dumps(got, indent=2))
+    if args.report:
+        needmap.write_measure(got, args.report)
+    return 0
+
+
+def _add_need_map(msub) -> None:
+    """The ``model need-map`` subcommand and its arguments."""
+    nm = msub.add_parser("need-map", help="train the learned need map (which of a drone's "
+                                          "cells its own camera cannot be trusted on), "
+                                          "then measure it per degradation kind")
+    nm.add_argument("--data", required=True, help="dataset (its train, val and test splits)")
+    nm.add_argument("--out", required=True, metavar="STEM",
+                    help="the need map to write (STEM.safetensors and STEM.json)")
+    nm.add_argument("--steps", type=int, default=3000)
+    nm.add_argument("--batch", type=int, default=32)
+    nm.add_argument("--seed", type=int, default=0)
+    nm.add_argument("--max-minutes", type=float, default=None)
+    nm.add_argument("--split", default="test", help="the split measured (default test)")
+    nm.add_argument("--measure-only", action="store_true",
+                    help="measure the need map at --out without training")
+    nm.add_argument("--report", default=None, metavar="FILE.json",
+                    help="write the measurement there")
+    nm.add_argument("--quiet", action="store_true")
+    nm.set_defaults(func=_cmd_model_need_map)
+
+
 def add(sub) -> None:
     """This group's subcommands, on the top-level parser's ``sub``."""
     mo = sub.add_parser("model", help="train, evaluate and tabulate the perception models")
@@ -385,3 +424,4 @@ def add(sub) -> None:
     _add_table(msub)
     _add_keys(msub)
     _add_figure(msub)
+    _add_need_map(msub)

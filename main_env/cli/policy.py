@@ -90,6 +90,49 @@ def _cmd_policy_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_policy_suite(args: argparse.Namespace) -> int:
+    from main_env.errors import ConfigError
+    from main_env.policies.suite import train
+
+    configs = []
+    for given in args.run:
+        name, sep, table = given.partition("=")
+        if not sep or not name or not table:
+            raise ConfigError(f"--run {given!r}: expected SCENARIO=TABLE (a scenario and "
+                              f"its outcome table, `main-env env precompute --outcomes "
+                              f"--scenario SCENARIO --max-steps M`)")
+        configs.append({"scenario": name, "outcomes": str(Path(table).resolve()),
+                        "data": args.data, "split": "train", "max_cycles": args.max_cycles,
+                        "random_start": False, "degradation_pool": args.pool,
+                        "pose_noise_pool": args.pose_pool, "strict_outcomes": True})
+    record = train(configs, args.out, copies=args.copies, minutes=args.minutes,
+                   seed=args.seed, log=(lambda *_: None) if args.quiet else print)
+    print(f"wrote {Path(args.out) / 'suite.safetensors'} (use it as suite:{args.out}); "
+          f"{record['iterations']} iterations, {record['agent_steps']} agent-steps in "
+          f"{record['seconds']:.0f} s")
+    return 0
+
+
+def _add_suite(psub) -> None:
+    """The ``policy suite`` subcommand and its arguments."""
+    su = psub.add_parser("suite", help="train the per-peer recurrent suite policy from "
+                                       "scenario outcome tables (policies/suite.py)")
+    su.add_argument("--run", action="append", required=True, metavar="SCENARIO=TABLE",
+                    help="a scenario and its outcome table of the train split (repeat: "
+                         "one policy for all of them)")
+    su.add_argument("--data", required=True, help="the dataset the tables were built on")
+    su.add_argument("--out", required=True, help="the policy folder to write")
+    su.add_argument("--max-cycles", type=int, default=8,
+                    help="episode length (at most the tables' --max-steps; default 8)")
+    su.add_argument("--pool", type=int, default=8, help="the tables' degradation_pool")
+    su.add_argument("--pose-pool", type=int, default=8, help="the tables' pose_noise_pool")
+    su.add_argument("--copies", type=int, default=32)
+    su.add_argument("--minutes", type=float, default=30.0)
+    su.add_argument("--seed", type=int, default=0)
+    su.add_argument("--quiet", action="store_true")
+    su.set_defaults(func=_cmd_policy_suite)
+
+
 def _cmd_policy_plot(args: argparse.Namespace) -> int:
     from main_env.errors import ConfigError
     from main_env.files import atomic_write_bytes
@@ -253,5 +296,6 @@ def add(sub) -> None:
     psub.required = True
 
     _add_train(psub)
+    _add_suite(psub)
     _add_eval(psub)
     _add_plot(psub)

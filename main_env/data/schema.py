@@ -89,6 +89,9 @@ class SensorRecord:
     pose: np.ndarray
     K: np.ndarray
     t: float
+    # the drone's own estimate of its dirty feature cells (bool (Hs, Ws)) where a learned
+    # need map made it; None: ``sensors.dirt_estimate`` of ``rgb`` (``sensors.dirty_cells``)
+    need: np.ndarray | None = None
 
 
 #: Per-timestep arrays of a shard: name -> (dtype, shape after the leading drone axis).

@@ -112,12 +112,23 @@ def vouched(record: SensorRecord, stride: int) -> SensorRecord:
     (``nan``) under the cells of ``stride`` pixels its own dirt estimate judges dirty, so
     a sender keeps what it cannot trust out of a receiver's warp (by what it knows, never
     the true rectangle); ``record`` itself where it judges no cell dirty."""
-    dirt = dirt_estimate(record.rgb, stride)
+    dirt = dirty_cells(record, stride)
     if not dirt.any():
         return record
     depth = record.depth.copy()
     depth[np.repeat(np.repeat(dirt, stride, 0), stride, 1)] = np.nan
     return dataclasses.replace(record, depth=depth)
+
+
+def dirty_cells(record: SensorRecord, stride: int) -> np.ndarray:
+    """bool (H/stride, W/stride): the cells a drone judges dirty, as its own record holds
+    them (a learned need map's estimate, ``record.need``), else ``dirt_estimate`` of its
+    image: the one estimate every on-board use reads."""
+    need = record.need
+    if need is not None and need.shape == (record.rgb.shape[0] // stride,
+                                           record.rgb.shape[1] // stride):
+        return np.asarray(need, bool)
+    return dirt_estimate(record.rgb, stride)
 
 
 def dirt_estimate(rgb: np.ndarray, stride: int) -> np.ndarray:

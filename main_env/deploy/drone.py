@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 from main_env.data.schema import SensorRecord
-from main_env.data.sensors import dirt_estimate, vouched
+from main_env.data.sensors import dirty_cells, vouched
 from main_env.deploy.links import SwarmKeys, secure_client, secure_server, start_authenticator
 from main_env.deploy.onboard import SensorStream
 from main_env.deploy.server import REPLY, Inbox, Outbox, serve, serve_stats
@@ -274,11 +274,11 @@ class DroneNode:
         want = [b for k, b in enumerate(self.peers) if bits[k]]
         if ecfg.send == "needed":  # the request: its pose, intrinsics and dirt estimate
             replies, sizes, bad = self.ask(want, "cell_request", t, [encode_request(
-                mine.pose, mine.K, dirt_estimate(mine.rgb, self.stride))])
+                mine.pose, mine.K, dirty_cells(mine, self.stride))])
         else:
             replies, sizes, bad = self.ask(want, "feature_request", t, [])
         received, unreadable = self.decode_replies(replies, f, codes)
-        fused, dec_skips = fuse(self.model, f, skips, self.align(received, f, mine))
+        fused, dec_skips, _ = fuse(self.model, f, skips, self.align(received, f, mine))
         self.preds.append(class_ids(self.model.infer_decode(fused, dec_skips))[0].numpy())
         self.log.append({
             "t": t, "action": np.asarray(to_env_action(self.view, bits)).tolist(),

@@ -58,6 +58,8 @@ def write_stream(path: str | os.PathLike, images: np.ndarray, t: np.ndarray,
                       pose=np.stack([r.pose for r in records]).astype(np.float64),
                       K=np.stack([r.K for r in records]).astype(np.float64),
                       seconds=np.array([r.t for r in records], np.float64))
+        if records and records[0].need is not None:  # a learned need map's estimates
+            arrays["need"] = np.stack([r.need for r in records]).astype(bool)
     buf = io.BytesIO()
     np.savez(buf, **arrays)
     atomic_write_bytes(Path(path), buf.getvalue())
@@ -103,4 +105,5 @@ class SensorStream:
                             "swarm's drones carry a camera only")
         a = self.arrays
         return SensorRecord(a["rgb"][step], a["depth"][step], a["pose"][step], a["K"][step],
-                            float(a["seconds"][step]))
+                            float(a["seconds"][step]),
+                            a["need"][step] if "need" in a else None)

@@ -31,6 +31,7 @@ import numpy as np
 from main_env.env import memory
 from main_env.env.actions import array_requests, peer_table
 from main_env.env.comm import apply_key_codec
+from main_env.env.feedback import feedback_arrays
 from main_env.env.infos import PRIVILEGED_FIELDS, batched_infos, reset_info_arrays
 from main_env.env.observation import budget_level, build_observation
 from main_env.env.step import Plan, Scores, plan, settle
@@ -122,7 +123,11 @@ class BatchedSwarm:
         return build_observation(
             image, heard[:, self._peers], queries,
             budget_level(env0.link.bandwidth_budget, env0.max_step_bytes),
-            poses, None if poses is None else poses[:, self._peers], copy=False)
+            poses, None if poses is None else poses[:, self._peers], copy=False,
+            feedback=np.stack([e.feedback for e in envs])
+            if self.config.observe_feedback else None,
+            need=np.stack([e.needs([e.world.frame_key(d, e.world.t) for d in range(n)])
+                           for e in envs]) if self.config.need_map else None)
 
     # ------------------------------------------------------------------ step
     def _requests(self, actions) -> np.ndarray:
@@ -198,6 +203,9 @@ class BatchedSwarm:
                     "start": np.cumsum([0] + [len(p["keys"]) for p in parts[:-1]]),
                     "held": np.array([len(p["keys"]) for p in parts]),
                     "keys": np.concatenate([np.asarray(p["keys"]) for p in parts])}
+                if all("feedback" in p for p in parts):
+                    self._arrays["feedback"] = np.concatenate([np.asarray(p["feedback"])
+                                                               for p in parts])
                 self._arrays["queries"] = (self._arrays["keys"] if "queries" not in parts[0]
                                            else np.concatenate([np.asarray(p["queries"])
                                                                 for p in parts]))
@@ -258,9 +266,16 @@ class BatchedSwarm:
         fused = arrays["scores"][np.take_along_axis(rows, mask[..., None], 2)[..., 0]]
         local = arrays["scores"][rows[:, :, 0]]
         coverage = arrays["coverage"][at, lag, c]
+        fusion = None
+        if self.config.observe_feedback:
+            if "feedback" not in arrays:
+                raise ConfigError(f"outcome table {self.table.root} holds no feedback; "
+                                  f"observe_feedback needs one rebuilt with `main-env env "
+                                  f"precompute --outcomes`")
+            fusion = arrays["feedback"][np.take_along_axis(rows, mask[..., None], 2)[..., 0]]
         for e in self.envs:
             e.outcomes.hits += 2 * n
-        return self._finish(p, fused, local, coverage)
+        return self._finish(p, fused, local, coverage, fusion)
 
     def _step_live(self, req: np.ndarray) -> tuple:
         """Every copy's segmentations in one batch, then each copy's own scoring."""
@@ -283,15 +298,25 @@ class BatchedSwarm:
                     return owner[key].world.sensor(key, draw)
             self.envs[0].perception.segment([j for _, j in jobs],
                                             lambda key: owner[key].world.image(key), sensors)
-        for e, mine in plans:
+        fusion = []
+        for (e, mine), d in zip(plans, p.delivered, strict=True):
             s = e.scores(mine)
             fused.append(s[:self.n])
             local.append(s[self.n:])
             coverage.append(e.coverage(e.world.t, e.t_send))
-        return self._finish(p, np.stack(fused), np.stack(local), np.stack(coverage))
+            if self.config.observe_feedback:
+                fusion.append(e.step_feedback(d, e.t_send, mine[:self.n]))
+        return self._finish(p, np.stack(fused), np.stack(local), np.stack(coverage),
+                            np.stack(fusion) if fusion else None)
 
-    def _finish(self, p: Plan, fused, local, coverage) -> tuple:
-        """Rewards and infos from the scores (copies, N, 2), by the step core."""
+    def _finish(self, p: Plan, fused, local, coverage, fusion=None) -> tuple:
+        """Rewards and infos from the scores (copies, N, 2), by the step core; with
+        ``observe_feedback`` each copy's feedback from ``fusion`` (copies, N, N-1, 3)."""
+        if fusion is not None:
+            got = feedback_arrays(p.requests, p.delivered, p.sizes,
+                                  self.envs[0].message_bytes, fusion)
+            for e, f in zip(self.envs, got, strict=True):
+                e.feedback = f
         res = settle(p, Scores.of(fused), Scores.of(local), self.envs[0].rule)
         degraded = np.stack([e.degraded_mask() for e in self.envs])
         infos = self._split(res.info_arrays(degraded, coverage,

@@ -97,6 +97,8 @@ class EnvConfig:
     refine              'pnp'         pose+learned: pnp, window (learned) or pnp+window
     send                'all'         all (whole feature maps) or needed (pose: asked cells)
     observe_poses       False         registered: own_pose and peer_poses in the observation
+    observe_feedback    False         registered: what each last reply did (env/feedback.py)
+    need_map            None          registered: 'learned' or a need-map checkpoint
     ==================  ============  ========================================================
     """
 
@@ -159,6 +161,11 @@ class EnvConfig:
     refine: str = "pnp"
     send: str = "all"  # all (the whole feature map) or needed (alignment="pose" only)
     observe_poses: bool = False  # registered: observations hold the broadcast pose estimates
+    # registered: observations hold what each peer's last reply did (env/feedback.py)
+    observe_feedback: bool = False
+    # registered: the drones judge their dirty cells with a learned need map ("learned":
+    # the shipped one, or a checkpoint path) instead of the noise detector (None)
+    need_map: str | os.PathLike | None = None
 
     def degradation_config(self) -> DegradationConfig:
         kind = self.degradation
@@ -310,6 +317,18 @@ def _check_registration(cfg: EnvConfig) -> None:
         raise ConfigError(f"observe_poses must be True or False, got {cfg.observe_poses!r}")
     if cfg.observe_poses and not cfg.registered:
         raise ConfigError("observe_poses: the unregistered swarm knows no poses; set "
+                          "alignment='pose' or 'pose+learned'")
+    if not isinstance(cfg.observe_feedback, (bool, np.bool_)):
+        raise ConfigError(f"observe_feedback must be True or False, got "
+                          f"{cfg.observe_feedback!r}")
+    if cfg.need_map is not None and not cfg.registered:
+        raise ConfigError("need_map: the drones' dirty-cell estimate serves a registered "
+                          "swarm (its needed requests, its refinement, what a sender "
+                          "vouches for); set alignment='pose' or 'pose+learned'")
+    if cfg.observe_feedback and not cfg.registered:
+        raise ConfigError("observe_feedback reports what a registered reply did (its "
+                          "alignment's confirmation, its share of the fused cells); the "
+                          "unregistered swarm's MAIN fuses without one: set "
                           "alignment='pose' or 'pose+learned'")
     _check_bad_poses(cfg)
     if not cfg.registered:

@@ -23,6 +23,8 @@ def perception_for(cfg: EnvConfig, model: MAIN, key_net=None) -> PerceptionServi
     if cfg.registered:
         service.alignment, service.window_radius = cfg.alignment, cfg.window_radius
         service.send, service.refine = cfg.send, cfg.refine
+        # a whole-map reply's confirmation is measured, for the feedback and the tables
+        service.confirm = cfg.send == "all"
     service.key_net = key_net
     return service
 
@@ -38,6 +40,19 @@ def swarm_sizes(cfg: EnvConfig, model: MAIN, h: int, w: int, key_dim: int) -> Me
         key_dim, cfg.codec, cfg.key_codec, peer_switches=model.cfg.switches == "peer",
         registered=cfg.registered, depth_shape=(h // DEPTH_FACTOR, w // DEPTH_FACTOR),
         send=cfg.send, observe_poses=cfg.observe_poses)
+
+
+def open_need_map(spec, height: int, width: int):
+    """The learned need map a config names ("learned": the shipped one, else a
+    checkpoint path), refused if it was trained on another image size."""
+    from main_env.models.needmap import load_need_map
+
+    nm = load_need_map(None if str(spec) == "learned" else spec)
+    if nm.image_size != (height, width):
+        raise ConfigError(f"need_map {spec} was trained on {nm.image_size[0]}x"
+                          f"{nm.image_size[1]} images; this dataset's are {height}x{width} "
+                          f"(train one for it with `main-env model need-map`)")
+    return nm
 
 
 def open_key_model(stem, model: MAIN) -> tuple:

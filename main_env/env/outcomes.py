@@ -49,6 +49,7 @@ from main_env.env.precompute import (
 from main_env.env.world import window
 from main_env.errors import ConfigError, DatasetError
 from main_env.files import atomic_write_json, read_json, sha256_file
+from main_env.models.registration import cell_stride
 
 TABLE = "outcomes.json"
 FORMAT = "main-env-outcomes"
@@ -59,7 +60,7 @@ ARRAYS = ("rows", "scores", "coverage", "keys")
 IDENTITY_DEFAULTS = {"key_source": "pooled", "key_model": None, "alignment": "learned",
                      "pose_noise": None, "depth_noise": 0.0, "pose_noise_pool": None,
                      "window_radius": None, "send": "all", "refine": "pnp", "depth": None,
-                     "bad_pose_drones": None, "bad_pose_noise": None}
+                     "bad_pose_drones": None, "bad_pose_noise": None, "need_map": None}
 
 
 def table_identity(env) -> dict:
@@ -103,7 +104,13 @@ def _registration_identity(env) -> dict:
             **({"send": "needed"} if env.config.send == "needed" else {}),
             **({"bad_pose_drones": list(env.config.bad_pose_range()),
                 "bad_pose_noise": [float(v) for v in env.config.bad_pose_noise]}
-               if env.config.bad_pose_range()[1] > 0 else {})}
+               if env.config.bad_pose_range()[1] > 0 else {}),
+            **({"need_map": env.world.need_map.digest} if env.world.need_map is not None
+               else {})}
+
+
+#: Arrays an episode may lack (built before tables recorded them): read where present.
+OPTIONAL = ("feedback", "need")
 
 
 def _arrays(ident: dict) -> tuple[str, ...]:
@@ -112,7 +119,12 @@ def _arrays(ident: dict) -> tuple[str, ...]:
     learned = ident.get("key_source", IDENTITY_DEFAULTS["key_source"]) == "learned"
     out = ARRAYS + ("queries",) if learned else ARRAYS
     # send="needed": each reply's size depends on the cells it fills
-    return out + ("cells",) if ident.get("send") == "needed" else out
+    out = out + ("cells",) if ident.get("send") == "needed" else out
+    # a registered reply's feedback (env/feedback.py), per outcome
+    registered = ident.get("alignment", IDENTITY_DEFAULTS["alignment"]) != "learned"
+    out = out + ("feedback",) if registered else out
+    # a learned need map's estimates, per frame (what observations show)
+    return out + ("need",) if ident.get("need_map") is not None else out
 
 
 def check_tabulable(env) -> None:
@@ -197,6 +209,16 @@ def _step_keys(env, t: int) -> tuple[np.ndarray, np.ndarray]:
     return keys.reshape(shape), queries.reshape(shape)
 
 
+def _step_needs(env, t: int) -> np.ndarray:
+    """uint8 (N, pool + 1, bytes): every drone's own need map at ``t``, clean (index 0)
+    and degraded by each pool variant (index 1 + v), bit-packed row-major."""
+    world = env.world
+    stride = cell_stride(env.h, env.model.grid)
+    maps = [[world.need_map(world.image(k), stride) for k in world.pool_keys(t, d)]
+            for d in range(env.n)]
+    return np.packbits(np.asarray(maps, bool).reshape(env.n, len(maps[0]), -1), axis=-1)
+
+
 # The identity fields only the keys depend on (a table's scores are the same whatever
 # keys the observations hold, so ``scores_from`` may differ in them).
 KEY_FIELDS = ("key_source", "key_model", "key_grid")
@@ -216,6 +238,8 @@ def _read_episode(root: Path, name: str, arrays: tuple[str, ...],
     info = read_json(meta, DatasetError)
     out = {}
     for a in arrays:
+        if a in OPTIONAL and a not in info["sha256"]:
+            continue  # an episode built before the table recorded it
         f = root / f"{name}.{a}.npy"
         want = info["sha256"][a]
         if not f.exists() or sha256_file(f) != want:
@@ -228,7 +252,7 @@ def _read_episode(root: Path, name: str, arrays: tuple[str, ...],
 
 def _source_scores(src: Path, name: str) -> dict:
     """rows, scores and coverage of episode ``name`` of the table at ``src``, checked."""
-    out = _read_episode(src, name, ("rows", "scores", "coverage"))
+    out = _read_episode(src, name, ("rows", "scores", "coverage", "feedback"))
     if out is None:
         raise ConfigError(f"scores_from={src} holds no finished {name}; build that table "
                           f"for the split first")
@@ -313,15 +337,19 @@ def _episode_arrays(env, ep, steps: int, configs: list, src: Path | None, ident:
     segmentations computed for them (scores copied from ``src`` where given)."""
     env.world.use_episode(ep)
     all_rows, all_cover, all_scores, all_keys, all_queries, all_cells = [], [], [], [], [], []
+    all_feedback, all_needs = [], []
     offset = 0
     copied = _source_scores(src, ep.name) if src is not None else None
     if copied is not None and copied["rows"].shape[0] < steps:
         raise ConfigError(f"scores_from={src} holds {copied['rows'].shape[0]} steps of "
                           f"{ep.name}, fewer than the {steps} asked for")
+    need = "need" in _arrays(ident)
     for t in range(steps):
         keys, queries = _step_keys(env, t)
         all_keys.append(keys)
         all_queries.append(queries)
+        if need:
+            all_needs.append(_step_needs(env, t))
         if copied is not None:
             bar.update(1)
             continue
@@ -330,17 +358,25 @@ def _episode_arrays(env, ep, steps: int, configs: list, src: Path | None, ident:
         order = list(jobs)
         for s in range(0, len(order), batch):
             all_scores.append(env.score_jobs(order[s:s + batch]))
+            if "feedback" in _arrays(ident):
+                all_feedback.append(env.jobs_feedback(order[s:s + batch]))
         all_rows.append(np.where(rows >= 0, rows + offset, -1).astype(np.int32))
         all_cover.append(cover)
         offset += len(order)
         bar.update(1)
     if copied is not None:
-        copied = {k: v[:steps] if k != "scores" else v for k, v in copied.items()}
+        # rows and coverage per timestep; scores and feedback per outcome row
+        copied = {k: v[:steps] if k not in ("scores", "feedback") else v
+                  for k, v in copied.items()}
     arrays = ({**copied, "keys": np.stack(all_keys)} if copied is not None else
               {"rows": np.stack(all_rows), "scores": np.concatenate(all_scores),
                "coverage": np.stack(all_cover), "keys": np.stack(all_keys)})
     if "queries" in _arrays(ident):
         arrays["queries"] = np.stack(all_queries)
+    if need:
+        arrays["need"] = np.stack(all_needs)
+    if "feedback" in _arrays(ident) and copied is None:
+        arrays["feedback"] = np.concatenate(all_feedback)
     if "cells" in _arrays(ident):
         if copied is not None:
             raise ConfigError("scores_from copies scores between key sources; a "
@@ -395,6 +431,7 @@ class OutcomeTable:
         self.lags = env.config.latency_steps + 1
         self.codec = env.config.codec
         self.config_index = {c: i for i, c in enumerate(configurations(env))}
+        self.need_grid = tuple(env.model.grid)
         self.arrays = _arrays(want)
         self._episodes: dict[str, dict | None] = {}
         self.hits = 0
@@ -511,11 +548,10 @@ class OutcomeTable:
         r = int(ep["rows"][t, lag, c, a, mask])
         return None if r < 0 else ep["scores"][r]
 
-    def step_scores(self, world, t_send: int, delivered: np.ndarray) -> np.ndarray | None:
-        """float64 (2N, 2): the scores of a step's own jobs (``jobs_for``: each drone's
-        fused output from the ``delivered`` bool (N, N) subset, then its camera alone)
-        in one lookup of the world's current step, or None where the table cannot
-        answer it (then ``scores`` looks the jobs up one by one, or runs them live)."""
+    def _step_rows(self, world, t_send: int, delivered: np.ndarray) -> tuple | None:
+        """(episode arrays, rows int (2N,)): the rows of a step's own jobs (each drone's
+        fused output from the ``delivered`` bool (N, N) subset, then its camera alone),
+        or None where the table cannot answer the world's current step."""
         at = self.index(world, world.t, t_send)
         if at is None:
             return None
@@ -525,10 +561,32 @@ class OutcomeTable:
         mask = (bits * (1 << np.arange(n - 1))).sum(-1)
         rows = np.asarray(ep["rows"][t, lag, c])  # (N, 2^(N-1))
         got = np.concatenate([rows[np.arange(n), mask], rows[:, 0]])
-        if (got < 0).any():
+        return None if (got < 0).any() else (ep, got)
+
+    def step_scores(self, world, t_send: int, delivered: np.ndarray) -> np.ndarray | None:
+        """float64 (2N, 2): the scores of a step's own jobs (``jobs_for``: each drone's
+        fused output from the ``delivered`` bool (N, N) subset, then its camera alone)
+        in one lookup of the world's current step, or None where the table cannot
+        answer it (then ``scores`` looks the jobs up one by one, or runs them live)."""
+        hit = self._step_rows(world, t_send, delivered)
+        if hit is None:
             return None
-        self.hits += 2 * n
-        return np.asarray(ep["scores"][got], np.float64)
+        self.hits += 2 * self.n
+        return np.asarray(hit[0]["scores"][hit[1]], np.float64)
+
+    def step_feedback(self, world, t_send: int, delivered: np.ndarray) -> np.ndarray | None:
+        """float32 (N, N-1, 3): the (used, confirmed, refused) per peer of a step's fused
+        jobs (``env/feedback.py``), or None where the table cannot answer the step;
+        ConfigError where the table was built without feedback."""
+        hit = self._step_rows(world, t_send, delivered)
+        if hit is None:
+            return None
+        ep, rows = hit
+        if "feedback" not in ep:
+            raise ConfigError(f"outcome table {self.root} holds no feedback (built before "
+                              f"tables recorded it, or unregistered); observe_feedback "
+                              f"needs one rebuilt with `main-env env precompute --outcomes`")
+        return np.asarray(ep["feedback"][rows[:self.n]], np.float32)
 
     def scores(self, jobs: list, world, live) -> np.ndarray:
         """float64 (len(jobs), 2) as ``World.scores`` gives them: looked up where the table
@@ -560,6 +618,19 @@ class OutcomeTable:
         if "queries" not in ep:
             return keys, keys
         return keys, np.array(ep["queries"][t, np.arange(self.n), variant])
+
+    def needs(self, world, t: int) -> np.ndarray | None:
+        """bool (N, Hs, Ws): every drone's own need map at ``t`` in the current
+        configuration (a table built with a learned ``need_map``), or None."""
+        ep = self.episode(world.episode.name)
+        if ep is None or "need" not in ep or self.config_index.get(
+                world.configuration) is None or t >= ep["need"].shape[0]:
+            return None
+        variant = [1 + world.variant[d] if d in world.variant else 0 for d in range(self.n)]
+        packed = np.asarray(ep["need"][t, np.arange(self.n), variant])
+        cells = self.need_grid[0] * self.need_grid[1]
+        return np.unpackbits(packed, axis=-1)[..., :cells].astype(bool).reshape(
+            (self.n,) + self.need_grid)
 
     def cells(self, world, t: int, t_send: int) -> np.ndarray | None:
         """int64 (N, N): the cells each ``send="needed"`` reply of the current step carries

@@ -16,7 +16,7 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
-from main_env.data.sensors import dirt_estimate, vouched
+from main_env.data.sensors import dirty_cells, vouched
 from main_env.env.cache import ByteLRU
 from main_env.env.comm import apply_codec, as_sent
 from main_env.env.world import FrameKey
@@ -99,16 +99,17 @@ def fuse(model: MAIN, fa: torch.Tensor, own: list, received: list) -> tuple:
 
     fa: their features (B, K, Hs, Ws); own: their encoders' skips [(indices (B, C, h, w),
     size)]; received: a ``Received`` per message slot, batched over the receivers, in
-    message order. Returns (fused features, skips for the decoder)."""
+    message order. Returns (fused features, skips for the decoder, the source of each
+    receiver cell (B, Hs, Ws): 0 its own feature, j+1 message j's)."""
     aligned = [MAIN.gather(r.features, r.index) for r in received]
 
     def stacked():  # the peers' switches, gathered only if a cell is peer-fed
         codes = [MAIN.gather_codes(r.codes, r.index) for r in received]
         return [torch.stack([c[k] for c in codes], 1) for k in range(len(own))]
 
-    f, skips, _ = model.fuse(fa, own, aligned, [r.score for r in received],
-                             [r.nomatch for r in received], stacked)
-    return f, skips
+    f, skips, source = model.fuse(fa, own, aligned, [r.score for r in received],
+                                  [r.nomatch for r in received], stacked)
+    return f, skips, source
 
 
 class PerceptionService:
@@ -132,6 +133,9 @@ class PerceptionService:
         self._window = None  # the windowed smoother's aligner, loaded when first needed
         # pose refinements fitted, kept, and peers refused as unconfirmed
         self.refinements = {"tried": 0, "kept": 0, "refused": 0}
+        # a "pose" alignment also measures how far MAIN's features confirm it (what a
+        # drone's feedback reports; pose+learned measures it anyway)
+        self.confirm = False
 
     # ---------------------------------------------------------------- features
     @torch.no_grad()
@@ -264,12 +268,17 @@ class PerceptionService:
         """For each ``Job`` the fused segmentation, uint8 (H, W) class ids. A job with no
         messages gives the local-only output. ``sensor_of(key, pose draw)`` ->
         ``SensorRecord`` gives a registered swarm's on-board sensors, which align the
-        messages that name a pose draw (``registered``)."""
+        messages that name a pose draw (``registered``).
+
+        A message whose alignment matches none of the receiver's cells (a peer that sees
+        none of them, a needed reply of no cell, a refused one) can feed no cell, so MAIN's
+        selection and switches are the same without it: such messages are dropped before
+        decoding, and jobs that then coincide are decoded once."""
         results: dict = {}
         todo = []
         for job in dict.fromkeys(Job(a, _canonical(msgs)) for a, msgs in jobs):
             hit = self.cache.get(("seg",) + job)
-            if hit is None:
+            if hit is None or (job.messages and self.cache.get(("used",) + job) is None):
                 todo.append(job)
             else:
                 results[job] = hit
@@ -280,29 +289,88 @@ class PerceptionService:
                              self.features(receivers + senders, image_of), strict=True))
             pairs = list(dict.fromkeys((a, m) for a, msgs in todo for m in msgs))
             matches = self.matches(pairs, feats, sensor_of)
-            # Receivers with the same number of messages fuse in one batch; then one
-            # decoder batch for all.
-            groups: dict[int, list[Job]] = {}
-            for job in todo:
-                groups.setdefault(len(job.messages), []).append(job)
-            todo = [job for group in groups.values() for job in group]
-            fused, skips = [], []
-            for group in groups.values():
-                f, s = self._fuse_group(group, feats, matches, image_of)
-                fused.append(f)
-                skips.append(s)
-            batched = [(torch.cat([s[i][0] for s in skips]), skips[0][i][1])
-                       for i in range(len(skips[0]))]
-            logits = self.model.infer_decode(torch.cat(fused), batched)
-            self.counts["decoded"] += len(todo)
-            preds = class_ids(logits).numpy()
-            for job, pred in zip(todo, preds, strict=True):
-                # A row of the batch would keep the whole batch alive while the cache
-                # counts one row: own the copy, so the cache's bound is the memory's.
-                pred = pred.copy()
-                self.cache.put(("seg",) + job, pred)
+            live = {p: bool(((matches[p].score > matches[p].nomatch)
+                             & (matches[p].score > 0)).any()) for p in pairs}
+            pruned = {job: Job(job.receiver, tuple(m for m in job.messages
+                                                   if live[(job.receiver, m)]))
+                      for job in todo}
+            made = self._decode(list(dict.fromkeys(pruned.values())), feats, matches,
+                                image_of)
+            for job, core in pruned.items():
+                pred, used = made.get(core) or (self.cache.get(("seg",) + core),
+                                                self.cache.get(("used",) + core))
+                full = np.zeros(len(job.messages), np.float32)
+                kept = [k for k, m in enumerate(job.messages) if live[(job.receiver, m)]]
+                full[kept] = used if used is not None else 0.0
+                if job != core:
+                    self.cache.put(("seg",) + job, pred)
+                self.cache.put(("used",) + job, full)
                 results[job] = pred
         return [results[Job(a, _canonical(msgs))] for a, msgs in jobs]
+
+    def _decode(self, jobs: list, feats: dict, matches: dict, image_of) -> dict:
+        """Fuse and decode ``jobs`` (canonical, pruned) not yet cached with what they need
+        (``feats``, ``matches``), caching each segmentation and its feedback; returns
+        {job: (segmentation, used shares)} of those it computed."""
+        todo = [j for j in jobs if self.cache.get(("seg",) + j) is None
+                or (j.messages and self.cache.get(("used",) + j) is None)]
+        if not todo:
+            return {}
+        # Receivers with the same number of messages fuse in one batch; then one decoder
+        # batch for all.
+        groups: dict[int, list[Job]] = {}
+        for job in todo:
+            groups.setdefault(len(job.messages), []).append(job)
+        todo = [job for group in groups.values() for job in group]
+        fused, skips, used = [], [], {}
+        for group in groups.values():
+            f, s, source = self._fuse_group(group, feats, matches, image_of)
+            fused.append(f)
+            skips.append(s)
+            used.update(self._keep_feedback(group, source))
+        batched = [(torch.cat([s[i][0] for s in skips]), skips[0][i][1])
+                   for i in range(len(skips[0]))]
+        logits = self.model.infer_decode(torch.cat(fused), batched)
+        self.counts["decoded"] += len(todo)
+        preds = class_ids(logits).numpy()
+        out = {}
+        for job, pred in zip(todo, preds, strict=True):
+            # A row of the batch would keep the whole batch alive while the cache counts
+            # one row: own the copy, so the cache's bound is the memory's.
+            out[job] = (pred.copy(), used[job])
+            self.cache.put(("seg",) + job, out[job][0])
+        return out
+
+    def _keep_feedback(self, group: list, source: torch.Tensor) -> dict:
+        """Cache what each receiver of ``group`` learns of its messages from its own
+        fusion (``job_feedback``): the share of its cells MAIN fed from each; returns
+        {job: shares}."""
+        cells = source[0].numel()
+        out = {}
+        for job, src in zip(group, source, strict=True):
+            counts = torch.bincount(src.flatten(), minlength=len(job.messages) + 1)
+            out[job] = (counts[1:].double() / cells).numpy().astype(np.float32)
+            self.cache.put(("used",) + job, out[job])
+        return out
+
+    def job_feedback(self, job: Job) -> np.ndarray | None:
+        """float32 (len(messages), 3) in the job's canonical message order: what the
+        receiver knows of each delivered message after fusing it, from its own
+        computation alone: the share of its cells MAIN fed from it, the share of MAIN's
+        windowed matches that confirm its alignment (nan where the alignment offers none:
+        a ``send="needed"`` reply, or an unregistered one) and whether the refinement
+        refused it (1) or not (0). None when the job's fusion is not cached (``segment``
+        computes it)."""
+        job = Job(job.receiver, _canonical(job.messages))
+        used = self.cache.get(("used",) + job)
+        if used is None:
+            return None
+        out = np.zeros((len(job.messages), 3), np.float32)
+        out[:, 0] = used
+        for k, m in enumerate(job.messages):
+            conf = self.cache.get(("conf", job.receiver, m))
+            out[k, 1:] = (np.nan, 0.0) if conf is None else conf
+        return out
 
     def _fuse_group(self, group: list, feats: dict, matches: dict, image_of) -> tuple:
         """``fuse`` for receivers that each got the same number of messages."""
@@ -388,31 +456,36 @@ class PerceptionService:
             pose, K = as_sent(rx.pose, rx.K)
             al = warp(vouched(sensor_of(message.sender, message.pose_draw), stride), pose,
                       K, rx.rgb.shape[:2], stride)
-            wanted = dirt_estimate(rx.rgb, stride)
+            wanted = dirty_cells(rx, stride)
             return self._keep(Alignment(al.index,
                                         np.where(wanted, al.score, 0).astype(np.float32),
                                         np.where(wanted, al.nomatch, 1).astype(np.float32)))
         fa = fb = None
-        if self.alignment == "pose+learned":
+        if self.alignment == "pose+learned" or self.confirm:
             fa = feats[receiver].numpy()
             fb = self.received(feats[message.carried], message.codec,
                                message.fault).numpy()
         sender = vouched(sensor_of(message.sender, message.pose_draw), stride)
-        return self.align_reply(rx, received_geometry(sender), fa, fb)
+        got, reg = self.align_reply(rx, received_geometry(sender), fa, fb, detail=True)
+        self.cache.put(("conf", receiver, message),
+                       (np.float32(reg.agreement), np.float32(reg.refused)))
+        return got
 
     def align_reply(self, rx, geometry, fa: np.ndarray | None = None,
-                    fb: np.ndarray | None = None) -> Match:
+                    fb: np.ndarray | None = None, detail: bool = False):
         """The one registered alignment of a whole-map reply, in the environment and in
         a drone process alike: the receiver's own ``SensorRecord`` ``rx`` and what the
         reply carried of the sender's geometry (``received_geometry``), with
         ``pose+learned`` MAIN's features of both (``fa``, ``fb``: (K, Hs, Ws)); the
-        refinement's outcome counted in ``refinements``. As ``_keep`` gives it."""
+        refinement's outcome counted in ``refinements``. As ``_keep`` gives it (with
+        ``detail``: and ``register``'s record, its confirmation and refusal)."""
         stride = cell_stride(rx.rgb.shape[0], self.model.grid)
         got = register(rx, geometry, self.alignment, stride, fa, fb, self.window_radius,
                        self.refine, self.window())
         for k in ("tried", "kept", "refused"):
             self.refinements[k] += getattr(got, k)
-        return self._keep(got.alignment)
+        kept = self._keep(got.alignment)
+        return (kept, got) if detail else kept
 
     def window(self):
         """The shipped windowed smoother bound to this MAIN (``models/window.py``), loaded

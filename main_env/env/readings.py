@@ -11,8 +11,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from main_env.data.sensors import dirt_estimate
+from main_env.data.sensors import dirt_estimate, dirty_cells
 from main_env.env.comm import needed_reply_bytes, pose_vector
+from main_env.env.feedback import job_rows
 from main_env.env.perception import Job, sent_messages
 from main_env.env.step import Scores, plan, settle
 from main_env.models.registration import cell_stride
@@ -91,9 +92,20 @@ class SwarmReadings:
         estimate), whatever the sender's warp then fills (never more)."""
         if self.config.send != "needed":
             return int(self.message_bytes)
-        image = self.world.image(self.world.frame_key(drone, self.world.t))
-        return self._reply_bytes(dirt_estimate(image, cell_stride(self.h, self.model.grid))
-                                 .sum())
+        key = self.world.frame_key(drone, self.world.t)
+        stride = cell_stride(self.h, self.model.grid)
+        if self.world.registered:
+            dirty = dirty_cells(self.world.sensor(key, self.world.pose_draw), stride)
+        else:
+            dirty = dirt_estimate(self.world.image(key), stride)
+        return self._reply_bytes(dirty.sum())
+
+    def needs(self, keys: list) -> np.ndarray:
+        """bool (N, Hs, Ws): each drone's own estimate of its dirty cells for its frame
+        ``keys[d]`` (registered swarms: ``sensors.dirty_cells`` of its sensor record)."""
+        stride = cell_stride(self.h, self.model.grid)
+        return self._looked_up("needs", (self.world.t,), "the need maps", lambda: np.stack(
+            [dirty_cells(self.world.sensor(k, self.world.pose_draw), stride) for k in keys]))
 
     def messages(self, t_send: int) -> tuple[list, list]:
         """(every drone's frame key now, every drone's Message from ``t_send``)."""
@@ -145,6 +157,24 @@ class SwarmReadings:
             out[a] = res.reward[:, i]
         return out
 
+    def allocation_rewards(self, requests: np.ndarray) -> np.ndarray:
+        """float64 (M, N): every agent's reward this step if the swarm made each of the
+        ``requests`` bool (M, N, N) at once, with the budget and this step's link draws
+        (forks of the link's state); nothing changes. The joint hindsight search under a
+        swarm budget (``BestJoint``), where one drone's requests change another's."""
+        n, t_send, m = self.n, self.t_send, len(requests)
+        req = np.asarray(requests, bool)
+        p = plan(req, self._copies(self.pair_bytes(req.any(0), t_send), m), self.rule,
+                 [self.link_state.fork() for _ in range(m)])
+        jobs, local = [], None
+        for s in range(m):
+            fused, local = self.jobs_for(p.delivered[s], t_send)
+            jobs += fused
+        scores = self.scores(jobs + local)
+        fused = scores[:m * n].reshape(m, n, 2)
+        base = np.broadcast_to(scores[m * n:], (m, n, 2))
+        return settle(p, Scores.of(fused), Scores.of(base), self.rule, team=False).reward
+
     def peer_coverage(self) -> np.ndarray:
         """float32 (N, N-1): for the current timestep, the share of each degraded agent's
         degraded cells each peer's view covers (ground truth; zeros for clean agents). The
@@ -156,6 +186,34 @@ class SwarmReadings:
         by each peer's view at ``t_send`` (from the outcome table where it holds it)."""
         return self._looked_up("coverage", (t, t_send), "the coverage",
                                lambda: self.world.coverage(t, t_send))
+
+    def step_feedback(self, delivered: np.ndarray, t_send: int, jobs: list) -> np.ndarray:
+        """float32 (N, N-1, 3): per drone and peer the (used, confirmed, refused) of its
+        fused job of a step (``jobs_for(delivered, t_send)[0]``, ``env/feedback.py``),
+        from the outcome table where it holds the step, else from MAIN's fusion (the
+        job decoded again where its fusion left the cache)."""
+        if self.outcomes is not None:
+            hit = self.outcomes.step_feedback(self.world, t_send, delivered)
+            if hit is not None:
+                return hit
+        return self.jobs_feedback(jobs)
+
+    def jobs_feedback(self, jobs: list) -> np.ndarray:
+        """float32 (len(jobs), N-1, 3): ``step_feedback``'s rows of each job, computed by
+        MAIN (a job whose fusion is not cached is decoded)."""
+        n, p = self.n, self.perception
+        got = [p.job_feedback(j) for j in jobs]
+        todo = [j for j, g in zip(jobs, got, strict=True) if g is None and j.messages]
+        if todo:
+            p.segment(todo, self.world.image, self.sensor_of)
+            got = [p.job_feedback(j) if g is None else g for j, g in zip(jobs, got,
+                                                                           strict=True)]
+        out = np.empty((len(jobs), n - 1, 3), np.float32)
+        for i, (job, fb) in enumerate(zip(jobs, got, strict=True)):
+            sent = np.zeros(n, bool)
+            sent[[m.sender.drone for m in job.messages]] = True
+            out[i] = job_rows(fb, n, job.receiver.drone, sent)
+        return out
 
     def step_scores(self, delivered: np.ndarray, t_send: int, jobs: list) -> np.ndarray:
         """float64 (2N, 2): ``scores(jobs)`` for a step's own ``jobs_for(delivered,

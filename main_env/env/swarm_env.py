@@ -49,6 +49,7 @@ from main_env.env.config import (
     open_data,
     open_model,
 )
+from main_env.env.feedback import feedback_arrays, initial_feedback
 from main_env.env.infos import PRIVILEGED_FIELDS, agent_infos, reset_info_arrays
 from main_env.env.mosaic import LastStep
 from main_env.env.observation import (
@@ -57,7 +58,7 @@ from main_env.env.observation import (
     build_observation,
     observation_space,
 )
-from main_env.env.onboard import open_key_model, perception_for, swarm_sizes
+from main_env.env.onboard import open_key_model, open_need_map, perception_for, swarm_sizes
 from main_env.env.perception import PerceptionService
 from main_env.env.readings import SwarmReadings
 from main_env.env.scenarios import apply_scenario
@@ -94,6 +95,9 @@ class SwarmPerceptionEnv(SwarmReadings, ParallelEnv):
         # The recorded world (episodes, cameras, labels, degradations, ground truth); this
         # class is the task on top: spaces, actions, the link, fusion and rewards.
         self.world = World(self.dataset, cfg.world_config(self.model))
+        if cfg.need_map is not None:
+            self.world.need_map = open_need_map(cfg.need_map, self.dataset.height,
+                                                self.dataset.width)
         self.link = cfg.link_config()
         self.episodes, self.n = self.world.episodes, self.world.n
         self.possible_agents = [f"drone_{i}" for i in range(self.n)]
@@ -123,7 +127,8 @@ class SwarmPerceptionEnv(SwarmReadings, ParallelEnv):
     def _make_spaces(self) -> None:
         cfg = self.config
         self._obs_space = observation_space(self.n, self.h, self.w, self.key_dim,
-                                            cfg.observe_poses)
+                                            cfg.observe_poses, cfg.observe_feedback,
+                                            self.model.grid if cfg.need_map else None)
         self._act_space = action_space(self.n, cfg.single_request)
         self.observation_spaces = {a: self._obs_space for a in self.possible_agents}
         self.action_spaces = {a: self._act_space for a in self.possible_agents}
@@ -182,6 +187,7 @@ class SwarmPerceptionEnv(SwarmReadings, ParallelEnv):
         # step() would
         self.link_state = LinkState(derive_rng(int(rng.integers(2**31)), 8))
         self.world.draw_pose(rng)  # registered swarms: the episode's pose draw, drawn last
+        self.feedback = initial_feedback((self.n,), self.n)  # nothing learned yet
         self.agents = list(self.possible_agents)
         self.last_step = None
 
@@ -229,7 +235,8 @@ class SwarmPerceptionEnv(SwarmReadings, ParallelEnv):
             np.stack([self.world.image(keys[i]) for i in own]), heard[peers],
             np.array(queries[own], np.float32), budget,
             None if poses is None else poses[own], None if poses is None else poses[peers],
-            copy=False)
+            copy=False, feedback=self.feedback[own] if self.config.observe_feedback
+            else None, need=self.needs(keys)[own] if self.config.need_map else None)
         return {a: {k: v[j] for k, v in batch.items()} for j, a in enumerate(self.agents)}
 
     # ------------------------------------------------------------------ step
@@ -244,6 +251,10 @@ class SwarmPerceptionEnv(SwarmReadings, ParallelEnv):
                  [self.link_state])
         jobs, local_jobs = self.jobs_for(p.delivered[0], t_send)
         scores = self.step_scores(p.delivered[0], t_send, jobs + local_jobs)[None]
+        if self.config.observe_feedback:
+            self.feedback = feedback_arrays(
+                p.requests, p.delivered, p.sizes, self.message_bytes,
+                self.step_feedback(p.delivered[0], t_send, jobs)[None])[0]
         res = settle(p, Scores.of(scores[:, :n]), Scores.of(scores[:, n:]), self.rule)
         arrays = res.info_arrays(self.degraded_mask()[None],
                                  self.coverage(t, t_send)[None], [t])

@@ -25,6 +25,7 @@ cached or tabulated result can name the errors it was computed with.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import NamedTuple
@@ -142,6 +143,9 @@ class World:
         self.sensor_noise = cfg.sensor_noise
         self.pose_pool = cfg.pose_pool
         self.pose_draw: int | None = None
+        # a learned need map (``models.needmap.NeedMap``) the drones judge their dirty
+        # cells with (None: ``sensors.dirt_estimate``); set by the environment
+        self.need_map = None
 
     # ------------------------------------------------------------------ episodes
     def start(self, rng: np.random.Generator, max_cycles: int | None,
@@ -378,6 +382,9 @@ class World:
         if hit is None:
             hit = sensor_record(self.gt_frame(key.t, key.drone), self.image(key),
                                 self.noise_of(key.drone, draw), self._sensor_rng(key, draw))
+            if self.need_map is not None:  # the drone's own learned estimate, on board
+                hit = dataclasses.replace(hit, need=self.need_map(
+                    hit.rgb, cell_stride(self.h, self.grid)))
             self.frames.put(cache, hit)
         return hit
 

@@ -378,6 +378,7 @@ class Registered(NamedTuple):
     tried: bool = False
     kept: bool = False
     refused: bool = False
+    agreement: float = float("nan")  # the share of windowed matches that confirm it
 
 
 #: How ``"pose+learned"`` corrects the warp of a noisy pose: ``"pnp"`` the explicit
@@ -401,16 +402,19 @@ def register(receiver: SensorRecord, geometry: SensorRecord, alignment: str,
     clean cells are those outside its own dirt estimate (``data/sensors.py``). ``refine``
     (``REFINES``) chooses the correction; ``window`` is the windowed smoother's aligner
     (``models.window.WindowAligner``) where it takes part."""
-    from main_env.data.sensors import dirt_estimate
+    from main_env.data.sensors import dirty_cells
 
     shape = receiver.rgb.shape[:2]
     sstride = stride * geometry.depth.shape[0] // shape[0]
     al = warp(geometry, receiver.pose, receiver.K, shape, stride, sender_stride=sstride)
-    if alignment != "pose+learned" or fb is None or not np.isfinite(fb).all():
+    if fb is None or fa is None or not np.isfinite(fb).all():
         return Registered(al)
+    if alignment != "pose+learned":  # the warp as it is, and how far features confirm it
+        clean = ~dirty_cells(receiver, stride)
+        return Registered(al, agreement=agreement(fa, fb, al, clean)[0])
     if refine not in REFINES:
         raise ValueError(f"unknown refine {refine!r}; expected one of {REFINES}")
-    dirty = dirt_estimate(receiver.rgb, stride)
+    dirty = dirty_cells(receiver, stride)
     if "window" in refine and window is None:
         raise ValueError(f"refine={refine!r} needs the windowed smoother (window=)")
     if refine == "window":
@@ -429,7 +433,7 @@ def register(receiver: SensorRecord, geometry: SensorRecord, alignment: str,
     # harm (at 5 m / 5 degrees, -7 points where it stood)
     if agree < MIN_AGREEMENT:
         return Registered(Alignment(al.index, np.zeros_like(al.score),
-                                    np.ones_like(al.nomatch)), True, kept, True)
+                                    np.ones_like(al.nomatch)), True, kept, True, agree)
     if refine == "pnp+window":
         al = window(fa, fb, al, dirty)
-    return Registered(al, True, kept)
+    return Registered(al, True, kept, agreement=agree)

@@ -77,6 +77,8 @@ class GroundTruth:
         self.possible_agents = list(env.possible_agents)
         self._coverage = env.peer_coverage
         self._subset_rewards = env.subset_rewards
+        self._allocation_rewards = env.allocation_rewards
+        self.swarm_replies = env.config.swarm_replies
 
     def of(self, env) -> bool:
         """Whether this handle reads ``env``'s ground truth."""
@@ -89,6 +91,10 @@ class GroundTruth:
     def subset_rewards(self, agents: list[str], subsets: list[tuple[int, ...]]) -> dict:
         """Per agent, the reward each request subset would give this step."""
         return self._subset_rewards(agents, subsets)
+
+    def allocation_rewards(self, requests: np.ndarray) -> np.ndarray:
+        """float64 (M, N): every agent's reward for each joint request bool (M, N, N)."""
+        return self._allocation_rewards(requests)
 
 
 def reset_policy(policy: Policy, env, seed: int | None = None) -> None:
@@ -141,8 +147,12 @@ class Policy:
 def need_map(obs: dict, stride: int = 4) -> np.ndarray:
     """bool (H/stride, W/stride): the feature cells a drone judges dirty from its own
     camera alone (``obs["image"]`` uint8 (H, W, 3); ``stride``: the view's
-    ``cell_stride``): what a ``send="needed"`` request asks for. Today the dirt estimate
-    of ``data/sensors.py``, which sees colour noise and misses blur, fog and blackout."""
+    ``cell_stride``): what a ``send="needed"`` request asks for. The learned need map's
+    estimate where the observation holds it (``obs["need"]``, with ``need_map``), else
+    the noise detector of ``data/sensors.py``, which sees colour noise and misses blur,
+    fog, blackout and smudges."""
+    if "need" in obs:
+        return np.asarray(obs["need"]) > 0.5
     from main_env.data.sensors import dirt_estimate
 
     return dirt_estimate(np.asarray(obs["image"]), stride)
@@ -235,6 +245,40 @@ class Oracle(PrivilegedPolicy):
 
     def act(self, agent, obs, info=None):
         return self.act_all({agent: obs})[agent]
+
+
+class BestJoint(PrivilegedPolicy):
+    """Exhaustive joint search under a swarm budget of ``swarm_replies`` replies: every
+    set of at most that many (asker, asked) pairs, made at once, scored by the swarm's
+    summed reward this step (``truth.allocation_rewards``); the swarm makes the best.
+    Under a shared budget one drone's request takes another's reply, so the per-agent
+    search (``BestSubset``) is not the bound there."""
+
+    name = "bestjoint"
+
+    def __init__(self, truth: GroundTruth) -> None:
+        super().__init__(truth)
+        if truth.swarm_replies is None:
+            raise ConfigError("bestjoint searches the allocations of a swarm budget of "
+                              "replies (swarm_replies); without one each drone's best "
+                              "subset is the joint best: use bestsubset")
+
+    def act_all(self, obs, infos=None):
+        n = self.n
+        agents = self.truth.possible_agents
+        pairs = [(a, b) for a in range(n) for b in range(n) if a != b]
+        allocs = [c for k in range(self.truth.swarm_replies + 1)
+                  for c in itertools.combinations(pairs, k)]
+        req = np.zeros((len(allocs), n, n), bool)
+        for s, c in enumerate(allocs):
+            for a, b in c:
+                req[s, a, b] = True
+        best = req[int(np.argmax(self.truth.allocation_rewards(req).sum(1)))]
+        out = {}
+        for a in obs:
+            i = agents.index(a)
+            out[a] = np.delete(best[i], i).astype(np.int64)
+        return out
 
 
 class BestSubset(PrivilegedPolicy):

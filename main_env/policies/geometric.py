@@ -27,7 +27,7 @@ import numpy as np
 
 from main_env.env.comm import pose_matrix
 from main_env.errors import ConfigError
-from main_env.policies.base import Policy
+from main_env.policies.base import Policy, need_map
 
 
 def ground_points(cells: np.ndarray, stride: int, pose: np.ndarray, K: np.ndarray
@@ -59,15 +59,20 @@ def seen_share(points: np.ndarray, pose: np.ndarray, K: np.ndarray,
 
 
 def peer_shares(image: np.ndarray, own_pose: np.ndarray, peer_poses: np.ndarray,
-                own_K: np.ndarray, peer_K: np.ndarray, stride: int) -> tuple[np.ndarray, float]:
+                own_K: np.ndarray, peer_K: np.ndarray, stride: int,
+                dirty: np.ndarray | None = None) -> tuple[np.ndarray, float]:
     """(float64 (N-1,) per peer the share of the drone's dirty cells' ground points its
     camera sees, the share of the drone's cells it judges dirty) from its ``image`` uint8
     (H, W, 3), its broadcast ``own_pose`` (12,) and its peers' ``peer_poses`` (N-1, 12),
     its camera ``own_K`` and theirs ``peer_K`` (N-1, 3, 3), cells of ``stride`` pixels.
-    Shares are zeros when it looks clean."""
+    Shares are zeros when it looks clean. ``dirty`` bool (H/stride, W/stride): its own
+    estimate of its dirty cells where it has one (a learned need map's), else the noise
+    detector's of ``image``."""
     from main_env.data.sensors import dirt_estimate
 
-    dirty = dirt_estimate(np.asarray(image), stride)
+    if dirty is None:
+        dirty = dirt_estimate(np.asarray(image), stride)
+    dirty = np.asarray(dirty, bool)
     out = np.zeros(len(peer_poses))
     if not dirty.any():
         return out, 0.0
@@ -93,18 +98,19 @@ def geometry_features(view, agent_index: np.ndarray, obs: dict[str, np.ndarray],
     K = view.intrinsics
     for r, i in enumerate(np.asarray(agent_index)):
         peers = view.peer_order(view.possible_agents[i])
-        args = (obs["image"][r], obs["own_pose"][r], obs["peer_poses"][r], K[i], K[peers])
+        args = (obs["image"][r], obs["own_pose"][r], obs["peer_poses"][r], K[i], K[peers],
+                view.cell_stride, obs["need"][r] > 0.5 if "need" in obs else None)
         key = None
         if cache is not None:
             h = hashlib.blake2b(digest_size=16)
             for a in args:
-                h.update(np.ascontiguousarray(a).tobytes())
+                h.update(np.ascontiguousarray(a if a is not None else 0).tobytes())
             key = h.digest()
             hit = cache.get(key)
             if hit is not None:
                 share[r], dirt[r, 0] = hit
                 continue
-        share[r], dirt[r, 0] = got = peer_shares(*args, view.cell_stride)
+        share[r], dirt[r, 0] = got = peer_shares(*args)
         if cache is not None:
             if len(cache) >= CACHE_ENTRIES:
                 cache.clear()
@@ -148,7 +154,8 @@ class PoseOverlap(Policy):
         i = view.possible_agents.index(agent)
         K = view.intrinsics
         return peer_shares(obs["image"], obs["own_pose"], obs["peer_poses"], K[i],
-                           K[view.peer_order(agent)], view.cell_stride)[0]
+                           K[view.peer_order(agent)], view.cell_stride,
+                           need_map(obs, view.cell_stride) if "need" in obs else None)[0]
 
     def act(self, agent, obs, info=None):
         share = self.shares(agent, obs)

@@ -13,6 +13,7 @@ from typing import Any
 from main_env.errors import ConfigError
 from main_env.policies.base import (
     AllComm,
+    BestJoint,
     BestSubset,
     GroundTruth,
     NoComm,
@@ -25,8 +26,11 @@ _RANDOM = re.compile(r"^random(\d+)$")
 _ORACLE = re.compile(r"^oracle(\d*)$")
 _BEST = re.compile(r"^bestsubset(\d*)$")
 _POSE = re.compile(r"^poseoverlap(\d*)$")
-POLICIES = ("nocomm", "allcomm", "randomK", "poseoverlap[K]", "oracle[K]", "bestsubset[K]",
-            "handshake[:PATH]", "ppo[:PATH]", "handshake-pose", "ppo-pose")
+_JOINT = re.compile(r"^bestjoint$")
+_GUARDED = re.compile(r"^guarded(\d*)(?::(.*))?$")
+POLICIES = ("nocomm", "allcomm", "randomK", "poseoverlap[K]", "guarded[K][:OPTIONS]",
+            "oracle[K]", "bestsubset[K]", "bestjoint", "handshake[:PATH]", "ppo[:PATH]",
+            "suite:PATH", "handshake-pose", "ppo-pose")
 WEIGHTS_DIR = Path(__file__).parent / "weights"
 # The shipped weights by name: the unregistered swarm's (the paper's learned alignment)
 # and the registered swarm's (alignment "pose", broadcast poses, the geometric shares).
@@ -68,7 +72,9 @@ def make_policy(name: str, env: Any = None) -> Policy:
         from main_env.policies.geometric import PoseOverlap
 
         return PoseOverlap(int(m.group(1) or 1))
-    if m := _ORACLE.match(name) or _BEST.match(name):
+    if m := _GUARDED.match(name):
+        return _guarded(name, int(m.group(1) or 1), m.group(2))
+    if m := _ORACLE.match(name) or _BEST.match(name) or _JOINT.match(name):
         if env is None:
             raise ConfigError(f"policy {name!r} reads ground truth (a bound, not a "
                               f"deployable policy): it is built only with its environment, "
@@ -76,11 +82,17 @@ def make_policy(name: str, env: Any = None) -> Policy:
         truth = GroundTruth(env)
         if m.re is _ORACLE:
             return Oracle(truth, int(m.group(1) or 1))
+        if m.re is _JOINT:
+            return BestJoint(truth)
         return BestSubset(truth, int(m.group(1)) if m.group(1) else None)
     if name.startswith("ppo:"):
         from main_env.policies.sb3 import PPOPolicy
 
         return PPOPolicy(name[4:])
+    if name.startswith("suite:"):
+        from main_env.policies.suite import SuitePolicy
+
+        return SuitePolicy(name[len("suite:"):])
     if name.startswith("handshake:"):
         from main_env.policies.handshake import HandshakePolicy
 
@@ -88,8 +100,27 @@ def make_policy(name: str, env: Any = None) -> Policy:
     raise ConfigError(f"unknown policy {name!r}; known: {', '.join(POLICIES)}")
 
 
+def _guarded(name: str, k: int, options: str | None) -> Policy:
+    """``guarded[K][:min_confirm=C,backoff=B,min_share=S]`` (``guarded.py``)."""
+    from main_env.policies.guarded import Guarded
+
+    kinds = {"min_confirm": float, "backoff": int, "min_share": float}
+    kwargs = {}
+    for item in filter(None, (options or "").split(",")):
+        key, _, value = item.partition("=")
+        if key not in kinds or not value:
+            raise ConfigError(f"policy {name!r}: unknown option {item!r}; guarded takes "
+                              f"{', '.join(f'{k}=VALUE' for k in kinds)}")
+        try:
+            kwargs[key] = kinds[key](value)
+        except ValueError:
+            raise ConfigError(f"policy {name!r}: {key} must be a number, got "
+                              f"{value!r}") from None
+    return Guarded(k, **kwargs)
+
+
 def check_policy(name: str) -> None:
     """Raise the ConfigError ``make_policy`` would for ``name``, without an environment
     (a privileged name is only parsed: it is built with its environment later)."""
-    if not (_ORACLE.match(name) or _BEST.match(name)):
+    if not (_ORACLE.match(name) or _BEST.match(name) or _JOINT.match(name)):
         make_policy(name)

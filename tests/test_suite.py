@@ -1,0 +1,54 @@
+"""The learned suite policy (policies/suite.py): per-peer features without ground truth,
+a permutation-equivariant recurrent net, and PPO from an outcome table end to end."""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+import torch
+
+from main_env import swarm_perception_v0 as sp
+from main_env.env.outcomes import build_outcomes
+from main_env.env.scenarios import ScenarioOverrideWarning
+from main_env.errors import CheckpointError
+from main_env.policies.base import policy_actions, reset_policy
+from main_env.policies.registry import make_policy
+from main_env.policies.suite import FEATURES, SuiteNet, train
+
+
+def test_the_net_is_permutation_equivariant():
+    torch.manual_seed(0)
+    net = SuiteNet(width=16)
+    x = torch.randn(3, 5, len(FEATURES))
+    h = torch.randn(3, 5, 16)
+    perm = torch.tensor([3, 0, 4, 1, 2])
+    logits, value, h2 = net(x, h)
+    pl, pv, ph = net(x[:, perm], h[:, perm])
+    assert torch.allclose(pl, logits[:, perm], atol=1e-5)
+    assert torch.allclose(pv, value, atol=1e-5) and torch.allclose(ph, h2[:, perm], atol=1e-5)
+
+
+def test_suite_trains_from_a_table_and_flies(tiny, tmp_path):
+    cfg = dict(scenario="faulty-peer", data=tiny, num_drones=3, split="test", max_cycles=2,
+               random_start=False, degradation_pool=1, pose_noise_pool=1,
+               observe_feedback=True)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ScenarioOverrideWarning)
+        build_outcomes(tmp_path / "t", sp.parallel_env(**cfg), splits=("test",),
+                       progress=False, max_steps=2)
+        cfg["outcomes"] = tmp_path / "t"
+        record = train([cfg], tmp_path / "suite", copies=2, minutes=0.05, log=lambda *_: 0)
+        assert record["iterations"] >= 1 and record["agent_steps"] > 0
+        env = sp.parallel_env(**cfg)
+    obs, infos = env.reset(seed=0)
+    policy = make_policy(f"suite:{tmp_path / 'suite'}")
+    reset_policy(policy, env)
+    while env.agents:
+        acts = policy_actions(policy, obs, infos)
+        assert all(a.shape == (env.n - 1,) and set(np.unique(a)) <= {0, 1}
+                   for a in acts.values())
+        obs, _, _, _, infos = env.step(acts)
+    with pytest.raises(CheckpointError, match="no suite policy"):
+        make_policy(f"suite:{tmp_path / 'nothing'}")
