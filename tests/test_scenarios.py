@@ -191,3 +191,46 @@ def test_allocation_rewards_are_the_steps_and_bestjoint_keeps_the_budget(make):
     assert sum(int(a.sum()) for a in acts.values()) <= 2
     with pytest.raises(ConfigError, match="swarm budget of replies"):
         make_policy("bestjoint", make(**SMALL))
+
+
+def test_a_table_of_needing_askers_answers_policies_that_ask_only_when_dirty(tiny, tmp_path):
+    from main_env.env.batched import BatchedSwarm
+    from main_env.policies.base import policy_actions, reset_policy
+    from main_env.policies.registry import make_policy
+
+    cfg = dict(scenario="registered", data=tiny, num_drones=3, split="test", max_cycles=2,
+               random_start=False, degradation_pool=1, pose_noise_pool=1,
+               observe_feedback=True)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ScenarioOverrideWarning)
+        full = build_outcomes(tmp_path / "all", sp.parallel_env(**cfg), splits=("test",),
+                              progress=False, max_steps=2)
+        part = build_outcomes(tmp_path / "needing", sp.parallel_env(**cfg),
+                              splits=("test",), progress=False, max_steps=2,
+                              askers="needing")
+        assert part["outcomes"] < full["outcomes"]
+        envs = [sp.parallel_env(**cfg), sp.parallel_env(**cfg, outcomes=tmp_path / "needing",
+                                                        strict_outcomes=True)]
+    logs = []
+    for env in envs:
+        policy, log = make_policy("guarded"), []
+        for e in range(3):
+            obs, infos = env.reset(seed=11 if e == 0 else None)
+            reset_policy(policy, env)
+            while env.agents:
+                out = env.step(policy_actions(policy, obs, infos))
+                obs, infos = out[0], out[4]
+                log.append(out[1:])
+        logs.append(log)
+    assert same(logs[0], logs[1])
+    # a drone that looks clean and asks is a miss: refused under strict_outcomes
+    with pytest.raises(ConfigError, match="cannot answer"):
+        for _ in range(3):
+            envs[1].reset()
+            envs[1].step({a: np.ones(2, np.int64) for a in envs[1].agents})
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        venv = BatchedSwarm(2, 0, **dict(cfg, outcomes=tmp_path / "needing"))
+        venv.reset()
+        venv.step(np.ones((2, 3, 2), np.int64))  # runs live where the table lacks it
+    assert venv.live_steps == 1

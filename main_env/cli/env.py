@@ -91,7 +91,8 @@ def _cmd_env_precompute(args: argparse.Namespace) -> int:
         from main_env.env.outcomes import build_outcomes
 
         counts = build_outcomes(args.out, env, splits=splits, progress=not args.quiet,
-                                scores_from=args.scores_from, max_steps=args.max_steps)
+                                scores_from=args.scores_from, max_steps=args.max_steps,
+                                askers=args.askers)
         cfg = env.config
         named = (f"scenario={cfg.scenario!r}, " if cfg.scenario else "")
         print(f"{args.out}: {counts['episodes_written']} episodes written, "
@@ -188,6 +189,11 @@ def add(sub) -> None:
                     help="--outcomes: only each episode's first M timesteps (for "
                          "environments with max_cycles <= M and random_start=False: short "
                          "windows of many cities for the cost of a few whole episodes)")
+    pc.add_argument("--askers", default="all", choices=["all", "needing"],
+                    help="--outcomes: every drone's request subsets (all, default), or only "
+                         "those of drones whose own need map marks a cell (needing: about "
+                         "N times smaller, for policies that ask nobody while they look "
+                         "clean)")
     pc.add_argument("--quiet", action="store_true")
     pc.set_defaults(func=_cmd_env_precompute)
     sc = esub.add_parser("scenarios", help="list the named scenarios (parallel_env("

@@ -39,15 +39,16 @@ class Scorer:
         cfg = env.config
         simulated = [k for k in SIMULATED_LINK
                      if getattr(cfg, k) not in (None, 0, 0.0, (), [])]
-        if cfg.observe_feedback:
-            raise ConfigError("observe_feedback: the swarm runtime's drones do not yet "
-                              "report their replies' feedback to their policies; evaluate "
-                              "feedback policies in the environment")
         if simulated and cfg.scenario is not None:
             raise ConfigError(f"scenario {cfg.scenario!r} simulates its link ({simulated}); "
                               f"the swarm runtime's link is real and cannot fly it: run it "
                               f"in the environment (parallel_env(scenario="
                               f"{cfg.scenario!r}))")
+        if cfg.observe_feedback:
+            raise ConfigError("observe_feedback: the swarm runtime's drones do not report "
+                              "their replies' feedback to their policies; fly it with "
+                              "observe_feedback=False, or evaluate feedback policies in "
+                              "the environment")
         if simulated:
             raise ConfigError(f"the swarm runtime's link is real: {simulated} (the "
                               f"environment's simulated link) cannot apply to it; expected "

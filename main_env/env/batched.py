@@ -140,8 +140,8 @@ class BatchedSwarm:
             raise ActionError("call reset() before step()")
         req = self._requests(actions)
         out = self._step_table(req) if self.table is not None else None
-        if out is None:
-            out = self._step_live(req)
+        if out is None or isinstance(out, Plan):  # (a plan made before the table missed)
+            out = self._step_live(req, out)
             self.live_steps += 1
         else:
             self.lookups += 1
@@ -263,7 +263,12 @@ class BatchedSwarm:
         p = self._plan(req)
         bits = p.delivered[:, self._offdiag].reshape(self.copies, n, n - 1)
         mask = (bits * self._bit).sum(-1)
-        fused = arrays["scores"][np.take_along_axis(rows, mask[..., None], 2)[..., 0]]
+        picked = np.take_along_axis(rows, mask[..., None], 2)[..., 0]
+        if (picked < 0).any():
+            self.table.report_miss("a request subset it does not hold (a table of "
+                                   "askers='needing', asked by a drone that looks clean)")
+            return p  # the link has drawn this step: the live step goes on from it
+        fused = arrays["scores"][picked]
         local = arrays["scores"][rows[:, :, 0]]
         coverage = arrays["coverage"][at, lag, c]
         fusion = None
@@ -272,14 +277,15 @@ class BatchedSwarm:
                 raise ConfigError(f"outcome table {self.table.root} holds no feedback; "
                                   f"observe_feedback needs one rebuilt with `main-env env "
                                   f"precompute --outcomes`")
-            fusion = arrays["feedback"][np.take_along_axis(rows, mask[..., None], 2)[..., 0]]
+            fusion = arrays["feedback"][picked]
         for e in self.envs:
             e.outcomes.hits += 2 * n
         return self._finish(p, fused, local, coverage, fusion)
 
-    def _step_live(self, req: np.ndarray) -> tuple:
-        """Every copy's segmentations in one batch, then each copy's own scoring."""
-        p = self._plan(req)
+    def _step_live(self, req: np.ndarray, p: Plan | None = None) -> tuple:
+        """Every copy's segmentations in one batch, then each copy's own scoring (``p``:
+        this step's plan where it is already made)."""
+        p = self._plan(req) if p is None else p
         fused, local, coverage, jobs = [], [], [], []
         plans = []
         for e, d in zip(self.envs, p.delivered, strict=True):

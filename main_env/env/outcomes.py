@@ -37,6 +37,7 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
+from main_env.data.sensors import dirt_estimate, dirty_cells
 from main_env.env.actions import peer_order
 from main_env.env.perception import Job, sent_messages
 from main_env.env.precompute import (
@@ -111,6 +112,8 @@ def _registration_identity(env) -> dict:
 
 #: Arrays an episode may lack (built before tables recorded them): read where present.
 OPTIONAL = ("feedback", "need")
+#: Whose request subsets a table holds: every drone's, or only of those needing help.
+ASKERS = ("all", "needing")
 
 
 def _arrays(ident: dict) -> tuple[str, ...]:
@@ -164,10 +167,23 @@ def configurations(env) -> list[tuple[tuple[int, int], ...]]:
     return configs
 
 
-def _episode_jobs(env, t: int, configs: list) -> tuple:
+def _asking(env, keys: list) -> np.ndarray:
+    """bool (N,): which drones of frames ``keys`` judge some cell of their own dirty
+    (their need map, or the noise detector): the drones a table of ``askers="needing"``
+    holds every request subset of."""
+    stride = cell_stride(env.h, env.model.grid)
+    if env.world.registered:
+        return np.array([dirty_cells(env.world.sensor(k, env.world.pose_draw), stride).any()
+                         for k in keys])
+    return np.array([dirt_estimate(env.world.image(k), stride).any() for k in keys])
+
+
+def _episode_jobs(env, t: int, configs: list, askers: str = "all") -> tuple:
     """The distinct jobs of timestep ``t`` (Job -> row), the rows int32 (L+1, C, N, 2^(N-1)),
     the coverage float32 (L+1, C, N, N-1) of every outcome at ``t``, and with
-    ``send="needed"`` the cells int16 (L+1, C, N, N) each reply carries (else -1)."""
+    ``send="needed"`` the cells int16 (L+1, C, N, N) each reply carries (else -1). With
+    ``askers="needing"`` a drone that judges itself clean has its local job only (-1 for
+    every request: a policy that asks nobody while it looks clean never needs them)."""
     cfg, world, n = env.config, env.world, env.n
     lags = cfg.latency_steps + 1
     rows = np.full((lags, len(configs), n, 2 ** (n - 1)), -1, np.int32)
@@ -182,9 +198,10 @@ def _episode_jobs(env, t: int, configs: list) -> tuple:
             world.set_configuration(assignment)
             own = [world.frame_key(d, t) for d in range(n)]
             sent = sent_messages(world, cfg, ts)
+            asking = _asking(env, own) if askers == "needing" else np.ones(n, bool)
             for a in range(n):
                 peers = peer_order(n, a)
-                for mask in range(2 ** (n - 1)):
+                for mask in range(2 ** (n - 1) if asking[a] else 1):
                     job = Job(own[a], tuple(sent[b] for k, b in enumerate(peers)
                                             if mask >> k & 1))
                     rows[lag, c, a, mask] = jobs.setdefault(job, len(jobs))
@@ -262,7 +279,7 @@ def _source_scores(src: Path, name: str) -> dict:
 def build_outcomes(root: str | os.PathLike, env, splits: tuple[str, ...] | None = None,
                    batch: int = 64, progress: bool = True,
                    scores_from: str | os.PathLike | None = None,
-                   max_steps: int | None = None) -> dict:
+                   max_steps: int | None = None, askers: str = "all") -> dict:
     """Fill ``root`` with the outcome table of ``env``'s config over the episodes of
     ``splits`` (names of ``Dataset.split``, "all" included; default: every split); an
     unknown name or a table of no episode is refused before anything is written;
@@ -275,9 +292,16 @@ def build_outcomes(root: str | os.PathLike, env, splits: tuple[str, ...] | None 
     each episode's first ``max_steps`` timesteps (for environments with ``max_cycles <=
     max_steps`` and ``random_start=False``: many short windows of many cities for the
     cost of a few whole episodes); an episode already held with fewer steps is rebuilt.
+    ``askers="needing"`` holds every request subset only of the drones that judge some
+    cell of theirs dirty, and of the others the local job (about N times fewer
+    segmentations with one dirty drone): for policies that ask nobody while they look
+    clean (``poseoverlap``, ``guarded``, ``suite``); another policy's request there is a
+    miss.
 
     Returns counts: episodes written and skipped, outcomes, distinct segmentations."""
     check_tabulable(env)
+    if askers not in ASKERS:
+        raise ConfigError(f"askers must be one of {ASKERS}, got {askers!r}")
     if max_steps is not None and (not isinstance(max_steps, (int, np.integer))
                                   or max_steps < 1):
         raise ConfigError(f"max_steps must be a positive integer or None, got {max_steps!r}")
@@ -306,12 +330,13 @@ def build_outcomes(root: str | os.PathLike, env, splits: tuple[str, ...] | None 
             bar.update(length(ep))
             continue
         started = time.perf_counter()
-        arrays, segs = _episode_arrays(env, ep, length(ep), configs, src, ident, batch, bar)
+        arrays, segs = _episode_arrays(env, ep, length(ep), configs, src, ident, batch, bar,
+                                       askers)
         _write_episode(root, ep, arrays, {
             "steps": length(ep), "segmentations": segs,
             "build_seconds": round(time.perf_counter() - started, 1),
             "torch_threads": torch.get_num_threads(),
-            "configurations": [list(map(list, c)) for c in configs],
+            "configurations": [list(map(list, c)) for c in configs], "askers": askers,
             **({"scores_from": str(src)} if src is not None else {})})
         counts["episodes_written"] += 1
         counts["outcomes"] += int((arrays["rows"] >= 0).sum())
@@ -332,7 +357,7 @@ def _checked_source(src: Path, ident: dict) -> Path:
 
 
 def _episode_arrays(env, ep, steps: int, configs: list, src: Path | None, ident: dict,
-                    batch: int, bar) -> tuple[dict, int]:
+                    batch: int, bar, askers: str = "all") -> tuple[dict, int]:
     """The table's arrays of episode ``ep``'s first ``steps`` timesteps and the distinct
     segmentations computed for them (scores copied from ``src`` where given)."""
     env.world.use_episode(ep)
@@ -353,7 +378,7 @@ def _episode_arrays(env, ep, steps: int, configs: list, src: Path | None, ident:
         if copied is not None:
             bar.update(1)
             continue
-        jobs, rows, cover, cells = _episode_jobs(env, t, configs)
+        jobs, rows, cover, cells = _episode_jobs(env, t, configs, askers)
         all_cells.append(cells)
         order = list(jobs)
         for s in range(0, len(order), batch):

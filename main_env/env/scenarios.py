@@ -10,8 +10,10 @@ the paper's unregistered swarm, unchanged.
 
 Every scenario is a registered swarm at 0.2 m / 0.2 degrees of pose noise unless it says
 otherwise, whose drones broadcast their pose estimates with their keys
-(``observe_poses``), with ``lambda_bytes=0.01`` and pools of 8 degradation variants and
-8 pose draws per episode. docs/environment.md ("Scenarios") says what each hides and why
+(``observe_poses``), judge their dirty cells with the shipped learned need map
+(``need_map="learned"``) and observe what their last replies did (``observe_feedback``),
+with ``lambda_bytes=0.01`` and pools of 8 degradation variants and 8 pose draws per
+episode. docs/environment.md ("Scenarios") says what each hides and why
 a rule on poses and the noise detector cannot see it.
 """
 
@@ -29,7 +31,8 @@ class ScenarioOverrideWarning(UserWarning):
 
 #: What every scenario shares (each may replace any of it).
 BASE = {"alignment": "pose", "pose_noise": (0.2, 0.2), "observe_poses": True,
-        "lambda_bytes": 0.01, "degradation_pool": 8, "pose_noise_pool": 8}
+        "observe_feedback": True, "need_map": "learned", "lambda_bytes": 0.01,
+        "degradation_pool": 8, "pose_noise_pool": 8}
 
 #: The degradation kinds ``unseen-dirt`` draws among.
 ALL_KINDS = ("noise", "blur", "fog", "blackout", "smudge")

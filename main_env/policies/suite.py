@@ -39,6 +39,14 @@ from main_env.policies.geometric import check_geometry, geometry_features
 
 FEATURES = ("share", "share_of_best", "dirt", "key_similarity", "distance_100m",
             *FEEDBACK_FIELDS)
+DIRT = FEATURES.index("dirt")
+
+
+def asks(x: torch.Tensor) -> torch.Tensor:
+    """bool (B,): the agents that may ask anyone: those whose own need map marks a cell
+    (a drone that looks clean to itself asks nobody, as ``poseoverlap`` and ``guarded``
+    do; outcome tables of ``askers="needing"`` hold exactly their requests)."""
+    return x[:, 0, DIRT] > 0
 
 
 def peer_features(view, obs: dict, agent_index: np.ndarray, cache: dict | None = None
@@ -150,7 +158,8 @@ class SuitePolicy(Policy):
         logits, _, h = self.net(x, torch.stack([self.h[a] for a in agents]))
         for a, state in zip(agents, h, strict=True):
             self.h[a] = state
-        return {a: (logits[i] > 0).numpy().astype(np.int64) for i, a in enumerate(agents)}
+        bits = (logits > 0) & asks(x)[:, None]
+        return {a: bits[i].numpy().astype(np.int64) for i, a in enumerate(agents)}
 
 
 def _rollout(net: SuiteNet, venv, obs: dict, view, cache: dict, steps: int,
@@ -161,18 +170,19 @@ def _rollout(net: SuiteNet, venv, obs: dict, view, cache: dict, steps: int,
     c, n = venv.copies, venv.n
     index = np.tile(np.arange(n), c)
     h = net.initial(c * n, n - 1)
-    out = {k: [] for k in ("x", "a", "logp", "v", "r")}
+    out = {k: [] for k in ("x", "a", "logp", "v", "r", "g")}
     for _ in range(steps):
         flat = {k: np.asarray(v).reshape((c * n,) + np.shape(v)[2:]) for k, v in obs.items()}
         x = torch.from_numpy(peer_features(view, flat, index, cache))
         with torch.no_grad():
             logits, value, h = net(x, h)
-            act = torch.bernoulli(torch.sigmoid(logits), generator=rng)
+            gate = asks(x)
+            act = torch.bernoulli(torch.sigmoid(logits), generator=rng) * gate[:, None]
         logp = -nn.functional.binary_cross_entropy_with_logits(logits, act,
                                                                reduction="none").sum(-1)
         obs, reward, _, trunc, _ = venv.step(act.numpy().astype(np.int64).reshape(c, n, -1))
         for k, v in zip(out, (x, act, logp, value, torch.from_numpy(
-                np.asarray(reward, np.float32).reshape(-1))), strict=True):
+                np.asarray(reward, np.float32).reshape(-1)), gate.float()), strict=True):
             out[k].append(v)
     if not np.asarray(trunc).all():
         raise ConfigError("suite training needs every copy's episode to end together: "
@@ -197,7 +207,8 @@ def _update(net: SuiteNet, opt, batch: dict, epochs: int, minibatch: int, clip: 
             gen: torch.Generator) -> dict:
     """PPO's clipped updates over whole agent sequences (the GRU unrolled again)."""
     adv, ret = _advantages(batch["r"], batch["v"], 0.9, 0.9)
-    adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+    g = batch["g"] > 0
+    adv = (adv - adv[g].mean()) / (adv[g].std() + 1e-8) if g.sum() > 1 else adv
     steps, seqs = batch["r"].shape
     stats = {}
     for _ in range(epochs):
@@ -214,9 +225,11 @@ def _update(net: SuiteNet, opt, batch: dict, epochs: int, minibatch: int, clip: 
                            .sum(-1))
             logp, value, ent = torch.stack(logp), torch.stack(value), torch.stack(ent)
             ratio = torch.exp(logp - batch["logp"][:, part])
-            a = adv[:, part]
-            policy = -torch.min(ratio * a, ratio.clamp(1 - clip, 1 + clip) * a).mean()
-            loss = policy + 0.5 * ((value - ret[:, part]) ** 2).mean() - 0.003 * ent.mean()
+            a, g = adv[:, part], batch["g"][:, part]  # only the agents that could ask
+            n = g.sum().clamp(min=1.0)
+            policy = -(torch.min(ratio * a, ratio.clamp(1 - clip, 1 + clip) * a) * g).sum() / n
+            loss = (policy + 0.5 * ((value - ret[:, part]) ** 2).mean()
+                    - 0.003 * (ent * g).sum() / n)
             opt.zero_grad()
             loss.backward()
             nn.utils.clip_grad_norm_(net.parameters(), 0.5)

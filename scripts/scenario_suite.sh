@@ -1,0 +1,76 @@
+#!/usr/bin/env bash
+# The scenario benchmark (docs/benchmark.md), resumable stage by stage:
+#   1. per scenario, an outcome table of the training split's first STEPS steps
+#      (askers=needing, pools of POOL), built TABLE_JOBS at a time;
+#   2. the guarded rule tuned on those tables (a grid of its options, TUNE_SEEDS seeds);
+#   3. one suite policy trained on every scenario's table (MINUTES);
+#   4. every policy evaluated live on the test split, pools of 8 (SEEDS x EPISODES).
+# Usage: scripts/scenario_suite.sh DATA [OUT]   (DATA: a swarm-city-v1 recording)
+#   SCENARIOS="registered unseen-dirt bad-gps contention flaky-links faulty-peer"
+#   STEPS=6 POOL=1 TRAIN_EPISODES=all MINUTES=40 SEEDS=16 EPISODES=4 TABLE_JOBS=2
+# Every job runs on one thread (MAIN_ENV_THREADS=1); a finished stage's output is kept.
+set -euo pipefail
+DATA=${1:?usage: scripts/scenario_suite.sh DATA [OUT]}
+OUT=${2:-runs/scenarios}
+SCENARIOS=${SCENARIOS:-"registered unseen-dirt bad-gps contention flaky-links faulty-peer"}
+STEPS=${STEPS:-6}
+POOL=${POOL:-1}
+MINUTES=${MINUTES:-40}
+SEEDS=${SEEDS:-16}
+EPISODES=${EPISODES:-4}
+TABLE_JOBS=${TABLE_JOBS:-2}
+TUNE_SEEDS=${TUNE_SEEDS:-8}
+export MAIN_ENV_THREADS=1
+mkdir -p "$OUT/logs"
+
+table() {  # scenario
+  local dir="$OUT/tables/$1"
+  main-env env precompute --outcomes --scenario "$1" --data "$DATA" --split train \
+    --pool "$POOL" --pose-pool "$POOL" --max-steps "$STEPS" --askers needing \
+    --out "$dir" --quiet > "$OUT/logs/table-$1.log" 2>&1
+}
+echo "== tables ($TABLE_JOBS at a time)"
+running=0
+for s in $SCENARIOS; do
+  table "$s" &
+  running=$((running + 1))
+  if [ "$running" -ge "$TABLE_JOBS" ]; then wait -n; running=$((running - 1)); fi
+done
+wait
+
+train_args=(--fixed-start --max-cycles "$STEPS" --pool "$POOL" --pose-pool "$POOL"
+            --split train --seeds "$TUNE_SEEDS" --episodes 4 --quiet)
+echo "== guarded tuned on the training tables"
+GRID=${GRID:-"guarded guarded:min_confirm=0.2 guarded:min_confirm=0.4 guarded:backoff=1 guarded:backoff=6 guarded2"}
+for s in $SCENARIOS; do
+  dir="$OUT/tune/$s"
+  [ -f "$dir/results.json" ] && continue
+  main-env policy eval --scenario "$s" --data "$DATA" --outcomes "$OUT/tables/$s" \
+    --policies "$(echo "$GRID" | tr ' ' ',')" "${train_args[@]}" --out "$dir" \
+    > "$OUT/logs/tune-$s.log" 2>&1
+done
+
+echo "== suite policy"
+if [ ! -f "$OUT/ppo-suite/suite.safetensors" ]; then
+  runs=()
+  for s in $SCENARIOS; do runs+=(--run "$s=$OUT/tables/$s"); done
+  main-env policy suite "${runs[@]}" --data "$DATA" --out "$OUT/ppo-suite" \
+    --max-cycles "$STEPS" --pool "$POOL" --pose-pool "$POOL" --minutes "$MINUTES" \
+    > "$OUT/logs/suite.log" 2>&1
+fi
+
+echo "== evaluation on the test split"
+TUNED=${TUNED:-guarded}
+for s in $SCENARIOS; do
+  dir="$OUT/eval/$s"
+  [ -f "$dir/results.json" ] && continue
+  extra=bestsubset1
+  [ "$s" = contention ] && extra=bestsubset1,bestjoint
+  main-env policy eval --scenario "$s" --data "$DATA" --split test \
+    --policies "nocomm,allcomm,poseoverlap,$TUNED,suite:$OUT/ppo-suite,oracle,$extra" \
+    --max-cycles "$STEPS" --seeds "$SEEDS" --episodes "$EPISODES" \
+    --cache-mb 4096 --out "$dir" --quiet > "$OUT/logs/eval-$s.log" 2>&1 &
+  if [ "$(jobs -r | wc -l)" -ge "$TABLE_JOBS" ]; then wait -n; fi
+done
+wait
+echo "done: $OUT"
