@@ -106,7 +106,8 @@ def _cmd_policy_suite(args: argparse.Namespace) -> int:
                         "random_start": False, "degradation_pool": args.pool,
                         "pose_noise_pool": args.pose_pool, "strict_outcomes": True})
     record = train(configs, args.out, copies=args.copies, minutes=args.minutes,
-                   seed=args.seed, log=(lambda *_: None) if args.quiet else print)
+                   seed=args.seed, link_cost=args.link_cost,
+                   log=(lambda *_: None) if args.quiet else print)
     print(f"wrote {Path(args.out) / 'suite.safetensors'} (use it as suite:{args.out}); "
           f"{record['iterations']} iterations, {record['agent_steps']} agent-steps in "
           f"{record['seconds']:.0f} s")
@@ -126,7 +127,10 @@ def _add_suite(psub) -> None:
                     help="episode length (at most the tables' --max-steps; default 8)")
     su.add_argument("--pool", type=int, default=8, help="the tables' degradation_pool")
     su.add_argument("--pose-pool", type=int, default=8, help="the tables' pose_noise_pool")
-    su.add_argument("--copies", type=int, default=32)
+    su.add_argument("--copies", type=int, default=16, help="copies per scenario")
+    su.add_argument("--link-cost", type=float, default=0.005,
+                    help="reward charged per peer asked while training (default 0.005: "
+                         "half a point of mIoU)")
     su.add_argument("--minutes", type=float, default=30.0)
     su.add_argument("--seed", type=int, default=0)
     su.add_argument("--quiet", action="store_true")

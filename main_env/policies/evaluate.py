@@ -35,8 +35,11 @@ def run_episodes(policy, env, episodes: int, seed: int) -> dict:
     """One seed: ``episodes`` episodes of ``policy`` on ``env``; the metrics above."""
     sums = {"deg": [], "deg_local": [], "all": [], "rx": [], "links": [], "who": [],
             "clean_ask": [], "run": [], "reward": []}
+    situations = []
     for e in range(episodes):
         obs, infos = env.reset(seed=seed * 1000 + e)
+        w = env.world  # what the run meets: its episode, window and configuration
+        situations.append(repr((w.episode.name, w.t0, w.configuration)))
         reset_policy(policy, env, seed=seed * 1000 + e)
         while env.agents:
             bits = policy_actions(policy, obs, infos)
@@ -72,7 +75,7 @@ def run_episodes(policy, env, episodes: int, seed: int) -> dict:
             "reward_per_agent_step": mean(sums["reward"]),  # what PPO maximises
             # per degraded agent-step, for standard errors pooled over seeds
             "gain_values": gains, "miou_degraded_values": 100 * np.asarray(sums["deg"], float),
-            "run_values": np.asarray(sums["run"], int)}
+            "run_values": np.asarray(sums["run"], int), "situations": situations}
 
 
 def evaluate_policies(names: list[str], env_config: dict, budgets: list[float | None],
@@ -122,6 +125,11 @@ def evaluate_policies(names: list[str], env_config: dict, budgets: list[float | 
                 row[field] = _cluster_se(values, runs)
                 row[field + "_steps"] = _se(values)
             row["episode_runs"] = len(seeds) * episodes
+            row["situations"] = len({x for r in per_seed for x in r["situations"]})
+            # each run's mean gain (every policy meets the same runs: paired comparisons)
+            gains = np.concatenate([r["gain_values"] for r in per_seed])
+            row["gain_per_run"] = [float(gains[runs == k].mean()) if (runs == k).any()
+                                   else None for k in range(len(seeds) * episodes)]
             row["degraded_agent_steps"] = int(sum(len(r["gain_values"]) for r in per_seed))
             rows.append(row)
         env.close()

@@ -30,14 +30,16 @@ _JOINT = re.compile(r"^bestjoint$")
 _GUARDED = re.compile(r"^guarded(\d*)(?::(.*))?$")
 POLICIES = ("nocomm", "allcomm", "randomK", "poseoverlap[K]", "guarded[K][:OPTIONS]",
             "oracle[K]", "bestsubset[K]", "bestjoint", "handshake[:PATH]", "ppo[:PATH]",
-            "suite:PATH", "handshake-pose", "ppo-pose")
+            "suite:PATH", "handshake-pose", "ppo-pose", "ppo-suite")
 WEIGHTS_DIR = Path(__file__).parent / "weights"
 # The shipped weights by name: the unregistered swarm's (the paper's learned alignment)
 # and the registered swarm's (alignment "pose", broadcast poses, the geometric shares).
 SHIPPED = {"ppo": ("ppo-lite", "policy.safetensors"),
            "handshake": ("handshake-lite", "handshake.safetensors"),
            "ppo-pose": ("ppo-pose", "policy.safetensors"),
-           "handshake-pose": ("handshake-pose", "handshake.safetensors")}
+           "handshake-pose": ("handshake-pose", "handshake.safetensors"),
+           # the scenarios' learned policy (policies/suite.py), not told the scenario
+           "ppo-suite": ("ppo-suite", "suite.safetensors")}
 
 
 def shipped(kind: str) -> Path | None:
@@ -61,7 +63,7 @@ def make_policy(name: str, env: Any = None) -> Policy:
             raise ConfigError(f"policy {name!r}: this installation ships no {name} weights "
                               f"(expected {WEIGHTS_DIR / SHIPPED[name][0]}); give "
                               f"{name}:PATH")
-        name = f"{name.split('-')[0]}:{d}"
+        name = f"suite:{d}" if name == "ppo-suite" else f"{name.split('-')[0]}:{d}"
     if name == "nocomm":
         return NoComm()
     if name == "allcomm":

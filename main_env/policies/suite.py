@@ -18,7 +18,8 @@ the logits, and the same weights serve any swarm size.
 starts, so every copy's episode has the same length): each iteration runs one episode
 per copy of every configuration given (several scenarios for one policy that is not told
 which), then clipped-ratio updates over the agents' whole sequences, the GRU unrolled
-again. A checkpoint is ``DIR/suite.safetensors`` and ``DIR/suite.json``.
+again; the reward it is trained on charges ``LINK_COST`` per peer asked. A checkpoint is
+``DIR/suite.safetensors`` and ``DIR/suite.json``.
 """
 
 from __future__ import annotations
@@ -40,6 +41,10 @@ from main_env.policies.geometric import check_geometry, geometry_features
 FEATURES = ("share", "share_of_best", "dirt", "key_similarity", "distance_100m",
             *FEEDBACK_FIELDS)
 DIRT = FEATURES.index("dirt")
+#: What training charges per peer asked, beside the environment's reward: half a point
+#: of mIoU. The scenarios' ``lambda_bytes`` prices a needed reply of a few kilobytes at a
+#: thousandth of a point, so without it every peer that adds anything is asked.
+LINK_COST = 0.005
 
 
 def asks(x: torch.Tensor) -> torch.Tensor:
@@ -163,10 +168,10 @@ class SuitePolicy(Policy):
 
 
 def _rollout(net: SuiteNet, venv, obs: dict, view, cache: dict, steps: int,
-             rng: torch.Generator) -> tuple[dict, dict]:
+             rng: torch.Generator, link_cost: float) -> tuple[dict, dict]:
     """One episode of every copy of ``venv`` from ``obs`` (its first observations):
-    features (T, C*N, P, F), actions, log-probabilities, values and rewards (T, C*N),
-    and the next episode's first observations."""
+    features (T, C*N, P, F), actions, log-probabilities, values and rewards (T, C*N) less
+    ``link_cost`` per peer asked, and the next episode's first observations."""
     c, n = venv.copies, venv.n
     index = np.tile(np.arange(n), c)
     h = net.initial(c * n, n - 1)
@@ -181,8 +186,8 @@ def _rollout(net: SuiteNet, venv, obs: dict, view, cache: dict, steps: int,
         logp = -nn.functional.binary_cross_entropy_with_logits(logits, act,
                                                                reduction="none").sum(-1)
         obs, reward, _, trunc, _ = venv.step(act.numpy().astype(np.int64).reshape(c, n, -1))
-        for k, v in zip(out, (x, act, logp, value, torch.from_numpy(
-                np.asarray(reward, np.float32).reshape(-1)), gate.float()), strict=True):
+        r = torch.from_numpy(np.asarray(reward, np.float32).reshape(-1)) - link_cost * act.sum(-1)
+        for k, v in zip(out, (x, act, logp, value, r, gate.float()), strict=True):
             out[k].append(v)
     if not np.asarray(trunc).all():
         raise ConfigError("suite training needs every copy's episode to end together: "
@@ -239,12 +244,15 @@ def _update(net: SuiteNet, opt, batch: dict, epochs: int, minibatch: int, clip: 
     return stats
 
 
-def train(configs: list[dict], out: str | os.PathLike, copies: int = 32,
+def train(configs: list[dict], out: str | os.PathLike, copies: int = 16,
           minutes: float = 30.0, seed: int = 0, lr: float = 1e-3, epochs: int = 4,
-          minibatch: int = 64, clip: float = 0.2, log=print) -> dict:
+          minibatch: int = 64, clip: float = 0.2, link_cost: float = LINK_COST,
+          log=print) -> dict:
     """Train one suite policy on the environments ``configs`` (each a BatchedSwarm
     config with an outcome table, fixed starts and ``max_cycles``), one episode per copy
-    of each per iteration, for ``minutes``; saves it at ``out`` and returns its record."""
+    of each per iteration, for ``minutes``; saves it at ``out`` and returns its record.
+    The policy is trained on the environment's reward less ``link_cost`` per peer asked
+    (``LINK_COST``), so it asks a peer only for what that peer adds."""
     from main_env.env.batched import BatchedSwarm
     from main_env.policies.base import AgentView
 
@@ -263,7 +271,7 @@ def train(configs: list[dict], out: str | os.PathLike, copies: int = 32,
         parts = []
         for k, v in enumerate(venvs):
             got, obs[k] = _rollout(net, v, obs[k], views[k], caches[k],
-                                   v.envs[0].config.max_cycles, gen)
+                                   v.envs[0].config.max_cycles, gen, link_cost)
             parts.append(got)
         batch = {key: torch.cat([p[key] for p in parts], 1) for key in parts[0]}
         stats = _update(net, opt, batch, epochs, minibatch, clip, gen)
@@ -275,6 +283,7 @@ def train(configs: list[dict], out: str | os.PathLike, copies: int = 32,
                 f"({time.perf_counter() - started:.0f} s)")
     record = {"configs": [{k: str(v) for k, v in c.items()} for c in configs],
               "copies": copies, "iterations": it, "seed": seed, "lr": lr,
+              "link_cost": link_cost,
               "seconds": round(time.perf_counter() - started, 1),
               "agent_steps": int(it * copies * sum(v.n * v.envs[0].config.max_cycles
                                                     for v in venvs)),
