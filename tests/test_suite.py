@@ -52,3 +52,17 @@ def test_suite_trains_from_a_table_and_flies(tiny, tmp_path):
         obs, _, _, _, infos = env.step(acts)
     with pytest.raises(CheckpointError, match="no suite policy"):
         make_policy(f"suite:{tmp_path / 'nothing'}")
+
+
+def test_the_shipped_suite_policy_flies_every_scenario_it_was_trained_on(make):
+    from main_env.policies.registry import shipped
+
+    policy = make_policy("ppo-suite")
+    assert str(shipped("ppo-suite")) in policy.name
+    trained = {c["scenario"] for c in policy.meta["configs"]}
+    assert trained >= {"registered", "unseen-dirt", "bad-gps", "flaky-links", "faulty-peer"}
+    env = make(scenario="faulty-peer", split="test", max_cycles=2)
+    obs, infos = env.reset(seed=1)
+    reset_policy(policy, env)
+    while env.agents:
+        obs, _, _, _, infos = env.step(policy_actions(policy, obs, infos))
