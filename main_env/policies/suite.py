@@ -35,6 +35,7 @@ from torch import nn
 
 from main_env.env.feedback import FEEDBACK_FIELDS, initial_feedback
 from main_env.errors import CheckpointError, ConfigError
+from main_env.files import check_sha256, sha256_file
 from main_env.policies.base import Policy
 from main_env.policies.geometric import check_geometry, geometry_features
 
@@ -117,7 +118,7 @@ def save_suite(net: SuiteNet, directory: str | os.PathLike, meta: dict) -> None:
     os.replace(tmp, d / "suite.safetensors")
     (d / "suite.json").write_text(json.dumps(
         {"format": "main-env-suite", "features": list(FEATURES), "width": net.width,
-         **meta}, indent=2) + "\n")
+         "weights_sha256": sha256_file(d / "suite.safetensors"), **meta}, indent=2) + "\n")
 
 
 def load_suite(directory: str | os.PathLike) -> tuple[SuiteNet, dict]:
@@ -130,6 +131,7 @@ def load_suite(directory: str | os.PathLike) -> tuple[SuiteNet, dict]:
                               f"suite.safetensors; train one with `main-env policy train "
                               f"--algo suite`)")
     meta = json.loads(meta_file.read_text())
+    check_sha256(weights, meta.get("weights_sha256"), CheckpointError)
     if meta.get("features") != list(FEATURES):
         raise CheckpointError(f"{d} reads features {meta.get('features')}; this version "
                               f"computes {list(FEATURES)}")
