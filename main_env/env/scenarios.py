@@ -149,5 +149,5 @@ def describe() -> list[dict]:
     summary (``main-env env scenarios``)."""
     return [{"name": s.name, "alignment": s.alignment, "send": s.send,
              "hides": s.hides or "-", "runtime": "no (simulated link)" if s.simulated_link
-             else "yes", "summary": s.summary, "hidden": s.hidden}
+             else "without feedback", "summary": s.summary, "hidden": s.hidden}
             for s in SCENARIOS.values()]
