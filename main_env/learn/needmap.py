@@ -107,7 +107,7 @@ def train(data: str, out: str, steps: int = 2000, batch: int = 32, lr: float = 2
     threshold = choose_threshold(val)
     record = {"image_size": [ds.height, ds.width], "threshold": threshold,
               "needed_threshold_grey": NEEDED_THRESHOLD,
-              "trained": {"data": str(data), "steps": done, "batch": batch, "lr": lr,
+              "trained": {"data": Path(data).name, "steps": done, "batch": batch, "lr": lr,
                           "seed": seed, "seconds": round(time.perf_counter() - started, 1),
                           "frames": int(len(pool)), "kinds": list(KINDS),
                           "size": list(SIZE), "clean_share": CLEAN_SHARE},
