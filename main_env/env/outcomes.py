@@ -368,7 +368,8 @@ def _episode_arrays(env, ep, steps: int, configs: list, src: Path | None, ident:
     if copied is not None and copied["rows"].shape[0] < steps:
         raise ConfigError(f"scores_from={src} holds {copied['rows'].shape[0]} steps of "
                           f"{ep.name}, fewer than the {steps} asked for")
-    need = "need" in _arrays(ident)
+    held = _arrays(ident)
+    need, feedback = "need" in held, "feedback" in held
     for t in range(steps):
         keys, queries = _step_keys(env, t)
         all_keys.append(keys)
@@ -383,7 +384,7 @@ def _episode_arrays(env, ep, steps: int, configs: list, src: Path | None, ident:
         order = list(jobs)
         for s in range(0, len(order), batch):
             all_scores.append(env.score_jobs(order[s:s + batch]))
-            if "feedback" in _arrays(ident):
+            if feedback:
                 all_feedback.append(env.jobs_feedback(order[s:s + batch]))
         all_rows.append(np.where(rows >= 0, rows + offset, -1).astype(np.int32))
         all_cover.append(cover)
@@ -396,13 +397,13 @@ def _episode_arrays(env, ep, steps: int, configs: list, src: Path | None, ident:
     arrays = ({**copied, "keys": np.stack(all_keys)} if copied is not None else
               {"rows": np.stack(all_rows), "scores": np.concatenate(all_scores),
                "coverage": np.stack(all_cover), "keys": np.stack(all_keys)})
-    if "queries" in _arrays(ident):
+    if "queries" in held:
         arrays["queries"] = np.stack(all_queries)
     if need:
         arrays["need"] = np.stack(all_needs)
-    if "feedback" in _arrays(ident) and copied is None:
+    if feedback and copied is None:
         arrays["feedback"] = np.concatenate(all_feedback)
-    if "cells" in _arrays(ident):
+    if "cells" in held:
         if copied is not None:
             raise ConfigError("scores_from copies scores between key sources; a "
                               "send='needed' table is built whole")
