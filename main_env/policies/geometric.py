@@ -24,6 +24,7 @@ from __future__ import annotations
 import hashlib
 
 import numpy as np
+from pettingzoo.utils.wrappers import BaseParallelWrapper
 
 from main_env.env.comm import pose_matrix
 from main_env.errors import ConfigError
@@ -163,3 +164,45 @@ class PoseOverlap(Policy):
         top = np.argsort(-share, kind="stable")[:self.k]
         bits[top[share[top] > self.min_share]] = 1
         return bits
+
+
+class GeometryObservations(BaseParallelWrapper):
+    """A ParallelEnv whose observations also hold the geometric rule's entries
+    (``peer_overlap`` float32 (N-1,), ``dirt`` float32 (1,); ``geometry_features``): what
+    the SB3 route's ``geometry`` adds inside its VecEnv, for engines that step a
+    ParallelEnv themselves (RLlib, BenchMARL). ``env`` is a registered swarm with
+    ``observe_poses=True``; everything else passes through to it."""
+
+    def __init__(self, env) -> None:
+        from main_env.policies.base import AgentView
+        from main_env.policies.sb3 import geometry_space
+
+        super().__init__(env)
+        check_geometry(AgentView(self.unwrapped), "geometry")
+        self._spaces = {a: geometry_space(env.observation_space(a))
+                        for a in env.possible_agents}
+        self._view = None
+        self._cache: dict = {}  # a table repeats its frames
+
+    def observation_space(self, agent: str):
+        return self._spaces[agent]
+
+    def _extend(self, obs: dict) -> dict:
+        view = self._view
+        out = {}
+        for a, o in obs.items():
+            got = geometry_features(view, np.array([view.possible_agents.index(a)]),
+                                    {k: v[None] for k, v in o.items()}, self._cache)
+            out[a] = {**o, **{k: v[0] for k, v in got.items()}}
+        return out
+
+    def reset(self, seed=None, options=None):
+        from main_env.policies.base import AgentView
+
+        obs, infos = self.env.reset(seed=seed, options=options)
+        self._view = AgentView(self.unwrapped)  # this episode's cameras
+        return self._extend(obs), infos
+
+    def step(self, actions):
+        obs, rewards, terms, truncs, infos = self.env.step(actions)
+        return self._extend(obs), rewards, terms, truncs, infos

@@ -45,24 +45,34 @@ POLICY = "shared"
 def make_env(env_config: dict) -> ParallelPettingZooEnv:
     """The environment as RLlib sees it (RLlib's PettingZoo wrapper of the ParallelEnv);
     ``env_config`` is EnvConfig's keywords (``data``, ``lambda_bytes``, ...), plus
-    ``torch_threads`` for this runner's MAIN (default 1: runners share the cores)."""
+    ``torch_threads`` for this runner's MAIN (default 1: runners share the cores) and
+    ``geometry`` (the geometric rule's entries in every observation, a registered swarm
+    with ``observe_poses``: ``geometric.GeometryObservations``)."""
     from main_env import swarm_perception_v0
     cfg = dict(env_config)
     torch.set_num_threads(int(cfg.pop("torch_threads", 1)))
-    return ParallelPettingZooEnv(swarm_perception_v0.parallel_env(**cfg))
+    geometry = bool(cfg.pop("geometry", False))
+    env = swarm_perception_v0.parallel_env(**cfg)
+    if geometry:
+        from main_env.policies.geometric import GeometryObservations
+
+        env = GeometryObservations(env)
+    return ParallelPettingZooEnv(env)
 
 
 register_env(ENV_NAME, make_env)
 
 
 class SwarmRLModule(TorchRLModule, ValueFunctionAPI):
-    """The shared actor-critic: SwarmExtractor, then a 64-unit head each for the action
-    logits and the value (SB3 route's ``net_arch``)."""
+    """The shared actor-critic: SwarmExtractor (with ``geometry`` where the observation
+    holds the geometric rule's entries), then a 64-unit head each for the action logits
+    and the value (SB3 route's ``net_arch``)."""
 
     def setup(self) -> None:
         cnn = int(self.model_config.get("cnn", 16))
         key_hidden = int(self.model_config.get("key_hidden", 32))
-        self.extractor = SwarmExtractor(self.observation_space, cnn=cnn, key_hidden=key_hidden)
+        self.extractor = SwarmExtractor(self.observation_space, cnn=cnn, key_hidden=key_hidden,
+                                        geometry="peer_overlap" in self.observation_space)
         space = self.action_space
         if isinstance(space, gymnasium.spaces.MultiDiscrete):
             logits = int(sum(space.nvec))
