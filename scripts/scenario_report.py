@@ -1,12 +1,16 @@
 """The scenario benchmark's table and figure from scripts/scenario_suite.sh's evaluations.
 
 Usage: python scripts/scenario_report.py OUT [--markdown FILE] [--figure FILE.png]
+                                         [--json FILE]
 
-Per scenario: NoComm's mIoU in the degraded region, each policy's gain over it with its
-standard error over the runs (each run one situation: an episode window with its
-degradations and pose draw), its bytes per agent-step, and the learned policy's paired
-difference from the guarded rule (the same runs) with its standard error; the share of
-the gap between the rule and the best single peer in hindsight the learned policy closes.
+OUT/eval/SCENARIO holds one evaluation (results.json) or several over disjoint seed
+ranges (OUT/eval/SCENARIO/*/results.json: the protocol run in parts), merged here.
+
+Per scenario: NoComm's mIoU in the degraded region; each policy's gain over it (mean over
+runs, each run one situation: an episode window with its degradations and pose draw),
+its standard error over runs and its kB per agent-step; the learned policy's paired
+difference from the strongest rule over the same runs, with its standard error; and the
+share of the gap between the rule and the best single peer in hindsight it closes.
 """
 
 from __future__ import annotations
@@ -19,17 +23,56 @@ from pathlib import Path
 import numpy as np
 
 ORDER = ("registered", "unseen-dirt", "bad-gps", "contention", "flaky-links", "faulty-peer")
-COLUMNS = (("allcomm", "AllComm"), ("poseoverlap", "poseoverlap"), ("guarded", "guarded"),
-           ("suite", "suite"), ("oracle", "Oracle"), ("bestsubset1", "best peer"),
+COLUMNS = (("allcomm", "AllComm"), ("poseoverlap", "poseoverlap"), ("guarded", "guarded2"),
+           ("suite", "ppo-suite"), ("oracle", "Oracle"), ("bestsubset1", "best peer"),
            ("bestjoint", "best joint"))
+ALIASES = {"guarded": ("guarded2", "guarded"), "suite": ("ppo-suite", "suite:")}
 
 
-def _row(doc: dict, name: str) -> dict | None:
-    for r in doc["rows"]:
-        if r["policy"] == name or r["policy"].startswith(name + ":") or (
-                name == "guarded" and r["policy"].startswith("guarded")):
-            return r
-    return None
+def _matches(policy: str, name: str) -> bool:
+    names = ALIASES.get(name, (name,))
+    return any(policy == n or (n.endswith(":") and policy.startswith(n)) for n in names)
+
+
+def load(out: Path, scenario: str) -> dict | None:
+    """{policy: merged row} of the scenario's evaluation(s), or None if there is none."""
+    d = out / "eval" / scenario
+    files = [d / "results.json"] if (d / "results.json").exists() else sorted(
+        d.glob("*/results.json"))
+    if not files:
+        return None
+    merged: dict[str, dict] = {}
+    seen_seeds: set = set()
+    for f in files:
+        doc = json.loads(f.read_text())
+        seeds = set(doc["seeds"])
+        if seeds & seen_seeds:
+            raise SystemExit(f"{f}: seeds {sorted(seeds & seen_seeds)} already counted")
+        seen_seeds |= seeds
+        for r in doc["rows"]:
+            m = merged.setdefault(r["policy"], {"runs": [], "mb": [], "miou": [],
+                                                "seeds": 0, "situations": 0})
+            m["runs"] += r["gain_per_run"]
+            m["mb"].append((len(r["seeds"]), r["mb_per_agent_step"]))
+            m["miou"].append((len(r["seeds"]), r["miou_degraded"]))
+            m["seeds"] += len(r["seeds"])
+            m["situations"] += r["situations"]
+    rows = {}
+    for name, m in merged.items():
+        gains = np.array([g for g in m["runs"] if g is not None], float)
+        w = np.array([n for n, _ in m["mb"]], float)
+        rows[name] = {
+            "policy": name, "runs": len(m["runs"]), "situations": m["situations"],
+            "gain": float(gains.mean()),
+            "gain_se": float(gains.std(ddof=1) / math.sqrt(len(gains))),
+            "kb": 1000 * float(np.dot(w, [v for _, v in m["mb"]]) / w.sum()),
+            "miou": float(np.dot(w, [v for _, v in m["miou"]]) / w.sum()),
+            "gain_per_run": m["runs"], "seeds": m["seeds"]}
+    return rows
+
+
+def _row(rows: dict, name: str) -> dict | None:
+    return next((r for p, r in rows.items() if _matches(p, name)), None)
 
 
 def paired(a: dict, b: dict) -> tuple[float, float, int]:
@@ -42,34 +85,37 @@ def paired(a: dict, b: dict) -> tuple[float, float, int]:
 
 
 def table(out: Path) -> tuple[str, dict]:
-    lines = ["| scenario | runs (situations) | NoComm mIoU | "
+    lines = ["| scenario | runs | NoComm mIoU | "
              + " | ".join(label for _, label in COLUMNS)
-             + " | suite - guarded | gap closed |",
+             + " | ppo-suite - guarded2 | gap closed |",
              "|---|---|---|" + "---|" * len(COLUMNS) + "---|---|"]
     summary = {}
     for s in ORDER:
-        f = out / "eval" / s / "results.json"
-        if not f.exists():
+        rows = load(out, s)
+        if rows is None:
             continue
-        doc = json.loads(f.read_text())
-        base = _row(doc, "nocomm")
+        base = _row(rows, "nocomm")
         cells = []
         for name, _ in COLUMNS:
-            r = _row(doc, name)
-            cells.append("-" if r is None else f"{r['gain_degraded']:+.2f} ± "
-                         f"{r['gain_degraded_se']:.2f} ({1000 * r['mb_per_agent_step']:.1f} kB)")
-        suite, rule, best = _row(doc, "suite"), _row(doc, "guarded"), _row(doc, "bestsubset1")
+            r = _row(rows, name)
+            cells.append("-" if r is None else f"{r['gain']:+.2f} ± {r['gain_se']:.2f} "
+                         f"({r['kb']:.1f} kB)")
+        suite, rule, best = _row(rows, "suite"), _row(rows, "guarded"), _row(rows,
+                                                                             "bestsubset1")
         diff = closed = "-"
+        entry = {k: {"gain": r["gain"], "gain_se": r["gain_se"], "kb": r["kb"]}
+                 for k, _ in COLUMNS if (r := _row(rows, k)) is not None}
+        entry.update(runs=base["runs"], nocomm_miou=base["miou"])
         if suite and rule:
             m, se, _ = paired(suite, rule)
             diff = f"{m:+.2f} ± {se:.2f}"
-            if best and best["gain_degraded"] > rule["gain_degraded"]:
-                gap = best["gain_degraded"] - rule["gain_degraded"]
-                share = (suite["gain_degraded"] - rule["gain_degraded"]) / gap
+            entry.update(paired=m, paired_se=se)
+            if best and best["gain"] > rule["gain"]:
+                share = (suite["gain"] - rule["gain"]) / (best["gain"] - rule["gain"])
                 closed = f"{100 * share:.0f} %"
-            summary[s] = {"paired": m, "paired_se": se}
-        lines.append(f"| `{s}` | {base['episode_runs']} ({base.get('situations', '?')}) | "
-                     f"{base['miou_degraded']:.1f} | " + " | ".join(cells)
+                entry["gap_closed"] = share
+        summary[s] = entry
+        lines.append(f"| `{s}` | {base['runs']} | {base['miou']:.1f} | " + " | ".join(cells)
                      + f" | {diff} | {closed} |")
     return "\n".join(lines) + "\n", summary
 
@@ -80,15 +126,14 @@ def figure(out: Path, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    names = [s for s in ORDER if (out / "eval" / s / "results.json").exists()]
+    loaded = {s: rows for s in ORDER if (rows := load(out, s)) is not None}
+    names = list(loaded)
     fig, ax = plt.subplots(figsize=(10, 4))
     width = 0.8 / len(COLUMNS)
     for k, (name, label) in enumerate(COLUMNS):
-        vals, errs = [], []
-        for s in names:
-            r = _row(json.loads((out / "eval" / s / "results.json").read_text()), name)
-            vals.append(np.nan if r is None else r["gain_degraded"])
-            errs.append(0 if r is None else r["gain_degraded_se"])
+        rows = [_row(loaded[s], name) for s in names]
+        vals = [np.nan if r is None else r["gain"] for r in rows]
+        errs = [0 if r is None else r["gain_se"] for r in rows]
         ax.bar(np.arange(len(names)) + k * width, vals, width, yerr=errs, label=label)
     ax.set_xticks(np.arange(len(names)) + 0.4 - width / 2, names)
     ax.set_ylabel("mIoU gain in the degraded region (points)")
@@ -103,12 +148,14 @@ def main() -> None:
     p.add_argument("out")
     p.add_argument("--markdown", default=None)
     p.add_argument("--figure", default=None)
+    p.add_argument("--json", default=None, help="the table's figures as JSON")
     args = p.parse_args()
     text, summary = table(Path(args.out))
     print(text)
-    print(json.dumps(summary, indent=2))
     if args.markdown:
         Path(args.markdown).write_text(text)
+    if args.json:
+        Path(args.json).write_text(json.dumps(summary, indent=2) + "\n")
     if args.figure:
         figure(Path(args.out), Path(args.figure))
 

@@ -137,6 +137,58 @@ def _add_suite(psub) -> None:
     su.set_defaults(func=_cmd_policy_suite)
 
 
+def _cmd_policy_benchmarl(args: argparse.Namespace) -> int:
+    from main_env.benchmarl import train
+
+    config = {k: v for k, v in _env_config(args).items() if v is not None}
+    config["split"] = "train"
+    scenario = config.pop("scenario", None)
+    config.update(action_mode=args.action_mode, image_pool=args.image_pool)
+    for flag in ("geometry", "gate"):
+        if getattr(args, flag):
+            config[flag] = True
+    record = train(scenario or "default", config, args.out, algo=args.algo,
+                   minutes=args.minutes, frames=args.frames,
+                   frames_per_batch=args.frames_per_batch, envs=args.envs, seed=args.seed,
+                   lr=args.lr, log=None if args.quiet else print)
+    print(f"wrote {Path(args.out) / 'policy.pt'} (use it as benchmarl:{args.out}); "
+          f"{len(record['iterations'])} iterations, {record['agent_steps']} agent-steps in "
+          f"{record['seconds']:.0f} s ({record['agent_steps_per_s']:.1f} agent-steps/s)")
+    return 0
+
+
+def _add_benchmarl(psub) -> None:
+    """The ``policy benchmarl`` subcommand and its arguments."""
+    pb = psub.add_parser("benchmarl", help="train BenchMARL's MAPPO or IPPO on the "
+                                           "environment or a scenario (main_env/benchmarl.py; "
+                                           "needs the benchmarl extra)")
+    pb.add_argument("--algo", default="mappo", choices=["mappo", "ippo"])
+    pb.add_argument("--out", required=True, help="the run folder to write")
+    pb.add_argument("--minutes", type=float, default=None,
+                    help="stop after the iteration that passes this")
+    pb.add_argument("--frames", type=int, default=1_000_000,
+                    help="env steps in all (default %(default)s)")
+    pb.add_argument("--frames-per-batch", type=int, default=1200,
+                    help="env steps collected per iteration (default %(default)s)")
+    pb.add_argument("--envs", type=int, default=4, help="environments collecting at once")
+    pb.add_argument("--action-mode", default="joint", choices=["joint", "single"],
+                    help="joint: one categorical over the 2^(N-1) peer subsets (default); "
+                         "single: at most one peer a step (the environment's "
+                         "single_request)")
+    pb.add_argument("--image-pool", type=int, default=4,
+                    help="the image averaged over N x N pixels (default %(default)s)")
+    pb.add_argument("--geometry", action="store_true",
+                    help="the geometric rule's shares join the observation (a registered "
+                         "swarm with --observe-poses)")
+    pb.add_argument("--gate", action="store_true",
+                    help="a drone whose own need map finds no dirty cell may only ask "
+                         "nobody (what a scenario table of --askers needing answers)")
+    pb.add_argument("--lr", type=float, default=3e-4)
+    pb.add_argument("--seed", type=int, default=0)
+    _env_args(pb)
+    pb.set_defaults(func=_cmd_policy_benchmarl)
+
+
 def _cmd_policy_plot(args: argparse.Namespace) -> int:
     from main_env.errors import ConfigError
     from main_env.files import atomic_write_bytes
@@ -301,5 +353,6 @@ def add(sub) -> None:
 
     _add_train(psub)
     _add_suite(psub)
+    _add_benchmarl(psub)
     _add_eval(psub)
     _add_plot(psub)

@@ -30,7 +30,7 @@ _JOINT = re.compile(r"^bestjoint$")
 _GUARDED = re.compile(r"^guarded(\d*)(?::(.*))?$")
 POLICIES = ("nocomm", "allcomm", "randomK", "poseoverlap[K]", "guarded[K][:OPTIONS]",
             "oracle[K]", "bestsubset[K]", "bestjoint", "handshake[:PATH]", "ppo[:PATH]",
-            "suite:PATH", "handshake-pose", "ppo-pose", "ppo-suite")
+            "suite:PATH", "benchmarl:PATH", "handshake-pose", "ppo-pose", "ppo-suite")
 WEIGHTS_DIR = Path(__file__).parent / "weights"
 # The shipped weights by name: the unregistered swarm's (the paper's learned alignment)
 # and the registered swarm's (alignment "pose", broadcast poses, the geometric shares).
@@ -95,6 +95,10 @@ def make_policy(name: str, env: Any = None) -> Policy:
         from main_env.policies.suite import SuitePolicy
 
         return SuitePolicy(name[len("suite:"):])
+    if name.startswith("benchmarl:"):
+        from main_env.benchmarl import BenchmarlPolicy
+
+        return BenchmarlPolicy(name[len("benchmarl:"):])
     if name.startswith("handshake:"):
         from main_env.policies.handshake import HandshakePolicy
 

@@ -1,0 +1,529 @@
+"""BenchMARL tasks for swarm_perception_v0: the paper's swarm and every scenario, for
+BenchMARL's algorithms (MAPPO, IPPO, MASAC, QMIX, ...) and models.
+
+    from benchmarl.algorithms import MappoConfig
+    from benchmarl.experiment import Experiment, ExperimentConfig
+    from benchmarl.models.cnn import CnnConfig
+    from main_env.benchmarl import SwarmTask
+
+    task = SwarmTask.REGISTERED.get_task({"data": "DATA", "outcomes": "TABLE"})
+    Experiment(task=task, algorithm_config=MappoConfig.get_from_yaml(),
+               model_config=CnnConfig.get_from_yaml(),
+               critic_model_config=CnnConfig.get_from_yaml(),
+               seed=0, config=ExperimentConfig.get_from_yaml()).run()
+
+``main-env policy benchmarl`` runs the same from the command line, on an outcome table,
+and evaluates what it learnt beside the rule (docs/policies.md, "BenchMARL").
+
+A task's config is the environment's keywords (``EnvConfig``: ``data``, ``outcomes``,
+``max_cycles``, ...; a scenario task adds its scenario's) and three of the view's:
+
+- ``action_mode``: ``"joint"`` (the default) makes each drone's request one categorical
+  choice among the 2^(N-1) subsets of its peers (``Discrete(32)`` for six drones; bit k
+  of the choice asks peer k, in peer order). It is as expressive as the environment's
+  ``MultiDiscrete([2] * (N-1))``, which BenchMARL's discrete algorithms do not take, but
+  the 32 choices share nothing: asking {0, 1} is learnt apart from asking {0}.
+  ``"single"`` is the environment's ``single_request``: ``Discrete(N)``, 0 asks nobody and
+  k asks peer k-1; at most one peer a step, so a drone that needs two peers cannot get
+  them.
+- ``image_pool`` (default 4): the image averaged over ``image_pool`` x ``image_pool``
+  pixels (32 x 32 from 128 x 128), and scaled to [0, 1] float32, channels last, as
+  BenchMARL's CNN reads it (BenchMARL casts images without scaling them).
+- ``geometry``: the geometric rule's per-peer shares and dirt share join the observation
+  (``geometric.GeometryObservations``; a registered swarm with ``observe_poses``).
+- ``gate``: a drone whose own need map (``policies.base.need_map``) finds no dirty cell
+  may only ask nobody (an ``action_mask``, which BenchMARL's algorithms apply). It reads
+  nothing but the drone's own image, and it is what an outcome table of
+  ``askers="needing"`` (the scenario tables) can answer: such a table holds every request
+  only of the drones that judge themselves dirty.
+
+Each drone observes ``{"image": float32 (H/p, W/p, 3), "vector": float32 (D,)}``:
+``vector`` is every other entry of its observation (keys, poses, budget, feedback, need
+map, shares) flattened and concatenated in the space's key order, the shape BenchMARL's
+MLPs and the CNN's extra inputs take. There is no global state: the environment's
+(N, H, W, 4) state is not a shape BenchMARL's critics take, so MAPPO's critic reads every
+drone's observation instead.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import cv2
+import gymnasium
+import numpy as np
+from benchmarl.environments.common import Task, TaskClass
+from benchmarl.experiment import Callback
+from pettingzoo.utils.wrappers import BaseParallelWrapper
+from torchrl.envs.libs.pettingzoo import PettingZooWrapper
+
+from main_env.env.scenarios import SCENARIOS
+from main_env.errors import ConfigError
+from main_env.models.registration import cell_stride
+from main_env.policies.base import Policy
+
+ACTION_MODES = ("joint", "single")
+VIEW_KEYS = ("action_mode", "image_pool", "geometry", "gate")
+MIN_IMAGE_SIDE = 8  # BenchMARL's CNN (three 3 x 3 convolutions, no padding) needs > 6
+
+
+def view_options(config: dict) -> tuple[dict, dict]:
+    """(the environment's keywords, the view's options) of a task config, the view's
+    checked: ConfigError naming a bad action mode or image pool."""
+    env = {k: v for k, v in config.items() if k not in VIEW_KEYS}
+    view = {"action_mode": config.get("action_mode", "joint"),
+            "image_pool": config.get("image_pool", 4),
+            "geometry": bool(config.get("geometry", False)),
+            "gate": bool(config.get("gate", False))}
+    if view["action_mode"] not in ACTION_MODES:
+        raise ConfigError(f"action_mode {view['action_mode']!r}: BenchMARL's algorithms take "
+                          f"one of {', '.join(ACTION_MODES)} (a joint categorical over peer "
+                          f"subsets, or a single request)")
+    pool = view["image_pool"]
+    if isinstance(pool, bool) or not isinstance(pool, (int, np.integer)) or pool < 1:
+        raise ConfigError(f"image_pool must be a positive integer, got {pool!r}")
+    if view["action_mode"] == "single":
+        if env.get("single_request") is False:
+            raise ConfigError("action_mode 'single' is the environment's single_request; "
+                              "it contradicts single_request=False")
+        env["single_request"] = True
+    elif env.get("single_request"):
+        raise ConfigError("action_mode 'joint' needs single_request=False (the default); "
+                          "use action_mode='single' for single requests")
+    return env, view
+
+
+def flat_space(space: gymnasium.spaces.Dict, image_pool: int) -> gymnasium.spaces.Dict:
+    """The space of ``flat_observation``'s result; ConfigError for an image BenchMARL's
+    CNN cannot take at this pool."""
+    h, w, c = space["image"].shape
+    if h % image_pool or w % image_pool:
+        raise ConfigError(f"image_pool {image_pool} does not divide the {h} x {w} image; "
+                          f"choose a divisor of {np.gcd(h, w)}")
+    if min(h, w) // image_pool < MIN_IMAGE_SIDE:
+        raise ConfigError(f"image_pool {image_pool} leaves a {h // image_pool} x "
+                          f"{w // image_pool} image; BenchMARL's CNN needs at least "
+                          f"{MIN_IMAGE_SIDE} x {MIN_IMAGE_SIDE}")
+    width = sum(int(np.prod(s.shape)) for k, s in space.spaces.items() if k != "image")
+    return gymnasium.spaces.Dict({
+        "image": gymnasium.spaces.Box(0.0, 1.0, (h // image_pool, w // image_pool, c),
+                                      np.float32),
+        "vector": gymnasium.spaces.Box(-np.inf, np.inf, (width,), np.float32)})
+
+
+def flat_observation(obs: dict, space: gymnasium.spaces.Dict, image_pool: int) -> dict:
+    """One drone's observation as BenchMARL's models take it (the module docstring)."""
+    img = np.asarray(obs["image"], np.float32) * (1.0 / 255.0)
+    if image_pool > 1:  # INTER_AREA at an integer factor: the mean of each block
+        h, w, _ = img.shape
+        img = cv2.resize(img, (w // image_pool, h // image_pool),
+                         interpolation=cv2.INTER_AREA)
+    vector = [np.asarray(obs[k], np.float32).ravel() for k in space.spaces if k != "image"]
+    return {"image": img.astype(np.float32),
+            "vector": np.concatenate(vector) if vector else np.zeros(0, np.float32)}
+
+
+def gate_mask(obs: dict, choices: int, stride: int) -> np.ndarray:
+    """int8 (choices,): every choice where the drone's own need map finds a dirty cell,
+    else only 0 (ask nobody)."""
+    from main_env.policies.base import need_map
+
+    mask = np.zeros(choices, np.int8)
+    mask[0] = 1
+    if need_map(obs, stride).any():
+        mask[:] = 1
+    return mask
+
+
+def request_bits(choice: int, peers: int) -> np.ndarray:
+    """The environment's request (int8 (peers,)) for a joint choice: bit k asks peer k."""
+    return ((int(choice) >> np.arange(peers)) & 1).astype(np.int8)
+
+
+class FlatView(BaseParallelWrapper):
+    """The environment as BenchMARL takes it: flat observations and, with
+    ``action_mode="joint"``, one categorical request per drone (the module docstring)."""
+
+    def __init__(self, env, action_mode: str = "joint", image_pool: int = 4,
+                 gate: bool = False) -> None:
+        super().__init__(env)
+        self.gate = gate
+        if action_mode not in ACTION_MODES:
+            raise ConfigError(f"action_mode {action_mode!r}: expected one of "
+                              f"{', '.join(ACTION_MODES)}")
+        self.action_mode = action_mode
+        self.image_pool = image_pool
+        a = env.possible_agents[0]
+        self._inner = env.observation_space(a)
+        self._obs_space = flat_space(self._inner, image_pool)
+        inner_action = env.action_space(a)
+        self.peers = env.unwrapped.n - 1
+        if action_mode == "joint":
+            if not isinstance(inner_action, gymnasium.spaces.MultiDiscrete):
+                raise ConfigError("action_mode 'joint' needs the environment's MultiDiscrete "
+                                  "requests (single_request=False)")
+            self._act_space = gymnasium.spaces.Discrete(2 ** self.peers)
+        else:
+            self._act_space = inner_action
+        if gate:
+            self._obs_space = gymnasium.spaces.Dict({
+                **self._obs_space.spaces, "action_mask": gymnasium.spaces.Box(
+                    0, 1, (int(self._act_space.n),), np.int8)})
+        base = env.unwrapped
+        self._stride = cell_stride(base.h, base.model.grid)
+
+    def observation_space(self, agent: str):
+        return self._obs_space
+
+    def action_space(self, agent: str):
+        return self._act_space
+
+    def _flat(self, obs: dict) -> dict:
+        out = {a: flat_observation(o, self._inner, self.image_pool) for a, o in obs.items()}
+        if self.gate:
+            for a, o in obs.items():
+                out[a]["action_mask"] = gate_mask(o, int(self._act_space.n), self._stride)
+        return out
+
+    def reset(self, seed=None, options=None):
+        obs, infos = self.env.reset(seed=seed, options=options)
+        return self._flat(obs), infos
+
+    def step(self, actions):
+        if self.action_mode == "joint":
+            actions = {a: request_bits(np.asarray(c).item(), self.peers)
+                       for a, c in actions.items()}
+        obs, rewards, terms, truncs, infos = self.env.step(actions)
+        return self._flat(obs), rewards, terms, truncs, infos
+
+
+def make_view(config: dict, scenario: str | None = None) -> FlatView:
+    """The FlatView of the environment a task config describes (``scenario``: the task's
+    scenario, None for the paper's swarm)."""
+    from main_env import swarm_perception_v0
+
+    env_kw, view = view_options(config)
+    if scenario is not None:
+        env_kw["scenario"] = scenario
+    env = swarm_perception_v0.parallel_env(**env_kw)
+    if view["geometry"]:
+        from main_env.policies.geometric import GeometryObservations
+
+        env = GeometryObservations(env)
+    return FlatView(env, view["action_mode"], view["image_pool"], view["gate"])
+
+
+TASK_NAMES = {"DEFAULT": None, **{s.upper().replace("-", "_"): s for s in SCENARIOS}}
+
+
+class SwarmTaskClass(TaskClass):
+    """A swarm_perception_v0 task: ``DEFAULT`` (the paper's swarm) or a scenario."""
+
+    @property
+    def scenario(self) -> str | None:
+        return TASK_NAMES[self.name]
+
+    def get_env_fun(self, num_envs: int, continuous_actions: bool, seed, device
+                    ) -> Callable:
+        if continuous_actions:
+            raise ConfigError("swarm_perception_v0's requests are discrete; set "
+                              "prefer_continuous_actions=False or use a discrete "
+                              "algorithm")
+        config, scenario = copy.deepcopy(self.config), self.scenario
+        make_view(config, scenario).close()  # a bad config fails here, not in a worker
+        return lambda: PettingZooWrapper(env=make_view(config, scenario),
+                                         categorical_actions=True, device=device,
+                                         seed=seed, return_state=False)
+
+    def supports_continuous_actions(self) -> bool:
+        return False
+
+    def supports_discrete_actions(self) -> bool:
+        return True
+
+    def has_render(self, env) -> bool:
+        return False
+
+    def max_steps(self, env) -> int:
+        return int(env.env.unwrapped.config.max_cycles)
+
+    def group_map(self, env) -> dict:
+        return env.group_map
+
+    def state_spec(self, env):
+        return None
+
+    def action_mask_spec(self, env):
+        spec = self._only(env, "action_mask")
+        return spec if any(len(spec[g].keys()) for g in self.group_map(env)) else None
+
+    def _only(self, env, key: str):
+        spec = env.observation_spec.clone()
+        for group in self.group_map(env):
+            for k in list(spec[group].keys()):
+                if k != key:
+                    del spec[group][k]
+        return spec
+
+    def observation_spec(self, env):
+        return self._only(env, "observation")
+
+    def info_spec(self, env):
+        return self._only(env, "info")
+
+    def action_spec(self, env):
+        return env.full_action_spec
+
+    @staticmethod
+    def env_name() -> str:
+        return "swarm_perception"
+
+
+SwarmTask = Task("SwarmTask", list(TASK_NAMES), module=__name__)
+SwarmTask.associated_class = staticmethod(lambda: SwarmTaskClass)
+SwarmTask.__doc__ = """swarm_perception_v0's tasks: DEFAULT (the paper's swarm) and one per scenario
+(REGISTERED, UNSEEN_DIRT, BAD_GPS, CONTENTION, FLAKY_LINKS, FAULTY_PEER)."""
+
+
+def task(name: str, config: dict | None = None):
+    """The BenchMARL task (a ``SwarmTaskClass``) for ``name``: ``default`` (the paper's
+    swarm) or a scenario's name (``main-env env scenarios``); ConfigError naming the
+    choices for any other."""
+    key = name.upper().replace("-", "_")
+    if key not in TASK_NAMES:
+        raise ConfigError(f"unknown BenchMARL task {name!r}; expected one of "
+                          f"{', '.join(['default', *SCENARIOS])}")
+    view_options(dict(config or {}))  # refuse a bad view option before anything is built
+    return SwarmTask[key].get_task(config=dict(config or {}))
+
+
+
+# ------------------------------------------------------------------ training and policy
+ALGORITHMS = ("mappo", "ippo")
+RUN_FILE = "run.json"
+POLICY_FILE = "policy.pt"
+
+
+class _TimeUp(BaseException):
+    """Stops a BenchMARL experiment at its time limit from inside a callback. A
+    BaseException: BenchMARL's run() reports any Exception as a failure."""
+
+
+class Progress(Callback):
+    """Records each iteration's env steps, seconds and mean return (``log``ged as a JSON
+    line where given), and stops the run at ``deadline`` (``time.monotonic``)."""
+
+    def __init__(self, deadline: float | None = None, log=None) -> None:
+        super().__init__()
+        self.deadline, self.log = deadline, log
+        self.rows: list[dict] = []
+
+    def begin(self, n_agents: int) -> None:
+        self.n_agents, self._last = n_agents, time.perf_counter()
+
+    def on_batch_collected(self, batch) -> None:
+        self._frames = batch.numel()
+        ret = self.experiment.mean_return
+        self._return = None if ret is None else float(ret)
+
+    def on_train_end(self, training_td, group) -> None:
+        now = time.perf_counter()
+        seconds, self._last = now - self._last, now
+        row = {"iteration": len(self.rows) + 1, "env_steps": int(self._frames),
+               "seconds": seconds, "agent_steps_per_s": self.n_agents * self._frames / seconds,
+               "episode_return_mean": self._return}
+        self.rows.append(row)
+        if self.log is not None:
+            self.log(json.dumps(row))
+        if self.deadline is not None and time.monotonic() >= self.deadline:
+            raise _TimeUp
+
+
+def _experiment(t, algo: str, out: Path, seed: int, frames: int, frames_per_batch: int,
+                envs: int, lr: float, minibatch: int, epochs: int, callbacks: list):
+    from benchmarl.algorithms import IppoConfig, MappoConfig
+    from benchmarl.experiment import Experiment, ExperimentConfig
+
+    cfg = ExperimentConfig.get_from_yaml()
+    cfg.prefer_continuous_actions = False
+    cfg.max_n_frames = frames
+    cfg.max_n_iters = None
+    cfg.on_policy_collected_frames_per_batch = frames_per_batch
+    cfg.on_policy_n_envs_per_worker = envs
+    cfg.on_policy_minibatch_size = min(minibatch, frames_per_batch)
+    cfg.on_policy_n_minibatch_iters = epochs
+    cfg.lr = lr
+    cfg.gamma = 0.9  # as the project's PPO routes
+    cfg.evaluation = False  # evaluated with `policy eval`, beside the other policies
+    cfg.render = False
+    cfg.loggers = ["csv"]
+    cfg.create_json = False
+    cfg.save_folder = str(out)
+    cfg.checkpoint_at_end = False
+    algorithm = (MappoConfig if algo == "mappo" else IppoConfig).get_from_yaml()
+    return Experiment(task=t, algorithm_config=algorithm, model_config=light_cnn(),
+                      critic_model_config=light_cnn(), seed=seed, config=cfg,
+                      callbacks=callbacks)
+
+
+def light_cnn():
+    """BenchMARL's CNN at the size of the SB3 route's image branch: two strided
+    convolutions (16 5 x 5 / 2, 32 3 x 3 / 2, padded) and its 32-unit MLP; about 0.6M
+    multiply-adds per 32 x 32 image, where its default (three 32-channel 3 x 3
+    convolutions at stride 1) takes 14M, which on 2 cores makes each iteration minutes."""
+    from benchmarl.models.cnn import CnnConfig
+
+    cnn = CnnConfig.get_from_yaml()
+    cnn.cnn_num_cells = [16, 32]
+    cnn.cnn_kernel_sizes = [5, 3]
+    cnn.cnn_strides = [2, 2]
+    cnn.cnn_paddings = [2, 1]
+    return cnn
+
+
+def train(task_name: str, config: dict, out, algo: str = "mappo",
+          minutes: float | None = None, frames: int = 1_000_000,
+          frames_per_batch: int = 1200, envs: int = 4, seed: int = 0, lr: float = 3e-4,
+          minibatch: int = 400, epochs: int = 10, log=print) -> dict:
+    """Train BenchMARL's ``algo`` (mappo or ippo, ``light_cnn`` for actor and critic) on the
+    task ``task_name`` with ``config`` until ``frames`` env steps or ``minutes`` pass.
+    Writes ``out``/policy.pt (the trained policy module, for ``benchmarl:OUT``) and
+    ``out``/run.json (what ran, and agent-steps/s per iteration); returns run.json's
+    record. BenchMARL's defaults, except: batches of ``frames_per_batch`` env steps from
+    ``envs`` environments, ``epochs`` passes of ``minibatch``, ``lr``, gamma 0.9 (as the
+    project's PPO), and no evaluation rollouts of its own."""
+    import torch
+
+    from main_env.files import atomic_write_json
+
+    if algo not in ALGORITHMS:
+        raise ConfigError(f"unknown BenchMARL algorithm {algo!r}; expected one of "
+                          f"{', '.join(ALGORITHMS)}")
+    t = task(task_name, config)
+    out = Path(out).resolve()
+    out.mkdir(parents=True, exist_ok=True)
+    deadline = None if minutes is None else time.monotonic() + 60 * minutes
+    start = time.perf_counter()
+
+    progress = Progress(deadline, log)
+    experiment = _experiment(t, algo, out, seed, frames, frames_per_batch, envs, lr,
+                             minibatch, epochs, [progress])
+    n_agents = sum(len(v) for v in experiment.group_map.values())
+    progress.begin(n_agents)
+    try:
+        experiment.run()
+    except _TimeUp:
+        experiment.close()
+    seconds = time.perf_counter() - start
+    env_kw, view = view_options(dict(config))
+    group = next(iter(experiment.group_map))
+    torch.save(experiment.policy, out / POLICY_FILE)
+    rows = progress.rows
+    steps = sum(r["env_steps"] for r in rows)
+    record = {"task": task_name, "algorithm": algo, "seed": seed,
+              "config": {k: str(v) for k, v in dict(config).items()},
+              "view": view, "group": group, "agents": experiment.group_map[group],
+              "env_steps": steps, "agent_steps": n_agents * steps, "seconds": seconds,
+              "agent_steps_per_s": n_agents * steps / seconds if seconds else 0.0,
+              "iterations": rows}
+    atomic_write_json(out / RUN_FILE, record)
+    return record
+
+
+class BenchmarlPolicy(Policy):
+    """A policy ``train`` wrote (``benchmarl:DIR``), acting deterministically (the mode
+    of its categorical) on the environment's own observations: each step they are viewed
+    as in training (``flat_observation``, and the geometric entries with ``geometry``).
+    Loading unpickles ``DIR``/policy.pt: load only runs you trust."""
+
+    name = "benchmarl"
+
+    def __init__(self, directory) -> None:
+        import torch
+
+        from main_env.errors import CheckpointError
+
+        d = Path(directory)
+        if not (d / RUN_FILE).exists() or not (d / POLICY_FILE).exists():
+            raise CheckpointError(f"{d}: not a BenchMARL run of `main-env policy benchmarl` "
+                                  f"(expected {RUN_FILE} and {POLICY_FILE})")
+        self.record = json.loads((d / RUN_FILE).read_text())
+        self.module = torch.load(d / POLICY_FILE, weights_only=False, map_location="cpu")
+        self.module.eval()
+        self.view = self.record["view"]
+        self.group = self.record["group"]
+        self.name = f"benchmarl:{d}"
+        self._cache: dict = {}
+
+    def reset(self, env, seed=None) -> None:
+        from main_env.policies.sb3 import geometry_space
+
+        self.env = env
+        self.n = env.n
+        space = env.observation_space(env.possible_agents[0])
+        if self.view["geometry"]:
+            from main_env.policies.geometric import check_geometry
+
+            check_geometry(env, self.name)
+            space = geometry_space(space)
+        single = self.view["action_mode"] == "single"
+        if single != bool(env.single_request):
+            raise ConfigError(f"{self.name} was trained with action_mode "
+                              f"{self.view['action_mode']!r}; this swarm has "
+                              f"single_request={env.single_request}")
+        self._space = space
+        width = flat_space(space, self.view["image_pool"])["vector"].shape[0]
+        want = self._vector_width()
+        if want is not None and want != width:
+            raise ConfigError(f"{self.name} was trained on task {self.record['task']!r} with "
+                              f"{self.record['config']}: its observations hold {want} numbers "
+                              f"beside the image, this swarm's {width}")
+
+    def _vector_width(self) -> int | None:
+        """The width of the ``vector`` its network was built for (BenchMARL's models keep
+        their input spec), or None where no module says."""
+        for m in self.module.modules():
+            spec = getattr(m, "input_spec", None)
+            if spec is not None and (self.group, "observation", "vector") in spec.keys(True):
+                return int(spec[self.group, "observation", "vector"].shape[-1])
+        return None
+
+    def act_all(self, obs: dict, infos: dict | None = None) -> dict:
+        import torch
+        from tensordict import TensorDict
+        from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+        agents = list(self.env.possible_agents)
+        rows = {a: obs[a] for a in agents if a in obs}
+        if self.view["geometry"]:
+            from main_env.policies.geometric import geometry_features
+
+            live = list(rows)
+            idx = np.array([agents.index(a) for a in live])
+            stacked = {k: np.stack([rows[a][k] for a in live]) for k in rows[live[0]]}
+            extra = geometry_features(self.env, idx, stacked, self._cache)
+            rows = {a: {**rows[a], **{k: v[r] for k, v in extra.items()}}
+                    for r, a in enumerate(live)}
+        flat = {a: flat_observation(rows[a], self._space, self.view["image_pool"])
+                for a in rows}
+        blank = {k: np.zeros_like(v) for k, v in next(iter(flat.values())).items()}
+        batch = {k: torch.as_tensor(np.stack([flat.get(a, blank)[k] for a in agents]))
+                 for k in blank}
+        n = len(agents)
+        group = {"observation": TensorDict(batch, [n])}
+        if self.view.get("gate"):
+            choices = 2 ** (self.n - 1) if self.view["action_mode"] == "joint" else self.n
+            group["action_mask"] = torch.as_tensor(np.stack([
+                gate_mask(rows[a], choices, self.env.cell_stride) if a in rows
+                else np.eye(1, choices, dtype=np.int8)[0] for a in agents]).astype(bool))
+        td = TensorDict({self.group: TensorDict(group, [n])}, [])
+        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+            choice = self.module(td)[self.group, "action"].numpy().reshape(n)
+        peers = self.n - 1
+        if self.view["action_mode"] == "single":
+            return {a: np.int64(choice[i]) for i, a in enumerate(agents) if a in obs}
+        return {a: request_bits(choice[i], peers) for i, a in enumerate(agents) if a in obs}
