@@ -1,5 +1,5 @@
 """TorchRL's PettingZoo wrapper runs the environment unmodified, and BenchMARL's tasks
-(main_env/benchmarl.py) run MAPPO and IPPO for a few frames, registered and not."""
+(main_env/policies/benchmarl.py) run MAPPO and IPPO for a few frames, registered and not."""
 
 from __future__ import annotations
 
@@ -33,7 +33,7 @@ def test_torchrl_wraps_the_environment(tiny_root, registered):
 
 
 def test_task_specs_and_rollout(tiny_root):
-    from main_env.benchmarl import task
+    from main_env.policies.benchmarl import task
 
     t = task("registered", {"data": str(tiny_root), "max_cycles": 3})
     env = t.get_env_fun(1, False, 0, "cpu")()
@@ -51,7 +51,7 @@ def test_task_specs_and_rollout(tiny_root):
 
 
 def test_the_view_pools_scales_and_flattens(tiny_root):
-    from main_env.benchmarl import make_view
+    from main_env.policies.benchmarl import make_view
 
     view = make_view({"data": str(tiny_root), "max_cycles": 2, **REGISTERED})
     raw, _ = view.env.reset(seed=2)
@@ -64,7 +64,7 @@ def test_the_view_pools_scales_and_flattens(tiny_root):
 
 
 def test_a_joint_choice_is_the_request_of_its_bits(tiny_root):
-    from main_env.benchmarl import make_view, request_bits
+    from main_env.policies.benchmarl import make_view, request_bits
 
     assert request_bits(0b10110, 5).tolist() == [0, 1, 1, 0, 1]
     view = make_view({"data": str(tiny_root), "max_cycles": 3})
@@ -76,7 +76,7 @@ def test_a_joint_choice_is_the_request_of_its_bits(tiny_root):
 
 
 def test_single_request_mode(tiny_root):
-    from main_env.benchmarl import task
+    from main_env.policies.benchmarl import task
 
     t = task("default", {"data": str(tiny_root), "max_cycles": 2, "action_mode": "single"})
     env = t.get_env_fun(1, False, 0, "cpu")()
@@ -85,7 +85,7 @@ def test_single_request_mode(tiny_root):
 
 
 def test_bad_tasks_are_refused(tiny_root):
-    from main_env.benchmarl import task
+    from main_env.policies.benchmarl import task
 
     data = {"data": str(tiny_root)}
     with pytest.raises(ConfigError, match="unknown BenchMARL task 'windy'.*unseen-dirt"):
@@ -102,8 +102,8 @@ def test_bad_tasks_are_refused(tiny_root):
 
 @pytest.mark.parametrize("algo", ["mappo", "ippo"])
 def test_a_few_frames_train_and_evaluate(tiny_root, tmp_path, algo):
-    from main_env.benchmarl import train
     from main_env.policies.base import policy_actions, reset_policy
+    from main_env.policies.benchmarl import train
     from main_env.policies.registry import make_policy
 
     config = {"data": str(tiny_root), "max_cycles": 2, **REGISTERED}
@@ -130,7 +130,7 @@ def test_a_few_frames_train_and_evaluate(tiny_root, tmp_path, algo):
 
 
 def test_the_gate_masks_a_clean_drone(tiny_root):
-    from main_env.benchmarl import make_view, task
+    from main_env.policies.benchmarl import make_view, task
 
     view = make_view({"data": str(tiny_root), "max_cycles": 2, "gate": True})
     obs, _ = view.reset(seed=0)

@@ -138,7 +138,7 @@ def _add_suite(psub) -> None:
 
 
 def _cmd_policy_benchmarl(args: argparse.Namespace) -> int:
-    from main_env.benchmarl import train
+    from main_env.policies.benchmarl import train
 
     config = {k: v for k, v in _env_config(args).items() if v is not None}
     config["split"] = "train"
@@ -160,8 +160,8 @@ def _cmd_policy_benchmarl(args: argparse.Namespace) -> int:
 def _add_benchmarl(psub) -> None:
     """The ``policy benchmarl`` subcommand and its arguments."""
     pb = psub.add_parser("benchmarl", help="train BenchMARL's MAPPO or IPPO on the "
-                                           "environment or a scenario (main_env/benchmarl.py; "
-                                           "needs the benchmarl extra)")
+                                           "environment or a scenario "
+                                           "(policies/benchmarl.py; needs BenchMARL)")
     pb.add_argument("--algo", default="mappo", choices=["mappo", "ippo"])
     pb.add_argument("--out", required=True, help="the run folder to write")
     pb.add_argument("--minutes", type=float, default=None,

@@ -96,7 +96,7 @@ def make_policy(name: str, env: Any = None) -> Policy:
 
         return SuitePolicy(name[len("suite:"):])
     if name.startswith("benchmarl:"):
-        from main_env.benchmarl import BenchmarlPolicy
+        from main_env.policies.benchmarl import BenchmarlPolicy
 
         return BenchmarlPolicy(name[len("benchmarl:"):])
     if name.startswith("handshake:"):

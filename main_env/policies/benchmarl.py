@@ -4,7 +4,7 @@ BenchMARL's algorithms (MAPPO, IPPO, MASAC, QMIX, ...) and models.
     from benchmarl.algorithms import MappoConfig
     from benchmarl.experiment import Experiment, ExperimentConfig
     from benchmarl.models.cnn import CnnConfig
-    from main_env.benchmarl import SwarmTask
+    from main_env.policies.benchmarl import SwarmTask
 
     task = SwarmTask.REGISTERED.get_task({"data": "DATA", "outcomes": "TABLE"})
     Experiment(task=task, algorithm_config=MappoConfig.get_from_yaml(),
