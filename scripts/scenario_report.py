@@ -23,13 +23,21 @@ from pathlib import Path
 import numpy as np
 
 ORDER = ("registered", "unseen-dirt", "bad-gps", "contention", "flaky-links", "faulty-peer")
-COLUMNS = (("allcomm", "AllComm"), ("poseoverlap", "poseoverlap"), ("guarded", "guarded2"),
-           ("suite", "ppo-suite"), ("oracle", "Oracle"), ("bestsubset1", "best peer"),
-           ("bestjoint", "best joint"))
-ALIASES = {"guarded": ("guarded2", "guarded"), "suite": ("ppo-suite", "suite:")}
+COLUMNS = (("allcomm", "AllComm"), ("poseoverlap", "poseoverlap"),
+           ("guarded", "guarded, tuned"), ("suite", "ppo-suite"),
+           ("benchmarl", "BenchMARL MAPPO"), ("oracle", "Oracle"),
+           ("bestsubset1", "best peer"), ("bestjoint", "best joint"))
+# The strongest rule per scenario: the guarded variant best on the training split
+# (guarded2 on the five scenarios' training tables; on contention, evaluated live on the
+# training split, guarded:backoff=1).
+RULES = {"contention": "guarded:backoff=1"}
+RULE = "guarded2"
+ALIASES = {"suite": ("ppo-suite", "suite:"), "benchmarl": ("benchmarl:",)}
 
 
-def _matches(policy: str, name: str) -> bool:
+def _matches(policy: str, name: str, scenario: str) -> bool:
+    if name == "guarded":
+        return policy == RULES.get(scenario, RULE)
     names = ALIASES.get(name, (name,))
     return any(policy == n or (n.endswith(":") and policy.startswith(n)) for n in names)
 
@@ -42,22 +50,21 @@ def load(out: Path, scenario: str) -> dict | None:
     if not files:
         return None
     merged: dict[str, dict] = {}
-    seen_seeds: set = set()
     for f in files:
         doc = json.loads(f.read_text())
-        seeds = set(doc["seeds"])
-        if seeds & seen_seeds:
-            raise SystemExit(f"{f}: seeds {sorted(seeds & seen_seeds)} already counted")
-        seen_seeds |= seeds
         for r in doc["rows"]:
             m = merged.setdefault(r["policy"], {"runs": [], "mb": [], "miou": [],
-                                                "seeds": 0, "situations": 0})
+                                                "seeds": 0, "situations": 0, "seen": set()})
+            if m["seen"] & set(r["seeds"]):
+                raise SystemExit(f"{f}: {r['policy']}'s seeds "
+                                 f"{sorted(m['seen'] & set(r['seeds']))} already counted")
+            m["seen"] |= set(r["seeds"])
             m["runs"] += r["gain_per_run"]
             m["mb"].append((len(r["seeds"]), r["mb_per_agent_step"]))
             m["miou"].append((len(r["seeds"]), r["miou_degraded"]))
             m["seeds"] += len(r["seeds"])
             m["situations"] += r["situations"]
-    rows = {}
+    rows: dict = {"__scenario__": scenario}
     for name, m in merged.items():
         gains = np.array([g for g in m["runs"] if g is not None], float)
         w = np.array([n for n, _ in m["mb"]], float)
@@ -72,7 +79,8 @@ def load(out: Path, scenario: str) -> dict | None:
 
 
 def _row(rows: dict, name: str) -> dict | None:
-    return next((r for p, r in rows.items() if _matches(p, name)), None)
+    return next((r for p, r in rows.items()
+                 if p != "__scenario__" and _matches(p, name, rows["__scenario__"])), None)
 
 
 def paired(a: dict, b: dict) -> tuple[float, float, int]:
@@ -87,7 +95,7 @@ def paired(a: dict, b: dict) -> tuple[float, float, int]:
 def table(out: Path) -> tuple[str, dict]:
     lines = ["| scenario | runs | NoComm mIoU | "
              + " | ".join(label for _, label in COLUMNS)
-             + " | ppo-suite - guarded2 | gap closed |",
+             + " | ppo-suite - rule | gap closed |",
              "|---|---|---|" + "---|" * len(COLUMNS) + "---|---|"]
     summary = {}
     for s in ORDER:

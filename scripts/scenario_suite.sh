@@ -4,10 +4,13 @@
 #      (askers=needing, pools of POOL), built TABLE_JOBS at a time;
 #   2. the guarded rule tuned on those tables (a grid of its options, TUNE_SEEDS seeds);
 #   3. one suite policy trained on every scenario's table (MINUTES);
-#   4. every policy evaluated live on the test split, pools of 8 (SEEDS x EPISODES).
+#   4. every policy evaluated live on the test split, pools of 8 (SEEDS x EPISODES, in
+#      parts of CHUNK seeds, OUT/eval/SCENARIO/seedFIRST; scenario_report.py merges them).
 # Usage: scripts/scenario_suite.sh DATA [OUT]   (DATA: a swarm-city-v1 recording)
 #   SCENARIOS="registered unseen-dirt bad-gps contention flaky-links faulty-peer"
-#   STEPS=6 POOL=1 TRAIN_EPISODES=all MINUTES=40 SEEDS=16 EPISODES=4 TABLE_JOBS=2
+#   STEPS=6 POOL=1 MINUTES=20 SEEDS=64 CHUNK=16 EPISODES=4 TABLE_JOBS=2
+#   SUITE=DIR evaluates that suite policy (e.g. the shipped one's folder) instead of
+#   the one stage 3 trains; TUNED: the rule evaluated (default guarded2).
 # Every job runs on one thread (MAIN_ENV_THREADS=1); a finished stage's output is kept.
 set -euo pipefail
 DATA=${1:?usage: scripts/scenario_suite.sh DATA [OUT]}
@@ -15,8 +18,9 @@ OUT=${2:-runs/scenarios}
 SCENARIOS=${SCENARIOS:-"registered unseen-dirt bad-gps contention flaky-links faulty-peer"}
 STEPS=${STEPS:-6}
 POOL=${POOL:-1}
-MINUTES=${MINUTES:-40}
-SEEDS=${SEEDS:-16}
+MINUTES=${MINUTES:-20}
+SEEDS=${SEEDS:-64}
+CHUNK=${CHUNK:-16}
 EPISODES=${EPISODES:-4}
 TABLE_JOBS=${TABLE_JOBS:-2}
 TUNE_SEEDS=${TUNE_SEEDS:-8}
@@ -60,17 +64,20 @@ if [ ! -f "$OUT/ppo-suite/suite.safetensors" ]; then
 fi
 
 echo "== evaluation on the test split"
-TUNED=${TUNED:-guarded}
-for s in $SCENARIOS; do
-  dir="$OUT/eval/$s"
-  [ -f "$dir/results.json" ] && continue
-  extra=bestsubset1
-  [ "$s" = contention ] && extra=bestsubset1,bestjoint
-  main-env policy eval --scenario "$s" --data "$DATA" --split test \
-    --policies "nocomm,allcomm,poseoverlap,$TUNED,suite:$OUT/ppo-suite,oracle,$extra" \
-    --max-cycles "$STEPS" --seeds "$SEEDS" --episodes "$EPISODES" \
-    --cache-mb 4096 --out "$dir" --quiet > "$OUT/logs/eval-$s.log" 2>&1 &
-  if [ "$(jobs -r | wc -l)" -ge "$TABLE_JOBS" ]; then wait -n; fi
+TUNED=${TUNED:-guarded2}
+SUITE=${SUITE:-$OUT/ppo-suite}
+for first in $(seq 0 "$CHUNK" $((SEEDS - 1))); do
+  for s in $SCENARIOS; do
+    dir="$OUT/eval/$s/seed$first"
+    [ -f "$dir/results.json" ] && continue
+    extra=bestsubset1
+    [ "$s" = contention ] && extra=bestsubset1,bestjoint
+    main-env policy eval --scenario "$s" --data "$DATA" --split test \
+      --policies "nocomm,allcomm,poseoverlap,$TUNED,suite:$SUITE,oracle,$extra" \
+      --max-cycles "$STEPS" --seed "$first" --seeds "$CHUNK" --episodes "$EPISODES" \
+      --cache-mb 3072 --out "$dir" --quiet > "$OUT/logs/eval-$s-$first.log" 2>&1 &
+    if [ "$(jobs -r | wc -l)" -ge "$TABLE_JOBS" ]; then wait -n; fi
+  done
 done
 wait
 echo "done: $OUT"

@@ -41,10 +41,13 @@ SMALL = {
     ("dataset", "generate"): {"--preset": "tiny", "--quiet": None},
     ("dataset", "info"): {"--samples": "2"},
     ("swarm", "run"): {"--data": TINY},
+    ("policy", "benchmarl"): {"--data": TINY, "--max-cycles": "2", "--frames": "8",
+                              "--frames-per-batch": "4", "--envs": "2", "--quiet": None},
     ("model", "figure"): {"--samples": "1"},
 }
 # Option values made small.
-REPLACE = {"--timesteps": "32", "--steps": "3", "--kill": "3@1", "--timeout": "1"}
+REPLACE = {"--timesteps": "32", "--steps": "3", "--kill": "3@1", "--timeout": "1",
+           "--minutes": "5"}
 
 
 def _blocks(lang: str) -> list[str]:
@@ -96,6 +99,9 @@ def test_every_readme_command_runs(tiny_root, tmp_path, monkeypatch, capsys):
         if any(tuple(argv[:len(s.split())]) == tuple(s.split()) for s in
                (" ".join(k) for k in SKIP)):
             continue
+        if argv[:3] == ["main-env", "policy", "benchmarl"] and \
+                importlib.util.find_spec("benchmarl") is None:
+            continue  # installed apart (`pip install --no-deps benchmarl`; CI does)
         if argv[0] == "main-env":
             args = _rewrite(argv[1:], tiny_root)
             assert main(args) == 0, f"README command failed: {cmd}\nran as: {args}"
@@ -110,7 +116,7 @@ def test_every_readme_command_runs(tiny_root, tmp_path, monkeypatch, capsys):
             assert r.returncode == 0, f"README command failed: {cmd}\n{r.stderr[-2000:]}"
         elif argv[:2] == ["python", "examples/train_rllib.py"]:
             if importlib.util.find_spec("ray") is None:
-                continue  # the rllib extra is not installed (CI: see pyproject.toml)
+                continue  # ray is missing (it is in the dev install)
             r = subprocess.run([sys.executable, str(ROOT / argv[1]), "--data", str(tiny_root),
                                 "--iterations", "1", "--max-cycles", "2", "--fragment", "4"],
                                capture_output=True, text=True, timeout=900)
