@@ -121,7 +121,8 @@ def _add_suite(psub) -> None:
     su.add_argument("--run", action="append", required=True, metavar="SCENARIO=TABLE",
                     help="a scenario and its outcome table of the train split (repeat: "
                          "one policy for all of them)")
-    su.add_argument("--data", required=True, help="the dataset the tables were built on")
+    su.add_argument("--data", default=None, help="the dataset the tables were built on "
+                    "(default: the cached demo preset)")
     su.add_argument("--out", required=True, help="the policy folder to write")
     su.add_argument("--max-cycles", type=int, default=8,
                     help="episode length (at most the tables' --max-steps; default 8)")

@@ -419,7 +419,7 @@ def train(task_name: str, config: dict, out, algo: str = "mappo",
     except _TimeUp:
         experiment.close()
     seconds = time.perf_counter() - start
-    env_kw, view = view_options(dict(config))
+    _, view = view_options(dict(config))
     group = next(iter(experiment.group_map))
     torch.save(experiment.policy, out / POLICY_FILE)
     rows = progress.rows
