@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 
 import pytest
+import torch
 
 pytestmark = pytest.mark.rllib
 ray = pytest.importorskip("ray")
@@ -33,7 +34,11 @@ def test_registered_swarm_with_geometry(tiny_root, tmp_path):
 
     env = {"data": str(tiny_root), "max_cycles": 3, "alignment": "pose",
            "observe_poses": True, "geometry": True}
-    wrapped = make_env(env)
+    threads = torch.get_num_threads()
+    try:  # make_env sets a runner's thread count; this process keeps its own
+        wrapped = make_env(env)
+    finally:
+        torch.set_num_threads(threads)
     obs, _ = wrapped.reset(seed=0)
     first = obs[wrapped.par_env.possible_agents[0]]
     assert first["peer_overlap"].shape == (5,) and first["dirt"].shape == (1,)
@@ -49,5 +54,9 @@ def test_geometry_needs_poses(tiny_root):
     from main_env.errors import ConfigError
     from main_env.policies.rllib import make_env
 
-    with pytest.raises(ConfigError, match="observe_poses"):
-        make_env({"data": str(tiny_root), "max_cycles": 3, "geometry": True})
+    threads = torch.get_num_threads()
+    try:
+        with pytest.raises(ConfigError, match="observe_poses"):
+            make_env({"data": str(tiny_root), "max_cycles": 3, "geometry": True})
+    finally:
+        torch.set_num_threads(threads)
