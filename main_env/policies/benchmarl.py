@@ -3,20 +3,21 @@ BenchMARL's algorithms (MAPPO, IPPO, MASAC, QMIX, ...) and models.
 
     from benchmarl.algorithms import MappoConfig
     from benchmarl.experiment import Experiment, ExperimentConfig
-    from benchmarl.models.cnn import CnnConfig
-    from main_env.policies.benchmarl import SwarmTask
+    from main_env.policies.benchmarl import SwarmTask, light_cnn
 
     task = SwarmTask.REGISTERED.get_task({"data": "DATA", "outcomes": "TABLE"})
+    config = ExperimentConfig.get_from_yaml()
+    config.loggers = ["csv"]  # its default also asks for wandb
     Experiment(task=task, algorithm_config=MappoConfig.get_from_yaml(),
-               model_config=CnnConfig.get_from_yaml(),
-               critic_model_config=CnnConfig.get_from_yaml(),
-               seed=0, config=ExperimentConfig.get_from_yaml()).run()
+               model_config=light_cnn(), critic_model_config=light_cnn(),
+               seed=0, config=config).run()
 
-``main-env policy benchmarl`` runs the same from the command line, on an outcome table,
-and evaluates what it learnt beside the rule (docs/policies.md, "BenchMARL").
+``main-env policy benchmarl`` runs the same from the command line, and ``benchmarl:DIR``
+evaluates what it learnt beside the other policies (docs/policies.md, "BenchMARL and
+TorchRL").
 
 A task's config is the environment's keywords (``EnvConfig``: ``data``, ``outcomes``,
-``max_cycles``, ...; a scenario task adds its scenario's) and three of the view's:
+``max_cycles``, ...; a scenario task adds its scenario's) and four of the view's:
 
 - ``action_mode``: ``"joint"`` (the default) makes each drone's request one categorical
   choice among the 2^(N-1) subsets of its peers (``Discrete(32)`` for six drones; bit k
