@@ -140,6 +140,17 @@ def gate_mask(obs: dict, choices: int, stride: int) -> np.ndarray:
     return mask
 
 
+def flat_observations(obs: dict, space: gymnasium.spaces.Dict, image_pool: int,
+                      gate_choices: int | None, stride: int) -> dict:
+    """Every agent's ``flat_observation`` of ``obs`` ({agent: observation}); with
+    ``gate_choices`` (the action count) also its ``action_mask`` (``gate_mask``)."""
+    out = {a: flat_observation(o, space, image_pool) for a, o in obs.items()}
+    if gate_choices is not None:
+        for a, o in obs.items():
+            out[a]["action_mask"] = gate_mask(o, gate_choices, stride)
+    return out
+
+
 def request_bits(choice: int, peers: int) -> np.ndarray:
     """The environment's request (int8 (peers,)) for a joint choice: bit k asks peer k."""
     return ((int(choice) >> np.arange(peers)) & 1).astype(np.int8)
@@ -184,11 +195,8 @@ class FlatView(BaseParallelWrapper):
         return self._act_space
 
     def _flat(self, obs: dict) -> dict:
-        out = {a: flat_observation(o, self._inner, self.image_pool) for a, o in obs.items()}
-        if self.gate:
-            for a, o in obs.items():
-                out[a]["action_mask"] = gate_mask(o, int(self._act_space.n), self._stride)
-        return out
+        return flat_observations(obs, self._inner, self.image_pool,
+                                 int(self._act_space.n) if self.gate else None, self._stride)
 
     def reset(self, seed=None, options=None):
         obs, infos = self.env.reset(seed=seed, options=options)
@@ -501,26 +509,24 @@ class BenchmarlPolicy(Policy):
         agents = list(self.env.possible_agents)
         rows = {a: obs[a] for a in agents if a in obs}
         if self.view["geometry"]:
-            from main_env.policies.geometric import geometry_features
+            from main_env.policies.geometric import with_geometry
 
-            live = list(rows)
-            idx = np.array([agents.index(a) for a in live])
-            stacked = {k: np.stack([rows[a][k] for a in live]) for k in rows[live[0]]}
-            extra = geometry_features(self.env, idx, stacked, self._cache)
-            rows = {a: {**rows[a], **{k: v[r] for k, v in extra.items()}}
-                    for r, a in enumerate(live)}
-        flat = {a: flat_observation(rows[a], self._space, self.view["image_pool"])
-                for a in rows}
+            rows = with_geometry(self.env, rows, self._cache)
+        gate = None
+        if self.view.get("gate"):
+            gate = 2 ** (self.n - 1) if self.view["action_mode"] == "joint" else self.n
+        flat = flat_observations(rows, self._space, self.view["image_pool"], gate,
+                                 self.env.cell_stride)
+        n = len(agents)
         blank = {k: np.zeros_like(v) for k, v in next(iter(flat.values())).items()}
+        if "action_mask" in blank:
+            blank["action_mask"][0] = 1  # an absent drone may only ask nobody
         batch = {k: torch.as_tensor(np.stack([flat.get(a, blank)[k] for a in agents]))
                  for k in blank}
-        n = len(agents)
+        mask = batch.pop("action_mask", None)
         group = {"observation": TensorDict(batch, [n])}
-        if self.view.get("gate"):
-            choices = 2 ** (self.n - 1) if self.view["action_mode"] == "joint" else self.n
-            group["action_mask"] = torch.as_tensor(np.stack([
-                gate_mask(rows[a], choices, self.env.cell_stride) if a in rows
-                else np.eye(1, choices, dtype=np.int8)[0] for a in agents]).astype(bool))
+        if mask is not None:
+            group["action_mask"] = mask.bool()
         td = TensorDict({self.group: TensorDict(group, [n])}, [])
         with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
             choice = self.module(td)[self.group, "action"].numpy().reshape(n)

@@ -166,6 +166,19 @@ class PoseOverlap(Policy):
         return bits
 
 
+def with_geometry(view, obs: dict, cache: dict | None = None) -> dict:
+    """Each agent's observation of ``obs`` ({agent: {key: array}}) with the geometric
+    rule's entries added (``geometry_features``, all agents at once; ``view`` the
+    swarm's ``AgentView`` for this episode)."""
+    if not obs:
+        return {}
+    live = list(obs)
+    index = np.array([view.possible_agents.index(a) for a in live])
+    stacked = {k: np.stack([obs[a][k] for a in live]) for k in obs[live[0]]}
+    extra = geometry_features(view, index, stacked, cache)
+    return {a: {**obs[a], **{k: v[r] for k, v in extra.items()}} for r, a in enumerate(live)}
+
+
 class GeometryObservations(BaseParallelWrapper):
     """A ParallelEnv whose observations also hold the geometric rule's entries
     (``peer_overlap`` float32 (N-1,), ``dirt`` float32 (1,); ``geometry_features``): what
@@ -188,13 +201,7 @@ class GeometryObservations(BaseParallelWrapper):
         return self._spaces[agent]
 
     def _extend(self, obs: dict) -> dict:
-        view = self._view
-        out = {}
-        for a, o in obs.items():
-            got = geometry_features(view, np.array([view.possible_agents.index(a)]),
-                                    {k: v[None] for k, v in o.items()}, self._cache)
-            out[a] = {**o, **{k: v[0] for k, v in got.items()}}
-        return out
+        return with_geometry(self._view, obs, self._cache)
 
     def reset(self, seed=None, options=None):
         from main_env.policies.base import AgentView
