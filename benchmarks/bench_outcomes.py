@@ -73,12 +73,12 @@ def _batched(config: dict, copies: int, steps: int) -> float:
     return float(np.median(rates))
 
 
-def _sb3_ppo(config: dict, timesteps: int, image_pool: int) -> float:
+def _sb3_ppo(config: dict, timesteps: int, image_downsample: int) -> float:
     from stable_baselines3 import PPO
 
     from main_env.policies.sb3 import SwarmVecEnv, policy_kwargs
 
-    venv = SwarmVecEnv(config, copies=16, seed=0, image_pool=image_pool)
+    venv = SwarmVecEnv(config, copies=16, seed=0, image_downsample=image_downsample)
     model = PPO("MultiInputPolicy", venv, n_steps=32, batch_size=512, n_epochs=4,
                 gamma=0.9, policy_kwargs=policy_kwargs(), verbose=0, seed=0, device="cpu")
     t0 = time.perf_counter()
@@ -126,7 +126,7 @@ def run(quick: bool = False, data=None) -> dict:
     ts = 2048 if quick else 24_576
     for pool in (1, 4):  # full-size images (the first policies' layout); train_ppo's default
         out[f"sb3_ppo_pool{pool}"] = {"agent_steps_per_s": _sb3_ppo(config, ts, pool),
-                                      "timesteps": ts, "image_pool": pool}
+                                      "timesteps": ts, "image_downsample": pool}
     with tempfile.TemporaryDirectory() as tmp:
         out["single_file_ppo"] = {"agent_steps_per_s": _single_file_ppo(
             config, ts, Path(tmp)), "timesteps": ts}

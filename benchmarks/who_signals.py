@@ -155,14 +155,14 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--data", default=None)
     ap.add_argument("--precomputed", default="runs/store-demo-p4")
-    ap.add_argument("--pool", type=int, default=4)
+    ap.add_argument("--degradation-pool", type=int, default=4)
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--episodes", type=int, default=2)
     ap.add_argument("--max-cycles", type=int, default=32)
     ap.add_argument("--out", default="docs/results/policies")
     args = ap.parse_args(argv)
-    cfg = {"split": "test", "max_cycles": args.max_cycles, "degradation_pool": args.pool,
-           "lambda_bytes": 0.0}
+    cfg = {"split": "test", "max_cycles": args.max_cycles,
+           "degradation_pool": args.degradation_pool, "lambda_bytes": 0.0}
     if args.data:
         cfg["data"] = args.data
     if args.precomputed and Path(args.precomputed).exists():

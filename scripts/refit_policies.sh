@@ -21,7 +21,7 @@
 # EVAL_DATA= another dataset) instead of a test table, SHIP_AS="ppo-pose handshake-pose"
 # the shipped folders' names:
 #   DATA=data/swarm-city-v1 POOL=2 MAX_STEPS=2 GEOMETRY=1 EVAL_LIVE=1 OUT=runs/refit-pose \
-#     REGISTER="--alignment pose --pose-noise 0.2,0.2 --pose-pool 1 --observe-poses" \
+#     REGISTER="--alignment pose --pose-noise 0.2,0.2 --pose-noise-pool 1 --observe-poses" \
 #     POLICIES=nocomm,allcomm,random1,oracle,bestsubset1,poseoverlap,poseoverlap2 \
 #     scripts/refit_policies.sh
 set -euo pipefail
@@ -58,7 +58,7 @@ COMMON+=("${REG[@]}")
 [[ -n "${MODEL:-}" ]] && COMMON+=(--model "$MODEL")
 [[ -n "${KEYS:-}" ]] && COMMON+=(--key-source learned --key-model "$KEYS")
 EVAL=("${COMMON[@]}")
-COMMON+=(--pool "$POOL")
+COMMON+=(--degradation-pool "$POOL")
 [[ -n "${DATA:-}" ]] && COMMON+=(--data "$DATA")
 FROM=()
 [[ -n "${SCORES_FROM:-}" ]] && FROM=(--scores-from "$SCORES_FROM")
@@ -98,7 +98,7 @@ main-env policy train --algo ppo --timesteps "$PPO_STEPS" --copies "$COPIES" \
   "${SEL[@]}" "${WINDOW[@]}" "${GEO[@]}" --quiet
 
 if [[ "${EVAL_LIVE:-0}" == 1 ]]; then
-  EVAL+=(--pool "${EVAL_POOL:-1}" --cache-mb "${CACHE_MB:-4096}")
+  EVAL+=(--degradation-pool "${EVAL_POOL:-1}" --cache-mb "${CACHE_MB:-4096}")
   [[ -n "${EVAL_DATA:-}" ]] && EVAL+=(--data "$EVAL_DATA")
   log "evaluation on the test split, live ($EVAL_SEEDS seeds x $EVAL_EPISODES episodes)"
 else

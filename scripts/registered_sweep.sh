@@ -18,8 +18,8 @@ for align in $ALIGNMENTS; do
     dir="$OUT/${align/+/-}-${noise/,/_}"
     if [ -f "$dir/results.json" ]; then echo "skip $dir"; continue; fi
     echo "== $align $noise -> $dir"
-    /usr/bin/time -f "%e s" main-env policy eval --policies "$POLICIES" --pool 1 \
-      --alignment "$align" --pose-noise "$noise" --pose-pool 1 \
+    /usr/bin/time -f "%e s" main-env policy eval --policies "$POLICIES" --degradation-pool 1 \
+      --alignment "$align" --pose-noise "$noise" --pose-noise-pool 1 \
       --seeds "$SEEDS" --episodes "$EPISODES" --cache-mb "${CACHE_MB:-4096}" --out "$dir" \
       --quiet "${@:2}"
   done

@@ -30,7 +30,7 @@ mkdir -p "$OUT/logs"
 table() {  # scenario
   local dir="$OUT/tables/$1"
   main-env env precompute --outcomes --scenario "$1" --data "$DATA" --split train \
-    --pool "$POOL" --pose-pool "$POOL" --max-steps "$STEPS" --askers needing \
+    --degradation-pool "$POOL" --pose-noise-pool "$POOL" --max-steps "$STEPS" --askers needing \
     --out "$dir" --quiet > "$OUT/logs/table-$1.log" 2>&1
 }
 echo "== tables ($TABLE_JOBS at a time)"
@@ -42,7 +42,7 @@ for s in $SCENARIOS; do
 done
 wait
 
-train_args=(--fixed-start --max-cycles "$STEPS" --pool "$POOL" --pose-pool "$POOL"
+train_args=(--fixed-start --max-cycles "$STEPS" --degradation-pool "$POOL" --pose-noise-pool "$POOL"
             --split train --seeds "$TUNE_SEEDS" --episodes 4 --quiet)
 echo "== guarded tuned on the training tables"
 GRID=${GRID:-"guarded guarded:min_confirm=0.2 guarded:min_confirm=0.4 guarded:backoff=1 guarded:backoff=6 guarded2"}
@@ -59,7 +59,7 @@ if [ ! -f "$OUT/ppo-suite/suite.safetensors" ]; then
   runs=()
   for s in $SCENARIOS; do runs+=(--run "$s=$OUT/tables/$s"); done
   main-env policy suite "${runs[@]}" --data "$DATA" --out "$OUT/ppo-suite" \
-    --max-cycles "$STEPS" --pool "$POOL" --pose-pool "$POOL" --minutes "$MINUTES" \
+    --max-cycles "$STEPS" --degradation-pool "$POOL" --pose-noise-pool "$POOL" --minutes "$MINUTES" \
     > "$OUT/logs/suite.log" 2>&1
 fi
 

@@ -92,10 +92,10 @@ def test_bad_tasks_are_refused(tiny_root):
         task("windy", data)
     with pytest.raises(ConfigError, match="action_mode 'pairs'.*joint, single"):
         task("default", {**data, "action_mode": "pairs"})
-    with pytest.raises(ConfigError, match="image_pool 3 does not divide the 128 x 128"):
-        task("default", {**data, "image_pool": 3}).get_env_fun(1, False, 0, "cpu")
+    with pytest.raises(ConfigError, match="image_downsample 3 does not divide the 128 x 128"):
+        task("default", {**data, "image_downsample": 3}).get_env_fun(1, False, 0, "cpu")
     with pytest.raises(ConfigError, match="4 x 4 image.*at least 8 x 8"):
-        task("default", {**data, "image_pool": 32}).get_env_fun(1, False, 0, "cpu")
+        task("default", {**data, "image_downsample": 32}).get_env_fun(1, False, 0, "cpu")
     with pytest.raises(ConfigError, match="discrete"):
         task("default", data).get_env_fun(1, True, 0, "cpu")
 

@@ -103,10 +103,19 @@ def test_parser_rejects_unknown_preset():
         build_parser().parse_args(["dataset", "generate", "--out", "x", "--preset", "nope"])
 
 
+@pytest.mark.parametrize("old, new", [("--pool", "--degradation-pool"),
+                                      ("--pose-pool=2", "--pose-noise-pool"),
+                                      ("--image-pool", "--image-downsample")])
+def test_a_renamed_flag_names_its_new_name(old, new, capsys):
+    with pytest.raises(SystemExit):
+        main(["policy", "eval", "--policies", "nocomm", "--out", "x", old, "2"])
+    assert f"is now {new}" in capsys.readouterr().err
+
+
 def test_env_precompute(tiny_root, tmp_path, capsys):
     out = tmp_path / "store"
     argv = ["env", "precompute", "--data", str(tiny_root), "--out", str(out), "--split",
-            "test", "--pool", "1", "--num-drones", "2", "--quiet"]
+            "test", "--degradation-pool", "1", "--num-drones", "2", "--quiet"]
     assert main(argv) == 0
     # 6 steps x 2 ordered pairs x (2 x 2 frame pairs - 1 with both degraded)
     assert "1 episodes written, 0 already there, 36 alignments" in capsys.readouterr().out
@@ -118,7 +127,7 @@ def test_policy_commands_pass_environment_options_through():
     from main_env.cli import _env_config, build_parser
 
     args = build_parser().parse_args(["policy", "train", "--out", "x", "--key-grid", "2",
-                                      "--pool", "4", "--lambda-bytes", "0.01"])
+                                      "--degradation-pool", "4", "--lambda-bytes", "0.01"])
     cfg = _env_config(args)
     assert cfg["key_grid"] == 2 and cfg["degradation_pool"] == 4
     assert cfg["lambda_bytes"] == 0.01

@@ -98,7 +98,7 @@ def test_ppo_with_geometry_sees_what_the_rule_computes_and_runs_deployed(tiny, m
 
     reg = {"data": tiny, "model": model, "num_drones": 3, "alignment": "pose",
            "observe_poses": True, "max_cycles": 2}
-    venv = SwarmVecEnv({**reg, "split": "train"}, copies=2, seed=3, image_pool=4,
+    venv = SwarmVecEnv({**reg, "split": "train"}, copies=2, seed=3, image_downsample=4,
                        geometry=True)
     obs = venv.reset()
     assert obs["peer_overlap"].shape == (6, 2) and obs["dirt"].shape == (6, 1)

@@ -76,3 +76,20 @@ def test_guarded_flies_a_scenario_and_its_options_are_checked(scene):
     for bad in ("guarded:confirm=0.3", "guarded:backoff=x"):
         with pytest.raises(ConfigError, match="guarded"):
             make_policy(bad)
+
+
+def test_guarded_leaves_a_small_need_to_others(scene):
+    env, obs, _ = scene
+    agent, o = _dirty(env, obs)
+    share = float((np.asarray(o["need"]) > 0.5).mean())
+    assert 0 < share < 1
+    below, above = (make_policy(f"guarded:min_dirt={v:.4f}")
+                    for v in (share * 0.99, share))
+    for rule in (below, above):
+        reset_policy(rule, env)
+    base = make_policy("guarded")
+    reset_policy(base, env)
+    assert (below.act(agent, o) == base.act(agent, o)).all()
+    assert not above.act(agent, o).any()  # its dirty share is not over min_dirt
+    with pytest.raises(ConfigError, match="min_dirt"):
+        make_policy("guarded:min_dirt=1")

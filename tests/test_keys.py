@@ -180,7 +180,7 @@ def test_learned_key_tables_are_the_live_steps_and_stay_apart(tiny, tiny_root, t
     build_outcomes(tmp_path / "pt", sp.parallel_env(data=tiny, **cfg), splits=("test",),
                    progress=False)
     assert main(["env", "precompute", "--outcomes", "--data", str(tiny_root), "--split",
-                 "test", "--pool", "1", "--num-drones", "2", "--key-source", "learned",
+                 "test", "--degradation-pool", "1", "--num-drones", "2", "--key-source", "learned",
                  "--key-model", str(d / "keys"), "--scores-from", str(tmp_path / "pt"),
                  "--out", str(tmp_path / "lt"), "--quiet"]) == 0
     live = rollout(sp.parallel_env(data=tiny, **cfg, **learned), seed=3, episodes=2)

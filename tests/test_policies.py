@@ -76,10 +76,10 @@ def test_vec_env_seeds_copies_truncates_and_masks(cfg):
 
 
 def test_vec_env_pools_images_once_for_the_policy(cfg):
-    from main_env.policies.sb3 import SwarmVecEnv, pool_image
+    from main_env.policies.sb3 import SwarmVecEnv, downsample_image
 
     full = SwarmVecEnv({**cfg, "max_cycles": 2}, copies=2, seed=4)
-    pooled = SwarmVecEnv({**cfg, "max_cycles": 2}, copies=2, seed=4, image_pool=4)
+    pooled = SwarmVecEnv({**cfg, "max_cycles": 2}, copies=2, seed=4, image_downsample=4)
     h, w, c = full.observation_space["image"].shape
     assert pooled.observation_space["image"].shape == (h // 4, w // 4, c)
     a, b = full.reset(), pooled.reset()
@@ -91,11 +91,11 @@ def test_vec_env_pools_images_once_for_the_policy(cfg):
         for v in (full, pooled):
             v.step_async(np.ones((6, 2), np.int64))
         (a, _, _, ia), (b, _, _, ib) = full.step_wait(), pooled.step_wait()
-    assert np.array_equal(b["image"], pool_image(a["image"], 4))
+    assert np.array_equal(b["image"], downsample_image(a["image"], 4))
     assert np.array_equal(ib[0]["terminal_observation"]["image"],
-                          pool_image(ia[0]["terminal_observation"]["image"], 4))
-    with pytest.raises(ConfigError, match="image_pool 3 does not divide"):
-        SwarmVecEnv(cfg, copies=1, image_pool=3)
+                          downsample_image(ia[0]["terminal_observation"]["image"], 4))
+    with pytest.raises(ConfigError, match="image_downsample 3 does not divide"):
+        SwarmVecEnv(cfg, copies=1, image_downsample=3)
 
 
 def test_vec_env_decodes_every_copy_in_one_batch(cfg, monkeypatch):
@@ -143,7 +143,7 @@ def test_ppo_trains_saves_and_loads_safely(cfg, tmp_path, monkeypatch):
     assert meta["layout"]["num_drones"] == 3
     # trained on images pooled 4 x 4 (the default), and it says so
     side = env.observation_space("drone_0")["image"].shape[0]
-    assert meta["image_pool"] == 4 == side // policy.observation_space["image"].shape[0]
+    assert meta["image_downsample"] == 4 == side // policy.observation_space["image"].shape[0]
     res = run_episodes(make_policy(f"ppo:{out}"), env, episodes=1, seed=0)
     assert res["agent_steps"] > 0
     # Resuming a finished run does nothing; another config is refused.

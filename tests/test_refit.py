@@ -29,7 +29,7 @@ def test_refit_pipeline_runs_on_its_tables(tmp_path):
     assert names == ["nocomm", "oracle", f"handshake:{out}/handshake", f"ppo:{out}/ppo/best"]
     assert all(r["table_hits"] > 0 and r["table_misses"] == 0 for r in doc["rows"])
     ppo = json.loads((out / "ppo" / "best" / "policy.json").read_text())
-    assert ppo["image_pool"] == 4 and ppo["train_config"]["env"]["outcomes"]
+    assert ppo["image_downsample"] == 4 and ppo["train_config"]["env"]["outcomes"]
     # the evaluated (and shipped) PPO is the checkpoint best on the val split
     sel = json.loads((out / "ppo" / "selection.json").read_text())
     assert sel["split"] == "val" and len(sel["history"]) >= 1
@@ -60,7 +60,7 @@ def test_refit_pipeline_on_a_registered_swarm(tmp_path):
     out = tmp_path / "refit"
     env = {**os.environ, "TINY": "1", "OUT": str(out), "SHIP": "1",
            "WEIGHTS": str(tmp_path / "weights"), "SHIP_AS": "ppo-pose handshake-pose",
-           "REGISTER": "--alignment pose --pose-noise 0.2,0.2 --pose-pool 1 --observe-poses",
+           "REGISTER": "--alignment pose --pose-noise 0.2,0.2 --pose-noise-pool 1 --observe-poses",
            "MAX_STEPS": "2", "GEOMETRY": "1", "EVAL_LIVE": "1",
            "EVAL_DATA": str(out / "tiny"),
            "PATH": f"{Path(sys.executable).parent}:{os.environ.get('PATH', '')}"}

@@ -44,8 +44,17 @@ def _close_progress_bars() -> None:
             bar.close()
 
 
+#: Flags with a new name, so a command line written for the old one gets the new one.
+RENAMED = {"--pool": "--degradation-pool", "--pose-pool": "--pose-noise-pool",
+           "--image-pool": "--image-downsample"}
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
+    for arg in sys.argv[1:] if argv is None else argv:
+        old = arg.split("=", 1)[0]
+        if old in RENAMED:
+            parser.error(f"{old} is now {RENAMED[old]} (the config keyword it sets)")
     args = parser.parse_args(argv)
     try:
         return int(args.func(args) or 0)

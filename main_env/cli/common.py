@@ -98,7 +98,7 @@ def add_registration_args(q) -> None:
     q.add_argument("--depth-noise", dest="depth_noise", type=float, default=None,
                    metavar="SIGMA", help="registered: relative depth error (default 0); "
                                          "must match a table's")
-    q.add_argument("--pose-pool", dest="pose_noise_pool", type=int, default=None,
+    q.add_argument("--pose-noise-pool", dest="pose_noise_pool", type=int, default=None,
                    metavar="P", help="registered: pose draws per episode (default 8); must "
                                      "match a table's")
     q.add_argument("--send", default=None, choices=["all", "needed"],

@@ -75,7 +75,7 @@ def _cmd_env_precompute(args: argparse.Namespace) -> int:
     from main_env.errors import ConfigError
 
     # only what was given: the environment's defaults, or a --scenario's, fill the rest
-    given = {"degradation_pool": args.pool, "codec": args.codec,
+    given = {"degradation_pool": args.degradation_pool, "codec": args.codec,
              "num_drones": args.num_drones}
     if args.outcomes:
         given.update(latency_steps=args.latency_steps, degraded_agents=args.degraded_agents,
@@ -160,7 +160,7 @@ def add(sub) -> None:
                     help="comma-separated splits to cover: train, val, test or all "
                          "(default all); an environment whose split it lacks runs live MAIN "
                          "(it warns; strict_outcomes=True refuses)")
-    pc.add_argument("--pool", type=int, default=None,
+    pc.add_argument("--degradation-pool", type=int, default=None,
                     help="degradation_pool of the environments that will use it: theirs "
                          "must equal it (default 8)")
     pc.add_argument("--codec", default=None, choices=CODEC_CHOICES, metavar="CODEC",

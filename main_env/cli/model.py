@@ -147,7 +147,7 @@ def _cmd_model_keys(args: argparse.Namespace) -> int:
                        degradation_pool=ident.get("degradation_pool"),
                        degraded_agents=ident.get("degraded_agents", 1))
     else:
-        env_cfg.update(degradation_pool=args.pool, num_drones=args.num_drones)
+        env_cfg.update(degradation_pool=args.degradation_pool, num_drones=args.num_drones)
     env = swarm_perception_v0.parallel_env(**{k: v for k, v in env_cfg.items()
                                               if v is not None})
     cfg = KeyTrainConfig(key_dim=args.key_dim, hidden=args.hidden, epochs=args.epochs,
@@ -335,7 +335,7 @@ def _add_keys(msub) -> None:
     ky.add_argument("--split", default="train",
                     help="the episodes fitted on: train, val, test or all (default train); "
                          "an --outcomes table must hold them")
-    ky.add_argument("--pool", type=int, default=2,
+    ky.add_argument("--degradation-pool", type=int, default=2,
                     help="degradation variants per episode and drone (without --outcomes; "
                          "with it, the table's pool)")
     ky.add_argument("--num-drones", type=int, default=None)

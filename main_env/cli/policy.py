@@ -55,7 +55,7 @@ def _cmd_policy_train(args: argparse.Namespace) -> int:
     if args.geometry:
         tune["geometry"] = True
     cfg = PPOConfig(timesteps=args.timesteps, copies=args.copies, seed=args.seed,
-                    image_pool=args.image_pool,
+                    image_downsample=args.image_downsample,
                     save_every=args.save_every, env={**_env_config(args), "split": "train"},
                     **tune)
     out = train_ppo(cfg, args.out, progress=not args.quiet, tensorboard=args.tensorboard,
@@ -103,8 +103,9 @@ def _cmd_policy_suite(args: argparse.Namespace) -> int:
                               f"--scenario SCENARIO --max-steps M`)")
         configs.append({"scenario": name, "outcomes": str(Path(table).resolve()),
                         "data": args.data, "split": "train", "max_cycles": args.max_cycles,
-                        "random_start": False, "degradation_pool": args.pool,
-                        "pose_noise_pool": args.pose_pool, "strict_outcomes": True})
+                        "random_start": False, "degradation_pool": args.degradation_pool,
+                        "pose_noise_pool": args.pose_noise_pool, "strict_outcomes": True,
+                        **({"team_reward": True} if args.team_reward else {})})
     record = train(configs, args.out, copies=args.copies, minutes=args.minutes,
                    seed=args.seed, link_cost=args.link_cost,
                    log=(lambda *_: None) if args.quiet else print)
@@ -126,12 +127,16 @@ def _add_suite(psub) -> None:
     su.add_argument("--out", required=True, help="the policy folder to write")
     su.add_argument("--max-cycles", type=int, default=8,
                     help="episode length (at most the tables' --max-steps; default 8)")
-    su.add_argument("--pool", type=int, default=8, help="the tables' degradation_pool")
-    su.add_argument("--pose-pool", type=int, default=8, help="the tables' pose_noise_pool")
+    su.add_argument("--degradation-pool", type=int, default=8, help="the tables' degradation_pool")
+    su.add_argument("--pose-noise-pool", type=int, default=8, help="the tables' pose_noise_pool")
     su.add_argument("--copies", type=int, default=16, help="copies per scenario")
     su.add_argument("--link-cost", type=float, default=0.005,
                     help="reward charged per peer asked while training (default 0.005: "
                          "half a point of mIoU)")
+    su.add_argument("--team-reward", action="store_true",
+                    help="train every drone on the swarm's mean reward (team_reward=True: "
+                         "a drone that takes a shared reply from one that needed it more "
+                         "is charged for it); the policy still acts on its own observation")
     su.add_argument("--minutes", type=float, default=30.0)
     su.add_argument("--seed", type=int, default=0)
     su.add_argument("--quiet", action="store_true")
@@ -144,7 +149,7 @@ def _cmd_policy_benchmarl(args: argparse.Namespace) -> int:
     config = {k: v for k, v in _env_config(args).items() if v is not None}
     config["split"] = "train"
     scenario = config.pop("scenario", None)
-    config.update(action_mode=args.action_mode, image_pool=args.image_pool)
+    config.update(action_mode=args.action_mode, image_downsample=args.image_downsample)
     for flag in ("geometry", "gate"):
         if getattr(args, flag):
             config[flag] = True
@@ -176,7 +181,7 @@ def _add_benchmarl(psub) -> None:
                     help="joint: one categorical over the 2^(N-1) peer subsets (default); "
                          "single: at most one peer a step (the environment's "
                          "single_request)")
-    pb.add_argument("--image-pool", type=int, default=4,
+    pb.add_argument("--image-downsample", type=int, default=4,
                     help="the image averaged over N x N pixels (default %(default)s)")
     pb.add_argument("--geometry", action="store_true",
                     help="the geometric rule's shares join the observation (a registered "
@@ -232,7 +237,7 @@ def _env_args(q) -> None:
     q.add_argument("--outcomes", default=None, metavar="DIR",
                    help="an outcome table from `main-env env precompute --outcomes`: "
                         "steps are lookups; it must have been built for these options "
-                        "(--pool, codec, registration, drones) and hold the split "
+                        "(--degradation-pool, codec, registration, drones) and hold the split "
                         "(in eval what it lacks runs live, counted and warned once; "
                         "train refuses a table that cannot answer every step)")
     q.add_argument("--max-cycles", type=int, default=None)
@@ -243,7 +248,7 @@ def _env_args(q) -> None:
     q.add_argument("--fixed-start", action="store_true",
                    help="every episode window starts at the recording's first step "
                         "(random_start=False; what a table of first steps needs)")
-    q.add_argument("--pool", dest="degradation_pool", type=int, default=None,
+    q.add_argument("--degradation-pool", dest="degradation_pool", type=int, default=None,
                    help="degradation_pool (must equal the --outcomes table's or the "
                         "--precomputed store's pool)")
     q.add_argument("--key-grid", dest="key_grid", type=int, default=None,
@@ -268,7 +273,7 @@ def _add_train(psub) -> None:
     pt.add_argument("--timesteps", type=int, default=100_000, help="agent-steps in all")
     pt.add_argument("--out", required=True, help="run folder (resumed if it exists)")
     pt.add_argument("--copies", type=int, default=2, help="environment copies")
-    pt.add_argument("--image-pool", type=int, default=4,
+    pt.add_argument("--image-downsample", type=int, default=4,
                     help="ppo: the policy sees each image pooled N x N, once per step "
                          "(default %(default)s: 32 x 32; 1: full size, as before)")
     pt.add_argument("--seed", type=int, default=0)

@@ -27,9 +27,10 @@ A task's config is the environment's keywords (``EnvConfig``: ``data``, ``outcom
   ``"single"`` is the environment's ``single_request``: ``Discrete(N)``, 0 asks nobody and
   k asks peer k-1; at most one peer a step, so a drone that needs two peers cannot get
   them.
-- ``image_pool`` (default 4): the image averaged over ``image_pool`` x ``image_pool``
-  pixels (32 x 32 from 128 x 128), and scaled to [0, 1] float32, channels last, as
-  BenchMARL's CNN reads it (BenchMARL casts images without scaling them).
+- ``image_downsample`` (default 4): the image averaged over blocks of
+  ``image_downsample`` x ``image_downsample`` pixels (32 x 32 from 128 x 128), and
+  scaled to [0, 1] float32, channels last, as BenchMARL's CNN reads it (BenchMARL casts
+  images without scaling them).
 - ``geometry``: the geometric rule's per-peer shares and dirt share join the observation
   (``geometric.GeometryObservations``; a registered swarm with ``observe_poses``).
 - ``gate``: a drone whose own need map (``policies.base.need_map``) finds no dirty cell
@@ -68,7 +69,7 @@ from main_env.models.registration import cell_stride
 from main_env.policies.base import Policy
 
 ACTION_MODES = ("joint", "single")
-VIEW_KEYS = ("action_mode", "image_pool", "geometry", "gate")
+VIEW_KEYS = ("action_mode", "image_downsample", "geometry", "gate")
 MIN_IMAGE_SIDE = 8  # BenchMARL's CNN (three 3 x 3 convolutions, no padding) needs > 6
 
 
@@ -77,16 +78,16 @@ def view_options(config: dict) -> tuple[dict, dict]:
     checked: ConfigError naming a bad action mode or image pool."""
     env = {k: v for k, v in config.items() if k not in VIEW_KEYS}
     view = {"action_mode": config.get("action_mode", "joint"),
-            "image_pool": config.get("image_pool", 4),
+            "image_downsample": config.get("image_downsample", 4),
             "geometry": bool(config.get("geometry", False)),
             "gate": bool(config.get("gate", False))}
     if view["action_mode"] not in ACTION_MODES:
         raise ConfigError(f"action_mode {view['action_mode']!r}: BenchMARL's algorithms take "
                           f"one of {', '.join(ACTION_MODES)} (a joint categorical over peer "
                           f"subsets, or a single request)")
-    pool = view["image_pool"]
+    pool = view["image_downsample"]
     if isinstance(pool, bool) or not isinstance(pool, (int, np.integer)) or pool < 1:
-        raise ConfigError(f"image_pool must be a positive integer, got {pool!r}")
+        raise ConfigError(f"image_downsample must be a positive integer, got {pool!r}")
     if view["action_mode"] == "single":
         if env.get("single_request") is False:
             raise ConfigError("action_mode 'single' is the environment's single_request; "
@@ -98,30 +99,31 @@ def view_options(config: dict) -> tuple[dict, dict]:
     return env, view
 
 
-def flat_space(space: gymnasium.spaces.Dict, image_pool: int) -> gymnasium.spaces.Dict:
+def flat_space(space: gymnasium.spaces.Dict, image_downsample: int) -> gymnasium.spaces.Dict:
     """The space of ``flat_observation``'s result; ConfigError for an image BenchMARL's
     CNN cannot take at this pool."""
     h, w, c = space["image"].shape
-    if h % image_pool or w % image_pool:
-        raise ConfigError(f"image_pool {image_pool} does not divide the {h} x {w} image; "
+    if h % image_downsample or w % image_downsample:
+        raise ConfigError(f"image_downsample {image_downsample} does not divide the {h} x {w} "
+                          f"image; "
                           f"choose a divisor of {np.gcd(h, w)}")
-    if min(h, w) // image_pool < MIN_IMAGE_SIDE:
-        raise ConfigError(f"image_pool {image_pool} leaves a {h // image_pool} x "
-                          f"{w // image_pool} image; BenchMARL's CNN needs at least "
+    if min(h, w) // image_downsample < MIN_IMAGE_SIDE:
+        raise ConfigError(f"image_downsample {image_downsample} leaves a {h // image_downsample} x "
+                          f"{w // image_downsample} image; BenchMARL's CNN needs at least "
                           f"{MIN_IMAGE_SIDE} x {MIN_IMAGE_SIDE}")
     width = sum(int(np.prod(s.shape)) for k, s in space.spaces.items() if k != "image")
     return gymnasium.spaces.Dict({
-        "image": gymnasium.spaces.Box(0.0, 1.0, (h // image_pool, w // image_pool, c),
+        "image": gymnasium.spaces.Box(0.0, 1.0, (h // image_downsample, w // image_downsample, c),
                                       np.float32),
         "vector": gymnasium.spaces.Box(-np.inf, np.inf, (width,), np.float32)})
 
 
-def flat_observation(obs: dict, space: gymnasium.spaces.Dict, image_pool: int) -> dict:
+def flat_observation(obs: dict, space: gymnasium.spaces.Dict, image_downsample: int) -> dict:
     """One drone's observation as BenchMARL's models take it (the module docstring)."""
     img = np.asarray(obs["image"], np.float32) * (1.0 / 255.0)
-    if image_pool > 1:  # INTER_AREA at an integer factor: the mean of each block
+    if image_downsample > 1:  # INTER_AREA at an integer factor: the mean of each block
         h, w, _ = img.shape
-        img = cv2.resize(img, (w // image_pool, h // image_pool),
+        img = cv2.resize(img, (w // image_downsample, h // image_downsample),
                          interpolation=cv2.INTER_AREA)
     vector = [np.asarray(obs[k], np.float32).ravel() for k in space.spaces if k != "image"]
     return {"image": img.astype(np.float32),
@@ -140,11 +142,11 @@ def gate_mask(obs: dict, choices: int, stride: int) -> np.ndarray:
     return mask
 
 
-def flat_observations(obs: dict, space: gymnasium.spaces.Dict, image_pool: int,
+def flat_observations(obs: dict, space: gymnasium.spaces.Dict, image_downsample: int,
                       gate_choices: int | None, stride: int) -> dict:
     """Every agent's ``flat_observation`` of ``obs`` ({agent: observation}); with
     ``gate_choices`` (the action count) also its ``action_mask`` (``gate_mask``)."""
-    out = {a: flat_observation(o, space, image_pool) for a, o in obs.items()}
+    out = {a: flat_observation(o, space, image_downsample) for a, o in obs.items()}
     if gate_choices is not None:
         for a, o in obs.items():
             out[a]["action_mask"] = gate_mask(o, gate_choices, stride)
@@ -160,7 +162,7 @@ class FlatView(BaseParallelWrapper):
     """The environment as BenchMARL takes it: flat observations and, with
     ``action_mode="joint"``, one categorical request per drone (the module docstring)."""
 
-    def __init__(self, env, action_mode: str = "joint", image_pool: int = 4,
+    def __init__(self, env, action_mode: str = "joint", image_downsample: int = 4,
                  gate: bool = False) -> None:
         super().__init__(env)
         self.gate = gate
@@ -168,10 +170,10 @@ class FlatView(BaseParallelWrapper):
             raise ConfigError(f"action_mode {action_mode!r}: expected one of "
                               f"{', '.join(ACTION_MODES)}")
         self.action_mode = action_mode
-        self.image_pool = image_pool
+        self.image_downsample = image_downsample
         a = env.possible_agents[0]
         self._inner = env.observation_space(a)
-        self._obs_space = flat_space(self._inner, image_pool)
+        self._obs_space = flat_space(self._inner, image_downsample)
         inner_action = env.action_space(a)
         self.peers = env.unwrapped.n - 1
         if action_mode == "joint":
@@ -195,7 +197,7 @@ class FlatView(BaseParallelWrapper):
         return self._act_space
 
     def _flat(self, obs: dict) -> dict:
-        return flat_observations(obs, self._inner, self.image_pool,
+        return flat_observations(obs, self._inner, self.image_downsample,
                                  int(self._act_space.n) if self.gate else None, self._stride)
 
     def reset(self, seed=None, options=None):
@@ -223,7 +225,7 @@ def make_view(config: dict, scenario: str | None = None) -> FlatView:
         from main_env.policies.geometric import GeometryObservations
 
         env = GeometryObservations(env)
-    return FlatView(env, view["action_mode"], view["image_pool"], view["gate"])
+    return FlatView(env, view["action_mode"], view["image_downsample"], view["gate"])
 
 
 TASK_NAMES = {"DEFAULT": None, **{s.upper().replace("-", "_"): s for s in SCENARIOS}}
@@ -485,7 +487,7 @@ class BenchmarlPolicy(Policy):
                               f"{self.view['action_mode']!r}; this swarm has "
                               f"single_request={env.single_request}")
         self._space = space
-        width = flat_space(space, self.view["image_pool"])["vector"].shape[0]
+        width = flat_space(space, self.view["image_downsample"])["vector"].shape[0]
         want = self._vector_width()
         if want is not None and want != width:
             raise ConfigError(f"{self.name} was trained on task {self.record['task']!r} with "
@@ -515,7 +517,7 @@ class BenchmarlPolicy(Policy):
         gate = None
         if self.view.get("gate"):
             gate = 2 ** (self.n - 1) if self.view["action_mode"] == "joint" else self.n
-        flat = flat_observations(rows, self._space, self.view["image_pool"], gate,
+        flat = flat_observations(rows, self._space, self.view["image_downsample"], gate,
                                  self.env.cell_stride)
         n = len(agents)
         blank = {k: np.zeros_like(v) for k, v in next(iter(flat.values())).items()}

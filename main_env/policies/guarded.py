@@ -5,7 +5,9 @@ It is ``poseoverlap`` (``geometric.py``) with everything a rule can read on boar
 learned policy may read too:
 
 1. **Whether and where it is dirty**: the drone's own need map (``obs["need"]``, a
-   learned need map with ``need_map="learned"``), else the noise detector.
+   learned need map with ``need_map="learned"``), else the noise detector. A drone whose
+   dirty share of cells is at most ``min_dirt`` asks nobody (under a shared reply
+   budget, a small need is better left to the drones that need more).
 2. **Whom it trusts**: with ``observe_feedback``, a peer whose reply arrived but whose
    alignment MAIN's features confirmed on fewer than ``min_confirm`` of their windowed
    matches, or which the refinement refused, is not asked again this episode (a stale
@@ -17,7 +19,7 @@ learned policy may read too:
    of the ground under its dirty cells (share above ``min_share``) among those it still
    trusts and is not backing off from; when all are backed off, the best of those.
 
-Its parameters (``guarded[K]:min_confirm=C,backoff=B,min_share=S`` by name) are tuned on
+Its parameters (``guarded[K]:min_confirm=C,backoff=B,min_share=S,min_dirt=D`` by name) are tuned on
 the training split, as the learned policies are trained there (docs/benchmark.md).
 """
 
@@ -34,16 +36,18 @@ class Guarded(Policy):
     """The rule of the module docstring (registered swarms with ``observe_poses``)."""
 
     def __init__(self, k: int = 1, min_confirm: float = 0.3, backoff: int = 3,
-                 min_share: float = 0.0) -> None:
+                 min_share: float = 0.0, min_dirt: float = 0.0) -> None:
         if k < 1:
             raise ConfigError(f"guarded needs k >= 1 peers to ask, got {k}")
-        if not 0.0 <= min_confirm <= 1.0 or not 0.0 <= min_share < 1.0:
-            raise ConfigError(f"guarded's min_confirm must be in [0, 1] and min_share in "
-                              f"[0, 1), got {min_confirm}, {min_share}")
+        if (not 0.0 <= min_confirm <= 1.0 or not 0.0 <= min_share < 1.0
+                or not 0.0 <= min_dirt < 1.0):
+            raise ConfigError(f"guarded's min_confirm must be in [0, 1], and min_share and "
+                              f"min_dirt in [0, 1), got {min_confirm}, {min_share}, "
+                              f"{min_dirt}")
         if backoff < 0:
             raise ConfigError(f"guarded's backoff must be >= 0 steps, got {backoff}")
-        self.k, self.min_confirm, self.backoff, self.min_share = (k, min_confirm, backoff,
-                                                                  min_share)
+        self.k, self.min_confirm, self.backoff = k, min_confirm, backoff
+        self.min_share, self.min_dirt = min_share, min_dirt
         self.name = "guarded" if k == 1 else f"guarded{k}"
 
     def reset(self, env, seed=None):
@@ -73,6 +77,8 @@ class Guarded(Policy):
         share = peer_shares(obs["image"], obs["own_pose"], obs["peer_poses"], K[i],
                             K[view.peer_order(agent)], view.cell_stride, dirty)[0]
         bits = np.zeros(len(share), np.int64)
+        if dirty.mean() <= self.min_dirt:
+            return bits
         ok = share > self.min_share
         trusted = ok & ~self.distrust[agent]
         ready = trusted & (self.wait[agent] == 0)

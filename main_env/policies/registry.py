@@ -107,10 +107,10 @@ def make_policy(name: str, env: Any = None) -> Policy:
 
 
 def _guarded(name: str, k: int, options: str | None) -> Policy:
-    """``guarded[K][:min_confirm=C,backoff=B,min_share=S]`` (``guarded.py``)."""
+    """``guarded[K][:min_confirm=C,backoff=B,min_share=S,min_dirt=D]`` (``guarded.py``)."""
     from main_env.policies.guarded import Guarded
 
-    kinds = {"min_confirm": float, "backoff": int, "min_share": float}
+    kinds = {"min_confirm": float, "backoff": int, "min_share": float, "min_dirt": float}
     kwargs = {}
     for item in filter(None, (options or "").split(",")):
         key, _, value = item.partition("=")

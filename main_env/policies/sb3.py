@@ -11,10 +11,11 @@ serve sb3-contrib's MaskablePPO; and every segmentation a step of all copies nee
 computed in one batch, or, with an outcome table (``outcomes=`` in the config), looked
 up.
 
-``image_pool=k`` hands the policy each image average-pooled k x k (uint8), computed once
-when a step is collected: SB3 stores, converts and convolves every observation again in
-every epoch, and at 128 x 128 that, not the environment, bounded training on an outcome
-table. A checkpoint records its ``image_pool`` and ``PPOPolicy`` pools the same way.
+``image_downsample=k`` hands the policy each image averaged over k x k blocks (uint8),
+computed once when a step is collected: SB3 stores, converts and convolves every
+observation again in every epoch, and at 128 x 128 that, not the environment, bounded
+training on an outcome table. A checkpoint records its ``image_downsample`` and
+``PPOPolicy`` downsamples the same way.
 
 Policy checkpoints are ``DIR/policy.safetensors`` (the SB3 policy's state dict) and
 ``DIR/policy.json`` (what it was trained on: N, spaces, extractor settings); loading
@@ -44,11 +45,11 @@ VERSION = 1
 
 def _pooled_side(h: int, w: int, k: int) -> tuple[int, int]:
     if h % k or w % k:
-        raise ConfigError(f"image_pool {k} does not divide the {h} x {w} image")
+        raise ConfigError(f"image_downsample {k} does not divide the {h} x {w} image")
     return h // k, w // k
 
 
-def pool_image(image: np.ndarray, k: int) -> np.ndarray:
+def downsample_image(image: np.ndarray, k: int) -> np.ndarray:
     """uint8 (..., H, W, C) -> uint8 (..., H/k, W/k, C), each k x k block's mean rounded
     half up (``k`` = 1: the image itself)."""
     if k == 1:
@@ -63,7 +64,7 @@ def pool_image(image: np.ndarray, k: int) -> np.ndarray:
     return out.permute(0, 2, 3, 1).numpy().reshape(*lead, ph, pw, c)
 
 
-def pooled_space(space: gymnasium.spaces.Dict, k: int) -> gymnasium.spaces.Dict:
+def downsampled_space(space: gymnasium.spaces.Dict, k: int) -> gymnasium.spaces.Dict:
     """The observation space with its image pooled ``k`` x ``k``."""
     if k == 1:
         return space
@@ -81,11 +82,11 @@ def geometry_space(space: gymnasium.spaces.Dict) -> gymnasium.spaces.Dict:
         "dirt": gymnasium.spaces.Box(0.0, 1.0, (1,), np.float32)})
 
 
-def policy_space(space: gymnasium.spaces.Dict, image_pool: int = 1,
+def policy_space(space: gymnasium.spaces.Dict, image_downsample: int = 1,
                  geometry: bool = False) -> gymnasium.spaces.Dict:
     """What a learned policy observes: the environment's space, its image pooled, and
     with ``geometry`` the geometric rule's entries."""
-    out = pooled_space(space, image_pool)
+    out = downsampled_space(space, image_downsample)
     return geometry_space(out) if geometry else out
 
 
@@ -99,23 +100,23 @@ def _slot(info: dict, k: int, i: int) -> dict:
 class SwarmVecEnv(VecEnv):
     """``copies`` environments x N drones as one VecEnv (see the module docstring), over
     a ``BatchedSwarm`` (arrays in and out; with ``outcomes=`` in the config, steps are
-    table lookups); images pooled ``image_pool`` x ``image_pool``."""
+    table lookups); images pooled ``image_downsample`` x ``image_downsample``."""
 
     def __init__(self, config: dict | None = None, copies: int = 2, seed: int = 0,
-                 image_pool: int = 1, geometry: bool = False) -> None:
+                 image_downsample: int = 1, geometry: bool = False) -> None:
         from main_env.env.batched import BatchedSwarm
 
         config = dict(config or {})
         if copies < 1:
             raise ConfigError(f"copies must be >= 1, got {copies}")
-        if image_pool < 1:
-            raise ConfigError(f"image_pool must be >= 1, got {image_pool}")
+        if image_downsample < 1:
+            raise ConfigError(f"image_downsample must be >= 1, got {image_downsample}")
         self.batched = BatchedSwarm(copies, seed=seed, **config)
         self.envs = self.batched.envs
         self.n = self.batched.n
         self.copies = copies
         self.base_seed = seed
-        self.image_pool = image_pool
+        self.image_downsample = image_downsample
         self.geometry = geometry
         if geometry:
             from main_env.policies.base import AgentView
@@ -125,7 +126,7 @@ class SwarmVecEnv(VecEnv):
         self._views: list = [None] * copies  # each copy's AgentView (its episode's cameras)
         self._geometry: dict = {}  # geometry_features' cache: a table repeats its frames
         super().__init__(copies * self.n,
-                         policy_space(self.batched.observation_space, image_pool, geometry),
+                         policy_space(self.batched.observation_space, image_downsample, geometry),
                          self.batched.action_space)
         self._actions: np.ndarray | None = None
         self._started = False
@@ -143,7 +144,7 @@ class SwarmVecEnv(VecEnv):
         """Observations (len(copies), N, ...) of ``copies`` as the policy sees them: the
         image pooled, and with ``geometry`` the geometric rule's entries (from the full
         image, each copy's cameras)."""
-        out = {**obs, "image": pool_image(obs["image"], self.image_pool)}
+        out = {**obs, "image": downsample_image(obs["image"], self.image_downsample)}
         if self.geometry:
             from main_env.policies.geometric import geometry_features
 
@@ -261,12 +262,12 @@ def policy_kwargs(cnn: int = 16, key_hidden: int = 32, prior_hidden: int = 0,
             "net_arch": {"pi": [64], "vf": [64]}}
 
 
-def layout(env, image_pool: int = 1, geometry: bool = False) -> dict:
+def layout(env, image_downsample: int = 1, geometry: bool = False) -> dict:
     """The observation/action layout a policy checkpoint must match (its image as the
-    policy sees it, pooled ``image_pool`` x ``image_pool``; with ``geometry`` the
+    policy sees it, pooled ``image_downsample`` x ``image_downsample``; with ``geometry`` the
     geometric rule's entries too)."""
     a = env.possible_agents[0]
-    obs = policy_space(env.observation_space(a), image_pool, geometry)
+    obs = policy_space(env.observation_space(a), image_downsample, geometry)
     act = env.action_space(a)
     out = {"num_drones": env.n,
            "observation": {k: list(v.shape) for k, v in obs.spaces.items()},
@@ -278,7 +279,7 @@ def layout(env, image_pool: int = 1, geometry: bool = False) -> dict:
 
 
 def save_policy(directory: str | os.PathLike, model, env, meta: dict | None = None,
-                image_pool: int = 1) -> Path:
+                image_downsample: int = 1) -> Path:
     """Write an SB3 model's policy as safetensors + JSON (no pickle)."""
     from safetensors.torch import save_model
 
@@ -292,11 +293,11 @@ def save_policy(directory: str | os.PathLike, model, env, meta: dict | None = No
     os.replace(tmp, d / "policy.safetensors")
     kw = model.policy_kwargs.get("features_extractor_kwargs", {})
     doc = {"format": FORMAT, "version": VERSION, "algo": "ppo",
-           "layout": layout(env, image_pool, kw.get("geometry", False)),
+           "layout": layout(env, image_downsample, kw.get("geometry", False)),
            "extractor": dict(kw),
            "weights_sha256": digest, **(meta or {})}
-    if image_pool != 1:  # absent otherwise, so older checkpoints read as they were
-        doc["image_pool"] = image_pool
+    if image_downsample != 1:  # absent otherwise, so older checkpoints read as they were
+        doc["image_downsample"] = image_downsample
     atomic_write_json(d / "policy.json", doc)
     return d
 
@@ -338,9 +339,10 @@ def load_policy(directory: str | os.PathLike, env):
     doc = read_json(info, CheckpointError)
     if doc.get("format") != FORMAT:
         raise CheckpointError(f"{info} is not a main-env policy checkpoint")
-    pool = doc.get("image_pool", 1)
+    pool = doc.get("image_downsample", doc.get("image_pool", 1))  # or its earlier name
     if not isinstance(pool, int) or pool < 1:
-        raise CheckpointError(f"{info}: image_pool must be a positive integer, got {pool!r}")
+        raise CheckpointError(f"{info}: image_downsample must be a positive integer, "
+                              f"got {pool!r}")
     geometry = bool((doc.get("extractor") or {}).get("geometry", False))
     try:
         want = layout(env, pool, geometry)
@@ -394,6 +396,6 @@ class PPOPolicy(Policy):
 
             batch.update(geometry_features(self.env, np.array(
                 [self.env.possible_agents.index(a) for a in agents]), batch))
-        batch["image"] = pool_image(batch["image"], self.meta.get("image_pool", 1))
+        batch["image"] = downsample_image(batch["image"], self.meta.get("image_downsample", 1))
         acts, _ = self.policy.predict(batch, deterministic=True)
         return {a: np.asarray(acts[i], np.int64) for i, a in enumerate(agents)}

@@ -38,7 +38,7 @@ class PPOConfig:
     seed: int = 0
     save_every: int = 10_000
     prior: str | None = None  # a handshake scorer's folder: frozen who-scores as features
-    image_pool: int = 4  # the policy sees images pooled 4 x 4 (32 x 32), pooled once
+    image_downsample: int = 4  # the policy sees images pooled 4 x 4 (32 x 32), pooled once
     # A registered swarm with observe_poses: the geometric rule's per-peer shares and the
     # drone's dirt share join the observation (``geometric.geometry_features``).
     geometry: bool = False
@@ -55,8 +55,8 @@ class PPOConfig:
     def __post_init__(self) -> None:
         if self.timesteps < 1 or self.copies < 1 or self.n_steps < 2:
             raise ConfigError("timesteps, copies must be >= 1 and n_steps >= 2")
-        if self.image_pool < 1:
-            raise ConfigError(f"image_pool must be >= 1, got {self.image_pool}")
+        if self.image_downsample < 1:
+            raise ConfigError(f"image_downsample must be >= 1, got {self.image_downsample}")
         if self.select_split is not None and self.select_split == self.env.get("split", "train"):
             raise ConfigError(f"select_split {self.select_split!r} is the training split; "
                               f"select on a held-out one (val)")
@@ -110,8 +110,8 @@ def _identity(cfg: PPOConfig) -> dict:
     doc.pop("save_every")
     if doc.get("prior") is None:  # runs from before priors existed resume as they were
         doc.pop("prior", None)
-    if doc.get("image_pool") == 1:  # likewise runs from before pooled images
-        doc.pop("image_pool")
+    if doc.get("image_downsample") == 1:  # likewise runs from before pooled images
+        doc.pop("image_downsample")
     if not doc.get("geometry"):  # and runs from before geometric features
         doc.pop("geometry", None)
     if doc.get("select_split") is None:  # and runs from before held-out selection
@@ -187,8 +187,8 @@ def train_ppo(cfg: PPOConfig, out: str | os.PathLike, progress: bool = True,
     selection_doc = out / "selection.json"
     selection = (json.loads(selection_doc.read_text()) if select_env is not None
                  and selection_doc.exists() else {"history": [], "best": None})
-    venv = SwarmVecEnv(cfg.env, copies=cfg.copies, seed=cfg.seed, image_pool=cfg.image_pool,
-                       geometry=cfg.geometry)
+    venv = SwarmVecEnv(cfg.env, copies=cfg.copies, seed=cfg.seed,
+                       image_downsample=cfg.image_downsample, geometry=cfg.geometry)
     try:
         check_covered(venv.envs[0], "the training split")
         prior_hidden, prior_geometry = _prior_shape(cfg, venv.envs[0])
@@ -227,7 +227,7 @@ def train_ppo(cfg: PPOConfig, out: str | os.PathLike, progress: bool = True,
         os.replace(tmp, zip_path)
         save_policy(out, model, venv.envs[0], {"timesteps": int(model.num_timesteps),
                                                "train_config": _doc(cfg)},
-                    image_pool=cfg.image_pool)
+                    image_downsample=cfg.image_downsample)
         if select_env is not None:
             _select(cfg, out, model, venv.envs[0], select_env, selection)
         atomic_write_json(run_doc, {"identity": _identity(cfg),
@@ -276,6 +276,8 @@ def _check_same_run(run_doc: Path, cfg: PPOConfig) -> None:
     if not run_doc.exists():
         return
     have, want = json.loads(run_doc.read_text()).get("identity") or {}, _identity(cfg)
+    if "image_pool" in have:  # the option's earlier name
+        have["image_downsample"] = have.pop("image_pool")
     if have != want:
         diff = sorted(k for k in set(have) | set(want) if have.get(k) != want.get(k))
         raise CheckpointError(f"{run_doc.parent} holds a run with another config (differs "
@@ -309,7 +311,7 @@ def _select(cfg: PPOConfig, out: Path, model, env, select_env, selection: dict) 
         save_policy(out / "best", model, env, {"timesteps": int(model.num_timesteps),
                                                "train_config": _doc(cfg),
                                                "selected_on": dict(score)},
-                    image_pool=cfg.image_pool)
+                    image_downsample=cfg.image_downsample)
     atomic_write_json(out / "selection.json", {"split": cfg.select_split,
                                                "seeds": cfg.select_seeds,
                                                "episodes": cfg.select_episodes, **selection})
