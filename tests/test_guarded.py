@@ -93,3 +93,14 @@ def test_guarded_leaves_a_small_need_to_others(scene):
     assert not above.act(agent, o).any()  # its dirty share is not over min_dirt
     with pytest.raises(ConfigError, match="min_dirt"):
         make_policy("guarded:min_dirt=1")
+
+
+def test_a_policy_list_keeps_a_rules_options_together():
+    from main_env.policies.registry import split_policies
+
+    assert split_policies("nocomm,guarded:backoff=1,min_dirt=0.2,guarded2,suite:/x,"
+                          "guarded:min_share=0.1") == [
+        "nocomm", "guarded:backoff=1,min_dirt=0.2", "guarded2", "suite:/x",
+        "guarded:min_share=0.1"]
+    rule = make_policy(split_policies("guarded:backoff=1,min_dirt=0.2")[0])
+    assert rule.backoff == 1 and rule.min_dirt == 0.2

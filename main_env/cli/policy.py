@@ -74,14 +74,15 @@ def _cmd_policy_train(args: argparse.Namespace) -> int:
 
 def _cmd_policy_eval(args: argparse.Namespace) -> int:
     from main_env.policies.evaluate import evaluate_policies, markdown
-    from main_env.policies.registry import check_policy
+    from main_env.policies.registry import check_policy, split_policies
 
-    for name in args.policies.split(","):  # an unknown name fails before any other work
+    names = split_policies(args.policies)
+    for name in names:  # an unknown name fails before any other work
         check_policy(name)
     budgets = [None if b in ("none", "inf") else float(b) for b in args.budgets.split(",")]
     n_seeds = args.seeds if args.seeds is not None else (64 if args.outcomes else 3)
     seeds = tuple(range(args.seed, args.seed + n_seeds))
-    doc = evaluate_policies(args.policies.split(","), {**_env_config(args), "split": args.split},
+    doc = evaluate_policies(names, {**_env_config(args), "split": args.split},
                             budgets,
                             episodes=args.episodes, seeds=seeds, out=args.out,
                             progress=not args.quiet)

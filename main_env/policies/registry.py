@@ -125,6 +125,22 @@ def _guarded(name: str, k: int, options: str | None) -> Policy:
     return Guarded(k, **kwargs)
 
 
+_OPTION = re.compile(r"^[a-z_]+=")
+
+
+def split_policies(text: str) -> list[str]:
+    """The policy names of a comma-separated list, where a guarded rule's further options
+    (``guarded:backoff=1,min_dirt=0.2``) stay with it: an item of the form ``key=value``
+    after a ``guarded...:`` name is that name's option."""
+    names: list[str] = []
+    for item in text.split(","):
+        if names and _OPTION.match(item) and _GUARDED.match(names[-1]) and ":" in names[-1]:
+            names[-1] += "," + item
+        else:
+            names.append(item)
+    return names
+
+
 def check_policy(name: str) -> None:
     """Raise the ConfigError ``make_policy`` would for ``name``, without an environment
     (a privileged name is only parsed: it is built with its environment later)."""
