@@ -1,7 +1,7 @@
 """The scenario benchmark's table and figure from scripts/scenario_suite.sh's evaluations.
 
 Usage: python scripts/scenario_report.py OUT [--markdown FILE] [--figure FILE.png]
-                                         [--json FILE]
+                                         [--json FILE] [--kinds FILE]
 
 OUT/eval/SCENARIO holds one evaluation (results.json) or several over disjoint seed
 ranges (OUT/eval/SCENARIO/*/results.json: the protocol run in parts), merged here.
@@ -11,6 +11,9 @@ runs, each run one situation: an episode window with its degradations and pose d
 its standard error over runs and its kB per agent-step; the learned policy's paired
 difference from the strongest rule over the same runs, with its standard error; and the
 share of the gap between the rule and the best single peer in hindsight it closes.
+``--kinds`` splits ``unseen-dirt`` by the degradation kind each run drew (evaluations
+that record ``degradation_per_run``), with the learned policy's gain as a share of the
+Oracle's.
 """
 
 from __future__ import annotations
@@ -25,6 +28,7 @@ import numpy as np
 ORDER = ("registered", "unseen-dirt", "bad-gps", "contention", "flaky-links", "faulty-peer")
 COLUMNS = (("allcomm", "AllComm"), ("poseoverlap", "poseoverlap"),
            ("guarded", "guarded, tuned"), ("suite", "ppo-suite"),
+           ("own", "trained on the scenario alone"),
            ("benchmarl", "BenchMARL MAPPO"), ("oracle", "Oracle"),
            ("bestsubset1", "best peer"), ("bestjoint", "best joint"))
 # The strongest rule per scenario: the guarded variant best on the training split
@@ -32,12 +36,21 @@ COLUMNS = (("allcomm", "AllComm"), ("poseoverlap", "poseoverlap"),
 # training split, guarded:backoff=1).
 RULES = {"contention": "guarded:backoff=1"}
 RULE = "guarded2"
-ALIASES = {"suite": ("ppo-suite", "suite:"), "benchmarl": ("benchmarl:",)}
+ALIASES = {"suite": ("ppo-suite",), "benchmarl": ("benchmarl:",)}
 
 
 def _matches(policy: str, name: str, scenario: str) -> bool:
+    """Whether the evaluated ``policy`` fills column ``name``: the suite column is the
+    shipped ``ppo-suite`` or scenario_suite.sh's OUT/ppo-suite; "own" any other suite
+    policy (one trained on that scenario's table alone)."""
     if name == "guarded":
         return policy == RULES.get(scenario, RULE)
+    suite = policy == "ppo-suite" or (policy.startswith("suite:")
+                                      and policy.rstrip("/").endswith("/ppo-suite"))
+    if name == "suite":
+        return suite
+    if name == "own":
+        return policy.startswith("suite:") and not suite
     names = ALIASES.get(name, (name,))
     return any(policy == n or (n.endswith(":") and policy.startswith(n)) for n in names)
 
@@ -53,13 +66,14 @@ def load(out: Path, scenario: str) -> dict | None:
     for f in files:
         doc = json.loads(f.read_text())
         for r in doc["rows"]:
-            m = merged.setdefault(r["policy"], {"runs": [], "mb": [], "miou": [],
+            m = merged.setdefault(r["policy"], {"runs": [], "mb": [], "miou": [], "kinds": [],
                                                 "seeds": 0, "situations": 0, "seen": set()})
             if m["seen"] & set(r["seeds"]):
                 raise SystemExit(f"{f}: {r['policy']}'s seeds "
                                  f"{sorted(m['seen'] & set(r['seeds']))} already counted")
             m["seen"] |= set(r["seeds"])
             m["runs"] += r["gain_per_run"]
+            m["kinds"] += r.get("degradation_per_run") or [None] * len(r["gain_per_run"])
             m["mb"].append((len(r["seeds"]), r["mb_per_agent_step"]))
             m["miou"].append((len(r["seeds"]), r["miou_degraded"]))
             m["seeds"] += len(r["seeds"])
@@ -74,7 +88,7 @@ def load(out: Path, scenario: str) -> dict | None:
             "gain_se": float(gains.std(ddof=1) / math.sqrt(len(gains))),
             "kb": 1000 * float(np.dot(w, [v for _, v in m["mb"]]) / w.sum()),
             "miou": float(np.dot(w, [v for _, v in m["miou"]]) / w.sum()),
-            "gain_per_run": m["runs"], "seeds": m["seeds"]}
+            "gain_per_run": m["runs"], "kinds": m["kinds"], "seeds": m["seeds"]}
     return rows
 
 
@@ -128,6 +142,41 @@ def table(out: Path) -> tuple[str, dict]:
     return "\n".join(lines) + "\n", summary
 
 
+def kinds_table(out: Path, scenario: str = "unseen-dirt") -> tuple[str, dict]:
+    """``scenario``'s gains per degradation kind (the runs that drew it), and the learned
+    policy's as a share of the Oracle's."""
+    rows = load(out, scenario)
+    if rows is None:
+        return "", {}
+    base = _row(rows, "nocomm")
+    kinds = sorted({k for k in base["kinds"] if k is not None})
+    cols = [(n, label) for n, label in COLUMNS if _row(rows, n) is not None]
+    lines = ["| kind | runs | " + " | ".join(label for _, label in cols)
+             + " | ppo-suite / Oracle |", "|---|---|" + "---|" * len(cols) + "---|"]
+    summary = {}
+    for kind in kinds:
+        cells, entry = [], {}
+        for name, _ in cols:
+            r = _row(rows, name)
+            g = np.array([v for v, k in zip(r["gain_per_run"], r["kinds"], strict=True)
+                          if k == kind and v is not None], float)
+            if r["kinds"] != base["kinds"] or len(g) < 2:
+                cells.append("-")
+                continue
+            entry[name] = {"gain": float(g.mean()),
+                           "gain_se": float(g.std(ddof=1) / math.sqrt(len(g)))}
+            cells.append(f"{g.mean():+.2f} ± {entry[name]['gain_se']:.2f}")
+        ratio = "-"
+        if "suite" in entry and "oracle" in entry and entry["oracle"]["gain"] > 0:
+            entry["suite_of_oracle"] = entry["suite"]["gain"] / entry["oracle"]["gain"]
+            ratio = f"{100 * entry['suite_of_oracle']:.0f} %"
+        n = sum(k == kind for k in base["kinds"])
+        entry["runs"] = n
+        summary[kind] = entry
+        lines.append(f"| {kind} | {n} | " + " | ".join(cells) + f" | {ratio} |")
+    return "\n".join(lines) + "\n", summary
+
+
 def figure(out: Path, path: Path) -> None:
     import matplotlib
 
@@ -157,8 +206,14 @@ def main() -> None:
     p.add_argument("--markdown", default=None)
     p.add_argument("--figure", default=None)
     p.add_argument("--json", default=None, help="the table's figures as JSON")
+    p.add_argument("--kinds", default=None, help="unseen-dirt per degradation kind "
+                                                 "(markdown; its figures join --json)")
     args = p.parse_args()
     text, summary = table(Path(args.out))
+    if args.kinds:
+        kinds, summary["unseen-dirt by kind"] = kinds_table(Path(args.out))
+        Path(args.kinds).write_text(kinds)
+        print(kinds)
     print(text)
     if args.markdown:
         Path(args.markdown).write_text(text)

@@ -244,6 +244,13 @@ def test_evaluation_writes_results_and_pareto(cfg, tmp_path):
                            f"{len(gains)} degraded agent-steps per policy")
     assert "standard error over episode runs" in text
     assert f"{row['gain_degraded']:.2f} ± {row['gain_degraded_se']:.2f}" in text
+    # each run's degradation kind, the one the world drew for its degraded drone
+    env = sp.parallel_env(**cfg)
+    env.reset(seed=1000)
+    w = env.world
+    (d, v), = w.variant.items()
+    assert row["degradation_per_run"][1] == w.pool_kind(d, v) == "noise"
+    assert len(row["degradation_per_run"]) == row["episode_runs"]
 
 
 def test_policy_plot_puts_several_evaluations_on_one_figure(cfg, tmp_path, capsys):

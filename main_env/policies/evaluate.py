@@ -35,11 +35,12 @@ def run_episodes(policy, env, episodes: int, seed: int) -> dict:
     """One seed: ``episodes`` episodes of ``policy`` on ``env``; the metrics above."""
     sums = {"deg": [], "deg_local": [], "all": [], "rx": [], "links": [], "who": [],
             "clean_ask": [], "run": [], "reward": []}
-    situations = []
+    situations, kinds = [], []
     for e in range(episodes):
         obs, infos = env.reset(seed=seed * 1000 + e)
         w = env.world  # what the run meets: its episode, window and configuration
         situations.append(repr((w.episode.name, w.t0, w.configuration)))
+        kinds.append("+".join(sorted(w.pool_kind(d, v) for d, v in w.variant.items())))
         reset_policy(policy, env, seed=seed * 1000 + e)
         while env.agents:
             bits = policy_actions(policy, obs, infos)
@@ -75,7 +76,8 @@ def run_episodes(policy, env, episodes: int, seed: int) -> dict:
             "reward_per_agent_step": mean(sums["reward"]),  # what PPO maximises
             # per degraded agent-step, for standard errors pooled over seeds
             "gain_values": gains, "miou_degraded_values": 100 * np.asarray(sums["deg"], float),
-            "run_values": np.asarray(sums["run"], int), "situations": situations}
+            "run_values": np.asarray(sums["run"], int), "situations": situations,
+            "kinds": kinds}
 
 
 def evaluate_policies(names: list[str], env_config: dict, budgets: list[float | None],
@@ -130,6 +132,8 @@ def evaluate_policies(names: list[str], env_config: dict, budgets: list[float | 
             gains = np.concatenate([r["gain_values"] for r in per_seed])
             row["gain_per_run"] = [float(gains[runs == k].mean()) if (runs == k).any()
                                    else None for k in range(len(seeds) * episodes)]
+            # each run's degradation kinds (its degraded drones', "+"-joined)
+            row["degradation_per_run"] = [k for r in per_seed for k in r["kinds"]]
             row["degraded_agent_steps"] = int(sum(len(r["gain_values"]) for r in per_seed))
             rows.append(row)
         env.close()
