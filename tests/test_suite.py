@@ -66,3 +66,23 @@ def test_the_shipped_suite_policy_flies_every_scenario_it_was_trained_on(make):
     reset_policy(policy, env)
     while env.agents:
         obs, _, _, _, infos = env.step(policy_actions(policy, obs, infos))
+
+
+def test_team_reward_reaches_the_runs_it_names(monkeypatch, tmp_path, capsys):
+    import main_env.policies.suite as suite
+    from main_env.cli import main
+
+    seen = []
+
+    def fake_train(configs, out, **kw):
+        seen.append(configs)
+        return {"iterations": 0, "agent_steps": 0, "seconds": 0.0}
+
+    monkeypatch.setattr(suite, "train", fake_train)
+    runs = ["--run", "contention=a", "--run", "registered=b", "--out", str(tmp_path)]
+    for extra, want in (([], [False, False]), (["--team-reward"], [True, True]),
+                        (["--team-reward", "contention"], [True, False])):
+        assert main(["policy", "suite", *runs, *extra]) == 0
+        assert [c.get("team_reward", False) for c in seen[-1]] == want
+    assert main(["policy", "suite", *runs, "--team-reward", "bad-gps"]) == 2
+    assert "--team-reward bad-gps: no --run of that scenario" in capsys.readouterr().err

@@ -95,7 +95,11 @@ def _cmd_policy_suite(args: argparse.Namespace) -> int:
     from main_env.errors import ConfigError
     from main_env.policies.suite import train
 
-    configs = []
+    configs, team = [], args.team_reward
+    names = [g.partition("=")[0] for g in args.run]
+    if team and (unknown := sorted(set(team) - set(names))):
+        raise ConfigError(f"--team-reward {' '.join(unknown)}: no --run of that scenario "
+                          f"(the runs: {', '.join(names)})")
     for given in args.run:
         name, sep, table = given.partition("=")
         if not sep or not name or not table:
@@ -106,7 +110,8 @@ def _cmd_policy_suite(args: argparse.Namespace) -> int:
                         "data": args.data, "split": "train", "max_cycles": args.max_cycles,
                         "random_start": False, "degradation_pool": args.degradation_pool,
                         "pose_noise_pool": args.pose_noise_pool, "strict_outcomes": True,
-                        **({"team_reward": True} if args.team_reward else {})})
+                        **({"team_reward": True} if team == [] or (team and name in team)
+                           else {})})
     record = train(configs, args.out, copies=args.copies, minutes=args.minutes,
                    seed=args.seed, link_cost=args.link_cost,
                    log=(lambda *_: None) if args.quiet else print)
@@ -134,10 +139,11 @@ def _add_suite(psub) -> None:
     su.add_argument("--link-cost", type=float, default=0.005,
                     help="reward charged per peer asked while training (default 0.005: "
                          "half a point of mIoU)")
-    su.add_argument("--team-reward", action="store_true",
+    su.add_argument("--team-reward", nargs="*", default=None, metavar="SCENARIO",
                     help="train every drone on the swarm's mean reward (team_reward=True: "
                          "a drone that takes a shared reply from one that needed it more "
-                         "is charged for it); the policy still acts on its own observation")
+                         "is charged for it) in the runs of these scenarios (bare: every "
+                         "run); the policy still acts on its own observation")
     su.add_argument("--minutes", type=float, default=30.0)
     su.add_argument("--seed", type=int, default=0)
     su.add_argument("--quiet", action="store_true")
