@@ -553,6 +553,11 @@ def test_results_and_figures_say_which_swarm_they_measured():
     assert swarm_setting({"alignment": "pose", "pose_noise": "(1.0, 2.0)",
                           "send": "needed"}) == (
         "alignment pose, pose noise 1 m / 2 deg, send needed")
+    # a scenario's options beneath what was given
+    assert swarm_setting({"scenario": "contention"}) == (
+        "alignment pose, pose noise 0.2 m / 0.2 deg, send needed")
+    assert swarm_setting({"scenario": "bad-gps", "pose_noise": "(0.5, 0.5)"}) == (
+        "alignment pose+learned, pose noise 0.5 m / 0.5 deg")
     assert swarm_setting({"alignment": "None", "pose_noise": "None"}).startswith(
         "alignment learned")
 

@@ -182,11 +182,16 @@ def settings(doc: dict) -> str:
 
 def swarm_setting(cfg: dict) -> str:
     """How an evaluation's swarm aligns what it receives, from its ``env_config`` (values
-    as given, or as a results file holds them, as strings): the paper's learned
-    alignment, or a registered one with its pose noise and send mode."""
+    as given, or as a results file holds them, as strings, a scenario's options beneath
+    them): the paper's learned alignment, or a registered one with its pose noise and
+    send mode."""
     import ast
 
     from main_env.env.config import DEFAULT_POSE_NOISE
+    from main_env.env.scenarios import SCENARIOS
+
+    named = SCENARIOS.get(cfg.get("scenario") or "")
+    cfg = {**(named.config if named else {}), **cfg}
 
     def value(key):
         v = cfg.get(key)
