@@ -31,18 +31,18 @@ COLUMNS = (("allcomm", "AllComm"), ("poseoverlap", "poseoverlap"),
            ("own", "trained on the scenario alone"),
            ("benchmarl", "BenchMARL MAPPO"), ("oracle", "Oracle"),
            ("bestsubset1", "best peer"), ("bestjoint", "best joint"))
-# The strongest rule per scenario: the guarded variant best on the training split
-# (guarded2 on the five scenarios' training tables; on contention, evaluated live on the
-# training split, guarded:backoff=1).
-RULES = {"contention": "guarded:backoff=1"}
+# The strongest rule per scenario: the guarded variant best on the training split's
+# tables (scenario_suite.sh's grid): guarded2 on five scenarios, and on contention the
+# one that leaves a small need to others and a peer that sees little of it unasked.
+RULES = {"contention": "guarded:backoff=1,min_dirt=0.1,min_share=0.6"}
 RULE = "guarded2"
 ALIASES = {"suite": ("ppo-suite",), "benchmarl": ("benchmarl:",)}
 
 
 def _matches(policy: str, name: str, scenario: str) -> bool:
     """Whether the evaluated ``policy`` fills column ``name``: the suite column is the
-    shipped ``ppo-suite`` or scenario_suite.sh's OUT/ppo-suite; "own" any other suite
-    policy (one trained on that scenario's table alone)."""
+    shipped ``ppo-suite`` or scenario_suite.sh's OUT/ppo-suite; "own" its
+    OUT/suite-SCENARIO (trained on that scenario's table alone)."""
     if name == "guarded":
         return policy == RULES.get(scenario, RULE)
     suite = policy == "ppo-suite" or (policy.startswith("suite:")
@@ -50,7 +50,7 @@ def _matches(policy: str, name: str, scenario: str) -> bool:
     if name == "suite":
         return suite
     if name == "own":
-        return policy.startswith("suite:") and not suite
+        return policy.startswith("suite:") and policy.rstrip("/").endswith(f"/suite-{scenario}")
     names = ALIASES.get(name, (name,))
     return any(policy == n or (n.endswith(":") and policy.startswith(n)) for n in names)
 

@@ -3,14 +3,18 @@
 #   1. per scenario, an outcome table of the training split's first STEPS steps
 #      (askers=needing, pools of POOL), built TABLE_JOBS at a time;
 #   2. the guarded rule tuned on those tables (a grid of its options, TUNE_SEEDS seeds);
-#   3. one suite policy trained on every scenario's table (MINUTES);
+#   3. one suite policy trained on every scenario's table (MINUTES), on the swarm's mean
+#      reward in the TEAM scenarios; and for each of them a suite policy trained on its
+#      table alone (OUT/suite-SCENARIO);
 #   4. every policy evaluated live on the test split, pools of 8 (SEEDS x EPISODES, in
 #      parts of CHUNK seeds, OUT/eval/SCENARIO/seedFIRST; scenario_report.py merges them).
 # Usage: scripts/scenario_suite.sh DATA [OUT]   (DATA: a swarm-city-v1 recording)
 #   SCENARIOS="registered unseen-dirt bad-gps contention flaky-links faulty-peer"
 #   STEPS=6 POOL=1 MINUTES=20 SEEDS=64 CHUNK=16 EPISODES=4 TABLE_JOBS=2
 #   SUITE=DIR evaluates that suite policy (e.g. the shipped one's folder) instead of
-#   the one stage 3 trains; TUNED: the rule evaluated (default guarded2).
+#   the one stage 3 trains; TUNED: the rule evaluated (default guarded2), and
+#   RULES="SCENARIO=RULE ..." a scenario's own (default contention's, tuned on its table);
+#   TEAM: the scenarios of a shared reply budget (default contention).
 # Every job runs on one thread (MAIN_ENV_THREADS=1); a finished stage's output is kept.
 set -euo pipefail
 DATA=${1:?usage: scripts/scenario_suite.sh DATA [OUT]}
@@ -45,7 +49,7 @@ wait
 train_args=(--fixed-start --max-cycles "$STEPS" --degradation-pool "$POOL" --pose-noise-pool "$POOL"
             --split train --seeds "$TUNE_SEEDS" --episodes 4 --quiet)
 echo "== guarded tuned on the training tables"
-GRID=${GRID:-"guarded guarded:min_confirm=0.2 guarded:min_confirm=0.4 guarded:backoff=1 guarded:backoff=6 guarded2"}
+GRID=${GRID:-"guarded guarded:min_confirm=0.2 guarded:min_confirm=0.4 guarded:backoff=1 guarded:backoff=6 guarded2 guarded:backoff=1,min_dirt=0.1 guarded:backoff=1,min_dirt=0.1,min_share=0.4 guarded:backoff=1,min_dirt=0.1,min_share=0.6"}
 for s in $SCENARIOS; do
   dir="$OUT/tune/$s"
   [ -f "$dir/results.json" ] && continue
@@ -54,17 +58,27 @@ for s in $SCENARIOS; do
     > "$OUT/logs/tune-$s.log" 2>&1
 done
 
+TEAM=${TEAM:-contention}
+team=()
+for s in $TEAM; do [[ " $SCENARIOS " == *" $s "* ]] && team+=("$s"); done
 echo "== suite policy"
+suite_args=(--data "$DATA" --max-cycles "$STEPS" --degradation-pool "$POOL"
+            --pose-noise-pool "$POOL" --minutes "$MINUTES")
 if [ ! -f "$OUT/ppo-suite/suite.safetensors" ]; then
   runs=()
   for s in $SCENARIOS; do runs+=(--run "$s=$OUT/tables/$s"); done
-  main-env policy suite "${runs[@]}" --data "$DATA" --out "$OUT/ppo-suite" \
-    --max-cycles "$STEPS" --degradation-pool "$POOL" --pose-noise-pool "$POOL" --minutes "$MINUTES" \
-    > "$OUT/logs/suite.log" 2>&1
+  main-env policy suite "${runs[@]}" "${suite_args[@]}" --out "$OUT/ppo-suite" \
+    ${team[@]:+--team-reward "${team[@]}"} > "$OUT/logs/suite.log" 2>&1
 fi
+for s in "${team[@]}"; do
+  [ -f "$OUT/suite-$s/suite.safetensors" ] && continue
+  main-env policy suite --run "$s=$OUT/tables/$s" "${suite_args[@]}" --out "$OUT/suite-$s" \
+    --team-reward > "$OUT/logs/suite-$s.log" 2>&1
+done
 
 echo "== evaluation on the test split"
 TUNED=${TUNED:-guarded2}
+RULES=${RULES:-"contention=guarded:backoff=1,min_dirt=0.1,min_share=0.6"}
 SUITE=${SUITE:-$OUT/ppo-suite}
 for first in $(seq 0 "$CHUNK" $((SEEDS - 1))); do
   for s in $SCENARIOS; do
@@ -72,8 +86,11 @@ for first in $(seq 0 "$CHUNK" $((SEEDS - 1))); do
     [ -f "$dir/results.json" ] && continue
     extra=bestsubset1
     [ "$s" = contention ] && extra=bestsubset1,bestjoint
+    rule=$TUNED
+    for r in $RULES; do [ "${r%%=*}" = "$s" ] && rule=${r#*=}; done
+    [ -f "$OUT/suite-$s/suite.safetensors" ] && extra="$extra,suite:$OUT/suite-$s"
     main-env policy eval --scenario "$s" --data "$DATA" --split test \
-      --policies "nocomm,allcomm,poseoverlap,$TUNED,suite:$SUITE,oracle,$extra" \
+      --policies "nocomm,allcomm,poseoverlap,$rule,suite:$SUITE,oracle,$extra" \
       --max-cycles "$STEPS" --seed "$first" --seeds "$CHUNK" --episodes "$EPISODES" \
       --cache-mb 3072 --out "$dir" --quiet > "$OUT/logs/eval-$s-$first.log" 2>&1 &
     if [ "$(jobs -r | wc -l)" -ge "$TABLE_JOBS" ]; then wait -n; fi
