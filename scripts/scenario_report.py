@@ -1,7 +1,7 @@
 """The scenario benchmark's table and figure from scripts/scenario_suite.sh's evaluations.
 
 Usage: python scripts/scenario_report.py OUT [--markdown FILE] [--figure FILE.png]
-                                         [--json FILE] [--kinds FILE]
+                                         [--json FILE] [--kinds FILE [--kinds-from DIR]]
 
 OUT/eval/SCENARIO holds one evaluation (results.json) or several over disjoint seed
 ranges (OUT/eval/SCENARIO/*/results.json: the protocol run in parts), merged here.
@@ -12,8 +12,8 @@ its standard error over runs and its kB per agent-step; the learned policy's pai
 difference from the strongest rule over the same runs, with its standard error; and the
 share of the gap between the rule and the best single peer in hindsight it closes.
 ``--kinds`` splits ``unseen-dirt`` by the degradation kind each run drew (evaluations
-that record ``degradation_per_run``), with the learned policy's gain as a share of the
-Oracle's.
+that record ``degradation_per_run``; ``--kinds-from``: another OUT holding them), with
+the learned policy's gain as a share of the Oracle's.
 """
 
 from __future__ import annotations
@@ -109,8 +109,8 @@ def paired(a: dict, b: dict) -> tuple[float, float, int]:
 def table(out: Path) -> tuple[str, dict]:
     lines = ["| scenario | runs | NoComm mIoU | "
              + " | ".join(label for _, label in COLUMNS)
-             + " | ppo-suite - rule | gap closed |",
-             "|---|---|---|" + "---|" * len(COLUMNS) + "---|---|"]
+             + " | ppo-suite - rule | gap closed | alone - rule |",
+             "|---|---|---|" + "---|" * len(COLUMNS) + "---|---|---|"]
     summary = {}
     for s in ORDER:
         rows = load(out, s)
@@ -136,9 +136,15 @@ def table(out: Path) -> tuple[str, dict]:
                 share = (suite["gain"] - rule["gain"]) / (best["gain"] - rule["gain"])
                 closed = f"{100 * share:.0f} %"
                 entry["gap_closed"] = share
+        own = _row(rows, "own")
+        alone = "-"
+        if own and rule:
+            m, se, _ = paired(own, rule)
+            alone = f"{m:+.2f} ± {se:.2f}"
+            entry.update(own_paired=m, own_paired_se=se)
         summary[s] = entry
         lines.append(f"| `{s}` | {base['runs']} | {base['miou']:.1f} | " + " | ".join(cells)
-                     + f" | {diff} | {closed} |")
+                     + f" | {diff} | {closed} | {alone} |")
     return "\n".join(lines) + "\n", summary
 
 
@@ -208,10 +214,12 @@ def main() -> None:
     p.add_argument("--json", default=None, help="the table's figures as JSON")
     p.add_argument("--kinds", default=None, help="unseen-dirt per degradation kind "
                                                  "(markdown; its figures join --json)")
+    p.add_argument("--kinds-from", default=None,
+                   help="the OUT whose unseen-dirt evaluation --kinds reads (default: OUT)")
     args = p.parse_args()
     text, summary = table(Path(args.out))
     if args.kinds:
-        kinds, summary["unseen-dirt by kind"] = kinds_table(Path(args.out))
+        kinds, summary["unseen-dirt by kind"] = kinds_table(Path(args.kinds_from or args.out))
         Path(args.kinds).write_text(kinds)
         print(kinds)
     print(text)
