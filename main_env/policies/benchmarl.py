@@ -75,10 +75,11 @@ MIN_IMAGE_SIDE = 8  # BenchMARL's CNN (three 3 x 3 convolutions, no padding) nee
 
 def view_options(config: dict) -> tuple[dict, dict]:
     """(the environment's keywords, the view's options) of a task config, the view's
-    checked: ConfigError naming a bad action mode or image pool."""
-    env = {k: v for k, v in config.items() if k not in VIEW_KEYS}
+    checked: ConfigError naming a bad action mode or image downsampling (a run that
+    records it as ``image_pool``, its earlier name, reads the same)."""
+    env = {k: v for k, v in config.items() if k not in (*VIEW_KEYS, "image_pool")}
     view = {"action_mode": config.get("action_mode", "joint"),
-            "image_downsample": config.get("image_downsample", 4),
+            "image_downsample": config.get("image_downsample", config.get("image_pool", 4)),
             "geometry": bool(config.get("geometry", False)),
             "gate": bool(config.get("gate", False))}
     if view["action_mode"] not in ACTION_MODES:
@@ -465,7 +466,7 @@ class BenchmarlPolicy(Policy):
         self.record = json.loads((d / RUN_FILE).read_text())
         self.module = torch.load(d / POLICY_FILE, weights_only=False, map_location="cpu")
         self.module.eval()
-        self.view = self.record["view"]
+        self.view = view_options(self.record["view"])[1]
         self.group = self.record["group"]
         self.name = f"benchmarl:{d}"
         self._cache: dict = {}
