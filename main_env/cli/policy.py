@@ -91,11 +91,13 @@ def _cmd_policy_eval(args: argparse.Namespace) -> int:
     return 0
 
 
-def _cmd_policy_suite(args: argparse.Namespace) -> int:
+def _runs(args: argparse.Namespace) -> list[dict]:
+    """The environment configs of ``--run SCENARIO=TABLE`` (``policy suite`` and
+    ``policy subsetvalue``): each scenario on its training table, fixed starts, strict
+    lookups, the swarm's mean reward in the ``--team-reward`` ones."""
     from main_env.errors import ConfigError
-    from main_env.policies.suite import train
 
-    configs, team = [], args.team_reward
+    configs, team = [], getattr(args, "team_reward", None)
     names = [g.partition("=")[0] for g in args.run]
     if team and (unknown := sorted(set(team) - set(names))):
         raise ConfigError(f"--team-reward {' '.join(unknown)}: no --run of that scenario "
@@ -112,7 +114,13 @@ def _cmd_policy_suite(args: argparse.Namespace) -> int:
                         "pose_noise_pool": args.pose_noise_pool, "strict_outcomes": True,
                         **({"team_reward": True} if team == [] or (team and name in team)
                            else {})})
-    record = train(configs, args.out, copies=args.copies, minutes=args.minutes,
+    return configs
+
+
+def _cmd_policy_suite(args: argparse.Namespace) -> int:
+    from main_env.policies.suite import train
+
+    record = train(_runs(args), args.out, copies=args.copies, minutes=args.minutes,
                    seed=args.seed, link_cost=args.link_cost,
                    log=(lambda *_: None) if args.quiet else print)
     print(f"wrote {Path(args.out) / 'suite.safetensors'} (use it as suite:{args.out}); "
@@ -121,33 +129,73 @@ def _cmd_policy_suite(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_policy_subsetvalue(args: argparse.Namespace) -> int:
+    from main_env.policies.subsetvalue import train
+
+    record = train(_runs(args), args.out, seeds=args.seeds, episodes=args.episodes,
+                   rounds=args.rounds, explore=args.explore, epochs=args.epochs,
+                   link_cost=args.link_cost, seed=args.seed,
+                   log=(lambda *_: None) if args.quiet else print)
+    print(f"wrote {Path(args.out) / 'subsetvalue.safetensors'} (use it as "
+          f"subsetvalue:{args.out}); {record['needing_steps']} needing agent-steps, "
+          f"held-out value of its picks {record['held_out_picked_value']:.2f} points "
+          f"(best {record['held_out_best_value']}), {record['seconds']:.0f} s")
+    return 0
+
+
+def _table_runs(parser, what: str) -> None:
+    """The arguments every trainer from scenario outcome tables shares."""
+    parser.add_argument("--run", action="append", required=True, metavar="SCENARIO=TABLE",
+                        help="a scenario and its outcome table of the train split "
+                             "(repeat: one policy for all of them)")
+    parser.add_argument("--data", default=None, help="the dataset the tables were built on "
+                        "(default: the cached demo preset)")
+    parser.add_argument("--out", required=True, help=f"the {what} policy folder to write")
+    parser.add_argument("--max-cycles", type=int, default=8,
+                        help="episode length (at most the tables' --max-steps; default 8)")
+    parser.add_argument("--degradation-pool", type=int, default=8,
+                        help="the tables' degradation_pool")
+    parser.add_argument("--pose-noise-pool", type=int, default=8,
+                        help="the tables' pose_noise_pool")
+    parser.add_argument("--team-reward", nargs="*", default=None, metavar="SCENARIO",
+                        help="train every drone on the swarm's mean reward (team_reward="
+                             "True: a drone that takes a shared reply from one that needed "
+                             "it more is charged for it) in the runs of these scenarios "
+                             "(bare: every run); the policy still acts on its own "
+                             "observation")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--quiet", action="store_true")
+
+
 def _add_suite(psub) -> None:
-    """The ``policy suite`` subcommand and its arguments."""
+    """The ``policy suite`` and ``policy subsetvalue`` subcommands and their arguments."""
     su = psub.add_parser("suite", help="train the per-peer recurrent suite policy from "
                                        "scenario outcome tables (policies/suite.py)")
-    su.add_argument("--run", action="append", required=True, metavar="SCENARIO=TABLE",
-                    help="a scenario and its outcome table of the train split (repeat: "
-                         "one policy for all of them)")
-    su.add_argument("--data", default=None, help="the dataset the tables were built on "
-                    "(default: the cached demo preset)")
-    su.add_argument("--out", required=True, help="the policy folder to write")
-    su.add_argument("--max-cycles", type=int, default=8,
-                    help="episode length (at most the tables' --max-steps; default 8)")
-    su.add_argument("--degradation-pool", type=int, default=8, help="the tables' degradation_pool")
-    su.add_argument("--pose-noise-pool", type=int, default=8, help="the tables' pose_noise_pool")
+    _table_runs(su, "suite")
     su.add_argument("--copies", type=int, default=16, help="copies per scenario")
     su.add_argument("--link-cost", type=float, default=0.005,
                     help="reward charged per peer asked while training (default 0.005: "
                          "half a point of mIoU)")
-    su.add_argument("--team-reward", nargs="*", default=None, metavar="SCENARIO",
-                    help="train every drone on the swarm's mean reward (team_reward=True: "
-                         "a drone that takes a shared reply from one that needed it more "
-                         "is charged for it) in the runs of these scenarios (bare: every "
-                         "run); the policy still acts on its own observation")
     su.add_argument("--minutes", type=float, default=30.0)
-    su.add_argument("--seed", type=int, default=0)
-    su.add_argument("--quiet", action="store_true")
     su.set_defaults(func=_cmd_policy_suite)
+    sv = psub.add_parser("subsetvalue", help="train the subsetvalue policy: every request "
+                                             "subset's hindsight value regressed from "
+                                             "scenario outcome tables "
+                                             "(policies/subsetvalue.py)")
+    _table_runs(sv, "subsetvalue")
+    sv.add_argument("--seeds", type=int, default=64,
+                    help="seeds per run and round (4 episodes each; default 64)")
+    sv.add_argument("--episodes", type=int, default=4, help="episodes per seed")
+    sv.add_argument("--rounds", type=int, default=2,
+                    help="collection rounds: the first flown by guarded2, each later one "
+                         "by the net trained so far (default 2)")
+    sv.add_argument("--explore", type=float, default=0.3,
+                    help="share of a needing drone's steps that ask a random subset while "
+                         "collecting (default 0.3)")
+    sv.add_argument("--epochs", type=int, default=60, help="regression epochs per round")
+    sv.add_argument("--link-cost", type=float, default=0.0,
+                    help="mIoU points charged per peer asked when it picks (default 0)")
+    sv.set_defaults(func=_cmd_policy_subsetvalue)
 
 
 def _cmd_policy_benchmarl(args: argparse.Namespace) -> int:

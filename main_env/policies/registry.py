@@ -30,7 +30,8 @@ _JOINT = re.compile(r"^bestjoint$")
 _GUARDED = re.compile(r"^guarded(\d*)(?::(.*))?$")
 POLICIES = ("nocomm", "allcomm", "randomK", "poseoverlap[K]", "guarded[K][:OPTIONS]",
             "oracle[K]", "bestsubset[K]", "bestjoint", "handshake[:PATH]", "ppo[:PATH]",
-            "suite:PATH", "benchmarl:PATH", "handshake-pose", "ppo-pose", "ppo-suite")
+            "suite:PATH", "subsetvalue:PATH", "benchmarl:PATH", "handshake-pose", "ppo-pose",
+            "ppo-suite")
 WEIGHTS_DIR = Path(__file__).parent / "weights"
 # The shipped weights by name: the unregistered swarm's (the paper's learned alignment)
 # and the registered swarm's (alignment "pose", broadcast poses, the geometric shares).
@@ -95,6 +96,10 @@ def make_policy(name: str, env: Any = None) -> Policy:
         from main_env.policies.suite import SuitePolicy
 
         return SuitePolicy(name[len("suite:"):])
+    if name.startswith("subsetvalue:"):
+        from main_env.policies.subsetvalue import SubsetValuePolicy
+
+        return SubsetValuePolicy(name[len("subsetvalue:"):])
     if name.startswith("benchmarl:"):
         from main_env.policies.benchmarl import BenchmarlPolicy
 

@@ -1,0 +1,373 @@
+"""``subsetvalue``: a learned who-to-ask policy distilled from hindsight.
+
+An outcome table holds the score of every subset of peers a drone could be delivered,
+so for every step of a recorded episode the reward of every request the drone could have
+made is known exactly. ``subsetvalue`` learns to predict it: a net reads what the drone
+observes (``suite.peer_features``: its per-peer pose overlap, dirt share, key
+similarity, distance and feedback; nothing privileged) and outputs, per request subset,
+how much that request adds to the swarm's reward over asking nobody. The drone asks the
+subset of highest predicted value, or nobody when its own need map marks no cell.
+
+The label of subset ``s`` for drone ``i`` is its marginal value to the whole swarm, with
+the other drones' requests held at what they asked:
+``sum_j r_j(requests with i's row = s) - sum_j r_j(requests with i's row empty)``
+(``GroundTruth.allocation_rewards``: the budget, grant order, drops and latency of that
+step, in forks of its link state). Where replies are not shared this is the drone's own
+reward; under a swarm budget it charges a drone for the reply it takes from another.
+
+``SubsetValueNet`` is permutation equivariant and recurrent: one shared MLP encodes each
+peer's features, a GRU state per peer carries what the drone learned of that peer over
+the episode (the feedback of its replies), a context pools the states over peers (mean,
+max), and each subset's value is read from the mean and max of its members' states, the
+context and its size (the empty subset is 0 by construction).
+
+Training (``train``) is supervised regression over whole episodes, in rounds (DAgger):
+the first round's episodes are flown by the ``guarded2`` rule, later rounds' by the net
+trained so far, each with ``explore`` of the needing drones' steps asking a random
+subset instead, so that the feedback it learns from covers what it would meet. A quarter
+of the episodes (by recorded episode) is held out to choose the epoch. A checkpoint is
+``DIR/subsetvalue.safetensors`` and ``DIR/subsetvalue.json``.
+"""
+
+from __future__ import annotations
+
+import copy
+import itertools
+import json
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from main_env.errors import CheckpointError, ConfigError
+from main_env.files import check_sha256, sha256_file
+from main_env.policies.base import GroundTruth, Policy, reset_policy
+from main_env.policies.geometric import check_geometry
+from main_env.policies.suite import FEATURES, asks, peer_features
+
+FORMAT = "main-env-subsetvalue"
+#: The largest request a policy considers when a swarm has more peers than this (every
+#: subset up to it is scored; six drones: all 32 subsets of five peers).
+MAX_LINKS = 5
+
+
+def subset_masks(peers: int, max_links: int = MAX_LINKS) -> np.ndarray:
+    """bool (S, peers): every subset of at most ``max_links`` peers, by size then in
+    ``itertools.combinations`` order; row 0 is the empty subset."""
+    rows = [c for k in range(min(peers, max_links) + 1)
+            for c in itertools.combinations(range(peers), k)]
+    out = np.zeros((len(rows), peers), bool)
+    for s, c in enumerate(rows):
+        out[s, list(c)] = True
+    return out
+
+
+class SubsetValueNet(nn.Module):
+    """Per-peer features (B, P, F), GRU states (B, P, W) and subset masks (S, P) ->
+    predicted values (B, S) in mIoU points and the next states (module docstring)."""
+
+    def __init__(self, features: int = len(FEATURES), width: int = 64) -> None:
+        super().__init__()
+        self.features, self.width = features, width
+        self.encode = nn.Sequential(nn.Linear(features, width), nn.ReLU(),
+                                    nn.Linear(width, width), nn.ReLU())
+        self.memory = nn.GRUCell(width, width)
+        self.context = nn.Sequential(nn.Linear(2 * width, width), nn.ReLU())
+        self.value = nn.Sequential(nn.Linear(3 * width + 1, width), nn.ReLU(),
+                                   nn.Linear(width, 1))
+
+    def initial(self, batch: int, peers: int) -> torch.Tensor:
+        return torch.zeros(batch, peers, self.width)
+
+    def forward(self, x: torch.Tensor, h: torch.Tensor, masks: torch.Tensor) -> tuple:
+        b, p, _ = x.shape
+        h = self.memory(self.encode(x).reshape(b * p, -1), h.reshape(b * p, -1))
+        h = h.reshape(b, p, -1)
+        ctx = self.context(torch.cat([h.mean(1), h.max(1).values], -1))
+        m = masks.float()
+        size = m.sum(1)
+        mean = torch.einsum("sp,bpw->bsw", m, h) / size.clamp(min=1)[None, :, None]
+        # h >= 0 is not guaranteed (a GRU state is in (-1, 1)): the max over members
+        # masks the others with -2, and the empty subset's row is zeroed below
+        big = h[:, None] + (m[None, :, :, None] - 1) * 2.0
+        most = big.max(2).values * (size > 0)[None, :, None]
+        s = len(masks)
+        v = self.value(torch.cat([mean, most, ctx[:, None].expand(-1, s, -1),
+                                  (size / p)[None, :, None].expand(b, -1, -1)], -1))[..., 0]
+        return v * (size > 0)[None], h
+
+
+def save_subsetvalue(net: SubsetValueNet, directory: str | os.PathLike, meta: dict) -> None:
+    """``directory``/subsetvalue.safetensors and subsetvalue.json (sizes, features,
+    ``meta``), the weights first."""
+    from safetensors.torch import save_file
+
+    d = Path(directory)
+    d.mkdir(parents=True, exist_ok=True)
+    tmp = d / ".subsetvalue.tmp.safetensors"
+    save_file({k: v.detach().contiguous() for k, v in net.state_dict().items()}, str(tmp))
+    os.replace(tmp, d / "subsetvalue.safetensors")
+    (d / "subsetvalue.json").write_text(json.dumps(
+        {"format": FORMAT, "features": list(FEATURES), "width": net.width,
+         "weights_sha256": sha256_file(d / "subsetvalue.safetensors"), **meta},
+        indent=2) + "\n")
+
+
+def load_subsetvalue(directory: str | os.PathLike) -> tuple[SubsetValueNet, dict]:
+    from safetensors.torch import load_file
+
+    d = Path(directory)
+    meta_file, weights = d / "subsetvalue.json", d / "subsetvalue.safetensors"
+    if not meta_file.is_file() or not weights.is_file():
+        raise CheckpointError(f"no subsetvalue policy at {d} (expected subsetvalue.json "
+                              f"and subsetvalue.safetensors; train one with `main-env "
+                              f"policy subsetvalue`)")
+    meta = json.loads(meta_file.read_text())
+    if meta.get("format") != FORMAT:
+        raise CheckpointError(f"{meta_file} is not a subsetvalue policy (format "
+                              f"{meta.get('format')!r}, expected {FORMAT!r})")
+    check_sha256(weights, meta.get("weights_sha256"), CheckpointError)
+    if meta.get("features") != list(FEATURES):
+        raise CheckpointError(f"{d} reads features {meta.get('features')}; this version "
+                              f"computes {list(FEATURES)}")
+    net = SubsetValueNet(len(FEATURES), int(meta["width"]))
+    net.load_state_dict(load_file(str(weights)))
+    return net.eval(), meta
+
+
+class SubsetValuePolicy(Policy):
+    """Asks, per agent, the subset of highest predicted value (less ``link_cost`` points
+    per peer in it), all agents in one forward pass, the GRU state kept per agent over the
+    episode; a drone whose need map marks nothing asks nobody. ``explore`` (training
+    only): the share of a needing agent's steps that ask a uniformly drawn subset."""
+
+    def __init__(self, directory: str | os.PathLike | None = None, net=None,
+                 link_cost: float | None = None, explore: float = 0.0,
+                 seed: int = 0) -> None:
+        if net is None:
+            self.net, self.meta = load_subsetvalue(directory)
+            self.name = f"subsetvalue:{directory}"
+        else:
+            self.net, self.meta, self.name = net, {}, "subsetvalue"
+        self.link_cost = float(self.meta.get("link_cost", 0.0) if link_cost is None
+                               else link_cost)
+        self.explore, self.rng = explore, np.random.default_rng(seed)
+        self.cache: dict = {}
+
+    def reset(self, env, seed=None):
+        super().reset(env, seed)
+        check_geometry(env, "subsetvalue")
+        self.masks = torch.from_numpy(subset_masks(env.n - 1))
+        self.h = {a: self.net.initial(1, env.n - 1)[0] for a in env.possible_agents}
+        self.last_x = {}
+
+    @torch.no_grad()
+    def act_all(self, obs, infos=None):
+        agents = list(obs)
+        batch = {k: np.stack([obs[a][k] for a in agents]) for k in obs[agents[0]]}
+        index = np.array([self.env.possible_agents.index(a) for a in agents])
+        x = torch.from_numpy(peer_features(self.env, batch, index, self.cache))
+        values, h = self.net(x, torch.stack([self.h[a] for a in agents]), self.masks)
+        values = values - self.link_cost * self.masks.sum(1)[None]
+        pick = values.argmax(1).numpy()
+        gate = asks(x).numpy()
+        if self.explore > 0:
+            draw = gate & (self.rng.random(len(agents)) < self.explore)
+            pick = np.where(draw, self.rng.integers(0, len(self.masks), len(agents)), pick)
+        out = {}
+        for i, a in enumerate(agents):
+            self.h[a], self.last_x[a] = h[i], x[i].numpy()
+            bits = self.masks[pick[i]].numpy() if gate[i] else np.zeros(len(x[i]), bool)
+            out[a] = bits.astype(np.int64)
+        return out
+
+
+class _Explore(Policy):
+    """A behaviour policy for collection: ``inner``'s requests, with ``explore`` of the
+    needing agents' steps asking a uniformly drawn subset; it records the features."""
+
+    def __init__(self, inner: Policy, explore: float, seed: int) -> None:
+        self.inner, self.explore = inner, explore
+        self.rng = np.random.default_rng(seed)
+        self.name = inner.name
+
+    def reset(self, env, seed=None):
+        super().reset(env, seed)
+        self.inner.reset(env, seed)
+        self.masks = subset_masks(env.n - 1)
+        self.cache: dict = {}
+
+    def act_all(self, obs, infos=None):
+        agents = list(obs)
+        batch = {k: np.stack([obs[a][k] for a in agents]) for k in obs[agents[0]]}
+        index = np.array([self.env.possible_agents.index(a) for a in agents])
+        x = peer_features(self.env, batch, index, self.cache)
+        bits = self.inner.act_all(obs, infos)
+        gate = asks(torch.from_numpy(x)).numpy()
+        self.last_x = {a: x[i] for i, a in enumerate(agents)}
+        self.needing = {a: bool(gate[i]) for i, a in enumerate(agents)}
+        for i, a in enumerate(agents):
+            if gate[i] and self.rng.random() < self.explore:
+                bits[a] = self.masks[self.rng.integers(len(self.masks))].astype(np.int64)
+        return bits
+
+
+def collect(env, behaviour: Policy, seeds: range, episodes: int, explore: float,
+            seed: int) -> dict:
+    """Fly ``behaviour`` (with ``explore``) over ``episodes`` episodes of each seed of
+    ``env`` (an environment with an outcome table): per episode and agent the features
+    x (T, P, F), whether it could ask (T,) and every subset's label y (T, S) in points
+    (module docstring), and the recorded episode's name."""
+    from main_env.policies.base import policy_actions, to_env_action
+
+    truth = GroundTruth(env)
+    pol = _Explore(behaviour, explore, seed)
+    masks = subset_masks(env.n - 1)
+    n, out = env.n, {"x": [], "y": [], "need": [], "episode": []}
+    for s in seeds:
+        for e in range(episodes):
+            obs, infos = env.reset(seed=s * 1000 + e)
+            reset_policy(pol, env, seed=s * 1000 + e)
+            name = env.world.episode.name
+            xs, ys, needs = [], [], []
+            while env.agents:
+                bits = policy_actions(pol, obs, infos)
+                agents = env.possible_agents
+                req = np.zeros((n, n), bool)
+                for a, b in bits.items():
+                    i = agents.index(a)
+                    req[i, env.peer_order(a)] = np.asarray(b) > 0
+                y = np.zeros((n, len(masks)))
+                for i, a in enumerate(agents):
+                    if not pol.needing[a]:
+                        continue
+                    joint = np.repeat(req[None], len(masks), 0)
+                    joint[:, i] = False
+                    joint[:, i, env.peer_order(a)] = masks
+                    total = truth.allocation_rewards(joint).sum(1)
+                    y[i] = 100 * (total - total[0])
+                xs.append(np.stack([pol.last_x[a] for a in agents]))
+                ys.append(y)
+                needs.append([pol.needing[a] for a in agents])
+                obs, _, _, _, infos = env.step({a: to_env_action(env, b)
+                                                for a, b in bits.items()})
+            out["x"].append(np.stack(xs, 1))  # (N, T, P, F)
+            out["y"].append(np.stack(ys, 1))
+            out["need"].append(np.array(needs).T)
+            out["episode"] += [name] * n
+    return {"x": np.concatenate(out["x"]).astype(np.float32),
+            "y": np.concatenate(out["y"]).astype(np.float32),
+            "need": np.concatenate(out["need"]), "episode": np.array(out["episode"])}
+
+
+def _loss(net: SubsetValueNet, data: dict, part: torch.Tensor, masks: torch.Tensor
+          ) -> tuple[torch.Tensor, torch.Tensor]:
+    """(mean squared error over the needing steps of the sequences ``part``, the mean
+    label of the subset the net would pick there)."""
+    x, y, need = data["x"][part], data["y"][part], data["need"][part]
+    h = net.initial(len(part), x.shape[2])
+    err, picked = [], []
+    for t in range(x.shape[1]):
+        v, h = net(x[:, t], h, masks)
+        err.append(((v - y[:, t]) ** 2).mean(1))
+        picked.append(y[:, t].gather(1, v.argmax(1, keepdim=True))[:, 0])
+    err, picked = torch.stack(err, 1), torch.stack(picked, 1)
+    n = need.sum().clamp(min=1)
+    return (err * need).sum() / n, (picked.detach() * need).sum() / n
+
+
+def fit(data: dict, epochs: int = 60, width: int = 64, lr: float = 1e-3,
+        minibatch: int = 64, seed: int = 0, log=print) -> tuple[SubsetValueNet, dict]:
+    """Regress a fresh net on ``data`` (``collect``'s, concatenated); every fourth
+    recorded episode is held out, and the epoch whose net picks the best subsets there
+    is kept. Returns (net, its record)."""
+    torch.manual_seed(seed)
+    gen = torch.Generator().manual_seed(seed)
+    t = {"x": torch.from_numpy(data["x"]), "y": torch.from_numpy(data["y"]),
+         "need": torch.from_numpy(data["need"]).float()}
+    names = sorted(set(data["episode"]))
+    held = np.isin(data["episode"], names[3::4])
+    train_i = torch.from_numpy(np.nonzero(~held)[0])
+    held_i = torch.from_numpy(np.nonzero(held)[0])
+    if not len(held_i):  # fewer than four recorded episodes: chosen on its training set
+        held_i = train_i
+    masks = torch.from_numpy(subset_masks(data["x"].shape[2]))
+    net = SubsetValueNet(data["x"].shape[3], width)
+    opt = torch.optim.Adam(net.parameters(), lr=lr, weight_decay=1e-4)
+    best, best_state, history = -np.inf, None, []
+    for epoch in range(epochs):
+        net.train()
+        for part in train_i[torch.randperm(len(train_i), generator=gen)].split(minibatch):
+            loss, _ = _loss(net, t, part, masks)
+            opt.zero_grad()
+            loss.backward()
+            nn.utils.clip_grad_norm_(net.parameters(), 1.0)
+            opt.step()
+        net.eval()
+        with torch.no_grad():
+            err, picked = _loss(net, t, held_i, masks)
+        history.append(round(float(picked), 3))
+        if picked > best:
+            best, best_state = float(picked), copy.deepcopy(net.state_dict())
+        if epoch % 10 == 0 or epoch == epochs - 1:
+            log(f"epoch {epoch}: train mse {float(loss.detach()):.2f}, held-out mse {float(err):.2f}, "
+                f"held-out value of the picked subset {float(picked):.3f} points")
+    net.load_state_dict(best_state)
+    hv = t["y"][held_i][t["need"][held_i] > 0]
+    return net.eval(), {"held_out_episodes": len(names[3::4]),
+                        "held_out_picked_value": round(best, 3),
+                        "held_out_best_value": round(float(hv.max(1).values.mean()), 3)
+                        if len(hv) else None,
+                        "held_out_history": history}
+
+
+def train(configs: list[dict], out: str | os.PathLike, seeds: int = 64, episodes: int = 4,
+          rounds: int = 2, explore: float = 0.3, epochs: int = 60, link_cost: float = 0.0,
+          seed: int = 0, behaviour: str = "guarded2", log=print) -> dict:
+    """Train one subsetvalue policy on the environments ``configs`` (each an environment
+    config with an outcome table: ``parallel_env(**config)``), ``rounds`` rounds of
+    collection (``seeds`` x ``episodes`` episodes per config each; the first flown by
+    ``behaviour``) and regression; saves it at ``out`` and returns its record."""
+    from main_env import swarm_perception_v0
+    from main_env.policies.registry import make_policy
+
+    if rounds < 1 or seeds < 1 or episodes < 1:
+        raise ConfigError(f"subsetvalue training needs rounds, seeds and episodes >= 1, "
+                          f"got {rounds}, {seeds}, {episodes}")
+    if not 0.0 <= explore <= 1.0:
+        raise ConfigError(f"explore must be a share in [0, 1], got {explore}")
+    for cfg in configs:
+        if not cfg.get("outcomes"):
+            raise ConfigError("subsetvalue trains from outcome tables: every run needs "
+                              "one (`main-env env precompute --outcomes`)")
+    started = time.perf_counter()
+    envs = [swarm_perception_v0.parallel_env(**cfg) for cfg in configs]
+    data, net, record = [], None, {}
+    for r in range(rounds):
+        for k, env in enumerate(envs):
+            pol = (make_policy(behaviour, env) if net is None
+                   else SubsetValuePolicy(net=net, link_cost=link_cost))
+            got = collect(env, pol, range(seed + r * seeds, seed + (r + 1) * seeds),
+                          episodes, explore, seed + 7919 * r + k)
+            got["episode"] = np.array([f"{k}/{e}" for e in got["episode"]])
+            data.append(got)
+            log(f"round {r}: collected {configs[k].get('scenario', k)} with {pol.name} "
+                f"({time.perf_counter() - started:.0f} s)")
+        merged = {key: np.concatenate([d[key] for d in data]) for key in data[0]}
+        net, record = fit(merged, epochs=epochs, seed=seed + r, log=log)
+        log(f"round {r}: held-out value of the picked subset "
+            f"{record['held_out_picked_value']:.3f} (best {record['held_out_best_value']}) "
+            f"({time.perf_counter() - started:.0f} s)")
+    for env in envs:
+        env.close()
+    meta = {"configs": [{k: str(v) for k, v in c.items()} for c in configs],
+            "rounds": rounds, "seeds": seeds, "episodes": episodes, "explore": explore,
+            "epochs": epochs, "link_cost": link_cost, "seed": seed, "behaviour": behaviour,
+            "sequences": int(len(merged["x"])),
+            "needing_steps": int(merged["need"].sum()),
+            "seconds": round(time.perf_counter() - started, 1), **record}
+    save_subsetvalue(net, out, meta)
+    return meta
