@@ -8,9 +8,10 @@ ranges (OUT/eval/SCENARIO/*/results.json: the protocol run in parts), merged her
 
 Per scenario: NoComm's mIoU in the degraded region; each policy's gain over it (mean over
 runs, each run one situation: an episode window with its degradations and pose draw),
-its standard error over runs and its kB per agent-step; the learned policy's paired
+its standard error over runs and its kB per agent-step; each learned policy's paired
 difference from the strongest rule over the same runs, with its standard error; and the
-share of the gap between the rule and the best single peer in hindsight it closes.
+share of the gap between the rule and the best single peer in hindsight ``ppo-suite``
+closes.
 ``--kinds`` splits ``unseen-dirt`` by the degradation kind each run drew (evaluations
 that record ``degradation_per_run``; ``--kinds-from``: another OUT holding them), with
 the learned policy's gain as a share of the Oracle's.
@@ -29,6 +30,7 @@ ORDER = ("registered", "unseen-dirt", "bad-gps", "contention", "flaky-links", "f
 COLUMNS = (("allcomm", "AllComm"), ("poseoverlap", "poseoverlap"),
            ("guarded", "guarded, tuned"), ("suite", "ppo-suite"),
            ("own", "trained on the scenario alone"),
+           ("sv", "subsetvalue"), ("sv_own", "subsetvalue, the scenario alone"),
            ("benchmarl", "BenchMARL MAPPO"), ("oracle", "Oracle"),
            ("bestsubset1", "best peer"), ("bestjoint", "best joint"))
 # The strongest rule per scenario: the guarded variant best on the training split's
@@ -39,10 +41,26 @@ RULE = "guarded2"
 ALIASES = {"suite": ("ppo-suite",), "benchmarl": ("benchmarl:",)}
 
 
+def _trained_on(policy: str) -> set[str]:
+    """The scenarios a ``subsetvalue:DIR`` policy was regressed on (its record)."""
+    meta = Path(policy.split(":", 1)[1]) / "subsetvalue.json"
+    if not meta.is_file():
+        raise SystemExit(f"{policy}: no {meta} (the report reads which scenarios it was "
+                         f"trained on)")
+    return {c["scenario"] for c in json.loads(meta.read_text())["configs"]}
+
+
 def _matches(policy: str, name: str, scenario: str) -> bool:
     """Whether the evaluated ``policy`` fills column ``name``: the suite column is the
     shipped ``ppo-suite`` or scenario_suite.sh's OUT/ppo-suite; "own" its
-    OUT/suite-SCENARIO (trained on that scenario's table alone)."""
+    OUT/suite-SCENARIO (trained on that scenario's table alone); "sv" a subsetvalue
+    policy regressed on several scenarios' tables, "sv_own" one on this scenario's
+    alone."""
+    if name in ("sv", "sv_own"):
+        if not policy.startswith("subsetvalue:"):
+            return False
+        on = _trained_on(policy)
+        return len(on) > 1 if name == "sv" else on == {scenario}
     if name == "guarded":
         return policy == RULES.get(scenario, RULE)
     suite = policy == "ppo-suite" or (policy.startswith("suite:")
@@ -109,8 +127,9 @@ def paired(a: dict, b: dict) -> tuple[float, float, int]:
 def table(out: Path) -> tuple[str, dict]:
     lines = ["| scenario | runs | NoComm mIoU | "
              + " | ".join(label for _, label in COLUMNS)
-             + " | ppo-suite - rule | gap closed | alone - rule |",
-             "|---|---|---|" + "---|" * len(COLUMNS) + "---|---|---|"]
+             + " | ppo-suite - rule | gap closed | alone - rule | subsetvalue - rule "
+               "| subsetvalue alone - rule |",
+             "|---|---|---|" + "---|" * len(COLUMNS) + "---|---|---|---|---|"]
     summary = {}
     for s in ORDER:
         rows = load(out, s)
@@ -136,15 +155,17 @@ def table(out: Path) -> tuple[str, dict]:
                 share = (suite["gain"] - rule["gain"]) / (best["gain"] - rule["gain"])
                 closed = f"{100 * share:.0f} %"
                 entry["gap_closed"] = share
-        own = _row(rows, "own")
-        alone = "-"
-        if own and rule:
-            m, se, _ = paired(own, rule)
-            alone = f"{m:+.2f} ± {se:.2f}"
-            entry.update(own_paired=m, own_paired_se=se)
+        against = []
+        for name in ("own", "sv", "sv_own"):
+            r, text = _row(rows, name), "-"
+            if r and rule:
+                m, se, _ = paired(r, rule)
+                text = f"{m:+.2f} ± {se:.2f}"
+                entry.update({f"{name}_paired": m, f"{name}_paired_se": se})
+            against.append(text)
         summary[s] = entry
         lines.append(f"| `{s}` | {base['runs']} | {base['miou']:.1f} | " + " | ".join(cells)
-                     + f" | {diff} | {closed} | {alone} |")
+                     + f" | {diff} | {closed} | " + " | ".join(against) + " |")
     return "\n".join(lines) + "\n", summary
 
 
@@ -191,16 +212,18 @@ def figure(out: Path, path: Path) -> None:
 
     loaded = {s: rows for s in ORDER if (rows := load(out, s)) is not None}
     names = list(loaded)
-    fig, ax = plt.subplots(figsize=(10, 4))
+    fig, ax = plt.subplots(figsize=(11, 5))
     width = 0.8 / len(COLUMNS)
+    colours = plt.get_cmap("tab20").colors
     for k, (name, label) in enumerate(COLUMNS):
         rows = [_row(loaded[s], name) for s in names]
         vals = [np.nan if r is None else r["gain"] for r in rows]
         errs = [0 if r is None else r["gain_se"] for r in rows]
-        ax.bar(np.arange(len(names)) + k * width, vals, width, yerr=errs, label=label)
+        ax.bar(np.arange(len(names)) + k * width, vals, width, yerr=errs, label=label,
+               color=colours[k % len(colours)])
     ax.set_xticks(np.arange(len(names)) + 0.4 - width / 2, names)
     ax.set_ylabel("mIoU gain in the degraded region (points)")
-    ax.legend(ncol=4, fontsize=8)
+    ax.legend(ncol=6, fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.08))
     ax.set_title("Scenarios on swarm-city-v1's test split (± SE over runs)")
     fig.tight_layout()
     fig.savefig(path, dpi=120)

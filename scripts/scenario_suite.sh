@@ -5,7 +5,8 @@
 #   2. the guarded rule tuned on those tables (a grid of its options, TUNE_SEEDS seeds);
 #   3. one suite policy trained on every scenario's table (MINUTES), on the swarm's mean
 #      reward in the TEAM scenarios; and for each of them a suite policy trained on its
-#      table alone (OUT/suite-SCENARIO);
+#      table alone (OUT/suite-SCENARIO); one subsetvalue policy regressed on every table
+#      (OUT/subsetvalue-suite) and one per ALONE scenario (OUT/subsetvalue-SCENARIO);
 #   4. every policy evaluated live on the test split, pools of 8 (SEEDS x EPISODES, in
 #      parts of CHUNK seeds, OUT/eval/SCENARIO/seedFIRST; scenario_report.py merges them).
 # Usage: scripts/scenario_suite.sh DATA [OUT]   (DATA: a swarm-city-v1 recording)
@@ -14,7 +15,8 @@
 #   SUITE=DIR evaluates that suite policy (e.g. the shipped one's folder) instead of
 #   the one stage 3 trains; TUNED: the rule evaluated (default guarded2), and
 #   RULES="SCENARIO=RULE ..." a scenario's own (default contention's, tuned on its table);
-#   TEAM: the scenarios of a shared reply budget (default contention).
+#   TEAM: the scenarios of a shared reply budget (default contention); ALONE: those with
+#   a subsetvalue policy of their own (default: every scenario); SV_SEEDS=64.
 # Every job runs on one thread (MAIN_ENV_THREADS=1); a finished stage's output is kept.
 set -euo pipefail
 DATA=${1:?usage: scripts/scenario_suite.sh DATA [OUT]}
@@ -76,6 +78,21 @@ for s in "${team[@]}"; do
     --team-reward > "$OUT/logs/suite-$s.log" 2>&1
 done
 
+echo "== subsetvalue policies"
+sv_args=(--data "$DATA" --max-cycles "$STEPS" --degradation-pool "$POOL"
+         --pose-noise-pool "$POOL" --seeds "${SV_SEEDS:-64}" --epochs 40 --quiet)
+if [ ! -f "$OUT/subsetvalue-suite/subsetvalue.safetensors" ]; then
+  runs=()
+  for s in $SCENARIOS; do runs+=(--run "$s=$OUT/tables/$s"); done
+  main-env policy subsetvalue "${runs[@]}" "${sv_args[@]}" --out "$OUT/subsetvalue-suite" \
+    > "$OUT/logs/subsetvalue.log" 2>&1
+fi
+for s in ${ALONE:-$SCENARIOS}; do
+  [ -f "$OUT/subsetvalue-$s/subsetvalue.safetensors" ] && continue
+  main-env policy subsetvalue --run "$s=$OUT/tables/$s" "${sv_args[@]}" \
+    --out "$OUT/subsetvalue-$s" > "$OUT/logs/subsetvalue-$s.log" 2>&1
+done
+
 echo "== evaluation on the test split"
 TUNED=${TUNED:-guarded2}
 RULES=${RULES:-"contention=guarded:backoff=1,min_dirt=0.1,min_share=0.6"}
@@ -89,6 +106,9 @@ for first in $(seq 0 "$CHUNK" $((SEEDS - 1))); do
     rule=$TUNED
     for r in $RULES; do [ "${r%%=*}" = "$s" ] && rule=${r#*=}; done
     [ -f "$OUT/suite-$s/suite.safetensors" ] && extra="$extra,suite:$OUT/suite-$s"
+    for sv in "$OUT/subsetvalue-suite" "$OUT/subsetvalue-$s"; do
+      [ -f "$sv/subsetvalue.safetensors" ] && extra="$extra,subsetvalue:$sv"
+    done
     main-env policy eval --scenario "$s" --data "$DATA" --split test \
       --policies "nocomm,allcomm,poseoverlap,$rule,suite:$SUITE,oracle,$extra" \
       --max-cycles "$STEPS" --seed "$first" --seeds "$CHUNK" --episodes "$EPISODES" \

@@ -141,12 +141,11 @@ def load_subsetvalue(directory: str | os.PathLike) -> tuple[SubsetValueNet, dict
 class SubsetValuePolicy(Policy):
     """Asks, per agent, the subset of highest predicted value (less ``link_cost`` points
     per peer in it), all agents in one forward pass, the GRU state kept per agent over the
-    episode; a drone whose need map marks nothing asks nobody. ``explore`` (training
-    only): the share of a needing agent's steps that ask a uniformly drawn subset."""
+    episode; a drone whose need map marks nothing asks nobody. ``net``: a net in training
+    instead of a checkpoint ``directory``."""
 
     def __init__(self, directory: str | os.PathLike | None = None, net=None,
-                 link_cost: float | None = None, explore: float = 0.0,
-                 seed: int = 0) -> None:
+                 link_cost: float | None = None) -> None:
         if net is None:
             self.net, self.meta = load_subsetvalue(directory)
             self.name = f"subsetvalue:{directory}"
@@ -154,7 +153,6 @@ class SubsetValuePolicy(Policy):
             self.net, self.meta, self.name = net, {}, "subsetvalue"
         self.link_cost = float(self.meta.get("link_cost", 0.0) if link_cost is None
                                else link_cost)
-        self.explore, self.rng = explore, np.random.default_rng(seed)
         self.cache: dict = {}
 
     def reset(self, env, seed=None):
@@ -162,7 +160,6 @@ class SubsetValuePolicy(Policy):
         check_geometry(env, "subsetvalue")
         self.masks = torch.from_numpy(subset_masks(env.n - 1))
         self.h = {a: self.net.initial(1, env.n - 1)[0] for a in env.possible_agents}
-        self.last_x = {}
 
     @torch.no_grad()
     def act_all(self, obs, infos=None):
@@ -174,12 +171,9 @@ class SubsetValuePolicy(Policy):
         values = values - self.link_cost * self.masks.sum(1)[None]
         pick = values.argmax(1).numpy()
         gate = asks(x).numpy()
-        if self.explore > 0:
-            draw = gate & (self.rng.random(len(agents)) < self.explore)
-            pick = np.where(draw, self.rng.integers(0, len(self.masks), len(agents)), pick)
         out = {}
         for i, a in enumerate(agents):
-            self.h[a], self.last_x[a] = h[i], x[i].numpy()
+            self.h[a] = h[i]
             bits = self.masks[pick[i]].numpy() if gate[i] else np.zeros(len(x[i]), bool)
             out[a] = bits.astype(np.int64)
         return out
@@ -313,8 +307,8 @@ def fit(data: dict, epochs: int = 60, width: int = 64, lr: float = 1e-3,
         if picked > best:
             best, best_state = float(picked), copy.deepcopy(net.state_dict())
         if epoch % 10 == 0 or epoch == epochs - 1:
-            log(f"epoch {epoch}: train mse {float(loss.detach()):.2f}, held-out mse {float(err):.2f}, "
-                f"held-out value of the picked subset {float(picked):.3f} points")
+            log(f"epoch {epoch}: train mse {float(loss.detach()):.2f}, held-out mse "
+                f"{float(err):.2f}, held-out value of the picked subset {float(picked):.3f} points")
     net.load_state_dict(best_state)
     hv = t["y"][held_i][t["need"][held_i] > 0]
     return net.eval(), {"held_out_episodes": len(names[3::4]),
