@@ -16,7 +16,8 @@
 #   the one stage 3 trains; TUNED: the rule evaluated (default guarded2), and
 #   RULES="SCENARIO=RULE ..." a scenario's own (default contention's, tuned on its table);
 #   TEAM: the scenarios of a shared reply budget (default contention); ALONE: those with
-#   a subsetvalue policy of their own (default: every scenario); SV_SEEDS=64.
+#   a subsetvalue policy of their own (default: every scenario); seeds per table and
+#   round: SV_SUITE_SEEDS=48 for the one on every table, SV_SEEDS=64 for each alone.
 # Every job runs on one thread (MAIN_ENV_THREADS=1); a finished stage's output is kept.
 set -euo pipefail
 DATA=${1:?usage: scripts/scenario_suite.sh DATA [OUT]}
@@ -79,17 +80,20 @@ for s in "${team[@]}"; do
 done
 
 echo "== subsetvalue policies"
+SV_SUITE_SEEDS=${SV_SUITE_SEEDS:-48}
+SV_SEEDS=${SV_SEEDS:-64}
 sv_args=(--data "$DATA" --max-cycles "$STEPS" --degradation-pool "$POOL"
-         --pose-noise-pool "$POOL" --seeds "${SV_SEEDS:-64}" --epochs 40 --quiet)
+         --pose-noise-pool "$POOL" --epochs 40 --quiet)
 if [ ! -f "$OUT/subsetvalue-suite/subsetvalue.safetensors" ]; then
   runs=()
   for s in $SCENARIOS; do runs+=(--run "$s=$OUT/tables/$s"); done
-  main-env policy subsetvalue "${runs[@]}" "${sv_args[@]}" --out "$OUT/subsetvalue-suite" \
+  main-env policy subsetvalue "${runs[@]}" "${sv_args[@]}" --seeds "$SV_SUITE_SEEDS" \
+    --out "$OUT/subsetvalue-suite" \
     > "$OUT/logs/subsetvalue.log" 2>&1
 fi
 for s in ${ALONE:-$SCENARIOS}; do
   [ -f "$OUT/subsetvalue-$s/subsetvalue.safetensors" ] && continue
-  main-env policy subsetvalue --run "$s=$OUT/tables/$s" "${sv_args[@]}" \
+  main-env policy subsetvalue --run "$s=$OUT/tables/$s" "${sv_args[@]}" --seeds "$SV_SEEDS" \
     --out "$OUT/subsetvalue-$s" > "$OUT/logs/subsetvalue-$s.log" 2>&1
 done
 
