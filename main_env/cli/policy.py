@@ -157,12 +157,6 @@ def _table_runs(parser, what: str) -> None:
                         help="the tables' degradation_pool")
     parser.add_argument("--pose-noise-pool", type=int, default=8,
                         help="the tables' pose_noise_pool")
-    parser.add_argument("--team-reward", nargs="*", default=None, metavar="SCENARIO",
-                        help="train every drone on the swarm's mean reward (team_reward="
-                             "True: a drone that takes a shared reply from one that needed "
-                             "it more is charged for it) in the runs of these scenarios "
-                             "(bare: every run); the policy still acts on its own "
-                             "observation")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--quiet", action="store_true")
 
@@ -172,6 +166,11 @@ def _add_suite(psub) -> None:
     su = psub.add_parser("suite", help="train the per-peer recurrent suite policy from "
                                        "scenario outcome tables (policies/suite.py)")
     _table_runs(su, "suite")
+    su.add_argument("--team-reward", nargs="*", default=None, metavar="SCENARIO",
+                    help="train every drone on the swarm's mean reward (team_reward=True: "
+                         "a drone that takes a shared reply from one that needed it more "
+                         "is charged for it) in the runs of these scenarios (bare: every "
+                         "run); the policy still acts on its own observation")
     su.add_argument("--copies", type=int, default=16, help="copies per scenario")
     su.add_argument("--link-cost", type=float, default=0.005,
                     help="reward charged per peer asked while training (default 0.005: "
@@ -182,9 +181,9 @@ def _add_suite(psub) -> None:
                                              "subset's hindsight value regressed from "
                                              "scenario outcome tables "
                                              "(policies/subsetvalue.py)")
-    _table_runs(sv, "subsetvalue")
+    _table_runs(sv, "subsetvalue")  # its labels are the swarm's already: no --team-reward
     sv.add_argument("--seeds", type=int, default=64,
-                    help="seeds per run and round (4 episodes each; default 64)")
+                    help="seeds per run and round (--episodes each; default 64)")
     sv.add_argument("--episodes", type=int, default=4, help="episodes per seed")
     sv.add_argument("--rounds", type=int, default=2,
                     help="collection rounds: the first flown by guarded2, each later one "

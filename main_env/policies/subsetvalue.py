@@ -46,7 +46,7 @@ from main_env.errors import CheckpointError, ConfigError
 from main_env.files import check_sha256, sha256_file
 from main_env.policies.base import GroundTruth, Policy, reset_policy
 from main_env.policies.geometric import check_geometry
-from main_env.policies.suite import FEATURES, asks, peer_features
+from main_env.policies.suite import FEATURES, asks, observed_features
 
 FORMAT = "main-env-subsetvalue"
 #: The largest request a policy considers when a swarm has more peers than this (every
@@ -163,10 +163,8 @@ class SubsetValuePolicy(Policy):
 
     @torch.no_grad()
     def act_all(self, obs, infos=None):
-        agents = list(obs)
-        batch = {k: np.stack([obs[a][k] for a in agents]) for k in obs[agents[0]]}
-        index = np.array([self.env.possible_agents.index(a) for a in agents])
-        x = torch.from_numpy(peer_features(self.env, batch, index, self.cache))
+        agents, x = observed_features(self.env, obs, self.cache)
+        x = torch.from_numpy(x)
         values, h = self.net(x, torch.stack([self.h[a] for a in agents]), self.masks)
         values = values - self.link_cost * self.masks.sum(1)[None]
         pick = values.argmax(1).numpy()
@@ -195,10 +193,7 @@ class _Explore(Policy):
         self.cache: dict = {}
 
     def act_all(self, obs, infos=None):
-        agents = list(obs)
-        batch = {k: np.stack([obs[a][k] for a in agents]) for k in obs[agents[0]]}
-        index = np.array([self.env.possible_agents.index(a) for a in agents])
-        x = peer_features(self.env, batch, index, self.cache)
+        agents, x = observed_features(self.env, obs, self.cache)
         bits = self.inner.act_all(obs, infos)
         gate = asks(torch.from_numpy(x)).numpy()
         self.last_x = {a: x[i] for i, a in enumerate(agents)}
@@ -212,9 +207,10 @@ class _Explore(Policy):
 def collect(env, behaviour: Policy, seeds: range, episodes: int, explore: float,
             seed: int) -> dict:
     """Fly ``behaviour`` (with ``explore``) over ``episodes`` episodes of each seed of
-    ``env`` (an environment with an outcome table): per episode and agent the features
-    x (T, P, F), whether it could ask (T,) and every subset's label y (T, S) in points
-    (module docstring), and the recorded episode's name."""
+    ``env`` (an environment with an outcome table), one sequence per episode and agent
+    (E x N of them): the features x (E*N, T, P, F), whether it could ask (E*N, T) and
+    every subset's label y (E*N, T, S) in points (module docstring), and the recorded
+    episode's name."""
     from main_env.policies.base import policy_actions, to_env_action
 
     truth = GroundTruth(env)

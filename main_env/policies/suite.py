@@ -80,6 +80,16 @@ def peer_features(view, obs: dict, agent_index: np.ndarray, cache: dict | None =
                           -1).astype(np.float32)
 
 
+def observed_features(view, obs: dict, cache: dict | None = None
+                      ) -> tuple[list[str], np.ndarray]:
+    """(the agents of ``obs``, their ``peer_features``) from one step's observations
+    ``obs`` (agent -> observation) in the swarm ``view`` describes."""
+    agents = list(obs)
+    batch = {k: np.stack([obs[a][k] for a in agents]) for k in obs[agents[0]]}
+    index = np.array([view.possible_agents.index(a) for a in agents])
+    return agents, peer_features(view, batch, index, cache)
+
+
 class SuiteNet(nn.Module):
     """Per-peer features (B, P, F) and GRU states (B, P, W) -> ask logits (B, P), a
     value (B,) and the next states (module docstring)."""
@@ -158,10 +168,8 @@ class SuitePolicy(Policy):
 
     @torch.no_grad()
     def act_all(self, obs, infos=None):
-        agents = list(obs)
-        batch = {k: np.stack([obs[a][k] for a in agents]) for k in obs[agents[0]]}
-        index = np.array([self.env.possible_agents.index(a) for a in agents])
-        x = torch.from_numpy(peer_features(self.env, batch, index, self.cache))
+        agents, x = observed_features(self.env, obs, self.cache)
+        x = torch.from_numpy(x)
         logits, _, h = self.net(x, torch.stack([self.h[a] for a in agents]))
         for a, state in zip(agents, h, strict=True):
             self.h[a] = state
