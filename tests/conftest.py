@@ -1,5 +1,5 @@
 """Shared fixtures: the `tiny` dataset (recorded once per session), a random-weight lite
-MAIN and an environment factory over both."""
+MAIN, an environment factory over both, and a small faulty-peer outcome table."""
 
 # ruff: noqa: I001  (main_env first: its thread default must be set before torch loads)
 from __future__ import annotations
@@ -46,3 +46,22 @@ def make(tiny, model):
 def _isolated_cache(tmp_path, monkeypatch):
     # Nothing a test does may touch the user's real cache.
     monkeypatch.setenv("MAIN_ENV_CACHE", str(tmp_path / "cache"))
+
+
+@pytest.fixture
+def faulty_table(tiny, tmp_path):
+    """The config of a 3-drone faulty-peer swarm with feedback on the tiny test split, 2
+    fixed steps, and the outcome table built for it (strict: no live MAIN)."""
+    import warnings
+
+    from main_env.env.outcomes import build_outcomes
+    from main_env.env.scenarios import ScenarioOverrideWarning
+
+    cfg = dict(scenario="faulty-peer", data=tiny, num_drones=3, split="test", max_cycles=2,
+               random_start=False, degradation_pool=1, pose_noise_pool=1,
+               observe_feedback=True)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ScenarioOverrideWarning)
+        build_outcomes(tmp_path / "t", sp.parallel_env(**cfg), splits=("test",),
+                       progress=False, max_steps=2)
+    return {**cfg, "outcomes": tmp_path / "t", "strict_outcomes": True}

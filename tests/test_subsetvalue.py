@@ -12,7 +12,6 @@ import pytest
 import torch
 
 from main_env import swarm_perception_v0 as sp
-from main_env.env.outcomes import build_outcomes
 from main_env.env.scenarios import ScenarioOverrideWarning
 from main_env.errors import CheckpointError, ConfigError
 from main_env.policies.base import GroundTruth, policy_actions, reset_policy
@@ -52,22 +51,10 @@ def test_the_net_is_permutation_equivariant_and_values_asking_nobody_at_zero():
     assert torch.allclose(ph, h2[:, perm], atol=1e-5)
 
 
-@pytest.fixture
-def table_cfg(tiny, tmp_path):
-    cfg = dict(scenario="faulty-peer", data=tiny, num_drones=3, split="test", max_cycles=2,
-               random_start=False, degradation_pool=1, pose_noise_pool=1,
-               observe_feedback=True)
+def test_labels_are_the_hindsight_rewards_of_each_subset(faulty_table):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", ScenarioOverrideWarning)
-        build_outcomes(tmp_path / "t", sp.parallel_env(**cfg), splits=("test",),
-                       progress=False, max_steps=2)
-    return {**cfg, "outcomes": tmp_path / "t", "strict_outcomes": True}
-
-
-def test_labels_are_the_hindsight_rewards_of_each_subset(table_cfg):
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", ScenarioOverrideWarning)
-        env = sp.parallel_env(**table_cfg)
+        env = sp.parallel_env(**faulty_table)
     got = collect(env, make_policy("guarded2", env), range(1), 1, explore=0.0, seed=0)
     need = got["need"]
     assert got["x"].shape[:2] == need.shape and got["y"].shape[2] == 4
@@ -89,14 +76,14 @@ def test_labels_are_the_hindsight_rewards_of_each_subset(table_cfg):
         obs, _, _, _, infos = env.step(policy_actions(rule, obs, infos))
 
 
-def test_subsetvalue_trains_from_a_table_and_flies(table_cfg, tmp_path, capsys):
+def test_subsetvalue_trains_from_a_table_and_flies(faulty_table, tmp_path, capsys):
     from main_env.cli import main
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", ScenarioOverrideWarning)
-        record = train([table_cfg], tmp_path / "sv", seeds=2, episodes=2, rounds=2,
+        record = train([faulty_table], tmp_path / "sv", seeds=2, episodes=2, rounds=2,
                        epochs=2, log=lambda *_: 0)
-        env = sp.parallel_env(**table_cfg)
+        env = sp.parallel_env(**faulty_table)
     assert record["rounds"] == 2 and record["needing_steps"] > 0
     policy = make_policy(f"subsetvalue:{tmp_path / 'sv'}")
     obs, infos = env.reset(seed=0)
@@ -112,7 +99,7 @@ def test_subsetvalue_trains_from_a_table_and_flies(table_cfg, tmp_path, capsys):
     with pytest.raises(CheckpointError):
         make_policy(f"subsetvalue:{tmp_path / 'sv'}")
     with pytest.raises(ConfigError, match="outcome tables"):
-        train([{k: v for k, v in table_cfg.items() if k != "outcomes"}], tmp_path / "x")
+        train([{k: v for k, v in faulty_table.items() if k != "outcomes"}], tmp_path / "x")
     assert main(["policy", "subsetvalue", "--run", "faulty-peer", "--out",
                  str(tmp_path / "y")]) == 2
     assert "expected SCENARIO=TABLE" in capsys.readouterr().err

@@ -10,7 +10,6 @@ import pytest
 import torch
 
 from main_env import swarm_perception_v0 as sp
-from main_env.env.outcomes import build_outcomes
 from main_env.env.scenarios import ScenarioOverrideWarning
 from main_env.errors import CheckpointError
 from main_env.policies.base import policy_actions, reset_policy
@@ -30,15 +29,10 @@ def test_the_net_is_permutation_equivariant():
     assert torch.allclose(pv, value, atol=1e-5) and torch.allclose(ph, h2[:, perm], atol=1e-5)
 
 
-def test_suite_trains_from_a_table_and_flies(tiny, tmp_path):
-    cfg = dict(scenario="faulty-peer", data=tiny, num_drones=3, split="test", max_cycles=2,
-               random_start=False, degradation_pool=1, pose_noise_pool=1,
-               observe_feedback=True)
+def test_suite_trains_from_a_table_and_flies(faulty_table, tmp_path):
+    cfg = faulty_table
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", ScenarioOverrideWarning)
-        build_outcomes(tmp_path / "t", sp.parallel_env(**cfg), splits=("test",),
-                       progress=False, max_steps=2)
-        cfg["outcomes"] = tmp_path / "t"
         record = train([cfg], tmp_path / "suite", copies=2, minutes=0.05, log=lambda *_: 0)
         assert record["iterations"] >= 1 and record["agent_steps"] > 0
         env = sp.parallel_env(**cfg)

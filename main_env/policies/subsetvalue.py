@@ -33,20 +33,23 @@ from __future__ import annotations
 
 import copy
 import itertools
-import json
 import os
 import time
-from pathlib import Path
 
 import numpy as np
 import torch
 from torch import nn
 
-from main_env.errors import CheckpointError, ConfigError
-from main_env.files import check_sha256, sha256_file
+from main_env.errors import ConfigError
 from main_env.policies.base import GroundTruth, Policy, reset_policy
 from main_env.policies.geometric import check_geometry
-from main_env.policies.suite import FEATURES, asks, observed_features
+from main_env.policies.suite import (
+    FEATURES,
+    asks,
+    load_policy_net,
+    observed_features,
+    save_policy_net,
+)
 
 FORMAT = "main-env-subsetvalue"
 #: The largest request a policy considers when a swarm has more peers than this (every
@@ -103,39 +106,12 @@ class SubsetValueNet(nn.Module):
 def save_subsetvalue(net: SubsetValueNet, directory: str | os.PathLike, meta: dict) -> None:
     """``directory``/subsetvalue.safetensors and subsetvalue.json (sizes, features,
     ``meta``), the weights first."""
-    from safetensors.torch import save_file
-
-    d = Path(directory)
-    d.mkdir(parents=True, exist_ok=True)
-    tmp = d / ".subsetvalue.tmp.safetensors"
-    save_file({k: v.detach().contiguous() for k, v in net.state_dict().items()}, str(tmp))
-    os.replace(tmp, d / "subsetvalue.safetensors")
-    (d / "subsetvalue.json").write_text(json.dumps(
-        {"format": FORMAT, "features": list(FEATURES), "width": net.width,
-         "weights_sha256": sha256_file(d / "subsetvalue.safetensors"), **meta},
-        indent=2) + "\n")
+    save_policy_net(net, directory, "subsetvalue", FORMAT, meta)
 
 
 def load_subsetvalue(directory: str | os.PathLike) -> tuple[SubsetValueNet, dict]:
-    from safetensors.torch import load_file
-
-    d = Path(directory)
-    meta_file, weights = d / "subsetvalue.json", d / "subsetvalue.safetensors"
-    if not meta_file.is_file() or not weights.is_file():
-        raise CheckpointError(f"no subsetvalue policy at {d} (expected subsetvalue.json "
-                              f"and subsetvalue.safetensors; train one with `main-env "
-                              f"policy subsetvalue`)")
-    meta = json.loads(meta_file.read_text())
-    if meta.get("format") != FORMAT:
-        raise CheckpointError(f"{meta_file} is not a subsetvalue policy (format "
-                              f"{meta.get('format')!r}, expected {FORMAT!r})")
-    check_sha256(weights, meta.get("weights_sha256"), CheckpointError)
-    if meta.get("features") != list(FEATURES):
-        raise CheckpointError(f"{d} reads features {meta.get('features')}; this version "
-                              f"computes {list(FEATURES)}")
-    net = SubsetValueNet(len(FEATURES), int(meta["width"]))
-    net.load_state_dict(load_file(str(weights)))
-    return net.eval(), meta
+    return load_policy_net(directory, "subsetvalue", FORMAT, SubsetValueNet,
+                           "train one with `main-env policy subsetvalue`")
 
 
 class SubsetValuePolicy(Policy):

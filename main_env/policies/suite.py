@@ -117,37 +117,58 @@ class SuiteNet(nn.Module):
         return logits, self.value(pooled)[:, 0], h
 
 
-def save_suite(net: SuiteNet, directory: str | os.PathLike, meta: dict) -> None:
-    """``directory``/suite.safetensors and suite.json (its sizes, features and ``meta``)."""
+def save_policy_net(net: nn.Module, directory: str | os.PathLike, stem: str, fmt: str,
+                    meta: dict) -> None:
+    """``directory``/STEM.safetensors, then STEM.json (format ``fmt``, the features, the
+    net's width, the weights' checksum and ``meta``): a per-peer policy net's checkpoint
+    (the suite and subsetvalue policies)."""
     from safetensors.torch import save_file
 
     d = Path(directory)
     d.mkdir(parents=True, exist_ok=True)
-    tmp = d / ".suite.tmp.safetensors"
+    tmp = d / f".{stem}.tmp.safetensors"
     save_file({k: v.detach().contiguous() for k, v in net.state_dict().items()}, str(tmp))
-    os.replace(tmp, d / "suite.safetensors")
-    (d / "suite.json").write_text(json.dumps(
-        {"format": "main-env-suite", "features": list(FEATURES), "width": net.width,
-         "weights_sha256": sha256_file(d / "suite.safetensors"), **meta}, indent=2) + "\n")
+    os.replace(tmp, d / f"{stem}.safetensors")
+    (d / f"{stem}.json").write_text(json.dumps(
+        {"format": fmt, "features": list(FEATURES), "width": net.width,
+         "weights_sha256": sha256_file(d / f"{stem}.safetensors"), **meta},
+        indent=2) + "\n")
 
 
-def load_suite(directory: str | os.PathLike) -> tuple[SuiteNet, dict]:
+def load_policy_net(directory: str | os.PathLike, stem: str, fmt: str, build,
+                    train_hint: str) -> tuple[nn.Module, dict]:
+    """(the net ``build(features, width)`` with the weights of ``save_policy_net``'s
+    checkpoint, its record), refused with a ``CheckpointError`` where the files are
+    missing (``train_hint``: how to make them), of another format, fail their checksum or
+    read other features."""
     from safetensors.torch import load_file
 
     d = Path(directory)
-    meta_file, weights = d / "suite.json", d / "suite.safetensors"
+    meta_file, weights = d / f"{stem}.json", d / f"{stem}.safetensors"
     if not meta_file.is_file() or not weights.is_file():
-        raise CheckpointError(f"no suite policy at {d} (expected suite.json and "
-                              f"suite.safetensors; train one with `main-env policy train "
-                              f"--algo suite`)")
+        raise CheckpointError(f"no {stem} policy at {d} (expected {stem}.json and "
+                              f"{stem}.safetensors; {train_hint})")
     meta = json.loads(meta_file.read_text())
+    if meta.get("format") != fmt:
+        raise CheckpointError(f"{meta_file} is not a {stem} policy (format "
+                              f"{meta.get('format')!r}, expected {fmt!r})")
     check_sha256(weights, meta.get("weights_sha256"), CheckpointError)
     if meta.get("features") != list(FEATURES):
         raise CheckpointError(f"{d} reads features {meta.get('features')}; this version "
                               f"computes {list(FEATURES)}")
-    net = SuiteNet(len(FEATURES), int(meta["width"]))
+    net = build(len(FEATURES), int(meta["width"]))
     net.load_state_dict(load_file(str(weights)))
     return net.eval(), meta
+
+
+def save_suite(net: SuiteNet, directory: str | os.PathLike, meta: dict) -> None:
+    """``directory``/suite.safetensors and suite.json (its sizes, features and ``meta``)."""
+    save_policy_net(net, directory, "suite", "main-env-suite", meta)
+
+
+def load_suite(directory: str | os.PathLike) -> tuple[SuiteNet, dict]:
+    return load_policy_net(directory, "suite", "main-env-suite", SuiteNet,
+                           "train one with `main-env policy suite`")
 
 
 class SuitePolicy(Policy):
