@@ -78,3 +78,14 @@ def test_no_function_runs_past_80_lines():
             if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef))
             and node.end_lineno - node.lineno + 1 > 80]
     assert not long, "functions over 80 lines:\n" + "\n".join(long)
+
+
+def test_the_environment_class_stays_small():
+    # the ParallelEnv is the task alone: readings, steps, tables and records live beside it
+    path = ROOT / "main_env" / "env" / "swarm_env.py"
+    lines = len(path.read_text().splitlines())
+    assert lines <= 300, f"{path.name} runs {lines} lines (at most 300)"
+    init = next(node for node in ast.walk(ast.parse(path.read_text()))
+                if isinstance(node, ast.FunctionDef) and node.name == "__init__")
+    length = init.end_lineno - init.lineno + 1
+    assert length <= 40, f"SwarmPerceptionEnv.__init__ runs {length} lines (at most 40)"

@@ -41,6 +41,15 @@ INFO_FIELDS = {
     "t": (np.int64, "scalar", "the frame index of the step described; -1 at reset"),
 }
 
+class PrivilegedInfoWarning(UserWarning):
+    """An environment was made with ``privileged_infos=True``: ground truth in infos."""
+
+
+PRIVILEGED_WARNING = ("privileged_infos=True puts ground truth (the true degraded drones, "
+                      "the peers' coverage, the oracle's answer) into every agent's "
+                      "infos['privileged']: for analysis only; a policy or wrapper that "
+                      "reads it trains on the answer")
+
 #: What only the simulator knows, per agent (same conventions; NaN/False/0 at reset).
 PRIVILEGED_FIELDS = {
     "degraded": (np.bool_, "scalar", "whether its camera is truly degraded this episode"),

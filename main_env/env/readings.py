@@ -242,3 +242,19 @@ class SwarmReadings:
     def sensor_of(self):
         """``World.sensor`` in a registered swarm (what aligns its messages), else None."""
         return self.world.sensor if self.world.registered else None
+
+    def degraded_mask(self) -> np.ndarray:
+        """bool (N,): which drones' cameras are degraded this episode."""
+        out = np.zeros(self.n, bool)
+        out[list(self.world.degraded)] = True
+        return out
+
+    def state(self) -> np.ndarray:
+        """uint8 (N, H, W, 4): every drone's camera image at the last step and its
+        degradation mask x 255 (the ParallelEnv's global state)."""
+        t = self.world.last_t
+        out = np.empty((self.n, self.h, self.w, 4), np.uint8)
+        for d in range(self.n):
+            out[d, ..., :3] = self.world.image(self.world.frame_key(d, t))
+            out[d, ..., 3] = self.world.mask(d, t) * 255
+        return out

@@ -50,7 +50,13 @@ from main_env.env.config import (
     open_model,
 )
 from main_env.env.feedback import feedback_arrays, initial_feedback
-from main_env.env.infos import PRIVILEGED_FIELDS, agent_infos, reset_info_arrays
+from main_env.env.infos import (
+    PRIVILEGED_FIELDS,
+    PRIVILEGED_WARNING,
+    PrivilegedInfoWarning,
+    agent_infos,
+    reset_info_arrays,
+)
 from main_env.env.mosaic import LastStep
 from main_env.env.observation import (
     action_space,
@@ -67,16 +73,6 @@ from main_env.env.world import World
 from main_env.errors import ActionError, ConfigError
 
 __all__ = ["SwarmPerceptionEnv", "EnvConfig", "PrivilegedInfoWarning", "config_keys"]
-
-
-class PrivilegedInfoWarning(UserWarning):
-    """An environment was made with ``privileged_infos=True``: ground truth in infos."""
-
-
-PRIVILEGED_WARNING = ("privileged_infos=True puts ground truth (the true degraded drones, "
-                      "the peers' coverage, the oracle's answer) into every agent's "
-                      "infos['privileged']: for analysis only; a policy or wrapper that "
-                      "reads it trains on the answer")
 
 
 class SwarmPerceptionEnv(SwarmReadings, ParallelEnv):
@@ -214,12 +210,6 @@ class SwarmPerceptionEnv(SwarmReadings, ParallelEnv):
         return {k: v.copy() if isinstance(v, np.ndarray) else v
                 for k, v in self._privileged[agent].items()}
 
-    def degraded_mask(self) -> np.ndarray:
-        """bool (N,): which drones' cameras are degraded this episode."""
-        out = np.zeros(self.n, bool)
-        out[list(self.world.degraded)] = True
-        return out
-
     # ------------------------------------------------------------------ observation
     def _observe(self) -> dict:
         t = self.world.t
@@ -272,14 +262,6 @@ class SwarmPerceptionEnv(SwarmReadings, ParallelEnv):
         return obs, rewards, terminations, truncations, infos
 
     # ------------------------------------------------------------------ extras
-    def state(self) -> np.ndarray:
-        t = self.world.last_t
-        out = np.empty((self.n, self.h, self.w, 4), np.uint8)
-        for d in range(self.n):
-            out[d, ..., :3] = self.world.image(self.world.frame_key(d, t))
-            out[d, ..., 3] = self.world.mask(d, t) * 255
-        return out
-
     def render(self):
         if self.render_mode is None:
             gymnasium.logger.warn("render() called without render_mode='rgb_array'")
