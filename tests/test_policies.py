@@ -239,6 +239,12 @@ def test_evaluation_writes_results_and_pareto(cfg, tmp_path):
     assert len(runs[0]) == len(runs[1]) and row["episode_runs"] == 2
     means = np.array([r.mean() for r in runs])
     assert row["gain_degraded_se"] == pytest.approx(means.std(ddof=1) / np.sqrt(2))
+    # per step of the window: one degraded agent-step of each run, the runs' mean there
+    by_step = row["gain_by_step"]
+    assert [s["step"] for s in by_step] == list(range(len(runs[0])))
+    assert all(s["degraded_agent_steps"] == 2 for s in by_step)
+    assert by_step[1]["gain"] == pytest.approx((runs[0][1] + runs[1][1]) / 2)
+    assert np.mean([s["gain"] for s in by_step]) == pytest.approx(row["gain_degraded"])
     text = markdown(doc)
     assert text.startswith(f"2 seed(s) x 1 test episode(s), full episodes; "
                            f"{len(gains)} degraded agent-steps per policy")

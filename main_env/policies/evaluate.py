@@ -9,7 +9,8 @@ the "who" accuracy (share of degraded agent-steps whose requests include a peer
 covering the most degraded cells, When2com's selection accuracy) and the share of clean
 agent-steps that asked for help. For the degraded region also standard errors: over
 episode runs (the honest one: the steps of a run share its drones, rectangle and views)
-and over degraded agent-steps as if independent (a lower bound).
+and over degraded agent-steps as if independent (a lower bound), and the gain at each step
+of the window (``gain_by_step``: what a policy with memory learns within an episode).
 """
 
 from __future__ import annotations
@@ -34,7 +35,7 @@ METRICS = ("miou_degraded", "gain_degraded", "miou_all", "mb_per_agent_step",
 def run_episodes(policy, env, episodes: int, seed: int) -> dict:
     """One seed: ``episodes`` episodes of ``policy`` on ``env``; the metrics above."""
     sums = {"deg": [], "deg_local": [], "all": [], "rx": [], "links": [], "who": [],
-            "clean_ask": [], "run": [], "reward": []}
+            "clean_ask": [], "run": [], "step": [], "reward": []}
     situations, kinds = [], []
     for e in range(episodes):
         obs, infos = env.reset(seed=seed * 1000 + e)
@@ -42,6 +43,7 @@ def run_episodes(policy, env, episodes: int, seed: int) -> dict:
         situations.append(repr((w.episode.name, w.t0, w.configuration)))
         kinds.append("+".join(sorted(w.pool_kind(d, v) for d, v in w.variant.items())))
         reset_policy(policy, env, seed=seed * 1000 + e)
+        step = 0
         while env.agents:
             bits = policy_actions(policy, obs, infos)
             obs, rewards, _, _, infos = env.step({a: to_env_action(env, b)
@@ -56,11 +58,13 @@ def run_episodes(policy, env, episodes: int, seed: int) -> dict:
                     sums["deg"].append(info["miou_degraded_region"])
                     sums["deg_local"].append(info["miou_degraded_region_local"])
                     sums["run"].append(e)
+                    sums["step"].append(step)
                     if truth["oracle_peers"].any():
                         sums["who"].append(bool((info["requested"]
                                                  & truth["oracle_peers"]).any()))
                 else:
                     sums["clean_ask"].append(bool(info["requested"].any()))
+            step += 1
 
     def mean(v):
         return float(np.mean(v)) if len(v) else float("nan")
@@ -76,7 +80,8 @@ def run_episodes(policy, env, episodes: int, seed: int) -> dict:
             "reward_per_agent_step": mean(sums["reward"]),  # what PPO maximises
             # per degraded agent-step, for standard errors pooled over seeds
             "gain_values": gains, "miou_degraded_values": 100 * np.asarray(sums["deg"], float),
-            "run_values": np.asarray(sums["run"], int), "situations": situations,
+            "run_values": np.asarray(sums["run"], int),
+            "step_values": np.asarray(sums["step"], int), "situations": situations,
             "kinds": kinds}
 
 
@@ -135,6 +140,8 @@ def evaluate_policies(names: list[str], env_config: dict, budgets: list[float | 
             # each run's degradation kinds (its degraded drones', "+"-joined)
             row["degradation_per_run"] = [k for r in per_seed for k in r["kinds"]]
             row["degraded_agent_steps"] = int(sum(len(r["gain_values"]) for r in per_seed))
+            row["gain_by_step"] = _by_step(gains, runs, np.concatenate(
+                [r["step_values"] for r in per_seed]))
             rows.append(row)
         env.close()
     if bar is not None:
@@ -144,6 +151,19 @@ def evaluate_policies(names: list[str], env_config: dict, budgets: list[float | 
     if out is not None:
         write_results(doc, Path(out))
     return doc
+
+
+def _by_step(gains: np.ndarray, runs: np.ndarray, steps: np.ndarray) -> list[dict]:
+    """Per step of the window (0 the first): the degraded agent-steps' mean gain there
+    and its standard error over runs (what a memory learns shows as later steps gaining
+    more than the first)."""
+    out = []
+    for k in range(int(steps.max()) + 1 if len(steps) else 0):
+        at = steps == k
+        out.append({"step": k, "degraded_agent_steps": int(at.sum()),
+                    "gain": float(gains[at].mean()) if at.any() else None,
+                    "gain_se": _cluster_se(gains[at], runs[at]) if at.any() else None})
+    return out
 
 
 def _se(values: np.ndarray) -> float | None:
