@@ -73,6 +73,30 @@ def _batched(config: dict, copies: int, steps: int) -> float:
     return float(np.median(rates))
 
 
+def _image_floor(config: dict, copies: int, steps: int) -> float:
+    """Agent-steps/s if a batched step did nothing but write its observation's images:
+    one gather of ``copies`` x N recorded frames into the (copies, N, H, W, 3) array a
+    step returns, the step's least memory traffic (its ceiling on this machine)."""
+    from main_env import swarm_perception_v0 as sp
+
+    env = sp.parallel_env(**config)
+    env.reset(seed=0)
+    frames = np.concatenate([env.world.rgb(t) for t in range(env.world.t0,
+                                                            env.world.t0 + 8)])
+    n = env.n
+    out = np.empty((copies, n) + frames.shape[1:], np.uint8)
+    picks = np.random.default_rng(0).integers(0, len(frames), (steps, copies, n))
+    for idx in picks[:5]:
+        np.take(frames, idx, axis=0, out=out)
+    rates = []
+    for _ in range(3):
+        t0 = time.perf_counter()
+        for idx in picks:
+            np.take(frames, idx, axis=0, out=out)
+        rates.append(steps * copies * n / (time.perf_counter() - t0))
+    return float(np.median(rates))
+
+
 def _sb3_ppo(config: dict, timesteps: int, image_downsample: int) -> float:
     from stable_baselines3 import PPO
 
@@ -117,6 +141,8 @@ def run(quick: bool = False, data=None) -> dict:
     for copies in (16, 64):
         rate = _batched(config, copies, steps)
         out[f"batched_{copies}"] = {"agent_steps_per_s": rate, "vs_simple_spread": rate / ref}
+    rate = _image_floor(config, 64, steps)
+    out["image_floor_64"] = {"agent_steps_per_s": rate, "vs_simple_spread": rate / ref}
     from main_env import swarm_perception_v0 as sp
 
     env = sp.parallel_env(**config)
@@ -149,6 +175,12 @@ def summary(r: dict) -> list[str]:
         lines.append(f"| {k.replace('_', ' ')} on the table, random | "
                      f"{r[k]['agent_steps_per_s']:.0f} agent-steps/s = "
                      f"{r[k]['vs_simple_spread']:.2f}x mpe2 |")
+    if "image_floor_64" in r:  # the memory traffic alone, a ceiling on batched 64
+        f = r["image_floor_64"]
+        lines.insert(-1, f"| 64 copies' observation images gathered, nothing else "
+                         f"(a batched step's least memory traffic) | "
+                         f"{f['agent_steps_per_s']:.0f} agent-steps/s = "
+                         f"{f['vs_simple_spread']:.2f}x mpe2 |")
     lines += [f"| SB3 PPO on the table (16 copies, rollouts + updates), images "
               f"{'full size' if p == 1 else f'pooled {p} x {p}'} | "
               f"{r[f'sb3_ppo_pool{p}']['agent_steps_per_s']:.0f} agent-steps/s |"
