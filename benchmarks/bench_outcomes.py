@@ -171,16 +171,15 @@ def summary(r: dict) -> list[str]:
         f"| outcome table, demo test split, pool 1 | {built}, {t['bytes'] / 1e6:.1f} MB |",
         f"| mpe2 simple_spread_v3, N=6, random | "
         f"{r['simple_spread']['agent_steps_per_s']:.0f} agent-steps/s |"]
-    for k in ("batched_16", "batched_64", "parallel_env"):
-        lines.append(f"| {k.replace('_', ' ')} on the table, random | "
-                     f"{r[k]['agent_steps_per_s']:.0f} agent-steps/s = "
-                     f"{r[k]['vs_simple_spread']:.2f}x mpe2 |")
-    if "image_floor_64" in r:  # the memory traffic alone, a ceiling on batched 64
-        f = r["image_floor_64"]
-        lines.insert(-1, f"| 64 copies' observation images gathered, nothing else "
-                         f"(a batched step's least memory traffic) | "
-                         f"{f['agent_steps_per_s']:.0f} agent-steps/s = "
-                         f"{f['vs_simple_spread']:.2f}x mpe2 |")
+    rates = {"batched_16": "batched 16 on the table, random",
+             "batched_64": "batched 64 on the table, random",
+             # the memory traffic alone, a ceiling on batched 64
+             "image_floor_64": "64 copies' observation images gathered, nothing else "
+                               "(a batched step's least memory traffic)",
+             "parallel_env": "parallel env on the table, random"}
+    lines += [f"| {label} | {r[k]['agent_steps_per_s']:.0f} agent-steps/s = "
+              f"{r[k]['vs_simple_spread']:.2f}x mpe2 |"
+              for k, label in rates.items() if k in r]
     lines += [f"| SB3 PPO on the table (16 copies, rollouts + updates), images "
               f"{'full size' if p == 1 else f'pooled {p} x {p}'} | "
               f"{r[f'sb3_ppo_pool{p}']['agent_steps_per_s']:.0f} agent-steps/s |"

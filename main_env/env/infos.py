@@ -41,6 +41,7 @@ INFO_FIELDS = {
     "t": (np.int64, "scalar", "the frame index of the step described; -1 at reset"),
 }
 
+
 class PrivilegedInfoWarning(UserWarning):
     """An environment was made with ``privileged_infos=True``: ground truth in infos."""
 
