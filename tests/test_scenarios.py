@@ -111,6 +111,23 @@ def test_scenario_tables_answer_as_the_live_steps(tiny, tmp_path):
     assert same(rollout(live, seed=5, episodes=3), rollout(table, seed=5, episodes=3))
 
 
+def test_a_table_built_without_observing_feedback_still_holds_it(tiny, tmp_path):
+    # an environment that does not show feedback measures no confirmation; a table's
+    # build measures it all the same, so the table answers as a live feedback step
+    cfg = dict(scenario="faulty-peer", data=tiny, num_drones=3, split="test",
+               max_cycles=2, random_start=False)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ScenarioOverrideWarning)
+        blind = sp.parallel_env(**cfg, observe_feedback=False)
+        assert not blind.perception.confirm
+        build_outcomes(tmp_path / "t", blind, splits=("test",), progress=False,
+                       max_steps=2)
+        live = sp.parallel_env(**cfg)
+        table = sp.parallel_env(**cfg, outcomes=tmp_path / "t", strict_outcomes=True)
+    assert live.perception.confirm
+    assert same(rollout(live, seed=3, episodes=2), rollout(table, seed=3, episodes=2))
+
+
 def test_the_swarm_runtime_refuses_a_simulated_link(tiny_root):
     from main_env.deploy.scorer import Scorer
 

@@ -23,8 +23,9 @@ def perception_for(cfg: EnvConfig, model: MAIN, key_net=None) -> PerceptionServi
     if cfg.registered:
         service.alignment, service.window_radius = cfg.alignment, cfg.window_radius
         service.send, service.refine = cfg.send, cfg.refine
-        # a whole-map reply's confirmation is measured, for the feedback and the tables
-        service.confirm = cfg.send == "all"
+        # a whole-map reply's confirmation is measured where the feedback shows it (an
+        # outcome table's build asks for it too: ``PerceptionService.confirming``)
+        service.confirm = cfg.send == "all" and bool(cfg.observe_feedback)
     service.key_net = key_net
     return service
 

@@ -315,6 +315,8 @@ def build_outcomes(root: str | os.PathLike, env, splits: tuple[str, ...] | None 
                           f"no episode of {env.dataset.root}")
     claim_folder(root, TABLE, ident, "an outcome table", "an outcome table",
                  defaults=IDENTITY_DEFAULTS)
+    if "feedback" in _arrays(ident):
+        env.perception.confirming()
     configs = configurations(env)
     counts = {"episodes_written": 0, "episodes_skipped": 0, "outcomes": 0, "segmentations": 0}
 

@@ -487,6 +487,14 @@ class PerceptionService:
         kept = self._keep(got.alignment)
         return (kept, got) if detail else kept
 
+    def confirming(self) -> None:
+        """From now on measure how far MAIN's features confirm every whole-map reply's
+        alignment (``send="all"``; the feedback's ``confirmed``, which an outcome table
+        holds); alignments cached without their confirmation are dropped."""
+        if self.send == "all" and not self.confirm:
+            self.confirm = True
+            self.cache.clear()
+
     def window(self):
         """The shipped windowed smoother bound to this MAIN (``models/window.py``), loaded
         once, where ``refine`` uses it; else None."""
