@@ -62,8 +62,6 @@ PRIVILEGED_FIELDS = {
 }
 ALL_FIELDS = {**INFO_FIELDS, **PRIVILEGED_FIELDS}
 
-_PYTHON = {np.float64: float, np.int64: int, np.bool_: bool}
-
 
 def step_info_arrays(fused: np.ndarray, local: np.ndarray, nbytes, req: np.ndarray,
                      granted: np.ndarray, delivered: np.ndarray, degraded: np.ndarray,
@@ -118,15 +116,12 @@ def agent_infos(arrays: dict[str, np.ndarray], agents: list[str],
                 fields: dict = INFO_FIELDS) -> dict[str, dict]:
     """One swarm's arrays (leading axis N) -> each agent's dict of ``fields``, with the
     types they name (Python scalars, numpy arrays of the field's dtype)."""
-    out = {}
-    for i, a in enumerate(agents):
-        info = {}
-        for name, (dtype, kind, _) in fields.items():
-            v = arrays[name][i]
-            info[name] = (_PYTHON[dtype](v) if kind == "scalar"
-                          else np.array(v, dtype=dtype))
-        out[a] = info
-    return out
+    # per field one conversion (Python scalars, or one fresh array whose rows the agents
+    # get), then per agent its entry
+    columns = {name: (np.asarray(arrays[name], dtype).tolist() if kind == "scalar"
+                      else np.array(arrays[name], dtype=dtype))
+               for name, (dtype, kind, _) in fields.items()}
+    return {a: {name: col[i] for name, col in columns.items()} for i, a in enumerate(agents)}
 
 
 def batched_infos(arrays: dict[str, np.ndarray],

@@ -106,7 +106,7 @@ class LastStep(NamedTuple):
     """What the environment's last step did, as ``render()`` draws it."""
 
     t: int
-    jobs: list  # the fused segmentation job of each drone
+    t_send: int  # the timestep whose features arrived (each drone's fused job: jobs_for)
     delivered: np.ndarray  # bool (N, N): features delivered to row from column
     region: np.ndarray  # fused degraded-region mIoU per drone (fraction)
     region_local: np.ndarray  # the local-only output's
@@ -117,7 +117,7 @@ class LastStep(NamedTuple):
 def step_mosaic(world: World, last: LastStep | None, segmentations: list | None,
                 caption: str | None = None) -> np.ndarray:
     """The mosaic of the world's current frames after ``last`` (None: before any step),
-    ``segmentations`` the label maps of ``last.jobs``; ``caption`` names the policy."""
+    ``segmentations`` the label maps of the step's fused jobs; ``caption`` names the policy."""
     w = world
     t = last.t if last else w.last_t
     views = []

@@ -107,9 +107,11 @@ class SwarmReadings:
         return self._looked_up("needs", (self.world.t,), "the need maps", lambda: np.stack(
             [dirty_cells(self.world.sensor(k, self.world.pose_draw), stride) for k in keys]))
 
-    def messages(self, t_send: int) -> tuple[list, list]:
-        """(every drone's frame key now, every drone's Message from ``t_send``)."""
-        own = [self.world.frame_key(d, self.world.t) for d in range(self.n)]
+    def messages(self, t_send: int, t: int | None = None) -> tuple[list, list]:
+        """(every drone's frame key at ``t`` (default now), every drone's Message from
+        ``t_send``)."""
+        t = self.world.t if t is None else t
+        own = [self.world.frame_key(d, t) for d in range(self.n)]
         return own, sent_messages(self.world, self.config, t_send)
 
     @property
@@ -118,11 +120,13 @@ class SwarmReadings:
         before the window's start)."""
         return max(self.world.t0, self.world.t - self.config.latency_steps)
 
-    def jobs_for(self, delivered: np.ndarray, t_send: int) -> tuple[list, list]:
-        """The segmentations a step with ``delivered`` bool (N, N) (row: receiver) and
-        features from ``t_send`` needs: (fused jobs, local-only jobs), one per drone."""
+    def jobs_for(self, delivered: np.ndarray, t_send: int,
+                 t: int | None = None) -> tuple[list, list]:
+        """The segmentations a step at ``t`` (default now) with ``delivered`` bool (N, N)
+        (row: receiver) and features from ``t_send`` needs: (fused jobs, local-only jobs),
+        one per drone."""
         n = self.n
-        own, sent = self.messages(t_send)
+        own, sent = self.messages(t_send, t)
         jobs = [Job(own[a], tuple(sent[b] for b in range(n) if delivered[a, b]))
                 for a in range(n)]
         return jobs, [Job(own[a], ()) for a in range(n)]
@@ -187,16 +191,19 @@ class SwarmReadings:
         return self._looked_up("coverage", (t, t_send), "the coverage",
                                lambda: self.world.coverage(t, t_send))
 
-    def step_feedback(self, delivered: np.ndarray, t_send: int, jobs: list) -> np.ndarray:
+    def step_feedback(self, delivered: np.ndarray, t_send: int,
+                      jobs: list | None = None) -> np.ndarray:
         """float32 (N, N-1, 3): per drone and peer the (used, confirmed, refused) of its
-        fused job of a step (``jobs_for(delivered, t_send)[0]``, ``env/feedback.py``),
-        from the outcome table where it holds the step, else from MAIN's fusion (the
-        job decoded again where its fusion left the cache)."""
+        fused job of the current step (``jobs``: ``jobs_for(delivered, t_send)[0]``, made
+        where not given; ``env/feedback.py``), from the outcome table where it holds the
+        step, else from MAIN's fusion (the job decoded again where its fusion left the
+        cache)."""
         if self.outcomes is not None:
             hit = self.outcomes.step_feedback(self.world, t_send, delivered)
             if hit is not None:
                 return hit
-        return self.jobs_feedback(jobs)
+        return self.jobs_feedback(self.jobs_for(delivered, t_send)[0] if jobs is None
+                                  else jobs)
 
     def jobs_feedback(self, jobs: list) -> np.ndarray:
         """float32 (len(jobs), N-1, 3): ``step_feedback``'s rows of each job, computed by
@@ -215,14 +222,15 @@ class SwarmReadings:
             out[i] = job_rows(fb, n, job.receiver.drone, sent)
         return out
 
-    def step_scores(self, delivered: np.ndarray, t_send: int, jobs: list) -> np.ndarray:
-        """float64 (2N, 2): ``scores(jobs)`` for a step's own ``jobs_for(delivered,
-        t_send)``, in one table lookup where the table holds the step."""
+    def step_scores(self, delivered: np.ndarray, t_send: int) -> np.ndarray:
+        """float64 (2N, 2): ``scores`` of the current step's own jobs (``jobs_for(delivered,
+        t_send)``, fused then local), in one table lookup where the table holds the step
+        (the jobs are then never made)."""
         if self.outcomes is not None:
             hit = self.outcomes.step_scores(self.world, t_send, delivered)
             if hit is not None:
                 return hit
-        return self.scores(jobs)
+        return self.scores(sum(self.jobs_for(delivered, t_send), []))
 
     def scores(self, jobs: list) -> np.ndarray:
         """float64 (len(jobs), 2): frame and reward-region mIoU of each job's

@@ -117,7 +117,7 @@ class SwarmPerceptionEnv(SwarmReadings, ParallelEnv):
         self._make_spaces()
         self.np_random, self._seed = seeding.np_random(None)
         self.last_step: LastStep | None = None  # what render() draws
-        self._privileged: dict[str, dict] = {}  # the last step's, for privileged()
+        self._privileged: tuple = ({}, {})  # the last step's, for privileged()
         self._open_tables()
 
     def _make_spaces(self) -> None:
@@ -191,7 +191,8 @@ class SwarmPerceptionEnv(SwarmReadings, ParallelEnv):
         """Each agent's infos from the fields' arrays (``env/infos.py``), the privileged
         record kept for ``privileged()`` (and copied in with ``privileged_infos``)."""
         infos = agent_infos(arrays, self.agents)
-        self._privileged = agent_infos(arrays, self.agents, PRIVILEGED_FIELDS)
+        # the privileged fields' arrays and each agent's row, made into a record if asked
+        self._privileged = (arrays, {a: i for i, a in enumerate(self.agents)})
         if self.config.privileged_infos:
             for a in self.agents:
                 infos[a]["privileged"] = self.privileged(a)
@@ -203,12 +204,13 @@ class SwarmPerceptionEnv(SwarmReadings, ParallelEnv):
         peer coverage, the oracle's peers, the whole link's bytes). For analysis and
         evaluation, never for a deployable policy; the agents' infos hold it only with
         ``privileged_infos=True``."""
-        if agent not in self._privileged:
+        arrays, row = self._privileged
+        if agent not in row:
             raise ConfigError(f"no privileged record for {agent!r}: call reset() first, "
                               f"agents are {self.possible_agents}")
-        # a copy the caller may change: its arrays copied (the rest are Python scalars)
-        return {k: v.copy() if isinstance(v, np.ndarray) else v
-                for k, v in self._privileged[agent].items()}
+        # fresh arrays (and Python scalars) the caller may change
+        return agent_infos({k: arrays[k][row[agent]:row[agent] + 1]
+                            for k in PRIVILEGED_FIELDS}, [agent], PRIVILEGED_FIELDS)[agent]
 
     # ------------------------------------------------------------------ observation
     def _observe(self) -> dict:
@@ -239,18 +241,17 @@ class SwarmPerceptionEnv(SwarmReadings, ParallelEnv):
         t, t_send, n = self.world.t, self.t_send, self.n
         p = plan(req[None], self._copies(self.pair_bytes(req, t_send), 1), self.rule,
                  [self.link_state])
-        jobs, local_jobs = self.jobs_for(p.delivered[0], t_send)
-        scores = self.step_scores(p.delivered[0], t_send, jobs + local_jobs)[None]
+        scores = self.step_scores(p.delivered[0], t_send)[None]
         if self.config.observe_feedback:
             self.feedback = feedback_arrays(
                 p.requests, p.delivered, p.sizes, self.message_bytes,
-                self.step_feedback(p.delivered[0], t_send, jobs)[None])[0]
+                self.step_feedback(p.delivered[0], t_send)[None])[0]
         res = settle(p, Scores.of(scores[:, :n]), Scores.of(scores[:, n:]), self.rule)
         arrays = res.info_arrays(self.degraded_mask()[None],
                                  self.coverage(t, t_send)[None], [t])
         infos = self._infos({k: v[0] for k, v in arrays.items()})
         rewards = {a: float(res.reward[0, i]) for i, a in enumerate(self.agents)}
-        self.last_step = LastStep(t, jobs, p.delivered[0], res.fused.region[0],
+        self.last_step = LastStep(t, t_send, p.delivered[0], res.fused.region[0],
                                   res.local.region[0], res.nbytes.received[0],
                                   int(res.nbytes.total[0]))
         done = self.world.advance()  # at the end, the cursor stays on the last frame
@@ -269,8 +270,8 @@ class SwarmPerceptionEnv(SwarmReadings, ParallelEnv):
         from main_env.env.mosaic import step_mosaic
 
         last = self.last_step
-        segs = (self.perception.segment(last.jobs, self.world.image, self.sensor_of)
-                if last else None)
+        segs = (self.perception.segment(self.jobs_for(last.delivered, last.t_send, last.t)[0],
+                                        self.world.image, self.sensor_of) if last else None)
         return step_mosaic(self.world, last, segs, self.render_caption)
 
     def close(self) -> None:
