@@ -423,6 +423,18 @@ class World:
             return self.sensor_noise
         return SensorNoise(level, level, self.sensor_noise.depth_rel)
 
+    def images(self, keys: list) -> np.ndarray:
+        """uint8 (len(keys), H, W, 3): the camera images frame ``keys`` of one timestep
+        name, stacked into a fresh array (each as ``image`` gives it)."""
+        t = keys[0].t
+        if any(k.t != t for k in keys):
+            return np.stack([self.image(k) for k in keys])
+        out = self.rgb(t)[[k.drone for k in keys]]
+        for j, k in enumerate(keys):
+            if k.degraded:
+                out[j] = self.image(k)
+        return out
+
     def image(self, key: FrameKey) -> np.ndarray:
         """The camera image a frame key names: uint8 (H, W, 3), degraded if the key says.
 
