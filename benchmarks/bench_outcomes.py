@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.bench_env import _loop, bench_simple_spread
+from benchmarks.bench_env import _loop, bench_simple_spread, reference_env
 
 HERE = Path(__file__).resolve().parent
 
@@ -147,8 +147,22 @@ def run(quick: bool = False, data=None) -> dict:
 
     env = sp.parallel_env(**config)
     _loop(env, 10, 0)
+    # the first pass reads each frame from the dataset; then, as for BatchedSwarm, the
+    # median of three rounds over the same steps
     n, seconds = _loop(env, steps, 1)
-    out["parallel_env"] = {"agent_steps_per_s": n / seconds, "vs_simple_spread": n / seconds / ref}
+    out["parallel_env_first_pass"] = {"agent_steps_per_s": n / seconds,
+                                      "vs_simple_spread": n / seconds / ref}
+    # rounds of the reference and of the env taken in turn, so that a slower spell of the
+    # machine falls on both sides of a round's ratio; the median round
+    ref_env = reference_env(6)[0]
+    rounds = []
+    for _ in range(5):
+        n_ref, s_ref = _loop(ref_env, 5 * steps, 0)
+        n, seconds = _loop(env, steps, 1)
+        rounds.append((n / seconds, n / seconds / (n_ref / s_ref)))
+    rate, ratio = rounds[int(np.argsort([r[1] for r in rounds])[len(rounds) // 2])]
+    out["parallel_env"] = {"agent_steps_per_s": rate, "vs_simple_spread": ratio,
+                           "rounds": rounds}
     ts = 2048 if quick else 24_576
     for pool in (1, 4):  # full-size images (the first policies' layout); train_ppo's default
         out[f"sb3_ppo_pool{pool}"] = {"agent_steps_per_s": _sb3_ppo(config, ts, pool),
@@ -176,7 +190,10 @@ def summary(r: dict) -> list[str]:
              # the memory traffic alone, a ceiling on batched 64
              "image_floor_64": "64 copies' observation images gathered, nothing else "
                                "(a batched step's least memory traffic)",
-             "parallel_env": "parallel env on the table, random"}
+             "parallel_env_first_pass": "parallel env on the table, random, first pass "
+                                        "(each frame read from the dataset)",
+             "parallel_env": "parallel env on the table, random (the median of 5 rounds, "
+                             "each beside its own mpe2 round)"}
     lines += [f"| {label} | {r[k]['agent_steps_per_s']:.0f} agent-steps/s = "
               f"{r[k]['vs_simple_spread']:.2f}x mpe2 |"
               for k, label in rates.items() if k in r]
