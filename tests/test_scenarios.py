@@ -251,3 +251,29 @@ def test_a_table_of_needing_askers_answers_policies_that_ask_only_when_dirty(tin
         venv.reset()
         venv.step(np.ones((2, 3, 2), np.int64))  # runs live where the table lacks it
     assert venv.live_steps == 1
+
+
+def test_contention_priority_keeps_the_rule_requests_of_the_two_highest(make):
+    # scripts/contention_priority.py's centralised bound: the rule's requests, kept for
+    # the two drones of highest priority, every other drone asking nobody
+    import importlib.util
+    from pathlib import Path
+
+    from main_env.policies.base import policy_actions, reset_policy
+    from main_env.policies.registry import make_policy
+
+    path = Path(__file__).resolve().parents[1] / "scripts" / "contention_priority.py"
+    spec = importlib.util.spec_from_file_location("contention_priority", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    env = make(scenario="contention", **SMALL)
+    obs, infos = env.reset(seed=4)
+    rule, top = make_policy(mod.RULE, env), mod.TopPriority(make_policy(mod.RULE, env),
+                                                           "dirtshare", keep=1)
+    reset_policy(rule, env, seed=4)
+    reset_policy(top, env, seed=4)
+    want, got = policy_actions(rule, obs, infos), policy_actions(top, obs, infos)
+    asking = [a for a in got if got[a].any()]
+    assert sum(want[a].any() for a in want) >= 2  # the bound has something to drop
+    assert len(asking) == 1
+    assert all(np.array_equal(got[a], want[a]) for a in asking)

@@ -83,7 +83,8 @@ SCENARIOS: dict[str, Scenario] = {s.name: s for s in (
     Scenario("contention", "three dirty drones share a swarm budget of two replies a "
              "step, served in an order drawn each step", "swarm_replies",
              "what the other drones ask for: greedy requests collide on the shared "
-             "channel, and the best joint allocation needs the others' needs",
+             "channel, and the best joint allocation needs what each reply would "
+             "bring each drone",
              {"degraded_agents": 3, "swarm_replies": 2, "grant_order": "random",
               "send": "needed"}, simulated_link=True),
     Scenario("flaky-links", "every link loses messages in bursts (Gilbert-Elliott: a "
