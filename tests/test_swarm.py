@@ -43,7 +43,7 @@ def _env_run(cfg: SwarmConfig, drop: set[int] = frozenset(), after: int = 0):
         obs, rewards, _, _, infos = env.step({a: to_env_action(env, b)
                                               for a, b in acts.items()})
         env.steps.append((rewards, infos))
-        jobs = env.last_step.jobs
+        jobs = env.last_jobs()
         if step >= after:
             jobs = [(a, tuple(m for m in msgs if m.sender.drone not in drop))
                     for a, msgs in jobs]

@@ -270,9 +270,14 @@ class SwarmPerceptionEnv(SwarmReadings, ParallelEnv):
         from main_env.env.mosaic import step_mosaic
 
         last = self.last_step
-        segs = (self.perception.segment(self.jobs_for(last.delivered, last.t_send, last.t)[0],
-                                        self.world.image, self.sensor_of) if last else None)
+        segs = (self.perception.segment(self.last_jobs(), self.world.image, self.sensor_of)
+                if last else None)
         return step_mosaic(self.world, last, segs, self.render_caption)
+
+    def last_jobs(self) -> list:
+        """The last step's fused segmentation job of each drone (``jobs_for``)."""
+        last = self.last_step
+        return self.jobs_for(last.delivered, last.t_send, last.t)[0]
 
     def close(self) -> None:
         self.dataset.close()
