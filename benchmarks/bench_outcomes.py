@@ -147,8 +147,7 @@ def run(quick: bool = False, data=None) -> dict:
 
     env = sp.parallel_env(**config)
     _loop(env, 10, 0)
-    # the first pass reads each frame from the dataset; then, as for BatchedSwarm, the
-    # median of three rounds over the same steps
+    # the first pass reads each frame from the dataset; later passes are the figure
     n, seconds = _loop(env, steps, 1)
     out["parallel_env_first_pass"] = {"agent_steps_per_s": n / seconds,
                                       "vs_simple_spread": n / seconds / ref}

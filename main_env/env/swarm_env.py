@@ -275,9 +275,9 @@ class SwarmPerceptionEnv(SwarmReadings, ParallelEnv):
         return step_mosaic(self.world, last, segs, self.render_caption)
 
     def last_jobs(self) -> list:
-        """The last step's fused segmentation job of each drone (``jobs_for``)."""
+        """The last step's fused job of each drone (``jobs_for``; none before a step)."""
         last = self.last_step
-        return self.jobs_for(last.delivered, last.t_send, last.t)[0]
+        return [] if last is None else self.jobs_for(last.delivered, last.t_send, last.t)[0]
 
     def close(self) -> None:
         self.dataset.close()
