@@ -73,6 +73,11 @@ def run_gains(policy, env, seeds: int, episodes: int) -> np.ndarray:
     return np.array(out)
 
 
+def se(v: np.ndarray) -> float:
+    """The standard error of the mean of ``v``."""
+    return float(v.std(ddof=1) / np.sqrt(len(v)))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--data", required=True)
@@ -90,7 +95,6 @@ def main() -> None:
         env = swarm_perception_v0.parallel_env(scenario="contention", data=args.data,
                                                split=args.split, max_cycles=6,
                                                cache_mb=3072)
-    se = lambda v: float(v.std(ddof=1) / np.sqrt(len(v)))  # noqa: E731
     rule = run_gains(make_policy(RULE, env), env, args.seeds, args.episodes)
     out = {"runs": len(rule), "rule": {"gain": float(rule.mean()), "se": se(rule)}}
     for p in chosen:

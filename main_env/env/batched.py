@@ -103,11 +103,9 @@ class BatchedSwarm:
         b, n = len(envs), self.n
         env0 = self.envs[0]
         image = np.empty((b, n, env0.h, env0.w, 3), np.uint8)
+        drones = list(range(n))
         for c, e in enumerate(envs):
-            w = e.world
-            image[c] = w.rgb(w.t)[:n]  # the clean cameras, then the dirty ones over them
-            for d in w.degraded:
-                image[c, d] = w.image(w.frame_key(d, w.t))
+            e.world.images(e.world.t, drones, out=image[c])
         keys = None
         if self.config.observe_poses or (both := self._table_keys(envs)) is None:
             keys = [[e.world.frame_key(d, e.world.t) for d in range(n)] for e in envs]

@@ -224,7 +224,7 @@ class SwarmPerceptionEnv(SwarmReadings, ParallelEnv):
         own = [self._index[a] for a in self.agents]  # each agent's rows of fresh arrays
         peers = np.array([self._peers[a] for a in self.agents], np.int64).reshape(len(own), -1)
         batch = build_observation(
-            self.world.images([keys[i] for i in own]), heard[peers],
+            self.world.images(t, own), heard[peers],
             np.array(queries[own], np.float32), budget,
             None if poses is None else poses[own], None if poses is None else poses[peers],
             copy=False, feedback=self.feedback[own] if self.config.observe_feedback

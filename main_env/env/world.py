@@ -423,16 +423,15 @@ class World:
             return self.sensor_noise
         return SensorNoise(level, level, self.sensor_noise.depth_rel)
 
-    def images(self, keys: list) -> np.ndarray:
-        """uint8 (len(keys), H, W, 3): the camera images frame ``keys`` of one timestep
-        name, stacked into a fresh array (each as ``image`` gives it)."""
-        t = keys[0].t
-        if any(k.t != t for k in keys):
-            return np.stack([self.image(k) for k in keys])
-        out = self.rgb(t)[[k.drone for k in keys]]
-        for j, k in enumerate(keys):
-            if k.degraded:
-                out[j] = self.image(k)
+    def images(self, t: int, drones: list[int], out: np.ndarray | None = None) -> np.ndarray:
+        """uint8 (len(drones), H, W, 3): the cameras of ``drones`` at ``t`` (each as
+        ``image`` gives it), the recorded frames with the dirty ones written over them;
+        into ``out`` where given, else a fresh array."""
+        # mode="clip": numpy buffers ``out`` under the default "raise" (drones are valid)
+        out = np.take(self.rgb(t), drones, axis=0, out=out, mode="clip")
+        for j, d in enumerate(drones):
+            if d in self.degraded:
+                out[j] = self.image(self.frame_key(d, t))
         return out
 
     def image(self, key: FrameKey) -> np.ndarray:
