@@ -296,6 +296,7 @@ class BatchedSwarm:
                 owner[j.receiver] = e
                 for m in j.messages:
                     owner[m.sender] = e
+                    owner[m.carried] = e  # a stale sender's features are another frame's
             sensors = None
             if self.envs[0].world.registered:
                 def sensors(key, draw):
