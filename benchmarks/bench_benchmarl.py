@@ -28,7 +28,7 @@ HERE = Path(__file__).resolve().parent
 
 
 def benchmarl_rate(config: dict, scenario: str, algo: str, frames: int, out: Path) -> dict:
-    from main_env.policies.benchmarl import train
+    from policies.benchmarl import train
 
     record = train(scenario, config, out, algo=algo, frames=frames, frames_per_batch=600,
                    envs=4, log=None)

@@ -100,7 +100,8 @@ def _image_floor(config: dict, copies: int, steps: int) -> float:
 def _sb3_ppo(config: dict, timesteps: int, image_downsample: int) -> float:
     from stable_baselines3 import PPO
 
-    from main_env.policies.sb3 import SwarmVecEnv, policy_kwargs
+    from main_env.wrappers.sb3 import SwarmVecEnv
+    from policies.sb3 import policy_kwargs
 
     venv = SwarmVecEnv(config, copies=16, seed=0, image_downsample=image_downsample)
     model = PPO("MultiInputPolicy", venv, n_steps=32, batch_size=512, n_epochs=4,

@@ -54,7 +54,7 @@ def rllib(data: str, python: str, iterations: int, work: Path) -> dict:
     iteration, which starts the runners and warms the caches, is reported apart)."""
     out = {}
     for runners in (1, 2):
-        code = ("import json,sys; from main_env.policies.rllib import train; "
+        code = ("import json,sys; from policies.rllib import train; "
                 f"doc=train({{'data': {data!r}, 'max_cycles': 16, 'degradation_pool': 4}}, "
                 f"{str(work / f'rllib{runners}')!r}, iterations={iterations}, "
                 f"env_runners={runners}, fragment=32, log=lambda s: None); "

@@ -8,8 +8,8 @@ for the bytes it receives, asking every peer (AllComm) or only the oracle's peer
 import argparse
 
 from main_env import swarm_perception_v0
-from main_env.policies.evaluate import run_episodes
-from main_env.policies.registry import make_policy
+from policies.evaluate import run_episodes
+from policies.registry import make_policy
 
 parser = argparse.ArgumentParser(description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)

@@ -11,9 +11,9 @@ import argparse
 import numpy as np
 
 from main_env import swarm_perception_v0
-from main_env.policies.base import Policy
-from main_env.policies.evaluate import run_episodes
-from main_env.policies.registry import make_policy
+from policies.base import Policy
+from policies.evaluate import run_episodes
+from policies.registry import make_policy
 
 
 class NearestKey(Policy):

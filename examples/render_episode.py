@@ -9,8 +9,8 @@ import argparse
 
 from main_env import swarm_perception_v0
 from main_env.env.video import write_video
-from main_env.policies.base import policy_actions, reset_policy, to_env_action
-from main_env.policies.registry import make_policy
+from policies.base import policy_actions, reset_policy, to_env_action
+from policies.registry import make_policy
 
 parser = argparse.ArgumentParser(description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)

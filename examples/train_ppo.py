@@ -15,8 +15,8 @@ Resumable: run it again with the same --out to continue. `main-env policy train`
 
 import argparse
 
-from main_env.policies.evaluate import evaluate_policies, markdown
-from main_env.policies.train import PPOConfig, train_ppo
+from policies.evaluate import evaluate_policies, markdown
+from policies.train import PPOConfig, train_ppo
 
 parser = argparse.ArgumentParser(description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)

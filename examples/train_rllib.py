@@ -13,7 +13,7 @@ records the small demo preset into its cache on first use).
 
 import argparse
 
-from main_env.policies.rllib import train
+from policies.rllib import train
 
 parser = argparse.ArgumentParser(description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)

@@ -26,10 +26,10 @@ import warnings
 import numpy as np
 
 from main_env import swarm_perception_v0
-from main_env.policies.base import Policy, need_map
-from main_env.policies.evaluate import run_episodes
-from main_env.policies.geometric import peer_shares
-from main_env.policies.registry import make_policy
+from main_env.wrappers.views import need_map, peer_shares
+from policies.base import Policy
+from policies.evaluate import run_episodes
+from policies.registry import make_policy
 
 RULE = "guarded:backoff=1,min_dirt=0.1,min_share=0.6"
 PRIORITIES = ("dirt", "dirtshare")

@@ -113,7 +113,7 @@ if [[ "${SHIP:-0}" == 1 ]]; then
   # The weights as they are; their JSON with paths relative to the repository (a shipped
   # file names no machine's absolute path: tests/test_shipped.py).
   read -r SHIP_PPO SHIP_HS <<< "${SHIP_AS:-ppo-lite handshake-lite}"
-  python - "$OUT" "${WEIGHTS:-main_env/policies/weights}" "$PPO_DIR" "$SHIP_PPO" "$SHIP_HS" \
+  python - "$OUT" "${WEIGHTS:-policies/weights}" "$PPO_DIR" "$SHIP_PPO" "$SHIP_HS" \
     <<'PY'
 import json, os, shutil, sys
 from pathlib import Path

@@ -1,5 +1,5 @@
 """TorchRL's PettingZoo wrapper runs the environment unmodified, and BenchMARL's tasks
-(main_env/policies/benchmarl.py) run MAPPO and IPPO for a few frames, registered and not."""
+(policies/benchmarl.py) run MAPPO and IPPO for a few frames, registered and not."""
 
 from __future__ import annotations
 
@@ -33,7 +33,7 @@ def test_torchrl_wraps_the_environment(tiny_root, registered):
 
 
 def test_task_specs_and_rollout(tiny_root):
-    from main_env.policies.benchmarl import task
+    from main_env.wrappers.benchmarl import task
 
     t = task("registered", {"data": str(tiny_root), "max_cycles": 3})
     env = t.get_env_fun(1, False, 0, "cpu")()
@@ -51,20 +51,21 @@ def test_task_specs_and_rollout(tiny_root):
 
 
 def test_the_view_pools_scales_and_flattens(tiny_root):
-    from main_env.policies.benchmarl import make_view
+    from main_env.wrappers.benchmarl import make_view
 
     view = make_view({"data": str(tiny_root), "max_cycles": 2, **REGISTERED})
     raw, _ = view.env.reset(seed=2)
     flat = view._flat(raw)
     for a, o in raw.items():
-        blocks = o["image"].astype(np.float64).reshape(32, 4, 32, 4, 3).mean((1, 3)) / 255
-        np.testing.assert_allclose(flat[a]["image"], blocks, atol=1e-6)
+        # every view's one downsampler: each 4 x 4 block's mean, rounded half up, in [0, 1]
+        mean = o["image"].astype(np.float64).reshape(32, 4, 32, 4, 3).mean((1, 3))
+        np.testing.assert_allclose(flat[a]["image"], np.floor(mean + 0.5) / 255, atol=1e-6)
         parts = [np.ravel(o[k]) for k in view.env.observation_space(a).spaces if k != "image"]
         np.testing.assert_array_equal(flat[a]["vector"], np.concatenate(parts))
 
 
 def test_a_joint_choice_is_the_request_of_its_bits(tiny_root):
-    from main_env.policies.benchmarl import make_view, request_bits
+    from main_env.wrappers.benchmarl import make_view, request_bits
 
     assert request_bits(0b10110, 5).tolist() == [0, 1, 1, 0, 1]
     view = make_view({"data": str(tiny_root), "max_cycles": 3})
@@ -76,7 +77,7 @@ def test_a_joint_choice_is_the_request_of_its_bits(tiny_root):
 
 
 def test_single_request_mode(tiny_root):
-    from main_env.policies.benchmarl import task
+    from main_env.wrappers.benchmarl import task
 
     t = task("default", {"data": str(tiny_root), "max_cycles": 2, "action_mode": "single"})
     env = t.get_env_fun(1, False, 0, "cpu")()
@@ -85,7 +86,7 @@ def test_single_request_mode(tiny_root):
 
 
 def test_bad_tasks_are_refused(tiny_root):
-    from main_env.policies.benchmarl import task
+    from main_env.wrappers.benchmarl import task
 
     data = {"data": str(tiny_root)}
     with pytest.raises(ConfigError, match="unknown BenchMARL task 'windy'.*unseen-dirt"):
@@ -102,9 +103,9 @@ def test_bad_tasks_are_refused(tiny_root):
 
 @pytest.mark.parametrize("algo", ["mappo", "ippo"])
 def test_a_few_frames_train_and_evaluate(tiny_root, tmp_path, algo):
-    from main_env.policies.base import policy_actions, reset_policy
-    from main_env.policies.benchmarl import train
-    from main_env.policies.registry import make_policy
+    from policies.base import policy_actions, reset_policy
+    from policies.benchmarl import train
+    from policies.registry import make_policy
 
     config = {"data": str(tiny_root), "max_cycles": 2, **REGISTERED}
     record = train("default", config, tmp_path / algo, algo=algo, frames=8,
@@ -130,7 +131,7 @@ def test_a_few_frames_train_and_evaluate(tiny_root, tmp_path, algo):
 
 
 def test_the_gate_masks_a_clean_drone(tiny_root):
-    from main_env.policies.benchmarl import make_view, task
+    from main_env.wrappers.benchmarl import make_view, task
 
     view = make_view({"data": str(tiny_root), "max_cycles": 2, "gate": True})
     obs, _ = view.reset(seed=0)

@@ -7,11 +7,11 @@ import numpy as np
 import pytest
 
 from main_env import swarm_perception_v0 as sp
-from main_env.env.comm import pose_vector
+from main_env.env.comm import pose_matrix, pose_vector
 from main_env.errors import ConfigError
-from main_env.policies.evaluate import run_episodes
-from main_env.policies.geometric import ground_points, pose_matrix, seen_share
-from main_env.policies.registry import make_policy
+from main_env.wrappers.views import ground_points, seen_share
+from policies.evaluate import run_episodes
+from policies.registry import make_policy
 
 K = np.array([[64.0, 0.0, 64.0], [0.0, 64.0, 64.0], [0.0, 0.0, 1.0]])
 
@@ -66,8 +66,8 @@ def test_it_asks_the_peers_the_oracle_asks_from_poses_alone(make):
 
 
 def test_the_features_cache_returns_what_it_would_compute(make):
-    from main_env.policies.base import AgentView
-    from main_env.policies.geometric import geometry_features
+    from main_env.env.agent_view import AgentView
+    from main_env.wrappers.views import geometry_features
 
     env = make(num_drones=6, split="test", max_cycles=2, alignment="pose",
                observe_poses=True, pose_noise=(0.2, 0.2), degraded_agents=2)
@@ -90,11 +90,12 @@ def test_ppo_with_geometry_sees_what_the_rule_computes_and_runs_deployed(tiny, m
     share, in training (the VecEnv, autoreset included) as when deployed (PPOPolicy on
     the environment's observations); its checkpoint is refused where poses are not
     broadcast."""
+    from main_env.env.agent_view import AgentView
     from main_env.errors import CheckpointError
-    from main_env.policies.base import AgentView
-    from main_env.policies.geometric import PoseOverlap
-    from main_env.policies.sb3 import SwarmVecEnv, load_policy
-    from main_env.policies.train import PPOConfig, train_ppo
+    from main_env.wrappers.sb3 import SwarmVecEnv
+    from policies.geometric import PoseOverlap
+    from policies.sb3 import load_policy
+    from policies.train import PPOConfig, train_ppo
 
     reg = {"data": tiny, "model": model, "num_drones": 3, "alignment": "pose",
            "observe_poses": True, "max_cycles": 2}
@@ -148,17 +149,17 @@ def test_a_geometric_handshake_reads_the_shares_and_is_a_prior_only_with_geometr
     scores as the scorer does."""
     import torch
 
+    from main_env.env.agent_view import AgentView
     from main_env.errors import CheckpointError
-    from main_env.policies.base import AgentView
-    from main_env.policies.extractor import SwarmExtractor
-    from main_env.policies.handshake import (
+    from policies.extractor import SwarmExtractor
+    from policies.handshake import (
         HandshakeConfig,
         HandshakePolicy,
         scorer_inputs,
         train_handshake,
     )
-    from main_env.policies.sb3 import load_policy
-    from main_env.policies.train import PPOConfig, train_ppo
+    from policies.sb3 import load_policy
+    from policies.train import PPOConfig, train_ppo
 
     reg = {"data": tiny, "model": model, "num_drones": 6, "alignment": "pose",
            "observe_poses": True, "max_cycles": 4, "pose_noise": (0.2, 0.2),

@@ -8,8 +8,8 @@ import pytest
 
 from main_env.env.feedback import initial_feedback
 from main_env.errors import ConfigError
-from main_env.policies.base import policy_actions, reset_policy
-from main_env.policies.registry import make_policy
+from policies.base import policy_actions, reset_policy
+from policies.registry import make_policy
 
 
 @pytest.fixture
@@ -96,7 +96,7 @@ def test_guarded_leaves_a_small_need_to_others(scene):
 
 
 def test_a_policy_list_keeps_a_rules_options_together():
-    from main_env.policies.registry import split_policies
+    from policies.registry import split_policies
 
     assert split_policies("nocomm,guarded:backoff=1,min_dirt=0.2,guarded2,suite:/x,"
                           "guarded:min_share=0.1") == [

@@ -233,8 +233,8 @@ def test_key_models_are_refused_for_another_main_or_when_torn(tiny, trained, mod
 
 
 def test_a_policy_for_one_key_source_is_refused_on_another(tiny, trained, tmp_path):
-    from main_env.policies.base import reset_policy
-    from main_env.policies.handshake import HandshakeConfig, HandshakePolicy, train_handshake
+    from policies.base import reset_policy
+    from policies.handshake import HandshakeConfig, HandshakePolicy, train_handshake
 
     d, _, _ = trained
     learned = sp.parallel_env(data=tiny, split="train", key_source="learned",
@@ -248,7 +248,7 @@ def test_a_policy_for_one_key_source_is_refused_on_another(tiny, trained, tmp_pa
 
 
 def test_reward_labels_are_the_best_single_peer_where_asking_pays(tiny):
-    from main_env.policies.handshake import collect
+    from policies.handshake import collect
 
     env = sp.parallel_env(data=tiny, split="train", num_drones=3, degradation_pool=1,
                           max_cycles=3, lambda_bytes=0.01)

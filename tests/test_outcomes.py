@@ -107,7 +107,7 @@ def test_an_unknown_split_or_an_empty_table_is_refused_before_a_write(tiny, tmp_
 @pytest.mark.slow  # (kept out of the quick suite)
 def test_a_table_of_first_steps_answers_short_windows_and_training_refuses_more(
         tiny, tmp_path):
-    from main_env.policies.train import check_covered
+    from policies.train import check_covered
 
     root = tmp_path / "first"
     env = sp.parallel_env(data=tiny, **TABLE_CFG)

@@ -10,9 +10,9 @@ import pytest
 
 from main_env import swarm_perception_v0 as sp
 from main_env.errors import CheckpointError, ConfigError
-from main_env.policies.base import AgentView, policy_actions, reset_policy, to_env_action
-from main_env.policies.evaluate import evaluate_policies, run_episodes
-from main_env.policies.registry import make_policy
+from policies.base import AgentView, policy_actions, reset_policy, to_env_action
+from policies.evaluate import evaluate_policies, run_episodes
+from policies.registry import make_policy
 
 
 @pytest.fixture
@@ -55,7 +55,7 @@ def test_best_subset_is_the_per_step_upper_bound(cfg):
 def test_vec_env_seeds_copies_truncates_and_masks(cfg):
     from sb3_contrib.common.maskable.utils import get_action_masks
 
-    from main_env.policies.sb3 import SwarmVecEnv
+    from main_env.wrappers.sb3 import SwarmVecEnv
 
     venv = SwarmVecEnv({**cfg, "max_cycles": 3, "bandwidth_budget": 300.0}, copies=2,
                        seed=4)
@@ -76,7 +76,8 @@ def test_vec_env_seeds_copies_truncates_and_masks(cfg):
 
 
 def test_vec_env_pools_images_once_for_the_policy(cfg):
-    from main_env.policies.sb3 import SwarmVecEnv, downsample_image
+    from main_env.wrappers.sb3 import SwarmVecEnv
+    from main_env.wrappers.views import downsample_image
 
     full = SwarmVecEnv({**cfg, "max_cycles": 2}, copies=2, seed=4)
     pooled = SwarmVecEnv({**cfg, "max_cycles": 2}, copies=2, seed=4, image_downsample=4)
@@ -99,7 +100,7 @@ def test_vec_env_pools_images_once_for_the_policy(cfg):
 
 
 def test_vec_env_decodes_every_copy_in_one_batch(cfg, monkeypatch):
-    from main_env.policies.sb3 import SwarmVecEnv
+    from main_env.wrappers.sb3 import SwarmVecEnv
 
     venv = SwarmVecEnv(cfg, copies=2, seed=0)
     venv.reset()
@@ -125,8 +126,8 @@ def test_vec_env_decodes_every_copy_in_one_batch(cfg, monkeypatch):
 def test_ppo_trains_saves_and_loads_safely(cfg, tmp_path, monkeypatch):
     import tempfile
 
-    from main_env.policies.sb3 import load_policy
-    from main_env.policies.train import PPOConfig, train_ppo
+    from policies.sb3 import load_policy
+    from policies.train import PPOConfig, train_ppo
 
     small = {k: v for k, v in cfg.items() if k != "split"}
     pc = PPOConfig(timesteps=96, copies=2, n_steps=8, batch_size=48, n_epochs=1,
@@ -169,8 +170,8 @@ def test_ppo_trains_saves_and_loads_safely(cfg, tmp_path, monkeypatch):
 
 @pytest.mark.slow  # (kept out of the quick suite)
 def test_ppo_keeps_the_checkpoint_best_on_the_held_out_split(cfg, tmp_path):
-    from main_env.policies.sb3 import load_policy
-    from main_env.policies.train import PPOConfig, _score_checkpoint, train_ppo
+    from policies.sb3 import load_policy
+    from policies.train import PPOConfig, _score_checkpoint, train_ppo
 
     small = {k: v for k, v in cfg.items() if k != "split"}
     pc = PPOConfig(timesteps=144, copies=2, n_steps=8, batch_size=48, n_epochs=1,
@@ -225,7 +226,7 @@ def test_evaluation_writes_results_and_pareto(cfg, tmp_path):
     assert (tmp_path / "pareto.png").read_bytes()[:4] == b"\x89PNG"
     assert (tmp_path / "results.csv").read_text().startswith("policy,budget_bytes")
     # Standard errors over the degraded agent-steps of both seeds, and the size said.
-    from main_env.policies.evaluate import markdown
+    from policies.evaluate import markdown
 
     row = free[0]
     runs = [run_episodes(make_policy("allcomm"), sp.parallel_env(**cfg), 1, s)["gain_values"]
@@ -261,7 +262,7 @@ def test_evaluation_writes_results_and_pareto(cfg, tmp_path):
 
 def test_policy_plot_puts_several_evaluations_on_one_figure(cfg, tmp_path, capsys):
     from main_env.cli import main
-    from main_env.policies.evaluate import run_labels
+    from policies.evaluate import run_labels
 
     doc = evaluate_policies(["nocomm", "oracle"], cfg, budgets=[None], episodes=1, seeds=(0,),
                             out=tmp_path / "all", progress=False)
@@ -283,7 +284,7 @@ def test_policy_plot_puts_several_evaluations_on_one_figure(cfg, tmp_path, capsy
     text = capsys.readouterr().out
     assert "| the oracle |" in text and "| oracle |" not in text
     # Runs sharing a label are one series: the same figure as the runs merged.
-    from main_env.policies.evaluate import pareto_png
+    from policies.evaluate import pareto_png
 
     half = [{**doc, "rows": doc["rows"][:1]}, {**doc, "rows": doc["rows"][1:]}]
     assert pareto_png(half, ["a", "a"]) == pareto_png([doc], ["a"])
@@ -309,7 +310,7 @@ def test_policy_plot_puts_several_evaluations_on_one_figure(cfg, tmp_path, capsy
 
 
 def test_handshake_learns_from_oracle_labels_and_checks_its_layout(cfg, tmp_path):
-    from main_env.policies.handshake import HandshakeConfig, train_handshake
+    from policies.handshake import HandshakeConfig, train_handshake
 
     train_env = sp.parallel_env(**{**cfg, "split": "train", "lambda_bytes": 0.01})
     fit = train_handshake(train_env, HandshakeConfig(episodes=3, epochs=50,
@@ -324,7 +325,7 @@ def test_handshake_learns_from_oracle_labels_and_checks_its_layout(cfg, tmp_path
         (meta["rule"]["threshold"], meta["rule"]["relative"]))
     # The calibration's figures are what stepping the environment with that rule gives on
     # the same held-out episode (subset_rewards agrees with step).
-    from main_env.policies.handshake import CALIBRATION_SEED
+    from policies.handshake import CALIBRATION_SEED
 
     for row in (table[0], table[-1]):
         policy = make_policy(f"handshake:{tmp_path / 'hs'}")
@@ -343,7 +344,7 @@ def test_handshake_learns_from_oracle_labels_and_checks_its_layout(cfg, tmp_path
     # The policy acts by the stored rule.
     import torch
 
-    from main_env.policies.handshake import choose
+    from policies.handshake import choose
 
     env = sp.parallel_env(**cfg)
     policy = make_policy(f"handshake:{tmp_path / 'hs'}")
@@ -363,7 +364,7 @@ def test_handshake_learns_from_oracle_labels_and_checks_its_layout(cfg, tmp_path
 
 
 def test_handshake_rule_spans_argmax_and_threshold():
-    from main_env.policies.handshake import choose
+    from policies.handshake import choose
 
     p = np.array([[0.9, 0.6, 0.2, 0.4, 0.1], [0.45, 0.2, 0.1, 0.3, 0.4]])
     assert choose(p, 0.5, 1.0).tolist() == [[1, 0, 0, 0, 0], [0, 0, 0, 0, 0]]  # argmax
@@ -374,7 +375,7 @@ def test_handshake_rule_spans_argmax_and_threshold():
 
 
 def test_bare_names_are_the_shipped_policies_and_unknown_names_list_the_known(cfg):
-    from main_env.policies.registry import POLICIES, shipped
+    from policies.registry import POLICIES, shipped
 
     for kind in ("handshake", "ppo"):
         policy = make_policy(kind)
@@ -396,9 +397,9 @@ def test_ppo_over_a_frozen_handshake_prior(cfg, tmp_path):
     the saved policy scores peers exactly as the scorer does."""
     import torch
 
-    from main_env.policies.handshake import HandshakeConfig, HandshakePolicy, train_handshake
-    from main_env.policies.sb3 import load_policy
-    from main_env.policies.train import PPOConfig, train_ppo
+    from policies.handshake import HandshakeConfig, HandshakePolicy, train_handshake
+    from policies.sb3 import load_policy
+    from policies.train import PPOConfig, train_ppo
 
     small = {k: v for k, v in cfg.items() if k != "split"}
     train_env = sp.parallel_env(**{**small, "split": "train", "max_cycles": 4})
@@ -437,7 +438,7 @@ def test_ppo_over_a_frozen_handshake_prior(cfg, tmp_path):
 def test_a_deployable_policy_sees_only_its_own_view(cfg):
     """What evaluation hands a deployable policy: an AgentView (no environment, no ground
     truth) and, per agent, its own link record; a privileged one gets the truth handle."""
-    from main_env.policies.base import OWN_INFO, GroundTruth, Policy
+    from policies.base import OWN_INFO, GroundTruth, Policy
 
     seen = {"views": [], "infos": []}
 
@@ -480,8 +481,8 @@ def test_privileged_fields_stay_out_of_what_agents_and_adapters_see(cfg):
     from main_env.env.batched import BatchedSwarm
     from main_env.env.infos import INFO_FIELDS, PRIVILEGED_FIELDS
     from main_env.env.swarm_env import PrivilegedInfoWarning
-    from main_env.policies.base import GroundTruth, Oracle
-    from main_env.policies.sb3 import SwarmVecEnv
+    from main_env.wrappers.sb3 import SwarmVecEnv
+    from policies.base import GroundTruth, Oracle
 
     leaks = set(PRIVILEGED_FIELDS) | {"privileged"}
     env = sp.parallel_env(**{**cfg, "max_cycles": 2})
@@ -531,7 +532,7 @@ def test_privileged_fields_stay_out_of_what_agents_and_adapters_see(cfg):
 
 
 def test_cluster_standard_error():
-    from main_env.policies.evaluate import _cluster_se, _se
+    from policies.evaluate import _cluster_se, _se
 
     rng = np.random.default_rng(0)
     v = rng.normal(size=50)
@@ -548,7 +549,7 @@ def test_cluster_standard_error():
 
 
 def test_results_and_figures_say_which_swarm_they_measured():
-    from main_env.policies.evaluate import swarm_setting
+    from policies.evaluate import swarm_setting
 
     assert swarm_setting({}) == "alignment learned (the paper's MAIN)"
     assert swarm_setting({"alignment": "pose", "send": "needed"}) == (
@@ -574,7 +575,7 @@ def test_training_warns_when_the_policy_learnt_a_constant(bits, warned):
     import warnings
     from types import SimpleNamespace
 
-    from main_env.policies.train import DegenerateTrainingWarning, _warn_if_constant
+    from policies.train import DegenerateTrainingWarning, _warn_if_constant
 
     obs = {"image": np.zeros((4, 2, 8, 8, 3), np.uint8)}  # (n_steps, copies, ...)
     mixed = np.array([[0, 1, 0, 0, 1]] * 8)
@@ -597,7 +598,8 @@ def test_the_hand_written_policies_of_the_docs_run(make):
     import re
     from pathlib import Path
 
-    from main_env.policies.base import Policy, need_map, policy_actions, reset_policy
+    from main_env.wrappers.views import need_map
+    from policies.base import Policy, policy_actions, reset_policy
 
     page = (Path(__file__).resolve().parents[1] / "docs" / "policies.md").read_text()
     space: dict = {}

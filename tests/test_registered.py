@@ -404,7 +404,7 @@ def test_a_needed_reply_carries_only_the_asked_cells_and_counts_them(tiny):
 
 def test_needed_masks_size_a_request_by_the_cells_it_asks(tiny):
     from main_env.env.comm import after_keys
-    from main_env.policies.sb3 import SwarmVecEnv
+    from main_env.wrappers.sb3 import SwarmVecEnv
 
     probe = sp.parallel_env(data=tiny, **NEEDED, degraded_agents=[0])
     probe.reset(seed=2)
@@ -531,7 +531,7 @@ def test_a_registered_evaluation_aligns_pairs_by_pose(tiny):
 
 
 def test_the_sb3_adapter_steps_a_registered_swarm_as_the_parallel_env(tiny):
-    from main_env.policies.sb3 import SwarmVecEnv
+    from main_env.wrappers.sb3 import SwarmVecEnv
 
     cfg = {"data": tiny, **NEEDED, "max_cycles": 2}
     venv = SwarmVecEnv(cfg, copies=1, seed=5)

@@ -14,7 +14,7 @@ ray = pytest.importorskip("ray")
 
 
 def test_one_iteration_with_two_env_runners_then_resume(tiny_root, tmp_path):
-    from main_env.policies.rllib import train
+    from policies.rllib import train
 
     env = {"data": str(tiny_root), "max_cycles": 4}
     try:
@@ -30,7 +30,8 @@ def test_one_iteration_with_two_env_runners_then_resume(tiny_root, tmp_path):
 
 
 def test_registered_swarm_with_geometry(tiny_root, tmp_path):
-    from main_env.policies.rllib import make_env, train
+    from main_env.wrappers.rllib import make_env
+    from policies.rllib import train
 
     env = {"data": str(tiny_root), "max_cycles": 3, "alignment": "pose",
            "observe_poses": True, "geometry": True}
@@ -52,7 +53,7 @@ def test_registered_swarm_with_geometry(tiny_root, tmp_path):
 
 def test_geometry_needs_poses(tiny_root):
     from main_env.errors import ConfigError
-    from main_env.policies.rllib import make_env
+    from main_env.wrappers.rllib import make_env
 
     threads = torch.get_num_threads()
     try:

@@ -189,8 +189,8 @@ def test_batched_feedback_is_the_parallel_envs(make):
 
 
 def test_allocation_rewards_are_the_steps_and_bestjoint_keeps_the_budget(make):
-    from main_env.policies.base import policy_actions, reset_policy
-    from main_env.policies.registry import make_policy
+    from policies.base import policy_actions, reset_policy
+    from policies.registry import make_policy
 
     env = make(scenario="contention", lambda_bytes=0.0, **SMALL)
     env.reset(seed=6)
@@ -212,8 +212,8 @@ def test_allocation_rewards_are_the_steps_and_bestjoint_keeps_the_budget(make):
 
 def test_a_table_of_needing_askers_answers_policies_that_ask_only_when_dirty(tiny, tmp_path):
     from main_env.env.batched import BatchedSwarm
-    from main_env.policies.base import policy_actions, reset_policy
-    from main_env.policies.registry import make_policy
+    from policies.base import policy_actions, reset_policy
+    from policies.registry import make_policy
 
     cfg = dict(scenario="registered", data=tiny, num_drones=3, split="test", max_cycles=2,
                random_start=False, degradation_pool=1, pose_noise_pool=1,
@@ -259,8 +259,8 @@ def test_contention_priority_keeps_the_rule_requests_of_the_two_highest(make):
     import importlib.util
     from pathlib import Path
 
-    from main_env.policies.base import policy_actions, reset_policy
-    from main_env.policies.registry import make_policy
+    from policies.base import policy_actions, reset_policy
+    from policies.registry import make_policy
 
     path = Path(__file__).resolve().parents[1] / "scripts" / "contention_priority.py"
     spec = importlib.util.spec_from_file_location("contention_priority", path)

@@ -64,8 +64,8 @@ def test_shipped_main_beats_inpainting_with_the_oracles_peer(tiny):
     agent-steps). Over random Cross pairs it does not (docs/results/README.md): the gain
     needs the right peer, which is what the environment asks a policy to find."""
     from main_env import swarm_perception_v0
-    from main_env.policies.evaluate import run_episodes
-    from main_env.policies.registry import make_policy
+    from policies.evaluate import run_episodes
+    from policies.registry import make_policy
 
     env = swarm_perception_v0.parallel_env(data=tiny, split="test", degradation_pool=0)
     r = run_episodes(make_policy("oracle", env), env, episodes=8, seed=0)
@@ -78,7 +78,7 @@ def test_shipped_policies_are_checksummed_and_name_no_machine_paths(tmp_path):
     import shutil
 
     from main_env.errors import CheckpointError
-    from main_env.policies.registry import WEIGHTS_DIR, make_policy
+    from policies.registry import WEIGHTS_DIR, make_policy
 
     for doc_path in WEIGHTS_DIR.glob("*/*.json"):
         text = doc_path.read_text()
@@ -95,8 +95,8 @@ def test_shipped_policies_are_checksummed_and_name_no_machine_paths(tmp_path):
 def test_a_registered_policy_outside_its_swarm_names_the_flags_it_needs(tiny):
     from main_env import swarm_perception_v0 as sp
     from main_env.errors import CheckpointError
-    from main_env.policies.base import reset_policy
-    from main_env.policies.registry import make_policy
+    from policies.base import reset_policy
+    from policies.registry import make_policy
 
     env = sp.parallel_env(data=tiny, max_cycles=2)  # the paper's MAIN, no poses observed
     env.reset(seed=0)

@@ -14,15 +14,11 @@ import torch
 from main_env import swarm_perception_v0 as sp
 from main_env.env.scenarios import ScenarioOverrideWarning
 from main_env.errors import CheckpointError, ConfigError
-from main_env.policies.base import GroundTruth, policy_actions, reset_policy
-from main_env.policies.registry import make_policy
-from main_env.policies.subsetvalue import (
-    SubsetValueNet,
-    collect,
-    subset_masks,
-    train,
-)
-from main_env.policies.suite import FEATURES
+from policies.base import GroundTruth, policy_actions, reset_policy
+from policies.registry import make_policy
+from policies.subsetvalue import SubsetValueNet, subset_masks
+from policies.subsetvalue_training import collect, train
+from policies.suite import FEATURES
 
 
 def test_subset_masks_list_every_subset_once_empty_first():

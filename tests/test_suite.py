@@ -12,9 +12,9 @@ import torch
 from main_env import swarm_perception_v0 as sp
 from main_env.env.scenarios import ScenarioOverrideWarning
 from main_env.errors import CheckpointError
-from main_env.policies.base import policy_actions, reset_policy
-from main_env.policies.registry import make_policy
-from main_env.policies.suite import FEATURES, SuiteNet, train
+from policies.base import policy_actions, reset_policy
+from policies.registry import make_policy
+from policies.suite import FEATURES, SuiteNet, train
 
 
 def test_the_net_is_permutation_equivariant():
@@ -49,7 +49,7 @@ def test_suite_trains_from_a_table_and_flies(faulty_table, tmp_path):
 
 
 def test_the_shipped_suite_policy_flies_every_scenario_it_was_trained_on(make):
-    from main_env.policies.registry import shipped
+    from policies.registry import shipped
 
     policy = make_policy("ppo-suite")
     assert str(shipped("ppo-suite")) in policy.name
@@ -63,7 +63,7 @@ def test_the_shipped_suite_policy_flies_every_scenario_it_was_trained_on(make):
 
 
 def test_team_reward_reaches_the_runs_it_names(monkeypatch, tmp_path, capsys):
-    import main_env.policies.suite as suite
+    import policies.suite as suite
     from main_env.cli import main
 
     seen = []

@@ -24,8 +24,8 @@ from main_env.deploy.wire import decode_features, encode_features
 from main_env.env.comm import Header, WireError, apply_codec
 from main_env.errors import ConfigError
 from main_env.models import switches
-from main_env.policies.base import policy_actions, reset_policy, to_env_action
-from main_env.policies.registry import make_policy
+from policies.base import policy_actions, reset_policy, to_env_action
+from policies.registry import make_policy
 
 
 def _env_run(cfg: SwarmConfig, drop: set[int] = frozenset(), after: int = 0):

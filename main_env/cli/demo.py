@@ -17,9 +17,9 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     from main_env.data.store import Dataset
     from main_env.data.view import timestep_picture
     from main_env.files import atomic_write_bytes
-    from main_env.policies.base import policy_actions, reset_policy, to_env_action
-    from main_env.policies.evaluate import evaluate_policies, markdown, pareto_png
-    from main_env.policies.registry import make_policy, shipped
+    from policies.base import policy_actions, reset_policy, to_env_action
+    from policies.evaluate import evaluate_policies, markdown, pareto_png
+    from policies.registry import make_policy, shipped
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

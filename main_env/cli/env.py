@@ -28,8 +28,8 @@ def _cmd_env_render(args: argparse.Namespace) -> int:
                           f"mosaic of step --step)")
     if args.step is not None and out.suffix.lower() != ".png":
         raise ConfigError("--step: the step of a .png mosaic (give --out FILE.png)")
-    from main_env.policies.base import policy_actions, reset_policy, to_env_action
-    from main_env.policies.registry import check_policy, make_policy
+    from policies.base import policy_actions, reset_policy, to_env_action
+    from policies.registry import check_policy, make_policy
 
     check_policy(args.policy)  # an unknown name fails before the environment opens
     extra = {k: getattr(args, k) for k in REGISTRATION_KEYS if getattr(args, k) is not None}

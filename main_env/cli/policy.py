@@ -6,12 +6,12 @@ import argparse
 from pathlib import Path
 
 from main_env.cli.common import _env_config, add_key_args, add_registration_args
-from main_env.policies.registry import POLICIES
+from policies.registry import POLICIES
 
 
 def _cmd_policy_train(args: argparse.Namespace) -> int:
     from main_env.errors import ConfigError
-    from main_env.policies.train import PPOConfig, train_ppo
+    from policies.train import PPOConfig, train_ppo
 
     if args.algo == "handshake":
         ppo_only = [f"--{k.replace('_', '-')}" for k in ("gamma", "ent_coef", "prior")
@@ -20,7 +20,7 @@ def _cmd_policy_train(args: argparse.Namespace) -> int:
             raise ConfigError(f"{', '.join(ppo_only)}: PPO options, not used by --algo "
                               f"handshake")
         from main_env import swarm_perception_v0
-        from main_env.policies.handshake import HandshakeConfig, train_handshake
+        from policies.handshake import HandshakeConfig, train_handshake
 
         env = swarm_perception_v0.parallel_env(**_env_config(args), split="train")
         fit = train_handshake(env, HandshakeConfig(episodes=args.episodes, seed=args.seed,
@@ -44,7 +44,7 @@ def _cmd_policy_train(args: argparse.Namespace) -> int:
     elif args.select_outcomes is not None:
         raise ConfigError("--select-outcomes: give the held-out split with --select-split")
     if args.prior is not None:
-        from main_env.policies.registry import shipped
+        from policies.registry import shipped
 
         named = args.prior in ("handshake", "handshake-pose")
         prior = shipped(args.prior) if named else args.prior
@@ -73,8 +73,8 @@ def _cmd_policy_train(args: argparse.Namespace) -> int:
 
 
 def _cmd_policy_eval(args: argparse.Namespace) -> int:
-    from main_env.policies.evaluate import evaluate_policies, markdown
-    from main_env.policies.registry import check_policy, split_policies
+    from policies.evaluate import evaluate_policies, markdown
+    from policies.registry import check_policy, split_policies
 
     names = split_policies(args.policies)
     for name in names:  # an unknown name fails before any other work
@@ -118,7 +118,7 @@ def _runs(args: argparse.Namespace) -> list[dict]:
 
 
 def _cmd_policy_suite(args: argparse.Namespace) -> int:
-    from main_env.policies.suite import train
+    from policies.suite import train
 
     record = train(_runs(args), args.out, copies=args.copies, minutes=args.minutes,
                    seed=args.seed, link_cost=args.link_cost,
@@ -130,7 +130,7 @@ def _cmd_policy_suite(args: argparse.Namespace) -> int:
 
 
 def _cmd_policy_subsetvalue(args: argparse.Namespace) -> int:
-    from main_env.policies.subsetvalue import train
+    from policies.subsetvalue_training import train
 
     record = train(_runs(args), args.out, seeds=args.seeds, episodes=args.episodes,
                    rounds=args.rounds, explore=args.explore, epochs=args.epochs,
@@ -198,7 +198,7 @@ def _add_suite(psub) -> None:
 
 
 def _cmd_policy_benchmarl(args: argparse.Namespace) -> int:
-    from main_env.policies.benchmarl import train
+    from policies.benchmarl import train
 
     config = {k: v for k, v in _env_config(args).items() if v is not None}
     config["split"] = "train"
@@ -252,7 +252,7 @@ def _add_benchmarl(psub) -> None:
 def _cmd_policy_plot(args: argparse.Namespace) -> int:
     from main_env.errors import ConfigError
     from main_env.files import atomic_write_bytes
-    from main_env.policies.evaluate import load_results, markdown, pareto_png, run_labels
+    from policies.evaluate import load_results, markdown, pareto_png, run_labels
 
     docs = [load_results(given) for given in args.results]
     aliases = {}

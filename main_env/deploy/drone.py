@@ -44,8 +44,8 @@ from main_env.env.perception import Received, fuse
 from main_env.models import switches
 from main_env.models.registration import DEPTH_FACTOR, cell_stride, received_geometry
 from main_env.models.segnet import class_ids
-from main_env.policies.base import reset_policy, to_env_action
-from main_env.policies.registry import make_policy
+from policies.base import reset_policy, to_env_action
+from policies.registry import make_policy
 
 
 class DroneNode:

@@ -20,10 +20,10 @@ from pathlib import Path
 import numpy as np
 
 from main_env.data.schema import SensorRecord
+from main_env.env.agent_view import AgentView
 from main_env.env.config import EnvConfig
 from main_env.errors import DatasetError
 from main_env.files import atomic_write_bytes
-from main_env.policies.base import AgentView
 
 #: A stream's arrays: always the images and timesteps; with geometry, a registered
 #: swarm's depth, pose estimates and intrinsics too.

@@ -59,7 +59,7 @@ class Scorer:
     def write_streams(self, folder: str | Path) -> list:
         """Each drone's sensor stream, ``folder``/droneI.npz, and its ``Onboard``."""
         from main_env.deploy.onboard import Onboard, write_stream
-        from main_env.policies.base import AgentView
+        from main_env.env.agent_view import AgentView
 
         env, world = self.env, self.world
         folder = Path(folder)

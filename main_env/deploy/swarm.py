@@ -94,7 +94,7 @@ def prepare_swarm(cfg: SwarmConfig, out: str | os.PathLike, drones: int | None =
     """The world's part before a flight: checks the config, writes each drone's sensor
     stream into ``out``/sensors and returns (the ``Scorer``, each drone's ``Onboard``)."""
     from main_env.deploy.scorer import Scorer
-    from main_env.policies.registry import make_policy
+    from policies.registry import make_policy
 
     make_policy(cfg.policy)  # unknown names and privileged ones (no env): ConfigError
     scorer = Scorer(cfg.env_config(), cfg.seed)

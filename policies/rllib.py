@@ -1,14 +1,14 @@
-"""Ray RLlib for swarm_perception_v0: a shared PPO policy trained by env runners in
+"""Ray RLlib's PPO on swarm_perception_v0: a shared policy trained by env runners in
 their own processes, on this machine or on a Ray cluster.
 
-RLlib's own PettingZoo wrapper (``ParallelPettingZooEnv``) carries the environment; every
+RLlib's own PettingZoo wrapper carries the environment (``main_env.wrappers.rllib``); every
 drone maps to one RLModule (parameter sharing, as in the SB3 route). The module reuses
 the SB3 route's features extractor (``SwarmExtractor``: a small CNN on the image, an MLP
 on the keys and their products with the agent's own key, the budget), so both engines
 train the same network on the same observation. Ray is an optional extra:
 ``pip install main-env[rllib]``.
 
-    from main_env.policies.rllib import train
+    from policies.rllib import train
     train({"data": "DATA"}, "runs/rllib", iterations=10, env_runners=2)
 
 ``address`` ("auto", or "ray://HOST:10001") runs the same on a cluster; each env runner
@@ -31,36 +31,13 @@ from ray.rllib.core.rl_module.apis import ValueFunctionAPI
 from ray.rllib.core.rl_module.multi_rl_module import MultiRLModuleSpec
 from ray.rllib.core.rl_module.rl_module import RLModuleSpec
 from ray.rllib.core.rl_module.torch import TorchRLModule
-from ray.rllib.env.wrappers.pettingzoo_env import ParallelPettingZooEnv
-from ray.tune.registry import register_env
 from torch import nn
 
 from main_env.files import atomic_write_json
-from main_env.policies.extractor import SwarmExtractor
+from main_env.wrappers.rllib import ENV_NAME
+from policies.extractor import SwarmExtractor
 
-ENV_NAME = "swarm_perception_v0"
 POLICY = "shared"
-
-
-def make_env(env_config: dict) -> ParallelPettingZooEnv:
-    """The environment as RLlib sees it (RLlib's PettingZoo wrapper of the ParallelEnv);
-    ``env_config`` is EnvConfig's keywords (``data``, ``lambda_bytes``, ...), plus
-    ``torch_threads`` for this runner's MAIN (default 1: runners share the cores) and
-    ``geometry`` (the geometric rule's entries in every observation, a registered swarm
-    with ``observe_poses``: ``geometric.GeometryObservations``)."""
-    from main_env import swarm_perception_v0
-    cfg = dict(env_config)
-    torch.set_num_threads(int(cfg.pop("torch_threads", 1)))
-    geometry = bool(cfg.pop("geometry", False))
-    env = swarm_perception_v0.parallel_env(**cfg)
-    if geometry:
-        from main_env.policies.geometric import GeometryObservations
-
-        env = GeometryObservations(env)
-    return ParallelPettingZooEnv(env)
-
-
-register_env(ENV_NAME, make_env)
 
 
 class SwarmRLModule(TorchRLModule, ValueFunctionAPI):

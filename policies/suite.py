@@ -36,8 +36,8 @@ from torch import nn
 from main_env.env.feedback import FEEDBACK_FIELDS, initial_feedback
 from main_env.errors import CheckpointError, ConfigError
 from main_env.files import check_sha256, sha256_file
-from main_env.policies.base import Policy
-from main_env.policies.geometric import check_geometry, geometry_features
+from main_env.wrappers.views import check_geometry, geometry_features
+from policies.base import Policy
 
 FEATURES = ("share", "share_of_best", "dirt", "key_similarity", "distance_100m",
             *FEEDBACK_FIELDS)
@@ -284,8 +284,8 @@ def train(configs: list[dict], out: str | os.PathLike, copies: int = 16,
     of each per iteration, for ``minutes``; saves it at ``out`` and returns its record.
     The policy is trained on the environment's reward less ``link_cost`` per peer asked
     (``LINK_COST``), so it asks a peer only for what that peer adds."""
+    from main_env.env.agent_view import AgentView
     from main_env.env.batched import BatchedSwarm
-    from main_env.policies.base import AgentView
 
     torch.manual_seed(seed)
     gen = torch.Generator().manual_seed(seed)

@@ -95,7 +95,7 @@ def _doc(cfg: PPOConfig) -> dict:
 def _portable_prior(path: str) -> str:
     """A shipped scorer by its name (``--prior handshake`` or ``handshake-pose``), not by
     the absolute path of the machine that trained the policy; any other folder as given."""
-    from main_env.policies.registry import shipped
+    from policies.registry import shipped
 
     for name in ("handshake", "handshake-pose"):
         mine = shipped(name)
@@ -156,8 +156,8 @@ def check_covered(env, what: str, other: str = "") -> None:
 def _score_checkpoint(cfg: PPOConfig, out: Path, env) -> dict:
     """The checkpoint in ``out`` on the held-out split: mean reward per agent-step (what
     PPO maximises, the selection score) and the degraded drones' gain, over seeds."""
-    from main_env.policies.evaluate import run_episodes
-    from main_env.policies.sb3 import PPOPolicy
+    from policies.evaluate import run_episodes
+    from policies.sb3 import PPOPolicy
 
     policy = PPOPolicy(out)
     runs = [run_episodes(policy, env, cfg.select_episodes, s) for s in range(cfg.select_seeds)]
@@ -177,7 +177,8 @@ def train_ppo(cfg: PPOConfig, out: str | os.PathLike, progress: bool = True,
     returns (resumable later)."""
     from stable_baselines3 import PPO
 
-    from main_env.policies.sb3 import SwarmVecEnv, policy_kwargs, save_policy
+    from main_env.wrappers.sb3 import SwarmVecEnv
+    from policies.sb3 import policy_kwargs, save_policy
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -289,7 +290,7 @@ def _prior_shape(cfg: PPOConfig, env) -> tuple[int, bool]:
     and key size) before any work; (0, False) without one."""
     if cfg.prior is None:
         return 0, False
-    from main_env.policies.handshake import HandshakePolicy
+    from policies.handshake import HandshakePolicy
 
     scorer = HandshakePolicy(cfg.prior)
     scorer.reset(env)
@@ -302,7 +303,7 @@ def _prior_shape(cfg: PPOConfig, env) -> tuple[int, bool]:
 def _select(cfg: PPOConfig, out: Path, model, env, select_env, selection: dict) -> None:
     """Score the checkpoint on the selection split; keep it in ``out``/best when it is
     the best so far, and record the history in ``out``/selection.json."""
-    from main_env.policies.sb3 import save_policy
+    from policies.sb3 import save_policy
 
     score = {"timesteps": int(model.num_timesteps), **_score_checkpoint(cfg, out, select_env)}
     selection["history"].append(score)

@@ -58,7 +58,7 @@ class SwarmExtractor(BaseFeaturesExtractor):
             raise CheckpointError("a geometric handshake prior reads the geometric shares: "
                                   "it needs prior_hidden > 0 and geometry=True")
         if prior_hidden:
-            from main_env.policies.handshake import HandshakeScorer
+            from policies.handshake import HandshakeScorer
 
             self.prior = HandshakeScorer(key_dim, prior_hidden,
                                          prior_geometry).requires_grad_(False)
@@ -67,7 +67,7 @@ class SwarmExtractor(BaseFeaturesExtractor):
 
     def load_prior(self, directory: str | os.PathLike) -> None:
         """Load (and freeze) the handshake scorer of ``directory`` into ``prior``."""
-        from main_env.policies.handshake import HandshakePolicy
+        from policies.handshake import HandshakePolicy
 
         scorer = HandshakePolicy(directory).model
         mine = ((self.prior.hidden, self.prior.norm.normalized_shape, self.prior.geometry)

@@ -23,50 +23,13 @@ import itertools
 
 import numpy as np
 
+from main_env.env.agent_view import AgentView
 from main_env.errors import ConfigError
-from main_env.models.registration import cell_stride
+from main_env.wrappers.views import need_map
 
 #: The infos entries a deployable policy sees, each agent its own: its link record.
 OWN_INFO = ("requested", "granted", "delivered", "bytes_received", "feature_bytes_received",
             "bytes_sent", "bytes_lost")
-
-
-class AgentView:
-    """What a deployed drone knows of the swarm it flies in, and all a deployable policy's
-    ``reset`` receives: N, the key size, each agent's peer order, the spaces, whether
-    actions are single requests, the key source, the message sizes and the per-agent
-    budget; the swarm's camera models (``intrinsics`` float64 (N, 3, 3), calibrated
-    before flight) and feature cell size (``cell_stride`` pixels); whether the keys carry
-    the drones' pose estimates (``observe_poses``), and how replies are aligned
-    (``alignment``)."""
-
-    def __init__(self, env) -> None:
-        self.n = env.n
-        self.key_dim = env.key_dim
-        self.key_source = env.key_source  # pooled or learned
-        self.key_model_id = env.key_model_id  # the learned key model's fingerprint, or None
-        self.possible_agents = list(env.possible_agents)
-        self.single_request = bool(env.config.single_request)
-        self.message_bytes = env.message_bytes
-        self.key_message_bytes = env.key_message_bytes
-        self.bandwidth_budget = env.config.bandwidth_budget
-        self.observe_poses = bool(env.config.observe_poses)
-        self.alignment = env.config.alignment  # how its replies are aligned
-        ep = env.world.episode  # None before the first reset
-        self.intrinsics = None if ep is None else np.array(ep.intrinsics, np.float64)
-        self.cell_stride = cell_stride(env.h, env.model.grid)
-        a = self.possible_agents[0]
-        self._spaces = (env.observation_space(a), env.action_space(a))
-        self._peers = {a: list(env.peer_order(a)) for a in self.possible_agents}
-
-    def peer_order(self, agent: str) -> list[int]:
-        return list(self._peers[agent])
-
-    def observation_space(self, agent: str):
-        return self._spaces[0]
-
-    def action_space(self, agent: str):
-        return self._spaces[1]
 
 
 class GroundTruth:
@@ -142,20 +105,6 @@ class Policy:
     def act_all(self, obs: dict, infos: dict | None = None) -> dict[str, np.ndarray]:
         infos = infos or {}
         return {a: self.act(a, o, infos.get(a)) for a, o in obs.items()}
-
-
-def need_map(obs: dict, stride: int = 4) -> np.ndarray:
-    """bool (H/stride, W/stride): the feature cells a drone judges dirty from its own
-    camera alone (``obs["image"]`` uint8 (H, W, 3); ``stride``: the view's
-    ``cell_stride``): what a ``send="needed"`` request asks for. The learned need map's
-    estimate where the observation holds it (``obs["need"]``, with ``need_map``), else
-    the noise detector of ``data/sensors.py``, which sees colour noise and misses blur,
-    fog, blackout and smudges."""
-    if "need" in obs:
-        return np.asarray(obs["need"]) > 0.5
-    from main_env.data.sensors import dirt_estimate
-
-    return dirt_estimate(np.asarray(obs["image"]), stride)
 
 
 def looks_degraded(obs: dict, stride: int = 4) -> bool:

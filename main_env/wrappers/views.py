@@ -1,34 +1,87 @@
-"""``poseoverlap``: the obvious geometric rule for whom to ask in a registered swarm.
+"""Views of a drone's observation that every engine shares: what a learned policy sees
+beside the environment's own entries, computed from that drone's observation alone.
 
-A deployable baseline: it reads only what the drone has on board (its own camera image
-and pose estimate, its camera model) and what its peers broadcast (their pose estimates,
-``observe_poses=True``), never ground truth. Per step:
-
-1. Its dirt estimate (``data.sensors.dirt_estimate``, the same one a ``send="needed"``
-   request asks with) says which of its feature cells are dirty; none: it asks nobody.
-2. The centre of each dirty cell is cast from its estimated pose onto the ground plane
-   (z = 0, the world's ground; a ray that never meets it, above the horizon, counts as
-   seen by nobody). That is where the dirty part of its view lies if the scene were flat.
-3. Each ground point is projected into each peer's camera at the pose that peer
-   broadcast (with that peer's camera model): a peer's score is the share of the points
-   that land in its image, in front of it.
-4. It asks the ``k`` best-scoring peers whose share is above ``min_share``.
-
-What it cannot know: buildings (they occlude the ground, and what a dirty cell shows may
-stand above it), the peer's own dirt, and its pose error beyond what the poses carry.
-Those are what a learned policy may improve on.
+- ``downsample_image``: the one image downsampler (k x k block means, uint8, rounded half
+  up), for the SB3 VecEnv, the BenchMARL task and every trained policy's inference;
+- ``need_map``: the cells a drone judges dirty (its learned need map, else the noise
+  detector);
+- the geometric rule's entries (``geometry_features``: per peer the share of the drone's
+  dirty ground its broadcast pose sees, and the drone's dirt share), as a space
+  (``geometry_space``) and as a ParallelEnv wrapper (``GeometryObservations``) for the
+  engines that step a ParallelEnv themselves (RLlib, BenchMARL).
 """
 
 from __future__ import annotations
 
 import hashlib
 
+import gymnasium
 import numpy as np
 from pettingzoo.utils.wrappers import BaseParallelWrapper
 
-from main_env.env.comm import pose_matrix
+from main_env.data.sensors import dirt_estimate
+from main_env.env.agent_view import AgentView
 from main_env.errors import ConfigError
-from main_env.policies.base import Policy, need_map
+from main_env.models.registration import project
+
+
+def _pooled_side(h: int, w: int, k: int) -> tuple[int, int]:
+    if h % k or w % k:
+        raise ConfigError(f"image_downsample {k} does not divide the {h} x {w} image")
+    return h // k, w // k
+
+
+def downsample_image(image: np.ndarray, k: int) -> np.ndarray:
+    """uint8 (..., H, W, C) -> uint8 (..., H/k, W/k, C), each k x k block's mean rounded
+    half up (``k`` = 1: the image itself)."""
+    if k == 1:
+        return image
+    *lead, h, w, c = image.shape
+    ph, pw = _pooled_side(h, w, k)
+    import torch  # (lazily: building the CLI's parser imports this module)
+
+    x = torch.from_numpy(np.ascontiguousarray(image).reshape(-1, h, w, c)).permute(0, 3, 1, 2)
+    sums = torch.nn.functional.avg_pool2d(x.float(), k, divisor_override=1)  # exact
+    out = torch.div(sums + (k * k) // 2, k * k, rounding_mode="floor").to(torch.uint8)
+    return out.permute(0, 2, 3, 1).numpy().reshape(*lead, ph, pw, c)
+
+
+def downsampled_space(space: gymnasium.spaces.Dict, k: int) -> gymnasium.spaces.Dict:
+    """The observation space with its image pooled ``k`` x ``k``."""
+    if k == 1:
+        return space
+    h, w, c = space["image"].shape
+    return gymnasium.spaces.Dict({**space.spaces, "image": gymnasium.spaces.Box(
+        0, 255, (*_pooled_side(h, w, k), c), np.uint8)})
+
+
+def geometry_space(space: gymnasium.spaces.Dict) -> gymnasium.spaces.Dict:
+    """The observation space with the geometric rule's entries (``geometry``):
+    ``peer_overlap`` float32 (N-1,) and ``dirt`` float32 (1,), both in [0, 1]."""
+    peers = space["peer_keys"].shape[0]
+    return gymnasium.spaces.Dict({
+        **space.spaces, "peer_overlap": gymnasium.spaces.Box(0.0, 1.0, (peers,), np.float32),
+        "dirt": gymnasium.spaces.Box(0.0, 1.0, (1,), np.float32)})
+
+
+def policy_space(space: gymnasium.spaces.Dict, image_downsample: int = 1,
+                 geometry: bool = False) -> gymnasium.spaces.Dict:
+    """What a learned policy observes: the environment's space, its image pooled, and
+    with ``geometry`` the geometric rule's entries."""
+    out = downsampled_space(space, image_downsample)
+    return geometry_space(out) if geometry else out
+
+
+def need_map(obs: dict, stride: int = 4) -> np.ndarray:
+    """bool (H/stride, W/stride): the feature cells a drone judges dirty from its own
+    camera alone (``obs["image"]`` uint8 (H, W, 3); ``stride``: the view's
+    ``cell_stride``): what a ``send="needed"`` request asks for. The learned need map's
+    estimate where the observation holds it (``obs["need"]``, with ``need_map``), else
+    the noise detector of ``data/sensors.py``, which sees colour noise and misses blur,
+    fog, blackout and smudges."""
+    if "need" in obs:
+        return np.asarray(obs["need"]) > 0.5
+    return dirt_estimate(np.asarray(obs["image"]), stride)
 
 
 def ground_points(cells: np.ndarray, stride: int, pose: np.ndarray, K: np.ndarray
@@ -49,8 +102,6 @@ def seen_share(points: np.ndarray, pose: np.ndarray, K: np.ndarray,
                shape: tuple[int, int]) -> float:
     """The share of ``points`` (P, 3) that a camera at ``pose`` with ``K`` and an image
     of ``shape`` (H, W) sees in front of it (no occlusion)."""
-    from main_env.models.registration import project
-
     if not len(points):
         return 0.0
     u, v, z = project(points, pose, K)
@@ -69,14 +120,14 @@ def peer_shares(image: np.ndarray, own_pose: np.ndarray, peer_poses: np.ndarray,
     Shares are zeros when it looks clean. ``dirty`` bool (H/stride, W/stride): its own
     estimate of its dirty cells where it has one (a learned need map's), else the noise
     detector's of ``image``."""
-    from main_env.data.sensors import dirt_estimate
-
     if dirty is None:
         dirty = dirt_estimate(np.asarray(image), stride)
     dirty = np.asarray(dirty, bool)
     out = np.zeros(len(peer_poses))
     if not dirty.any():
         return out, 0.0
+    from main_env.env.comm import pose_matrix  # (imports torch: lazily, as above)
+
     shape = np.shape(image)[:2]
     points = ground_points(dirty, stride, pose_matrix(own_pose), own_K)
     for k in range(len(peer_poses)):
@@ -131,41 +182,6 @@ def check_geometry(view, who: str) -> None:
                           f"swarm with observe_poses=True (the CLI's --observe-poses)")
 
 
-class PoseOverlap(Policy):
-    """Ask the ``k`` peers whose cameras, by their broadcast poses, see most of the
-    ground under this drone's dirty cells (see the module docstring); ask nobody when
-    the drone's own image looks clean."""
-
-    def __init__(self, k: int = 1, min_share: float = 0.0) -> None:
-        if k < 1:
-            raise ConfigError(f"poseoverlap needs k >= 1 peers to ask, got {k}")
-        if not 0.0 <= min_share < 1.0:
-            raise ConfigError(f"poseoverlap's min_share must be in [0, 1), got {min_share}")
-        self.k, self.min_share = k, min_share
-        self.name = "poseoverlap" if k == 1 else f"poseoverlap{k}"
-
-    def reset(self, env, seed=None):
-        super().reset(env, seed)
-        check_geometry(env, "poseoverlap")
-
-    def shares(self, agent: str, obs: dict) -> np.ndarray:
-        """float64 (N-1,): per peer (in peer order), the share of this drone's dirty
-        cells' ground points its camera sees; zeros when the drone looks clean."""
-        view = self.env
-        i = view.possible_agents.index(agent)
-        K = view.intrinsics
-        return peer_shares(obs["image"], obs["own_pose"], obs["peer_poses"], K[i],
-                           K[view.peer_order(agent)], view.cell_stride,
-                           need_map(obs, view.cell_stride) if "need" in obs else None)[0]
-
-    def act(self, agent, obs, info=None):
-        share = self.shares(agent, obs)
-        bits = np.zeros(len(share), np.int64)
-        top = np.argsort(-share, kind="stable")[:self.k]
-        bits[top[share[top] > self.min_share]] = 1
-        return bits
-
-
 def with_geometry(view, obs: dict, cache: dict | None = None) -> dict:
     """Each agent's observation of ``obs`` ({agent: {key: array}}) with the geometric
     rule's entries added (``geometry_features``, all agents at once; ``view`` the
@@ -187,9 +203,6 @@ class GeometryObservations(BaseParallelWrapper):
     ``observe_poses=True``; everything else passes through to it."""
 
     def __init__(self, env) -> None:
-        from main_env.policies.base import AgentView
-        from main_env.policies.sb3 import geometry_space
-
         super().__init__(env)
         check_geometry(AgentView(self.unwrapped), "geometry")
         self._spaces = {a: geometry_space(env.observation_space(a))
@@ -204,8 +217,6 @@ class GeometryObservations(BaseParallelWrapper):
         return with_geometry(self._view, obs, self._cache)
 
     def reset(self, seed=None, options=None):
-        from main_env.policies.base import AgentView
-
         obs, infos = self.env.reset(seed=seed, options=options)
         self._view = AgentView(self.unwrapped)  # this episode's cameras
         return self._extend(obs), infos

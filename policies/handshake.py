@@ -34,7 +34,7 @@ from tqdm.auto import tqdm
 
 from main_env.errors import CheckpointError, ConfigError
 from main_env.files import atomic_write_json, check_sha256, sha256_file
-from main_env.policies.base import AgentView, NoComm, Policy, policy_actions, reset_policy
+from policies.base import AgentView, NoComm, Policy, policy_actions, reset_policy
 
 FORMAT = "main-env-handshake"
 
@@ -117,7 +117,7 @@ def scorer_inputs(view, obs: dict, agents: list[str], geometry: bool = False
     out = {"own": np.stack([obs[a]["own_key"] for a in agents]),
            "peers": np.stack([obs[a]["peer_keys"] for a in agents])}
     if geometry:
-        from main_env.policies.geometric import geometry_features
+        from main_env.wrappers.views import geometry_features
 
         batch = {k: np.stack([obs[a][k] for a in agents])
                  for k in ("image", "own_pose", "peer_poses")}
@@ -141,7 +141,7 @@ def collect(env, episodes: int, seed: int, progress: bool = True, labels_from: s
     if labels_from not in LABELS:
         raise ConfigError(f"labels must be one of {LABELS}, got {labels_from!r}")
     if geometry:
-        from main_env.policies.geometric import check_geometry
+        from main_env.wrappers.views import check_geometry
 
         check_geometry(env, "a geometric handshake")
     inputs, labels = [], []
@@ -309,7 +309,7 @@ class HandshakePolicy(Policy):
                 + ", ".join(f"{k}={have[k]}" for k in diff) + "; this environment has "
                 + ", ".join(f"{k}={want[k]}" for k in diff))
         if self.geometry:
-            from main_env.policies.geometric import check_geometry
+            from main_env.wrappers.views import check_geometry
 
             check_geometry(env, f"the geometric handshake scorer {self.directory}")
 

@@ -28,8 +28,8 @@ from __future__ import annotations
 import numpy as np
 
 from main_env.errors import ConfigError
-from main_env.policies.base import Policy, need_map
-from main_env.policies.geometric import check_geometry, peer_shares
+from main_env.wrappers.views import check_geometry, need_map, peer_shares
+from policies.base import Policy
 
 
 class Guarded(Policy):

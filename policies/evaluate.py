@@ -25,8 +25,8 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from main_env.files import atomic_write_bytes, atomic_write_json
-from main_env.policies.base import policy_actions, reset_policy, to_env_action
-from main_env.policies.registry import make_policy
+from policies.base import policy_actions, reset_policy, to_env_action
+from policies.registry import make_policy
 
 METRICS = ("miou_degraded", "gain_degraded", "miou_all", "mb_per_agent_step",
            "links_per_agent_step", "who_accuracy", "clean_ask_rate")

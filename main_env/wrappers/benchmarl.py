@@ -1,9 +1,10 @@
-"""BenchMARL tasks for swarm_perception_v0: the paper's swarm and every scenario, for
+"""BenchMARL's tasks over swarm_perception_v0: the paper's swarm and every scenario, for
 BenchMARL's algorithms (MAPPO, IPPO, MASAC, QMIX, ...) and models.
 
     from benchmarl.algorithms import MappoConfig
     from benchmarl.experiment import Experiment, ExperimentConfig
-    from main_env.policies.benchmarl import SwarmTask, light_cnn
+    from main_env.wrappers.benchmarl import SwarmTask
+    from policies.benchmarl import light_cnn
 
     task = SwarmTask.REGISTERED.get_task({"data": "DATA", "outcomes": "TABLE"})
     config = ExperimentConfig.get_from_yaml()
@@ -32,8 +33,8 @@ A task's config is the environment's keywords (``EnvConfig``: ``data``, ``outcom
   scaled to [0, 1] float32, channels last, as BenchMARL's CNN reads it (BenchMARL casts
   images without scaling them).
 - ``geometry``: the geometric rule's per-peer shares and dirt share join the observation
-  (``geometric.GeometryObservations``; a registered swarm with ``observe_poses``).
-- ``gate``: a drone whose own need map (``policies.base.need_map``) finds no dirty cell
+  (``main_env.wrappers.views.GeometryObservations``; a registered swarm with ``observe_poses``).
+- ``gate``: a drone whose own need map (``main_env.wrappers.views.need_map``) finds no dirty cell
   may only ask nobody (an ``action_mask``, which BenchMARL's algorithms apply). It reads
   nothing but the drone's own image, and it is what an outcome table of
   ``askers="needing"`` (the scenario tables) can answer: such a table holds every request
@@ -50,23 +51,19 @@ drone's observation instead.
 from __future__ import annotations
 
 import copy
-import json
-import time
 from collections.abc import Callable
-from pathlib import Path
 
-import cv2
 import gymnasium
 import numpy as np
 from benchmarl.environments.common import Task, TaskClass
-from benchmarl.experiment import Callback
 from pettingzoo.utils.wrappers import BaseParallelWrapper
 from torchrl.envs.libs.pettingzoo import PettingZooWrapper
 
+from main_env import swarm_perception_v0
 from main_env.env.scenarios import SCENARIOS
 from main_env.errors import ConfigError
 from main_env.models.registration import cell_stride
-from main_env.policies.base import Policy
+from main_env.wrappers.views import GeometryObservations, downsample_image, need_map
 
 ACTION_MODES = ("joint", "single")
 VIEW_KEYS = ("action_mode", "image_downsample", "geometry", "gate")
@@ -120,22 +117,17 @@ def flat_space(space: gymnasium.spaces.Dict, image_downsample: int) -> gymnasium
 
 
 def flat_observation(obs: dict, space: gymnasium.spaces.Dict, image_downsample: int) -> dict:
-    """One drone's observation as BenchMARL's models take it (the module docstring)."""
-    img = np.asarray(obs["image"], np.float32) * (1.0 / 255.0)
-    if image_downsample > 1:  # INTER_AREA at an integer factor: the mean of each block
-        h, w, _ = img.shape
-        img = cv2.resize(img, (w // image_downsample, h // image_downsample),
-                         interpolation=cv2.INTER_AREA)
+    """One drone's observation as BenchMARL's models take it (the module docstring): the
+    image downsampled as every view does it (``views.downsample_image``), in [0, 1]."""
+    img = downsample_image(np.asarray(obs["image"]), image_downsample)
     vector = [np.asarray(obs[k], np.float32).ravel() for k in space.spaces if k != "image"]
-    return {"image": img.astype(np.float32),
+    return {"image": img.astype(np.float32) * np.float32(1.0 / 255.0),
             "vector": np.concatenate(vector) if vector else np.zeros(0, np.float32)}
 
 
 def gate_mask(obs: dict, choices: int, stride: int) -> np.ndarray:
     """int8 (choices,): every choice where the drone's own need map finds a dirty cell,
     else only 0 (ask nobody)."""
-    from main_env.policies.base import need_map
-
     mask = np.zeros(choices, np.int8)
     mask[0] = 1
     if need_map(obs, stride).any():
@@ -216,15 +208,11 @@ class FlatView(BaseParallelWrapper):
 def make_view(config: dict, scenario: str | None = None) -> FlatView:
     """The FlatView of the environment a task config describes (``scenario``: the task's
     scenario, None for the paper's swarm)."""
-    from main_env import swarm_perception_v0
-
     env_kw, view = view_options(config)
     if scenario is not None:
         env_kw["scenario"] = scenario
     env = swarm_perception_v0.parallel_env(**env_kw)
     if view["geometry"]:
-        from main_env.policies.geometric import GeometryObservations
-
         env = GeometryObservations(env)
     return FlatView(env, view["action_mode"], view["image_downsample"], view["gate"])
 
@@ -311,229 +299,3 @@ def task(name: str, config: dict | None = None):
                           f"{', '.join(['default', *SCENARIOS])}")
     view_options(dict(config or {}))  # refuse a bad view option before anything is built
     return SwarmTask[key].get_task(config=dict(config or {}))
-
-
-
-# ------------------------------------------------------------------ training and policy
-ALGORITHMS = ("mappo", "ippo")
-RUN_FILE = "run.json"
-POLICY_FILE = "policy.pt"
-
-
-class _TimeUp(BaseException):
-    """Stops a BenchMARL experiment at its time limit from inside a callback. A
-    BaseException: BenchMARL's run() reports any Exception as a failure."""
-
-
-class Progress(Callback):
-    """Records each iteration's env steps, seconds and mean return (``log``ged as a JSON
-    line where given), and stops the run at ``deadline`` (``time.monotonic``)."""
-
-    def __init__(self, deadline: float | None = None, log=None) -> None:
-        super().__init__()
-        self.deadline, self.log = deadline, log
-        self.rows: list[dict] = []
-
-    def begin(self, n_agents: int) -> None:
-        self.n_agents, self._last = n_agents, time.perf_counter()
-
-    def on_batch_collected(self, batch) -> None:
-        self._frames = batch.numel()
-        ret = self.experiment.mean_return
-        self._return = None if ret is None else float(ret)
-
-    def on_train_end(self, training_td, group) -> None:
-        now = time.perf_counter()
-        seconds, self._last = now - self._last, now
-        row = {"iteration": len(self.rows) + 1, "env_steps": int(self._frames),
-               "seconds": seconds, "agent_steps_per_s": self.n_agents * self._frames / seconds,
-               "episode_return_mean": self._return}
-        self.rows.append(row)
-        if self.log is not None:
-            self.log(json.dumps(row))
-        if self.deadline is not None and time.monotonic() >= self.deadline:
-            raise _TimeUp
-
-
-def _experiment(t, algo: str, out: Path, seed: int, frames: int, frames_per_batch: int,
-                envs: int, lr: float, minibatch: int, epochs: int, callbacks: list):
-    from benchmarl.algorithms import IppoConfig, MappoConfig
-    from benchmarl.experiment import Experiment, ExperimentConfig
-
-    cfg = ExperimentConfig.get_from_yaml()
-    cfg.prefer_continuous_actions = False
-    cfg.max_n_frames = frames
-    cfg.max_n_iters = None
-    cfg.on_policy_collected_frames_per_batch = frames_per_batch
-    cfg.on_policy_n_envs_per_worker = envs
-    cfg.on_policy_minibatch_size = min(minibatch, frames_per_batch)
-    cfg.on_policy_n_minibatch_iters = epochs
-    cfg.lr = lr
-    cfg.gamma = 0.9  # as the project's PPO routes
-    cfg.evaluation = False  # evaluated with `policy eval`, beside the other policies
-    cfg.render = False
-    cfg.loggers = ["csv"]
-    cfg.create_json = False
-    cfg.save_folder = str(out)
-    cfg.checkpoint_at_end = False
-    algorithm = (MappoConfig if algo == "mappo" else IppoConfig).get_from_yaml()
-    return Experiment(task=t, algorithm_config=algorithm, model_config=light_cnn(),
-                      critic_model_config=light_cnn(), seed=seed, config=cfg,
-                      callbacks=callbacks)
-
-
-def light_cnn():
-    """BenchMARL's CNN at the size of the SB3 route's image branch: two strided
-    convolutions (16 5 x 5 / 2, 32 3 x 3 / 2, padded) and its 32-unit MLP; about 0.6M
-    multiply-adds per 32 x 32 image, where its default (three 32-channel 3 x 3
-    convolutions at stride 1) takes 14M, which on 2 cores makes each iteration minutes."""
-    from benchmarl.models.cnn import CnnConfig
-
-    cnn = CnnConfig.get_from_yaml()
-    cnn.cnn_num_cells = [16, 32]
-    cnn.cnn_kernel_sizes = [5, 3]
-    cnn.cnn_strides = [2, 2]
-    cnn.cnn_paddings = [2, 1]
-    return cnn
-
-
-def train(task_name: str, config: dict, out, algo: str = "mappo",
-          minutes: float | None = None, frames: int = 1_000_000,
-          frames_per_batch: int = 1200, envs: int = 4, seed: int = 0, lr: float = 3e-4,
-          minibatch: int = 400, epochs: int = 10, log=print) -> dict:
-    """Train BenchMARL's ``algo`` (mappo or ippo, ``light_cnn`` for actor and critic) on the
-    task ``task_name`` with ``config`` until ``frames`` env steps or ``minutes`` pass.
-    Writes ``out``/policy.pt (the trained policy module, for ``benchmarl:OUT``) and
-    ``out``/run.json (what ran, and agent-steps/s per iteration); returns run.json's
-    record. BenchMARL's defaults, except: batches of ``frames_per_batch`` env steps from
-    ``envs`` environments, ``epochs`` passes of ``minibatch``, ``lr``, gamma 0.9 (as the
-    project's PPO), and no evaluation rollouts of its own."""
-    import torch
-
-    from main_env.files import atomic_write_json
-
-    if algo not in ALGORITHMS:
-        raise ConfigError(f"unknown BenchMARL algorithm {algo!r}; expected one of "
-                          f"{', '.join(ALGORITHMS)}")
-    t = task(task_name, config)
-    out = Path(out).resolve()
-    out.mkdir(parents=True, exist_ok=True)
-    deadline = None if minutes is None else time.monotonic() + 60 * minutes
-    start = time.perf_counter()
-
-    progress = Progress(deadline, log)
-    experiment = _experiment(t, algo, out, seed, frames, frames_per_batch, envs, lr,
-                             minibatch, epochs, [progress])
-    n_agents = sum(len(v) for v in experiment.group_map.values())
-    progress.begin(n_agents)
-    try:
-        experiment.run()
-    except _TimeUp:
-        experiment.close()
-    seconds = time.perf_counter() - start
-    _, view = view_options(dict(config))
-    group = next(iter(experiment.group_map))
-    torch.save(experiment.policy, out / POLICY_FILE)
-    rows = progress.rows
-    steps = sum(r["env_steps"] for r in rows)
-    record = {"task": task_name, "algorithm": algo, "seed": seed,
-              "config": {k: str(v) for k, v in dict(config).items()},
-              "view": view, "group": group, "agents": experiment.group_map[group],
-              "env_steps": steps, "agent_steps": n_agents * steps, "seconds": seconds,
-              "agent_steps_per_s": n_agents * steps / seconds if seconds else 0.0,
-              "iterations": rows}
-    atomic_write_json(out / RUN_FILE, record)
-    return record
-
-
-class BenchmarlPolicy(Policy):
-    """A policy ``train`` wrote (``benchmarl:DIR``), acting deterministically (the mode
-    of its categorical) on the environment's own observations: each step they are viewed
-    as in training (``flat_observation``, and the geometric entries with ``geometry``).
-    Loading unpickles ``DIR``/policy.pt: load only runs you trust."""
-
-    name = "benchmarl"
-
-    def __init__(self, directory) -> None:
-        import torch
-
-        from main_env.errors import CheckpointError
-
-        d = Path(directory)
-        if not (d / RUN_FILE).exists() or not (d / POLICY_FILE).exists():
-            raise CheckpointError(f"{d}: not a BenchMARL run of `main-env policy benchmarl` "
-                                  f"(expected {RUN_FILE} and {POLICY_FILE})")
-        self.record = json.loads((d / RUN_FILE).read_text())
-        self.module = torch.load(d / POLICY_FILE, weights_only=False, map_location="cpu")
-        self.module.eval()
-        self.view = view_options(self.record["view"])[1]
-        self.group = self.record["group"]
-        self.name = f"benchmarl:{d}"
-        self._cache: dict = {}
-
-    def reset(self, env, seed=None) -> None:
-        from main_env.policies.sb3 import geometry_space
-
-        self.env = env
-        self.n = env.n
-        space = env.observation_space(env.possible_agents[0])
-        if self.view["geometry"]:
-            from main_env.policies.geometric import check_geometry
-
-            check_geometry(env, self.name)
-            space = geometry_space(space)
-        single = self.view["action_mode"] == "single"
-        if single != bool(env.single_request):
-            raise ConfigError(f"{self.name} was trained with action_mode "
-                              f"{self.view['action_mode']!r}; this swarm has "
-                              f"single_request={env.single_request}")
-        self._space = space
-        width = flat_space(space, self.view["image_downsample"])["vector"].shape[0]
-        want = self._vector_width()
-        if want is not None and want != width:
-            raise ConfigError(f"{self.name} was trained on task {self.record['task']!r} with "
-                              f"{self.record['config']}: its observations hold {want} numbers "
-                              f"beside the image, this swarm's {width}")
-
-    def _vector_width(self) -> int | None:
-        """The width of the ``vector`` its network was built for (BenchMARL's models keep
-        their input spec), or None where no module says."""
-        for m in self.module.modules():
-            spec = getattr(m, "input_spec", None)
-            if spec is not None and (self.group, "observation", "vector") in spec.keys(True):
-                return int(spec[self.group, "observation", "vector"].shape[-1])
-        return None
-
-    def act_all(self, obs: dict, infos: dict | None = None) -> dict:
-        import torch
-        from tensordict import TensorDict
-        from torchrl.envs.utils import ExplorationType, set_exploration_type
-
-        agents = list(self.env.possible_agents)
-        rows = {a: obs[a] for a in agents if a in obs}
-        if self.view["geometry"]:
-            from main_env.policies.geometric import with_geometry
-
-            rows = with_geometry(self.env, rows, self._cache)
-        gate = None
-        if self.view.get("gate"):
-            gate = 2 ** (self.n - 1) if self.view["action_mode"] == "joint" else self.n
-        flat = flat_observations(rows, self._space, self.view["image_downsample"], gate,
-                                 self.env.cell_stride)
-        n = len(agents)
-        blank = {k: np.zeros_like(v) for k, v in next(iter(flat.values())).items()}
-        if "action_mask" in blank:
-            blank["action_mask"][0] = 1  # an absent drone may only ask nobody
-        batch = {k: torch.as_tensor(np.stack([flat.get(a, blank)[k] for a in agents]))
-                 for k in blank}
-        mask = batch.pop("action_mask", None)
-        group = {"observation": TensorDict(batch, [n])}
-        if mask is not None:
-            group["action_mask"] = mask.bool()
-        td = TensorDict({self.group: TensorDict(group, [n])}, [])
-        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
-            choice = self.module(td)[self.group, "action"].numpy().reshape(n)
-        peers = self.n - 1
-        if self.view["action_mode"] == "single":
-            return {a: np.int64(choice[i]) for i, a in enumerate(agents) if a in obs}
-        return {a: request_bits(choice[i], peers) for i, a in enumerate(agents) if a in obs}

@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from main_env.errors import ConfigError
-from main_env.policies.base import (
+from policies.base import (
     AllComm,
     BestJoint,
     BestSubset,
@@ -72,7 +72,7 @@ def make_policy(name: str, env: Any = None) -> Policy:
     if m := _RANDOM.match(name):
         return RandomK(int(m.group(1)))
     if m := _POSE.match(name):
-        from main_env.policies.geometric import PoseOverlap
+        from policies.geometric import PoseOverlap
 
         return PoseOverlap(int(m.group(1) or 1))
     if m := _GUARDED.match(name):
@@ -89,23 +89,23 @@ def make_policy(name: str, env: Any = None) -> Policy:
             return BestJoint(truth)
         return BestSubset(truth, int(m.group(1)) if m.group(1) else None)
     if name.startswith("ppo:"):
-        from main_env.policies.sb3 import PPOPolicy
+        from policies.sb3 import PPOPolicy
 
         return PPOPolicy(name[4:])
     if name.startswith("suite:"):
-        from main_env.policies.suite import SuitePolicy
+        from policies.suite import SuitePolicy
 
         return SuitePolicy(name[len("suite:"):])
     if name.startswith("subsetvalue:"):
-        from main_env.policies.subsetvalue import SubsetValuePolicy
+        from policies.subsetvalue import SubsetValuePolicy
 
         return SubsetValuePolicy(name[len("subsetvalue:"):])
     if name.startswith("benchmarl:"):
-        from main_env.policies.benchmarl import BenchmarlPolicy
+        from policies.benchmarl import BenchmarlPolicy
 
         return BenchmarlPolicy(name[len("benchmarl:"):])
     if name.startswith("handshake:"):
-        from main_env.policies.handshake import HandshakePolicy
+        from policies.handshake import HandshakePolicy
 
         return HandshakePolicy(name[len("handshake:"):])
     raise ConfigError(f"unknown policy {name!r}; known: {', '.join(POLICIES)}")
@@ -113,7 +113,7 @@ def make_policy(name: str, env: Any = None) -> Policy:
 
 def _guarded(name: str, k: int, options: str | None) -> Policy:
     """``guarded[K][:min_confirm=C,backoff=B,min_share=S,min_dirt=D]`` (``guarded.py``)."""
-    from main_env.policies.guarded import Guarded
+    from policies.guarded import Guarded
 
     kinds = {"min_confirm": float, "backoff": int, "min_share": float, "min_dirt": float}
     kwargs = {}
