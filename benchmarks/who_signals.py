@@ -15,7 +15,7 @@ that pick a subset from some signal are then scored on those same steps:
 - the previous step's answer (the same rules one step late), and camera poses (nearest
   peer, smallest angle between optical axes), which the agents are not given.
 
-Run: ``python -m benchmarks.who_signals [--data DIR] [--out docs/results/policies]``
+Run: ``python -m benchmarks.who_signals [--data DIR] [--out experiments/results/policies]``
 (about 2 minutes on 2 cores with ``--precomputed``). Writes who_signals.json / .md.
 """
 
@@ -159,7 +159,7 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--episodes", type=int, default=2)
     ap.add_argument("--max-cycles", type=int, default=32)
-    ap.add_argument("--out", default="docs/results/policies")
+    ap.add_argument("--out", default="experiments/results/policies")
     args = ap.parse_args(argv)
     cfg = {"split": "test", "max_cycles": args.max_cycles,
            "degradation_pool": args.degradation_pool, "lambda_bytes": 0.0}

@@ -7,7 +7,7 @@ baselines on the test episodes.
 The second line is a smoke test of the loop: 2,000 agent-steps are far too few to learn
 whom to ask, and such a policy usually never asks (its gain is 0). The first takes about
 30-40 minutes on 2 cores (PPO here runs at 40-60 agent-steps/s); the shipped `ppo` policy
-trained on 193,536 agent-steps (docs/results/policies.md).
+trained on 193,536 agent-steps (experiments/results/policies.md).
 
 Resumable: run it again with the same --out to continue. `main-env policy train` and
 `main-env policy eval` do the same with more options.

@@ -20,7 +20,8 @@ learned policy may read too:
    trusts and is not backing off from; when all are backed off, the best of those.
 
 Its parameters (``guarded[K]:min_confirm=C,backoff=B,min_share=S,min_dirt=D`` by name) are tuned on
-the training split, as the learned policies are trained there (docs/benchmark.md).
+the training split, as the learned policies are trained there
+(experiments/results/scenarios.md).
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""The GPU route (scripts/gpu_route.sh), run here on CPU at a tiny size: every phase runs
+"""The GPU route (experiments/gpu_route.sh), run here on CPU at a tiny size: every phase runs
 and leaves its results where the device call fetches them."""
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ def test_gpu_route_runs_end_to_end_at_a_tiny_size(tmp_path):
     env = {**os.environ, "TINY": "1", "DEVICE": "cpu", "OUT": str(tmp_path / "out"),
            "WORK": str(tmp_path / "work"), "PATH": f"{Path(sys.executable).parent}:"
            f"{os.environ.get('PATH', '')}"}
-    run = subprocess.run(["bash", str(ROOT / "scripts" / "gpu_route.sh")], env=env,
+    run = subprocess.run(["bash", str(ROOT / "experiments" / "gpu_route.sh")], env=env,
                          capture_output=True, text=True, timeout=900)
     assert run.returncode == 0, run.stdout[-2000:] + run.stderr[-2000:]
     out = tmp_path / "out"

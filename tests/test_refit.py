@@ -1,4 +1,4 @@
-"""The policy re-fit pipeline (scripts/refit_policies.sh) at a tiny size: tables, the
+"""The policy re-fit pipeline (experiments/refit_policies.sh) at a tiny size: tables, the
 handshake fit, PPO with held-out checkpoint selection and the evaluation all run, and
 every evaluated step is a lookup."""
 
@@ -20,7 +20,7 @@ def test_refit_pipeline_runs_on_its_tables(tmp_path):
     env = {**os.environ, "TINY": "1", "OUT": str(tmp_path / "refit"), "SHIP": "1",
            "WEIGHTS": str(tmp_path / "weights"),
            "PATH": f"{Path(sys.executable).parent}:{os.environ.get('PATH', '')}"}
-    run = subprocess.run(["bash", str(ROOT / "scripts" / "refit_policies.sh")], env=env,
+    run = subprocess.run(["bash", str(ROOT / "experiments" / "refit_policies.sh")], env=env,
                          capture_output=True, text=True, timeout=900)
     assert run.returncode == 0, run.stdout[-2000:] + run.stderr[-2000:]
     out = tmp_path / "refit"
@@ -47,7 +47,7 @@ def test_refit_pipeline_runs_on_its_tables(tmp_path):
     # (its table's path, made relative when shipped)
     assert '"/' in (out / "ppo" / "best" / "policy.json").read_text()
     # Rerun: the table is complete, so no episode is rebuilt.
-    again = subprocess.run(["bash", str(ROOT / "scripts" / "refit_policies.sh")], env=env,
+    again = subprocess.run(["bash", str(ROOT / "experiments" / "refit_policies.sh")], env=env,
                            capture_output=True, text=True, timeout=900)
     assert again.returncode == 0 and "0 episodes written" in again.stdout
 
@@ -64,7 +64,7 @@ def test_refit_pipeline_on_a_registered_swarm(tmp_path):
            "MAX_STEPS": "2", "GEOMETRY": "1", "EVAL_LIVE": "1",
            "EVAL_DATA": str(out / "tiny"),
            "PATH": f"{Path(sys.executable).parent}:{os.environ.get('PATH', '')}"}
-    run = subprocess.run(["bash", str(ROOT / "scripts" / "refit_policies.sh")], env=env,
+    run = subprocess.run(["bash", str(ROOT / "experiments" / "refit_policies.sh")], env=env,
                          capture_output=True, text=True, timeout=900)
     assert run.returncode == 0, run.stdout[-2000:] + run.stderr[-2000:]
     table = json.loads((out / "outcomes" / "outcomes.json").read_text())

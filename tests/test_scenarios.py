@@ -254,7 +254,7 @@ def test_a_table_of_needing_askers_answers_policies_that_ask_only_when_dirty(tin
 
 
 def test_contention_priority_keeps_the_rule_requests_of_the_two_highest(make):
-    # scripts/contention_priority.py's centralised bound: the rule's requests, kept for
+    # experiments/contention_priority.py's centralised bound: the rule's requests, kept for
     # the two drones of highest priority, every other drone asking nobody
     import importlib.util
     from pathlib import Path
@@ -262,7 +262,7 @@ def test_contention_priority_keeps_the_rule_requests_of_the_two_highest(make):
     from policies.base import policy_actions, reset_policy
     from policies.registry import make_policy
 
-    path = Path(__file__).resolve().parents[1] / "scripts" / "contention_priority.py"
+    path = Path(__file__).resolve().parents[1] / "experiments" / "contention_priority.py"
     spec = importlib.util.spec_from_file_location("contention_priority", path)
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)

@@ -1,7 +1,7 @@
 """The shipped lite checkpoints: small, loadable, and they segment freshly generated test
 episodes (the test run's `tiny` test split: a city none of them was trained on).
 
-MAIN's Table I margin over Inpainting is not met (see docs/results/README.md); this
+MAIN's Table I margin over Inpainting is not met (see experiments/results/README.md); this
 file guards what the shipped weights do today, so a broken export fails here."""
 
 from __future__ import annotations
@@ -61,7 +61,7 @@ def test_shipped_main_beats_inpainting_with_the_oracles_peer(tiny):
     """In the environment, on freshly generated test episodes (a city the weights never
     saw): fusing the covering peer's features beats the degraded drone's local-only output
     (Inpainting's role) in its degraded region (measured +2.1 points over 48 degraded
-    agent-steps). Over random Cross pairs it does not (docs/results/README.md): the gain
+    agent-steps). Over random Cross pairs it does not (experiments/results/README.md): the gain
     needs the right peer, which is what the environment asks a policy to find."""
     from main_env import swarm_perception_v0
     from policies.evaluate import run_episodes

@@ -301,7 +301,7 @@ def _add_table(msub) -> None:
     tb.add_argument("--samples", type=int, default=None,
                     help="evaluation pairs per row (overrides the budget's)")
     tb.add_argument("--work", default="runs/table1", help="checkpoints of the rows")
-    tb.add_argument("--out", default="docs/results", help="where table1.md/.json go")
+    tb.add_argument("--out", default="experiments/results", help="where table1.md/.json go")
     tb.add_argument("--rows", default=None,
                     help="comma-separated rows to run, in this order (e.g. main/cross,"
                          "main/sequence); default every missing row, cheapest first")
@@ -370,7 +370,7 @@ def _add_figure(msub) -> None:
     fg.add_argument("--samples", type=int, default=4, help="rows (default 4)")
     fg.add_argument("--min-overlap", type=float, default=0.0,
                     help="Cross split: only pairs whose views overlap by this fraction")
-    fg.add_argument("--out", default="docs/results/qualitative.png")
+    fg.add_argument("--out", default="experiments/results/qualitative.png")
     fg.set_defaults(func=_cmd_model_figure)
 
 

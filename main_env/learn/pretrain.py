@@ -49,7 +49,7 @@ class PretrainConfig:
     batch_size: int = 16
     lr: float = 2e-3
     weight_decay: float = 1e-4
-    # Measured at 1,200 iterations (docs/results/README.md): sqrt 54.9 clean test mIoU
+    # Measured at 1,200 iterations (experiments/results/README.md): sqrt 54.9 clean test mIoU
     # (car 27, bus 35), none 49.0 (car 9), median 44.1 (person weighted 64x).
     class_weighting: str = "sqrt"
     # Share of each batch that carries a degradation rectangle.

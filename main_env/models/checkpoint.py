@@ -156,7 +156,7 @@ WEIGHTS_DIR = Path(__file__).parent / "weights"
 
 
 def shipped_checkpoint(variant: str = "main", size: str = "lite") -> Path:
-    """The stem of a checkpoint shipped with the package (see docs/results/README.md)."""
+    """The stem of a checkpoint shipped with the package (see experiments/results/README.md)."""
     stem = WEIGHTS_DIR / f"{variant}-{size}"
     if not paths(stem)[0].exists():
         raise CheckpointError(f"no shipped {size} {variant} checkpoint at {stem}.safetensors; "

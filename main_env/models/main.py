@@ -34,18 +34,18 @@ Two smoother layouts (``MainConfig.smoother``; a checkpoint stores its own):
   to ``smooth_channels`` (64 lite, 128 full), runs a three-level U-Net, expands back and
   adds the result to the log of its input volume.
 
-Two choices the paper leaves open, each a flag, both measured (docs/results/README.md):
+Two choices the paper leaves open, each a flag, both measured (experiments/results/README.md):
 
 - ``selection``: the paper compares the best single match's score with the no-match
   score. Where a cell's own feature is noise, the smoothed distribution spreads its match
   mass over a few neighbouring cells while no-match is one class, so that rule almost
-  never takes a peer (docs/results/README.md, "What limits it, measured"). ``"mass"``
+  never takes a peer (experiments/results/README.md, "What limits it, measured"). ``"mass"``
   (the default) compares the total match mass 1 - p(no match) with p(no match) and
   samples at the argmax; ``"best"`` is the literal rule.
 - ``switches``: SegNet's decoder unpools with the encoder's max-pooling indices (its
   "switches"). Those of the two local stages come from the degraded image, and inside
   the noise they are noise, which costs a trained model a quarter of its degraded-region
-  mIoU even with ground-truth alignment (docs/results/README.md, "What limits it,
+  mIoU even with ground-truth alignment (experiments/results/README.md, "What limits it,
   measured"). ``"peer"`` (the default): a cell fed from a peer unpools with the peer's
   switches, sampled at the same matched cell as its feature (so a message carries the
   features plus 2 bits per channel and pooling window of the two local stages;
@@ -106,7 +106,7 @@ class MainConfig:
     # "dense" (SmoothingNet over the whole L2 volume) or "compact" (CompactSmoother,
     # squared distances, one matrix product per volume: 3.6x faster a timestep, but it
     # has matched worse so far: 46 % of Sequence cells right against 62 % at the same
-    # budget, docs/results/README.md; dense stays the default until it matches as well).
+    # budget, experiments/results/README.md; dense stays the default until it matches as well).
     smoother: str = "dense"
 
     def __post_init__(self) -> None:

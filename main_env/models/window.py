@@ -258,7 +258,7 @@ def load_window(path: str | os.PathLike | None = None) -> WindowSmoother:
     meta_file, weights = base.with_suffix(".json"), base.with_suffix(".safetensors")
     if not meta_file.is_file() or not weights.is_file():
         raise ConfigError(f"no windowed smoother at {base} (expected {meta_file.name} and "
-                          f"{weights.name}; train one with scripts/train_window.py)")
+                          f"{weights.name}; train one with experiments/train_window.py)")
     meta = json.loads(meta_file.read_text())
     net = WindowSmoother(int(meta["radius"]), int(meta["width"]))
     try:
