@@ -208,9 +208,13 @@ def swarm_setting(cfg: dict) -> str:
     import ast
 
     from main_env.env.config import DEFAULT_POSE_NOISE
-    from main_env.env.scenarios import SCENARIOS
+    from main_env.env.scenarios import scenario
+    from main_env.errors import ConfigError
 
-    named = SCENARIOS.get(cfg.get("scenario") or "")
+    try:  # (a results file's scenario may be a user's, no longer importable)
+        named = None if cfg.get("scenario") is None else scenario(cfg["scenario"])
+    except ConfigError:
+        named = None
     cfg = {**(named.config if named else {}), **cfg}
 
     def value(key):

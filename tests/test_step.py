@@ -128,7 +128,7 @@ def test_bursty_links_keep_their_state_and_move_whether_or_not_anyone_asks():
     a, b = LinkState(np.random.default_rng(4)), LinkState(np.random.default_rng(4))
     plan(_all_asked(), 100, rule, [a])
     plan(np.zeros((1, N, N), bool), 100, rule, [b])
-    assert (a.bad == b.bad).all()
+    assert (a.state == b.state).all()
     assert (plan(_all_asked(), 100, rule, [a]).delivered
             == plan(_all_asked(), 100, rule, [b]).delivered).all()
 

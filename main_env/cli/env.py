@@ -93,8 +93,10 @@ def _cmd_env_precompute(args: argparse.Namespace) -> int:
         counts = build_outcomes(args.out, env, splits=splits, progress=not args.quiet,
                                 scores_from=args.scores_from, max_steps=args.max_steps,
                                 askers=args.askers)
+        from main_env.env.scenarios import scenario_name
+
         cfg = env.config
-        named = (f"scenario={cfg.scenario!r}, " if cfg.scenario else "")
+        named = (f"scenario={scenario_name(cfg.scenario)!r}, " if cfg.scenario else "")
         print(f"{args.out}: {counts['episodes_written']} episodes written, "
               f"{counts['episodes_skipped']} already there, {counts['outcomes']} outcomes "
               f"from {counts['segmentations']} segmentations; use it with "

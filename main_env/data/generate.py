@@ -23,7 +23,7 @@ from main_env.data.schema import NUM_CLASSES, SCHEMA_VERSION, class_table_json
 from main_env.data.store import FORMAT_NAME, MANIFEST, read_manifest, shard_bytes, timestep_member
 from main_env.errors import ConfigError, DatasetError
 from main_env.files import atomic_write_bytes, atomic_write_json, sha256_file
-from main_env.sim.city import City, CityConfig
+from main_env.sim.city import City, CityConfig, flight_grid
 from main_env.sim.render import CameraConfig, LightConfig, PosedScene, Renderer
 from main_env.sim.swarm import SwarmConfig, fly
 
@@ -133,11 +133,18 @@ def _city(cfg: GeneratorConfig, seed: int, city_key: int) -> City:
     return _CITY_CACHE[key]
 
 
+def flight_plan(cfg: GeneratorConfig, seed: int, plan: dict) -> tuple[np.ndarray, np.ndarray]:
+    """(times float64 (T,), poses float64 (T, N, 4, 4)) of the planned episode ``plan``
+    (one of ``cfg.plan()``) of a recording made with ``seed``: the cameras' exact poses,
+    as ``record_episode`` records them, without building the city or rendering."""
+    rng = derive_rng(seed, 2, plan["index"])
+    return fly(cfg.city.pitch, flight_grid(cfg.city), cfg.steps, cfg.swarm, rng)
+
+
 def record_episode(cfg: GeneratorConfig, seed: int, plan: dict) -> dict[str, np.ndarray]:
     """Render one planned episode into the shard's arrays (see data/schema.py)."""
     city = _city(cfg, seed, plan["city"])
-    rng = derive_rng(seed, 2, plan["index"])
-    times, poses = fly(cfg.city.pitch, city.flight_grid(), cfg.steps, cfg.swarm, rng)
+    times, poses = flight_plan(cfg, seed, plan)
     renderer = Renderer(cfg.camera, cfg.light)
     n = cfg.swarm.num_drones
     arrays: dict[str, np.ndarray] = {

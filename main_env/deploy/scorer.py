@@ -18,14 +18,12 @@ from pathlib import Path
 import numpy as np
 
 from main_env.env.comm import StepBytes
+from main_env.env.config import simulated_parts
 from main_env.env.infos import INFO_FIELDS, PRIVILEGED_FIELDS, agent_infos
 from main_env.env.perception import Job
+from main_env.env.scenarios import scenario_name
 from main_env.env.step import Plan, Scores, settle
 from main_env.errors import ConfigError
-
-#: Link features of the environment that the runtime's real link does not simulate.
-SIMULATED_LINK = ("bandwidth_budget", "swarm_budget", "swarm_replies", "drop_prob",
-                  "gilbert_elliott", "latency_steps", "faulty_drones")
 
 
 class Scorer:
@@ -37,13 +35,12 @@ class Scorer:
 
         self.env = env = swarm_perception_v0.parallel_env(**env_config)
         cfg = env.config
-        simulated = [k for k in SIMULATED_LINK
-                     if getattr(cfg, k) not in (None, 0, 0.0, (), [])]
-        if simulated and cfg.scenario is not None:
-            raise ConfigError(f"scenario {cfg.scenario!r} simulates its link ({simulated}); "
+        simulated = simulated_parts(cfg)
+        named = scenario_name(cfg.scenario)
+        if simulated and named is not None:
+            raise ConfigError(f"scenario {named!r} simulates its link ({simulated}); "
                               f"the swarm runtime's link is real and cannot fly it: run it "
-                              f"in the environment (parallel_env(scenario="
-                              f"{cfg.scenario!r}))")
+                              f"in the environment (parallel_env(scenario={named!r}))")
         if cfg.observe_feedback:
             raise ConfigError("observe_feedback: the swarm runtime's drones do not report "
                               "their replies' feedback to their policies; fly it with "

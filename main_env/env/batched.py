@@ -175,7 +175,10 @@ class BatchedSwarm:
         # one size for every message, or (send="needed") each copy's per pair
         sizes = env0.message_bytes if env0.config.send != "needed" else np.stack(
             [e.pair_bytes(r, e.t_send) for e, r in zip(self.envs, req, strict=True)])
-        return plan(req, sizes, env0.rule, [e.link_state for e in self.envs])
+        positions = None
+        if env0.link.model.needs_positions:
+            positions = np.stack([e.positions(1)[0] for e in self.envs])
+        return plan(req, sizes, env0.rule, [e.link_state for e in self.envs], positions)
 
     def _table_arrays(self) -> dict | None:
         """The table's episodes as dense arrays over every episode of the copies' split

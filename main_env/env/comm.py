@@ -14,11 +14,13 @@ of the agent's budget for the step and of the swarm-wide budgets (``swarm_budget
 ``grant_order="random"`` in an order drawn afresh each step from the link's stream (so no
 drone is always first). A refused request costs nothing.
 
-A granted message is lost with probability ``drop_prob``, or with ``gilbert_elliott`` by
-a two-state (good, bad) Markov chain per ordered pair of drones: it starts in its
-stationary state at the episode's first step, moves every step whether or not anyone
-asks, and loses a message with its state's probability, so losses come in bursts that
-last over steps (``step.LinkState``).
+What a granted message meets is the link model's (``env/linkmodel.py``, a plug-in): it
+is lost with probability ``drop_prob``, or with ``gilbert_elliott`` by a two-state
+(good, bad) Markov chain per ordered pair of drones (it starts in its stationary state
+at the episode's first step, moves every step whether or not anyone asks, and loses a
+message with its state's probability, so losses come in bursts that last over steps),
+or by whatever ``link_model`` says (``"distance"``: log-distance path loss with
+shadowing, from the drones' true distance).
 
 Every message, on the wire as in the count, is one ``Header`` (``HEADER_BYTES``) and its
 payload: a key is broadcast without being asked for; a feature request is a header alone
@@ -30,11 +32,13 @@ from __future__ import annotations
 
 import struct
 from dataclasses import dataclass
-from typing import NamedTuple
+from functools import cached_property
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
 
+from main_env.env.linkmodel import LinkModel, link_model_of
 from main_env.errors import ConfigError
 
 CODECS = ("fp32", "fp16", "int8")
@@ -59,6 +63,9 @@ class LinkConfig:
     grant_order: str = "index"  # receivers served in index order, or "random" each step
     # a bursty link per ordered pair: (p good->bad, p bad->good, loss good, loss bad)
     gilbert_elliott: tuple[float, float, float, float] | None = None
+    # what a granted message meets, as a plug-in (env/linkmodel.py): a LinkModel or a
+    # name of LINK_MODELS; None: drop_prob's or gilbert_elliott's
+    link_model: Any = None
 
     def __post_init__(self) -> None:
         for name in ("codec", "key_codec"):
@@ -95,11 +102,17 @@ class LinkConfig:
             if self.drop_prob > 0:
                 raise ConfigError(f"drop_prob {self.drop_prob} and gilbert_elliott are two "
                                   f"loss models; give one of them")
+        _ = self.model  # a bad link_model is refused here, before anything is opened
+
+    @cached_property
+    def model(self) -> LinkModel:
+        """What a granted message meets (``linkmodel.link_model_of``)."""
+        return link_model_of(self.link_model, self.drop_prob, self.gilbert_elliott)
 
     @property
     def lossy(self) -> bool:
         """Whether a granted message can be lost (a random draw each step)."""
-        return self.drop_prob > 0 or self.gilbert_elliott is not None
+        return self.model.lossy
 
 
 def feature_bytes(channels: int, height: int, width: int, codec: str) -> int:

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass, fields
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -50,7 +50,7 @@ class EnvConfig:
     ==================  ============  ========================================================
     key                 default       meaning
     ==================  ============  ========================================================
-    scenario            None          a named configuration (``env/scenarios.py``)
+    scenario            None          a Scenario, its name or module path (scenarios.py)
     data                None          dataset folder or ``Dataset``; None: the demo preset
     model               None          MAIN checkpoint stem or module; None: the shipped MAIN
     num_drones          None          2 .. the dataset's drones; None: all
@@ -78,6 +78,7 @@ class EnvConfig:
     grant_order         'index'       receivers the swarm budgets serve first: index, random
     drop_prob           0.0           probability a granted feature message is lost
     gilbert_elliott     None          bursty losses: (p good>bad, p bad>good, loss g, loss b)
+    link_model          None          a LinkModel or 'distance' (env/linkmodel.py)
     latency_steps       0             features arrive from this many steps earlier
     faulty_drones       ()            drones whose messages are broken; a count: drawn
     fault_kind          'nan'         nan, zero or stale: what a broken drone sends
@@ -103,7 +104,7 @@ class EnvConfig:
     """
 
     # a named configuration whose options fill in what the keywords leave (scenarios.py)
-    scenario: str | None = None
+    scenario: Any = None  # a Scenario, a registered name or a module path MODULE:NAME
     data: str | os.PathLike | Dataset | None = None  # None: the cached `demo` preset
     model: str | os.PathLike | MAIN | None = None  # None: the shipped lite MAIN
     num_drones: int | None = None
@@ -133,6 +134,8 @@ class EnvConfig:
     drop_prob: float = 0.0
     # bursty losses per ordered pair (comm.py): (p good->bad, p bad->good, loss good, bad)
     gilbert_elliott: tuple[float, float, float, float] | None = None
+    # what a granted message meets, a plug-in: a LinkModel, or "distance" (linkmodel.py)
+    link_model: Any = None
     latency_steps: int = 0
     # a tuple of drones, or a count drawn per episode situation among the clean drones
     faulty_drones: tuple[int, ...] | int = ()
@@ -184,7 +187,7 @@ class EnvConfig:
                           latency_steps=self.latency_steps,
                           swarm_replies=self.swarm_replies, grant_order=self.grant_order,
                           gilbert_elliott=None if self.gilbert_elliott is None
-                          else tuple(self.gilbert_elliott))
+                          else tuple(self.gilbert_elliott), link_model=self.link_model)
 
     def world_config(self, model: MAIN) -> WorldConfig:
         """The recorded world's part of this config, on ``model``'s feature grid (a
@@ -223,6 +226,26 @@ class EnvConfig:
             return None
         metres, degrees = DEFAULT_POSE_NOISE if self.pose_noise is None else self.pose_noise
         return SensorNoise(position_m=metres, rotation_deg=degrees, depth_rel=self.depth_noise)
+
+
+#: Options of the environment's link that a real link (the swarm runtime's) has no
+#: counterpart for: budgets, latency and broken senders. Whether its losses are simulated
+#: is the link model's to say (``LinkModel.simulated``).
+SIMULATED_OPTIONS = ("bandwidth_budget", "swarm_budget", "swarm_replies", "latency_steps",
+                     "faulty_drones")
+
+
+def simulated_parts(cfg: EnvConfig) -> list[str]:
+    """What of ``cfg``'s link only the environment simulates (empty: a real link can
+    fly it): the options of ``SIMULATED_OPTIONS`` it sets, and its link model where that
+    model is simulated (named by the keyword that chose it)."""
+    out = [k for k in SIMULATED_OPTIONS if getattr(cfg, k) not in (None, 0, 0.0, (), [])]
+    model = cfg.link_config().model
+    if model.simulated:
+        key = ("link_model" if cfg.link_model is not None else "gilbert_elliott"
+               if cfg.gilbert_elliott is not None else "drop_prob")
+        out.insert(0, key)
+    return out
 
 
 def config_keys() -> list[str]:

@@ -28,6 +28,13 @@ class SwarmReadings:
         return sizes if np.ndim(sizes) == 0 else np.broadcast_to(sizes, (copies,) +
                                                                  np.shape(sizes))
 
+    def positions(self, copies: int) -> np.ndarray | None:
+        """float64 (copies, N, 3): the drones' true positions at the current step for
+        ``copies`` plans of it, where the link model reads them (else None)."""
+        if not self.link.model.needs_positions:
+            return None
+        return np.broadcast_to(self.world.positions(self.world.t), (copies, self.n, 3))
+
     def broadcast_poses(self, keys: list) -> np.ndarray:
         """float32 (N, 12): each drone's pose estimate as it broadcasts it with its key
         (rotation row-major, then position, world frame; fp32 on the wire), for the
@@ -145,7 +152,7 @@ class SwarmReadings:
                 req[s, i, [peers[k] for k in sub]] = True
             # every subset against the same link draws (forks of the link's state)
             p = plan(req, self._copies(self.pair_bytes(req.any(0), t_send), m), self.rule,
-                     [self.link_state.fork() for _ in range(m)])
+                     [self.link_state.fork() for _ in range(m)], self.positions(m))
             for s in range(m):
                 fused, own = self.jobs_for(p.delivered[s], t_send)
                 jobs.append(fused[i])
@@ -169,7 +176,7 @@ class SwarmReadings:
         n, t_send, m = self.n, self.t_send, len(requests)
         req = np.asarray(requests, bool)
         p = plan(req, self._copies(self.pair_bytes(req.any(0), t_send), m), self.rule,
-                 [self.link_state.fork() for _ in range(m)])
+                 [self.link_state.fork() for _ in range(m)], self.positions(m))
         jobs, local = [], None
         for s in range(m):
             fused, local = self.jobs_for(p.delivered[s], t_send)

@@ -1,12 +1,15 @@
-"""Scenarios: named configurations of the environment where the drones' poses do not tell
-them whom to ask.
+"""Scenarios: compositions of the environment's plug-ins and options in which the drones'
+poses do not tell them whom to ask.
 
-A scenario is a set of ``EnvConfig`` options, the option it exists for (``hides``: the
-variable a drone cannot observe, which a keyword may not change) and what a drone
-cannot see there. ``parallel_env(scenario="unseen-dirt")`` builds one; keyword arguments
-override its other options (with a ``ScenarioOverrideWarning``: the keyword wins), and
-``main-env env scenarios`` lists them. The default ``parallel_env()`` is no scenario:
-the paper's unregistered swarm, unchanged.
+A scenario is a set of ``EnvConfig`` options (plug-ins among them: a ``link_model``), the
+option it exists for (``hides``: the variable a drone cannot observe, which a keyword
+may not change) and what a drone cannot see there. ``parallel_env(scenario=
+"unseen-dirt")`` builds a named one; ``scenario=`` also takes a ``Scenario`` a user's
+script defines, or its module path (``"my_pkg.scenarios:MINE"`` or
+``"path/to/file.py:MINE"``, as the CLI's ``--scenario`` does; docs/extending.md).
+Keyword arguments override its other options (with a ``ScenarioOverrideWarning``: the
+keyword wins), and ``main-env env scenarios`` lists the named ones. The default
+``parallel_env()`` is no scenario: the paper's unregistered swarm, unchanged.
 
 Every scenario is a registered swarm at 0.2 m / 0.2 degrees of pose noise unless it says
 otherwise, whose drones broadcast their pose estimates with their keys
@@ -19,8 +22,13 @@ a rule on poses and the noise detector cannot see it.
 
 from __future__ import annotations
 
+import hashlib
+import importlib
+import importlib.util
+import sys
 import warnings
 from dataclasses import dataclass, field
+from pathlib import Path
 
 from main_env.errors import ConfigError
 
@@ -40,16 +48,23 @@ ALL_KINDS = ("noise", "blur", "fog", "blackout", "smudge")
 
 @dataclass(frozen=True)
 class Scenario:
-    """A named configuration: its ``options`` (on top of ``BASE``), the option it exists
-    for (``hides``; None: it hides nothing), what a drone cannot see there
-    (``hidden``), and whether its link is simulated (the swarm runtime cannot fly it)."""
+    """A named configuration: its ``options`` (on top of ``BASE``; plug-ins such as a
+    ``link_model`` among them), the option it exists for (``hides``; None: it hides
+    nothing) and what a drone cannot see there (``hidden``)."""
 
     name: str
     summary: str
     hides: str | None
     hidden: str
     options: dict = field(default_factory=dict)
-    simulated_link: bool = False
+
+    @property
+    def simulated_link(self) -> bool:
+        """Whether its link is one only the environment simulates (the swarm runtime
+        cannot fly it: ``config.simulated_parts``)."""
+        from main_env.env.config import EnvConfig, simulated_parts
+
+        return bool(simulated_parts(EnvConfig(**self.config)))
 
     @property
     def config(self) -> dict:
@@ -86,26 +101,74 @@ SCENARIOS: dict[str, Scenario] = {s.name: s for s in (
              "channel, and the best joint allocation needs what each reply would "
              "bring each drone",
              {"degraded_agents": 3, "swarm_replies": 2, "grant_order": "random",
-              "send": "needed"}, simulated_link=True),
+              "send": "needed"}),
     Scenario("flaky-links", "every link loses messages in bursts (Gilbert-Elliott: a "
              "third of the links bad at a time, bursts of 10 steps on average)",
              "gilbert_elliott", "which links are in a bad spell: only a drone's own "
              "replies (and their absence) tell it, step after step",
-             {"gilbert_elliott": (0.05, 0.1, 0.02, 0.95), "send": "needed"},
-             simulated_link=True),
+             {"gilbert_elliott": (0.05, 0.1, 0.02, 0.95), "send": "needed"}),
     Scenario("faulty-peer", "one clean peer per episode sends its own real features from "
              "8-16 steps away behind a valid header and its current geometry",
              "faulty_drones", "which peer's features are stale: its key, pose and "
              "geometry are right, only what its cells show is not",
-             {"faulty_drones": 1, "fault_kind": "stale"}, simulated_link=True),
+             {"faulty_drones": 1, "fault_kind": "stale"}),
 )}
 
 
-def scenario(name: str) -> Scenario:
-    """The scenario called ``name``; ConfigError names the known ones."""
-    if name not in SCENARIOS:
-        raise ConfigError(f"unknown scenario {name!r}; expected one of {sorted(SCENARIOS)}")
-    return SCENARIOS[name]
+def scenario(spec) -> Scenario:
+    """The scenario ``spec`` names: a ``Scenario`` itself, the name of a registered one
+    (``SCENARIOS``), or a module path to a user's own, ``"package.module:NAME"`` or
+    ``"path/to/file.py:NAME"`` (the file is imported once per process). ConfigError
+    names the registered ones, or what the path lacks."""
+    if isinstance(spec, Scenario):
+        return spec
+    if not isinstance(spec, str):
+        raise ConfigError(f"scenario must be a Scenario, a scenario's name (one of "
+                          f"{sorted(SCENARIOS)}) or a module path MODULE:NAME, got {spec!r}")
+    if spec in SCENARIOS:
+        return SCENARIOS[spec]
+    if ":" not in spec:
+        raise ConfigError(f"unknown scenario {spec!r}; expected one of {sorted(SCENARIOS)} "
+                          f"or a module path (package.module:NAME, path/to/file.py:NAME)")
+    where, _, attr = spec.rpartition(":")
+    found = getattr(_import(where, spec), attr, None)
+    if not isinstance(found, Scenario):
+        raise ConfigError(f"scenario {spec!r}: {where} holds no Scenario called {attr!r} "
+                          f"(found {type(found).__name__})")
+    return found
+
+
+def _import(where: str, spec: str):
+    """The module of a scenario's module path: a file (``*.py``, imported under a name
+    made from its resolved path, once) or an importable module."""
+    if where.endswith(".py"):
+        path = Path(where).resolve()
+        if not path.is_file():
+            raise ConfigError(f"scenario {spec!r}: no file {path}")
+        name = "main_env_user_" + hashlib.sha1(str(path).encode()).hexdigest()[:12]
+        if name not in sys.modules:
+            loader = importlib.util.spec_from_file_location(name, path)
+            module = importlib.util.module_from_spec(loader)
+            sys.modules[name] = module  # (dataclasses resolve their module while built)
+            try:
+                loader.loader.exec_module(module)
+            except BaseException:
+                del sys.modules[name]
+                raise
+        return sys.modules[name]
+    try:
+        return importlib.import_module(where)
+    except ImportError as e:
+        raise ConfigError(f"scenario {spec!r}: cannot import {where} ({e})") from None
+
+
+def scenario_name(spec) -> str | None:
+    """A scenario's name as messages and results files give it (None: no scenario): the
+    spec itself where it is a string (a registered name or a module path), else the
+    ``Scenario``'s own name."""
+    if spec is None or isinstance(spec, str):
+        return spec
+    return scenario(spec).name
 
 
 def _same(a, b) -> bool:
@@ -121,13 +184,11 @@ def apply_scenario(kwargs: dict) -> dict:
     (unchanged without one). A keyword that sets the option the scenario hides to
     another value raises ConfigError naming it; one that replaces another option wins,
     with a ``ScenarioOverrideWarning`` saying which."""
-    name = kwargs.get("scenario")
-    if name is None:
+    spec = kwargs.get("scenario")
+    if spec is None:
         return dict(kwargs)
-    if not isinstance(name, str):
-        raise ConfigError(f"scenario must be a scenario's name, one of "
-                          f"{sorted(SCENARIOS)}, got {name!r}")
-    s = scenario(name)
+    s = scenario(spec)
+    name = s.name
     merged = dict(s.config)
     for key, value in kwargs.items():
         if key in merged and _same(value, merged[key]):

@@ -4,8 +4,8 @@ A step is two halves around the segmentation scores, each vectorised over a lead
 copies axis C (independent swarms; one environment is C = 1):
 
 - ``plan(requests, sizes, rule, links) -> Plan``: the budget rule grants requests
-  (``comm.grant``, in the order ``LinkState.order`` draws), the link drops some of the
-  granted messages (``LinkState.drop``: independent or bursty losses) and
+  (``comm.grant``, in the order ``LinkState.order`` draws), the link model lets some of
+  the granted messages through (``LinkState.drop``, ``env/linkmodel.py``) and
   what arrives is ``Plan.delivered``, from which the caller builds MAIN's jobs;
 - ``settle(plan, fused, local, rule) -> StepResult``: the byte accounting
   (``comm.account``) and the reward (``config.compute_reward``) from the scores of the
@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import copy
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -43,24 +43,25 @@ class StepRule:
 
 @dataclass
 class LinkState:
-    """What one swarm's link carries from step to step: its random stream and, with a
-    bursty link (``gilbert_elliott``), each ordered pair's state (True: bad).
+    """What one swarm's link carries from step to step: its random stream and its link
+    model's state (``env/linkmodel.py``; a Gilbert-Elliott link's is which ordered pairs
+    are bad).
 
     Each step it draws, in this order and only what its link needs: the grant order
-    (``grant_order="random"``: one permutation of the receivers), then the losses (one
-    uniform per ordered pair with ``drop_prob``; with ``gilbert_elliott`` one uniform per
-    pair for the state's move, none at the first step, where the states are drawn from
-    the chain's stationary law, and one per pair for the loss). The draws never depend on
-    the requests, so every request meets the same link."""
+    (``grant_order="random"``: one permutation of the receivers), then what the link
+    model draws for the granted messages (independent losses: one uniform per ordered
+    pair; Gilbert-Elliott: one per pair for the state's move, none at the first step,
+    where the states are drawn from the chain's stationary law, and one per pair for the
+    loss). The draws never depend on the requests, so every request meets the same
+    link."""
 
     rng: np.random.Generator
-    bad: np.ndarray | None = None
+    state: Any = None
 
     def fork(self) -> LinkState:
         """An independent copy whose draws are the ones this state would make next (a
         hindsight search evaluates many requests against the same link)."""
-        return LinkState(copy.deepcopy(self.rng), None if self.bad is None else
-                         self.bad.copy())
+        return LinkState(copy.deepcopy(self.rng), copy.deepcopy(self.state))
 
     def order(self, n: int, link: LinkConfig) -> np.ndarray | None:
         """int (N,): the receivers in the order the swarm's budgets serve them this step
@@ -69,24 +70,16 @@ class LinkState:
             return None
         return self.rng.permutation(n)
 
-    def drop(self, granted: np.ndarray, link: LinkConfig) -> np.ndarray:
-        """delivered bool (N, N): the granted messages that are not lost this step (with
-        no loss model, nothing is drawn: nothing could change)."""
-        if link.gilbert_elliott is not None:
-            return granted & ~self._bursts(granted.shape, link.gilbert_elliott)
-        if link.drop_prob <= 0:
+    def drop(self, granted: np.ndarray, link: LinkConfig,
+             positions: np.ndarray | None = None) -> np.ndarray:
+        """delivered bool (N, N): the granted messages the link model lets through this
+        step (a lossless link draws nothing: nothing could change); ``positions`` float64
+        (N, 3), the drones' true positions, for a model that reads them."""
+        model = link.model
+        if not model.lossy:
             return granted
-        return granted & (self.rng.random(granted.shape) >= link.drop_prob)
-
-    def _bursts(self, shape: tuple[int, int], ge) -> np.ndarray:
-        """bool (N, N): which pairs lose a message this step, after their states move."""
-        to_bad, to_good, loss_good, loss_bad = (float(v) for v in ge)
-        if self.bad is None:
-            self.bad = self.rng.random(shape) < to_bad / (to_bad + to_good)
-        else:
-            u = self.rng.random(shape)
-            self.bad = np.where(self.bad, u >= to_good, u < to_bad)
-        return self.rng.random(shape) < np.where(self.bad, loss_bad, loss_good)
+        delivered, self.state = model.deliver(granted, self.rng, self.state, positions)
+        return delivered
 
 
 class Scores(NamedTuple):
@@ -165,9 +158,11 @@ def check_requests(requests: np.ndarray) -> np.ndarray:
 
 
 def plan(requests: np.ndarray, sizes: int | np.ndarray, rule: StepRule,
-         links: list[LinkState]) -> Plan:
+         links: list[LinkState], positions: np.ndarray | None = None) -> Plan:
     """The link's decisions for ``requests`` bool (C, N, N), each copy's messages of
-    ``sizes`` (one size, or int64 (C, N, N)), over each copy's ``links[c]``."""
+    ``sizes`` (one size, or int64 (C, N, N)), over each copy's ``links[c]``;
+    ``positions`` float64 (C, N, 3), the drones' true positions at the step, for a link
+    model that reads them (``LinkModel.needs_positions``)."""
     req = check_requests(requests)
     if len(links) != len(req):
         raise ActionError(f"plan needs one link state per copy ({len(req)}), got "
@@ -180,8 +175,13 @@ def plan(requests: np.ndarray, sizes: int | np.ndarray, rule: StepRule,
                     order=order)
     delivered = granted
     if rule.link.lossy:
-        delivered = np.stack([s.drop(g, rule.link) for g, s in zip(granted, links,
-                                                                    strict=True)])
+        model = rule.link.model
+        if model.needs_positions and positions is None:
+            raise ActionError(f"link model {model.name!r} reads the drones' positions: "
+                              f"plan needs positions (copies, N, 3)")
+        where = positions if model.needs_positions else [None] * len(links)
+        delivered = np.stack([s.drop(g, rule.link, x) for g, s, x in zip(
+            granted, links, where, strict=True)])
     return Plan(req, sizes, granted, delivered)
 
 

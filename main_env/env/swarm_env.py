@@ -181,7 +181,8 @@ class SwarmPerceptionEnv(SwarmReadings, ParallelEnv):
         self.world.start(rng, self.config.max_cycles, self.config.random_start)
         # the link's own state (its drop stream): public so a batched step draws what
         # step() would
-        self.link_state = LinkState(derive_rng(int(rng.integers(2**31)), 8))
+        self.link_state = LinkState(derive_rng(int(rng.integers(2**31)), 8),
+                                    self.link.model.begin(self.n))
         self.world.draw_pose(rng)  # registered swarms: the episode's pose draw, drawn last
         self.feedback = initial_feedback((self.n,), self.n)  # nothing learned yet
         self.agents = list(self.possible_agents)
@@ -240,7 +241,7 @@ class SwarmPerceptionEnv(SwarmReadings, ParallelEnv):
                             self.config.single_request)
         t, t_send, n = self.world.t, self.t_send, self.n
         p = plan(req[None], self._copies(self.pair_bytes(req, t_send), 1), self.rule,
-                 [self.link_state])
+                 [self.link_state], self.positions(1))
         scores = self.step_scores(p.delivered[0], t_send)[None]
         if self.config.observe_feedback:
             self.feedback = feedback_arrays(

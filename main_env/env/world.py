@@ -349,6 +349,10 @@ class World:
             self.frames.put(key, hit)
         return hit
 
+    def positions(self, t: int) -> np.ndarray:
+        """float64 (N, 3): every drone's true position at ``t``, metres (world frame)."""
+        return np.asarray(self.episode.poses[t, :self.n, :3, 3], np.float64)
+
     def rgb(self, t: int) -> np.ndarray:
         """uint8 (N, H, W, 3): every drone's camera at ``t``, read alone (a step that looks
         its scores up needs no labels, depth or instances), cached."""

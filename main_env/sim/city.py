@@ -416,12 +416,8 @@ class City:
         return len(self.obj_class)
 
     def flight_grid(self) -> tuple[tuple[int, int], tuple[int, int]]:
-        """Inclusive (lo, hi) grid indices of the intersections the swarm may fly to: the
-        city keeps ``flight_margin`` rings of blocks around them, so views stay urban."""
-        nx, ny = self.config.blocks
-        m = self.config.flight_margin
-        lo = (min(m, nx // 2), min(m, ny // 2))
-        return lo, (max(lo[0], nx - m), max(lo[1], ny - m))
+        """``flight_grid(self.config)``."""
+        return flight_grid(self.config)
 
     def dynamic_poses(self, t: float) -> np.ndarray:
         """float64 (O_dyn, 4, 4) world-from-object poses of the moving objects at time t."""
@@ -512,3 +508,13 @@ def hash01(ix: np.ndarray, iy: np.ndarray, seed: int) -> np.ndarray:
     h = (h ^ (h >> np.uint64(13))) * np.uint64(1274126177)
     h = h ^ (h >> np.uint64(16))
     return (h & np.uint64(0xFFFFFF)).astype(np.float64) / float(0x1000000)
+
+
+def flight_grid(config: CityConfig) -> tuple[tuple[int, int], tuple[int, int]]:
+    """Inclusive (lo, hi) grid indices of the intersections a swarm may fly to in a city
+    of ``config``: the city keeps ``flight_margin`` rings of blocks around them, so views
+    stay urban (it depends on the layout's size alone, not on the city's seed)."""
+    nx, ny = config.blocks
+    m = config.flight_margin
+    lo = (min(m, nx // 2), min(m, ny // 2))
+    return lo, (max(lo[0], nx - m), max(lo[1], ny - m))
