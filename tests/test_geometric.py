@@ -110,7 +110,9 @@ def test_ppo_with_geometry_sees_what_the_rule_computes_and_runs_deployed(tiny, m
         return np.stack([p.shares(a, o) for a, o in agent_obs.items()])
 
     def full_obs(k):  # copy k's current observations at full size
-        return {a: venv.batched.envs[k]._observe()[a] for a in venv.envs[k].possible_agents}
+        batch = venv.batched.core.observe([k])
+        return {a: {key: v[0, i] for key, v in batch.items()}
+                for i, a in enumerate(venv.envs[k].possible_agents)}
 
     for k in range(2):
         assert np.allclose(obs["peer_overlap"][3 * k:3 * k + 3], rule(venv.envs[k],

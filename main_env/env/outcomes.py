@@ -437,8 +437,10 @@ class OutcomeMissWarning(UserWarning):
 
 class OutcomeTable:
     """Read side of an outcome table (memory-mapped; each episode's arrays are checked
-    against their sha256 when first read). ``hits`` and ``misses`` count the jobs it
-    answered and the ones that ran live."""
+    against their sha256 when first read): its episodes' arrays, whether it can answer a
+    step (``step_reason``) or a job (``lookup``), and its misses said out loud. The
+    lookups of whole steps, for many copies at once, are ``scorer.TableScorer``'s.
+    ``hits`` and ``misses`` count the jobs it answered and the ones that ran live."""
 
     def __init__(self, root: str | os.PathLike, env) -> None:
         self.root = Path(root)
@@ -516,7 +518,7 @@ class OutcomeTable:
                     f"pose_noise_pool, or an unpooled degradation)")
         return None
 
-    def _job_reason(self, job: Job, world) -> str:
+    def job_reason(self, job: Job, world) -> str:
         """Why ``lookup`` gave nothing for ``job`` (``step_reason``, or the message)."""
         recv = job.receiver
         t_send = job.messages[0].sender.t if job.messages else recv.t
@@ -539,15 +541,6 @@ class OutcomeTable:
             warnings.warn(msg + " (said once; strict_outcomes=True makes it an error)",
                           OutcomeMissWarning, stacklevel=4)
 
-    def index(self, world, t: int, t_send: int) -> tuple | None:
-        """(episode arrays, t, lag, configuration) of the world's current step, or None."""
-        ep = self.episode(world.episode.name)
-        c = self.config_index.get(world.configuration)
-        lag = t - t_send
-        if ep is None or c is None or not 0 <= lag < self.lags or t >= ep["rows"].shape[0]:
-            return None
-        return ep, t, lag, c
-
     def lookup(self, job: Job, world) -> np.ndarray | None:
         """float64 (2,): ``job``'s frame and region mIoU in the world's current
         configuration, or None when the job is not one the table holds (it is checked
@@ -557,10 +550,11 @@ class OutcomeTable:
             return None
         msgs = job.messages
         t_send = msgs[0].sender.t if msgs else recv.t
-        at = self.index(world, recv.t, t_send)
-        if at is None:
+        ep = self.episode(world.episode.name)
+        c = self.config_index.get(world.configuration)
+        t, lag = recv.t, recv.t - t_send
+        if ep is None or c is None or not 0 <= lag < self.lags or t >= ep["rows"].shape[0]:
             return None
-        ep, t, lag, c = at
         variant = world.variant
         a = recv.drone
         if recv.variant != variant.get(a) or (recv.degraded and recv.rect is None):
@@ -575,107 +569,6 @@ class OutcomeTable:
             mask |= 1 << (s.drone - (s.drone > a))
         r = int(ep["rows"][t, lag, c, a, mask])
         return None if r < 0 else ep["scores"][r]
-
-    def _step_rows(self, world, t_send: int, delivered: np.ndarray) -> tuple | None:
-        """(episode arrays, rows int (2N,)): the rows of a step's own jobs (each drone's
-        fused output from the ``delivered`` bool (N, N) subset, then its camera alone),
-        or None where the table cannot answer the world's current step."""
-        at = self.index(world, world.t, t_send)
-        if at is None:
-            return None
-        ep, t, lag, c = at
-        n = self.n
-        bits = delivered[~np.eye(n, dtype=bool)].reshape(n, n - 1)
-        mask = (bits * (1 << np.arange(n - 1))).sum(-1)
-        rows = np.asarray(ep["rows"][t, lag, c])  # (N, 2^(N-1))
-        got = np.concatenate([rows[np.arange(n), mask], rows[:, 0]])
-        return None if (got < 0).any() else (ep, got)
-
-    def step_scores(self, world, t_send: int, delivered: np.ndarray) -> np.ndarray | None:
-        """float64 (2N, 2): the scores of a step's own jobs (``jobs_for``: each drone's
-        fused output from the ``delivered`` bool (N, N) subset, then its camera alone)
-        in one lookup of the world's current step, or None where the table cannot
-        answer it (then ``scores`` looks the jobs up one by one, or runs them live)."""
-        hit = self._step_rows(world, t_send, delivered)
-        if hit is None:
-            return None
-        self.hits += 2 * self.n
-        return np.asarray(hit[0]["scores"][hit[1]], np.float64)
-
-    def step_feedback(self, world, t_send: int, delivered: np.ndarray) -> np.ndarray | None:
-        """float32 (N, N-1, 3): the (used, confirmed, refused) per peer of a step's fused
-        jobs (``env/feedback.py``), or None where the table cannot answer the step;
-        ConfigError where the table was built without feedback."""
-        hit = self._step_rows(world, t_send, delivered)
-        if hit is None:
-            return None
-        ep, rows = hit
-        if "feedback" not in ep:
-            raise ConfigError(f"outcome table {self.root} holds no feedback (built before "
-                              f"tables recorded it, or unregistered); observe_feedback "
-                              f"needs one rebuilt with `main-env env precompute --outcomes`")
-        return np.asarray(ep["feedback"][rows[:self.n]], np.float32)
-
-    def scores(self, jobs: list, world, live) -> np.ndarray:
-        """float64 (len(jobs), 2) as ``World.scores`` gives them: looked up where the table
-        holds the job, from ``live(missing jobs)`` where it does not."""
-        out = np.empty((len(jobs), 2))
-        missing = []
-        for i, job in enumerate(jobs):
-            hit = self.lookup(job, world)
-            if hit is None:
-                missing.append(i)
-            else:
-                out[i] = hit
-        self.hits += len(jobs) - len(missing)
-        if missing:
-            self.report_miss(self._job_reason(jobs[missing[0]], world))
-            self.misses += len(missing)
-            out[missing] = live([jobs[i] for i in missing])
-        return out
-
-    def keys(self, world, t: int) -> tuple[np.ndarray, np.ndarray] | None:
-        """(keys, queries) float32 (N, D): every drone's key and query at ``t`` in the
-        current configuration (what the observation's keys are made of), or None."""
-        ep = self.episode(world.episode.name)
-        if ep is None or self.config_index.get(world.configuration) is None \
-                or t >= ep["keys"].shape[0]:
-            return None
-        variant = [1 + world.variant[d] if d in world.variant else 0 for d in range(self.n)]
-        keys = np.array(ep["keys"][t, np.arange(self.n), variant])
-        if "queries" not in ep:
-            return keys, keys
-        return keys, np.array(ep["queries"][t, np.arange(self.n), variant])
-
-    def needs(self, world, t: int) -> np.ndarray | None:
-        """bool (N, Hs, Ws): every drone's own need map at ``t`` in the current
-        configuration (a table built with a learned ``need_map``), or None."""
-        ep = self.episode(world.episode.name)
-        if ep is None or "need" not in ep or self.config_index.get(
-                world.configuration) is None or t >= ep["need"].shape[0]:
-            return None
-        variant = [1 + world.variant[d] if d in world.variant else 0 for d in range(self.n)]
-        packed = np.asarray(ep["need"][t, np.arange(self.n), variant])
-        cells = self.need_grid[0] * self.need_grid[1]
-        return np.unpackbits(packed, axis=-1)[..., :cells].astype(bool).reshape(
-            (self.n,) + self.need_grid)
-
-    def cells(self, world, t: int, t_send: int) -> np.ndarray | None:
-        """int64 (N, N): the cells each ``send="needed"`` reply of the current step carries
-        (row: receiver), or None."""
-        at = self.index(world, t, t_send)
-        if at is None or "cells" not in at[0]:
-            return None
-        ep, t, lag, c = at
-        return np.asarray(ep["cells"][t, lag, c]).astype(np.int64)
-
-    def coverage(self, world, t: int, t_send: int) -> np.ndarray | None:
-        """float32 (N, N-1) ground-truth coverage of the current step, or None."""
-        at = self.index(world, t, t_send)
-        if at is None:
-            return None
-        ep, t, lag, c = at
-        return np.array(ep["coverage"][t, lag, c])
 
     def __getstate__(self) -> dict:
         state = self.__dict__.copy()

@@ -109,7 +109,8 @@ STALE_STEPS = (8, 16)
 class World:
     """The recorded swarm, one episode at a time (see the module docstring)."""
 
-    def __init__(self, dataset: Dataset, config: WorldConfig) -> None:
+    def __init__(self, dataset: Dataset, config: WorldConfig,
+                 frames: ByteLRU | None = None) -> None:
         self.dataset = dataset
         self.config = cfg = config
         self.episodes = dataset.split(cfg.split)
@@ -131,8 +132,9 @@ class World:
         self.no_match = cfg.no_match
         self.cache_bytes = cfg.cache_bytes
         # Recorded timesteps, degraded images and ground-truth correspondences (and the
-        # environment's per-job scores) share one bound.
-        self.frames = ByteLRU(cfg.cache_bytes)
+        # environment's per-job scores) share one bound; ``frames``: another world's of
+        # the same recording and configuration (the copies of a batched swarm share one).
+        self.frames = ByteLRU(cfg.cache_bytes) if frames is None else frames
         self.episode: Episode | None = None
         self.episode_index = -1
         self.t0 = self.t = self.length = self.cycle = 0

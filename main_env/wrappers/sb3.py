@@ -180,7 +180,9 @@ class SwarmVecEnv(VecEnv):
         return [False for _ in self._get_indices(indices)]
 
     def get_images(self):
-        return [e.render() for e in self.envs]
+        # the copies are BatchedSwarm's, stepped as arrays: no copy keeps a step to draw
+        # (a ParallelEnv with render_mode="rgb_array" renders one)
+        return [None for _ in self.envs]
 
     def close(self) -> None:
         for e in self.envs:
