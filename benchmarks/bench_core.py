@@ -12,11 +12,13 @@ round and their ratio. The demo preset's test split, the shipped MAIN, random re
 - ``cold-pose``: a fresh registered ParallelEnv (``alignment="pose"``), live MAIN, its
   first pass (every frame encoded, every job decoded);
 - ``live16-seen``: ``BatchedSwarm`` at 16 copies, registered, live MAIN, on frames already
-  seen (a warm-up pass over the test split's steps first), then fresh random requests:
-  what reinforcement learning over the recording meets after its first pass.
+  seen (every frame of the test split, clean and in each pool variant, encoded and its
+  own output decoded first), then fresh random requests: what reinforcement learning
+  over the recording meets after its first pass; with MAIN's work per step (frames
+  encoded, pairs aligned, jobs decoded).
 
 The live paths are also profiled (``--profile``: cProfile's top functions of this
-checkout's run). Writes benchmarks/results-core.json and .md.
+checkout's measured part). Writes benchmarks/results-core.json and .md.
 """
 
 from __future__ import annotations
@@ -35,15 +37,18 @@ PATHS = ("parallel-table", "batched16-table", "batched64-table", "cold-pose", "l
 # The worker runs in the checkout under test (its main_env first on sys.path); it uses
 # only the public API both checkouts share.
 WORKER = r'''
-import json, sys, time
+import cProfile, inspect, json, sys, time
 sys.path.insert(0, sys.argv[1])
 import numpy as np
 from main_env import swarm_perception_v0 as sp
 from main_env.env.batched import BatchedSwarm
-path, data, table, seconds = sys.argv[2], sys.argv[3], sys.argv[4], float(sys.argv[5])
+from main_env.env.perception import Job
+path, data, table, seconds, prof = sys.argv[2:7]
+seconds = float(seconds)
 cfg = {"data": data, "split": "test"}
 tab = {**cfg, "degradation_pool": 1, "outcomes": table, "strict_outcomes": True}
 pose = {**cfg, "alignment": "pose", "pose_noise": (0.2, 0.2), "cache_mb": 4096}
+profile = cProfile.Profile() if prof != "-" else None
 
 def parallel(env, steps, seed=0):
     rng = np.random.default_rng(seed)
@@ -65,8 +70,25 @@ def batched(venv, seconds, seed=0):
     while time.perf_counter() - t0 < seconds:
         venv.step(rng.integers(0, 2, (c, n, n - 1)))
         steps += 1
-    return steps * c * n / (time.perf_counter() - t0)
+    return steps * c * n / (time.perf_counter() - t0), steps
 
+def seen(venv):
+    """Every frame the split can show (each episode, each drone clean and in each pool
+    variant) encoded and its own output decoded, as RL meets them after a first pass."""
+    e = venv.envs[0]
+    w, p = e.world, e.perception
+    d_first = list(inspect.signature(w.pool_keys).parameters)[0] == "d"
+    for ep in w.episodes:
+        w.use_episode(ep)
+        for t in range(ep.num_steps):
+            keys = [k for d in range(e.n)
+                    for k in (w.pool_keys(d, t) if d_first else w.pool_keys(t, d))]
+            for i in range(0, len(keys), 64):
+                p.segment([Job(k, ()) for k in keys[i:i + 64]], w.image,
+                          w.sensor if w.registered else None)
+    return p
+
+extra = {}
 if path == "parallel-table":
     env = sp.parallel_env(**tab)
     parallel(env, 200)
@@ -76,32 +98,37 @@ elif path.startswith("batched"):
     venv = BatchedSwarm(copies, seed=0, **tab)
     venv.reset()
     batched(venv, 2.0)
-    rate = batched(venv, seconds, seed=1)
+    rate, _ = batched(venv, seconds, seed=1)
 elif path == "cold-pose":
     env = sp.parallel_env(**pose)
+    if profile:
+        profile.enable()
     rate = parallel(env, 60)
 elif path == "live16-seen":
     venv = BatchedSwarm(16, seed=0, **pose)
+    perception = seen(venv)
     venv.reset()
-    # a warm-up asking nobody (frames encoded, the drones' own outputs decoded), twice as
-    # long as the measurement, whose fresh requests then mostly meet frames seen
-    n, t0 = venv.n, time.perf_counter()
-    while time.perf_counter() - t0 < 2 * seconds:
-        venv.step(np.zeros((16, n, n - 1), np.int64))
-    rate = batched(venv, seconds, seed=1)
+    before = dict(perception.counts)
+    if profile:
+        profile.enable()
+    rate, steps = batched(venv, seconds, seed=1)
+    extra = {"per_step": {k: (perception.counts[k] - before[k]) / steps for k in before}}
+if profile:
+    profile.disable()
+    profile.dump_stats(prof)
 import main_env
-print(json.dumps({"path": path, "agent_steps_per_s": rate, "module": main_env.__file__}))
+print(json.dumps({"path": path, "agent_steps_per_s": rate, "module": main_env.__file__,
+                  **extra}))
 '''
 
 
 def _run(checkout: Path, path: str, data: str, table: str, seconds: float,
-         profile: Path | None = None) -> float:
-    cmd = [sys.executable, "-c", WORKER, str(checkout), path, data, table, str(seconds)]
-    if profile is not None:  # cProfile runs a file, not -c
-        script = profile.with_suffix(".worker.py")
-        script.write_text(WORKER)
-        cmd = [sys.executable, "-m", "cProfile", "-o", str(profile), str(script),
-               str(checkout), path, data, table, str(seconds)]
+         profile: Path | None = None) -> dict:
+    """One fresh process of ``checkout`` measuring ``path``: its record (agent-steps/s,
+    and for ``live16-seen`` MAIN's work per step); with ``profile``, cProfile's stats of
+    the measured part only, written there."""
+    cmd = [sys.executable, "-c", WORKER, str(checkout), path, data, table, str(seconds),
+           str(profile) if profile is not None else "-"]
     out = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ},
                          cwd=str(checkout))
     if out.returncode != 0:
@@ -109,7 +136,7 @@ def _run(checkout: Path, path: str, data: str, table: str, seconds: float,
     got = json.loads(out.stdout.strip().splitlines()[-1])
     if not Path(got["module"]).resolve().is_relative_to(checkout.resolve()):
         raise SystemExit(f"the worker for {checkout} imported {got['module']}")
-    return got["agent_steps_per_s"]
+    return got
 
 
 def _top(profile: Path, count: int = 25) -> list[str]:
@@ -149,11 +176,18 @@ def main() -> None:
     rows = {}
     for path in paths:
         got = {"this": [], "baseline": []}
+        work = {}
         for _ in range(args.rounds):
-            got["this"].append(_run(here, path, data, table, args.seconds))
-            got["baseline"].append(_run(base, path, data, table, args.seconds))
+            for side, checkout in (("this", here), ("baseline", base)):
+                rec = _run(checkout, path, data, table, args.seconds)
+                got[side].append(rec["agent_steps_per_s"])
+                if "per_step" in rec:
+                    work.setdefault(side, []).append(rec["per_step"])
         med = {k: float(np.median(v)) for k, v in got.items()}
         rows[path] = {"rounds": got, "median": med, "ratio": med["this"] / med["baseline"]}
+        if work:
+            rows[path]["main_per_step"] = {side: {k: float(np.mean([w[k] for w in v]))
+                                                  for k in v[0]} for side, v in work.items()}
         print(f"{path}: {med['this']:.1f} vs {med['baseline']:.1f} agent-steps/s "
               f"({rows[path]['ratio']:.3f}x)", flush=True)
     doc = {"what": "agent-steps/s of this checkout and a baseline checkout, each path in "
@@ -168,13 +202,16 @@ def main() -> None:
             _run(here, path, data, table, args.seconds, profile=prof)
             doc["profiles"][path] = _top(prof)
             prof.unlink()
-            prof.with_suffix(".worker.py").unlink()
     out = Path(args.out)
     atomic_write_json(out.with_suffix(".json"), doc)
     lines = [f"# This checkout against {base.name}", "", f"`{doc['command']}`", "",
              f"{doc['machine']}", "", "| path | this | baseline | ratio |", "|---|---|---|---|"]
     lines += [f"| {p} | {r['median']['this']:.1f} | {r['median']['baseline']:.1f} | "
               f"{r['ratio']:.3f} |" for p, r in rows.items()]
+    for path, r in rows.items():
+        for side, work in r.get("main_per_step", {}).items():
+            lines += ["", f"{path}, {side}: MAIN's work per step: " + ", ".join(
+                f"{v:.1f} {k}" for k, v in work.items())]
     for path, top in doc.get("profiles", {}).items():
         lines += ["", f"## Profile: {path}", "", "```", *top, "```"]
     atomic_write_bytes(out.with_suffix(".md"), ("\n".join(lines) + "\n").encode())

@@ -36,6 +36,7 @@ from torch import nn
 from torch.distributions import Bernoulli
 
 from main_env.env.batched import BatchedSwarm
+from policies.ppo import clipped_surrogate, gae
 
 
 @dataclass
@@ -191,6 +192,33 @@ def env_config(args: Args) -> dict:
             else tuple(float(v) for v in args.pose_noise.split(","))}
 
 
+def ppo_update(agent: Agent, optimizer, args: Args, obs: dict, act: torch.Tensor,
+               logp_old: torch.Tensor, adv: torch.Tensor, ret: torch.Tensor) -> tuple:
+    """``args.epochs`` passes of clipped PPO over one rollout's batch (flattened over
+    steps and slots), in ``args.minibatches`` minibatches; the last minibatch's (policy
+    loss, value loss, entropy)."""
+    batch = len(adv)
+    size = batch // args.minibatches
+    for _ in range(args.epochs):
+        order = torch.randperm(batch)
+        for lo in range(0, batch, size):
+            idx = order[lo:lo + size]
+            logits, value = agent({k: v[idx] for k, v in obs.items()})
+            dist = Bernoulli(logits=logits)
+            ratio = (dist.log_prob(act[idx]).sum(-1) - logp_old[idx]).exp()
+            a = adv[idx]
+            a = (a - a.mean()) / (a.std() + 1e-8)
+            pg_loss = clipped_surrogate(ratio, a, args.clip)
+            v_loss = 0.5 * ((value - ret[idx]) ** 2).mean()
+            entropy = dist.entropy().sum(-1).mean()
+            loss = pg_loss + args.vf_coef * v_loss - args.ent_coef * entropy
+            optimizer.zero_grad()
+            loss.backward()
+            nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm)
+            optimizer.step()
+    return pg_loss, v_loss, entropy
+
+
 def main(args: Args) -> dict:
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
@@ -245,39 +273,12 @@ def main(args: Args) -> dict:
         # observation, which with gamma = 0 does not matter)
         with torch.no_grad():
             _, next_value = agent(to_torch(obs))
-        adv = torch.zeros_like(rewards)
-        last = torch.zeros(slots)
-        for s in reversed(range(args.num_steps)):
-            nxt = next_value if s == args.num_steps - 1 else values[s + 1]
-            live = 1.0 - dones[s]
-            delta = rewards[s] + args.gamma * nxt * live - values[s]
-            last = delta + args.gamma * args.gae_lambda * live * last
-            adv[s] = last
-        returns = adv + values
+        adv, returns = gae(rewards, values, args.gamma, args.gae_lambda, dones, next_value)
         # ---- update
         flat = {k: v.reshape(batch, *v.shape[2:]) for k, v in store_obs.items()}
-        b_act, b_logp = actions.reshape(batch, n - 1), logprobs.reshape(batch)
-        b_adv, b_ret = adv.reshape(batch), returns.reshape(batch)
-        size = batch // args.minibatches
-        for _ in range(args.epochs):
-            order = torch.randperm(batch)
-            for lo in range(0, batch, size):
-                idx = order[lo:lo + size]
-                logits, value = agent({k: v[idx] for k, v in flat.items()})
-                dist = Bernoulli(logits=logits)
-                logp = dist.log_prob(b_act[idx]).sum(-1)
-                ratio = (logp - b_logp[idx]).exp()
-                a = b_adv[idx]
-                a = (a - a.mean()) / (a.std() + 1e-8)
-                pg_loss = torch.max(-a * ratio,
-                                    -a * ratio.clamp(1 - args.clip, 1 + args.clip)).mean()
-                v_loss = 0.5 * ((value - b_ret[idx]) ** 2).mean()
-                entropy = dist.entropy().sum(-1).mean()
-                loss = pg_loss + args.vf_coef * v_loss - args.ent_coef * entropy
-                optimizer.zero_grad()
-                loss.backward()
-                nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm)
-                optimizer.step()
+        pg_loss, v_loss, entropy = ppo_update(
+            agent, optimizer, args, flat, actions.reshape(batch, n - 1),
+            logprobs.reshape(batch), adv.reshape(batch), returns.reshape(batch))
         sps = step / (time.time() - start)
         if writer is not None:
             writer.add_scalar("charts/mean_reward", rewards.mean().item(), step)

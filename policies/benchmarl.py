@@ -14,6 +14,11 @@ import numpy as np
 from benchmarl.experiment import Callback
 
 from main_env.errors import ConfigError
+from main_env.files import (
+    load_checkpoint_weights,
+    read_checkpoint_record,
+    save_checkpoint_files,
+)
 from main_env.wrappers.benchmarl import (
     flat_observations,
     flat_space,
@@ -25,7 +30,10 @@ from policies.base import Policy
 
 ALGORITHMS = ("mappo", "ippo")
 RUN_FILE = "run.json"
-POLICY_FILE = "policy.pt"
+#: The trained policy's checkpoint, ``DIR/policy.{safetensors,json}``
+#: (``files.save_checkpoint_files``): its weights, and what rebuilds the module.
+POLICY = "policy"
+FORMAT = "main-env-benchmarl"
 
 
 class _TimeUp(BaseException):
@@ -111,13 +119,12 @@ def train(task_name: str, config: dict, out, algo: str = "mappo",
           minibatch: int = 400, epochs: int = 10, log=print) -> dict:
     """Train BenchMARL's ``algo`` (mappo or ippo, ``light_cnn`` for actor and critic) on the
     task ``task_name`` with ``config`` until ``frames`` env steps or ``minutes`` pass.
-    Writes ``out``/policy.pt (the trained policy module, for ``benchmarl:OUT``) and
-    ``out``/run.json (what ran, and agent-steps/s per iteration); returns run.json's
-    record. BenchMARL's defaults, except: batches of ``frames_per_batch`` env steps from
-    ``envs`` environments, ``epochs`` passes of ``minibatch``, ``lr``, gamma 0.9 (as the
+    Writes ``out``/policy.safetensors and its record policy.json (the trained policy's
+    weights, and what rebuilds its module: ``benchmarl:OUT``) and ``out``/run.json (what
+    ran, and agent-steps/s per iteration); returns run.json's record. BenchMARL's
+    defaults, except: batches of ``frames_per_batch`` env steps from ``envs``
+    environments, ``epochs`` passes of ``minibatch``, ``lr``, gamma 0.9 (as the
     project's PPO), and no evaluation rollouts of its own."""
-    import torch
-
     from main_env.files import atomic_write_json
 
     if algo not in ALGORITHMS:
@@ -141,7 +148,10 @@ def train(task_name: str, config: dict, out, algo: str = "mappo",
     seconds = time.perf_counter() - start
     _, view = view_options(dict(config))
     group = next(iter(experiment.group_map))
-    torch.save(experiment.policy, out / POLICY_FILE)
+    build = {"task": task_name, "config": _jsonable(config), "algorithm": algo,
+             "seed": seed, "frames_per_batch": frames_per_batch, "envs": envs,
+             "minibatch": minibatch, "view": view, "group": group}
+    save_checkpoint_files(out / POLICY, experiment.policy, FORMAT, build)
     rows = progress.rows
     steps = sum(r["env_steps"] for r in rows)
     record = {"task": task_name, "algorithm": algo, "seed": seed,
@@ -154,26 +164,54 @@ def train(task_name: str, config: dict, out, algo: str = "mappo",
     return record
 
 
+def _jsonable(config: dict) -> dict:
+    """A task config as a record holds it: paths as strings, tuples as lists."""
+    out = {}
+    for k, v in dict(config).items():
+        if isinstance(v, Path):
+            v = str(v)
+        elif isinstance(v, tuple):
+            v = list(v)
+        try:
+            json.dumps(v)
+        except TypeError:
+            raise ConfigError(f"BenchMARL task option {k}={v!r} cannot be recorded in its "
+                              f"checkpoint; give it as a string, number or list") from None
+        out[k] = v
+    return out
+
+
+def rebuilt_policy(directory) -> tuple:
+    """(the policy module of a run ``train`` wrote, in eval mode, its record): BenchMARL
+    builds the module for the recorded task, algorithm and seed, then takes the saved
+    weights (nothing is unpickled). The run's dataset must be where it was."""
+    import tempfile
+
+    d = Path(directory)
+    doc = read_checkpoint_record(d / POLICY, FORMAT, "BenchMARL policy",
+                                 "train one with `main-env policy benchmarl`")
+    t = task(doc["task"], doc["config"])
+    with tempfile.TemporaryDirectory() as tmp:
+        experiment = _experiment(t, doc["algorithm"], Path(tmp), doc["seed"], 0,
+                                 doc["frames_per_batch"], doc["envs"], 3e-4,
+                                 doc["minibatch"], 1, [])
+        module = load_checkpoint_weights(d / POLICY, experiment.policy, doc,
+                                         "BenchMARL policy")
+        experiment.close()
+    return module, doc
+
+
 class BenchmarlPolicy(Policy):
     """A policy ``train`` wrote (``benchmarl:DIR``), acting deterministically (the mode
     of its categorical) on the environment's own observations: each step they are viewed
     as in training (``flat_observation``, and the geometric entries with ``geometry``).
-    Loading unpickles ``DIR``/policy.pt: load only runs you trust."""
+    Its module is rebuilt by BenchMARL and given the saved weights (``rebuilt_policy``)."""
 
     name = "benchmarl"
 
     def __init__(self, directory) -> None:
-        import torch
-
-        from main_env.errors import CheckpointError
-
         d = Path(directory)
-        if not (d / RUN_FILE).exists() or not (d / POLICY_FILE).exists():
-            raise CheckpointError(f"{d}: not a BenchMARL run of `main-env policy benchmarl` "
-                                  f"(expected {RUN_FILE} and {POLICY_FILE})")
-        self.record = json.loads((d / RUN_FILE).read_text())
-        self.module = torch.load(d / POLICY_FILE, weights_only=False, map_location="cpu")
-        self.module.eval()
+        self.module, self.record = rebuilt_policy(d)
         self.view = view_options(self.record["view"])[1]
         self.group = self.record["group"]
         self.name = f"benchmarl:{d}"

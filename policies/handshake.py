@@ -22,7 +22,6 @@ the scorer. Checkpoints are safetensors + JSON.
 
 from __future__ import annotations
 
-import json
 import os
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -33,10 +32,15 @@ from torch import nn
 from tqdm.auto import tqdm
 
 from main_env.errors import CheckpointError, ConfigError
-from main_env.files import atomic_write_json, check_sha256, sha256_file
+from main_env.files import (
+    load_checkpoint_weights,
+    read_checkpoint_record,
+    save_checkpoint_files,
+)
 from policies.base import AgentView, NoComm, Policy, policy_actions, reset_policy
 
 FORMAT = "main-env-handshake"
+VERSION = 2  # 2: the calibrated rule
 
 
 class HandshakeScorer(nn.Module):
@@ -225,8 +229,6 @@ def train_handshake(env, cfg: HandshakeConfig, out: str | os.PathLike,
                     progress: bool = True) -> dict:
     """Fit a scorer on ``env``'s episodes, choose its rule on held-out ones (unless
     ``calibrate_episodes`` is 0); write ``out``/handshake.{safetensors,json}."""
-    from safetensors.torch import save_model
-
     x, labels = collect(env, cfg.episodes, cfg.seed, progress, cfg.labels, cfg.geometry)
     torch.manual_seed(cfg.seed)
     key_dim = x["own"].shape[1]
@@ -243,55 +245,35 @@ def train_handshake(env, cfg: HandshakeConfig, out: str | os.PathLike,
     model.eval()
     with torch.no_grad():
         pred = _logits(model, x) > 0
-    d = Path(out)
-    d.mkdir(parents=True, exist_ok=True)
-    tmp = d / ".handshake.tmp.safetensors"
-    save_model(model, str(tmp))
-    digest = sha256_file(tmp)
-    os.replace(tmp, d / "handshake.safetensors")
     fit = {"samples": int(len(y)), "positives": int(y.sum()), "train_loss": float(loss.detach()),
            "train_accuracy": float((pred == y.bool()).float().mean())}
     cal = (calibrate(env, model, cfg.calibrate_episodes, cfg.seed, progress)
            if cfg.calibrate_episodes > 0 else {"rule": DEFAULT_RULE, "table": []})
     fit["rule"] = cal["rule"]
-    atomic_write_json(d / "handshake.json", {
-        "format": FORMAT, "version": 2, "key_dim": int(key_dim),
-        "key_source": env.key_source, "key_model": env.key_model_id,
+    save_checkpoint_files(Path(out) / "handshake", model, FORMAT, {
+        "key_dim": int(key_dim), "key_source": env.key_source, "key_model": env.key_model_id,
         "num_drones": env.n, "config": asdict(cfg), "fit": fit, "rule": cal["rule"],
-        "calibration": cal, "weights_sha256": digest})
+        "calibration": cal}, VERSION)
     return fit
 
 
 class HandshakePolicy(Policy):
     """``handshake:DIR``: ask the peers the checkpoint's rule picks from the scorer's
-    probabilities (``threshold``/``relative`` override it; checkpoints written before
-    rules were calibrated use the argmax rule)."""
+    probabilities (``threshold``/``relative`` override it)."""
 
     def __init__(self, directory: str | os.PathLike, threshold: float | None = None,
                  relative: float | None = None) -> None:
-        from safetensors.torch import load_model
-
         self.directory = Path(directory)
         self.name = f"handshake:{self.directory}"
-        info = self.directory / "handshake.json"
-        if not info.exists():
-            raise CheckpointError(f"{self.directory} holds no handshake scorer (expected "
-                                  f"handshake.json and handshake.safetensors)")
-        self.meta = json.loads(info.read_text())
-        if self.meta.get("format") != FORMAT:
-            raise CheckpointError(f"{info} is not a handshake checkpoint")
-        weights = self.directory / "handshake.safetensors"
-        check_sha256(weights, self.meta.get("weights_sha256"), CheckpointError)
+        where = self.directory / "handshake"
+        self.meta = read_checkpoint_record(
+            where, FORMAT, "handshake scorer",
+            "fit one with `main-env policy train --algo handshake`", VERSION)
         self.geometry = bool(self.meta["config"].get("geometry", False))
-        self.model = HandshakeScorer(self.meta["key_dim"], self.meta["config"]["hidden"],
-                                     self.geometry)
-        try:
-            load_model(self.model, str(weights))
-        except Exception as e:
-            raise CheckpointError(f"cannot load {weights} (not the scorer its "
-                                  f"handshake.json describes, or torn: {e})") from None
-        self.model.eval()
-        rule = self.meta.get("rule", DEFAULT_RULE)
+        self.model = load_checkpoint_weights(
+            where, HandshakeScorer(self.meta["key_dim"], self.meta["config"]["hidden"],
+                                   self.geometry), self.meta, "handshake scorer")
+        rule = self.meta["rule"]
         self.threshold = rule["threshold"] if threshold is None else threshold
         self.relative = rule["relative"] if relative is None else relative
 

@@ -18,7 +18,11 @@ from pathlib import Path
 import numpy as np
 
 from main_env.errors import CheckpointError, ConfigError
-from main_env.files import check_sha256, read_json
+from main_env.files import (
+    load_checkpoint_weights,
+    read_checkpoint_record,
+    save_checkpoint_files,
+)
 from main_env.wrappers.views import downsample_image, policy_space
 from policies.base import Policy
 from policies.extractor import SwarmExtractor
@@ -58,26 +62,13 @@ def layout(env, image_downsample: int = 1, geometry: bool = False) -> dict:
 
 def save_policy(directory: str | os.PathLike, model, env, meta: dict | None = None,
                 image_downsample: int = 1) -> Path:
-    """Write an SB3 model's policy as safetensors + JSON (no pickle)."""
-    from safetensors.torch import save_model
-
-    from main_env.files import atomic_write_json, sha256_file
-
-    d = Path(directory)
-    d.mkdir(parents=True, exist_ok=True)
-    tmp = d / ".policy.tmp.safetensors"
-    save_model(model.policy, str(tmp))  # the extractor is shared by pi and vf: deduplicated
-    digest = sha256_file(tmp)
-    os.replace(tmp, d / "policy.safetensors")
+    """Write an SB3 model's policy as DIR/policy.safetensors and its record (no pickle)."""
     kw = model.policy_kwargs.get("features_extractor_kwargs", {})
-    doc = {"format": FORMAT, "version": VERSION, "algo": "ppo",
-           "layout": layout(env, image_downsample, kw.get("geometry", False)),
-           "extractor": dict(kw),
-           "weights_sha256": digest, **(meta or {})}
-    if image_downsample != 1:  # absent otherwise, so older checkpoints read as they were
-        doc["image_downsample"] = image_downsample
-    atomic_write_json(d / "policy.json", doc)
-    return d
+    save_checkpoint_files(Path(directory) / "policy", model.policy, FORMAT, {
+        "algo": "ppo", "layout": layout(env, image_downsample, kw.get("geometry", False)),
+        "extractor": dict(kw), "image_downsample": image_downsample, **(meta or {})},
+        VERSION)
+    return Path(directory)
 
 
 #: Options of a swarm (``AgentView``'s) that shape what a policy sees, with their flags.
@@ -106,21 +97,15 @@ def _trained_with(doc: dict, env) -> str:
 
 def load_policy(directory: str | os.PathLike, env):
     """The SB3 ActorCriticPolicy of a saved policy, checked against ``env``'s layout."""
-    from safetensors.torch import load_model
     from stable_baselines3.common.policies import MultiInputActorCriticPolicy
 
     d = Path(directory)
-    info = d / "policy.json"
-    if not info.exists():
-        raise CheckpointError(f"{d} holds no policy (expected {info.name} and "
-                              f"policy.safetensors)")
-    doc = read_json(info, CheckpointError)
-    if doc.get("format") != FORMAT:
-        raise CheckpointError(f"{info} is not a main-env policy checkpoint")
-    pool = doc.get("image_downsample", doc.get("image_pool", 1))  # or its earlier name
-    if not isinstance(pool, int) or pool < 1:
-        raise CheckpointError(f"{info}: image_downsample must be a positive integer, "
-                              f"got {pool!r}")
+    doc = read_checkpoint_record(d / "policy", FORMAT, "main-env policy",
+                                 "train one with `main-env policy train`", VERSION)
+    pool = doc.get("image_downsample")
+    if isinstance(pool, bool) or not isinstance(pool, int) or pool < 1:
+        raise CheckpointError(f"{d}/policy.json: image_downsample must be a positive "
+                              f"integer, got {pool!r}")
     geometry = bool((doc.get("extractor") or {}).get("geometry", False))
     try:
         want = layout(env, pool, geometry)
@@ -134,18 +119,12 @@ def load_policy(directory: str | os.PathLike, env):
             + "; ".join(f"{k} {have.get(k, 'pooled' if k == 'keys' else None)} there, "
                         f"{want.get(k, 'pooled' if k == 'keys' else None)} here"
                         for k in diff) + _trained_with(doc, env))
-    weights = d / "policy.safetensors"
-    check_sha256(weights, doc.get("weights_sha256"), CheckpointError)
     a = env.possible_agents[0]
     kw = policy_kwargs(**doc.get("extractor", {}))
     policy = MultiInputActorCriticPolicy(policy_space(env.observation_space(a), pool,
                                                       geometry),
                                          env.action_space(a), lambda _: 0.0, **kw)
-    try:
-        load_model(policy, str(weights))
-    except Exception as e:  # a torn file or another architecture
-        raise CheckpointError(f"cannot load {weights} (not the network its policy.json "
-                              f"describes, or torn: {e})") from None
+    policy = load_checkpoint_weights(d / "policy", policy, doc, "PPO policy")
     policy.set_training_mode(False)
     return policy, doc
 
@@ -174,6 +153,6 @@ class PPOPolicy(Policy):
 
             batch.update(geometry_features(self.env, np.array(
                 [self.env.possible_agents.index(a) for a in agents]), batch))
-        batch["image"] = downsample_image(batch["image"], self.meta.get("image_downsample", 1))
+        batch["image"] = downsample_image(batch["image"], self.meta["image_downsample"])
         acts, _ = self.policy.predict(batch, deterministic=True)
         return {a: np.asarray(acts[i], np.int64) for i, a in enumerate(agents)}

@@ -24,7 +24,6 @@ again; the reward it is trained on charges ``LINK_COST`` per peer asked. A check
 
 from __future__ import annotations
 
-import json
 import os
 import time
 from pathlib import Path
@@ -35,9 +34,14 @@ from torch import nn
 
 from main_env.env.feedback import FEEDBACK_FIELDS, initial_feedback
 from main_env.errors import CheckpointError, ConfigError
-from main_env.files import check_sha256, sha256_file
+from main_env.files import (
+    load_checkpoint_weights,
+    read_checkpoint_record,
+    save_checkpoint_files,
+)
 from main_env.wrappers.views import check_geometry, geometry_features
 from policies.base import Policy
+from policies.ppo import clipped_surrogate, gae
 
 FEATURES = ("share", "share_of_best", "dirt", "key_similarity", "distance_100m",
             *FEEDBACK_FIELDS)
@@ -119,20 +123,11 @@ class SuiteNet(nn.Module):
 
 def save_policy_net(net: nn.Module, directory: str | os.PathLike, stem: str, fmt: str,
                     meta: dict) -> None:
-    """``directory``/STEM.safetensors, then STEM.json (format ``fmt``, the features, the
-    net's width, the weights' checksum and ``meta``): a per-peer policy net's checkpoint
-    (the suite and subsetvalue policies)."""
-    from safetensors.torch import save_file
-
-    d = Path(directory)
-    d.mkdir(parents=True, exist_ok=True)
-    tmp = d / f".{stem}.tmp.safetensors"
-    save_file({k: v.detach().contiguous() for k, v in net.state_dict().items()}, str(tmp))
-    os.replace(tmp, d / f"{stem}.safetensors")
-    (d / f"{stem}.json").write_text(json.dumps(
-        {"format": fmt, "features": list(FEATURES), "width": net.width,
-         "weights_sha256": sha256_file(d / f"{stem}.safetensors"), **meta},
-        indent=2) + "\n")
+    """``directory``/STEM.safetensors and its record STEM.json (format ``fmt``, the
+    features, the net's width and ``meta``): a per-peer policy net's checkpoint (the
+    suite and subsetvalue policies)."""
+    save_checkpoint_files(Path(directory) / stem, net, fmt,
+                          {"features": list(FEATURES), "width": net.width, **meta})
 
 
 def load_policy_net(directory: str | os.PathLike, stem: str, fmt: str, build,
@@ -141,24 +136,13 @@ def load_policy_net(directory: str | os.PathLike, stem: str, fmt: str, build,
     checkpoint, its record), refused with a ``CheckpointError`` where the files are
     missing (``train_hint``: how to make them), of another format, fail their checksum or
     read other features."""
-    from safetensors.torch import load_file
-
-    d = Path(directory)
-    meta_file, weights = d / f"{stem}.json", d / f"{stem}.safetensors"
-    if not meta_file.is_file() or not weights.is_file():
-        raise CheckpointError(f"no {stem} policy at {d} (expected {stem}.json and "
-                              f"{stem}.safetensors; {train_hint})")
-    meta = json.loads(meta_file.read_text())
-    if meta.get("format") != fmt:
-        raise CheckpointError(f"{meta_file} is not a {stem} policy (format "
-                              f"{meta.get('format')!r}, expected {fmt!r})")
-    check_sha256(weights, meta.get("weights_sha256"), CheckpointError)
+    where = Path(directory) / stem
+    meta = read_checkpoint_record(where, fmt, f"{stem} policy", train_hint)
     if meta.get("features") != list(FEATURES):
-        raise CheckpointError(f"{d} reads features {meta.get('features')}; this version "
-                              f"computes {list(FEATURES)}")
+        raise CheckpointError(f"{directory} reads features {meta.get('features')}; this "
+                              f"version computes {list(FEATURES)}")
     net = build(len(FEATURES), int(meta["width"]))
-    net.load_state_dict(load_file(str(weights)))
-    return net.eval(), meta
+    return load_checkpoint_weights(where, net, meta, f"{stem} policy"), meta
 
 
 def save_suite(net: SuiteNet, directory: str | os.PathLike, meta: dict) -> None:
@@ -226,23 +210,10 @@ def _rollout(net: SuiteNet, venv, obs: dict, view, cache: dict, steps: int,
     return {k: torch.stack(v) for k, v in out.items()}, obs
 
 
-def _advantages(r: torch.Tensor, v: torch.Tensor, gamma: float, lam: float
-                ) -> tuple[torch.Tensor, torch.Tensor]:
-    """GAE over whole episodes (T, B) that end at T (no bootstrap): (advantages,
-    returns)."""
-    adv = torch.zeros_like(r)
-    last = torch.zeros_like(r[0])
-    for t in reversed(range(len(r))):
-        nxt = v[t + 1] if t + 1 < len(r) else torch.zeros_like(v[0])
-        last = r[t] + gamma * nxt - v[t] + gamma * lam * last
-        adv[t] = last
-    return adv, adv + v
-
-
 def _update(net: SuiteNet, opt, batch: dict, epochs: int, minibatch: int, clip: float,
             gen: torch.Generator) -> dict:
     """PPO's clipped updates over whole agent sequences (the GRU unrolled again)."""
-    adv, ret = _advantages(batch["r"], batch["v"], 0.9, 0.9)
+    adv, ret = gae(batch["r"], batch["v"], 0.9, 0.9)
     g = batch["g"] > 0
     adv = (adv - adv[g].mean()) / (adv[g].std() + 1e-8) if g.sum() > 1 else adv
     steps, seqs = batch["r"].shape
@@ -263,7 +234,7 @@ def _update(net: SuiteNet, opt, batch: dict, epochs: int, minibatch: int, clip: 
             ratio = torch.exp(logp - batch["logp"][:, part])
             a, g = adv[:, part], batch["g"][:, part]  # only the agents that could ask
             n = g.sum().clamp(min=1.0)
-            policy = -(torch.min(ratio * a, ratio.clamp(1 - clip, 1 + clip) * a) * g).sum() / n
+            policy = clipped_surrogate(ratio, a, clip, g)
             loss = (policy + 0.5 * ((value - ret[:, part]) ** 2).mean()
                     - 0.003 * (ent * g).sum() / n)
             opt.zero_grad()

@@ -277,8 +277,6 @@ def _check_same_run(run_doc: Path, cfg: PPOConfig) -> None:
     if not run_doc.exists():
         return
     have, want = json.loads(run_doc.read_text()).get("identity") or {}, _identity(cfg)
-    if "image_pool" in have:  # the option's earlier name
-        have["image_downsample"] = have.pop("image_pool")
     if have != want:
         diff = sorted(k for k in set(have) | set(want) if have.get(k) != want.get(k))
         raise CheckpointError(f"{run_doc.parent} holds a run with another config (differs "

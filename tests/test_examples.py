@@ -74,7 +74,9 @@ def test_single_file_ppo_runs_on_a_registered_swarm(tiny_root, tmp_path):
                 "--send", "needed", "--out", tmp_path / "run", cwd=tmp_path)
     assert "update 1/1" in text
     metrics = json.loads((tmp_path / "run" / "metrics.json").read_text())
-    assert metrics["agent_steps"] > 0 and np.isfinite(metrics["gain_degraded"])
+    # one update of 4 steps x 2 copies x 3 drones, then an evaluation that met dirt
+    assert metrics["agent_steps"] == 24 and metrics["degraded_agent_steps"] > 0
+    assert -100 <= metrics["gain_degraded"] <= 100 and metrics["gain_degraded_se"] >= 0
 
 
 @pytest.mark.slow  # (kept out of the quick suite)

@@ -208,7 +208,7 @@ def test_checkpoint_round_trip_and_rejections(tmp_path):
         load_checkpoint(stem)
     save_checkpoint(stem, m)
     w.write_bytes(w.read_bytes()[:-10] + b"0123456789")
-    with pytest.raises(CheckpointError, match="sha256 differs"):
+    with pytest.raises(CheckpointError, match="fails its checksum"):
         load_checkpoint(stem)
     # Half precision halves the file and still loads.
     small = tmp_path / "half"
@@ -233,16 +233,14 @@ def test_checkpoints_carry_their_main_config(tmp_path):
     j.write_text(json.dumps(doc))
     with pytest.raises(CheckpointError, match="smoother 'dense'"):
         load_checkpoint(stem)
-    # Written before the config was stored: loads with the rules it was trained with
-    # (the paper's selection, own switches, the dense smoother).
+    # A record without the options MAIN was trained with is refused, naming them.
     dense = build_model("main", "lite", S, main_config=MainConfig(smoother="dense")).eval()
     save_checkpoint(stem, dense)
     doc = json.loads(j.read_text())
     del doc["main_config"]
     j.write_text(json.dumps(doc))
-    loaded, _ = load_checkpoint(stem)
-    assert loaded.cfg.selection == "best" and loaded.cfg.switches == "own"
-    assert loaded.cfg.smoother == "dense"
+    with pytest.raises(CheckpointError, match="records no main_config"):
+        load_checkpoint(stem)
     doc["main_config"] = {"selection": "vote"}
     j.write_text(json.dumps(doc))
     with pytest.raises(CheckpointError, match="bad MAIN config"):

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from main_env.data.degrade import DegradationConfig, Rect, apply
-from main_env.errors import ConfigError
+from main_env.errors import CheckpointError, ConfigError
 from main_env.learn import needmap as learn
 from main_env.models.needmap import NEEDED_THRESHOLD, load_need_map, needed_cells
 
@@ -34,7 +34,7 @@ def test_the_shipped_need_map_sees_a_blackout_and_refuses_another_size(tiny):
         nm.probabilities(np.zeros((1, 64, 64, 3), np.uint8))
     with pytest.raises(ConfigError, match="cells of stride 4"):
         nm(dirty, 8)
-    with pytest.raises(ConfigError, match="no need map"):
+    with pytest.raises(CheckpointError, match="no need map"):
         load_need_map("/nonexistent/needmap")
 
 

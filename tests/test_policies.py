@@ -153,7 +153,7 @@ def test_ppo_trains_saves_and_loads_safely(cfg, tmp_path, monkeypatch):
         train_ppo(PPOConfig(**{**pc.__dict__, "lr": 1e-2}), out, progress=False)
     with pytest.raises(CheckpointError, match="trained for"):
         load_policy(out, sp.parallel_env(**{**cfg, "num_drones": 2}))
-    with pytest.raises(CheckpointError, match="holds no policy"):
+    with pytest.raises(CheckpointError, match="no main-env policy"):
         load_policy(tmp_path, env)
     # A time limit stops within the chunk (here at its first step), and what was learnt is
     # checkpointed and resumable.
@@ -203,6 +203,22 @@ def test_supersuit_route_works_with_sb3(cfg):
     env = sp.parallel_env(**{**cfg, "max_cycles": 4})
     venv = ss.pettingzoo_env_to_vec_env_v1(env)
     venv = ss.concat_vec_envs_v1(venv, 1, num_cpus=0, base_class="stable_baselines3")
+    from stable_baselines3.common.vec_env import VecEnvWrapper
+
+    class Recorded(VecEnvWrapper):  # the rewards the route hands PPO, as they come
+        def __init__(self, inner):
+            super().__init__(inner)
+            self.seen = []
+
+        def reset(self):
+            return self.venv.reset()
+
+        def step_wait(self):
+            obs, rew, done, info = self.venv.step_wait()
+            self.seen.append(np.array(rew))
+            return obs, rew, done, info
+
+    venv = Recorded(venv)
     # No seed=: SuperSuit's ConcatVecEnv has no seed(), which SB3 calls when given one
     # (docs/policies.md); its copies also share one RNG, which SwarmVecEnv fixes.
     model = PPO("MultiInputPolicy", venv, n_steps=8, batch_size=24, n_epochs=1,
@@ -211,7 +227,9 @@ def test_supersuit_route_works_with_sb3(cfg):
     model.learn(24)
     # the route trains: rollouts were collected from the environment and PPO updated on them
     assert model.num_timesteps >= 24 and model.rollout_buffer.full
-    assert np.isfinite(model.rollout_buffer.rewards).all()
+    # PPO trained on the environment's rewards of its last rollout, unchanged (SuperSuit
+    # never sets TimeLimit.truncated, so SB3 bootstraps nothing into them)
+    assert np.array_equal(model.rollout_buffer.rewards, np.stack(venv.seen[-8:]))
     assert any(not torch.equal(a, b) for a, b in zip(before, model.policy.parameters(),
                                                      strict=True))
 

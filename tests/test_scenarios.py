@@ -19,17 +19,53 @@ from main_env.errors import ConfigError
 SMALL = {"split": "test", "max_cycles": 2}
 
 
+def _asking_everyone(env, episodes: int = 3) -> dict:
+    """Every drone asks every peer for ``episodes`` episodes: what the link granted and
+    delivered, which kinds of dirt were drawn, and the drones with a bad pose or broken
+    messages, summed over the steps."""
+    seen = {"asked": 0, "granted": 0, "delivered": 0, "most_granted": 0, "kinds": set(),
+            "bad_pose": 0, "faulty": 0, "stale": 0, "steps": 0}
+    for e in range(episodes):
+        env.reset(seed=3 if e == 0 else None)
+        w = env.world
+        seen["kinds"] |= {w.pool_kind(d, v) for d, v in w.variant.items()}
+        seen["bad_pose"] += len(w.bad_poses(w.pose_draw)) if w.registered else 0
+        seen["faulty"] += len(w.faulty)
+        while env.agents:
+            t_send = env.t_send
+            seen["stale"] += sum(w.carried(b, t_send) is not None and
+                                 w.carried(b, t_send).t != t_send for b in range(env.n))
+            _, _, _, _, infos = env.step({a: np.ones(env.n - 1, np.int64)
+                                          for a in env.agents})
+            granted = sum(int(i["granted"].sum()) for i in infos.values())
+            seen["asked"] += sum(int(i["requested"].sum()) for i in infos.values())
+            seen["granted"] += granted
+            seen["most_granted"] = max(seen["most_granted"], granted)
+            seen["delivered"] += sum(int(i["delivered"].sum()) for i in infos.values())
+            seen["steps"] += 1
+    return seen
+
+
+#: What each scenario's hidden mechanism does to a swarm in which everyone asks everyone.
+HIDDEN_ACTS = {
+    "registered": lambda s: s["granted"] == s["asked"] == s["delivered"],
+    "unseen-dirt": lambda s: len(s["kinds"]) >= 2,
+    "bad-gps": lambda s: s["bad_pose"] >= 3,
+    "contention": lambda s: s["most_granted"] == 2 and s["asked"] > 2 * s["steps"],
+    "flaky-links": lambda s: s["granted"] == s["asked"] > s["delivered"],
+    "faulty-peer": lambda s: s["faulty"] == 3 and s["stale"] > 0,
+}
+
+
 @pytest.mark.parametrize("name", sorted(SCENARIOS))
-def test_every_scenario_builds_and_steps(make, name):
-    env = make(scenario=name, **SMALL)
-    cfg = env.config
-    assert cfg.scenario == name and cfg.registered and cfg.observe_poses
-    for key, value in SCENARIOS[name].options.items():
-        got = getattr(cfg, key)
-        assert (tuple(got) if isinstance(got, list) else got) == value
-    log = rollout(env, seed=3, episodes=1)
-    rewards = [r for out in log[1:] for r in out[1].values()]
-    assert len(rewards) == 2 * env.n and np.isfinite(rewards).all()
+def test_every_scenario_hides_what_it_says(make, name):
+    env = make(scenario=name, split="test", max_cycles=4)
+    seen = _asking_everyone(env)
+    assert HIDDEN_ACTS[name](seen), (name, seen)
+
+
+def test_every_scenario_has_a_check_of_what_it_hides():
+    assert set(HIDDEN_ACTS) == set(SCENARIOS)
 
 
 def test_the_default_environment_is_no_scenario(make):

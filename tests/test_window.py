@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from main_env.errors import ConfigError
+from main_env.errors import CheckpointError, ConfigError
 from main_env.models.registration import Alignment, register
 from main_env.models.window import (
     OUTSIDE,
@@ -96,7 +96,7 @@ def test_window_alignment_is_an_alignment_and_register_uses_it(tmp_path):
     assert al.index.shape == (8, 8) and al.index.dtype == np.int64
     assert ((al.index >= 0) & (al.index <= 64)).all()
     assert np.allclose(al.score + al.nomatch, 1.0, atol=1e-5)
-    with pytest.raises(ConfigError, match="no windowed smoother"):
+    with pytest.raises(CheckpointError, match="no windowed smoother"):
         load_window(tmp_path / "missing")
     aligner = WindowAligner(back, torch.tensor(-2.0))
     assert np.array_equal(aligner(fa, fb, first, np.zeros((8, 8), bool)).index, al.index)

@@ -39,11 +39,6 @@ CODEC_CHOICES = _Choices("main_env.env.comm", "CODECS", keep_order=True)
 VARIANT_CHOICES = _Choices("main_env.models.variants", "VARIANTS")
 
 
-PRESET_CHOICES = _Choices("main_env.data.generate", "PRESETS")
-CODEC_CHOICES = _Choices("main_env.env.comm", "CODECS", keep_order=True)
-VARIANT_CHOICES = _Choices("main_env.models.variants", "VARIANTS")
-
-
 def _write_png(path: Path, rgb) -> None:
     import cv2
 

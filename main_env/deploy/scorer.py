@@ -31,9 +31,9 @@ class Scorer:
     it reads the recording, labels, degradations and coverage through."""
 
     def __init__(self, env_config: dict, seed: int) -> None:
-        from main_env import swarm_perception_v0
+        from main_env.env.swarm_env import SwarmPerceptionEnv
 
-        self.env = env = swarm_perception_v0.parallel_env(**env_config)
+        self.env = env = SwarmPerceptionEnv(**env_config)
         cfg = env.config
         simulated = simulated_parts(cfg)
         named = scenario_name(cfg.scenario)

@@ -39,6 +39,7 @@ class SwarmCore:
         self._peers = peer_table(self.n)
         self._budget = budget_level(first.link.bandwidth_budget, first.max_step_bytes)
         self._drones = list(range(self.n))
+        self._where = None  # where the last observation found the copies (``observe``)
 
     def _of(self, which) -> list:
         return self.copies if which is None else [self.copies[k] for k in which]
@@ -52,7 +53,12 @@ class SwarmCore:
         image = np.empty((len(copies), self.n, first.h, first.w, 3), np.uint8)
         for c, cp in enumerate(copies):
             cp.world.images(cp.world.t, self._drones, out=image[c])
-        sent, queries = self.scorer.keys(copies)
+        # one lookup of where the copies are for this observation and the step after it
+        # (nothing moves the worlds between the two); observing some copies alone (an
+        # autoreset's) leaves the next step to locate them all again
+        where = self.scorer.locate(copies)
+        self._where = where if which is None else None
+        sent, queries = self.scorer.keys(copies, where)
         # a peer's key arrives through the key codec (the bytes counted are that codec's)
         heard = apply_key_codec(sent, cfg.key_codec)
         poses = None
@@ -62,17 +68,17 @@ class SwarmCore:
             image, heard[:, self._peers], queries, self._budget, poses,
             None if poses is None else poses[:, self._peers], copy=False,
             feedback=np.stack([cp.feedback for cp in copies]) if cfg.observe_feedback
-            else None, need=self.scorer.needs(copies) if cfg.need_map else None)
+            else None, need=self.scorer.needs(copies, where) if cfg.need_map else None)
 
     # ------------------------------------------------------------------ step
-    def plan(self, requests: np.ndarray) -> Plan:
+    def plan(self, requests: np.ndarray, where=None) -> Plan:
         """``step.plan`` for every copy's ``requests`` bool (C, N, N): its messages'
         sizes (``send="needed"``: each requested reply's cells, from the scorer), its
         link state and, for a link model that reads them, the drones' positions."""
         copies = self.copies
         sizes = self.message_bytes
         if self.config.send == "needed":
-            sizes = copies[0].reply_sizes(self.scorer.cells(copies, requests))
+            sizes = copies[0].reply_sizes(self.scorer.cells(copies, requests, where))
         positions = None
         if self.link.model.needs_positions:
             positions = np.stack([cp.world.positions(cp.world.t) for cp in copies])
@@ -85,22 +91,23 @@ class SwarmCore:
         copy's feedback is its step's where the config observes it. The copies' worlds
         are not advanced."""
         copies, n = self.copies, self.n
-        p = self.plan(requests)
+        where, self._where = self._where or self.scorer.locate(copies), None
+        p = self.plan(requests, where)
         feedback = bool(self.config.observe_feedback)
-        scores, fusion, looked_up = self.scorer.step(copies, p.delivered, feedback)
+        scores, fusion, looked_up = self.scorer.step(copies, p.delivered, feedback, where)
         if feedback:
             got = feedback_arrays(p.requests, p.delivered, p.sizes, self.message_bytes,
                                   fusion)
             for cp, f in zip(copies, got, strict=True):
                 cp.feedback = f
         res = settle(p, Scores.of(scores[:, :n]), Scores.of(scores[:, n:]), self.rule)
-        arrays = res.info_arrays(self.degraded(), self.scorer.coverage(copies),
+        arrays = res.info_arrays(self.degraded(), self.scorer.coverage(copies, where),
                                  [cp.world.t for cp in copies])
         return res, arrays, looked_up
 
     def degraded(self, which=None) -> np.ndarray:
         """bool (B, N): which drones' cameras are degraded in each copy's episode."""
-        return np.stack([cp.degraded_mask() for cp in self._of(which)])
+        return np.stack([cp.world.degraded_mask() for cp in self._of(which)])
 
     def reset_arrays(self, which=None) -> dict[str, np.ndarray]:
         """Every info field at reset of the copies ``which`` (default all), arrays

@@ -104,7 +104,7 @@ def _episode_data(env, ep, configs: list, pool: int, live_gains: bool, bar) -> d
     feats, gains, cover = [], [], []
     with torch.no_grad():
         for t in range(ep.num_steps):
-            frames = [k for d in range(n) for k in world.pool_keys(t, d)]
+            frames = [k for d in range(n) for k in world.pool_keys(d, t)]
             imgs = torch.from_numpy(np.stack([world.image(k) for k in frames]))
             f, _ = env.model.infer_encode(imgs.permute(0, 3, 1, 2).contiguous())
             f = torch.nn.functional.avg_pool2d(f.float(), pool)

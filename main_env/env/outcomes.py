@@ -110,8 +110,6 @@ def _registration_identity(env) -> dict:
                else {})}
 
 
-#: Arrays an episode may lack (built before tables recorded them): read where present.
-OPTIONAL = ("feedback", "need")
 #: Whose request subsets a table holds: every drone's, or only of those needing help.
 ASKERS = ("all", "needing")
 
@@ -220,7 +218,7 @@ def _step_keys(env, t: int) -> tuple[np.ndarray, np.ndarray]:
     clean (index 0) and degraded by each pool variant (index 1 + v), as the observation
     computes them (a pooled key is its own query)."""
     world = env.world
-    frames = [k for d in range(env.n) for k in world.pool_keys(t, d)]
+    frames = [k for d in range(env.n) for k in world.pool_keys(d, t)]
     keys, queries = env.perception.keys(frames, world.image, env.config.key_grid)
     shape = (env.n, env.config.degradation_pool + 1, -1)
     return keys.reshape(shape), queries.reshape(shape)
@@ -231,7 +229,7 @@ def _step_needs(env, t: int) -> np.ndarray:
     and degraded by each pool variant (index 1 + v), bit-packed row-major."""
     world = env.world
     stride = cell_stride(env.h, env.model.grid)
-    maps = [[world.need_map(world.image(k), stride) for k in world.pool_keys(t, d)]
+    maps = [[world.need_map(world.image(k), stride) for k in world.pool_keys(d, t)]
             for d in range(env.n)]
     return np.packbits(np.asarray(maps, bool).reshape(env.n, len(maps[0]), -1), axis=-1)
 
@@ -255,10 +253,12 @@ def _read_episode(root: Path, name: str, arrays: tuple[str, ...],
     info = read_json(meta, DatasetError)
     out = {}
     for a in arrays:
-        if a in OPTIONAL and a not in info["sha256"]:
-            continue  # an episode built before the table recorded it
         f = root / f"{name}.{a}.npy"
-        want = info["sha256"][a]
+        want = info["sha256"].get(a)
+        if want is None:
+            raise DatasetError(f"outcome table episode {meta} holds no {a} array, which "
+                               f"its identity needs (built by an older main-env); rebuild "
+                               f"the table with `main-env env precompute --outcomes`")
         if not f.exists() or sha256_file(f) != want:
             raise DatasetError(f"outcome table file {f} is missing or does not match its "
                                f"recorded sha256 {want}; rebuild the episode (delete {meta} "
@@ -267,9 +267,12 @@ def _read_episode(root: Path, name: str, arrays: tuple[str, ...],
     return out
 
 
-def _source_scores(src: Path, name: str) -> dict:
-    """rows, scores and coverage of episode ``name`` of the table at ``src``, checked."""
-    out = _read_episode(src, name, ("rows", "scores", "coverage", "feedback"))
+def _source_scores(src: Path, name: str, ident: dict) -> dict:
+    """rows, scores and coverage (and the feedback, in a registered swarm) of episode
+    ``name`` of the table at ``src`` (a table of identity ``ident`` but its keys),
+    checked."""
+    out = _read_episode(src, name, tuple(a for a in ("rows", "scores", "coverage",
+                                                      "feedback") if a in _arrays(ident)))
     if out is None:
         raise ConfigError(f"scores_from={src} holds no finished {name}; build that table "
                           f"for the split first")
@@ -366,7 +369,7 @@ def _episode_arrays(env, ep, steps: int, configs: list, src: Path | None, ident:
     all_rows, all_cover, all_scores, all_keys, all_queries, all_cells = [], [], [], [], [], []
     all_feedback, all_needs = [], []
     offset = 0
-    copied = _source_scores(src, ep.name) if src is not None else None
+    copied = _source_scores(src, ep.name, ident) if src is not None else None
     if copied is not None and copied["rows"].shape[0] < steps:
         raise ConfigError(f"scores_from={src} holds {copied['rows'].shape[0]} steps of "
                           f"{ep.name}, fewer than the {steps} asked for")

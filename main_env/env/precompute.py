@@ -149,7 +149,7 @@ def precompute(root: str | os.PathLike, env, splits: tuple[str, ...] | None = No
         world.use_episode(ep)
         pairs = []
         for t in range(ep.num_steps):
-            keys = [world.frame_keys(t, d) for d in range(env.n)]
+            keys = [world.frame_keys(d, t) for d in range(env.n)]
             for a in range(env.n):
                 for b in range(env.n):
                     if a != b:

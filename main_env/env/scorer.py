@@ -20,12 +20,43 @@ the choice changes speed, never a number.
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 
 from main_env.data.sensors import dirty_cells
 from main_env.env.feedback import job_rows
 from main_env.errors import ConfigError
 from main_env.models.registration import cell_stride
+
+
+class Where(NamedTuple):
+    """Where a table holds each of C copies' current steps (``TableScorer.locate``):
+    the arrays, each copy's row on their timestep axis, lag and configuration (int
+    (C,)), whether the table answers its step (bool (C,)) and the first miss's reason,
+    the same for what depends on its timestep and configuration alone (the keys and
+    need maps: ``now``, ``now_reason``), and each drone's key variant (int (C, N): 0
+    clean, 1 + its pool variant)."""
+
+    arrays: dict | None
+    at: np.ndarray
+    lag: np.ndarray
+    conf: np.ndarray
+    ok: np.ndarray
+    reason: str | None
+    variants: np.ndarray
+    now: np.ndarray
+    now_reason: str | None
+
+    def at_now(self) -> Where:
+        """This record for what depends on the timestep and configuration alone."""
+        return self._replace(ok=self.now, reason=self.now_reason)
+
+    def rows(self, rows: np.ndarray) -> Where:
+        """This record of the copies ``rows`` alone (int (B,))."""
+        return self._replace(at=self.at[rows], lag=self.lag[rows], conf=self.conf[rows],
+                             ok=self.ok[rows], variants=self.variants[rows],
+                             now=self.now[rows])
 
 
 class LiveScorer:
@@ -40,14 +71,19 @@ class LiveScorer:
         return self
 
     # ------------------------------------------------------------ observations
-    def keys(self, copies: list) -> tuple[np.ndarray, np.ndarray]:
+    def locate(self, copies: list) -> None:
+        """Nothing to locate: every reading is computed (``TableScorer.locate``)."""
+        return None
+
+    def keys(self, copies: list, where=None) -> tuple[np.ndarray, np.ndarray]:
         """(keys, queries) float32 (C, N, D): what each copy's drones broadcast at their
-        current frames, and what each compares its peers' keys against."""
+        current frames, and what each compares its peers' keys against (``where``: a
+        ``locate`` of these copies, which a table reads)."""
         got = [self.perception.keys(c.frame_keys_now(), c.world.image, c.config.key_grid)
                for c in copies]
         return np.stack([k for k, _ in got]), np.stack([q for _, q in got])
 
-    def needs(self, copies: list) -> np.ndarray:
+    def needs(self, copies: list, where=None) -> np.ndarray:
         """bool (C, N, Hs, Ws): each drone's own estimate of its dirty cells now (its
         sensor record's ``dirty_cells``, the learned need map where the world has one)."""
         out = []
@@ -57,7 +93,7 @@ class LiveScorer:
                                  for k in c.frame_keys_now()]))
         return np.stack(out)
 
-    def cells(self, copies: list, requests: np.ndarray) -> np.ndarray:
+    def cells(self, copies: list, requests: np.ndarray, where=None) -> np.ndarray:
         """int64 (C, N, N): the cells each requested ``send="needed"`` reply carries (the
         sender's warp among those the receiver asks for; 0 where not requested)."""
         out = np.zeros(requests.shape, np.int64)
@@ -72,7 +108,7 @@ class LiveScorer:
                     out[k, a, b] = m
         return out
 
-    def coverage(self, copies: list) -> np.ndarray:
+    def coverage(self, copies: list, where=None) -> np.ndarray:
         """float32 (C, N, N-1): ground-truth coverage of each copy's degraded drones'
         cells now by each peer's view at its ``t_send``."""
         return np.stack([c.world.coverage(c.world.t, c.t_send) for c in copies])
@@ -113,7 +149,7 @@ class LiveScorer:
             out[idx] = self.job_scores(c, [pairs[i][1] for i in idx])
         return out
 
-    def step(self, copies: list, delivered: np.ndarray, feedback: bool
+    def step(self, copies: list, delivered: np.ndarray, feedback: bool, where=None
              ) -> tuple[np.ndarray, np.ndarray | None, bool]:
         """(scores float64 (C, 2N, 2): each copy's fused jobs for ``delivered`` bool
         (C, N, N), then its local-only ones; fusion float32 (C, N, N-1, 3) or None: the
@@ -157,20 +193,22 @@ class TableScorer:
         self.live = live
         self.perception = live.perception
         self._dense: dict | None = None  # every episode of the copies' split, on one axis
+        self._single: dict = {}  # each episode's arrays, for one copy
 
     # ------------------------------------------------------------ where
     def _episodes_axis(self, copies: list) -> dict | None:
-        """The table's arrays the copies' steps are read from, with ``start``: each
-        episode's first row on their timestep axis (and ``offset``: its first score
-        row). One copy reads its own episode's arrays; many, every episode of their
-        split concatenated once (a batched step gathers all copies in one index). None
-        where the table lacks an episode the copies may fly."""
+        """The table's arrays the copies' steps are read from, with ``index`` (episode
+        name -> its place), ``start`` (each episode's first row on their timestep axis)
+        and ``held`` (its timesteps). One copy reads its own episode's arrays; many,
+        every episode of their split concatenated once (a batched step gathers all
+        copies in one index). None where the table lacks an episode the copies may fly."""
         if len(copies) == 1:
-            ep = self.table.episode(copies[0].world.episode.name)
-            if ep is None:
-                return None
-            return {**ep, "index": {copies[0].world.episode.name: 0},
-                    "start": np.zeros(1, np.int64), "held": np.array([len(ep["keys"])])}
+            name = copies[0].world.episode.name
+            if name not in self._single:
+                ep = self.table.episode(name)
+                self._single[name] = None if ep is None else {
+                    **ep, "index": {name: 0}, "start": [0], "held": [len(ep["keys"])]}
+            return self._single[name]
         if self._dense is None:
             self._dense = self._concatenate(copies[0].world.episodes)
         return self._dense or None
@@ -181,8 +219,8 @@ class TableScorer:
             return {}
         offsets = np.cumsum([0] + [len(p["scores"]) for p in parts[:-1]])
         out = {"index": {ep.name: i for i, ep in enumerate(episodes)},
-               "start": np.cumsum([0] + [len(p["keys"]) for p in parts[:-1]]),
-               "held": np.array([len(p["keys"]) for p in parts]),
+               "start": np.cumsum([0] + [len(p["keys"]) for p in parts[:-1]]).tolist(),
+               "held": [len(p["keys"]) for p in parts],
                "rows": np.concatenate([np.where(r >= 0, r + o, r) for r, o in zip(
                    [np.asarray(p["rows"]).astype(np.int64) for p in parts], offsets,
                    strict=True)])}
@@ -191,49 +229,54 @@ class TableScorer:
                 out[name] = np.concatenate([np.asarray(p[name]) for p in parts])
         return out
 
-    def _where(self, copies: list, with_lag: bool = True) -> tuple:
-        """(arrays, at int (C,), lag int (C,), configuration int (C,), ok bool (C,), the
-        first miss's reason): where each copy's current step lies in the table's arrays,
-        and whether the table can answer it (``with_lag=False``: its timestep and
-        configuration alone, what keys and need maps depend on)."""
-        c = len(copies)
+    def locate(self, copies: list) -> Where:
+        """Where each copy's current step lies in the table's arrays and whether the
+        table can answer it, with its latency's lag and without (what keys and need
+        maps depend on); the first miss's reasons. A step's readings share one:
+        ``SwarmCore`` locates at each observation, and the step that follows reads it."""
+        c, n = len(copies), copies[0].n
         at, lag, conf = np.zeros(c, np.int64), np.zeros(c, np.int64), np.zeros(c, np.int64)
-        ok = np.zeros(c, bool)
+        ok, now, variants = np.zeros(c, bool), np.zeros(c, bool), np.zeros((c, n), np.int64)
         arrays = self._episodes_axis(copies)
-        reason = None
+        index, lags = self.table.config_index, self.table.lags
+        reason = now_reason = None
         for k, cp in enumerate(copies):
             w = cp.world
-            why = self.table.step_reason(w, cp.t_send if with_lag else w.t)
-            if why is None and arrays is None:
-                why = self.table.step_reason(w, cp.t_send) or "it lacks an episode of the " \
-                    "copies' split, so every batched step runs live"
-            if why is not None:
-                reason = reason or why
+            t = w.t
+            e = None if arrays is None else arrays["index"].get(w.episode.name)
+            cf = index.get(w.configuration)
+            if e is None or cf is None or t >= arrays["held"][e]:
+                now_reason = now_reason or self._reason(w, t)
+                reason = reason or now_reason
                 continue
-            ep = arrays["index"][w.episode.name]
-            at[k] = arrays["start"][ep] + w.t
-            lag[k] = w.t - cp.t_send
-            conf[k] = self.table.config_index[w.configuration]
-            ok[k] = True
-        return arrays, at, lag, conf, ok, reason
+            at[k], conf[k], now[k] = arrays["start"][e] + t, cf, True
+            for d, v in w.variant.items():
+                variants[k, d] = 1 + v
+            lag[k] = t - cp.t_send
+            if lag[k] < lags:
+                ok[k] = True
+            else:
+                reason = reason or self._reason(w, cp.t_send)
+        return Where(arrays, at, lag, conf, ok, reason, variants, now, now_reason)
+
+    def _reason(self, world, t_send: int) -> str:
+        return self.table.step_reason(world, t_send) or (
+            "it lacks an episode of the copies' split, so every batched step runs live")
 
     def _missed(self, reason: str | None, count: int = 0) -> None:
         if reason is not None:
             self.table.report_miss(reason)
             self.table.misses += count
 
-    @staticmethod
-    def _variants(copies: list, rows: np.ndarray) -> np.ndarray:
-        """int (len(rows), N): each drone's key variant (0 clean, 1 + pool variant)."""
-        out = np.zeros((len(rows), copies[0].n), np.int64)
-        for r, k in enumerate(rows):
-            for d, v in copies[k].world.variant.items():
-                out[r, d] = 1 + v
-        return out
-
     # ------------------------------------------------------------ observations
-    def keys(self, copies: list) -> tuple[np.ndarray, np.ndarray]:
-        arrays, at, _, _, ok, why = self._where(copies, with_lag=False)
+    def keys(self, copies: list, where: Where | None = None) -> tuple[np.ndarray, np.ndarray]:
+        where = (where or self.locate(copies)).at_now()
+        arrays, at, ok, why = where.arrays, where.at, where.ok, where.reason
+        if ok.all():  # the common case
+            drones = np.arange(copies[0].n)
+            return (arrays["keys"][at[:, None], drones, where.variants],
+                    arrays["queries" if "queries" in arrays else "keys"][
+                        at[:, None], drones, where.variants])
         if not ok.all():
             self._missed(why)
             if not ok.any():
@@ -243,7 +286,7 @@ class TableScorer:
         queries = np.empty_like(keys)
         have = np.flatnonzero(ok)
         if len(have):
-            v = self._variants(copies, have)
+            v = where.variants[have]
             drones = np.arange(n)
             keys[have] = arrays["keys"][at[have, None], drones, v]
             queries[have] = arrays["queries" if "queries" in arrays else "keys"][
@@ -253,51 +296,57 @@ class TableScorer:
             keys[rest], queries[rest] = self.live.keys([copies[k] for k in rest])
         return keys, queries
 
-    def needs(self, copies: list) -> np.ndarray:
-        arrays, at, _, _, ok, why = self._where(copies, with_lag=False)
-        if arrays is not None and "need" not in arrays:
+    def _looked_up(self, where: Where, name: str, out: np.ndarray, pick, live,
+                   absent: str) -> np.ndarray:
+        """``out`` filled, for each copy, from the table's array ``name`` where the table
+        answers the copy's step (``pick(array, at, lag, configuration, rows)``: the
+        copies' values), else from ``live(rows)`` (the miss said; ``absent``: why, where
+        the table holds no such array)."""
+        arrays, at, lag, conf, why = where.arrays, where.at, where.lag, where.conf, where.reason
+        if arrays is not None and name in arrays and where.ok.all():  # the common case
+            out[:] = pick(arrays[name], at, lag, conf, slice(None))
+            return out
+        ok = where.ok.copy()
+        if arrays is not None and name not in arrays:
             ok[:] = False
-            why = why or "the need maps are not in it (built without a learned need_map)"
-        out = np.empty((len(copies), copies[0].n) + tuple(self.table.need_grid), bool)
+            why = why or absent
         have = np.flatnonzero(ok)
         if len(have):
-            packed = arrays["need"][at[have, None], np.arange(copies[0].n),
-                                    self._variants(copies, have)]
-            cells = self.table.need_grid[0] * self.table.need_grid[1]
-            out[have] = np.unpackbits(packed, axis=-1)[..., :cells].astype(bool).reshape(
-                (len(have), copies[0].n) + tuple(self.table.need_grid))
+            out[have] = pick(arrays[name], at[have], lag[have], conf[have], have)
         rest = np.flatnonzero(~ok)
         if len(rest):
             self._missed(why)
-            out[rest] = self.live.needs([copies[k] for k in rest])
+            out[rest] = live(rest)
         return out
 
-    def cells(self, copies: list, requests: np.ndarray) -> np.ndarray:
-        arrays, at, lag, conf, ok, why = self._where(copies)
-        if arrays is not None and "cells" not in arrays:
-            ok[:] = False
-            why = why or "the cells of needed replies are not in it"
-        out = np.zeros(requests.shape, np.int64)
-        have = np.flatnonzero(ok)
-        if len(have):
-            out[have] = arrays["cells"][at[have], lag[have], conf[have]]
-        rest = np.flatnonzero(~ok)
-        if len(rest):
-            self._missed(why)
-            out[rest] = self.live.cells([copies[k] for k in rest], requests[rest])
-        return out
+    def needs(self, copies: list, where: Where | None = None) -> np.ndarray:
+        where = (where or self.locate(copies)).at_now()
+        n, grid = copies[0].n, tuple(self.table.need_grid)
 
-    def coverage(self, copies: list) -> np.ndarray:
-        arrays, at, lag, conf, ok, why = self._where(copies)
-        out = np.empty((len(copies), copies[0].n, copies[0].n - 1), np.float32)
-        have = np.flatnonzero(ok)
-        if len(have):
-            out[have] = arrays["coverage"][at[have], lag[have], conf[have]]
-        rest = np.flatnonzero(~ok)
-        if len(rest):
-            self._missed(why)
-            out[rest] = self.live.coverage([copies[k] for k in rest])
-        return out
+        def unpack(need, at, lag, conf, rows):
+            packed = need[at[:, None], np.arange(n), where.variants[rows]]
+            cells = grid[0] * grid[1]
+            return np.unpackbits(packed, axis=-1)[..., :cells].astype(bool).reshape(
+                (len(packed), n) + grid)
+
+        return self._looked_up(
+            where, "need", np.empty((len(copies), n) + grid, bool), unpack,
+            lambda rest: self.live.needs([copies[k] for k in rest]),
+            "the need maps are not in it (built without a learned need_map)")
+
+    def cells(self, copies: list, requests: np.ndarray,
+              where: Where | None = None) -> np.ndarray:
+        return self._looked_up(
+            where or self.locate(copies), "cells", np.zeros(requests.shape, np.int64), _at_step,
+            lambda rest: self.live.cells([copies[k] for k in rest], requests[rest]),
+            "the cells of needed replies are not in it")
+
+    def coverage(self, copies: list, where: Where | None = None) -> np.ndarray:
+        n = copies[0].n
+        return self._looked_up(
+            where or self.locate(copies), "coverage",
+            np.empty((len(copies), n, n - 1), np.float32), _at_step,
+            lambda rest: self.live.coverage([copies[k] for k in rest]), "no coverage")
 
     # ------------------------------------------------------------ segmentations
     def scores(self, pairs: list) -> np.ndarray:
@@ -318,40 +367,70 @@ class TableScorer:
             out[missing] = self.live.scores([pairs[i] for i in missing])
         return out
 
-    def step(self, copies: list, delivered: np.ndarray, feedback: bool
-             ) -> tuple[np.ndarray, np.ndarray | None, bool]:
+    def step(self, copies: list, delivered: np.ndarray, feedback: bool,
+             where: Where | None = None) -> tuple[np.ndarray, np.ndarray | None, bool]:
         """``LiveScorer.step``'s result, looked up for every copy the table answers at
         once (its rows of this step, the delivered subsets' rows among them); the others
         job by job (``scores``), the rest live."""
-        arrays, at, lag, conf, ok, why = self._where(copies)
+        where = where or self.locate(copies)
+        if where.ok.all():  # the common case, in a few array operations
+            got = self._step_rows(where, delivered)
+            if (got[0] >= 0).all():
+                scores, fusion = self._scored(where.arrays, got, feedback)
+                return scores, fusion, True
+        return self._step_each(copies, delivered, feedback, where)
+
+    def _step_rows(self, where: Where, delivered: np.ndarray) -> tuple:
+        """(rows int (C, 2N): each copy's fused then local-only rows of this step,
+        picked int (C, N): the fused ones, rows int (C, N, 2^(N-1)): all of its step's),
+        for copies the table holds (-1: a row it never filled)."""
+        c, n = delivered.shape[:2]
+        rows = where.arrays["rows"][where.at, where.lag, where.conf]  # (C, N, 2^(N-1))
+        off, weights = _peer_bits(n)
+        mask = (delivered[:, off].reshape(c, n, n - 1) * weights).sum(-1)
+        picked = np.take_along_axis(rows, mask[..., None], 2)[..., 0]
+        return np.concatenate([picked, rows[:, :, 0]], 1), picked, rows
+
+    def _scored(self, arrays: dict, got: tuple, feedback: bool) -> tuple:
+        """(scores (C, 2N, 2), fusion (C, N, N-1, 3) or None) of rows ``got``
+        (``_step_rows``), every one filled."""
+        rows, picked, _ = got
+        fusion = None
+        if feedback:
+            if "feedback" not in arrays:
+                raise ConfigError(f"outcome table {self.table.root} holds no feedback (an "
+                                  f"unregistered swarm's table); observe_feedback needs a "
+                                  f"registered one built with `main-env env precompute "
+                                  f"--outcomes`")
+            fusion = arrays["feedback"][picked]
+        self.table.hits += rows.size
+        return arrays["scores"][rows], fusion
+
+    def _step_each(self, copies: list, delivered: np.ndarray, feedback: bool,
+                   where: Where) -> tuple:
+        """``step`` where some copy's step is not all in the table: the copies it holds
+        looked up, the others job by job (``scores``: the table's jobs, the rest
+        live)."""
+        arrays, why = where.arrays, where.reason
+        ok = where.ok.copy()
         n = copies[0].n
         scores = np.empty((len(copies), 2 * n, 2))
         fusion = np.empty((len(copies), n, n - 1, 3), np.float32) if feedback else None
         have = np.flatnonzero(ok)
         if len(have):
-            rows = arrays["rows"][at[have], lag[have], conf[have]]  # (B, N, 2^(N-1))
-            off = ~np.eye(n, dtype=bool)
-            bits = delivered[have][:, off].reshape(len(have), n, n - 1)
-            mask = (bits * (1 << np.arange(n - 1))).sum(-1)
-            picked = np.take_along_axis(rows, mask[..., None], 2)[..., 0]
-            got = np.concatenate([picked, rows[:, :, 0]], 1)  # (B, 2N): fused, local
-            filled = (got >= 0).all(1)
+            got = self._step_rows(where.rows(have), delivered[have])
+            filled = (got[0] >= 0).all(1)
             if not filled.all():
-                why = why or ("a step whose rows were never filled" if (rows[:, :, 0] < 0)
+                why = why or ("a step whose rows were never filled" if (got[2][:, :, 0] < 0)
                               .any() else "a request subset it does not hold (a table of "
                               "askers='needing', asked by a drone that looks clean)")
             answered = have[filled]
             if len(answered):
-                scores[answered] = arrays["scores"][got[filled]]
+                got_scores, got_fusion = self._scored(arrays, tuple(g[filled] for g in got),
+                                                      feedback)
+                scores[answered] = got_scores
                 if feedback:
-                    if "feedback" not in arrays:
-                        raise ConfigError(f"outcome table {self.table.root} holds no "
-                                          f"feedback (built before tables recorded it, or "
-                                          f"unregistered); observe_feedback needs one "
-                                          f"rebuilt with `main-env env precompute "
-                                          f"--outcomes`")
-                    fusion[answered] = arrays["feedback"][picked[filled]]
-                self.table.hits += 2 * n * len(answered)
+                    fusion[answered] = got_fusion
             ok[have[~filled]] = False
         rest = np.flatnonzero(~ok)
         if len(rest):
@@ -376,3 +455,20 @@ class TableScorer:
 
     def job_scores(self, copy, jobs: list) -> np.ndarray:
         return self.scores([(copy, j) for j in jobs])
+
+
+def _at_step(array: np.ndarray, at, lag, conf, rows) -> np.ndarray:
+    """A table array's entries (timestep, lag, configuration) of the copies' steps."""
+    return array[at, lag, conf]
+
+
+_BITS: dict = {}
+
+
+def _peer_bits(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """(off-diagonal mask bool (N, N), bit k's weight int (N-1,)): a delivered row's peers
+    in peer order, and their subset index (bit k: the k-th peer)."""
+    if n not in _BITS:
+        _BITS[n] = (~np.eye(n, dtype=bool), 1 << np.arange(n - 1))
+    return _BITS[n]
+

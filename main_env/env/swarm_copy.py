@@ -351,10 +351,8 @@ class SwarmCopy:
         return self.world.sensor if self.world.registered else None
 
     def degraded_mask(self) -> np.ndarray:
-        """bool (N,): which drones' cameras are degraded this episode."""
-        out = np.zeros(self.n, bool)
-        out[list(self.world.degraded)] = True
-        return out
+        """bool (N,): which drones' cameras are degraded this episode (a fresh array)."""
+        return self.world.degraded_mask().copy()
 
     def state(self) -> np.ndarray:
         """uint8 (N, H, W, 4): every drone's camera image at the last step and its

@@ -140,6 +140,7 @@ class World:
         self.t0 = self.t = self.length = self.cycle = 0
         self.degraded: set[int] = set()
         self.variant: dict[int, int] = {}
+        self._configuration = self._degraded_mask = None  # (memos, see their properties)
         self.rects: dict[int, Rect] = {}
         # A registered swarm's sensor errors (None: unregistered, poses play no part).
         self.sensor_noise = cfg.sensor_noise
@@ -187,9 +188,26 @@ class World:
     @property
     def configuration(self) -> tuple[tuple, ...]:
         """The degraded drones and their pool variants, ((drone, variant), ...) sorted,
-        and in a registered swarm the pose draw last, as ("pose", draw)."""
+        and in a registered swarm the pose draw last, as ("pose", draw). (Kept until
+        ``configure`` replaces ``variant`` or the pose draw changes: a batched step reads
+        it for every copy.)"""
+        memo = self._configuration
+        if memo is not None and memo[0] is self.variant and memo[1] == self.pose_draw:
+            return memo[2]
         deg = tuple(sorted(self.variant.items()))
-        return deg + (("pose", self.pose_draw),) if self.registered else deg
+        value = deg + (("pose", self.pose_draw),) if self.registered else deg
+        self._configuration = (self.variant, self.pose_draw, value)
+        return value
+
+    def degraded_mask(self) -> np.ndarray:
+        """bool (N,): which drones' cameras are degraded this episode (one array until
+        ``configure`` replaces ``degraded``: do not write to it)."""
+        memo = self._degraded_mask
+        if memo is None or memo[0] is not self.degraded:
+            mask = np.zeros(self.n, bool)
+            mask[list(self.degraded)] = True
+            self._degraded_mask = memo = (self.degraded, mask)
+        return memo[1]
 
     def set_configuration(self, config: tuple[tuple, ...]) -> None:
         """Make ``config`` (as ``configuration`` names it) the current one."""
@@ -299,7 +317,7 @@ class World:
             return self._degraded_key(d, t, self.variant[d], self.rect(d, t))
         return FrameKey(self.episode.name, t, d)
 
-    def frame_keys(self, t: int, d: int) -> list[FrameKey]:
+    def frame_keys(self, d: int, t: int) -> list[FrameKey]:
         """Every frame key drone ``d`` can show at ``t`` of the current episode (clean, and
         each pool variant's degraded frame where the config can degrade it; drift 0)."""
         spec, pool = self.degraded_agents, self.pool
@@ -314,7 +332,7 @@ class World:
             keys += [self._degraded_key(d, t, v, self._pool_rect(d, v)) for v in range(pool)]
         return keys
 
-    def pool_keys(self, t: int, d: int) -> list[FrameKey]:
+    def pool_keys(self, d: int, t: int) -> list[FrameKey]:
         """Drone ``d``'s clean frame key at ``t`` and each pool variant's degraded one
         (whether or not the config can degrade ``d``; drift 0)."""
         return [FrameKey(self.episode.name, t, d)] + [

@@ -9,18 +9,21 @@ Both are written atomically, weights first. Loading never unpickles anything.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import os
 import subprocess
 from pathlib import Path
 
 import torch
-from safetensors.torch import load_file, save
 
 from main_env.data.schema import class_table_json
 from main_env.errors import CheckpointError, ConfigError
-from main_env.files import atomic_write_bytes, atomic_write_json, read_json
-from main_env.models.main import LEGACY_CONFIG, MainConfig
+from main_env.files import (
+    checkpoint_paths,
+    load_checkpoint_weights,
+    read_checkpoint_record,
+    save_checkpoint_files,
+)
+from main_env.models.main import MainConfig
 from main_env.models.variants import build_model, get_variant
 
 FORMAT = "main-env-checkpoint"
@@ -29,10 +32,7 @@ VERSION = 1
 
 def paths(stem: str | os.PathLike) -> tuple[Path, Path]:
     """(weights, metadata) paths of a checkpoint named by its stem (suffix optional)."""
-    p = Path(stem)
-    if p.suffix in (".safetensors", ".json"):
-        p = p.with_suffix("")
-    return p.with_suffix(".safetensors"), p.with_suffix(".json")
+    return checkpoint_paths(stem)
 
 
 def git_revision() -> str:
@@ -49,54 +49,25 @@ def save_checkpoint(stem: str | os.PathLike, model: torch.nn.Module, meta: dict 
     """Write ``model``'s weights and metadata (variant, size, image size, classes + meta).
 
     ``half`` stores floating-point tensors as float16 (shipped weights stay small)."""
-    weights, info = paths(stem)
-    weights.parent.mkdir(parents=True, exist_ok=True)
-    state = {}
-    for k, v in model.state_dict().items():
-        v = v.detach().cpu().contiguous()
-        if half and v.is_floating_point():
-            v = v.half()
-        state[k] = v
-    blob = save(state)
-    atomic_write_bytes(weights, blob)
-    doc = {
-        "format": FORMAT,
-        "version": VERSION,
-        "variant": model.variant,
-        "size": model.size,
-        "image_size": list(model.image_size),
-        "classes": class_table_json(),
-        "git_revision": git_revision(),
-        "weights_sha256": hashlib.sha256(blob).hexdigest(),
-        "dtype": "float16" if half else "float32",
-    }
+    doc = {"variant": model.variant, "size": model.size,
+           "image_size": list(model.image_size), "classes": class_table_json(),
+           "git_revision": git_revision()}
     if isinstance(getattr(model, "cfg", None), MainConfig):
         doc["main_config"] = dataclasses.asdict(model.cfg)
     doc.update(meta or {})
-    atomic_write_json(info, doc)
-    return weights
+    return save_checkpoint_files(stem, model, FORMAT, doc, VERSION, half)
 
 
 def read_meta(stem: str | os.PathLike) -> dict:
-    weights, info = paths(stem)
-    if not weights.exists():
-        raise CheckpointError(f"checkpoint weights {weights} do not exist")
-    if not info.exists():
-        raise CheckpointError(f"checkpoint metadata {info} does not exist (expected beside "
-                              f"{weights.name})")
-    doc = read_json(info, CheckpointError)
-    if not isinstance(doc, dict) or doc.get("format") != FORMAT:
-        raise CheckpointError(f"{info} is not a main-env checkpoint")
-    if not isinstance(doc.get("version", 0), int) or doc.get("version", 0) > VERSION:
-        raise CheckpointError(f"{info} has checkpoint version {doc['version']}, newer than "
-                              f"this main-env reads ({VERSION})")
-    return doc
+    """A checkpoint's record, checked (``files.read_checkpoint_record``)."""
+    return read_checkpoint_record(stem, FORMAT, "main-env checkpoint",
+                                  "train one with `main-env model train`", VERSION)
 
 
 def load_checkpoint(stem: str | os.PathLike, variant: str | None = None,
                     size: str | None = None) -> tuple[torch.nn.Module, dict]:
     """(model in eval mode, metadata). Rejects another variant, size or class table."""
-    weights, info = paths(stem)
+    weights, _ = paths(stem)
     doc = read_meta(stem)
     for key, want in (("variant", variant), ("size", size)):
         if want is not None and doc.get(key) != want:
@@ -105,31 +76,13 @@ def load_checkpoint(stem: str | os.PathLike, variant: str | None = None,
     if doc.get("classes") != class_table_json():
         raise CheckpointError(f"checkpoint {weights} was trained on another class table "
                               f"({len(doc.get('classes', []))} classes)")
-    blob = weights.read_bytes()
-    if hashlib.sha256(blob).hexdigest() != doc.get("weights_sha256"):
-        raise CheckpointError(f"checkpoint {weights} does not match its metadata {info.name} "
-                              f"(sha256 differs): a torn or edited checkpoint")
     model = build_model(doc["variant"], doc["size"], tuple(doc["image_size"]),
                         num_classes=len(doc["classes"]), main_config=_main_config(doc))
-    try:
-        state = load_file(str(weights))
-    except Exception as e:
-        raise CheckpointError(f"cannot read {weights}: {e}") from None
-    own = model.state_dict()
-    missing = sorted(set(own) - set(state))
-    unexpected = sorted(set(state) - set(own))
-    shapes = [k for k in own if k in state and tuple(own[k].shape) != tuple(state[k].shape)]
-    if missing or unexpected or shapes:
-        layout = ""
-        if isinstance(getattr(model, "cfg", None), MainConfig):
-            layout = (f" built with smoother {model.cfg.smoother!r} (smooth_channels "
-                      f"{model.cfg.smooth_channels}) as its metadata says")
-        raise CheckpointError(f"checkpoint {weights} does not fit a {doc['size']} "
-                              f"{doc['variant']}{layout}: missing {missing[:5]}, unexpected "
-                              f"{unexpected[:5]}, wrong shape {shapes[:5]}")
-    model.load_state_dict({k: v.to(own[k].dtype) for k, v in state.items()})
-    model.eval()
-    return model, doc
+    what = f"{doc['size']} {doc['variant']}"
+    if isinstance(getattr(model, "cfg", None), MainConfig):
+        what += (f" built with smoother {model.cfg.smoother!r} (smooth_channels "
+                 f"{model.cfg.smooth_channels})")
+    return load_checkpoint_weights(stem, model, doc, what), doc
 
 
 def _main_config(doc: dict) -> MainConfig | None:
@@ -137,10 +90,11 @@ def _main_config(doc: dict) -> MainConfig | None:
     registered = get_variant(doc["variant"]).main_config
     if registered is None:
         return None
-    # A key missing from the stored config (or the whole config, in checkpoints written
-    # before it was stored) had its LEGACY_CONFIG value when the checkpoint was trained.
-    stored = {**dataclasses.asdict(registered), **LEGACY_CONFIG,
-              **(doc.get("main_config") or {})}
+    if "main_config" not in doc:
+        raise CheckpointError(f"checkpoint {doc['variant']} records no main_config (the MAIN "
+                              f"options it was trained with)")
+    # (an option the record lacks has the variant's default)
+    stored = {**dataclasses.asdict(registered), **doc["main_config"]}
     fields = {f.name for f in dataclasses.fields(MainConfig)}
     unknown = sorted(set(stored) - fields)
     if unknown:

@@ -22,17 +22,19 @@ and an environment with another MAIN refuses it.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import os
 from dataclasses import dataclass
 from pathlib import Path
 
 import torch
-from safetensors.torch import load_file, save
 from torch import nn
 
 from main_env.errors import CheckpointError
-from main_env.files import atomic_write_bytes, atomic_write_json, check_sha256, read_json
+from main_env.files import (
+    load_checkpoint_weights,
+    read_checkpoint_record,
+    save_checkpoint_files,
+)
 
 FORMAT = "main-env-keys"
 VERSION = 1
@@ -97,48 +99,21 @@ class KeyNet(nn.Module):
         return torch.einsum("bd,bpd->bp", q, k) / self.cfg.key_dim ** 0.5 + self.bias
 
 
-def paths(stem: str | os.PathLike) -> tuple[Path, Path]:
-    p = Path(stem)
-    if p.suffix in (".safetensors", ".json"):
-        p = p.with_suffix("")
-    return p.with_suffix(".safetensors"), p.with_suffix(".json")
-
-
 def save_keys(stem: str | os.PathLike, net: KeyNet, main_fingerprint: str,
               meta: dict | None = None, half: bool = False) -> Path:
-    """Write the weights (float16 with ``half``) and a JSON naming the config, the MAIN it
-    was trained for and ``meta``."""
-    weights, info = paths(stem)
-    weights.parent.mkdir(parents=True, exist_ok=True)
-    state = {k: (v.half() if half else v).detach().cpu().contiguous()
-             for k, v in net.state_dict().items()}
-    blob = save(state)
-    atomic_write_bytes(weights, blob)
-    atomic_write_json(info, {"format": FORMAT, "version": VERSION,
-                             "config": dataclasses.asdict(net.cfg), "main": main_fingerprint,
-                             "dtype": "float16" if half else "float32",
-                             "weights_sha256": hashlib.sha256(blob).hexdigest(),
-                             **(meta or {})})
-    return weights
+    """Write the weights (float16 with ``half``) and a record naming the config, the MAIN
+    it was trained for and ``meta``."""
+    return save_checkpoint_files(stem, net, FORMAT, {
+        "config": dataclasses.asdict(net.cfg), "main": main_fingerprint, **(meta or {})},
+        VERSION, half)
 
 
 def load_keys(stem: str | os.PathLike, main_fingerprint: str | None = None,
               channels: int | None = None) -> tuple[KeyNet, dict]:
-    """(KeyNet in eval mode, its JSON). Refuses a torn pair, another format, and (when
+    """(KeyNet in eval mode, its record). Refuses a torn pair, another format, and (when
     given) another MAIN or feature width, naming the field."""
-    weights, info = paths(stem)
-    if not weights.exists() or not info.exists():
-        raise CheckpointError(f"key model {stem}: expected {weights.name} and {info.name} "
-                              f"(make one with `main-env model keys`)")
-    doc = read_json(info, CheckpointError)
-    if not isinstance(doc, dict) or doc.get("format") != FORMAT:
-        raise CheckpointError(f"{info} is not a key model (format {FORMAT!r})")
-    if doc.get("version", 0) > VERSION:
-        raise CheckpointError(f"{info} has key-model version {doc['version']}, newer than "
-                              f"this main-env reads ({VERSION})")
-    if not doc.get("weights_sha256"):
-        raise CheckpointError(f"{info} records no weights_sha256 (not written by main-env)")
-    check_sha256(weights, doc["weights_sha256"], CheckpointError)
+    doc = read_checkpoint_record(stem, FORMAT, "key model",
+                                 "make one with `main-env model keys`", VERSION)
     cfg = KeyConfig(**doc["config"])
     if channels is not None and cfg.channels != channels:
         raise CheckpointError(f"key model {stem} reads channels={cfg.channels} feature "
@@ -148,14 +123,7 @@ def load_keys(stem: str | os.PathLike, main_fingerprint: str | None = None,
                               f"main={str(doc.get('main'))[:12]}; this environment's MAIN is "
                               f"{main_fingerprint[:12]} (train keys for it with `main-env "
                               f"model keys`)")
-    net = KeyNet(cfg)
-    state = {k: v.float() for k, v in load_file(str(weights)).items()}
-    try:
-        net.load_state_dict(state)
-    except RuntimeError as e:
-        raise CheckpointError(f"cannot load {weights} into the KeyNet its JSON describes: "
-                              f"{e}") from None
-    return net.eval(), doc
+    return load_checkpoint_weights(stem, KeyNet(cfg), doc, "KeyNet"), doc
 
 
 def shipped_keys(size: str = "lite") -> Path:

@@ -124,9 +124,6 @@ class MainConfig:
 SELECTIONS = ("mass", "best")
 SWITCHES = ("peer", "reset", "own")
 SMOOTHERS = ("compact", "dense")
-# What checkpoints written before these options existed were trained with (a stored
-# config lacking a key had that key's value here).
-LEGACY_CONFIG = {"selection": "best", "switches": "own", "smoother": "dense"}
 #: Default smoothing widths per (layout, backbone size).
 SMOOTH_WIDTH = {("dense", "lite"): 64, ("dense", "full"): 128, ("compact", "lite"): 24,
                 ("compact", "full"): 48}

@@ -15,7 +15,6 @@ pose refinement leaves out, what a sender does not vouch for, and what policies 
 from __future__ import annotations
 
 import hashlib
-import json
 import os
 from collections import OrderedDict
 from pathlib import Path
@@ -26,6 +25,11 @@ from torch import nn
 from torch.nn import functional as F
 
 from main_env.errors import ConfigError
+from main_env.files import (
+    load_checkpoint_weights,
+    read_checkpoint_record,
+    save_checkpoint_files,
+)
 
 #: A cell is needed where the degradation changes its pixels by more than this many grey
 #: levels (of 255), averaged over the cell's pixels and colour channels.
@@ -114,38 +118,24 @@ class NeedMap:
         return hit.copy()
 
 
-def save_need_map(net: NeedMapNet, path: str | os.PathLike, meta: dict) -> None:
-    """``path``.safetensors (float16) and ``path``.json (width, stride, ``meta``: the
-    image size it was trained on, its threshold and what it measured)."""
-    from safetensors.torch import save_file
+#: The need map's checkpoint format (``files.save_checkpoint_files``).
+FORMAT = "main-env-need-map"
 
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp.safetensors")
-    save_file({k: v.detach().half().contiguous() for k, v in net.state_dict().items()},
-              str(tmp))
-    os.replace(tmp, path.with_suffix(".safetensors"))
-    path.with_suffix(".json").write_text(json.dumps(
-        {"width": net.width, "stride": net.stride, **meta}, indent=2) + "\n")
+
+def save_need_map(net: NeedMapNet, path: str | os.PathLike, meta: dict) -> None:
+    """``path``.safetensors (float16) and its record ``path``.json (width, stride,
+    ``meta``: the image size it was trained on, its threshold and what it measured)."""
+    save_checkpoint_files(path, net, FORMAT, {"width": net.width, "stride": net.stride,
+                                              **meta}, half=True)
 
 
 def load_need_map(path: str | os.PathLike | None = None) -> NeedMap:
-    """The need map at ``path`` (.safetensors beside its .json; default: the shipped
-    one). A missing or mismatched file is a clear error."""
-    from safetensors.torch import load_file
-
-    path = Path(path) if path is not None else WEIGHTS
-    base = path.with_suffix("") if path.suffix in (".json", ".safetensors") else path
-    meta_file, weights = base.with_suffix(".json"), base.with_suffix(".safetensors")
-    if not meta_file.is_file() or not weights.is_file():
-        raise ConfigError(f"no need map at {base} (expected {meta_file.name} and "
-                          f"{weights.name}; train one with `main-env model need-map`)")
-    meta = json.loads(meta_file.read_text())
-    net = NeedMapNet(int(meta["width"]), int(meta["stride"]))
-    try:
-        net.load_state_dict({k: v.float() for k, v in load_file(str(weights)).items()})
-    except RuntimeError as err:
-        raise ConfigError(f"{weights} does not fit a need map of width {meta['width']}: "
-                          f"{err}") from None
-    digest = hashlib.sha256(weights.read_bytes()).hexdigest()[:16]
-    return NeedMap(net, tuple(meta["image_size"]), float(meta.get("threshold", 0.5)), digest)
+    """The need map at ``path`` (default: the shipped one); ``CheckpointError`` names a
+    missing, torn or mismatched checkpoint."""
+    path = WEIGHTS if path is None else path
+    meta = read_checkpoint_record(path, FORMAT, "need map",
+                                  "train one with `main-env model need-map`")
+    net = load_checkpoint_weights(path, NeedMapNet(int(meta["width"]), int(meta["stride"])),
+                                  meta, "need map")
+    return NeedMap(net, tuple(meta["image_size"]), float(meta["threshold"]),
+                   meta["weights_sha256"][:16])

@@ -25,7 +25,6 @@ correspondences under pose noise drawn per sample over 0-5 m/deg (``learn/window
 
 from __future__ import annotations
 
-import json
 import math
 import os
 from pathlib import Path
@@ -36,6 +35,11 @@ from torch import nn
 from torch.nn import functional as F
 
 from main_env.errors import ConfigError
+from main_env.files import (
+    load_checkpoint_weights,
+    read_checkpoint_record,
+    save_checkpoint_files,
+)
 from main_env.models.main import _add_unet, _unet
 
 #: Channels of the per-cell context the smoother reads beside the window distribution:
@@ -235,35 +239,22 @@ class WindowAligner:
 WEIGHTS = Path(__file__).parent / "weights" / "window-lite"
 
 
-def save_window(net: WindowSmoother, path: str | os.PathLike, meta: dict) -> None:
-    """``path``.safetensors and ``path``.json (its radius, width and ``meta``)."""
-    from safetensors.torch import save_file
+#: The windowed smoother's checkpoint format (``files.save_checkpoint_files``).
+FORMAT = "main-env-window"
 
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp.safetensors")
-    save_file({k: v.contiguous() for k, v in net.state_dict().items()}, str(tmp))
-    os.replace(tmp, path.with_suffix(".safetensors"))
-    path.with_suffix(".json").write_text(json.dumps(
-        {"radius": net.radius, "width": net.width, **meta}, indent=2) + "\n")
+
+def save_window(net: WindowSmoother, path: str | os.PathLike, meta: dict) -> None:
+    """``path``.safetensors and its record ``path``.json (radius, width and ``meta``)."""
+    save_checkpoint_files(path, net, FORMAT, {"radius": net.radius, "width": net.width,
+                                              **meta})
 
 
 def load_window(path: str | os.PathLike | None = None) -> WindowSmoother:
-    """A windowed smoother from ``path`` (.safetensors beside its .json; default: the
-    shipped one), in eval mode. A missing or mismatched file is a clear error."""
-    from safetensors.torch import load_file
-
-    path = Path(path) if path is not None else WEIGHTS
-    base = path.with_suffix("") if path.suffix in (".json", ".safetensors") else path
-    meta_file, weights = base.with_suffix(".json"), base.with_suffix(".safetensors")
-    if not meta_file.is_file() or not weights.is_file():
-        raise ConfigError(f"no windowed smoother at {base} (expected {meta_file.name} and "
-                          f"{weights.name}; train one with experiments/train_window.py)")
-    meta = json.loads(meta_file.read_text())
-    net = WindowSmoother(int(meta["radius"]), int(meta["width"]))
-    try:
-        net.load_state_dict(load_file(str(weights)))
-    except RuntimeError as err:
-        raise ConfigError(f"{weights} does not fit a windowed smoother of radius "
-                          f"{meta['radius']}, width {meta['width']}: {err}") from None
-    return net.eval()
+    """A windowed smoother from ``path`` (default: the shipped one), in eval mode;
+    ``CheckpointError`` names a missing, torn or mismatched checkpoint."""
+    path = WEIGHTS if path is None else path
+    meta = read_checkpoint_record(path, FORMAT, "windowed smoother",
+                                  "train one with experiments/train_window.py")
+    return load_checkpoint_weights(path, WindowSmoother(int(meta["radius"]),
+                                                        int(meta["width"])),
+                                   meta, "windowed smoother")

@@ -73,10 +73,10 @@ MIN_IMAGE_SIDE = 8  # BenchMARL's CNN (three 3 x 3 convolutions, no padding) nee
 def view_options(config: dict) -> tuple[dict, dict]:
     """(the environment's keywords, the view's options) of a task config, the view's
     checked: ConfigError naming a bad action mode or image downsampling (a run that
-    records it as ``image_pool``, its earlier name, reads the same)."""
-    env = {k: v for k, v in config.items() if k not in (*VIEW_KEYS, "image_pool")}
+    )."""
+    env = {k: v for k, v in config.items() if k not in VIEW_KEYS}
     view = {"action_mode": config.get("action_mode", "joint"),
-            "image_downsample": config.get("image_downsample", config.get("image_pool", 4)),
+            "image_downsample": config.get("image_downsample", 4),
             "geometry": bool(config.get("geometry", False)),
             "gate": bool(config.get("gate", False))}
     if view["action_mode"] not in ACTION_MODES:
