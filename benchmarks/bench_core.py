@@ -17,8 +17,8 @@ round and their ratio. The demo preset's test split, the shipped MAIN, random re
   over the recording meets after its first pass; with MAIN's work per step (frames
   encoded, pairs aligned, jobs decoded).
 
-The live paths are also profiled (``--profile``: cProfile's top functions of this
-checkout's measured part). Writes benchmarks/results-core.json and .md.
+``--profile`` adds cProfile's top functions of this checkout's measured part of
+``live16-seen``. Writes benchmarks/results-core.json and .md.
 """
 
 from __future__ import annotations
@@ -139,6 +139,15 @@ def _run(checkout: Path, path: str, data: str, table: str, seconds: float,
     return got
 
 
+def _revision(checkout: Path) -> str:
+    """The checkout's commit (short hash, ``+changes`` where its tree differs from it)."""
+    def git(*args):
+        return subprocess.run(["git", "-C", str(checkout), *args], capture_output=True,
+                              text=True).stdout.strip()
+    rev = git("rev-parse", "--short", "HEAD") or "unknown"
+    return rev + ("+changes" if git("status", "--porcelain", "--untracked-files=no") else "")
+
+
 def _top(profile: Path, count: int = 25) -> list[str]:
     import io
     import pstats
@@ -193,18 +202,20 @@ def main() -> None:
     doc = {"what": "agent-steps/s of this checkout and a baseline checkout, each path in "
                    "fresh processes, alternating rounds; medians and their ratio",
            "command": "python -m benchmarks.bench_core " + " ".join(sys.argv[1:]),
-           "machine": describe(), "baseline": str(base), "rows": rows,
+           "machine": describe(), "this": _revision(here), "baseline": _revision(base),
+           "rows": rows,
            "when": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime())}
     if args.profile:
         doc["profiles"] = {}
-        for path in [p for p in paths if p in ("cold-pose", "live16-seen")]:
+        for path in [p for p in paths if p == "live16-seen"]:
             prof = Path(args.out + f"-{path}.prof")
             _run(here, path, data, table, args.seconds, profile=prof)
             doc["profiles"][path] = _top(prof)
             prof.unlink()
     out = Path(args.out)
     atomic_write_json(out.with_suffix(".json"), doc)
-    lines = [f"# This checkout against {base.name}", "", f"`{doc['command']}`", "",
+    lines = [f"# main-env at {doc['this']} against {doc['baseline']}", "",
+             f"`{doc['command']}`", "",
              f"{doc['machine']}", "", "| path | this | baseline | ratio |", "|---|---|---|---|"]
     lines += [f"| {p} | {r['median']['this']:.1f} | {r['median']['baseline']:.1f} | "
               f"{r['ratio']:.3f} |" for p, r in rows.items()]

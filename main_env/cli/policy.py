@@ -211,7 +211,7 @@ def _cmd_policy_benchmarl(args: argparse.Namespace) -> int:
                    minutes=args.minutes, frames=args.frames,
                    frames_per_batch=args.frames_per_batch, envs=args.envs, seed=args.seed,
                    lr=args.lr, log=None if args.quiet else print)
-    print(f"wrote {Path(args.out) / 'policy.pt'} (use it as benchmarl:{args.out}); "
+    print(f"wrote {Path(args.out) / 'policy.safetensors'} (use it as benchmarl:{args.out}); "
           f"{len(record['iterations'])} iterations, {record['agent_steps']} agent-steps in "
           f"{record['seconds']:.0f} s ({record['agent_steps_per_s']:.1f} agent-steps/s)")
     return 0
