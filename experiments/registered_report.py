@@ -4,11 +4,10 @@
 
 Usage: python experiments/registered_report.py [OUT ...] [--figure PNG] [--learned DIR|JSON]
 
-The shipped rows are kept in experiments/results/registered-rows (each a copy of a row's
-results.json, or for rows whose run folder was not kept the table's figures transcribed):
-``python experiments/registered_report.py experiments/results/registered-rows --learned
-experiments/results/registered-rows/learned.json --figure
-experiments/results/registered-noise.png``.
+The rows kept in experiments/results/registered-rows are copies of the sweep's own
+results.json files: ``python experiments/registered_report.py OUT --figure
+experiments/results/registered-noise.png`` redraws the table and figure from a sweep's
+OUT.
 
 Prints one Markdown table: per alignment and pose noise, NoComm's degraded-region mIoU and
 the gains of the coverage Oracle's peer, every peer (AllComm), one random peer and the

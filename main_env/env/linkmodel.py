@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass
+from statistics import NormalDist
 from typing import Any
 
 import numpy as np
@@ -162,7 +163,7 @@ class DistanceLoss(LinkModel):
         ``p_loss`` (in (0, 1))."""
         if not 0.0 < p_loss < 1.0:
             raise ConfigError(f"range_m needs a loss probability in (0, 1), got {p_loss}")
-        z = math.sqrt(2.0) * _erfinv(2.0 * p_loss - 1.0)
+        z = NormalDist().inv_cdf(p_loss)
         margin = self.tx_power_dbm - self.ref_loss_db - self.sensitivity_dbm + z * self.shadowing_db
         return 10 ** (margin / (10 * self.exponent))
 
@@ -174,19 +175,6 @@ class DistanceLoss(LinkModel):
 
 
 _erfc = np.vectorize(math.erfc, otypes=[np.float64])
-
-
-def _erfinv(y: float) -> float:
-    """The inverse of ``math.erf`` on (-1, 1), by bisection (a scalar; called once per
-    ``range_m``)."""
-    lo, hi = -6.0, 6.0
-    for _ in range(200):
-        mid = 0.5 * (lo + hi)
-        if math.erf(mid) < y:
-            lo = mid
-        else:
-            hi = mid
-    return 0.5 * (lo + hi)
 
 
 #: Link models by name (``link_model="distance"``: its defaults).

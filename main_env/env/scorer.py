@@ -271,29 +271,25 @@ class TableScorer:
     # ------------------------------------------------------------ observations
     def keys(self, copies: list, where: Where | None = None) -> tuple[np.ndarray, np.ndarray]:
         where = (where or self.locate(copies)).at_now()
-        arrays, at, ok, why = where.arrays, where.at, where.ok, where.reason
-        if ok.all():  # the common case
-            drones = np.arange(copies[0].n)
-            return (arrays["keys"][at[:, None], drones, where.variants],
-                    arrays["queries" if "queries" in arrays else "keys"][
-                        at[:, None], drones, where.variants])
-        if not ok.all():
-            self._missed(why)
-            if not ok.any():
-                return self.live.keys(copies)
+        arrays, ok = where.arrays, where.ok
         n = copies[0].n
+        drones = np.arange(n)
+
+        def gather(rows):  # (keys, queries) of the copies ``rows``, looked up
+            at, v = where.at[rows, None], where.variants[rows]
+            return (arrays["keys"][at, drones, v],
+                    arrays["queries" if "queries" in arrays else "keys"][at, drones, v])
+
+        if ok.all():  # the common case
+            return gather(slice(None))
+        self._missed(where.reason)
+        if not ok.any():
+            return self.live.keys(copies)
         keys = np.empty((len(copies), n, copies[0].key_dim), np.float32)
         queries = np.empty_like(keys)
-        have = np.flatnonzero(ok)
-        if len(have):
-            v = where.variants[have]
-            drones = np.arange(n)
-            keys[have] = arrays["keys"][at[have, None], drones, v]
-            queries[have] = arrays["queries" if "queries" in arrays else "keys"][
-                at[have, None], drones, v]
-        rest = np.flatnonzero(~ok)
-        if len(rest):
-            keys[rest], queries[rest] = self.live.keys([copies[k] for k in rest])
+        have, rest = np.flatnonzero(ok), np.flatnonzero(~ok)
+        keys[have], queries[have] = gather(have)
+        keys[rest], queries[rest] = self.live.keys([copies[k] for k in rest])
         return keys, queries
 
     def _looked_up(self, where: Where, name: str, out: np.ndarray, pick, live,
