@@ -226,7 +226,7 @@ def swarm_setting(cfg: dict) -> str:
                 pass
         return v
 
-    align = value("alignment") or "learned"
+    align = getattr(value("alignment"), "name", value("alignment")) or "learned"
     if align == "learned":
         return "alignment learned (the paper's MAIN)"
     metres, degrees = value("pose_noise") or DEFAULT_POSE_NOISE

@@ -149,6 +149,7 @@ def test_the_extending_example_runs_everywhere(tiny_root, tmp_path):
     assert out.returncode == 0, out.stderr[-2000:]
     lines = out.stdout.splitlines()
     assert lines[0].startswith("ParallelEnv: ") and "out of range" in lines[0]
+    assert any(x.startswith("ConfirmedPose: refused ") for x in lines)
     assert any(x.startswith("BatchedSwarm: ") for x in lines)
     assert [x.split(":")[0].strip() for x in lines[-2:]] == ["nocomm", "allcomm"]
 

@@ -37,7 +37,7 @@ def _cmd_env_render(args: argparse.Namespace) -> int:
                          max_cycles=args.max_cycles, **extra)
     policy = make_policy(args.policy, env)
     env.render_caption = args.policy + (
-        f", alignment {env.config.alignment} (pose noise "
+        f", alignment {env.config.aligner.name} (pose noise "
         f"{env.config.sensor_noise().position_m:g} m / "
         f"{env.config.sensor_noise().rotation_deg:g} deg)" if env.config.registered else "")
     obs, infos = env.reset(seed=args.seed)

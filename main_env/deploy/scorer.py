@@ -6,9 +6,10 @@ each drone's segmentation per step against the labels (mIoU over the frame and o
 drone's true degraded rectangle, as the environment scores), the local-only output a
 reward is measured against (its own MAIN on the drone's camera alone: the counterfactual
 only the world evaluates), the bytes the drones logged and the reward formula
-(``env.config.compute_reward``). The step record has the environment's infos' fields
-(``env/infos.py``), each drone's own apart from the privileged ones, so a swarm run and an
-environment run compare field by field.
+(``env.config.compute_reward``), settled by the environment's own core
+(``SwarmCore.settle``) from the plan the drones flew. The step record has the
+environment's infos' fields (``env/infos.py``), each drone's own apart from the
+privileged ones, so a swarm run and an environment run compare field by field.
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ from main_env.env.config import simulated_parts
 from main_env.env.infos import INFO_FIELDS, PRIVILEGED_FIELDS, agent_infos
 from main_env.env.perception import Job
 from main_env.env.scenarios import scenario_name
-from main_env.env.step import Plan, Scores, settle
+from main_env.env.step import Plan
 from main_env.errors import ConfigError
 
 
@@ -81,9 +82,11 @@ class Scorer:
         The runtime grants every request (no budget) and delivers what arrived and
         decoded; a reply a peer sent that did not arrive in time counts as lost."""
         env, world, n = self.env, self.world, self.env.n
+        agents = env.possible_agents
         out = []
+        world.rewind()
         for s in range(world.length):
-            t = world.t0 + s
+            t = world.t
             own = [world.frame_key(d, t) for d in range(n)]
             local = env.score_jobs([Job(k, ()) for k in own])
             fused = np.full((n, 2), np.nan)
@@ -104,19 +107,18 @@ class Scorer:
                 for a, nbytes in st["replies_sent"].items():
                     if not delivered[int(a), b]:
                         lost[int(a)] += nbytes
-            # what the wire carried, as the step core's one copy (leading axis 1)
+            # the environment's core settles the flown step (its one copy: axis 1)
             nbytes = StepBytes(received=rx[None], feature_received=frx[None],
                                sent=tx[None], lost=lost[None], total=tx.sum()[None])
-            res = settle(Plan.observed(req[None], delivered[None]), Scores.of(fused[None]),
-                         Scores.of(local[None]), env.rule, nbytes=nbytes)
-            arrays = res.info_arrays(env.degraded_mask()[None],
-                                     world.coverage(t, t)[None], [t])
+            res, arrays = env.core.settle(Plan.observed(req[None], delivered[None]),
+                                          fused[None], local[None], nbytes=nbytes)
             arrays = {k: v[0] for k, v in arrays.items()}
-            agents = env.possible_agents
             out.append({"t": int(t),
                         "rewards": {a: float(res.reward[0, i]) for i, a in enumerate(agents)},
                         "infos": _plain(agent_infos(arrays, agents, INFO_FIELDS)),
                         "privileged": _plain(agent_infos(arrays, agents, PRIVILEGED_FIELDS))})
+            world.advance()
+        world.rewind()
         return out
 
 

@@ -29,7 +29,7 @@ class AgentView:
         self.key_message_bytes = env.key_message_bytes
         self.bandwidth_budget = env.config.bandwidth_budget
         self.observe_poses = bool(env.config.observe_poses)
-        self.alignment = env.config.alignment  # how its replies are aligned
+        self.alignment = env.config.aligner.name  # how its replies are aligned
         ep = env.world.episode  # None before the first reset
         self.intrinsics = None if ep is None else np.array(ep.intrinsics, np.float64)
         self.cell_stride = cell_stride(env.h, env.model.grid)

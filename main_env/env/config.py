@@ -16,10 +16,10 @@ import numpy as np
 from main_env.data.degrade import DegradationConfig
 from main_env.data.sensors import SensorNoise
 from main_env.data.store import Dataset
+from main_env.env.aligner import ALIGNERS, Aligner, aligner_of
 from main_env.env.comm import LinkConfig
 from main_env.env.world import WorldConfig
 from main_env.errors import ConfigError
-from main_env.models.registration import REFINES
 
 if TYPE_CHECKING:
     from main_env.models.main import MAIN
@@ -30,10 +30,10 @@ REGIONS = ("degraded", "frame")
 #: features from another timestep behind its current geometry (``World.carried``).
 FAULT_KINDS = ("nan", "zero", "stale")
 KEY_SOURCES = ("pooled", "learned")
-#: How a receiver aligns a peer's features: MAIN's learned cross-drone matching (the
-#: paper's, unregistered), the registered warp by pose and depth, or that warp refined by
-#: MAIN's features (``models/registration.py``).
-ALIGNMENTS = ("learned", "pose", "pose+learned")
+#: The aligners a config names (``env/aligner.py``): MAIN's learned cross-drone matching
+#: (the paper's, unregistered), the registered warp by pose and depth, or that warp
+#: refined by MAIN's features.
+ALIGNMENTS = tuple(ALIGNERS)
 #: pose_noise of a registered swarm when none is given: 0.2 m / 0.2 degrees, the default
 #: of V2X-ViT's and CoAlign's pose-error benchmarks.
 DEFAULT_POSE_NOISE = (0.2, 0.2)
@@ -88,7 +88,7 @@ class EnvConfig:
     strict_outcomes     False         a step the table cannot answer: True raises, False warns
     privileged_infos    False         ground truth in infos["privileged"] (analysis only)
     render_mode         None          'rgb_array' for ``render()``
-    alignment           'learned'     learned (MAIN's, the paper's), pose or pose+learned
+    alignment           'learned'     an Aligner, or learned (MAIN's), pose or pose+learned
     pose_noise          None          (metres, degrees) pose error; None: (0.2, 0.2) if registered
     depth_noise         0.0           relative depth error of the depth cameras (registered)
     pose_noise_pool     8             pose draws per episode (registered); 0: fresh
@@ -150,7 +150,8 @@ class EnvConfig:
     privileged_infos: bool = False
     render_mode: str | None = None
     # The registered swarm: how peers are aligned, and the drones' sensor errors.
-    alignment: str = "learned"  # learned (the paper's MAIN), pose or pose+learned
+    # an Aligner (env/aligner.py), or learned (the paper's MAIN), pose or pose+learned
+    alignment: Any = "learned"
     pose_noise: tuple[float, float] | None = None  # (metres, degrees); None: 0.2, 0.2
     depth_noise: float = 0.0  # relative depth error (sigma) of the depth cameras
     pose_noise_pool: int = 8  # pose draws per episode (as degradation_pool); 0: fresh
@@ -176,8 +177,15 @@ class EnvConfig:
                                  size=tuple(self.degradation_size))
 
     @property
+    def aligner(self) -> Aligner:
+        """The aligner ``alignment`` names or is, with ``pose+learned``'s options
+        (``env/aligner.py``)."""
+        return aligner_of(self.alignment, self.window_radius, self.refine)
+
+    @property
     def registered(self) -> bool:
-        return self.alignment != "learned"
+        """Whether the drones carry pose and depth sensors (the aligner reads them)."""
+        return self.aligner.registered
 
     def link_config(self) -> LinkConfig:
         """The simulated link's part of this config (``env/comm.py``)."""
@@ -307,8 +315,7 @@ def check_budget(cfg: EnvConfig, n: int, key_message_bytes: int) -> None:
 
 
 def _check_registration(cfg: EnvConfig) -> None:
-    if cfg.alignment not in ALIGNMENTS:
-        raise ConfigError(f"alignment must be one of {ALIGNMENTS}, got {cfg.alignment!r}")
+    aligner = aligner_of(cfg.alignment, cfg.window_radius, cfg.refine)
     if cfg.pose_noise is not None:
         pn = cfg.pose_noise
         if isinstance(pn, (str, bytes)) or not hasattr(pn, "__len__") or len(pn) != 2:
@@ -318,24 +325,16 @@ def _check_registration(cfg: EnvConfig) -> None:
             cfg.pose_noise_pool, bool) or cfg.pose_noise_pool < 0:
         raise ConfigError(f"pose_noise_pool must be an integer >= 0, got "
                           f"{cfg.pose_noise_pool!r}")
-    if isinstance(cfg.window_radius, bool) or not isinstance(cfg.window_radius, (
-            int, np.integer)) or not 1 <= cfg.window_radius <= 16:
-        raise ConfigError(f"window_radius must be an integer in 1..16 (cells), got "
-                          f"{cfg.window_radius!r}")
-    if cfg.refine not in REFINES:
-        raise ConfigError(f"refine must be one of {REFINES}, got {cfg.refine!r}")
-    if cfg.refine != EnvConfig.refine and cfg.alignment != "pose+learned":
-        raise ConfigError(f"refine={cfg.refine!r} corrects alignment='pose+learned'; "
-                          f"alignment={cfg.alignment!r} has no correction to choose")
     if cfg.send not in SENDS:
         raise ConfigError(f"send must be one of {SENDS}, got {cfg.send!r}")
-    if cfg.send == "needed" and cfg.alignment != "pose":
+    if cfg.send == "needed" and not aligner.needed_replies:
         why = ("without poses a sender cannot know which of its cells land in the "
-               "receiver's dirty ones" if cfg.alignment == "learned" else
-               "its refinement matches the receiver's clean cells against the sender's "
-               "features around them, which a reply of the needed cells lacks")
-        raise ConfigError(f"send='needed' needs alignment='pose', got "
-                          f"alignment={cfg.alignment!r}: {why}")
+               "receiver's dirty ones" if not aligner.registered else
+               "it reads the sender's features around the cells it fills, which a reply "
+               "of the needed cells lacks" if aligner.reads_features else
+               "it does not answer a request's cells alone")
+        raise ConfigError(f"send='needed' needs alignment='pose' (an aligner that answers "
+                          f"a request's cells alone), got alignment={aligner.name!r}: {why}")
     if not isinstance(cfg.observe_poses, (bool, np.bool_)):
         raise ConfigError(f"observe_poses must be True or False, got {cfg.observe_poses!r}")
     if cfg.observe_poses and not cfg.registered:
@@ -358,11 +357,11 @@ def _check_registration(cfg: EnvConfig) -> None:
         # the unregistered MAIN reads no pose or depth: noise there would silently do nothing
         if cfg.bad_pose_range()[1] > 0:
             raise ConfigError(f"bad_pose_drones applies to a registered swarm; "
-                              f"alignment={cfg.alignment!r} reads no pose (set "
+                              f"alignment={aligner.name!r} reads no pose (set "
                               f"alignment='pose' or 'pose+learned' to use it)")
         if cfg.pose_noise is not None or cfg.depth_noise != 0:
             raise ConfigError(f"pose_noise and depth_noise apply to a registered swarm; "
-                              f"alignment={cfg.alignment!r} reads no pose or depth (set "
+                              f"alignment={aligner.name!r} reads no pose or depth (set "
                               f"alignment='pose' to use them)")
         return
     if cfg.precomputed is not None:

@@ -9,7 +9,9 @@ ParallelEnv is the core at one copy, ``BatchedSwarm`` the core at C) and writes,
 - the step (``step``): the message sizes, ``step.plan`` over every copy's link state,
   the scorer's scores and feedback for every copy's delivered subsets, each copy's new
   feedback, ``step.settle``, and every info field (``env/infos.py``), arrays (C, N, ...);
-- the infos at reset (``reset_arrays``).
+- the infos at reset (``reset_arrays``);
+- ``settle``, the step's rules and infos from scores, which the swarm runtime's scorer
+  (``deploy/scorer.py``) applies to a flown step's observed plan and published outputs.
 
 The scorer (``env/scorer.py``) is live MAIN or an outcome table in front of it; the core
 never asks which.
@@ -100,10 +102,21 @@ class SwarmCore:
                                   fusion)
             for cp, f in zip(copies, got, strict=True):
                 cp.feedback = f
-        res = settle(p, Scores.of(scores[:, :n]), Scores.of(scores[:, n:]), self.rule)
+        res, arrays = self.settle(p, scores[:, :n], scores[:, n:], where)
+        return res, arrays, looked_up
+
+    def settle(self, p: Plan, fused: np.ndarray, local: np.ndarray, where=None,
+               nbytes=None) -> tuple[StepResult, dict]:
+        """(``step.settle``'s result, every info field as arrays (C, N, ...)) of the
+        plan ``p`` with each copy's fused and local-only scores float (C, N, 2) (frame,
+        region), at the copies' current step. ``nbytes`` (``StepBytes``) is what the wire
+        carried where it was measured (the swarm runtime's flown step, ``deploy/
+        scorer.py``), else the plan's own."""
+        copies = self.copies
+        res = settle(p, Scores.of(fused), Scores.of(local), self.rule, nbytes=nbytes)
         arrays = res.info_arrays(self.degraded(), self.scorer.coverage(copies, where),
                                  [cp.world.t for cp in copies])
-        return res, arrays, looked_up
+        return res, arrays
 
     def degraded(self, which=None) -> np.ndarray:
         """bool (B, N): which drones' cameras are degraded in each copy's episode."""

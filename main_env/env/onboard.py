@@ -21,8 +21,7 @@ def perception_for(cfg: EnvConfig, model: MAIN, key_net=None) -> PerceptionServi
     kind), with ``key_net`` (a learned key model, or None for pooled keys)."""
     service = PerceptionService(model, cache_mb=cfg.cache_mb * 0.75)
     if cfg.registered:
-        service.alignment, service.window_radius = cfg.alignment, cfg.window_radius
-        service.send, service.refine = cfg.send, cfg.refine
+        service.aligner, service.send = cfg.aligner, cfg.send
         # a whole-map reply's confirmation is measured where the feedback shows it (an
         # outcome table's build asks for it too: ``PerceptionService.confirming``)
         service.confirm = cfg.send == "all" and bool(cfg.observe_feedback)

@@ -39,6 +39,7 @@ from tqdm.auto import tqdm
 
 from main_env.data.sensors import dirt_estimate, dirty_cells
 from main_env.env.actions import peer_order
+from main_env.env.aligner import ALIGNERS, PoseLearned
 from main_env.env.perception import Job, sent_messages
 from main_env.env.precompute import (
     claim_folder,
@@ -61,7 +62,8 @@ ARRAYS = ("rows", "scores", "coverage", "keys")
 IDENTITY_DEFAULTS = {"key_source": "pooled", "key_model": None, "alignment": "learned",
                      "pose_noise": None, "depth_noise": 0.0, "pose_noise_pool": None,
                      "window_radius": None, "send": "all", "refine": "pnp", "depth": None,
-                     "bad_pose_drones": None, "bad_pose_noise": None, "need_map": None}
+                     "bad_pose_drones": None, "bad_pose_noise": None, "need_map": None,
+                     "aligner": None}
 
 
 def table_identity(env) -> dict:
@@ -95,13 +97,18 @@ def _registration_identity(env) -> dict:
     sender's own dirt estimate; a table without the field had no depth under the true
     rectangle, and is refused)."""
     noise = env.config.sensor_noise()
-    return {"alignment": env.config.alignment, "depth": "vouched",
+    aligner = env.config.aligner
+    return {"alignment": aligner.name, "depth": "vouched",
+            **({"aligner": {"class": f"{type(aligner).__module__}.{type(aligner).__qualname__}",
+                            **aligner.describe()}}
+               if type(aligner) not in ALIGNERS.values() else {}),
             "pose_noise": [float(noise.position_m), float(noise.rotation_deg)],
             "depth_noise": float(noise.depth_rel),
             "pose_noise_pool": int(env.config.pose_noise_pool),
-            **({"window_radius": int(env.config.window_radius)}
-               if env.config.alignment == "pose+learned" else {}),
-            **({"refine": env.config.refine} if env.config.refine != "pnp" else {}),
+            **({"window_radius": aligner.window_radius} if isinstance(aligner, PoseLearned)
+               else {}),
+            **({"refine": aligner.refine} if isinstance(aligner, PoseLearned)
+               and aligner.refine != "pnp" else {}),
             **({"send": "needed"} if env.config.send == "needed" else {}),
             **({"bad_pose_drones": list(env.config.bad_pose_range()),
                 "bad_pose_noise": [float(v) for v in env.config.bad_pose_noise]}

@@ -17,6 +17,7 @@ import numpy as np
 import torch
 
 from main_env.data.sensors import dirty_cells, vouched
+from main_env.env.aligner import Aligner, Pose
 from main_env.env.cache import ByteLRU
 from main_env.env.comm import apply_codec, as_sent
 from main_env.env.world import FrameKey
@@ -27,7 +28,6 @@ from main_env.models.registration import (
     cell_stride,
     matched_index,
     received_geometry,
-    register,
     warp,
 )
 from main_env.models.segnet import class_ids
@@ -123,13 +123,10 @@ class PerceptionService:
         self.counts = {"encoded": 0, "aligned": 0, "decoded": 0}
         self.store = None  # an AlignmentStore (precomputed alignments), read on LRU misses
         self.key_net = None  # a KeyNet: learned keys and queries instead of pooled keys
-        # A registered swarm's alignment of messages that name a pose draw: "pose" (the
-        # warp) or "pose+learned" (the warp, refined by MAIN's features in a window of
-        # this radius); set by the environment.
-        self.alignment = "pose"
-        self.window_radius = 8
+        # How messages that name a pose draw are aligned (a registered ``Aligner``,
+        # env/aligner.py); the environment sets its configuration's.
+        self.aligner: Aligner = Pose()
         self.send = "all"  # or "needed": a reply holds only the cells a request names
-        self.refine = "pnp"  # pose+learned's correction (models/registration.py REFINES)
         self._window = None  # the windowed smoother's aligner, loaded when first needed
         # pose refinements fitted, kept, and peers refused as unconfirmed
         self.refinements = {"tried": 0, "kept": 0, "refused": 0}
@@ -439,12 +436,12 @@ class PerceptionService:
         pose estimate and what the reply carries of the sender's geometry: the warp, and
         with ``send="needed"`` the sender's own warp of its whole depth map, kept on the
         cells of the receiver's dirt estimate (what its request asks for); with
-        ``alignment="pose+learned"`` the warp redone from the receiver's pose as
-        re-estimated by MAIN's features (``refine_pose``: windowed matches of the cells
-        outside the receiver's own dirt estimate). As ``matches`` keeps it: (index int16
-        (Hs, Ws), score, no-match float32). A cell where nothing landed keeps index 0 with
-        score 0, so selection never takes it (as forced correspondences are clamped in
-        ``MAIN.forward``)."""
+        an aligner that ``reads_features`` (``pose+learned``) the warp redone from the
+        receiver's pose as re-estimated by MAIN's features (``refine_pose``: windowed
+        matches of the cells outside the receiver's own dirt estimate). As ``matches``
+        keeps it: (index int16 (Hs, Ws), score, no-match float32). A cell where nothing
+        landed keeps index 0 with score 0, so selection never takes it (as forced
+        correspondences are clamped in ``MAIN.forward``)."""
         if sensor_of is None:
             raise RuntimeError("a registered message needs sensor_of (the drones' sensors)")
         rx = sensor_of(receiver, message.pose_draw)
@@ -461,7 +458,7 @@ class PerceptionService:
                                         np.where(wanted, al.score, 0).astype(np.float32),
                                         np.where(wanted, al.nomatch, 1).astype(np.float32)))
         fa = fb = None
-        if self.alignment == "pose+learned" or self.confirm:
+        if self.aligner.reads_features or self.confirm:
             fa = feats[receiver].numpy()
             fb = self.received(feats[message.carried], message.codec,
                                message.fault).numpy()
@@ -475,13 +472,12 @@ class PerceptionService:
                     fb: np.ndarray | None = None, detail: bool = False):
         """The one registered alignment of a whole-map reply, in the environment and in
         a drone process alike: the receiver's own ``SensorRecord`` ``rx`` and what the
-        reply carried of the sender's geometry (``received_geometry``), with
-        ``pose+learned`` MAIN's features of both (``fa``, ``fb``: (K, Hs, Ws)); the
+        reply carried of the sender's geometry (``received_geometry``), where the aligner
+        reads them MAIN's features of both (``fa``, ``fb``: (K, Hs, Ws)); the
         refinement's outcome counted in ``refinements``. As ``_keep`` gives it (with
         ``detail``: and ``register``'s record, its confirmation and refusal)."""
         stride = cell_stride(rx.rgb.shape[0], self.model.grid)
-        got = register(rx, geometry, self.alignment, stride, fa, fb, self.window_radius,
-                       self.refine, self.window())
+        got = self.aligner.align(rx, geometry, stride, fa, fb, self.window())
         for k in ("tried", "kept", "refused"):
             self.refinements[k] += getattr(got, k)
         kept = self._keep(got.alignment)
@@ -497,8 +493,8 @@ class PerceptionService:
 
     def window(self):
         """The shipped windowed smoother bound to this MAIN (``models/window.py``), loaded
-        once, where ``refine`` uses it; else None."""
-        if "window" not in self.refine or self.alignment != "pose+learned":
+        once, where the aligner uses it; else None."""
+        if not self.aligner.needs_window:
             return None
         if self._window is None:
             from main_env.models.window import WindowAligner, load_window

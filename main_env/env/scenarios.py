@@ -73,7 +73,10 @@ class Scenario:
 
     @property
     def alignment(self) -> str:
-        return self.config["alignment"]
+        """The name of the scenario's aligner (its ``alignment``, a name or an
+        ``Aligner``)."""
+        a = self.config["alignment"]
+        return a if isinstance(a, str) else a.name
 
     @property
     def send(self) -> str:

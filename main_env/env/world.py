@@ -261,6 +261,10 @@ class World:
         """Make ``ep`` current without drawing anything (the precompute walks episodes)."""
         self.episode = ep
 
+    def rewind(self) -> None:
+        """Back to the window's first step, in the same episode with the same draws."""
+        self.t, self.cycle = self.t0, 0
+
     def advance(self) -> bool:
         """One step on; True when the window is over (the cursor then stays on its last
         recorded frame, which the final observation shows)."""
