@@ -58,6 +58,26 @@ def _cmd_info(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_coverage(args: argparse.Namespace) -> int:
+    from main_env.data.coverage import LARGE_GAIN, rectangle_coverage, summary
+    from main_env.data.store import Dataset
+
+    s = summary(rectangle_coverage(Dataset(args.dir), args.split, tuple(args.size),
+                                   args.rects, args.every, seed=args.seed))
+    if args.json:
+        print(json.dumps(s, indent=2))
+        return 0
+    print(f"{args.dir} ({args.split}): {s['drone_steps']} degraded drone-steps, "
+          f"{s['situations']} situations (episode, drone, rectangle of side "
+          f"{args.size[0]:g}-{args.size[1]:g})")
+    print(f"best single peer  mean {s['best_mean']:.1f} %, median {s['best_median']:.1f} %")
+    print(f"all peers (union) mean {s['union_mean']:.1f} %, median {s['union_median']:.1f} %")
+    print(f"union - best      mean {s['gain_mean']:.1f} points, median "
+          f"{s['gain_median']:.1f}; {100 * s['gain_large_share']:.1f} % of drone-steps gain "
+          f">= {LARGE_GAIN:g}")
+    return 0
+
+
 def _cmd_view(args: argparse.Namespace) -> int:
     from main_env.data.store import Dataset
     from main_env.data.view import timestep_picture
@@ -104,6 +124,18 @@ def add(sub) -> None:
                    help="timesteps sampled for the overlap statistics (default: 24)")
     i.add_argument("--json", action="store_true", help="print JSON")
     i.set_defaults(func=_cmd_info)
+    c = dsub.add_parser("coverage", help="how much of a dirty rectangle the best peer and "
+                                         "all peers see (ground truth)")
+    c.add_argument("dir")
+    c.add_argument("--split", default="test", help="split to measure (default: test)")
+    c.add_argument("--size", type=float, nargs=2, default=[0.3, 0.6], metavar=("MIN", "MAX"),
+                   help="rectangle sides as fractions of the image's (default: 0.3 0.6)")
+    c.add_argument("--rects", type=int, default=4,
+                   help="rectangles per drone and episode (default: 4)")
+    c.add_argument("--every", type=int, default=2, help="every k-th step (default: 2)")
+    c.add_argument("--seed", type=int, default=0, help="the rectangles' seed (default: 0)")
+    c.add_argument("--json", action="store_true", help="print JSON")
+    c.set_defaults(func=_cmd_coverage)
     w = dsub.add_parser("view", help="draw one timestep: rgb, semantic, depth, matches")
     w.add_argument("dir")
     w.add_argument("--out", required=True, help="PNG file to write")

@@ -14,6 +14,17 @@ import numpy as np
 from main_env.errors import ConfigError
 
 HEADINGS = ("free", "focus")
+#: How the drones are placed: "cluster" (swarm-city-v1's: random slots in a disc of
+#: ``formation_radius``, each drone yawing and exploring on its own) or "grid" (a mapping
+#: formation: a ``grid_shape`` lattice of ``spacing`` metres, fixed in the world's axes,
+#: flying street to street at one altitude with ``looks`` cameras).
+FORMATIONS = ("cluster", "grid")
+#: Where a grid formation's cameras look: "aligned" (every camera on the same heading,
+#: at its own pitch: a nadir or forward-oblique mapping flight), "outward" (each camera
+#: yawed away from the formation's centre) or "cross" (the oblique "Maltese cross" of
+#: photogrammetry: drone k looks along k * 90 degrees, so neighbours see ground from
+#: different sides).
+LOOKS = ("aligned", "outward", "cross")
 
 
 @dataclass(frozen=True)
@@ -37,10 +48,29 @@ class SwarmConfig:
     heading: str = "free"
     focus_fraction: float = 0.67
     focus_spread: float = 10.0
+    # A mapping flight (formation "grid"): the lattice, its spacing in metres, where the
+    # cameras look, and the heading of the whole formation (degrees from +x).
+    formation: str = "cluster"
+    grid_shape: tuple[int, int] = (2, 3)
+    spacing: float = 35.0
+    looks: str = "aligned"
+    grid_yaw_deg: float = 90.0
 
     def __post_init__(self) -> None:
         if self.heading not in HEADINGS:
             raise ConfigError(f"unknown heading {self.heading!r}; expected one of {HEADINGS}")
+        if self.formation not in FORMATIONS:
+            raise ConfigError(f"unknown formation {self.formation!r}; expected one of "
+                              f"{FORMATIONS}")
+        if self.looks not in LOOKS:
+            raise ConfigError(f"unknown looks {self.looks!r}; expected one of {LOOKS}")
+        if self.formation == "grid":
+            rows, cols = self.grid_shape
+            if rows * cols != self.num_drones:
+                raise ConfigError(f"a grid_shape of {rows}x{cols} holds {rows * cols} "
+                                  f"drones; num_drones is {self.num_drones}")
+            if not self.spacing > 0:
+                raise ConfigError(f"spacing must be positive (metres), got {self.spacing}")
         if not 0.0 <= self.focus_fraction <= 1.0:
             raise ConfigError(f"focus_fraction must be in [0, 1], got {self.focus_fraction}")
         if not isinstance(self.num_drones, (int, np.integer)) or self.num_drones < 1:
@@ -95,6 +125,8 @@ def fly(pitch: float, grid: tuple[tuple[int, int], tuple[int, int]], steps: int,
     grid: inclusive ((i_lo, j_lo), (i_hi, j_hi)) intersections the swarm may fly to.
     Returns (times float64 (T,), poses float64 (T, N, 4, 4)).
     """
+    if cfg.formation == "grid":
+        return fly_grid(pitch, grid, steps, cfg, rng)
     (i_lo, j_lo), (i_hi, j_hi) = grid
     n = cfg.num_drones
     node = (int(rng.integers(i_lo, i_hi + 1)), int(rng.integers(j_lo, j_hi + 1)))
@@ -157,4 +189,68 @@ def fly(pitch: float, grid: tuple[tuple[int, int], tuple[int, int]], steps: int,
                             np.radians(10.0) * np.sin(0.5 * t + drift_phase[:, 1]))
         for d in range(n):
             poses[k, d] = camera_pose(np.array([pos[d, 0], pos[d, 1], z[d]]), yaw[d], p[d])
+    return times, poses
+
+
+def grid_slots(cfg: SwarmConfig) -> np.ndarray:
+    """float64 (N, 2): each drone's place in a grid formation, metres from its centre,
+    row-major over ``grid_shape``, rows along the formation's heading."""
+    rows, cols = cfg.grid_shape
+    r, c = np.meshgrid(np.arange(rows) - (rows - 1) / 2, np.arange(cols) - (cols - 1) / 2,
+                       indexing="ij")
+    along, across = r.ravel() * cfg.spacing, c.ravel() * cfg.spacing
+    h = np.radians(cfg.grid_yaw_deg)
+    fwd, left = np.array([np.cos(h), np.sin(h)]), np.array([-np.sin(h), np.cos(h)])
+    return along[:, None] * fwd + across[:, None] * left
+
+
+def grid_yaws(cfg: SwarmConfig, slots: np.ndarray) -> np.ndarray:
+    """float64 (N,): each grid drone's camera heading (radians) for ``cfg.looks``."""
+    h = np.radians(cfg.grid_yaw_deg)
+    n = len(slots)
+    if cfg.looks == "aligned":
+        return np.full(n, h)
+    if cfg.looks == "outward":  # away from the centre (the centre drone, if any: ahead)
+        far = np.linalg.norm(slots, axis=1) > 1e-9
+        return np.where(far, np.arctan2(slots[:, 1], slots[:, 0]), h)
+    return h + np.arange(n) * (np.pi / 2)  # cross
+
+
+def fly_grid(pitch: float, grid: tuple[tuple[int, int], tuple[int, int]], steps: int,
+             cfg: SwarmConfig, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """A mapping flight: the formation's centre flies street to street (from a random
+    intersection, never straight back) at ``speed``, the drones holding their grid slots
+    (``grid_slots``) with a small drift, one altitude drawn for the flight, each camera
+    on its ``looks`` heading at a pitch drawn from ``pitch_deg``."""
+    n = cfg.num_drones
+    (i_lo, j_lo), (i_hi, j_hi) = grid
+    node = (int(rng.integers(i_lo, i_hi + 1)), int(rng.integers(j_lo, j_hi + 1)))
+    prev = None
+    target = _next_node(node, prev, grid, rng)
+    centre = np.array(node, np.float64) * pitch
+    slots = grid_slots(cfg)
+    alt = float(rng.uniform(*cfg.altitude))
+    tilt = np.radians(rng.uniform(*cfg.pitch_deg, n))
+    yaw = grid_yaws(cfg, slots)
+    drift_phase = rng.uniform(0, 2 * np.pi, (n, 3))
+    times = np.arange(steps) * cfg.dt
+    poses = np.empty((steps, n, 4, 4))
+    for k, t in enumerate(times):
+        left = cfg.speed * cfg.dt
+        while left > 0:  # along the streets, turning at intersections
+            goal = np.array(target, np.float64) * pitch
+            delta = goal - centre
+            dist = float(np.linalg.norm(delta))
+            if dist <= left:
+                centre, left = goal, left - dist
+                prev, node = node, target
+                target = _next_node(node, prev, grid, rng)
+            else:
+                centre, left = centre + delta / dist * left, 0.0
+        drift = 1.0 * np.sin(0.3 * t + drift_phase[:, :2])
+        pos = centre + slots + drift
+        z = alt + 0.5 * np.sin(0.3 * t + drift_phase[:, 2])
+        for d in range(n):
+            poses[k, d] = camera_pose(np.array([pos[d, 0], pos[d, 1], z[d]]), yaw[d],
+                                      tilt[d])
     return times, poses
