@@ -46,6 +46,7 @@ from policies.suite import (
     asks,
     load_policy_net,
     observed_features,
+    per_peer_memory,
     save_policy_net,
 )
 
@@ -73,9 +74,7 @@ class SubsetValueNet(nn.Module):
     def __init__(self, features: int = len(FEATURES), width: int = 64) -> None:
         super().__init__()
         self.features, self.width = features, width
-        self.encode = nn.Sequential(nn.Linear(features, width), nn.ReLU(),
-                                    nn.Linear(width, width), nn.ReLU())
-        self.memory = nn.GRUCell(width, width)
+        self.encode, self.memory = per_peer_memory(features, width)
         self.context = nn.Sequential(nn.Linear(2 * width, width), nn.ReLU())
         self.value = nn.Sequential(nn.Linear(3 * width + 1, width), nn.ReLU(),
                                    nn.Linear(width, 1))

@@ -94,6 +94,14 @@ def observed_features(view, obs: dict, cache: dict | None = None
     return agents, peer_features(view, batch, index, cache)
 
 
+def per_peer_memory(features: int, width: int) -> tuple[nn.Module, nn.GRUCell]:
+    """The per-peer encoder (F -> W, two layers) and its recurrent memory (a GRU cell of
+    W) that the suite's and the subset-value networks share."""
+    encode = nn.Sequential(nn.Linear(features, width), nn.ReLU(), nn.Linear(width, width),
+                           nn.ReLU())
+    return encode, nn.GRUCell(width, width)
+
+
 class SuiteNet(nn.Module):
     """Per-peer features (B, P, F) and GRU states (B, P, W) -> ask logits (B, P), a
     value (B,) and the next states (module docstring)."""
@@ -101,9 +109,7 @@ class SuiteNet(nn.Module):
     def __init__(self, features: int = len(FEATURES), width: int = 64) -> None:
         super().__init__()
         self.features, self.width = features, width
-        self.encode = nn.Sequential(nn.Linear(features, width), nn.ReLU(),
-                                    nn.Linear(width, width), nn.ReLU())
-        self.memory = nn.GRUCell(width, width)
+        self.encode, self.memory = per_peer_memory(features, width)
         self.score = nn.Sequential(nn.Linear(3 * width, width), nn.ReLU(),
                                    nn.Linear(width, 1))
         self.value = nn.Sequential(nn.Linear(2 * width, width), nn.ReLU(),
