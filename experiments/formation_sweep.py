@@ -17,13 +17,17 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import sys
 from pathlib import Path
 
+import numpy as np
+
+from main_env.data.correspond import correspond, overlap_fraction
 from main_env.data.coverage import rectangle_coverage, summary
 from main_env.data.generate import generate, preset_config
 from main_env.data.store import Dataset
 from main_env.files import atomic_write_bytes, atomic_write_json
-from main_env.sim.swarm import SwarmConfig
+from main_env.sim.swarm import SwarmConfig, grid_slots
 
 #: The targets a complementing swarm must meet (points, percent, share of steps).
 TARGETS = {"gain_mean": 10.0, "gain_large_share": 0.20, "union_median": 85.0}
@@ -58,14 +62,53 @@ VARIANTS = [
      _grid(spacing=35.0, pitch_deg=OBLIQUE, looks="cross")),
     ("grid9-nadir-35", "3x3 grid of nine drones, 35 m, nadir",
      _grid(spacing=35.0, pitch_deg=NADIR, num_drones=9, grid_shape=(3, 3))),
+    # The second round, after the first found the roofs (6-26 m) shrink a 35 m flight's
+    # footprint far below 70 m: the top of the swarm's altitudes, and nine drones.
+    ("grid-nadir45-28", "2x3 grid, 28 m, nadir, at 45 m",
+     _grid(spacing=28.0, pitch_deg=NADIR, altitude=(45.0, 45.0))),
+    ("grid-nadir45-35", "2x3 grid, 35 m, nadir, at 45 m",
+     _grid(spacing=35.0, pitch_deg=NADIR, altitude=(45.0, 45.0))),
+    ("grid-oblique-28", "2x3 grid, 28 m, forward oblique 50-60 deg",
+     _grid(spacing=28.0, pitch_deg=OBLIQUE)),
+    ("grid9-nadir-20", "3x3 grid of nine drones, 20 m, nadir",
+     _grid(spacing=20.0, pitch_deg=NADIR, num_drones=9, grid_shape=(3, 3))),
+    ("grid9-nadir-28", "3x3 grid of nine drones, 28 m, nadir",
+     _grid(spacing=28.0, pitch_deg=NADIR, num_drones=9, grid_shape=(3, 3))),
+    # The third round: the second's best six-drone families (nadir and forward oblique at
+    # the top altitude) and nine drones there, none yet meeting the 20 % share.
+    ("grid-oblique45-35", "2x3 grid, 35 m, forward oblique 50-60 deg, at 45 m",
+     _grid(spacing=35.0, pitch_deg=OBLIQUE, altitude=(45.0, 45.0))),
+    ("grid-cross45-28", "2x3 grid, 28 m, Maltese-cross obliques, at 45 m",
+     _grid(spacing=28.0, pitch_deg=OBLIQUE, looks="cross", altitude=(45.0, 45.0))),
+    ("grid9-nadir45-28", "3x3 grid of nine drones, 28 m, nadir, at 45 m",
+     _grid(spacing=28.0, pitch_deg=NADIR, num_drones=9, grid_shape=(3, 3),
+           altitude=(45.0, 45.0))),
+    ("grid9-nadir45-35", "3x3 grid of nine drones, 35 m, nadir, at 45 m",
+     _grid(spacing=35.0, pitch_deg=NADIR, num_drones=9, grid_shape=(3, 3),
+           altitude=(45.0, 45.0))),
 ]
 
 
-def measure(swarm: SwarmConfig, data: Path, seed: int, workers: int) -> dict:
+def neighbour_overlap(ds: Dataset, swarm: SwarmConfig, every: int = 8) -> list[float]:
+    """Each lattice neighbour's (two drones ``spacing`` apart) share of a drone's view
+    that it sees too (true cell correspondences), every ``every``-th step; none for a
+    cluster."""
+    if swarm.formation != "grid":
+        return []
+    slots = grid_slots(swarm)
+    d = np.linalg.norm(slots[:, None] - slots[None], axis=-1)
+    pairs = np.argwhere(np.isclose(d, swarm.spacing))
+    return [overlap_fraction(c, c.size) for ep in ds.episodes
+            for t in range(0, ep.num_steps, every)
+            for c in (correspond(ep, (t, a), (t, b)) for a, b in pairs)]
+
+
+def measure(swarm: SwarmConfig, data: Path, seed: int, workers: int) -> tuple[dict, list]:
     cfg = dataclasses.replace(preset_config("swarm-city-v1"), preset="formation-sweep",
                               episodes=(0, 0, 4), cities=(0, 0, 2), swarm=swarm)
-    root = generate(data, cfg, seed=seed, workers=workers, progress=False)
-    return rectangle_coverage(Dataset(root), "test", rects=4, every=2, seed=seed)
+    ds = Dataset(generate(data, cfg, seed=seed, workers=workers, progress=False))
+    return (rectangle_coverage(ds, "test", rects=4, every=2, seed=seed),
+            neighbour_overlap(ds, swarm))
 
 
 def main() -> None:
@@ -76,17 +119,18 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--only", nargs="*", default=None, help="variant names to run")
     args = ap.parse_args()
-    import numpy as np
 
     rows = []
     for name, what, swarm in VARIANTS:
         if args.only and name not in args.only:
             continue
-        parts = [measure(swarm, Path(args.data) / f"{name}-seed{s}", s, args.workers)
-                 for s in args.seeds]
+        got = [measure(swarm, Path(args.data) / f"{name}-seed{s}", s, args.workers)
+               for s in args.seeds]
+        parts, overlap = [g[0] for g in got], [v for g in got for v in g[1]]
         cov = {k: np.concatenate([p[k] + (1000 * i if k == "situation" else 0)
                                   for i, p in enumerate(parts)]) for k in parts[0]}
-        row = {"variant": name, "swarm": what, **summary(cov)}
+        row = {"variant": name, "swarm": what, **summary(cov),
+               "neighbour_overlap": float(100 * np.mean(overlap)) if overlap else None}
         row["meets"] = (row["gain_mean"] >= TARGETS["gain_mean"]
                         and row["gain_large_share"] >= TARGETS["gain_large_share"]
                         and row["union_median"] >= TARGETS["union_median"])
@@ -96,27 +140,40 @@ def main() -> None:
               f"{100 * row['gain_large_share']:.0f} % of steps >= 20, meets: {row['meets']}",
               flush=True)
     out = Path(args.out)
-    doc = {"command": "python experiments/formation_sweep.py", "seeds": args.seeds,
+    command = " ".join(["python experiments/formation_sweep.py", *sys.argv[1:]])
+    doc = {"command": command, "seeds": args.seeds,
            "split": "test (swarm-city-v1's layout: 2 cities, 4 episodes of 64 steps per "
                     "seed)",
            "rectangles": "4 per drone and episode, sides 0.3-0.6, every 2nd step",
            "targets": TARGETS, "rows": rows}
     atomic_write_json(out.with_suffix(".json"), doc)
     lines = ["# Formation sweep: do peers complement each other?", "",
-             "`python experiments/formation_sweep.py`", "",
+             f"`{command}`", "",
              f"Test split of swarm-city-v1's layout, seeds {args.seeds}; per degraded "
              "drone-step the best single peer's and all peers' share of a dirty "
              "rectangle's cells (true correspondences).", "",
-             "| variant | swarm | situations | best (median %) | union (median %) | "
-             "union - best (mean) | steps >= 20 | meets |", "|---|---|---|---|---|---|---|---|"]
+             "| variant | swarm | neighbours' overlap (mean %) | situations | best (median %) "
+             "| union (median %) | union - best (mean) | steps >= 20 | meets |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
-        lines.append(f"| {r['variant']} | {r['swarm']} | {r['situations']} | "
+        ov = "-" if r["neighbour_overlap"] is None else f"{r['neighbour_overlap']:.0f}"
+        lines.append(f"| {r['variant']} | {r['swarm']} | {ov} | {r['situations']} | "
                      f"{r['best_median']:.0f} | {r['union_median']:.0f} | "
                      f"{r['gain_mean']:.1f} | {100 * r['gain_large_share']:.0f} % | "
                      f"{'yes' if r['meets'] else 'no'} |")
     lines += ["", f"Targets: union - best >= {TARGETS['gain_mean']:g} points (mean), >= "
               f"{100 * TARGETS['gain_large_share']:.0f} % of degraded drone-steps gaining "
               f">= 20 points, union >= {TARGETS['union_median']:g} % (median)."]
+    meets = [r["variant"] for r in rows if r["meets"]]
+    six = [r for r in rows if "grid9" not in r["variant"]]
+    top = max(six, key=lambda r: r["gain_large_share"]) if six else None
+    lines += ["", (f"{len(meets)} of {len(rows)} variants meet every target"
+                   + (f" ({', '.join(meets)})" if meets else "") + "."
+                   + (f" Of the six-drone ones, {top['variant']} gains 20 points or more on "
+                      f"the most degraded drone-steps ({100 * top['gain_large_share']:.0f} %)."
+                      if top else "")
+                   + " A neighbour's overlap is the share of a drone's view (cells) that a "
+                     "drone one lattice step away also sees.")]
     atomic_write_bytes(out.with_suffix(".md"), ("\n".join(lines) + "\n").encode())
 
 

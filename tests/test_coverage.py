@@ -74,3 +74,37 @@ def test_the_cli_prints_the_statistic(tiny_root, capsys):
     assert cli_main(["dataset", "coverage", str(tiny_root), "--rects", "1"]) == 0
     out = capsys.readouterr().out
     assert "union - best" in out and "situations" in out
+
+
+def test_the_mapping_presets_are_the_sweeps_measured_variants():
+    import dataclasses
+    import importlib.util
+    from pathlib import Path
+
+    from main_env.data.generate import PRESETS
+
+    path = Path(__file__).resolve().parents[1] / "experiments" / "formation_sweep.py"
+    spec = importlib.util.spec_from_file_location("formation_sweep", path)
+    sweep = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(sweep)
+    variants = {name: swarm for name, _, swarm in sweep.VARIANTS}
+    assert PRESETS["swarm-map-v1"].swarm == variants["grid-oblique45-35"]
+    assert PRESETS["swarm-map9-v1"].swarm == variants["grid9-nadir45-28"]
+    v1 = dataclasses.asdict(PRESETS["swarm-city-v1"])
+    for name in ("swarm-map-v1", "swarm-map9-v1"):  # v1's cities, splits and cameras
+        other = dataclasses.asdict(PRESETS[name])
+        assert {k for k in v1 if v1[k] != other[k]} == {"preset", "swarm"}
+
+
+def test_a_nine_drone_mapping_swarm_steps_registered(tmp_path):
+    from main_env import swarm_perception_v0 as sp
+    from main_env.data.generate import SWARM_MAP9, generate, preset_config
+
+    root = generate(tmp_path / "nine", preset_config("tiny", swarm=SWARM_MAP9), seed=0,
+                    workers=1, progress=False)
+    env = sp.parallel_env(data=str(root), scenario="registered", split="test", max_cycles=2,
+                          degradation_pool=1, pose_noise_pool=1)
+    obs, _ = env.reset(seed=0)
+    assert len(env.agents) == 9 and env.action_space(env.agents[0]).shape == (8,)
+    _, rew, _, _, infos = env.step({a: np.ones(8, np.int64) for a in env.agents})
+    assert len(rew) == 9 and all(i["delivered"].shape == (8,) for i in infos.values())

@@ -151,7 +151,7 @@ def test_a_table_built_without_observing_feedback_still_holds_it(tiny, tmp_path)
     # an environment that does not show feedback measures no confirmation; a table's
     # build measures it all the same, so the table answers as a live feedback step
     cfg = dict(scenario="faulty-peer", data=tiny, num_drones=3, split="test",
-               max_cycles=2, random_start=False)
+               max_cycles=2, random_start=False, degradation_pool=1, pose_noise_pool=1)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", ScenarioOverrideWarning)
         blind = sp.parallel_env(**cfg, observe_feedback=False)

@@ -77,12 +77,28 @@ class GeneratorConfig:
 
 _SMALL_CITY = CityConfig(blocks=(4, 4), cars=45, buses=6, trucks=9, persons=24)
 
+#: A mapping swarm (``formation="grid"``, sim/swarm.py): six drones in a 2 x 3 lattice of
+#: 35 m at 45 m, cameras forward-oblique 50-60 degrees on one heading, flying street to
+#: street at 5 m/s, so that neighbours see partly different ground. Chosen by
+#: experiments/formation_sweep.py among a fixed list of formation families.
+SWARM_MAP = SwarmConfig(formation="grid", grid_shape=(2, 3), spacing=35.0,
+                        altitude=(45.0, 45.0), pitch_deg=(50.0, 60.0), speed=5.0)
+#: Its labelled nine-drone variant: a 3 x 3 lattice of 28 m at 45 m, nadir cameras
+#: (pitch 85-90 degrees), the sweep's one family meeting the coverage targets on every
+#: seed measured.
+SWARM_MAP9 = SwarmConfig(formation="grid", num_drones=9, grid_shape=(3, 3), spacing=28.0,
+                         altitude=(45.0, 45.0), pitch_deg=(85.0, 90.0), speed=5.0)
+
 PRESETS: dict[str, GeneratorConfig] = {
     "swarm-city-v1": GeneratorConfig(),
     # The swarm keeps its cameras on shared ground (sim/swarm.py, heading "focus"): far
     # more overlap between drones than v1, which stays as it was recorded.
     "swarm-city-v2": GeneratorConfig(preset="swarm-city-v2",
                                      swarm=SwarmConfig(heading="focus")),
+    # Peers that complement each other (docs/dataset.md, "Coverage"): swarm-city-v1's
+    # cities and splits, flown by a mapping formation.
+    "swarm-map-v1": GeneratorConfig(preset="swarm-map-v1", swarm=SWARM_MAP),
+    "swarm-map9-v1": GeneratorConfig(preset="swarm-map9-v1", swarm=SWARM_MAP9),
     "demo": GeneratorConfig(preset="demo", steps=32, episodes=(3, 1, 2), cities=(2, 1, 1)),
     "tiny": GeneratorConfig(preset="tiny", steps=6, episodes=(2, 1, 1), cities=(1, 1, 1),
                             city=_SMALL_CITY),
