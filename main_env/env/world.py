@@ -495,23 +495,32 @@ class World:
         """float32 (N, N-1): share of each degraded drone's degraded cells (at ``t``) that
         each peer's view (at ``t_send``, peers in ascending order) covers, from
         ground-truth correspondences; zeros for clean drones."""
-        n = self.n
-        out = np.zeros((n, n - 1), np.float32)
-        ep = self.episode
-        stride = cell_stride(self.h, self.grid)
+        out = np.zeros((self.n, self.n - 1), np.float32)
         for a in self.degraded:
-            mask = self.mask(a, t)[stride // 2::stride, stride // 2::stride]
-            if not mask.any():
-                continue
-            for k, b in enumerate(j for j in range(n) if j != a):
-                key = ("cov", ep.name, t, a, t_send, b)
-                corr = self.frames.get(key)
-                if corr is None:
-                    fa, fb = self.gt_frame(t, a), self.gt_frame(t_send, b)
-                    pix = pixel_correspondence(fa, fb, episode_motion(ep, t, t_send))
-                    corr = cell_correspondence(pix, fb.depth.shape, stride).astype(np.int16)
-                    self.frames.put(key, corr)
-                out[a, k] = float(np.mean(corr[mask] != self.no_match))
+            seen = self.peer_cells(t, t_send, a)
+            if seen.shape[1]:
+                out[a] = seen.mean(1)
+        return out
+
+    def peer_cells(self, t: int, t_send: int, a: int) -> np.ndarray:
+        """bool (N-1, M): which of drone ``a``'s M degraded cells (at ``t``, the cells'
+        centre pixels) each peer's view at ``t_send`` covers (a true correspondence),
+        peers in ascending order; ground truth, cached per pair of views."""
+        n, ep = self.n, self.episode
+        stride = cell_stride(self.h, self.grid)
+        mask = self.mask(a, t)[stride // 2::stride, stride // 2::stride]
+        out = np.zeros((n - 1, int(mask.sum())), bool)
+        if not mask.any():
+            return out
+        for k, b in enumerate(j for j in range(n) if j != a):
+            key = ("cov", ep.name, t, a, t_send, b)
+            corr = self.frames.get(key)
+            if corr is None:
+                fa, fb = self.gt_frame(t, a), self.gt_frame(t_send, b)
+                pix = pixel_correspondence(fa, fb, episode_motion(ep, t, t_send))
+                corr = cell_correspondence(pix, fb.depth.shape, stride).astype(np.int16)
+                self.frames.put(key, corr)
+            out[k] = corr[mask] != self.no_match
         return out
 
     def scores(self, jobs: list, segment: Callable[[list], list]) -> np.ndarray:
