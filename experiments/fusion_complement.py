@@ -99,8 +99,12 @@ def main() -> None:
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
     rep = report(measure(args.data, args.scenario, args.runs, args.max_cycles))
-    command = " ".join(["python experiments/fusion_complement.py", *sys.argv[1:]])
-    name = Path(args.data).name
+    # the dataset's folder is the user's; the command names it DATA (its preset beside)
+    argv = ["DATA" if a == args.data else a for a in sys.argv[1:]]
+    command = " ".join(["python experiments/fusion_complement.py", *argv])
+    from main_env.data.store import Dataset
+
+    name = Dataset(args.data).manifest.get("preset") or Path(args.data).name
     out = Path(args.out or f"experiments/results/fusion-complement-{name}")
     atomic_write_json(out.with_suffix(".json"), {
         "command": command, "data": name, "scenario": args.scenario, "runs": args.runs,
@@ -121,8 +125,10 @@ def main() -> None:
              f"{r['best_subset_minus_single_se']:.2f}; AllComm − best single: "
              f"{r['allcomm_minus_single']:+.2f} ± {r['allcomm_minus_single_se']:.2f} "
              f"(paired SE). AllComm's gain per covered point is {100 * r['per_cell_ratio']:.0f} "
-             "% of the best single peer's (below 90 %: the hard per-cell selection does not "
-             "add what the extra peers cover)."]
+             "% of the best single peer's " + (
+                 "(below 90 %: the hard per-cell selection does not add what the extra "
+                 "peers cover)." if r["per_cell_ratio"] < 0.9 else
+                 "(at least 90 %: the fusion adds what the extra peers cover).")]
     atomic_write_bytes(out.with_suffix(".md"), ("\n".join(lines) + "\n").encode())
     print("\n".join(lines))
 
