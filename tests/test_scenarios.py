@@ -83,8 +83,8 @@ def test_unknown_scenario_and_a_hidden_option_are_refused(make):
 
 
 def test_a_keyword_replaces_another_option_and_says_so(make):
-    with pytest.warns(ScenarioOverrideWarning, match=r"lambda_bytes=0\.0 replaces.*keyword "
-                                                     r"wins"):
+    with pytest.warns(ScenarioOverrideWarning, match=r"lambda_bytes=0\.0 replaces "
+                      r"lambda_bytes=\S+ of scenario 'bad-gps' \(the keyword wins\)$"):
         env = make(scenario="bad-gps", lambda_bytes=0.0, **SMALL)
     assert env.config.lambda_bytes == 0.0 and env.config.bad_pose_drones == (1, 2)
     # the scenario's own value, as a results file writes it, is no override

@@ -202,8 +202,8 @@ def apply_scenario(kwargs: dict) -> dict:
                               f"hides: drop the keyword, or build the environment without "
                               f"scenario=")
         if key in merged:
-            warnings.warn(f"{key}={value!r} replaces scenario {name!r}'s {key}="
-                          f"{merged[key]!r} (the keyword wins)", ScenarioOverrideWarning,
+            warnings.warn(f"{key}={value!r} replaces {key}={merged[key]!r} of scenario "
+                          f"{name!r} (the keyword wins)", ScenarioOverrideWarning,
                           stacklevel=3)
         merged[key] = value
     return merged
