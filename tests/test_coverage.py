@@ -74,6 +74,13 @@ def test_the_cli_prints_the_statistic(tiny_root, capsys):
     assert cli_main(["dataset", "coverage", str(tiny_root), "--rects", "1"]) == 0
     out = capsys.readouterr().out
     assert "union - best" in out and "situations" in out
+    assert cli_main(["dataset", "coverage", str(tiny_root), "--rects", "1", "--json"]) == 0
+    import json
+
+    doc = json.loads(capsys.readouterr().out)
+    # tiny: one test episode of six drones, one rectangle each
+    assert doc["preset"] == "tiny" and doc["rects"] == 1 and doc["situations"] == 6
+    assert doc["command"].startswith("main-env dataset coverage DATA --split test")
 
 
 def test_the_mapping_presets_are_the_sweeps_measured_variants():

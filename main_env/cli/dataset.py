@@ -62,10 +62,17 @@ def _cmd_coverage(args: argparse.Namespace) -> int:
     from main_env.data.coverage import LARGE_GAIN, rectangle_coverage, summary
     from main_env.data.store import Dataset
 
-    s = summary(rectangle_coverage(Dataset(args.dir), args.split, tuple(args.size),
-                                   args.rects, args.every, seed=args.seed))
-    if args.json:
-        print(json.dumps(s, indent=2))
+    ds = Dataset(args.dir)
+    s = summary(rectangle_coverage(ds, args.split, tuple(args.size), args.rects, args.every,
+                                   seed=args.seed))
+    if args.json:  # what was measured, on what, beside the figures
+        command = (f"main-env dataset coverage DATA --split {args.split} --size "
+                   f"{args.size[0]:g} {args.size[1]:g} --rects {args.rects} --every "
+                   f"{args.every} --seed {args.seed} --json")
+        print(json.dumps({"command": command, "preset": ds.manifest.get("preset"),
+                          "seed": ds.manifest.get("seed"),
+                          "split": args.split, "size": list(args.size), "rects": args.rects,
+                          "every": args.every, "rect_seed": args.seed, **s}, indent=2))
         return 0
     print(f"{args.dir} ({args.split}): {s['drone_steps']} degraded drone-steps, "
           f"{s['situations']} situations (episode, drone, rectangle of side "
