@@ -84,8 +84,8 @@ _SMALL_CITY = CityConfig(blocks=(4, 4), cars=45, buses=6, trucks=9, persons=24)
 SWARM_MAP = SwarmConfig(formation="grid", grid_shape=(2, 3), spacing=35.0,
                         altitude=(45.0, 45.0), pitch_deg=(50.0, 60.0), speed=5.0)
 #: Its labelled nine-drone variant: a 3 x 3 lattice of 28 m at 45 m, nadir cameras
-#: (pitch 85-90 degrees), the sweep's one family meeting the coverage targets on every
-#: seed measured.
+#: (pitch 85-90 degrees), the sweep's one family meeting every coverage target at its
+#: first seeds (docs/dataset.md gives every sample measured).
 SWARM_MAP9 = SwarmConfig(formation="grid", num_drones=9, grid_shape=(3, 3), spacing=28.0,
                          altitude=(45.0, 45.0), pitch_deg=(85.0, 90.0), speed=5.0)
 
