@@ -62,14 +62,13 @@ def measure(data: str, scenario: str, runs: int, max_cycles: int) -> dict[str, n
                     if not seen.shape[1]:
                         continue
                     gains = np.asarray(got[name])
-                    cover = np.array([seen[list(sub)].any(0).mean() for sub in subsets])
                     b = singles[int(np.argmax(gains[singles]))]
-                    best = int(np.argmax(gains))
                     for key, i in (("best_single", b), ("allcomm", every),
-                                   ("best_subset", best)):
+                                   ("best_subset", int(np.argmax(gains)))):
                         rows[key].append(100 * gains[i])
-                        rows["cov_" + key if key != "allcomm" else "cov_union"].append(
-                            100 * cover[i])
+                        cover = seen[list(subsets[i])].any(0).mean()
+                        rows["cov_union" if key == "allcomm" else "cov_" + key].append(
+                            100 * cover)
             env.step({a: np.zeros(n - 1, np.int64) for a in env.agents})
     return {k: np.asarray(v) for k, v in rows.items()}
 

@@ -117,6 +117,20 @@ def cell_correspondence(pixel_corr: np.ndarray, shape_b: tuple[int, int],
     return counts.argmax(axis=1).reshape(hsa, wsa)
 
 
+def covered_cells(a: Frame, b: Frame, motion: ObjectMotion | None = None,
+                  stride: int = 4) -> np.ndarray:
+    """bool (H_A/stride, W_A/stride): which of A's cells B's view covers, a true cell
+    correspondence that is not NO_MATCH (outside B's view and occluded in B are not)."""
+    hb, wb = b.depth.shape
+    corr = cell_correspondence(pixel_correspondence(a, b, motion), (hb, wb), stride)
+    return corr != (hb // stride) * (wb // stride)
+
+
+def cell_centres(mask: np.ndarray, stride: int = 4) -> np.ndarray:
+    """bool (H/stride, W/stride): a pixel mask read at each cell's centre pixel."""
+    return mask[stride // 2::stride, stride // 2::stride]
+
+
 def episode_motion(episode, t_a: int, t_b: int) -> ObjectMotion:
     """The moving objects of a recorded episode between timesteps t_a and t_b."""
     return ObjectMotion(episode.object_ids.astype(np.int64), episode.object_poses[t_a],

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from main_env.data.correspond import cell_correspondence, episode_motion, pixel_correspondence
+from main_env.data.correspond import cell_centres, covered_cells, episode_motion
 from main_env.data.degrade import DegradationConfig, sample_rect
 from main_env.data.store import Dataset
 from main_env.errors import ConfigError
@@ -54,22 +54,14 @@ def rectangle_coverage(ds: Dataset, split: str = "test", size: tuple = (0.3, 0.6
     for ei, ep in enumerate(episodes):
         n = ep.num_drones
         rng = np.random.default_rng([seed, ei])
-        cells = [[sample_rect(rng, h, w, deg).mask(h, w)[stride // 2::stride,
-                                                         stride // 2::stride]
+        cells = [[cell_centres(sample_rect(rng, h, w, deg).mask(h, w), stride)
                   for _ in range(rects)] for _ in range(n)]
         for t in range(0, ep.num_steps, every):
             frames = [ep.frame(t, d) for d in range(n)]
             motion = episode_motion(ep, t, t)
             for a in range(n):
-                covered = []
-                for b in range(n):
-                    if b == a:
-                        continue
-                    corr = cell_correspondence(
-                        pixel_correspondence(frames[a], frames[b], motion),
-                        frames[b].depth.shape, stride)
-                    covered.append(corr != (h // stride) * (w // stride))
-                covered = np.stack(covered)  # (N-1, Hs, Ws)
+                covered = np.stack([covered_cells(frames[a], frames[b], motion, stride)
+                                    for b in range(n) if b != a])  # (N-1, Hs, Ws)
                 for r, mask in enumerate(cells[a]):
                     seen = covered[:, mask]  # (N-1, cells of the rectangle)
                     out["best"].append(float(seen.mean(1).max()))

@@ -337,23 +337,23 @@ def _check_registration(cfg: EnvConfig) -> None:
                           f"a request's cells alone), got alignment={aligner.name!r}: {why}")
     if not isinstance(cfg.observe_poses, (bool, np.bool_)):
         raise ConfigError(f"observe_poses must be True or False, got {cfg.observe_poses!r}")
-    if cfg.observe_poses and not cfg.registered:
+    if cfg.observe_poses and not aligner.registered:
         raise ConfigError("observe_poses: the unregistered swarm knows no poses; set "
                           "alignment='pose' or 'pose+learned'")
     if not isinstance(cfg.observe_feedback, (bool, np.bool_)):
         raise ConfigError(f"observe_feedback must be True or False, got "
                           f"{cfg.observe_feedback!r}")
-    if cfg.need_map is not None and not cfg.registered:
+    if cfg.need_map is not None and not aligner.registered:
         raise ConfigError("need_map: the drones' dirty-cell estimate serves a registered "
                           "swarm (its needed requests, its refinement, what a sender "
                           "vouches for); set alignment='pose' or 'pose+learned'")
-    if cfg.observe_feedback and not cfg.registered:
+    if cfg.observe_feedback and not aligner.registered:
         raise ConfigError("observe_feedback reports what a registered reply did (its "
                           "alignment's confirmation, its share of the fused cells); the "
                           "unregistered swarm's MAIN fuses without one: set "
                           "alignment='pose' or 'pose+learned'")
     _check_bad_poses(cfg)
-    if not cfg.registered:
+    if not aligner.registered:
         # the unregistered MAIN reads no pose or depth: noise there would silently do nothing
         if cfg.bad_pose_range()[1] > 0:
             raise ConfigError(f"bad_pose_drones applies to a registered swarm; "

@@ -34,7 +34,7 @@ import numpy as np
 
 from main_env import metrics
 from main_env.config import derive_rng, stable_hash
-from main_env.data.correspond import cell_correspondence, episode_motion, pixel_correspondence
+from main_env.data.correspond import cell_centres, covered_cells, episode_motion
 from main_env.data.degrade import DegradationConfig, Rect, apply, sample_rect
 from main_env.data.schema import Frame, SensorRecord
 from main_env.data.sensors import SensorNoise, perturb_pose, sensor_record
@@ -508,19 +508,18 @@ class World:
         peers in ascending order; ground truth, cached per pair of views."""
         n, ep = self.n, self.episode
         stride = cell_stride(self.h, self.grid)
-        mask = self.mask(a, t)[stride // 2::stride, stride // 2::stride]
+        mask = cell_centres(self.mask(a, t), stride)
         out = np.zeros((n - 1, int(mask.sum())), bool)
         if not mask.any():
             return out
         for k, b in enumerate(j for j in range(n) if j != a):
             key = ("cov", ep.name, t, a, t_send, b)
-            corr = self.frames.get(key)
-            if corr is None:
-                fa, fb = self.gt_frame(t, a), self.gt_frame(t_send, b)
-                pix = pixel_correspondence(fa, fb, episode_motion(ep, t, t_send))
-                corr = cell_correspondence(pix, fb.depth.shape, stride).astype(np.int16)
-                self.frames.put(key, corr)
-            out[k] = corr[mask] != self.no_match
+            seen = self.frames.get(key)
+            if seen is None:
+                seen = covered_cells(self.gt_frame(t, a), self.gt_frame(t_send, b),
+                                     episode_motion(ep, t, t_send), stride)
+                self.frames.put(key, seen)
+            out[k] = seen[mask]
         return out
 
     def scores(self, jobs: list, segment: Callable[[list], list]) -> np.ndarray:
